@@ -1,0 +1,4 @@
+# Regularised least squares (eq. 13a)
+ridge: 1.0e-9         # Tikhonov weight in unit-RMS feature scaling
+increment: true       # fit Z' - Z (the authors' form)
+fix_constant: true    # keep the constant feature's row at e_1

@@ -1,0 +1,8 @@
+# Robust Koopman CBF-QP (eq. 15 over error balls)
+alpha: 1.0
+robust: true          # false: the non-robust QP (comparison only)
+sample_margin: auto   # auto: max speed * Ts / 2 (Assumption 1)
+slack_cost: 1.0e6
+slack_tol: 1.0e-6
+ood: warn             # warn | refuse
+backend: clarabel     # clarabel (direct) | cvxpy (DPP parameters)

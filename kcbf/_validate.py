@@ -1,0 +1,46 @@
+"""Input checks shared by every public entry point: clear errors that name the argument."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def as_state_batch(x, n: int, name: str = "x", allow_nonfinite: bool = False) -> torch.Tensor:
+    """Check and return a batch of states as a float64 tensor.
+
+    Args:
+        x: (B, n) float64 torch tensor or numpy array. A single state (n,) is not accepted: the batch
+            dimension is part of the contract.
+        n: expected state dimension.
+        name: argument name used in error messages.
+        allow_nonfinite: skip the NaN/inf check (the filter handles those itself).
+
+    Returns:
+        (B, n) float64 tensor (no copy when the input already is one).
+
+    Raises:
+        ValueError: wrong type, dtype, shape, or non-finite entries.
+    """
+    if isinstance(x, np.ndarray):
+        if x.dtype != np.float64:
+            raise ValueError(f"{name}: expected dtype float64, got numpy {x.dtype}")
+        x = torch.from_numpy(x)
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name}: expected a (B, {n}) float64 torch.Tensor, got {type(x).__name__}")
+    if x.dtype != torch.float64:
+        raise ValueError(f"{name}: expected dtype torch.float64, got {x.dtype}")
+    if x.ndim != 2 or x.shape[1] != n:
+        raise ValueError(f"{name}: expected shape (B, {n}), got {tuple(x.shape)}")
+    if x.shape[0] == 0:
+        raise ValueError(f"{name}: empty batch (B = 0)")
+    if not allow_nonfinite and not bool(torch.isfinite(x).all()):
+        bad = (~torch.isfinite(x)).nonzero()[0].tolist()
+        raise ValueError(f"{name}: contains NaN or inf (first at index {tuple(bad)})")
+    return x
+
+
+def check_finite_array(a: np.ndarray, name: str) -> None:
+    """Raise ValueError naming `name` if `a` has NaN or inf."""
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains NaN or inf")

@@ -1,0 +1,82 @@
+"""Backup policy contract and the zero-order-hold rollout of its closed loop."""
+
+from __future__ import annotations
+
+import abc
+
+import torch
+
+from kcbf.systems.base import ControlAffineSystem
+
+
+class BackupPolicy(abc.ABC):
+    """A state feedback pi(x) that brings the system into a control invariant set S0.
+
+    Subclasses implement `__call__`; they may override `snap` (the rule that keeps S0 invariant in discrete
+    time), `terminal_barrier` (h^S, >= 0 on S0), `flow_gain` (a certified Lipschitz gain of the closed-loop
+    flow, see `kcbf.bounds`) and `certified_region`.
+    """
+
+    name: str
+
+    def __init__(self, system: ControlAffineSystem):
+        self.system = system
+
+    @abc.abstractmethod
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """pi(x): (B, n) -> (B, m), inside the input bounds."""
+
+    def snap(self, x: torch.Tensor, ts: float) -> torch.Tensor:
+        """Post-step rule applied by the backup rollout (identity by default). (B, n) -> (B, n)."""
+        return x
+
+    def closed_loop(self, x: torch.Tensor) -> torch.Tensor:
+        """f_pi(x) = f(x) + g(x) pi(x): (B, n) -> (B, n)."""
+        return self.system.xdot(x, self(x))
+
+    def terminal_barrier(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """h^S and its gradient, (B,) and (B, n), or None when S0 needs no terminal constraint."""
+        return None
+
+    def flow_gain(self, times: torch.Tensor, coords: tuple[int, ...], components: tuple[int, ...]):
+        """Certified gains G (K+1, len(coords)) with
+        ||Phi_t(x)[components] - Phi_t(y)[components]|| <= sum_j G[k, j] |x_j - y_j| + jump[k]
+        for x, y in `certified_region` differing only in `coords`, and the jump term (K+1,).
+        Return None when no certificate is known (the bound then estimates gains from data)."""
+        return None
+
+    def certified_region(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, n) -> (B,) bool: states where `flow_gain` holds."""
+        return torch.ones(x.shape[0], dtype=torch.bool)
+
+    def config(self) -> dict:
+        return {}
+
+
+def rollout(system: ControlAffineSystem, policy: BackupPolicy, x0: torch.Tensor, ts: float, Ts: float,
+            n_samples: int) -> torch.Tensor:
+    """Simulate the backup closed loop with zero-order hold.
+
+    The input pi(x) is recomputed and held every inner step `ts`; the state is recorded every `Ts`
+    (which must be an integer multiple of `ts`).
+
+    Args:
+        x0: (B, n) initial states.
+        n_samples: number of recorded samples, including x0.
+
+    Returns:
+        (B, n_samples, n) trajectories.
+    """
+    ratio = Ts / ts
+    n_inner = round(ratio)
+    if n_inner < 1 or abs(ratio - n_inner) > 1e-9:
+        raise ValueError(f"data.Ts ({Ts}) must be an integer multiple of data.ts ({ts})")
+    if n_samples < 1:
+        raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+    out = [x0]
+    x = x0
+    for _ in range(n_samples - 1):
+        for _ in range(n_inner):
+            x = policy.snap(system.step(x, policy(x), ts), ts)
+        out.append(x)
+    return torch.stack(out, dim=1)

@@ -1,0 +1,75 @@
+"""Offline construction of an `ErrorBound` from a fitted model and its data."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from kcbf.backup.base import BackupPolicy
+from kcbf.bounds.error_bound import ErrorBound
+from kcbf.bounds.flow_gain import estimate_flow_gain
+from kcbf.data.dataset import TrajectoryDataset
+from kcbf.koopman.edmd import lifted_residuals
+from kcbf.koopman.model import KoopmanModel
+from kcbf.systems.symmetry import Symmetry
+
+
+def absorbing_states(policy: BackupPolicy):
+    """States the backup loop leaves exactly fixed (f_pi(x) == 0): (S, n) -> (S,) bool."""
+
+    def fn(x: np.ndarray) -> np.ndarray:
+        xt = torch.as_tensor(x, dtype=torch.float64)
+        return (policy.closed_loop(xt).abs().amax(dim=1) == 0).numpy()
+
+    return fn
+
+
+def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: BackupPolicy, symmetry: Symmetry,
+                      ts: float, n_candidates: int = 8, ood_margin: float = 0.05,
+                      lipschitz_box: tuple | None = None) -> ErrorBound:
+    """Compute every offline constant of the bound.
+
+    Args:
+        model: fitted Koopman model (horizon K, sampling period = data.Ts).
+        data: the training trajectories; anchors are all windows with a recorded K-step future.
+        ts: inner zero-order-hold step of the data (needed by the flow gains).
+        ood_margin: a state is flagged far from data when its flow term at k = K exceeds this (metres).
+        lipschitz_box: (lo, hi) box for the dictionary's Lipschitz constant (default: the data's range).
+    """
+    K, comps = model.K, symmetry.components
+    windows, _ = data.windows(K, absorbing=absorbing_states(policy))
+    win = torch.from_numpy(windows)
+    rel = symmetry.relative(windows)
+    times = torch.arange(K + 1, dtype=torch.float64) * data.Ts
+    dcoords = symmetry.distance_coords
+    res = policy.flow_gain(times, dcoords, comps, ts=ts) if dcoords else (torch.zeros(K + 1, 0), torch.zeros(K + 1))
+    certified = res is not None
+    if res is None:
+        gains = estimate_flow_gain(policy, win[:, 0], ts, data.Ts, K, dcoords, comps)
+        jump = torch.zeros(K + 1, dtype=torch.float64)
+    else:
+        gains, jump = res
+
+    # Proposition 2 constants (diagnostic)
+    X, Xp = data.pairs()
+    d = model.dictionary
+    with torch.no_grad():
+        Z = d(torch.from_numpy(X)).numpy()
+        Zp = d(torch.from_numpy(Xp)).numpy()
+    eps_max = float(lifted_residuals(model.A.numpy(), Z, Zp).max())
+    all_states = np.concatenate([data.x[i, :L] for i, L in enumerate(data.lengths)])
+    lo, hi = lipschitz_box if lipschitz_box is not None else (all_states.min(0), all_states.max(0))
+    L = d.lipschitz_bound(lo, hi)
+    full = policy.flow_gain(times, tuple(range(model.n)), comps, ts=ts)
+    if full is None:
+        gains_full = estimate_flow_gain(policy, win[:, 0], ts, data.Ts, K, tuple(range(model.n)), comps)
+        jump_full = torch.zeros(K + 1, dtype=torch.float64)
+    else:
+        gains_full, jump_full = full
+    prop2 = {"norms": model.norms(comps).numpy(), "L": L, "eps_max": eps_max, "data": all_states,
+             "gains_full": gains_full.numpy(), "jump": jump_full.numpy()}
+
+    bound = ErrorBound(comps, symmetry, windows[:, 0], rel, gains, jump, certified, policy.certified_region,
+                       n_candidates=n_candidates, prop2=prop2)
+    bound.ood_distance = float(ood_margin)  # mu is weighted by the k = K gains, so it is in metres
+    return bound

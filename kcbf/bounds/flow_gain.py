@@ -1,0 +1,25 @@
+"""Flow gains G_k: how much the bounded output of the true backup flow can move per unit change of each
+distance coordinate. Certified gains come from the backup policy (`BackupPolicy.flow_gain`); when a policy
+offers none, `estimate_flow_gain` measures true sensitivities (autograd through the simulator) at sample
+states and inflates the maximum: an *estimate*, flagged as such in the checkpoint."""
+
+from __future__ import annotations
+
+import torch
+
+from kcbf.backup.base import BackupPolicy, rollout
+
+
+def estimate_flow_gain(policy: BackupPolicy, states: torch.Tensor, ts: float, Ts: float, K: int,
+                       coords: tuple[int, ...], components: tuple[int, ...], inflate: float = 1.5,
+                       max_states: int = 512) -> torch.Tensor:
+    """max over `states` of ||dPhi_k[components]/dx_j||, times `inflate`. Returns (K+1, len(coords))."""
+    system = policy.system
+    xs = states[:max_states].detach()
+
+    def flow(x0):
+        return rollout(system, policy, x0[None], ts, Ts, K + 1)[0][:, list(components)]  # (K+1, p)
+
+    jac = torch.func.vmap(torch.func.jacfwd(flow))(xs)  # (S, K+1, p, n)
+    cols = jac[..., list(coords)]  # (S, K+1, p, c)
+    return inflate * torch.linalg.vector_norm(cols, dim=2).amax(dim=0)

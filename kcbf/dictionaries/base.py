@@ -1,0 +1,46 @@
+"""`Dictionary`: the lift phi and its exact Jacobian."""
+
+from __future__ import annotations
+
+import abc
+
+import torch
+from torch import nn
+
+
+class Dictionary(nn.Module, abc.ABC):
+    """Contract.
+
+    forward(x: (B, n)) -> (B, D)         the lifted state z = phi(x)
+    jacobian(x: (B, n)) -> (B, D, n)     d phi / dx, exact (analytic or autograd), never finite differences
+    state_index: (n,) long               phi(x)[:, state_index] == x, so C_x is a selector
+    lipschitz_bound(lo, hi) -> float     a sound Lipschitz constant of phi on the box [lo, hi]
+    spec() -> dict                       plain-type description, enough to rebuild it (checkpoints)
+    """
+
+    n: int
+    D: int
+
+    @abc.abstractmethod
+    def forward(self, x: torch.Tensor) -> torch.Tensor: ...
+
+    def jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        """Autograd Jacobian (B, n) -> (B, D, n); subclasses with a closed form override it."""
+        jac = torch.func.vmap(torch.func.jacrev(lambda xi: self.forward(xi[None])[0]))
+        return jac(x)
+
+    @property
+    @abc.abstractmethod
+    def state_index(self) -> torch.Tensor: ...
+
+    def selector(self) -> torch.Tensor:
+        """C_x (n, D) float64 with C_x phi(x) = x."""
+        C = torch.zeros(self.n, self.D, dtype=torch.float64)
+        C[torch.arange(self.n), self.state_index] = 1.0
+        return C
+
+    @abc.abstractmethod
+    def lipschitz_bound(self, lo, hi) -> float: ...
+
+    @abc.abstractmethod
+    def spec(self) -> dict: ...

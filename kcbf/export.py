@@ -1,0 +1,200 @@
+"""The controller checkpoint: everything the online filter needs, self-describing and verifiable.
+
+File layout (`torch.save`, loaded with ``weights_only=True``, no pickled objects):
+    {"format": "kcbf-controller", "format_version": 1, "sha256": <hex of payload>, "payload": uint8 tensor}
+The payload is itself a `torch.save`d dict: config, system (name, version, config), backup, dictionary (spec
+and state_dict), A, C_x, C_x A^k, K, Ts, bound constants and the data-coverage index (the anchors).
+Writes are atomic (temporary file + rename), so an interrupted save never destroys the previous file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kcbf import __version__
+from kcbf._validate import as_state_batch
+from kcbf.backup import make_backup
+from kcbf.bounds.error_bound import ErrorBound
+from kcbf.dictionaries.base import Dictionary
+from kcbf.dictionaries.polytrig import PolyTrigDictionary
+from kcbf.koopman.model import KoopmanModel
+from kcbf.systems import make_system
+from kcbf.systems.symmetry import make_symmetry
+
+FORMAT = "kcbf-controller"
+FORMAT_VERSION = 1
+DICTIONARY_TYPES = {"polytrig": PolyTrigDictionary.from_spec}
+
+
+class CheckpointError(ValueError):
+    """A controller checkpoint is missing, truncated, corrupted, or does not match what was asked for."""
+
+
+def register_dictionary_type(name: str, factory) -> None:
+    """Make `load_controller` able to rebuild dictionaries whose spec has ``type == name``."""
+    DICTIONARY_TYPES[name] = factory
+
+
+class Controller:
+    """A deployed Koopman backup model with its certified error bound.
+
+    predict(x)      x: (B, n) float64 -> xs (B, K+1, n), Q (B, K+1, n, n); index 0 is the present.
+    error_bound(x)  -> (B, K+1) bound on ||x_k - xs[:, k]|| over the components `bound_components`.
+    """
+
+    def __init__(self, system, backup, model: KoopmanModel, bound: ErrorBound, Ts: float, ts: float,
+                 cfg: dict | None = None, meta: dict | None = None):
+        self.system, self.backup, self.model, self.bound = system, backup, model, bound
+        self.Ts, self.ts = float(Ts), float(ts)
+        self.cfg = cfg or {}
+        self.meta = meta or {}
+
+    @property
+    def n(self) -> int:
+        return self.system.n
+
+    @property
+    def K(self) -> int:
+        return self.model.K
+
+    @property
+    def bound_components(self) -> tuple[int, ...]:
+        return self.bound.components
+
+    def predict(self, x) -> tuple[torch.Tensor, torch.Tensor]:
+        x = as_state_batch(x, self.n)
+        with torch.no_grad():
+            return self.model.predict(x)
+
+    def error_bound(self, x) -> torch.Tensor:
+        return self.predict_with_bound(x)[2]
+
+    def predict_with_bound(self, x):
+        """One lift for everything the filter needs: xs, Q, bound e (B, K+1) and the bound's info dict."""
+        x = as_state_batch(x, self.n)
+        with torch.no_grad():
+            xs, Q = self.model.predict(x)
+            e, info = self.bound.evaluate(x, xs)
+        return xs, Q, e, info
+
+    def step_quantities(self, x: np.ndarray):
+        """numpy fast path for one control step: x (B, n) float64 (already validated) ->
+        xs (B, K+1, n), Q (B, K+1, n, n), e (B, K+1), info dict of numpy arrays."""
+        xs, Q = self.model.predict_np(x)
+        in_region = self.backup.certified_region(torch.from_numpy(x)).numpy()
+        e, info = self.bound.evaluate_np(x, xs, in_region)
+        return xs, Q, e, info
+
+    # ---- persistence -----------------------------------------------------------------------------------
+    def state(self) -> dict:
+        d = self.model.dictionary
+        return {
+            "kcbf_version": __version__,
+            "system": {"name": self.system.name, "version": self.system.version, "config": self.system.config()},
+            "backup": {"name": self.backup.name, "config": self.backup.config()},
+            "dictionary": {"spec": d.spec(), "state_dict": d.state_dict()},
+            "koopman": {"A": self.model.A, "C": self.model.C, "CA": self.model.CA, "K": self.model.K,
+                        "spectral_radius": self.model.spectral_radius(),
+                        "norm_A": float(torch.linalg.matrix_norm(self.model.A, ord=2))},
+            "Ts": self.Ts, "ts": self.ts,
+            "bound": self.bound.state(),
+            "cfg": self.cfg, "meta": self.meta,
+        }
+
+    def save(self, path: str | os.PathLike) -> Path:
+        return save_checkpoint(self.state(), path)
+
+
+def save_checkpoint(payload: dict, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    raw = buf.getvalue()
+    outer = {"format": FORMAT, "format_version": FORMAT_VERSION, "sha256": hashlib.sha256(raw).hexdigest(),
+             "payload": torch.frombuffer(bytearray(raw), dtype=torch.uint8)}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(outer, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """Load and verify a checkpoint's payload dict (raises `CheckpointError` with the reason)."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint: no such file {str(path)!r}")
+    try:
+        outer = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {path}: truncated or corrupted file ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(outer, dict) or outer.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {path}: not a kcbf controller checkpoint")
+    ver = outer.get("format_version")
+    if ver != FORMAT_VERSION:
+        raise CheckpointError(
+            f"checkpoint {path}: format version {ver} is not supported by kcbf {__version__} "
+            f"(reads version {FORMAT_VERSION}); re-export it with a matching kcbf")
+    raw = outer["payload"].numpy().tobytes()
+    if hashlib.sha256(raw).hexdigest() != outer.get("sha256"):
+        raise CheckpointError(f"checkpoint {path}: checksum mismatch, the file is corrupted")
+    try:
+        return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {path}: payload unreadable ({exc})") from exc
+
+
+def _build_dictionary(entry: dict) -> Dictionary:
+    spec = entry["spec"]
+    kind = spec.get("type")
+    if kind not in DICTIONARY_TYPES:
+        raise CheckpointError(f"checkpoint: unknown dictionary type {kind!r}; known: {sorted(DICTIONARY_TYPES)}")
+    d = DICTIONARY_TYPES[kind](spec)
+    d.load_state_dict(entry["state_dict"])
+    return d.to(torch.float64)
+
+
+def load_controller(path: str | os.PathLike, system: str | None = None) -> Controller:
+    """Rebuild a `Controller` from a checkpoint.
+
+    Args:
+        system: if given, the system name the checkpoint must be for.
+    """
+    p = read_checkpoint(path)
+    try:
+        sysinfo = p["system"]
+        if system is not None and sysinfo["name"] != system:
+            raise CheckpointError(f"checkpoint {path}: trained for system {sysinfo['name']!r}, not {system!r}")
+        sys_obj = make_system(sysinfo["name"], **sysinfo["config"])
+        if sys_obj.version != sysinfo["version"]:
+            raise CheckpointError(
+                f"checkpoint {path}: made for {sysinfo['name']} dynamics version {sysinfo['version']}, "
+                f"this kcbf has version {sys_obj.version}")
+        backup = make_backup(p["backup"]["name"], sys_obj, **p["backup"]["config"])
+        dictionary = _build_dictionary(p["dictionary"])
+        kp = p["koopman"]
+        model = KoopmanModel(dictionary, kp["A"], int(kp["K"]))
+        b = p["bound"]
+        bound = ErrorBound(b["components"], make_symmetry(b["symmetry"]), b["anchors"], b["rel_future"],
+                           b["gains"], b["jump"], b["gains_certified"], backup.certified_region,
+                           n_candidates=b["n_candidates"], ood_distance=b["ood_distance"], prop2=b.get("prop2"))
+    except CheckpointError:
+        raise
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {path}: incomplete or inconsistent content ({exc!r})") from exc
+    return Controller(sys_obj, backup, model, bound, p["Ts"], p["ts"], p.get("cfg"), p.get("meta"))

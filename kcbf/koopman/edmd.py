@@ -1,0 +1,59 @@
+"""Closed-form regularised EDMD (eq. 13a) in float64.
+
+Plain form:      A = argmin ||A Z - Z'||_F^2 + ridge ||A||_F^2
+Increment form:  A = I + Delta,  Delta = argmin ||Delta Z - (Z' - Z)||_F^2 + ridge ||Delta||_F^2
+(the authors' choice: the ridge then shrinks towards the identity, i.e. towards 'nothing moves').
+Rows listed in `fixed_rows` are set exactly (e.g. the constant feature: A[0] = e_0, so 1 stays 1).
+Columns are scaled to unit RMS before solving (dictionary features differ by orders of magnitude), and the
+least-squares problem is solved by an SVD-based solver on the stacked system [Z; sqrt(ridge) I], never by
+forming normal equations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def fit_edmd(Z: np.ndarray, Zp: np.ndarray, ridge: float = 0.0, increment: bool = True,
+             fixed_rows: dict[int, np.ndarray] | None = None) -> np.ndarray:
+    """Fit A with z_{k+1} ~= A z_k.
+
+    Args:
+        Z, Zp: (N, D) lifted snapshots phi(x_k), phi(x_{k+1}).
+        ridge: Tikhonov weight (>= 0) on A (or on A - I in increment form), in the scaled coordinates.
+        increment: fit the increment Z' - Z.
+        fixed_rows: {row: (D,) values} rows of A set exactly.
+
+    Returns:
+        (D, D) float64 A.
+    """
+    Z = np.asarray(Z, dtype=np.float64)
+    Zp = np.asarray(Zp, dtype=np.float64)
+    if Z.ndim != 2 or Z.shape != Zp.shape:
+        raise ValueError(f"edmd: Z and Z' must be equal (N, D) arrays, got {Z.shape} and {Zp.shape}")
+    if not (np.isfinite(ridge) and ridge >= 0):
+        raise ValueError(f"edmd.ridge: must be >= 0, got {ridge}")
+    if not (np.all(np.isfinite(Z)) and np.all(np.isfinite(Zp))):
+        raise ValueError("edmd: lifted data contain NaN or inf (check the dictionary on the data range)")
+    N, D = Z.shape
+    target = Zp - Z if increment else Zp
+    scale = np.sqrt(np.mean(Z**2, axis=0))
+    scale[scale < 1e-300] = 1.0
+    Zs = Z / scale
+    if ridge > 0:
+        lhs = np.vstack([Zs, np.sqrt(ridge) * np.eye(D)])
+        rhs = np.vstack([target, np.zeros((D, D))])
+    else:
+        lhs, rhs = Zs, target
+    sol, *_ = np.linalg.lstsq(lhs, rhs, rcond=None)  # (D, D): Zs @ sol ~ target
+    A = (sol / scale[:, None]).T
+    if increment:
+        A = A + np.eye(D)
+    for r, row in (fixed_rows or {}).items():
+        A[r] = np.asarray(row, dtype=np.float64)
+    return A
+
+
+def lifted_residuals(A: np.ndarray, Z: np.ndarray, Zp: np.ndarray) -> np.ndarray:
+    """One-step lifted residual norms ||A phi(x_k) - phi(x_{k+1})||, (N,)."""
+    return np.linalg.norm(Z @ A.T - Zp, axis=1)

@@ -1,0 +1,75 @@
+"""`KoopmanModel`: A, C_x and the precomputed C_x A^k, k = 0..K; prediction and sensitivity (eq. 11)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from kcbf.dictionaries.base import Dictionary
+
+
+class KoopmanModel:
+    """x_hat_k = C_x A^k phi(x),  Q_k = C_x A^k dphi/dx(x).
+
+    Args:
+        dictionary: the lift phi (D features).
+        A: (D, D) float64.
+        K: horizon; C_x A^k is stored for k = 0..K as `CA` (K+1, n, D).
+    """
+
+    def __init__(self, dictionary: Dictionary, A: torch.Tensor, K: int):
+        if K < 1:
+            raise ValueError(f"model.K: horizon must be >= 1, got {K}")
+        A = torch.as_tensor(A, dtype=torch.float64)
+        if A.shape != (dictionary.D, dictionary.D):
+            raise ValueError(f"A: expected shape ({dictionary.D}, {dictionary.D}), got {tuple(A.shape)}")
+        self.dictionary = dictionary
+        self.A = A
+        self.K = int(K)
+        self.C = dictionary.selector()
+        powers = [self.C]
+        for _ in range(K):
+            powers.append(powers[-1] @ A)
+        self.CA = torch.stack(powers)  # (K+1, n, D)
+        self._CA_np = self.CA.numpy()
+        self._CA_flat = self._CA_np.reshape(-1, self.CA.shape[-1])
+
+    @property
+    def n(self) -> int:
+        return self.C.shape[0]
+
+    def lift(self, x: torch.Tensor) -> torch.Tensor:
+        return self.dictionary(x)
+
+    def predict(self, x: torch.Tensor, with_sensitivity: bool = True):
+        """x: (B, n) -> xs (B, K+1, n) and, if asked, Q (B, K+1, n, n)."""
+        z = self.dictionary(x)
+        xs = torch.einsum("knd,bd->bkn", self.CA, z)
+        if not with_sensitivity:
+            return xs, None
+        J = self.dictionary.jacobian(x)
+        Q = torch.einsum("knd,bdm->bknm", self.CA, J)
+        return xs, Q
+
+    def predict_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """numpy fast path of `predict` for small batches: (B, n) -> xs (B, K+1, n), Q (B, K+1, n, n).
+        Uses the dictionary's `forward_np`/`jacobian_np` when it has them, else its torch path."""
+        d = self.dictionary
+        if hasattr(d, "forward_np"):
+            z, J = d.forward_np(x), d.jacobian_np(x)
+        else:
+            with torch.no_grad():
+                xt = torch.from_numpy(x)
+                z, J = d(xt).numpy(), d.jacobian(xt).numpy()
+        B, D = z.shape
+        xs = (z @ self._CA_flat.T).reshape(B, self.K + 1, self.n)
+        Q = np.matmul(self._CA_np[None], J[:, None]).reshape(B, self.K + 1, self.n, -1)
+        return xs, Q
+
+    def spectral_radius(self) -> float:
+        return float(torch.linalg.eigvals(self.A).abs().max())
+
+    def norms(self, components: tuple[int, ...] | None = None) -> torch.Tensor:
+        """||C_h A^k||_2 for k = 0..K, with C_h the rows `components` of C_x. (K+1,)."""
+        CA = self.CA if components is None else self.CA[:, list(components)]
+        return torch.linalg.matrix_norm(CA, ord=2)

@@ -1,0 +1,48 @@
+"""Glue between the Hydra entry scripts and `kcbf.pipeline`: run folder, TensorBoard writer, summary."""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+from kcbf import pipeline
+
+log = logging.getLogger("kcbf")
+
+
+def _run_dir() -> Path:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:
+        return Path.cwd()
+
+
+def run(task: str, cfg: DictConfig) -> float:
+    """task 'train' or 'eval'. Returns the number a sweeper would optimise (held-out k-step error for
+    training, minimum true barrier for evaluation)."""
+    run_dir = _run_dir()
+    writer = None
+    if cfg.logger.enabled:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(log_dir=str(run_dir / "tb"))
+    try:
+        if task == "train":
+            metrics = pipeline.train(cfg, run_dir, writer)
+            value = metrics["val_err_mean_m"]
+        elif task == "eval":
+            metrics = pipeline.evaluate(cfg, run_dir, writer)
+            value = metrics.get("min_true_barrier", math.nan)
+        else:
+            raise ValueError(f"task: unknown task {task!r}")
+    finally:
+        if writer is not None:
+            writer.close()
+    print(f"\n{task} results ({run_dir}):\n" + pipeline.format_table(
+        {k: v for k, v in metrics.items() if not isinstance(v, dict)}))
+    return float(value)

@@ -1,0 +1,185 @@
+"""`RobustCBFFilter`: the robust Koopman CBF quadratic program (eq. 15, Theorem 1) as a supervisory filter.
+
+At state x with nominal input u0 the filter solves
+
+    min_{u in U, s >= 0}  ||u - u0||^2 + c_s s
+    s.t.  grad h_rho(x_hat_k) Q_k g(x) (u - pi(x)) + alpha h_rho(x_hat_k) + s >= 0,   k = 0..K, every obstacle
+          grad h^S(x_hat_K) Q_K g(x) (u - pi(x)) + alpha h^S(x_hat_K) + s >= 0
+
+(f(x, u) - f_pi(x) = g(x)(u - pi(x)) for a control-affine system). h_rho is the barrier robustified over the
+ball of radius rho_k = e_k(x) + margin around x_hat_k, with e_k the certified error bound and margin the
+inter-sample margin of Assumption 1 (max speed * Ts / 2: between two samples the true path stays within
+that distance of one of them). u = pi(x) satisfies every constraint whenever all h_rho >= 0, so the
+problem is feasible exactly when the backup trajectory is certified safe.
+
+The filter cannot certify safety when the QP fails, needs slack, or any bound is infinite (state outside
+the certified region); it then applies the backup input pi(x) and says so in `FilterInfo`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from kcbf._validate import as_state_batch
+from kcbf.safety.barriers import CircleObstacle
+from kcbf.safety.qp import CBFQP
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FilterInfo:
+    """What the filter did at one step."""
+
+    status: str
+    fallback: bool
+    reason: str = ""
+    slack: float = float("nan")
+    n_active: int = 0
+    active: np.ndarray | None = None
+    solve_time: float = float("nan")
+    step_time: float = float("nan")
+    mu: float = float("nan")
+    in_region: bool = True
+    far_from_data: bool = False
+    min_robust_h: float = float("nan")
+    bound_K: float = float("nan")
+    extra: dict = field(default_factory=dict)
+
+
+class RobustCBFFilter:
+    """Args:
+        controller: a `kcbf.Controller` (model, bound, system, backup).
+        obstacles: list of `CircleObstacle` (may be empty: then only the terminal constraint remains).
+        alpha: class-K gain (linear, alpha(h) = alpha h).
+        sample_margin: inter-sample margin in metres; "auto" = max speed * Ts / 2.
+        slack_cost: cost on the shared slack (the authors' 1e6).
+        slack_tol: slack above which the QP solution is not a certificate.
+        robust: use the error bound (False gives the non-robust paper QP, for comparison only).
+        ood: "warn" (flag states far from data) or "refuse" (apply the backup there).
+        backend: "clarabel" (direct, data updated in place) or "cvxpy" (DPP Parameters).
+    """
+
+    def __init__(self, controller, obstacles: list[CircleObstacle], alpha: float = 1.0,
+                 sample_margin: float | str = "auto", slack_cost: float = 1e6, slack_tol: float = 1e-6,
+                 robust: bool = True, ood: str = "warn", backend: str = "clarabel", terminal: bool = True):
+        if not (math.isfinite(alpha) and alpha > 0):
+            raise ValueError(f"filter.alpha: must be a positive number, got {alpha}")
+        if ood not in ("warn", "refuse"):
+            raise ValueError(f"filter.ood: must be 'warn' or 'refuse', got {ood!r}")
+        self.ctrl = controller
+        self.system = controller.system
+        self.backup = controller.backup
+        self.obstacles = list(obstacles)
+        self.alpha = float(alpha)
+        if sample_margin == "auto":
+            sample_margin = self.system.max_speed * controller.Ts / 2
+        self.sample_margin = float(sample_margin)
+        if not (math.isfinite(self.sample_margin) and self.sample_margin >= 0):
+            raise ValueError(f"filter.sample_margin: must be >= 0, got {sample_margin}")
+        self.slack_tol = float(slack_tol)
+        self.robust = bool(robust)
+        self.ood = ood
+        self.terminal = bool(terminal) and self.backup.terminal_barrier(torch.zeros(1, self.system.n,
+                                                                                     dtype=torch.float64)) is not None
+        self.pos = list(self.system.position_coords)
+        K = controller.K
+        self.n_rows = len(self.obstacles) * (K + 1) + int(self.terminal)
+        if self.n_rows == 0:
+            raise ValueError("filter: nothing to enforce (no obstacles and no terminal barrier)")
+        self.qp = CBFQP(self.system.m, self.n_rows, self.system.u_min.numpy(), self.system.u_max.numpy(),
+                        slack_cost=slack_cost, backend=backend)
+        self._centers = np.array([[o.cx, o.cy] for o in self.obstacles]).reshape(-1, 2)
+        self._radii = np.array([o.r for o in self.obstacles])
+        self._G = np.zeros((self.n_rows, self.system.m))
+        self._b = np.zeros(self.n_rows)
+        self._warned_ood = False
+        self.last_prediction: np.ndarray | None = None
+        self.last_bound: np.ndarray | None = None
+
+    def __call__(self, x, u0) -> tuple[np.ndarray, FilterInfo]:
+        """x: (n,) or (1, n) float64 state; u0: (m,) nominal input -> applied input (m,) and info."""
+        t0 = time.perf_counter()
+        x = np.asarray(x, dtype=np.float64) if not isinstance(x, torch.Tensor) else x
+        xt = as_state_batch(torch.as_tensor(x).reshape(1, -1), self.system.n, name="x")
+        u0 = np.asarray(u0, dtype=np.float64)
+        if u0.shape != (self.system.m,):
+            raise ValueError(f"u0: expected shape ({self.system.m},), got {u0.shape}")
+        if not np.all(np.isfinite(u0)):
+            raise ValueError("u0: nominal input contains NaN or inf")
+        xn = xt.numpy()
+        xs_b, Q_b, e_b, binfo = self.ctrl.step_quantities(xn)
+        u_b = self.backup(xt)[0].numpy()
+        gmat = self.system.g(xt)[0].numpy()  # (n, m)
+        xs_np, Q_np = xs_b[0], Q_b[0]
+        e_np = e_b[0] if self.robust else np.zeros(e_b.shape[1])
+        self.last_prediction = xs_np
+        self.last_bound = e_b[0]
+        info = FilterInfo(status="", fallback=False, mu=float(binfo["mu"][0]),
+                          in_region=bool(binfo["in_region"][0]), far_from_data=bool(binfo["far_from_data"][0]),
+                          bound_K=float(e_np[-1]))
+        if info.far_from_data and not self._warned_ood:
+            log.warning("state %s is far from the training data (mu = %.3g m of bound inflation)",
+                        np.array2string(xt[0].numpy(), precision=3), info.mu)
+            self._warned_ood = True
+        reason = ""
+        if not info.in_region:
+            reason = "state outside the certified region of the error bound"
+        elif self.ood == "refuse" and info.far_from_data:
+            reason = "state far from the training data (filter.ood=refuse)"
+        elif not (np.all(np.isfinite(xs_np)) and np.all(np.isfinite(Q_np)) and np.all(np.isfinite(e_np))):
+            reason = "non-finite prediction or bound"
+        if reason:
+            return self._fallback(u_b, info, reason, t0)
+
+        rho = e_np + self.sample_margin  # (K+1,)
+        rho[0] = 0.0  # the present state is measured, not predicted
+        B = Q_np[:, self.pos, :] @ gmat  # (K+1, 2, m): d position_k / d u-direction
+        G, b = self._G, self._b
+        pk = xs_np[:, self.pos]  # (K+1, 2)
+        rows = 0
+        min_h = np.inf
+        for j in range(len(self.obstacles)):
+            d = pk - self._centers[j]
+            h = np.einsum("ki,ki->k", d, d) - (self._radii[j] + rho) ** 2
+            a = np.einsum("ki,kim->km", 2.0 * d, B)  # (K+1, m)
+            sl = slice(rows, rows + a.shape[0])
+            G[sl] = a
+            b[sl] = a @ u_b - self.alpha * h
+            rows += a.shape[0]
+            min_h = min(min_h, float(h.min()))
+        if self.terminal:
+            hS, gS = self.backup.terminal_barrier(torch.from_numpy(xs_np[-1:]))
+            a = gS[0].numpy() @ Q_np[-1] @ gmat
+            G[rows] = a
+            b[rows] = a @ u_b - self.alpha * float(hS[0])
+        info.min_robust_h = min_h
+        res = self.qp.solve(G, b, u0)
+        info.solve_time, info.status = res.solve_time, res.status
+        if not res.ok:
+            return self._fallback(u_b, info, f"QP failed ({res.status})", t0)
+        info.slack = res.slack
+        info.active = res.active
+        info.n_active = int(res.active.sum())
+        if res.slack > self.slack_tol:
+            return self._fallback(u_b, info, f"no certified input (slack {res.slack:.3g} > {self.slack_tol:g})", t0)
+        u = np.clip(res.u, self.system.u_min.numpy(), self.system.u_max.numpy())
+        info.step_time = time.perf_counter() - t0
+        return u, info
+
+    def _fallback(self, u_b: np.ndarray, info: FilterInfo, reason: str, t0: float):
+        info.fallback = True
+        info.reason = reason
+        if not info.status:
+            info.status = "not_solved"
+        u = np.clip(u_b, self.system.u_min.numpy(), self.system.u_max.numpy())
+        if not np.all(np.isfinite(u)):  # pragma: no cover - pi(x) of a finite state is finite
+            raise RuntimeError("backup policy returned a non-finite input")
+        info.step_time = time.perf_counter() - t0
+        return u, info

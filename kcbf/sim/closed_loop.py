@@ -1,0 +1,88 @@
+"""Closed-loop simulation of the true system under a (filtered) legacy controller."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+
+@dataclass
+class Rollout:
+    """Result of one episode.
+
+    t: (T,) control instants; x: (T, N, n) true states at those instants; u, u_nominal: (T-1, N, m);
+    x_fine: (T_fine, N, n) true states at every inner step (for barrier checks between samples);
+    fallback: (T-1, N) bool; solve_time, step_time: (T-1, N) seconds; predictions: (T-1, N, K+1, n);
+    bounds: (T-1, N, K+1); infos: per step, per agent FilterInfo (or None without filter).
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    u_nominal: np.ndarray
+    x_fine: np.ndarray
+    fallback: np.ndarray
+    solve_time: np.ndarray
+    step_time: np.ndarray
+    predictions: np.ndarray
+    bounds: np.ndarray
+    infos: list = field(default_factory=list)
+
+
+def run_episode(system, x0: np.ndarray, legacy, filt=None, duration: float = 10.0, dt: float = 0.1,
+                ts: float = 0.02, progress: bool = False, stop_when_done: bool = False) -> Rollout:
+    """Simulate one agent: every `dt` the legacy input is filtered and held (ZOH), the world advances in
+    inner steps `ts` with the exact system step.
+
+    Args:
+        x0: (n,) initial state. legacy: callable (x, t) -> u0. filt: a `RobustCBFFilter` or None.
+    """
+    x0 = np.asarray(x0, dtype=np.float64)
+    if x0.shape != (system.n,):
+        raise ValueError(f"scenario.start: expected {system.n} numbers {list(system.state_names)}, got {x0.shape}")
+    n_steps = int(round(duration / dt))
+    n_inner = int(round(dt / ts))
+    if n_steps < 1 or n_inner < 1 or abs(n_inner * ts - dt) > 1e-9:
+        raise ValueError(f"scenario: duration {duration} and dt {dt} must be positive multiples of ts {ts}")
+    K = filt.ctrl.K if filt is not None else 0
+    xs, us, u0s, fine = [x0], [], [], [x0]
+    fb, solve, step, preds, bounds, infos = [], [], [], [], [], []
+    x = x0
+    for i in tqdm(range(n_steps), desc="closed loop", disable=not progress, unit="step"):
+        t = i * dt
+        u0 = np.asarray(legacy(x, t), dtype=np.float64)
+        if filt is not None:
+            u, info = filt(x, u0)
+            fb.append(info.fallback)
+            solve.append(info.solve_time)
+            step.append(info.step_time)
+            preds.append(filt.last_prediction)
+            bounds.append(filt.last_bound)
+            infos.append(info)
+        else:
+            u = u0
+            fb.append(False)
+            solve.append(np.nan)
+            step.append(np.nan)
+        xt = torch.from_numpy(x)[None]
+        ut = torch.from_numpy(u)[None]
+        for _ in range(n_inner):
+            xt = system.step(xt, ut, ts)
+            fine.append(xt[0].numpy().copy())
+        x = xt[0].numpy().copy()
+        xs.append(x)
+        us.append(u)
+        u0s.append(u0)
+        if stop_when_done and getattr(legacy, "phase", 0) == 2 and abs(x[2]) < 1e-6:
+            break
+    T = len(xs)
+    n = system.n
+    pred_arr = np.stack(preds)[:, None] if preds else np.zeros((T - 1, 1, K + 1, n))
+    return Rollout(
+        t=np.arange(T) * dt, x=np.stack(xs)[:, None], u=np.stack(us)[:, None], u_nominal=np.stack(u0s)[:, None],
+        x_fine=np.stack(fine)[:, None], fallback=np.array(fb)[:, None], solve_time=np.array(solve)[:, None],
+        step_time=np.array(step)[:, None], predictions=pred_arr,
+        bounds=np.stack(bounds)[:, None] if bounds else np.zeros((T - 1, 1, K + 1)), infos=infos)

@@ -1,0 +1,115 @@
+"""Dubins car (paper Sec. V.A): x = [X, Y, v, theta], u = [a, r].
+
+    X_dot = v cos(theta),  Y_dot = v sin(theta),  v_dot = a,  theta_dot = r.
+
+With the input held constant over a step of length h the flow has a closed form, which is what the
+zero-order-hold simulator uses (it reproduces the authors' recorded data to ~1e-13):
+
+    v(h) = v + a h,  theta(h) = theta + r h,
+    X(h) = X + int_0^h (v + a s) cos(theta + r s) ds,  Y(h) likewise with sin.
+
+After every step the speed is saturated to |v| <= v_max.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from kcbf.systems.base import ControlAffineSystem
+
+_SMALL = 1e-4
+
+
+def _trig_integrals(w: torch.Tensor):
+    """Return S1, C1, S2, C2 with w = r h:
+    S1 = sin w / w, C1 = (1 - cos w) / w, S2 = int_0^1 t cos(w t) dt, C2 = int_0^1 t sin(w t) dt.
+    Series near w = 0 keep them accurate and differentiable."""
+    small = w.abs() < _SMALL
+    ws = torch.where(small, torch.ones_like(w), w)
+    s, c = torch.sin(ws), torch.cos(ws)
+    S1 = torch.where(small, 1 - w**2 / 6, s / ws)
+    C1 = torch.where(small, w / 2 - w**3 / 24, (1 - c) / ws)
+    S2 = torch.where(small, 0.5 - w**2 / 8, (c + ws * s - 1) / ws**2)
+    C2 = torch.where(small, w / 3 - w**3 / 30, (s - ws * c) / ws**2)
+    return S1, C1, S2, C2
+
+
+class DubinsCar(ControlAffineSystem):
+    """Dubins car with acceleration and yaw-rate inputs and speed saturation (SPEC §2)."""
+
+    name = "dubins"
+    version = "1"
+    n = 4
+    m = 2
+    state_names = ("X", "Y", "v", "theta")
+    input_names = ("a", "r")
+    position_coords = (0, 1)
+
+    def __init__(self, v_max: float = 0.15, a_max: float = 0.1, r_max: float = math.pi):
+        for key, val in (("v_max", v_max), ("a_max", a_max), ("r_max", r_max)):
+            if not (math.isfinite(val) and val > 0):
+                raise ValueError(f"system.{key}: must be a positive finite number, got {val}")
+        self.v_max, self.a_max, self.r_max = float(v_max), float(a_max), float(r_max)
+        self._u_max = torch.tensor([self.a_max, self.r_max], dtype=torch.float64)
+
+    @property
+    def max_speed(self) -> float:
+        return self.v_max
+
+    @property
+    def u_min(self) -> torch.Tensor:
+        return -self._u_max
+
+    @property
+    def u_max(self) -> torch.Tensor:
+        return self._u_max
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        v, th = x[:, 2], x[:, 3]
+        z = torch.zeros_like(v)
+        return torch.stack((v * torch.cos(th), v * torch.sin(th), z, z), dim=1)
+
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        G = x.new_zeros(x.shape[0], 4, 2)
+        G[:, 2, 0] = 1.0
+        G[:, 3, 1] = 1.0
+        return G
+
+    def step(self, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
+        """Exact zero-order-hold step of length dt, then speed saturation. (B, 4), (B, 2) -> (B, 4)."""
+        X, Y, v, th = x.unbind(1)
+        a, r = u[:, 0], u[:, 1]
+        S1, C1, S2, C2 = _trig_integrals(r * dt)
+        c, s = torch.cos(th), torch.sin(th)
+        ic = dt * (c * S1 - s * C1)  # int_0^h cos(th + r t) dt
+        is_ = dt * (s * S1 + c * C1)  # int_0^h sin(th + r t) dt
+        jc = dt**2 * (c * S2 - s * C2)  # int_0^h t cos(th + r t) dt
+        js = dt**2 * (s * S2 + c * C2)
+        Xn = X + v * ic + a * jc
+        Yn = Y + v * is_ + a * js
+        vn = v + a * dt
+        thn = th + r * dt
+        return self.project(torch.stack((Xn, Yn, vn, thn), dim=1))
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        v = x[:, 2].clamp(-self.v_max, self.v_max)
+        return torch.cat((x[:, :2], v[:, None], x[:, 3:]), dim=1)
+
+    def symmetry(self, kind: str = "se2"):
+        """Symmetries of the Dubins flow under any policy that ignores X, Y and theta (as the backup does):
+        'se2' (translations and rotations), 'translation' (X, Y only; theta periodic), 'none'."""
+        from kcbf.systems.symmetry import SE2Symmetry, Symmetry, TranslationSymmetry
+
+        two_pi = {3: 2 * math.pi}
+        if kind == "se2":
+            return SE2Symmetry(4, (0, 1), heading=3)
+        if kind == "translation":
+            return TranslationSymmetry(4, (0, 1), two_pi)
+        if kind == "none":
+            return Symmetry(4, (0, 1), two_pi)
+        raise ValueError(f"bound.symmetry: unknown symmetry {kind!r} for dubins; known: se2, translation, none")
+
+    def config(self) -> dict:
+        return {"v_max": self.v_max, "a_max": self.a_max, "r_max": self.r_max}

@@ -1,0 +1,115 @@
+"""Symmetries of a backup flow, used to measure distance to data only where the flow can differ.
+
+If the closed loop commutes with a group action g (Phi(g x) = g Phi(x)), the true future of a data point x_d
+can be carried to any state x that lies in the same orbit coordinate-wise: only the coordinates the flow is
+*not* equivariant in need to be close (Remark 3 of the paper). Each symmetry offers:
+
+All arrays are float64 numpy arrays (the online path of the filter runs in numpy).
+
+    relative(traj)       (N, K+1, n) -> (N, K+1, p): the bounded output components of a trajectory
+                         expressed in the frame of its own initial state;
+    apply(x, rel)        x: (B, n), rel: (B, C, K+1, p) -> (B, C, K+1, p): the same trajectories carried
+                         to the frame of x;
+    distance_coords      the coordinates in which |x_j - x_d,j| must be bounded by a flow gain;
+    periods              for each distance coordinate, its period (0 = not periodic).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Symmetry:
+    """Base: no symmetry, absolute outputs, distance over every coordinate."""
+
+    kind = "none"
+
+    def __init__(self, n: int, components: tuple[int, ...], periods: dict[int, float] | None = None):
+        self.n = n
+        self.components = tuple(int(c) for c in components)
+        self.distance_coords = tuple(range(n))
+        self._periods = dict(periods or {})
+
+    @property
+    def periods(self) -> tuple[float, ...]:
+        return tuple(float(self._periods.get(j, 0.0)) for j in self.distance_coords)
+
+    def relative(self, traj: np.ndarray) -> np.ndarray:
+        return traj[..., list(self.components)]
+
+    def apply(self, x: np.ndarray, rel: np.ndarray) -> np.ndarray:
+        return rel
+
+    def config(self) -> dict:
+        return {"kind": self.kind, "n": self.n, "components": list(self.components),
+                "periods": {str(k): v for k, v in self._periods.items()}}
+
+
+NoSymmetry = Symmetry
+
+
+class TranslationSymmetry(Symmetry):
+    """The flow commutes with translations of the coordinates in `translate` (which must contain the
+    bounded components, e.g. X and Y)."""
+
+    kind = "translation"
+
+    def __init__(self, n: int, components: tuple[int, ...], periods: dict[int, float] | None = None):
+        super().__init__(n, components, periods)
+        self.distance_coords = tuple(j for j in range(n) if j not in self.components)
+
+    def relative(self, traj: np.ndarray) -> np.ndarray:
+        p = traj[..., list(self.components)]
+        return p - p[:, :1]
+
+    def apply(self, x: np.ndarray, rel: np.ndarray) -> np.ndarray:
+        return x[:, None, None, list(self.components)] + rel
+
+
+class SE2Symmetry(Symmetry):
+    """Planar rigid motions: translations of (X, Y) and rotations of the heading theta, with positions
+    rotated about the initial point. Components are (X, Y)."""
+
+    kind = "se2"
+
+    def __init__(self, n: int, components: tuple[int, ...], heading: int, periods: dict[int, float] | None = None):
+        super().__init__(n, components, periods)
+        if len(self.components) != 2:
+            raise ValueError("SE2Symmetry: components must be the two planar position coordinates")
+        self.heading = int(heading)
+        self.distance_coords = tuple(j for j in range(n) if j not in (*self.components, self.heading))
+
+    def relative(self, traj: np.ndarray) -> np.ndarray:
+        p = traj[..., list(self.components)]
+        d = p - p[:, :1]
+        th = traj[:, 0, self.heading]
+        c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+        # rotate by -theta0: body frame of the initial state
+        return np.stack((c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]), axis=-1)
+
+    def apply(self, x: np.ndarray, rel: np.ndarray) -> np.ndarray:
+        th = x[:, self.heading]
+        c, s = np.cos(th)[:, None, None], np.sin(th)[:, None, None]
+        px = x[:, None, None, self.components[0]]
+        py = x[:, None, None, self.components[1]]
+        out = np.empty_like(rel)
+        out[..., 0] = px + c * rel[..., 0] - s * rel[..., 1]
+        out[..., 1] = py + s * rel[..., 0] + c * rel[..., 1]
+        return out
+
+    def config(self) -> dict:
+        return {**super().config(), "heading": self.heading}
+
+
+def make_symmetry(cfg: dict) -> Symmetry:
+    """Rebuild a symmetry from its `config()`."""
+    kind = cfg["kind"]
+    periods = {int(k): float(v) for k, v in cfg.get("periods", {}).items()}
+    comps = tuple(cfg["components"])
+    if kind == "none":
+        return Symmetry(cfg["n"], comps, periods)
+    if kind == "translation":
+        return TranslationSymmetry(cfg["n"], comps, periods)
+    if kind == "se2":
+        return SE2Symmetry(cfg["n"], comps, cfg["heading"], periods)
+    raise ValueError(f"bound.symmetry: unknown kind {kind!r}; known: none, translation, se2")
