@@ -112,7 +112,7 @@ def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
     """Held-out check: k-step position error of the model, and coverage/size of the bound (jointly over k)."""
     from kcbf.bounds.build import absorbing_states
 
-    win, _ = data.windows(ctrl.K, absorbing=absorbing_states(ctrl.backup))
+    win, _ = data.windows(ctrl.K, absorbing=absorbing_states(ctrl.backup, ctrl.ts))
     x0 = torch.from_numpy(win[:, 0].copy())
     xs, _, e, info = ctrl.predict_with_bound(x0)
     comps = list(ctrl.bound_components)

@@ -14,11 +14,14 @@ from kcbf.koopman.model import KoopmanModel
 from kcbf.systems.symmetry import Symmetry
 
 
-def absorbing_states(policy: BackupPolicy):
-    """States the backup loop leaves exactly fixed (f_pi(x) == 0): (S, n) -> (S,) bool."""
+def absorbing_states(policy: BackupPolicy, ts: float):
+    """States the backup loop leaves fixed once its discrete-time stop rule is applied
+    (f_pi(snap(x)) == 0): (S, n) -> (S,) bool. A recorded trajectory ending in one is padded with copies of
+    its last state; the stop rule's own ambiguity (e.g. a recorded v = 1e-16 instead of 0) is what the
+    policy's jump term covers."""
 
     def fn(x: np.ndarray) -> np.ndarray:
-        xt = torch.as_tensor(x, dtype=torch.float64)
+        xt = policy.snap(torch.as_tensor(x, dtype=torch.float64), ts)
         return (policy.closed_loop(xt).abs().amax(dim=1) == 0).numpy()
 
     return fn
@@ -37,7 +40,7 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
         lipschitz_box: (lo, hi) box for the dictionary's Lipschitz constant (default: the data's range).
     """
     K, comps = model.K, symmetry.components
-    windows, _ = data.windows(K, absorbing=absorbing_states(policy))
+    windows, _ = data.windows(K, absorbing=absorbing_states(policy, ts))
     win = torch.from_numpy(windows)
     rel = symmetry.relative(windows)
     times = torch.arange(K + 1, dtype=torch.float64) * data.Ts

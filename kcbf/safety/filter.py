@@ -99,6 +99,7 @@ class RobustCBFFilter:
         self._radii = np.array([o.r for o in self.obstacles])
         self._G = np.zeros((self.n_rows, self.system.m))
         self._b = np.zeros(self.n_rows)
+        self.row_floor = 1e-4
         self._warned_ood = False
         self.last_prediction: np.ndarray | None = None
         self.last_bound: np.ndarray | None = None
@@ -106,8 +107,13 @@ class RobustCBFFilter:
     def __call__(self, x, u0) -> tuple[np.ndarray, FilterInfo]:
         """x: (n,) or (1, n) float64 state; u0: (m,) nominal input -> applied input (m,) and info."""
         t0 = time.perf_counter()
-        x = np.asarray(x, dtype=np.float64) if not isinstance(x, torch.Tensor) else x
-        xt = as_state_batch(torch.as_tensor(x).reshape(1, -1), self.system.n, name="x")
+        if not isinstance(x, (np.ndarray, torch.Tensor)):
+            x = np.asarray(x, dtype=np.float64)  # lists / tuples of numbers
+        if x.ndim == 1:
+            x = x[None]
+        xt = as_state_batch(x, self.system.n, name="x")
+        if xt.shape[0] != 1:
+            raise ValueError(f"x: the filter takes one state, (n,) or (1, n); got {tuple(xt.shape)}")
         u0 = np.asarray(u0, dtype=np.float64)
         if u0.shape != (self.system.m,):
             raise ValueError(f"u0: expected shape ({self.system.m},), got {u0.shape}")
@@ -160,10 +166,17 @@ class RobustCBFFilter:
             G[rows] = a
             b[rows] = a @ u_b - self.alpha * float(hS[0])
         info.min_robust_h = min_h
+        # Positive row scaling leaves the feasible set unchanged and keeps the interior-point solver well
+        # conditioned (unscaled rows made Clarabel need ~400 iterations on benign 2-input problems).
+        scale = np.maximum(np.linalg.norm(G, axis=1), self.row_floor)
+        G /= scale[:, None]
+        b /= scale
         res = self.qp.solve(G, b, u0)
         info.solve_time, info.status = res.solve_time, res.status
         if not res.ok:
             return self._fallback(u_b, info, f"QP failed ({res.status})", t0)
+        if res.u is None or not np.all(np.isfinite(res.u)):
+            return self._fallback(u_b, info, "QP returned a non-finite input", t0)
         info.slack = res.slack
         info.active = res.active
         info.n_active = int(res.active.sum())

@@ -1,0 +1,39 @@
+# kcbf: the two commands of the README.
+#   make demo   set up a virtual environment, train the Dubins model, run the obstacle scenario
+#   make test   set up the same environment and run the default test suite
+# Elsewhere than on our build machines, get the CPU build of PyTorch with
+#   make demo TORCH_PIP_ARGS="--index-url https://download.pytorch.org/whl/cpu"
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+TORCH_VERSION ?= 2.13.0
+TORCH_PIP_ARGS ?=
+RUN ?= runs/demo
+
+.PHONY: setup demo test test-all bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet $(TORCH_PIP_ARGS) torch==$(TORCH_VERSION)
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	touch $@
+
+demo: setup
+	$(BIN)/python train.py experiment=dubins_obstacle hydra.run.dir=$(RUN)/train
+	$(BIN)/python eval.py experiment=dubins_obstacle checkpoint=$(RUN)/train/controller.pt hydra.run.dir=$(RUN)/eval
+	$(BIN)/python eval.py experiment=dubins_robotarium checkpoint=$(RUN)/train/controller.pt hydra.run.dir=$(RUN)/eval_robotarium
+	@echo "plots: $(RUN)/eval/path.png $(RUN)/eval_robotarium/path.png; TensorBoard: $(BIN)/tensorboard --logdir $(RUN)"
+
+test: setup
+	$(BIN)/python -m pytest -m "not slow" -q
+
+test-all: setup
+	$(BIN)/python -m pytest -q
+
+bench: setup
+	$(BIN)/python bench/bench_filter.py
+
+clean:
+	rm -rf $(VENV) runs outputs multirun
