@@ -175,7 +175,7 @@ def make_filter(cfg: DictConfig, ctrl: Controller, obstacles) -> RobustCBFFilter
     f = cfg.filter
     return RobustCBFFilter(ctrl, obstacles, alpha=float(f.alpha), sample_margin=f.sample_margin,
                            slack_cost=float(f.slack_cost), slack_tol=float(f.slack_tol), robust=bool(f.robust),
-                           ood=str(f.ood), backend=str(f.backend))
+                           ood=str(f.ood), backend=str(f.backend), deadline=f.get("deadline"))
 
 
 def run_scenario(cfg: DictConfig, ctrl: Controller, filtered: bool = True):

@@ -156,3 +156,33 @@ def test_bad_construction(ctrl):
         obstacles_from_list([[0.0, 0.0]])
     with pytest.raises(ValueError, match="r > 0"):
         obstacles_from_list([[0.0, 0.0, -1.0]])
+
+
+def test_slow_solver_misses_deadline_and_falls_back(ctrl, monkeypatch):
+    import time as _time
+
+    f = RobustCBFFilter(ctrl, OBS, alpha=2.0, deadline=0.005)
+    real = f.qp.solve
+
+    def slow(G, b, u0):
+        res = real(G, b, u0)
+        _time.sleep(0.01)
+        res.solve_time = 0.01
+        return res
+
+    monkeypatch.setattr(f.qp, "solve", slow)
+    u, info = f(np.array([0.2, 0.0, 0.1, 0.0]), np.zeros(2))
+    assert info.fallback and "deadline" in info.reason
+    assert np.all(np.isfinite(u))
+
+
+def test_ood_refuse_policy(ctrl):
+    from kcbf.systems import DubinsCar  # noqa: F401  (documentation of the system in use)
+
+    f = RobustCBFFilter(ctrl, OBS, alpha=2.0, ood="refuse")
+    f.ctrl.bound.ood_distance, saved = -1.0, f.ctrl.bound.ood_distance  # every state counts as far
+    try:
+        u, info = f(np.array([-1.0, 0.5, 0.1, np.pi]), np.array([0.02, 0.3]))
+    finally:
+        f.ctrl.bound.ood_distance = saved
+    assert info.far_from_data and info.fallback and "far from the training data" in info.reason

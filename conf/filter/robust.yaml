@@ -6,3 +6,4 @@ slack_cost: 1.0e6
 slack_tol: 1.0e-6
 ood: warn             # warn | refuse
 backend: clarabel     # clarabel (direct) | cvxpy (DPP parameters)
+deadline: null        # seconds: a QP slower than this is not used (backup applied); null = no limit

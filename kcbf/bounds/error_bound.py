@@ -93,7 +93,9 @@ class ErrorBound:
         if self._tree is None:
             return np.zeros((x.shape[0], 1), dtype=np.int64)
         _, idx = self._tree.query(self._embed(x), k=self.n_candidates)
-        return np.asarray(idx, dtype=np.int64).reshape(x.shape[0], -1)
+        idx = np.asarray(idx, dtype=np.int64).reshape(x.shape[0], -1)
+        # the tree answers len(anchors) for neighbours it cannot reach (distances overflowing to inf)
+        return np.where(idx < self.anchors.shape[0], idx, idx[:, :1] % self.anchors.shape[0])
 
     def _coord_distance(self, x: np.ndarray, xa: np.ndarray) -> np.ndarray:
         """|x_j - xa_j| over distance coords with periodic wrap: x (B, n), xa (B, C, n) -> (B, C, c)."""
@@ -115,16 +117,29 @@ class ErrorBound:
         return torch.from_numpy(e), {k: torch.from_numpy(np.asarray(v)) for k, v in info.items()}
 
     def evaluate_np(self, x: np.ndarray, xs: np.ndarray, in_region: np.ndarray) -> tuple[np.ndarray, dict]:
-        """numpy version of `evaluate` (the filter's per-step path); in_region (B,) bool."""
+        """numpy version of `evaluate` (the filter's per-step path); in_region (B,) bool.
+
+        States outside the certified region, or whose prediction is not finite, get +inf (never NaN)
+        without touching the anchor index."""
+        B = x.shape[0]
+        ok = in_region & np.isfinite(xs[:, :, self.components]).all(axis=(1, 2)) & np.isfinite(x).all(axis=1)
+        if not ok.all():
+            e = np.full((B, self.K + 1), np.inf)
+            mu = np.full(B, np.inf)
+            nearest = np.full(B, -1, dtype=np.int64)
+            if ok.any():
+                e_ok, info_ok = self.evaluate_np(x[ok], xs[ok], in_region[ok])
+                e[ok], mu[ok], nearest[ok] = e_ok, info_ok["mu"], info_ok["nearest"]
+            return e, {"mu": mu, "nearest": nearest, "in_region": in_region, "far_from_data": mu > self.ood_distance}
         idx = self._candidates(x)  # (B, C)
         carried = self.symmetry.apply(x, self.rel_future[idx])  # (B, C, K+1, p)
         diff = carried - xs[:, None, :, self.components]
         model_term = np.sqrt(np.einsum("bckp,bckp->bck", diff, diff))
         dist = self._coord_distance(x, self.anchors[idx])  # (B, C, c)
         total = model_term + dist @ self.gains.T + self.jump
+        total[np.isnan(total)] = np.inf
         e = total.min(axis=1)
-        mu = (dist @ self.weights).min(axis=1) if self.dcoords else np.zeros(x.shape[0])
-        e = np.where(in_region[:, None], e, np.inf)
+        mu = (dist @ self.weights).min(axis=1) if self.dcoords else np.zeros(B)
         info = {"mu": mu, "nearest": idx[:, 0], "in_region": in_region, "far_from_data": mu > self.ood_distance}
         return e, info
 

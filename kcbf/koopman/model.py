@@ -55,15 +55,18 @@ class KoopmanModel:
         """numpy fast path of `predict` for small batches: (B, n) -> xs (B, K+1, n), Q (B, K+1, n, n).
         Uses the dictionary's `forward_np`/`jacobian_np` when it has them, else its torch path."""
         d = self.dictionary
-        if hasattr(d, "forward_np"):
-            z, J = d.forward_np(x), d.jacobian_np(x)
-        else:
-            with torch.no_grad():
-                xt = torch.from_numpy(x)
-                z, J = d(xt).numpy(), d.jacobian(xt).numpy()
-        B, D = z.shape
-        xs = (z @ self._CA_flat.T).reshape(B, self.K + 1, self.n)
-        Q = np.matmul(self._CA_np[None], J[:, None]).reshape(B, self.K + 1, self.n, -1)
+        # extreme states may overflow to inf/NaN here; callers (the bound, the filter) treat non-finite
+        # predictions as "cannot certify", so the floating-point warnings are silenced, not the results
+        with np.errstate(over="ignore", invalid="ignore"):
+            if hasattr(d, "forward_np"):
+                z, J = d.forward_np(x), d.jacobian_np(x)
+            else:
+                with torch.no_grad():
+                    xt = torch.from_numpy(x)
+                    z, J = d(xt).numpy(), d.jacobian(xt).numpy()
+            B, D = z.shape
+            xs = (z @ self._CA_flat.T).reshape(B, self.K + 1, self.n)
+            Q = np.matmul(self._CA_np[None], J[:, None]).reshape(B, self.K + 1, self.n, -1)
         return xs, Q
 
     def spectral_radius(self) -> float:

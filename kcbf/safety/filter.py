@@ -64,11 +64,14 @@ class RobustCBFFilter:
         robust: use the error bound (False gives the non-robust paper QP, for comparison only).
         ood: "warn" (flag states far from data) or "refuse" (apply the backup there).
         backend: "clarabel" (direct, data updated in place) or "cvxpy" (DPP Parameters).
+        deadline: seconds; passed to the solver as its time limit, and a solve that still took longer
+            (e.g. a stalled process) is not used: the backup is applied instead.
     """
 
     def __init__(self, controller, obstacles: list[CircleObstacle], alpha: float = 1.0,
                  sample_margin: float | str = "auto", slack_cost: float = 1e6, slack_tol: float = 1e-6,
-                 robust: bool = True, ood: str = "warn", backend: str = "clarabel", terminal: bool = True):
+                 robust: bool = True, ood: str = "warn", backend: str = "clarabel", terminal: bool = True,
+                 deadline: float | None = None):
         if not (math.isfinite(alpha) and alpha > 0):
             raise ValueError(f"filter.alpha: must be a positive number, got {alpha}")
         if ood not in ("warn", "refuse"):
@@ -94,7 +97,8 @@ class RobustCBFFilter:
         if self.n_rows == 0:
             raise ValueError("filter: nothing to enforce (no obstacles and no terminal barrier)")
         self.qp = CBFQP(self.system.m, self.n_rows, self.system.u_min.numpy(), self.system.u_max.numpy(),
-                        slack_cost=slack_cost, backend=backend)
+                        slack_cost=slack_cost, backend=backend, time_limit=deadline)
+        self.deadline = deadline
         self._centers = np.array([[o.cx, o.cy] for o in self.obstacles]).reshape(-1, 2)
         self._radii = np.array([o.r for o in self.obstacles])
         self._G = np.zeros((self.n_rows, self.system.m))
@@ -173,6 +177,9 @@ class RobustCBFFilter:
         b /= scale
         res = self.qp.solve(G, b, u0)
         info.solve_time, info.status = res.solve_time, res.status
+        if res.ok and self.deadline is not None and res.solve_time > self.deadline:
+            return self._fallback(u_b, info, f"QP took {res.solve_time * 1e3:.2f} ms > deadline "
+                                             f"{self.deadline * 1e3:.2f} ms", t0)
         if not res.ok:
             return self._fallback(u_b, info, f"QP failed ({res.status})", t0)
         if res.u is None or not np.all(np.isfinite(res.u)):
