@@ -10,9 +10,9 @@ controller finishes one), so the filter sees active constraints throughout.
 from __future__ import annotations
 
 import argparse
+import gc
 import resource
 import tempfile
-import time
 import tracemalloc
 from pathlib import Path
 
@@ -39,6 +39,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=100_000)
     ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--tracemalloc", action="store_true", help="also trace Python allocations (2-3x slower)")
     args = ap.parse_args()
     if args.checkpoint is None:
         tmp = Path(tempfile.mkdtemp())
@@ -54,8 +55,10 @@ def main():
     n_inner = round(ctrl.Ts / ctrl.ts)
     step_t = np.empty(args.steps)
     min_h, fallbacks, rss = np.inf, 0, []
-    tracemalloc.start()
+    if args.tracemalloc:
+        tracemalloc.start()
     snap0 = None
+    objs0 = None
     for i in tqdm(range(args.steps), desc="soak", unit="step", mininterval=2.0):
         if legacy.phase == 2:
             legacy = GoToGoalAndReturn(x[:2], b if np.linalg.norm(x[:2] - a) < 0.2 else a, s.v_max,
@@ -70,19 +73,25 @@ def main():
         x = xt[0].numpy().copy()
         min_h = min(min_h, float(obstacles[0].h(x[:2])))
         if i == min(1000, args.steps - 1):
-            snap0 = tracemalloc.take_snapshot()
+            objs0 = len(gc.get_objects())
+            if args.tracemalloc:
+                snap0 = tracemalloc.take_snapshot()
         if i % 10_000 == 0:
             rss.append(rss_mb())
-    snap1 = tracemalloc.take_snapshot()
-    growth = sum(st.size_diff for st in snap1.compare_to(snap0, "filename")) / 1024 if snap0 else float("nan")
+    gc.collect()
+    objs1 = len(gc.get_objects())
+    growth = float("nan")
+    if args.tracemalloc:
+        growth = sum(st.size_diff for st in tracemalloc.take_snapshot().compare_to(snap0, "filename")) / 1024
     tenth = max(args.steps // 10, 1)
     first, last = np.median(step_t[:tenth]) * 1e3, np.median(step_t[-tenth:]) * 1e3
     print(f"soak: {args.steps} control steps ({args.steps * ctrl.Ts / 3600:.2f} h of robot time)")
     print(f"  min true barrier {min_h:.4g} (>= 0 is safe), fallback steps {fallbacks}")
     print(f"  step time median first 10% {first:.3f} ms, last 10% {last:.3f} ms, drift {100 * (last / first - 1):+.1f}%")
     print(f"  RSS every 10k steps (MB): {', '.join(f'{r:.0f}' for r in rss)}")
-    print(f"  Python heap growth after warm-up (tracemalloc): {growth:.1f} KiB")
-    _ = time
+    print(f"  live Python objects after warm-up: {objs0} -> {objs1} ({objs1 - objs0:+d})")
+    if args.tracemalloc:
+        print(f"  Python heap growth after warm-up (tracemalloc): {growth:.1f} KiB")
 
 
 if __name__ == "__main__":

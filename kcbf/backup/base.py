@@ -38,10 +38,12 @@ class BackupPolicy(abc.ABC):
         """h^S and its gradient, (B,) and (B, n), or None when S0 needs no terminal constraint."""
         return None
 
-    def flow_gain(self, times: torch.Tensor, coords: tuple[int, ...], components: tuple[int, ...]):
+    def flow_gain(self, times: torch.Tensor, coords: tuple[int, ...], components: tuple[int, ...],
+                  ts: float | None = None):
         """Certified gains G (K+1, len(coords)) with
         ||Phi_t(x)[components] - Phi_t(y)[components]|| <= sum_j G[k, j] |x_j - y_j| + jump[k]
-        for x, y in `certified_region` differing only in `coords`, and the jump term (K+1,).
+        for x, y in `certified_region` differing only in `coords`, and the jump term (K+1,); `ts` is the
+        zero-order-hold inner step of the sampled flow.
         Return None when no certificate is known (the bound then estimates gains from data)."""
         return None
 

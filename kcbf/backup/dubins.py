@@ -47,7 +47,9 @@ class BrakeAndTurn(BackupPolicy):
     def snap(self, x: torch.Tensor, ts: float) -> torch.Tensor:
         tol = self.stop_tolerance if self.stop_tolerance is not None else ts * self.system.a_max / 2
         v = x[:, 2]
-        v = torch.where(v.abs() < tol, torch.zeros_like(v), v)
+        # "<=" with a relative guard: a speed landing exactly on tol (e.g. v0 = 0.003 with ts a_max = 0.002)
+        # would otherwise flip sign under full braking forever instead of reaching S0
+        v = torch.where(v.abs() <= tol * (1 + 1e-9), torch.zeros_like(v), v)
         return torch.cat((x[:, :2], v[:, None], x[:, 3:]), dim=1)
 
     def terminal_barrier(self, x: torch.Tensor):

@@ -19,7 +19,7 @@ import torch
 
 from kcbf.systems.base import ControlAffineSystem
 
-_SMALL = 1e-4
+_SMALL = 2e-2  # below this |r h| the closed forms cancel badly; the 4-term series is exact to ~1e-20 there
 
 
 def _trig_integrals(w: torch.Tensor):
@@ -29,10 +29,11 @@ def _trig_integrals(w: torch.Tensor):
     small = w.abs() < _SMALL
     ws = torch.where(small, torch.ones_like(w), w)
     s, c = torch.sin(ws), torch.cos(ws)
-    S1 = torch.where(small, 1 - w**2 / 6, s / ws)
-    C1 = torch.where(small, w / 2 - w**3 / 24, (1 - c) / ws)
-    S2 = torch.where(small, 0.5 - w**2 / 8, (c + ws * s - 1) / ws**2)
-    C2 = torch.where(small, w / 3 - w**3 / 30, (s - ws * c) / ws**2)
+    w2 = w * w
+    S1 = torch.where(small, 1 - w2 / 6 * (1 - w2 / 20 * (1 - w2 / 42)), s / ws)
+    C1 = torch.where(small, w / 2 * (1 - w2 / 12 * (1 - w2 / 30 * (1 - w2 / 56))), (1 - c) / ws)
+    S2 = torch.where(small, 0.5 - w2 / 8 + w2 * w2 / 144 - w2**3 / 5760, (c + ws * s - 1) / ws**2)
+    C2 = torch.where(small, w / 3 - w * w2 / 30 + w * w2 * w2 / 840 - w * w2**3 / 45360, (s - ws * c) / ws**2)
     return S1, C1, S2, C2
 
 
