@@ -10,7 +10,7 @@ import torch
 from scipy.integrate import solve_ivp
 
 from kcbf.backup import BrakeAndTurn
-from kcbf.backup.base import rollout
+from kcbf.backup.base import rollout, rollout_unchecked
 from kcbf.data import load_mat_trajectories
 from kcbf.systems import DubinsCar
 
@@ -222,7 +222,7 @@ def test_flow_gain_dominates_true_sensitivities(car, backup):
     x0[:6, 2] = torch.tensor([0.15, -0.15, 0.1499999, -0.1499999, 0.0751, 0.0032], dtype=F64)
 
     def flow(x):
-        return rollout(car, backup, x[None], TS_INNER, TS, K + 1)[0][:, :2]
+        return rollout_unchecked(car, backup, x[None], TS_INNER, TS, K + 1)[0][:, :2]
 
     # exact sensitivities of the (piecewise smooth) sampled flow: autograd through the simulator
     jac = torch.func.vmap(torch.func.jacfwd(flow))(x0)  # (B, K+1, 2, 4)

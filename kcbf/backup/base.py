@@ -69,6 +69,18 @@ def rollout(system: ControlAffineSystem, policy: BackupPolicy, x0: torch.Tensor,
     Returns:
         (B, n_samples, n) trajectories.
     """
+    from kcbf._validate import as_state_batch
+
+    x0 = as_state_batch(x0, system.n, name="x0")
+    return rollout_unchecked(system, policy, x0, ts, Ts, n_samples)
+
+
+def rollout_unchecked(system: ControlAffineSystem, policy: BackupPolicy, x0: torch.Tensor, ts: float, Ts: float,
+                      n_samples: int) -> torch.Tensor:
+    """`rollout` without the data-dependent input checks, so it can run under torch.func transforms
+    (vmap/jacfwd), e.g. to compute true flow sensitivities."""
+    if not (ts > 0 and Ts > 0):
+        raise ValueError(f"rollout: ts and Ts must be positive, got ts={ts}, Ts={Ts}")
     ratio = Ts / ts
     n_inner = round(ratio)
     if n_inner < 1 or abs(ratio - n_inner) > 1e-9:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import torch
 
-from kcbf.backup.base import BackupPolicy, rollout
+from kcbf.backup.base import BackupPolicy, rollout_unchecked
 
 
 def estimate_flow_gain(policy: BackupPolicy, states: torch.Tensor, ts: float, Ts: float, K: int,
@@ -18,7 +18,7 @@ def estimate_flow_gain(policy: BackupPolicy, states: torch.Tensor, ts: float, Ts
     xs = states[:max_states].detach()
 
     def flow(x0):
-        return rollout(system, policy, x0[None], ts, Ts, K + 1)[0][:, list(components)]  # (K+1, p)
+        return rollout_unchecked(system, policy, x0[None], ts, Ts, K + 1)[0][:, list(components)]  # (K+1, p)
 
     jac = torch.func.vmap(torch.func.jacfwd(flow))(xs)  # (S, K+1, p, n)
     cols = jac[..., list(coords)]  # (S, K+1, p, c)

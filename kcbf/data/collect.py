@@ -15,6 +15,8 @@ def sample_box(lo, hi, count: int, generator: torch.Generator) -> torch.Tensor:
     """Uniform samples in the box [lo, hi]: (count, n) float64."""
     lo = torch.as_tensor(lo, dtype=torch.float64)
     hi = torch.as_tensor(hi, dtype=torch.float64)
+    if not (bool(torch.isfinite(lo).all()) and bool(torch.isfinite(hi).all())):
+        raise ValueError("data.omega: bounds must be finite")
     if lo.shape != hi.shape or lo.ndim != 1:
         raise ValueError(f"data.omega: lo and hi must be equal-length vectors, got {tuple(lo.shape)} and {tuple(hi.shape)}")
     if bool((hi < lo).any()):

@@ -43,6 +43,8 @@ def run_episode(system, x0: np.ndarray, legacy, filt=None, duration: float = 10.
     x0 = np.asarray(x0, dtype=np.float64)
     if x0.shape != (system.n,):
         raise ValueError(f"scenario.start: expected {system.n} numbers {list(system.state_names)}, got {x0.shape}")
+    if not np.all(np.isfinite(x0)):
+        raise ValueError(f"scenario.start: contains NaN or inf: {x0.tolist()}")
     n_steps = int(round(duration / dt))
     n_inner = int(round(dt / ts))
     if n_steps < 1 or n_inner < 1 or abs(n_inner * ts - dt) > 1e-9:
