@@ -33,6 +33,8 @@ test-all: setup
 	$(BIN)/python -m pytest -q
 
 bench: setup
+	$(BIN)/python -m pip install --quiet casadi
+	$(BIN)/python bench/table1.py
 	$(BIN)/python bench/bench_filter.py
 
 clean:

@@ -84,30 +84,67 @@ class PolyTrigDictionary(Dictionary):
         onehot = torch.nn.functional.one_hot(self.tcoord, self.n).to(x.dtype) * (self.kind > 0)[:, None]
         return J + (mono * dT)[..., None] * onehot[None]
 
-    # numpy fast path (same formulas; used by the filter's per-step path, checked against torch in tests)
+    # numpy fast path (same formulas; used by the filter's per-step path, checked against torch in tests).
+    # Per call: a table of x_j^p and p x_j^(p-1) (cumulative products) and of [1, cos, sin] / [0, -sin, cos]
+    # per coordinate, then every factor of every feature and of its derivatives is one `np.take` with
+    # precomputed flat indices; no float powers, no Python loops over features.
+    def _load_from_state_dict(self, *args, **kwargs):
+        self.__dict__.pop("_np_plan", None)  # buffers change: rebuild the numpy plan
+        super()._load_from_state_dict(*args, **kwargs)
+
+    def _plan(self) -> dict:
+        plan = self.__dict__.get("_np_plan")
+        if plan is None:
+            E = self.E.numpy().astype(np.int64)
+            kind, tc = self.kind.numpy(), self.tcoord.numpy()
+            n, D = self.n, self.D
+            w = int(E.max(initial=0)) + 1  # powers 0..pmax
+            l_idx = np.arange(n)
+            base = l_idx[None, :] * 2 * w + E  # (D, n): offset of x_l^{E_il} in the flat table
+            deriv = np.eye(n, dtype=bool)[None]  # (1, n(j), n(l))
+            idx_j = np.where(deriv, base[:, None, :] + w, base[:, None, :])  # (D, n, n)
+            onehot = np.zeros((D, n))
+            rows = np.flatnonzero(kind > 0)
+            onehot[rows, tc[rows]] = 1.0
+            plan = {"w": w, "idx0": base, "idxJ": idx_j, "tidx": tc * 3 + kind, "onehot": onehot,
+                    "p": np.arange(1, w, dtype=np.float64), "pw": np.arange(w, dtype=np.float64)}
+            self.__dict__["_np_plan"] = plan
+        return plan
+
+    def features_and_jacobian_np(self, x: np.ndarray, jacobian: bool = True):
+        """(B, n) float64 numpy -> phi (B, D) and, if asked, d phi/dx (B, D, n)."""
+        p = self._plan()
+        B, n, w = x.shape[0], self.n, p["w"]
+        tab = np.empty((B, n, 2, w))
+        np.power(x[:, :, None], p["pw"], out=tab[:, :, 0, :])  # x^0 .. x^pmax (integer-valued exponents)
+        tab[:, :, 1, 0] = 0.0
+        np.multiply(tab[:, :, 0, :-1], p["p"], out=tab[:, :, 1, 1:])  # d/dx x^p = p x^(p-1)
+        flat = tab.reshape(B, -1)
+        mono = _prod_last(np.take(flat, p["idx0"], axis=1))  # (B, D)
+        trig = np.empty((B, n, 2, 3))  # [1, cos, sin] and their derivatives [0, -sin, cos]
+        trig[:, :, 0, 0], trig[:, :, 1, 0] = 1.0, 0.0
+        np.cos(x, out=trig[:, :, 0, 1])
+        np.sin(x, out=trig[:, :, 0, 2])
+        np.negative(trig[:, :, 0, 2], out=trig[:, :, 1, 1])
+        trig[:, :, 1, 2] = trig[:, :, 0, 1]
+        tflat = trig.reshape(B, n, 6)
+        T = np.take(tflat[:, :, :3].reshape(B, -1), p["tidx"], axis=1)
+        z = mono * T
+        if not jacobian:
+            return z, None
+        dT = np.take(tflat[:, :, 3:].reshape(B, -1), p["tidx"], axis=1)
+        J = _prod_last(np.take(flat, p["idxJ"], axis=1))  # (B, D, n): d mono / dx_j
+        J *= T[..., None]
+        J += (mono * dT)[..., None] * p["onehot"]
+        return z, J
+
     def forward_np(self, x: np.ndarray) -> np.ndarray:
         """(B, n) float64 numpy -> (B, D)."""
-        T, _ = self._trig_np(x)
-        return np.prod(x[:, None, :] ** self.E.numpy()[None], axis=-1) * T
+        return self.features_and_jacobian_np(x, jacobian=False)[0]
 
     def jacobian_np(self, x: np.ndarray) -> np.ndarray:
         """(B, n) float64 numpy -> (B, D, n)."""
-        E, dE = self.E.numpy(), self.dE.numpy()
-        mono = np.prod(x[:, None, :] ** E[None], axis=-1)
-        T, dT = self._trig_np(x)
-        J = E[None] * np.prod(x[:, None, None, :] ** dE[None], axis=-1) * T[..., None]
-        tc, kind = self.tcoord.numpy(), self.kind.numpy()
-        rows = np.flatnonzero(kind > 0)
-        J[:, rows, tc[rows]] += mono[:, rows] * dT[:, rows]
-        return J
-
-    def _trig_np(self, x: np.ndarray):
-        a = x[:, self.tcoord.numpy()]
-        k = self.kind.numpy()
-        c, s = np.cos(a), np.sin(a)
-        T = np.where(k == 1, c, np.where(k == 2, s, 1.0))
-        dT = np.where(k == 1, -s, np.where(k == 2, c, 0.0))
-        return T, dT
+        return self.features_and_jacobian_np(x)[1]
 
     def entry_bounds(self, lo, hi) -> torch.Tensor:
         """M (D, n) with |d phi_i/d x_j| <= M_ij on the box [lo, hi]."""
@@ -132,6 +169,17 @@ class PolyTrigDictionary(Dictionary):
     @classmethod
     def from_spec(cls, spec: dict) -> PolyTrigDictionary:
         return cls(spec["exponents"], spec["trig"], spec["trig_coord"], spec.get("names"))
+
+
+def _prod_last(a: np.ndarray) -> np.ndarray:
+    """Product over a short last axis: numpy's reduction for small arrays, explicit multiplies for large ones
+    (the reduction over a length-4 axis is slow per element, the loop costs per call)."""
+    if a.size < 4096:
+        return a.prod(axis=-1)
+    out = a[..., 0].copy()
+    for j in range(1, a.shape[-1]):
+        out *= a[..., j]
+    return out
 
 
 def dubins_dictionary() -> PolyTrigDictionary:

@@ -53,24 +53,58 @@ class KoopmanModel:
 
     def predict_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """numpy fast path of `predict` for small batches: (B, n) -> xs (B, K+1, n), Q (B, K+1, n, n).
-        Uses the dictionary's `forward_np`/`jacobian_np` when it has them, else its torch path."""
+        Uses the dictionary's `features_and_jacobian_np` when it has one, else its torch path."""
         d = self.dictionary
         # extreme states may overflow to inf/NaN here; callers (the bound, the filter) treat non-finite
         # predictions as "cannot certify", so the floating-point warnings are silenced, not the results
         with np.errstate(over="ignore", invalid="ignore"):
-            if hasattr(d, "forward_np"):
-                z, J = d.forward_np(x), d.jacobian_np(x)
+            if hasattr(d, "features_and_jacobian_np"):
+                z, J = d.features_and_jacobian_np(x)
             else:
                 with torch.no_grad():
                     xt = torch.from_numpy(x)
-                    z, J = d(xt).numpy(), d.jacobian(xt).numpy()
+                    z, J = d(xt).cpu().numpy(), d.jacobian(xt).cpu().numpy()
             B, D = z.shape
             xs = (z @ self._CA_flat.T).reshape(B, self.K + 1, self.n)
-            Q = np.matmul(self._CA_np[None], J[:, None]).reshape(B, self.K + 1, self.n, -1)
+            # Q[b, k] = CA[k] @ J[b], as one GEMM: (K+1) n x D times D x (B n)
+            m = J.shape[2]
+            Q = (self._CA_flat @ J.transpose(1, 0, 2).reshape(D, B * m)).reshape(self.K + 1, self.n, B, m)
+            Q = Q.transpose(2, 0, 1, 3)
         return xs, Q
 
     def spectral_radius(self) -> float:
-        return float(torch.linalg.eigvals(self.A).abs().max())
+        return float(torch.linalg.eigvals(self.A.cpu()).abs().max())
+
+    def constant_index(self) -> int | None:
+        """Index of the constant feature when its row of A is fixed at e_i (then spec(A) = {1} U spec(A'))."""
+        i = getattr(self.dictionary, "constant_index", None)
+        if i is None and hasattr(self.dictionary, "E") and hasattr(self.dictionary, "kind"):
+            hits = [r for r in range(self.dictionary.D)
+                    if bool((self.dictionary.E[r] == 0).all()) and int(self.dictionary.kind[r]) == 0]
+            i = hits[0] if hits else None
+        if i is None:
+            return None
+        e = torch.zeros(self.A.shape[0], dtype=torch.float64)
+        e[i] = 1.0
+        return int(i) if torch.equal(self.A[i].cpu(), e) else None
+
+    def spectral_summary(self) -> dict:
+        """rho(A), rho(A') (without the fixed constant's eigenvalue 1), ||A||_2 and ||C_x A^k||_2, k = 0..K."""
+        from kcbf.koopman.head import spectral_summary
+
+        out = spectral_summary(self.A.cpu().numpy(), self.constant_index())
+        out["norm_CA"] = torch.linalg.matrix_norm(self.CA.cpu(), ord=2).tolist()
+        return out
+
+    def to(self, device) -> KoopmanModel:
+        """A copy whose dictionary, A and C_x A^k live on `device`; its `predict` takes (B, n) tensors there
+        (`predict_np` stays on the CPU)."""
+        import copy
+
+        m = copy.copy(self)
+        m.dictionary = copy.deepcopy(self.dictionary).to(device)
+        m.A, m.C, m.CA = self.A.to(device), self.C.to(device), self.CA.to(device)
+        return m
 
     def norms(self, components: tuple[int, ...] | None = None) -> torch.Tensor:
         """||C_h A^k||_2 for k = 0..K, with C_h the rows `components` of C_x. (K+1,)."""

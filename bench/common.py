@@ -1,0 +1,56 @@
+"""Shared helpers for the benchmarks: a controller to time, timers, result files."""
+
+from __future__ import annotations
+
+import json
+import platform
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def controller(checkpoint: str | None):
+    """Load `checkpoint`, or train the default Dubins controller in a temporary folder."""
+    from kcbf import load_controller, pipeline
+    from kcbf.config import load_config
+
+    if checkpoint is None:
+        tmp = Path(tempfile.mkdtemp())
+        pipeline.train(load_config(["progress=false", "logger=none"]), tmp)
+        checkpoint = str(tmp / "controller.pt")
+    return load_controller(checkpoint)
+
+
+def timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def stats(samples) -> dict:
+    a = np.asarray(samples, dtype=np.float64) * 1e3
+    return {"median_ms": float(np.median(a)), "mean_ms": float(a.mean()), "std_ms": float(a.std()),
+            "p99_ms": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+def machine() -> dict:
+    return {"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
+            "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "date": time.strftime("%Y-%m-%d")}
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def write(name: str, result: dict, markdown: str) -> None:
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / f"{name}.json").write_text(json.dumps(result, indent=2))
+    (RESULTS / f"{name}.md").write_text(markdown + "\n")
+    print(markdown)
+    print(f"\n(written to {RESULTS / name}.json and .md)")
