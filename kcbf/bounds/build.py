@@ -72,7 +72,6 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
     prop2 = {"norms": model.norms(comps).numpy(), "L": L, "eps_max": eps_max, "data": all_states,
              "gains_full": gains_full.numpy(), "jump": jump_full.numpy()}
 
-    bound = ErrorBound(comps, symmetry, windows[:, 0], rel, gains, jump, certified, policy.certified_region,
-                       n_candidates=n_candidates, prop2=prop2)
-    bound.ood_distance = float(ood_margin)  # mu is weighted by the k = K gains, so it is in metres
-    return bound
+    # mu is weighted by the k = K gains, so the out-of-distribution threshold is in metres of bound
+    return ErrorBound(comps, symmetry, windows[:, 0], rel, gains, jump, certified, policy.certified_region,
+                      n_candidates=n_candidates, ood_distance=float(ood_margin), prop2=prop2)
