@@ -10,7 +10,7 @@ TORCH_VERSION ?= 2.13.0
 TORCH_PIP_ARGS ?=
 RUN ?= runs/demo
 
-.PHONY: setup demo test test-all bench clean
+.PHONY: setup demo test test-all bench bench-swarm clean
 
 setup: $(VENV)/.installed
 
@@ -36,6 +36,9 @@ bench: setup
 	$(BIN)/python -m pip install --quiet casadi
 	$(BIN)/python bench/table1.py
 	$(BIN)/python bench/bench_filter.py
+
+bench-swarm: setup
+	$(BIN)/python bench/bench_swarm.py --agents 5 10 20 50
 
 clean:
 	rm -rf $(VENV) runs outputs multirun

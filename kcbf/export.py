@@ -23,6 +23,8 @@ from kcbf._validate import as_state_batch
 from kcbf.backup import make_backup
 from kcbf.bounds.error_bound import ErrorBound
 from kcbf.dictionaries.base import Dictionary
+from kcbf.dictionaries.eigenfunction import EigenfunctionDictionary
+from kcbf.dictionaries.neural import NeuralDictionary
 from kcbf.dictionaries.polytrig import PolyTrigDictionary
 from kcbf.koopman.model import KoopmanModel
 from kcbf.systems import make_system
@@ -40,6 +42,10 @@ class CheckpointError(ValueError):
 def register_dictionary_type(name: str, factory) -> None:
     """Make `load_controller` able to rebuild dictionaries whose spec has ``type == name``."""
     DICTIONARY_TYPES[name] = factory
+
+
+register_dictionary_type("neural", NeuralDictionary.from_spec)
+register_dictionary_type("eigenfunction", EigenfunctionDictionary.from_spec)
 
 
 class Controller:
@@ -102,7 +108,9 @@ class Controller:
             "dictionary": {"spec": d.spec(), "state_dict": d.state_dict()},
             "koopman": {"A": self.model.A, "C": self.model.C, "CA": self.model.CA, "K": self.model.K,
                         "spectral_radius": self.model.spectral_radius(),
-                        "norm_A": float(torch.linalg.matrix_norm(self.model.A, ord=2))},
+                        "norm_A": float(torch.linalg.matrix_norm(self.model.A, ord=2)),
+                        "spectral_radius_dynamic": self.model.spectral_summary()["spectral_radius_dynamic"],
+                        "norm_CA": torch.linalg.matrix_norm(self.model.CA, ord=2)},  # ||C_x A^k||, k = 0..K
             "Ts": self.Ts, "ts": self.ts,
             "bound": self.bound.state(),
             "cfg": self.cfg, "meta": self.meta,

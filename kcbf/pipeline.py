@@ -19,9 +19,10 @@ from omegaconf import DictConfig, OmegaConf
 from kcbf.backup import make_backup
 from kcbf.bounds.build import build_error_bound
 from kcbf.data import TrajectoryDataset, collect_backup_data, load_dataset
-from kcbf.dictionaries import make_dictionary
+from kcbf.dictionaries import LEARNED, NAMES, Dictionary, make_dictionary
 from kcbf.export import Controller, load_controller
 from kcbf.koopman import KoopmanModel, fit_edmd
+from kcbf.koopman.trainer import fixed_rows_of, resolve_device, train_dictionary
 from kcbf.safety.barriers import obstacles_from_list
 from kcbf.safety.filter import RobustCBFFilter
 from kcbf.sim.closed_loop import run_episode
@@ -46,6 +47,56 @@ def check_config(cfg: DictConfig) -> None:
         need(int(cfg.data.n_trajectories) >= 2, "data.n_trajectories", "must be >= 2")
         need(int(cfg.data.n_samples) >= int(cfg.horizon) + 1, "data.n_samples",
              f"must be >= horizon + 1 = {int(cfg.horizon) + 1} so every anchor has a recorded K-step future")
+    _check_learning_config(cfg, need)
+
+
+def _check_learning_config(cfg: DictConfig, need) -> None:
+    """Dictionary, trainer, device and refuse-unstable options (learned dictionaries)."""
+    d = cfg.dictionary
+    need(str(d.name) in NAMES, "dictionary.name", f"unknown dictionary {d.name!r}; known: {', '.join(NAMES)}")
+
+    def integer(key: str, node, least: int):
+        val = node.get(key.rsplit(".", 1)[-1])
+        need(isinstance(val, int) and not isinstance(val, bool) and val >= least, key,
+             f"must be an integer >= {least}, got {val!r}")
+
+    if d.name == "neural":
+        for key in ("width", "depth", "features"):
+            integer(f"dictionary.{key}", d, 1)
+        need(str(d.activation) in ("tanh", "softplus"), "dictionary.activation",
+             f"unknown {d.activation!r}; known: tanh, softplus")
+    if d.name == "eigenfunction":
+        for key in ("degree", "width", "depth"):
+            integer(f"dictionary.{key}", d, 1)
+    mr = cfg.edmd.get("max_spectral_radius")
+    need(mr is None or float(mr) > 0, "edmd.max_spectral_radius", f"must be > 0 or null, got {mr}")
+    th = cfg.get("threads")
+    need(th is None or (isinstance(th, int) and th >= 1), "threads",
+         f"must be an integer >= 1 or null, got {th!r}")
+    t = cfg.get("trainer")
+    if t is not None and d.name in LEARNED:
+        integer("trainer.epochs", t, 1)
+        integer("trainer.patience", t, 1)
+        integer("trainer.batch_size", t, 0)
+        need(float(t.lr) > 0, "trainer.lr", f"must be > 0, got {t.lr}")
+        need(float(t.weight_decay) >= 0, "trainer.weight_decay", f"must be >= 0, got {t.weight_decay}")
+        need(float(t.ridge) >= 0, "trainer.ridge", f"must be >= 0, got {t.ridge}")
+        need(0 < float(t.val_fraction) < 1, "trainer.val_fraction",
+             f"must be in (0, 1), got {t.val_fraction}")
+        need(float(t.min_delta) >= 0, "trainer.min_delta", f"must be >= 0, got {t.min_delta}")
+        need(float(t.eigen_weight) >= 0, "trainer.eigen_weight", f"must be >= 0, got {t.eigen_weight}")
+        need(str(t.stability.kind) in ("radius", "norm"), "trainer.stability.kind",
+             f"unknown {t.stability.kind!r}; known: radius, norm")
+        need(float(t.stability.weight) >= 0, "trainer.stability.weight",
+             f"must be >= 0, got {t.stability.weight}")
+        need(float(t.stability.target) > 0, "trainer.stability.target",
+             f"must be > 0, got {t.stability.target}")
+        integer("trainer.stability.log2_power", t.stability, 0)
+        need(float(t.lipschitz.weight) >= 0, "trainer.lipschitz.weight",
+             f"must be >= 0, got {t.lipschitz.weight}")
+        need(float(t.lipschitz.target) >= 0, "trainer.lipschitz.target",
+             f"must be >= 0, got {t.lipschitz.target}")
+    resolve_device(str(cfg.get("device", "cpu")))
 
 
 def make_world(cfg: DictConfig):
@@ -77,12 +128,50 @@ def get_data(cfg: DictConfig, system, backup) -> TrajectoryDataset:
                                progress=bool(cfg.get("progress", True)))
 
 
-def fit_model(cfg: DictConfig, system, data: TrajectoryDataset) -> KoopmanModel:
+def build_dictionary(cfg: DictConfig, system, backup=None,
+                     data: TrajectoryDataset | None = None) -> Dictionary:
+    """The configured dictionary for `system`; learned ones are normalised on the box of `data` if given."""
     dc = OmegaConf.to_container(cfg.dictionary, resolve=True)
     name = dc.pop("name")
     if name == "handcrafted":
         dc["system"] = system.name
-    dictionary = make_dictionary(name, system.n, **dc)
+    if name in LEARNED:
+        dc.setdefault("seed", int(cfg.seed))
+        if data is not None:
+            states = np.concatenate([data.x[i, :L] for i, L in enumerate(data.lengths)])
+            dc["lo"], dc["hi"] = states.min(0), states.max(0)
+    if name == "neural":
+        auto_in, auto_ang = _lift_coords(system, str(cfg.bound.symmetry))
+        if dc.get("input_coords") == "auto":
+            dc["input_coords"] = auto_in
+        if dc.get("angle_coords") == "auto":
+            dc["angle_coords"] = [j for j in auto_ang if j in dc["input_coords"]]
+    if name == "eigenfunction":
+        dc.update(system=system, backup=backup, Ts=float(data.Ts if data is not None else cfg.data.Ts),
+                  ts=float(cfg.data.ts))
+    return make_dictionary(name, system.n, **dc)
+
+
+def _lift_coords(system, symmetry_kind: str) -> tuple[list[int], list[int]]:
+    """Coordinates the backup flow is not invariant to under the bound's symmetry (plus the heading of an
+    SE(2) symmetry, which rotates the output), and which of them are angles (periodic or the heading)."""
+    sym = system.symmetry(symmetry_kind)
+    periodic = [j for j, p in zip(sym.distance_coords, sym.periods, strict=True) if p > 0]
+    heading = getattr(sym, "heading", None)
+    coords = sorted(set(sym.distance_coords) | ({heading} if heading is not None else set()))
+    angles = sorted(set(periodic) | ({heading} if heading is not None else set()))
+    return coords, angles
+
+
+def fit_model(cfg: DictConfig, system, data: TrajectoryDataset, backup=None, writer=None,
+              run_dir: str | Path | None = None) -> KoopmanModel:
+    """Closed-form EDMD for hand-crafted/monomial dictionaries; for learned ones (neural, eigenfunction) the
+    trainer first, then A is refit in closed form on all of `data`. `model.info` holds the training record
+    and rho(A), rho(A'), ||A||, ||C_x A^k||; `edmd.max_spectral_radius` refuses an unstable fit."""
+    name = str(cfg.dictionary.name)
+    if name in LEARNED:
+        return _fit_learned(cfg, system, data, backup, writer, run_dir)
+    dictionary = build_dictionary(cfg, system, backup, data)
     X, Xp = data.pairs()
     with torch.no_grad():
         Z = dictionary(torch.from_numpy(X)).numpy()
@@ -93,18 +182,66 @@ def fit_model(cfg: DictConfig, system, data: TrajectoryDataset) -> KoopmanModel:
         if const:
             fixed[const[0]] = np.eye(dictionary.D)[const[0]]
     A = fit_edmd(Z, Zp, ridge=float(cfg.edmd.ridge), increment=bool(cfg.edmd.increment), fixed_rows=fixed)
-    return KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
+    model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
+    model.info = _check_stability(cfg, model)
+    return model
 
 
-def fit_controller(cfg: DictConfig, system, backup, data: TrajectoryDataset) -> Controller:
+def _fit_learned(cfg: DictConfig, system, data: TrajectoryDataset, backup, writer, run_dir) -> KoopmanModel:
+    if backup is None and cfg.dictionary.name == "eigenfunction":
+        raise ValueError("dictionary=eigenfunction: fit_model needs the backup policy (backup=)")
+    dictionary = build_dictionary(cfg, system, backup, data)
+    t = cfg.trainer
+    M = data.n_trajectories
+    if M < 2:
+        raise ValueError(f"trainer.val_fraction: need >= 2 training trajectories to hold some out, got {M}")
+    k = min(M - 1, max(1, round((1 - float(t.val_fraction)) * M)))
+    fit_part, stop_part = data.split(k / M, seed=int(cfg.seed))
+    t0 = time.perf_counter()
+    dictionary, _, hist = train_dictionary(dictionary, fit_part, stop_part, cfg, writer=writer,
+                                           run_dir=run_dir, resume=bool(t.resume))
+    # refit A on all training trajectories, closed form, with the head's per-pair ridge
+    X, Xp = data.pairs()
+    with torch.no_grad():
+        Z = dictionary(torch.from_numpy(X)).numpy()
+        Zp = dictionary(torch.from_numpy(Xp)).numpy()
+    fixed = fixed_rows_of(dictionary, data.Ts, bool(cfg.edmd.fix_constant))
+    A = fit_edmd(Z, Zp, ridge=float(t.ridge) * Z.shape[0], increment=bool(cfg.edmd.increment),
+                 fixed_rows=fixed)
+    model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
+    info = {"train_time_s": time.perf_counter() - t0, "epochs_run": len(hist["epoch"]),
+            "best_epoch": int(hist["best_epoch"][0]), "best_val_err": float(hist["best_val"][0])}
+    if cfg.dictionary.name == "eigenfunction":
+        info["eigenvalues_continuous"] = [[float(v.real), float(v.imag)]
+                                          for v in dictionary.continuous_eigenvalues()]
+    model.info = {**info, **_check_stability(cfg, model)}
+    return model
+
+
+def _check_stability(cfg: DictConfig, model: KoopmanModel) -> dict:
+    summ = model.spectral_summary()
+    mr = cfg.edmd.get("max_spectral_radius")
+    if mr is not None and summ["spectral_radius_dynamic"] > float(mr):
+        raise ValueError(
+            f"edmd.max_spectral_radius: the fitted A has rho(A') = {summ['spectral_radius_dynamic']:.6g} > "
+            f"{float(mr):g} "
+            f"(A' = A without the constant's eigenvalue 1); refusing to export an unstable model. Raise "
+            f"trainer.stability.weight or lower trainer.stability.target (learned dictionaries), or "
+            f"edmd.ridge")
+    return summ
+
+
+def fit_controller(cfg: DictConfig, system, backup, data: TrajectoryDataset, writer=None,
+                   run_dir: str | Path | None = None) -> Controller:
     ts = float(cfg.data.ts)
     if abs(data.Ts - float(cfg.data.Ts)) > 1e-12:
         log.info("data sampled every %g s (config says %g): using the data's", data.Ts, cfg.data.Ts)
-    model = fit_model(cfg, system, data)
+    model = fit_model(cfg, system, data, backup=backup, writer=writer, run_dir=run_dir)
     bound = build_error_bound(model, data, backup, system.symmetry(str(cfg.bound.symmetry)), ts=ts,
                               n_candidates=int(cfg.bound.n_candidates), ood_margin=float(cfg.bound.ood_margin))
     cfg_plain = OmegaConf.to_container(cfg, resolve=True)
-    meta = {"data": data.meta, "n_trajectories": int(data.n_trajectories), "trained_at": time.time()}
+    meta = {"data": data.meta, "n_trajectories": int(data.n_trajectories), "trained_at": time.time(),
+            "model": getattr(model, "info", {})}
     return Controller(system, backup, model, bound, Ts=data.Ts, ts=ts, cfg=cfg_plain, meta=meta)
 
 
@@ -145,19 +282,24 @@ def train(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
     """Collect or load data, fit the model and the bound, write `controller.pt`, `dataset.npz` and
     `train_metrics.json` into `run_dir`; return the metrics."""
     check_config(cfg)
+    if cfg.get("threads") is not None:
+        torch.set_num_threads(int(cfg.threads))
     torch.manual_seed(int(cfg.seed))
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     system, backup = make_world(cfg)
+    if cfg.dictionary.name == "eigenfunction":
+        build_dictionary(cfg, system, backup)  # refuses a backup loop without a hyperbolic equilibrium, early
     t0 = time.perf_counter()
     data = get_data(cfg, system, backup)
     data.save(run_dir / "dataset.npz")
     train_data, val_data = data.split(1 - float(cfg.data.val_fraction), seed=int(cfg.seed)) \
         if float(cfg.data.val_fraction) > 0 else (data, data)
-    ctrl = fit_controller(cfg, system, backup, train_data)
+    t_fit = time.perf_counter()
+    ctrl = fit_controller(cfg, system, backup, train_data, writer=writer, run_dir=run_dir)
     fit_time = time.perf_counter() - t0
     metrics = {"train_trajectories": int(train_data.n_trajectories), "fit_time_s": fit_time,
-               **validate_controller(ctrl, val_data)}
+               **validate_controller(ctrl, val_data), **_learning_metrics(cfg, ctrl, train_data, t_fit)}
     ctrl.meta["train_metrics"] = metrics
     ctrl.save(run_dir / "controller.pt")
     (run_dir / "train_metrics.json").write_text(json.dumps(metrics, indent=2))
@@ -168,6 +310,26 @@ def train(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
                 writer.add_scalar(f"train/{k}", v)
     log.info("controller written to %s", run_dir / "controller.pt")
     return metrics
+
+
+def _learning_metrics(cfg: DictConfig, ctrl: Controller, data: TrajectoryDataset, t_fit: float) -> dict:
+    """Training time, rho(A'), ||A|| and, for learned dictionaries, the empirical Lipschitz constant (10,000
+    random states of the data box + gradient ascent) beside the certified one (`lipschitz_L`)."""
+    info = ctrl.model.info if hasattr(ctrl.model, "info") else {}
+    out = {"dictionary": str(cfg.dictionary.name), "dictionary_size": int(ctrl.model.dictionary.D),
+           "train_time_s": float(info.get("train_time_s", time.perf_counter() - t_fit)),
+           "spectral_radius_dynamic": float(info.get("spectral_radius_dynamic", math.nan)),
+           "norm_A": float(info.get("norm_A", math.nan))}
+    if cfg.dictionary.name in LEARNED:
+        from kcbf.bounds.lipschitz import empirical_lipschitz
+
+        states = np.concatenate([data.x[i, :L] for i, L in enumerate(data.lengths)])
+        emp = empirical_lipschitz(ctrl.model.dictionary, states.min(0), states.max(0), n_samples=10_000,
+                                  ascent_steps=50, seed=int(cfg.seed))
+        out["lipschitz_L_empirical"] = float(emp["max"])
+        out["epochs_run"] = int(info["epochs_run"])
+        out["best_epoch"] = int(info["best_epoch"])
+    return out
 
 
 # ---- evaluation -----------------------------------------------------------------------------------------
@@ -254,3 +416,226 @@ def format_table(metrics: dict) -> str:
             v = f"{v:.4g}"
         rows.append(f"| {k} | {v} |")
     return "\n".join(rows)
+
+
+# ---- multi-agent (paper V.B): scenario.type=swarm -------------------------------------------------------
+def is_swarm(cfg: DictConfig) -> bool:
+    return str(cfg.scenario.get("type", "single")) == "swarm"
+
+
+def swarm_layout(cfg: DictConfig, rng: np.random.Generator | None = None, start_noise=None):
+    """Starts (N, n), goals (N, 2) and obstacles of `cfg.scenario` (type swarm). `start_noise` ({position,
+    heading}) replaces `scenario.start_noise`; `rng` defaults to one seeded with `cfg.seed`."""
+    from kcbf.sim.multi_agent import swap_layout
+
+    sc = cfg.scenario
+    noise = start_noise if start_noise is not None else sc.start_noise
+    rng = rng if rng is not None else np.random.default_rng(int(cfg.seed))
+    goal_offset = sc.goal_offset if str(sc.goal_offset) == "auto" else float(sc.goal_offset)
+    starts, goals = swap_layout(int(sc.n_agents), float(sc.radius), center=list(sc.center), angle0=float(sc.angle0),
+                                position_noise=float(noise["position"]), heading_noise=float(noise["heading"]),
+                                goal_offset=goal_offset, rng=rng)
+    obstacles = obstacles_from_list(OmegaConf.to_container(sc.obstacles, resolve=True))
+    return starts, goals, obstacles
+
+
+def make_swarm_filter(cfg: DictConfig, ctrl: Controller, n_agents: int, obstacles):
+    from kcbf.safety.multi_agent import DecentralisedCBFFilter
+
+    f = cfg.filter
+    return DecentralisedCBFFilter(ctrl, n_agents, obstacles, alpha=float(f.alpha), d_min=float(cfg.scenario.d_min),
+                                  max_neighbours=f.get("max_neighbours"), prune=bool(f.get("prune", True)),
+                                  sample_margin=f.sample_margin, slack_cost=float(f.slack_cost),
+                                  slack_tol=float(f.slack_tol), robust=bool(f.robust), ood=str(f.ood),
+                                  backend=str(f.backend), deadline=f.get("deadline"))
+
+
+def run_swarm(cfg: DictConfig, ctrl: Controller, filtered: bool = True, rng: np.random.Generator | None = None,
+              start_noise=None, record_predictions: bool = True, progress: bool | None = None):
+    """One multi-agent episode of `cfg.scenario`. Returns (rollout, metrics, obstacles, legacies)."""
+    from kcbf.eval.metrics import swarm_metrics
+    from kcbf.sim.multi_agent import make_swap_legacies, run_swarm_episode
+
+    sc = cfg.scenario
+    starts, goals, obstacles = swarm_layout(cfg, rng, start_noise)
+    lc = OmegaConf.to_container(sc.legacy, resolve=True) if sc.get("legacy") is not None else {}
+    legacies = make_swap_legacies(ctrl.system, starts, goals, **lc)
+    filt = make_swarm_filter(cfg, ctrl, len(starts), obstacles) if filtered else None
+    dl = sc.get("deadlock_time")
+    roll = run_swarm_episode(ctrl.system, starts, legacies, filt, duration=float(sc.duration), dt=float(ctrl.Ts),
+                             ts=float(ctrl.ts), deadlock_time=None if dl is None else float(dl),
+                             progress_tol=float(sc.progress_tol), record_predictions=record_predictions,
+                             progress=bool(cfg.get("progress", True)) if progress is None else progress)
+    return roll, swarm_metrics(roll, obstacles, legacies, d_min=float(sc.d_min)), obstacles, legacies
+
+
+def swarm_controller(cfg: DictConfig, run_dir: Path) -> tuple[Controller, str]:
+    """The checkpoint of `cfg.checkpoint`; when it is null, train one with this same config into
+    `run_dir/train` (the default: the checkpoint is the one trained by the same experiment)."""
+    if cfg.get("checkpoint") is None:
+        log.info("checkpoint=null: training a controller with this config into %s", run_dir / "train")
+        train(cfg, run_dir / "train")
+        ckpt = str(run_dir / "train" / "controller.pt")
+    else:
+        try:
+            from hydra.utils import to_absolute_path
+
+            ckpt = to_absolute_path(str(cfg.checkpoint))
+        except ValueError:
+            ckpt = str(cfg.checkpoint)
+    ctrl = load_controller(ckpt)
+    if ctrl.system.name != cfg.system.name:
+        raise ValueError(f"checkpoint: trained for system {ctrl.system.name!r}, config asks for {cfg.system.name!r}")
+    return ctrl, ckpt
+
+
+def _scalars(metrics: dict) -> dict:
+    return {k: v for k, v in metrics.items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
+
+
+def evaluate_swarm(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
+    """One swarm episode with the decentralised filter: writes `metrics.json`, `rollout.npz`, `paths.png`
+    (Fig. 1 (b)/(c)) and, with `scenario.animation`, `swap.gif` into `run_dir`; returns the metrics."""
+    import matplotlib.pyplot as plt
+
+    from kcbf.eval.metrics import pairwise_distances
+    from kcbf.eval.plots import animate_swarm, plot_swarm
+
+    if not is_swarm(cfg):
+        raise ValueError(f"scenario.type: evaluate_swarm needs a swarm scenario, got {cfg.scenario.name!r}")
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ctrl, ckpt = swarm_controller(cfg, run_dir)
+    roll, metrics, obstacles, _ = run_swarm(cfg, ctrl)
+    metrics = {"scenario": str(cfg.scenario.name), "checkpoint": ckpt, "alpha": float(cfg.filter.alpha), **metrics}
+    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    np.savez(run_dir / "rollout.npz", t=roll.t, x=roll.x, u=roll.u, u_nominal=roll.u_nominal, fallback=roll.fallback,
+             predictions=roll.predictions, bounds=roll.bounds, phase=roll.phase, starts=roll.starts,
+             goals=roll.goals, control_step_time=roll.control_step_time,
+             obstacles=np.array([[o.cx, o.cy, o.r] for o in obstacles]).reshape(-1, 3))
+    d_min = float(cfg.scenario.d_min)
+    title = (f"{cfg.scenario.name}: {roll.x.shape[1]} robots, min distance "
+             f"{metrics.get('min_pairwise_distance_m', float('nan')):.3f} m, collisions {metrics['collisions']}")
+    fig = plot_swarm(roll, obstacles, d_min=d_min, title=title)
+    fig.savefig(run_dir / "paths.png", dpi=110)
+    if bool(cfg.scenario.get("animation", False)):
+        animate_swarm(roll, obstacles, run_dir / "swap.gif", d_min=d_min, title=str(cfg.scenario.name))
+    if writer is not None:
+        writer.add_text("config", "```\n" + OmegaConf.to_yaml(cfg) + "\n```")
+        writer.add_figure("charts/paths", fig)
+        if roll.x.shape[1] > 1:
+            dmin = pairwise_distances(roll.x[1:, :, :2]).min(axis=(1, 2))
+            for i in range(roll.u.shape[0]):
+                writer.add_scalar("charts/min_pairwise_distance", float(dmin[i]), i)
+        du = np.linalg.norm(roll.u - roll.u_nominal, axis=-1).mean(axis=1)
+        for i in range(roll.u.shape[0]):
+            writer.add_scalar("charts/intervention", float(du[i]), i)
+            writer.add_scalar("charts/control_step_ms", float(roll.control_step_time[i] * 1e3), i)
+        for k, v in _scalars(metrics).items():
+            writer.add_scalar(f"eval/{k}", v)
+    plt.close(fig)
+    return metrics
+
+
+def _dist_summary(values) -> dict:
+    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
+    if not a.size:
+        return {}
+    return {"min": float(a.min()), "p5": float(np.percentile(a, 5)), "median": float(np.median(a)),
+            "max": float(a.max())}
+
+
+def monte_carlo(cfg: DictConfig, run_dir: str | Path = ".", episodes: int | None = None, writer=None) -> dict:
+    """E seeded swarm episodes (episode e: start perturbation `mc.start_noise` drawn with seed (cfg.seed, e)),
+    the decentralised filter on. Writes `episodes.jsonl` (one metrics dict per episode), `summary.json`,
+    `summary.md`, `min_distance_hist.png` and `worst_paths.png` (the episode with the smallest pairwise
+    distance) into `run_dir`; returns the summary: collision rate, completion rate, min distance distribution."""
+    import matplotlib.pyplot as plt
+
+    from kcbf.eval.plots import plot_min_distance_histogram, plot_swarm
+
+    if not is_swarm(cfg):
+        raise ValueError(f"scenario.type: Monte Carlo runs need a swarm scenario (experiment=dubins_swarm), "
+                         f"got {cfg.scenario.name!r}")
+    E = int(episodes if episodes is not None else cfg.mc.episodes)
+    if E < 1:
+        raise ValueError(f"mc.episodes: must be >= 1, got {E}")
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ctrl, ckpt = swarm_controller(cfg, run_dir)
+    noise = OmegaConf.to_container(cfg.mc.start_noise, resolve=True)
+    rows, worst = [], None
+    t0 = time.perf_counter()
+    from tqdm.auto import tqdm
+
+    with (run_dir / "episodes.jsonl").open("w") as fh:
+        for e in tqdm(range(E), desc="monte carlo", disable=not bool(cfg.get("progress", True)), unit="episode"):
+            rng = np.random.default_rng([int(cfg.seed), e])
+            roll, m, obstacles, _ = run_swarm(cfg, ctrl, rng=rng, start_noise=noise, record_predictions=False,
+                                              progress=False)
+            m = {"episode": e, "seed": [int(cfg.seed), e], **m}
+            fh.write(json.dumps(m) + "\n")
+            rows.append(m)
+            key = m.get("min_pairwise_distance_m", m.get("min_obstacle_distance_m", 0.0))
+            if worst is None or key < worst[0]:
+                worst = (key, e, roll, obstacles)
+            if writer is not None:
+                for k in ("min_pairwise_distance_m", "min_obstacle_distance_m", "collisions", "completion_rate",
+                          "control_step_ms_median", "fallback_steps"):
+                    if k in m and math.isfinite(float(m[k])):
+                        writer.add_scalar(f"mc/{k}", float(m[k]), e)
+    wall = time.perf_counter() - t0
+    coll = [r["collisions"] for r in rows]
+    done = [r["all_completed"] for r in rows]
+    dead = [r["episode"] for r in rows if r["deadlock"]]
+    summary = {
+        "scenario": str(cfg.scenario.name), "checkpoint": ckpt, "episodes": E, "n_agents": int(cfg.scenario.n_agents),
+        "radius_m": float(cfg.scenario.radius), "obstacles": OmegaConf.to_container(cfg.scenario.obstacles),
+        "alpha": float(cfg.filter.alpha), "start_noise": noise, "seed": int(cfg.seed),
+        "collision_episodes": int(sum(c > 0 for c in coll)), "collision_rate": float(np.mean([c > 0 for c in coll])),
+        "collisions_robot_robot": int(sum(r.get("collisions_robot_robot", 0) for r in rows)),
+        "collisions_robot_obstacle": int(sum(r.get("collisions_robot_obstacle", 0) for r in rows)),
+        "completion_rate": float(np.mean(done)),
+        "task_completion_rate": float(np.mean([r["completion_rate"] for r in rows])),
+        "deadlock_episodes": dead,
+        "min_pairwise_distance_m": _dist_summary(r.get("min_pairwise_distance_m") for r in rows),
+        "min_obstacle_distance_m": _dist_summary(r.get("min_obstacle_distance_m") for r in rows),
+        "time_to_complete_s": _dist_summary(r["time_to_complete_s"] for r in rows),
+        "fallback_steps_total": int(sum(r["fallback_steps"] for r in rows)),
+        "mean_intervention": float(np.mean([r["mean_intervention"] for r in rows])),
+        "control_step_ms_median": float(np.median([r.get("control_step_ms_median", np.nan) for r in rows])),
+        "per_agent_ms_median": float(np.median([r.get("per_agent_ms_median", np.nan) for r in rows])),
+        "wall_time_s": wall,
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    (run_dir / "summary.md").write_text(format_mc_summary(summary) + "\n")
+    d_min = float(cfg.scenario.d_min)
+    mins = [r["min_pairwise_distance_m"] for r in rows if "min_pairwise_distance_m" in r]
+    if mins:
+        fig = plot_min_distance_histogram(np.array(mins), d_min,
+                                          title=f"{cfg.scenario.name}, {summary['n_agents']} robots, {E} episodes")
+        fig.savefig(run_dir / "min_distance_hist.png", dpi=110)
+        plt.close(fig)
+    _, e_w, roll_w, obs_w = worst
+    fig = plot_swarm(roll_w, obs_w, d_min=d_min, title=f"{cfg.scenario.name}: closest episode ({e_w})")
+    fig.savefig(run_dir / "worst_paths.png", dpi=110)
+    plt.close(fig)
+    if writer is not None:
+        writer.add_text("config", "```\n" + OmegaConf.to_yaml(cfg) + "\n```")
+        writer.add_text("mc/summary", format_mc_summary(summary))
+    return summary
+
+
+def format_mc_summary(s: dict) -> str:
+    """One-row markdown table of a Monte Carlo summary (the README's form)."""
+    d = s["min_pairwise_distance_m"]
+    o = s["min_obstacle_distance_m"]
+    obs = f"{o['min']:.3f} / {o['median']:.3f}" if o else "—"
+    return ("| scenario | robots | episodes | collisions (robot-robot / obstacle) | completion | deadlocks | "
+            "min distance m (min / p5 / median) | min obstacle clearance m (min / median) | control step ms "
+            "(all agents, median) |\n|---|---|---|---|---|---|---|---|---|\n"
+            f"| {s['scenario']} | {s['n_agents']} | {s['episodes']} | {s['collision_episodes']} episodes "
+            f"({s['collisions_robot_robot']} / {s['collisions_robot_obstacle']}) | {s['completion_rate']:.0%} | "
+            f"{len(s['deadlock_episodes'])} | {d['min']:.3f} / {d['p5']:.3f} / {d['median']:.3f} | {obs} | "
+            f"{s['control_step_ms_median']:.1f} |")

@@ -23,8 +23,10 @@ def _run_dir() -> Path:
 
 
 def run(task: str, cfg: DictConfig) -> float:
-    """task 'train' or 'eval'. Returns the number a sweeper would optimise (held-out k-step error for
-    training, minimum true barrier for evaluation)."""
+    """task 'train', 'eval' or 'montecarlo'. Returns the number a sweeper would optimise (held-out k-step
+    error for training, minimum true barrier for evaluation, minimum pairwise distance for a swarm
+    evaluation, collision rate for a Monte Carlo run). A scenario with `type: swarm` is evaluated with the
+    decentralised multi-agent filter."""
     run_dir = _run_dir()
     writer = None
     if cfg.logger.enabled:
@@ -35,9 +37,16 @@ def run(task: str, cfg: DictConfig) -> float:
         if task == "train":
             metrics = pipeline.train(cfg, run_dir, writer)
             value = metrics["val_err_mean_m"]
+        elif task == "eval" and pipeline.is_swarm(cfg):
+            metrics = pipeline.evaluate_swarm(cfg, run_dir, writer)
+            value = metrics.get("min_pairwise_distance_m", metrics.get("min_obstacle_distance_m", math.nan))
         elif task == "eval":
             metrics = pipeline.evaluate(cfg, run_dir, writer)
             value = metrics.get("min_true_barrier", math.nan)
+        elif task == "montecarlo":
+            metrics = pipeline.monte_carlo(cfg, run_dir, writer=writer)
+            value = metrics["collision_rate"]
+            print("\n" + pipeline.format_mc_summary(metrics))
         else:
             raise ValueError(f"task: unknown task {task!r}")
     finally:

@@ -1,4 +1,4 @@
-"""The README's Python snippets run, and every train.py / eval.py command in it composes."""
+"""The README's Python snippets run, and every train.py / eval.py / montecarlo.py command in it composes."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import pytest
 from _helpers import REPO, train_small
 
 from kcbf.config import load_config
+from kcbf.systems import SYSTEMS
 
 README = (REPO / "README.md").read_text()
 
@@ -37,13 +38,22 @@ def test_cli_commands_compose():
     cmds = []
     for block in _blocks("bash"):
         text = block.replace("\\\n", " ")
-        cmds += [ln.split("#")[0].strip() for ln in text.splitlines() if re.match(r"\s*python (train|eval)\.py", ln)]
+        cmds += [ln.split("#")[0].strip() for ln in text.splitlines() if re.match(r"\s*python (train|eval|montecarlo)\.py", ln)]
     assert len(cmds) >= 4
     for cmd in cmds:
-        args = shlex.split(cmd)[2:]
+        args = [a for a in shlex.split(cmd)[2:] if a not in ("-m", "--multirun")]
         overrides = [a for a in args if not a.startswith("hydra.")]
-        cfg = load_config(overrides)
-        assert cfg.system.name == "dubins"
+        # a sweep (-m key=a,b,c) composes once per value of each swept key
+        def swept(a: str) -> bool:
+            return "=" in a and "," in a and "[" not in a
+
+        base = [a.split(",")[0] if swept(a) else a for a in overrides]
+        variants = [base] + [base[:i] + [f"{a.split('=', 1)[0]}={v}"] + base[i + 1:]
+                             for i, a in enumerate(overrides) if swept(a)
+                             for v in a.split("=", 1)[1].split(",")]
+        for ov in variants:
+            cfg = load_config(ov)
+            assert cfg.system.name in SYSTEMS
 
 
 def test_make_targets_named_in_readme_exist():

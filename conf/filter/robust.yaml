@@ -7,3 +7,6 @@ slack_tol: 1.0e-6
 ood: warn             # warn | refuse
 backend: clarabel     # clarabel (direct) | cvxpy (DPP parameters)
 deadline: null        # seconds: a QP slower than this is not used (backup applied); null = no limit
+# multi-agent only (scenario.type=swarm, kcbf.safety.multi_agent.DecentralisedCBFFilter)
+max_neighbours: null  # most neighbours in one agent's QP; null = N - 1
+prune: true           # leave out neighbours too far to matter within the horizon (rule in the module docstring)

@@ -2,8 +2,10 @@
 
 from kcbf.backup.base import BackupPolicy
 from kcbf.backup.dubins import BrakeAndTurn
+from kcbf.backup.linear import LinearFeedback
+from kcbf.backup.quadrotor import HoverPD
 
-BACKUPS = {"brake_and_turn": BrakeAndTurn}
+BACKUPS = {"brake_and_turn": BrakeAndTurn, "linear_feedback": LinearFeedback, "hover_pd": HoverPD}
 
 
 def make_backup(name: str, system, **kwargs) -> BackupPolicy:
@@ -12,4 +14,4 @@ def make_backup(name: str, system, **kwargs) -> BackupPolicy:
     return BACKUPS[name](system, **kwargs)
 
 
-__all__ = ["BackupPolicy", "BrakeAndTurn", "BACKUPS", "make_backup"]
+__all__ = ["BackupPolicy", "BrakeAndTurn", "HoverPD", "LinearFeedback", "BACKUPS", "make_backup"]

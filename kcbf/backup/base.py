@@ -14,7 +14,7 @@ class BackupPolicy(abc.ABC):
 
     Subclasses implement `__call__`; they may override `snap` (the rule that keeps S0 invariant in discrete
     time), `terminal_barrier` (h^S, >= 0 on S0), `flow_gain` (a certified Lipschitz gain of the closed-loop
-    flow, see `kcbf.bounds`) and `certified_region`.
+    flow, see `kcbf.bounds`), `certified_region` and `terminate` (early end of recorded trajectories).
     """
 
     name: str
@@ -50,6 +50,11 @@ class BackupPolicy(abc.ABC):
     def certified_region(self, x: torch.Tensor) -> torch.Tensor:
         """(B, n) -> (B,) bool: states where `flow_gain` holds."""
         return torch.ones(x.shape[0], dtype=torch.bool)
+
+    def terminate(self, x: torch.Tensor) -> torch.Tensor | None:
+        """(B, n) -> (B,) bool: states at which a recorded backup trajectory ends (e.g. ground contact), or
+        None (the default) when trajectories never end early. Applied by `kcbf.data.collect_backup_data`."""
+        return None
 
     def config(self) -> dict:
         return {}

@@ -29,8 +29,10 @@ def collect_backup_data(system: ControlAffineSystem, policy: BackupPolicy, omega
                         batch_size: int = 256, progress: bool = True) -> TrajectoryDataset:
     """Simulate `n_trajectories` backup trajectories of `n_samples` samples (every Ts, inner step ts).
 
-    Returns a dataset whose metadata records system, Ts, ts, Omega and seed. Nothing is written to disk:
-    save with `TrajectoryDataset.save`, which is atomic.
+    Returns a dataset whose metadata records system, Ts, ts, Omega and seed. When the policy's `terminate`
+    fires at a sample (after the first), the trajectory ends there (that sample included; NaN padding after
+    it, `lengths` and meta["terminated"] record it). Nothing is written to disk: save with
+    `TrajectoryDataset.save`, which is atomic.
     """
     if n_trajectories < 1:
         raise ValueError(f"data.n_trajectories: must be >= 1, got {n_trajectories}")
@@ -45,8 +47,17 @@ def collect_backup_data(system: ControlAffineSystem, policy: BackupPolicy, omega
         for start in tqdm(range(0, n_trajectories, batch_size), desc="collect backup data",
                           disable=not progress, unit="batch"):
             chunks.append(rollout(system, policy, x0[start : start + batch_size], ts, Ts, n_samples))
-    x = torch.cat(chunks).numpy()
+    x = torch.cat(chunks)
+    lengths = np.full(n_trajectories, n_samples)
     meta = {"system": system.name, "system_config": system.config(), "backup": policy.name, "Ts": Ts, "ts": ts,
             "omega_lo": [float(v) for v in omega_lo], "omega_hi": [float(v) for v in omega_hi],
             "seed": int(seed), "source": "simulated"}
-    return TrajectoryDataset(x, np.full(n_trajectories, n_samples), Ts, meta)
+    stop = policy.terminate(x.reshape(-1, system.n))
+    if stop is not None:  # early end (e.g. ground contact): keep samples up to and including the first stop
+        stop = stop.reshape(n_trajectories, n_samples).clone()
+        stop[:, 0] = False  # the check starts after the first step, so every trajectory has >= 2 samples
+        hit = stop.any(dim=1)
+        lengths = np.where(hit.numpy(), stop.to(torch.int64).argmax(dim=1).numpy() + 1, n_samples)
+        x[torch.arange(n_samples)[None, :] >= torch.from_numpy(lengths)[:, None]] = float("nan")
+        meta["terminated"] = int(hit.sum())
+    return TrajectoryDataset(x.numpy(), lengths, Ts, meta)

@@ -52,3 +52,93 @@ def _count_entries(mask: np.ndarray) -> int:
     """Number of separate entries into the unsafe set (rising edges of a boolean series)."""
     m = mask.astype(int)
     return int(((m[1:] - m[:-1]) == 1).sum() + m[0])
+
+
+def pairwise_distances(p: np.ndarray) -> np.ndarray:
+    """(T, N, 2) positions -> (T, N, N) centre-to-centre distances, +inf on the diagonal."""
+    D = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)
+    idx = np.arange(p.shape[1])
+    D[:, idx, idx] = np.inf
+    return D
+
+
+def swarm_metrics(roll, obstacles: list[CircleObstacle], legacies=None, d_min: float = 0.16,
+                  position=(0, 1)) -> dict:
+    """Flat dict of scalars for one multi-agent episode (a `kcbf.sim.multi_agent.SwarmRollout`), from the TRUE
+    states at every inner step.
+
+    Collisions: robot-robot when ||p_i - p_j|| < d_min, robot-obstacle when the obstacle barrier is < 0;
+    counted as entries into the unsafe set, per pair. Tasks: a robot completed its task when it reached its
+    goal and came back. Timing: `control_step_ms_*` is the filter's wall time for ALL agents together
+    (prediction + assembly + N QPs) per control step; `per_agent_ms_median` is that divided by N.
+    """
+    p = roll.x_fine[:, :, list(position)]  # (T_fine, N, 2)
+    N = p.shape[1]
+    out: dict = {"n_agents": int(N), "n_steps": int(roll.u.shape[0]), "duration_s": float(roll.t[-1]),
+                 "stopped": getattr(roll, "stopped", "")}
+    collisions = 0
+    if N > 1:
+        D = pairwise_distances(p)
+        iu = np.triu_indices(N, 1)
+        Dp = D[:, iu[0], iu[1]]  # (T_fine, pairs)
+        out["min_pairwise_distance_m"] = float(Dp.min())
+        out["min_pairwise_barrier"] = float((Dp**2 - d_min**2).min())
+        rr = int(sum(_count_entries(Dp[:, k] < d_min) for k in range(Dp.shape[1])))
+        out["collisions_robot_robot"] = rr
+        out["pair_violation_samples"] = int((Dp < d_min).any(axis=1).sum())
+        collisions += rr
+    if obstacles:
+        h = np.stack([o.h(p) for o in obstacles], axis=2)  # (T_fine, N, M)
+        dist = np.stack([np.linalg.norm(p - [o.cx, o.cy], axis=-1) - o.r for o in obstacles], axis=2)
+        ro = int(sum(_count_entries(h[:, i, j] < 0) for i in range(N) for j in range(len(obstacles))))
+        out["min_obstacle_distance_m"] = float(dist.min())
+        out["min_obstacle_barrier"] = float(h.min())
+        out["collisions_robot_obstacle"] = ro
+        collisions += ro
+    out["collisions"] = collisions
+    if legacies is not None:
+        reached = np.array([lg.reached_goal_at is not None for lg in legacies])
+        returned = np.array([lg.returned_at is not None for lg in legacies])
+        done = reached & returned
+        out["tasks_completed"] = int(done.sum())
+        out["completion_rate"] = float(done.mean())
+        out["all_completed"] = bool(done.all())
+        out["time_to_complete_s"] = float(max(lg.returned_at for lg in legacies)) if done.all() else float("nan")
+        goal_t = [lg.reached_goal_at for lg in legacies if lg.reached_goal_at is not None]
+        out["mean_time_to_goal_s"] = float(np.mean(goal_t)) if goal_t else float("nan")
+        out["detours"] = int(sum(getattr(lg, "detours", 0) for lg in legacies))
+    deadlock_at = getattr(roll, "deadlock_at", None)
+    out["deadlock"] = deadlock_at is not None
+    out["deadlock_at_s"] = float(deadlock_at) if deadlock_at is not None else float("nan")
+    stalled = getattr(roll, "stalled", None)
+    out["deadlocked_robots"] = [int(i) for i in np.flatnonzero(stalled)] if stalled is not None else []
+    du = np.linalg.norm(roll.u - roll.u_nominal, axis=-1)  # (T-1, N)
+    out["mean_intervention"] = float(du.mean()) if du.size else 0.0
+    out["max_intervention"] = float(du.max()) if du.size else 0.0
+    out["fallback_steps"] = int(roll.fallback.sum())
+    # grouped by kind: "no certified input (slack 0.3 > 1e-06)" -> "no certified input"
+    reasons = Counter(i.reason.split(" (")[0] for step in roll.infos for i in step if i is not None and i.fallback)
+    out["fallback_reasons"] = dict(reasons)
+    ct = getattr(roll, "control_step_time", None)
+    if ct is not None and np.isfinite(ct).any():
+        ct = ct[np.isfinite(ct)]
+        out["control_step_ms_median"] = float(np.median(ct) * 1e3)
+        out["control_step_ms_p99"] = float(np.percentile(ct, 99) * 1e3)
+        out["control_step_ms_max"] = float(ct.max() * 1e3)
+        out["per_agent_ms_median"] = float(np.median(ct) * 1e3 / N)
+    pt = getattr(roll, "predict_time", None)
+    if pt is not None and np.isfinite(pt).any():
+        out["batched_predict_ms_median"] = float(np.median(pt[np.isfinite(pt)]) * 1e3)
+    st = roll.solve_time[np.isfinite(roll.solve_time)]
+    if st.size:
+        out["qp_solve_ms_median"] = float(np.median(st) * 1e3)
+    nb = getattr(roll, "neighbours", None)
+    if nb is not None and nb.size:
+        out["neighbours_mean"] = float(nb.mean())
+        out["neighbours_max"] = int(nb.max())
+    b = roll.bounds[..., -1] if roll.bounds.size else np.zeros(0)
+    b = b[np.isfinite(b)]
+    if b.size:
+        out["bound_K_median_m"] = float(np.median(b))
+        out["bound_K_max_m"] = float(b.max())
+    return out

@@ -46,3 +46,119 @@ def plot_path(roll: Rollout, obstacles: list[CircleObstacle], start=None, goal=N
     ax.set_title(title)
     fig.tight_layout()
     return fig
+
+
+# ---- multi-agent (paper V.B, Fig. 1 (b), (c)) ------------------------------------------------------------
+def _swarm_axes(ax, roll, obstacles, position=(0, 1), pad: float = 0.15):
+    px, py = position
+    for o in obstacles:
+        ax.add_patch(plt.Circle((o.cx, o.cy), o.r, color="tab:red", alpha=0.35, lw=0))
+        ax.add_patch(plt.Circle((o.cx, o.cy), o.r, color="tab:red", fill=False, lw=1))
+    p = roll.x_fine[..., [px, py]]
+    lo, hi = p.reshape(-1, 2).min(axis=0) - pad, p.reshape(-1, 2).max(axis=0) + pad
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("X [m]")
+    ax.set_ylabel("Y [m]")
+    ax.grid(alpha=0.3)
+
+
+def plot_swarm(roll, obstacles: list[CircleObstacle], d_min: float = 0.16, title: str = "", position=(0, 1),
+               ax=None):
+    """Paths of all robots (true states), start (circle) and goal (star) markers, obstacles, and the robots'
+    footprints (radius d_min / 2) at the moment of the closest approach between two of them. Draws into `ax`
+    when given. Returns the Figure."""
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(6, 6.6))
+    else:
+        fig = ax.figure
+    px, py = position
+    _swarm_axes(ax, roll, obstacles, position)
+    N = roll.x.shape[1]
+    colors = plt.cm.tab10(np.arange(N) % 10)
+    for i in range(N):
+        ax.plot(roll.x_fine[:, i, px], roll.x_fine[:, i, py], color=colors[i], lw=1.6)
+        fb = roll.fallback[:, i]
+        if fb.any():
+            ax.scatter(roll.x[:-1][fb, i, px], roll.x[:-1][fb, i, py], s=8, color="k", zorder=5)
+    if roll.starts is not None:
+        ax.scatter(roll.starts[:, px], roll.starts[:, py], marker="o", s=50, c=colors, edgecolor="k", zorder=6,
+                   label="start / return")
+    if roll.goals is not None:
+        ax.scatter(roll.goals[:, 0], roll.goals[:, 1], marker="*", s=160, c=colors, edgecolor="k", zorder=6,
+                   label="goal")
+    if N > 1:
+        p = roll.x[:, :, [px, py]]
+        D = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)
+        D[:, np.arange(N), np.arange(N)] = np.inf
+        k = int(np.argmin(D.min(axis=(1, 2))))
+        for i in range(N):
+            ax.add_patch(plt.Circle(tuple(p[k, i]), d_min / 2, color=colors[i], fill=False, lw=0.8, ls="--"))
+        ax.plot([], [], color="k", lw=0.8, ls="--", label=f"footprints at closest approach (t = {roll.t[k]:.1f} s)")
+    if roll.fallback.any():
+        ax.scatter([], [], s=8, color="k", label="backup applied")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2, fontsize=7, frameon=False)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def animate_swarm(roll, obstacles: list[CircleObstacle], path, d_min: float = 0.16, every: int = 3, fps: int = 10,
+                  trail: int = 60, title: str = "", position=(0, 1), dpi: int = 70) -> None:
+    """GIF of the episode: robots as discs of radius d_min / 2, their recent trails, and the Koopman-predicted
+    backup trajectories each robot's filter used at that step (orange where it applied the backup; needs
+    `roll.predictions`). The static background is drawn once and the moving artists blitted onto it; the
+    frames are written with Pillow (which comes with matplotlib)."""
+    from PIL import Image
+
+    px, py = position
+    N = roll.x.shape[1]
+    colors = plt.cm.tab10(np.arange(N) % 10)
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=dpi)
+    _swarm_axes(ax, roll, obstacles, position)
+    if roll.goals is not None:
+        ax.scatter(roll.goals[:, 0], roll.goals[:, 1], marker="*", s=80, c=colors, edgecolor="k", zorder=3)
+    ax.set_title(" ", fontsize=9)
+    fig.tight_layout()
+    discs = [ax.add_patch(plt.Circle((0, 0), d_min / 2, color=colors[i], alpha=0.6, zorder=4, animated=True))
+             for i in range(N)]
+    trails = [ax.plot([], [], color=colors[i], lw=1.0, animated=True)[0] for i in range(N)]
+    preds = [ax.plot([], [], color="0.3", lw=0.8, alpha=0.8, animated=True)[0] for _ in range(N)]
+    label = ax.text(0.5, 1.01, "", transform=ax.transAxes, ha="center", va="bottom", fontsize=9, animated=True)
+    has_pred = roll.predictions is not None and roll.predictions.shape[0] == roll.u.shape[0]
+    canvas = fig.canvas
+    canvas.draw()
+    background = canvas.copy_from_bbox(fig.bbox)
+    images = []
+    for k in range(0, roll.x.shape[0], every):
+        canvas.restore_region(background)
+        for i in range(N):
+            discs[i].center = (roll.x[k, i, px], roll.x[k, i, py])
+            lo = max(0, k - trail)
+            trails[i].set_data(roll.x[lo:k + 1, i, px], roll.x[lo:k + 1, i, py])
+            if has_pred and k < roll.predictions.shape[0]:
+                tr = roll.predictions[k, i]
+                preds[i].set_data(tr[:, px], tr[:, py])
+                preds[i].set_color("tab:orange" if roll.fallback[k, i] else "0.3")
+        label.set_text(f"{title}  t = {roll.t[k]:.1f} s")
+        for artist in (*preds, *trails, *discs, label):
+            ax.draw_artist(artist)
+        rgb = np.asarray(canvas.buffer_rgba())[..., :3]
+        images.append(Image.fromarray(rgb.copy()).quantize(colors=64, method=Image.Quantize.MEDIANCUT))
+    plt.close(fig)
+    images[0].save(str(path), save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0,
+                   optimize=False)
+
+
+def plot_min_distance_histogram(min_dist: np.ndarray, d_min: float, title: str = ""):
+    """Monte Carlo: histogram of the per-episode minimum pairwise distance, with d_min marked."""
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.hist(np.asarray(min_dist), bins=20, color="tab:blue", alpha=0.8)
+    ax.axvline(d_min, color="tab:red", lw=1.5, label=f"d_min = {d_min:g} m (collision below)")
+    ax.set_xlabel("minimum robot-robot distance in the episode [m]")
+    ax.set_ylabel("episodes")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig

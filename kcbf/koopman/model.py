@@ -89,7 +89,7 @@ class KoopmanModel:
         return int(i) if torch.equal(self.A[i].cpu(), e) else None
 
     def spectral_summary(self) -> dict:
-        """rho(A), rho(A') (without the fixed constant's eigenvalue 1), ||A||_2 and ||C_x A^k||_2, k = 0..K."""
+        """rho(A), rho(A') (A without the fixed constant's eigenvalue 1), ||A||_2, ||C_x A^k|| (k = 0..K)."""
         from kcbf.koopman.head import spectral_summary
 
         out = spectral_summary(self.A.cpu().numpy(), self.constant_index())

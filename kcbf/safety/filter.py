@@ -53,6 +53,50 @@ class FilterInfo:
     extra: dict = field(default_factory=dict)
 
 
+# ---- constraint rows, shared with the multi-agent filter (kcbf.safety.multi_agent) ----------------------
+def distance_barrier_rows(d: np.ndarray, B: np.ndarray, R: np.ndarray, u_b: np.ndarray, alpha: float):
+    """Robust CBF rows of distance barriers h = ||d||^2 - R^2, batched over any leading dimensions.
+
+    d = p_own,k - c is the agent's own predicted position minus a point held fixed (an obstacle centre, or
+    another agent's predicted backup position), R the inflated radius (e.g. r + rho_k). Only the own
+    position moves with the own input, so the row of (15) is
+
+        a (u - pi(x)) + alpha h >= 0,   a = 2 d^T B,   written as   a u >= b = a . pi(x) - alpha h.
+
+    Args:
+        d: (..., p) offsets. B: (..., p, m) d p_own,k / d u = Q_k[pos] g(x). R: (...) radii.
+        u_b: (..., m) backup input pi(x). All broadcast against each other.
+        alpha: class-K gain.
+
+    Returns:
+        a (..., m), b (...), h (...).
+    """
+    h = np.einsum("...i,...i->...", d, d) - R**2
+    a = np.einsum("...i,...im->...m", 2.0 * d, B)
+    b = np.einsum("...m,...m->...", a, u_b) - alpha * h
+    return a, b, h
+
+
+def terminal_barrier_rows(backup, x_K: np.ndarray, Q_K: np.ndarray, gmat: np.ndarray, u_b: np.ndarray,
+                          alpha: float):
+    """Rows of the terminal constraint on h^S(x_hat_K), batched: x_K (B, n), Q_K (B, n, n), gmat (B, n, m),
+    u_b (B, m) -> a (B, m), b (B,)."""
+    hS, gS = backup.terminal_barrier(torch.from_numpy(x_K))
+    a = np.einsum("bi,bij,bjm->bm", gS.numpy(), Q_K, gmat)
+    b = np.einsum("bm,bm->b", a, u_b) - alpha * hS.numpy()
+    return a, b
+
+
+def normalise_rows(G: np.ndarray, b: np.ndarray, floor: float) -> None:
+    """Divide each row of G u >= b (G (..., r, m), b (..., r)) by max(||G_row||, floor), in place.
+
+    Positive row scaling leaves the feasible set unchanged and keeps the interior-point solver well
+    conditioned (unscaled rows made Clarabel need ~400 iterations on benign 2-input problems)."""
+    scale = np.maximum(np.linalg.norm(G, axis=-1), floor)
+    G /= scale[..., None]
+    b /= scale
+
+
 class RobustCBFFilter:
     """Args:
         controller: a `kcbf.Controller` (model, bound, system, backup).
@@ -155,26 +199,19 @@ class RobustCBFFilter:
         pk = xs_np[:, self.pos]  # (K+1, 2)
         rows = 0
         min_h = np.inf
-        for j in range(len(self.obstacles)):
-            d = pk - self._centers[j]
-            h = np.einsum("ki,ki->k", d, d) - (self._radii[j] + rho) ** 2
-            a = np.einsum("ki,kim->km", 2.0 * d, B)  # (K+1, m)
-            sl = slice(rows, rows + a.shape[0])
-            G[sl] = a
-            b[sl] = a @ u_b - self.alpha * h
-            rows += a.shape[0]
-            min_h = min(min_h, float(h.min()))
+        if self.obstacles:  # rows ordered obstacle-major: obstacle j, step k at row j (K+1) + k
+            d = pk[None] - self._centers[:, None]  # (M, K+1, 2)
+            a, bb, h = distance_barrier_rows(d, B, self._radii[:, None] + rho, u_b, self.alpha)
+            rows = a.shape[0] * a.shape[1]
+            G[:rows] = a.reshape(rows, -1)
+            b[:rows] = bb.reshape(rows)
+            min_h = float(h.min())
         if self.terminal:
-            hS, gS = self.backup.terminal_barrier(torch.from_numpy(xs_np[-1:]))
-            a = gS[0].numpy() @ Q_np[-1] @ gmat
-            G[rows] = a
-            b[rows] = a @ u_b - self.alpha * float(hS[0])
+            a, bb = terminal_barrier_rows(self.backup, xs_np[-1:], Q_np[-1:], gmat[None], u_b[None], self.alpha)
+            G[rows] = a[0]
+            b[rows] = bb[0]
         info.min_robust_h = min_h
-        # Positive row scaling leaves the feasible set unchanged and keeps the interior-point solver well
-        # conditioned (unscaled rows made Clarabel need ~400 iterations on benign 2-input problems).
-        scale = np.maximum(np.linalg.norm(G, axis=1), self.row_floor)
-        G /= scale[:, None]
-        b /= scale
+        normalise_rows(G, b, self.row_floor)
         res = self.qp.solve(G, b, u0)
         info.solve_time, info.status = res.solve_time, res.status
         if res.ok and self.deadline is not None and res.solve_time > self.deadline:

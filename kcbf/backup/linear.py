@@ -1,0 +1,47 @@
+"""Linear state feedback backup pi(x) = clip(-K (x - x_ref)) for the smooth test systems.
+
+Its closed loop is C^infinity wherever the clip is inactive (the operating box of the shipped configs keeps
+it inactive), so it has a hyperbolic equilibrium at x_ref when F - G K (linearised) has no eigenvalue on the
+imaginary axis. No certified flow gain is known: `flow_gain` returns None and the error bound estimates the
+gains from true sensitivities (flagged as estimates in the checkpoint).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from kcbf.backup.base import BackupPolicy
+
+
+class LinearFeedback(BackupPolicy):
+    """Args:
+    system: a system with n states and m inputs.
+    gain: (m, n) K; None gives zero feedback (the drift alone must then be stable).
+    x_ref: (n,) the equilibrium the feedback regulates to (default 0).
+    """
+
+    name = "linear_feedback"
+
+    def __init__(self, system, gain=None, x_ref=None):
+        super().__init__(system)
+        n, m = system.n, system.m
+        K = np.zeros((m, n)) if gain is None else np.asarray(gain, dtype=np.float64)
+        if K.shape != (m, n):
+            raise ValueError(
+                f"backup.gain: expected an ({m}, {n}) matrix for system {system.name}, got {K.shape}"
+            )
+        r = np.zeros(n) if x_ref is None else np.asarray(x_ref, dtype=np.float64)
+        if r.shape != (n,):
+            raise ValueError(f"backup.x_ref: expected {n} values, got {r.shape}")
+        self.K = torch.as_tensor(K)
+        self.x_ref = torch.as_tensor(r)
+        self.equilibrium = self.x_ref.clone()
+        self.smooth = True
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        u = -(x - self.x_ref.to(x)) @ self.K.to(x).T
+        return self.system.clip_input(u)
+
+    def config(self) -> dict:
+        return {"gain": self.K.tolist(), "x_ref": self.x_ref.tolist()}

@@ -1,0 +1,144 @@
+"""PD-to-hover backup for the quadrotor (SPEC §3) and the PD structure it shares with the legacy lander.
+
+With vb = Rz(-psi) v (the velocity in the yaw frame) and a velocity command error e_v (yaw frame):
+
+    roll_err = -e_vy - phi,   pitch_err = e_vx - theta,
+    u_z = e_vz + V_hover / (c_phi c_theta),   V_hover = 7.58648 V (hover voltage of the motor model)
+    u_roll = 10 roll_err - omega_1,   u_pitch = 10 pitch_err - omega_2,   u_yaw = -2 omega_3,
+    V = [u_z - u_roll - u_pitch - u_yaw, u_z - u_roll + u_pitch + u_yaw,
+         u_z + u_roll + u_pitch - u_yaw, u_z + u_roll - u_pitch + u_yaw]  clamped to [0.5, 14.8].
+
+The backup (`HoverPD`) uses e_v = (-0.7 vb_x, -0.7 vb_y, -v_z): it brings velocity, roll and pitch to zero
+(hover). S0 is the small ball ||(v, phi, theta)|| <= s0_radius: h^S = s0_radius^2 - ||v||^2 - phi^2 - theta^2.
+Hover is only approached, never reached exactly, so the sampled flow has no absorbing state.
+
+The closed loop is smooth except where a voltage saturates (the clamp) and is defined for |phi|, |theta| <
+pi/2 (the feed-forward 1/(c_phi c_theta), T(eta) and the paper's dictionary); that is `certified_region`.
+No certified flow gain is known (`flow_gain` returns None): the error bound estimates gains from true
+sensitivities and flags them as estimates.
+
+`terminate` ends a recorded trajectory at ground contact, z <= land_altitude (0.05 m, as the authors' newer
+data): the backup loop is not the physics of a landed vehicle, and the ground effect's gamma(z) diverges
+at z = r/4 = 0.025 m. `kcbf.data.collect_backup_data` keeps the samples up to and including the first one
+at which it fires.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from kcbf.backup.base import BackupPolicy
+from kcbf.systems.quadrotor import Quadrotor
+
+
+def yaw_frame(x: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
+    """Rz(-psi) vec for world vectors vec (B, 3) at states x (B, 16) -> (B, 3)."""
+    ps = x[:, 5]
+    c, s = ps.cos(), ps.sin()
+    return torch.stack((c * vec[:, 0] + s * vec[:, 1], -s * vec[:, 0] + c * vec[:, 1], vec[:, 2]), dim=1)
+
+
+def attitude_pd_voltages(
+    system: Quadrotor,
+    x: torch.Tensor,
+    e_v: torch.Tensor,
+    hover_voltage: float,
+    k_attitude: float = 10.0,
+    k_rate: float = 1.0,
+    k_yaw_rate: float = 2.0,
+) -> torch.Tensor:
+    """The PD structure shared by the backup and the legacy controller (module docstring).
+
+    x: (B, 16); e_v: (B, 3) velocity command error in the yaw frame -> clamped voltages (B, 4).
+    """
+    ph, th = x[:, 3], x[:, 4]
+    w1, w2, w3 = x[:, 9], x[:, 10], x[:, 11]
+    roll_err = -e_v[:, 1] - ph
+    pitch_err = e_v[:, 0] - th
+    u_z = e_v[:, 2] + hover_voltage / (ph.cos() * th.cos())
+    u_r = k_attitude * roll_err - k_rate * w1
+    u_p = k_attitude * pitch_err - k_rate * w2
+    u_y = -k_yaw_rate * w3
+    V = torch.stack(
+        (u_z - u_r - u_p - u_y, u_z - u_r + u_p + u_y, u_z + u_r + u_p - u_y, u_z + u_r - u_p + u_y), dim=1
+    )
+    return torch.clamp(V, system.voltage_min, system.voltage_max)
+
+
+def _positive(key: str, val) -> float:
+    if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val > 0):
+        raise ValueError(f"backup.{key}: must be a positive finite number, got {val!r}")
+    return float(val)
+
+
+class HoverPD(BackupPolicy):
+    """PD to hover (SPEC §3). Gains are constructor arguments with the authors' values as defaults.
+
+    Args:
+        system: a `Quadrotor`.
+        hover_voltage: feed-forward voltage (V) divided by c_phi c_theta (7.58648: the motor model's hover).
+        k_velocity_xy, k_velocity_z: e_v = (-k_xy vb_x, -k_xy vb_y, -k_z v_z).
+        k_attitude, k_rate, k_yaw_rate: attitude P gain, body-rate D gain, yaw-rate damping.
+        s0_radius: radius of S0 in (v, phi, theta) (m/s and rad mixed, as the paper's "small ball"), 0.1.
+        land_altitude: `terminate` fires at z <= land_altitude (m); null disables it.
+    """
+
+    name = "hover_pd"
+
+    def __init__(self, system: Quadrotor, hover_voltage: float = 7.58648, k_velocity_xy: float = 0.7,
+                 k_velocity_z: float = 1.0, k_attitude: float = 10.0, k_rate: float = 1.0,
+                 k_yaw_rate: float = 2.0, s0_radius: float = 0.1, land_altitude: float | None = 0.05):
+        if not isinstance(system, Quadrotor):
+            raise ValueError("backup.name=hover_pd needs system=quadrotor")
+        super().__init__(system)
+        self.hover_voltage = _positive("hover_voltage", hover_voltage)
+        self.k_velocity_xy = _positive("k_velocity_xy", k_velocity_xy)
+        self.k_velocity_z = _positive("k_velocity_z", k_velocity_z)
+        self.k_attitude = _positive("k_attitude", k_attitude)
+        self.k_rate = _positive("k_rate", k_rate)
+        self.k_yaw_rate = _positive("k_yaw_rate", k_yaw_rate)
+        self.s0_radius = _positive("s0_radius", s0_radius)
+        if land_altitude is not None and (isinstance(land_altitude, bool) or not isinstance(
+                land_altitude, (int, float)) or not math.isfinite(land_altitude)):
+            raise ValueError(f"backup.land_altitude: must be a finite number or null, got {land_altitude!r}")
+        self.land_altitude = None if land_altitude is None else float(land_altitude)
+        self._velocity_gain = torch.tensor([self.k_velocity_xy, self.k_velocity_xy, self.k_velocity_z],
+                                           dtype=torch.float64)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        e_v = -self._velocity_gain.to(x) * yaw_frame(x, x[:, 6:9])  # (-0.7 vb_x, -0.7 vb_y, -v_z)
+        return attitude_pd_voltages(self.system, x, e_v, self.hover_voltage, self.k_attitude, self.k_rate,
+                                    self.k_yaw_rate)
+
+    def terminal_barrier(self, x: torch.Tensor):
+        """h^S = s0_radius^2 - ||v||^2 - phi^2 - theta^2 and its gradient, (B,) and (B, 16)."""
+        sel = [3, 4, 6, 7, 8]
+        y = x[:, sel]
+        grad = torch.zeros_like(x)
+        grad[:, sel] = -2 * y
+        return self.s0_radius**2 - (y * y).sum(1), grad
+
+    def certified_region(self, x: torch.Tensor) -> torch.Tensor:
+        """|phi| < pi/2 and |theta| < pi/2 (where the closed loop and the dictionaries are defined)."""
+        half = math.pi / 2
+        return (x[:, 3].abs() < half) & (x[:, 4].abs() < half) & torch.isfinite(x).all(dim=1)
+
+    def terminate(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 16) -> (B,) bool: ground contact, z <= land_altitude (all False when land_altitude is None)."""
+        if self.land_altitude is None:
+            return torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+        return x[:, 2] <= self.land_altitude
+
+    def config(self) -> dict:
+        return {
+            "hover_voltage": self.hover_voltage,
+            "k_velocity_xy": self.k_velocity_xy,
+            "k_velocity_z": self.k_velocity_z,
+            "k_attitude": self.k_attitude,
+            "k_rate": self.k_rate,
+            "k_yaw_rate": self.k_yaw_rate,
+            "s0_radius": self.s0_radius,
+            "land_altitude": self.land_altitude,
+        }

@@ -1,0 +1,19 @@
+"""Monte Carlo safety report of a swarm scenario: E seeded episodes with random start perturbations;
+writes episodes.jsonl, summary.json, summary.md and figures into the Hydra run folder.
+
+    python montecarlo.py experiment=dubins_swarm mc.episodes=50
+"""
+
+import hydra
+from omegaconf import DictConfig
+
+from kcbf.runner import run
+
+
+@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    return run("montecarlo", cfg)
+
+
+if __name__ == "__main__":
+    main()
