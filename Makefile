@@ -33,7 +33,7 @@ test-all: setup
 	$(BIN)/python -m pytest -q
 
 bench: setup
-	$(BIN)/python -m pip install --quiet casadi
+	$(BIN)/python -m pip install --quiet -e ".[bench]"
 	$(BIN)/python bench/table1.py
 	$(BIN)/python bench/bench_filter.py
 

@@ -26,6 +26,7 @@ from kcbf.dictionaries.base import Dictionary
 from kcbf.dictionaries.eigenfunction import EigenfunctionDictionary
 from kcbf.dictionaries.neural import NeuralDictionary
 from kcbf.dictionaries.polytrig import PolyTrigDictionary
+from kcbf.dictionaries.quadrotor import QuadrotorDictionary
 from kcbf.koopman.model import KoopmanModel
 from kcbf.systems import make_system
 from kcbf.systems.symmetry import make_symmetry
@@ -46,6 +47,7 @@ def register_dictionary_type(name: str, factory) -> None:
 
 register_dictionary_type("neural", NeuralDictionary.from_spec)
 register_dictionary_type("eigenfunction", EigenfunctionDictionary.from_spec)
+register_dictionary_type(QuadrotorDictionary.TYPE, QuadrotorDictionary.from_spec)
 
 
 class Controller:

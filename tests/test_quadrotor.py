@@ -659,7 +659,7 @@ def test_thrust_noise_matches_the_authors_ground_effect_data(quad_ge):
                           ("quadrotor_ground_effect", "quadrotor_ground", "quadrotor51")])
 def test_pipeline_trains_quadrotor(tmp_path, system, data, dictionary):
     """train.py's path at a tiny size (the bound's flow-gain estimate, autograd through the 16-state
-    simulator, costs ~8 s per predicted step on a 2-core CPU: horizon=100 takes ~25 min, see the issue-7 report)."""
+    simulator, costs ~8 s per predicted step on a 2-core CPU: horizon=100 takes ~25 min)."""
     from _helpers import small_cfg
 
     from kcbf import load_controller, pipeline

@@ -7,7 +7,8 @@ from kcbf.dictionaries.polytrig import PolyTrigDictionary, dubins_dictionary, mo
 from kcbf.dictionaries.quadrotor import QuadrotorDictionary, quadrotor_dictionary
 
 __all__ = ["Dictionary", "EigenfunctionDictionary", "NeuralDictionary", "PolyTrigDictionary",
-           "QuadrotorDictionary", "dubins_dictionary", "quadrotor_dictionary", "make_dictionary", "make_eigenfunction_dictionary",
+           "QuadrotorDictionary", "dubins_dictionary", "quadrotor_dictionary", "make_dictionary",
+           "make_eigenfunction_dictionary",
            "monomial_dictionary", "LEARNED", "NAMES"]
 
 NAMES = ("handcrafted", "monomial", "neural", "eigenfunction")

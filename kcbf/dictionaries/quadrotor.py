@@ -285,16 +285,4 @@ class QuadrotorDictionary(Dictionary):
 
 def quadrotor_dictionary(variant: int = 47, rotor_radius: float = 0.1) -> QuadrotorDictionary:
     """The paper's 47-function dictionary, or the 51-function ground-effect one (`variant=51`)."""
-    register_checkpoint_type()
     return QuadrotorDictionary(variant, rotor_radius)
-
-
-def register_checkpoint_type() -> None:
-    """Let `kcbf.load_controller` rebuild quadrotor dictionaries (spec type 'quadrotor'). Idempotent.
-
-    `kcbf.export` imports `kcbf.dictionaries` while it is itself being imported, so this module cannot
-    register at import time; it registers when a quadrotor dictionary is built and when a `Quadrotor` system
-    is built (`load_controller` builds the system before the dictionary)."""
-    from kcbf.export import register_dictionary_type
-
-    register_dictionary_type(QuadrotorDictionary.TYPE, QuadrotorDictionary.from_spec)

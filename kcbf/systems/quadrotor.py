@@ -148,11 +148,6 @@ class Quadrotor(ControlAffineSystem):
         self._motor_lin = 1.0 / (self.K_v**2 * self.motor_resistance * self.rotor_inertia)
         self._motor_quad = self.k_t / self.rotor_inertia
         self._u_min = torch.full((4,), self.voltage_min, dtype=torch.float64)
-        # checkpoints of quadrotor controllers hold a quadrotor dictionary: make `load_controller` (which
-        # builds the system first) able to rebuild it (kcbf.dictionaries.quadrotor.register_checkpoint_type)
-        from kcbf.dictionaries.quadrotor import register_checkpoint_type
-
-        register_checkpoint_type()
         self._u_max = torch.full((4,), self.voltage_max, dtype=torch.float64)
 
     # ---- contract ----------------------------------------------------------------------------------------
