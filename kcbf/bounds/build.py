@@ -46,9 +46,18 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
     times = torch.arange(K + 1, dtype=torch.float64) * data.Ts
     dcoords = symmetry.distance_coords
     res = policy.flow_gain(times, dcoords, comps, ts=ts) if dcoords else (torch.zeros(K + 1, 0), torch.zeros(K + 1))
+    all_coords = tuple(range(model.n))
+    estimate: dict = {}
+
+    def estimated(coords) -> torch.Tensor:
+        # one autograd pass over all coordinates serves both the bound and the Prop. 2 diagnostic
+        if "full" not in estimate:
+            estimate["full"] = estimate_flow_gain(policy, win[:, 0], ts, data.Ts, K, all_coords, comps)
+        return estimate["full"][:, list(coords)]
+
     certified = res is not None
     if res is None:
-        gains = estimate_flow_gain(policy, win[:, 0], ts, data.Ts, K, dcoords, comps)
+        gains = estimated(dcoords)
         jump = torch.zeros(K + 1, dtype=torch.float64)
     else:
         gains, jump = res
@@ -63,9 +72,9 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
     all_states = np.concatenate([data.x[i, :L] for i, L in enumerate(data.lengths)])
     lo, hi = lipschitz_box if lipschitz_box is not None else (all_states.min(0), all_states.max(0))
     L = d.lipschitz_bound(lo, hi)
-    full = policy.flow_gain(times, tuple(range(model.n)), comps, ts=ts)
+    full = policy.flow_gain(times, all_coords, comps, ts=ts)
     if full is None:
-        gains_full = estimate_flow_gain(policy, win[:, 0], ts, data.Ts, K, tuple(range(model.n)), comps)
+        gains_full = estimated(all_coords)
         jump_full = torch.zeros(K + 1, dtype=torch.float64)
     else:
         gains_full, jump_full = full

@@ -12,10 +12,16 @@ from kcbf.backup.base import BackupPolicy, rollout_unchecked
 
 def estimate_flow_gain(policy: BackupPolicy, states: torch.Tensor, ts: float, Ts: float, K: int,
                        coords: tuple[int, ...], components: tuple[int, ...], inflate: float = 1.5,
-                       max_states: int = 512) -> torch.Tensor:
-    """max over `states` of ||dPhi_k[components]/dx_j||, times `inflate`. Returns (K+1, len(coords))."""
+                       max_states: int = 256) -> torch.Tensor:
+    """max over `states` of ||dPhi_k[components]/dx_j||, times `inflate`. Returns (K+1, len(coords)).
+
+    At most `max_states` states are used, drawn evenly at random (seeded) from `states`, so long data sets
+    are sampled across all trajectories rather than by their first rows."""
     system = policy.system
-    xs = states[:max_states].detach()
+    xs = states.detach()
+    if xs.shape[0] > max_states:
+        pick = torch.randperm(xs.shape[0], generator=torch.Generator().manual_seed(0))[:max_states]
+        xs = xs[pick.sort().values]
 
     def flow(x0):
         return rollout_unchecked(system, policy, x0[None], ts, Ts, K + 1)[0][:, list(components)]  # (K+1, p)
