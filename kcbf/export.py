@@ -12,13 +12,13 @@ from __future__ import annotations
 import hashlib
 import io
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from kcbf import __version__
+from kcbf._io import atomic_write
 from kcbf._validate import as_state_batch
 from kcbf.backup import make_backup
 from kcbf.bounds.error_bound import ErrorBound
@@ -130,18 +130,7 @@ def save_checkpoint(payload: dict, path: str | os.PathLike) -> Path:
     raw = buf.getvalue()
     outer = {"format": FORMAT, "format_version": FORMAT_VERSION, "sha256": hashlib.sha256(raw).hexdigest(),
              "payload": torch.frombuffer(bytearray(raw), dtype=torch.uint8)}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(outer, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda fh: torch.save(outer, fh))
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:

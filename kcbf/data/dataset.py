@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from kcbf._io import atomic_write
 
 
 @dataclass
@@ -99,19 +100,10 @@ class TrajectoryDataset:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write `.npz` atomically (temporary file + rename): an interrupted save leaves no partial file."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, x=self.x, lengths=self.lengths, Ts=np.float64(self.Ts),
-                         meta=np.array(json.dumps(self.meta)))
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        return path
+        def write(fh):
+            np.savez(fh, x=self.x, lengths=self.lengths, Ts=np.float64(self.Ts), meta=np.array(json.dumps(self.meta)))
+
+        return atomic_write(path, write)
 
 
 def load_dataset(path: str | os.PathLike, Ts: float | None = None) -> TrajectoryDataset:

@@ -27,7 +27,6 @@ import copy
 import logging
 import math
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -35,6 +34,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from kcbf._io import atomic_write
 from kcbf.data.dataset import TrajectoryDataset
 from kcbf.dictionaries.base import Dictionary
 from kcbf.koopman.head import ridge_head, spectral_norm_estimate, spectral_summary, stability_penalty
@@ -150,18 +150,7 @@ def _eigen_residual(A, batch: _Batch, rows: list[int]) -> torch.Tensor:
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda fh: torch.save(obj, fh))
 
 
 def load_trainer_checkpoint(path: str | os.PathLike) -> dict:
