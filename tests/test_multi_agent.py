@@ -307,6 +307,8 @@ def test_bad_construction(ctrl):
         swap_layout(5, -1.0)
     with pytest.raises(ValueError, match="legacies"):
         run_swarm_episode(ctrl.system, np.zeros((2, 4)), [], None)
+    with pytest.raises(ValueError, match="scenario.legacy"):
+        make_swap_legacies(ctrl.system, *swap_layout(3, 0.8), detour_afterr=2.0)
 
 
 def test_out_of_region_neighbour_is_not_ignored(ctrl):
@@ -408,3 +410,23 @@ def test_monte_carlo_zero_collisions(ckpt, tmp_path, overrides):
     assert s["collision_episodes"] == 0 and s["min_pairwise_distance_m"]["min"] >= 0.16
     if s["min_obstacle_distance_m"]:
         assert s["min_obstacle_distance_m"]["min"] >= 0.0
+
+
+def test_legacy_keep_right_detour_only_when_blocked():
+    from kcbf.sim.legacy import GoToGoalAndReturn
+
+    u_min, u_max = np.array([-0.1, -np.pi]), np.array([0.1, np.pi])
+    x = np.array([0.0, 0.0, 0.0, 0.0])  # stopped, facing the goal: a filter holds it there
+    greedy = GoToGoalAndReturn(x, [1.0, 0.0], 0.15, u_min, u_max)
+    lg = GoToGoalAndReturn(x, [1.0, 0.0], 0.15, u_min, u_max, detour_after=1.0, detour_time=2.0, detour_angle=2.0)
+    for t in np.arange(0, 1.0, 0.1):
+        np.testing.assert_allclose(lg(x, t), greedy(x, t))
+    u = lg(x, 1.0)  # 1 s without progress, below blocked_speed: aim 2 rad to the right
+    assert u[1] == pytest.approx(-np.pi) and lg.detours == 1
+    assert lg(x, 2.9)[1] == pytest.approx(-np.pi)
+    np.testing.assert_allclose(lg(x, 3.0), greedy(x, 3.0))  # detour over
+    moving = GoToGoalAndReturn(x, [1.0, 0.0], 0.15, u_min, u_max, detour_after=1.0)
+    xm = np.array([0.0, 0.0, 0.1, np.pi / 2])  # not progressing but moving: no detour
+    for t in np.arange(0, 3.0, 0.1):
+        moving(xm, t)
+    assert moving.detours == 0

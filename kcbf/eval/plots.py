@@ -124,7 +124,8 @@ def animate_swarm(roll, obstacles: list[CircleObstacle], path, d_min: float = 0.
     discs = [ax.add_patch(plt.Circle((0, 0), d_min / 2, color=colors[i], alpha=0.6, zorder=4, animated=True))
              for i in range(N)]
     trails = [ax.plot([], [], color=colors[i], lw=1.0, animated=True)[0] for i in range(N)]
-    preds = [ax.plot([], [], color="0.3", lw=0.8, alpha=0.8, animated=True)[0] for _ in range(N)]
+    preds = [ax.plot([], [], color="k", lw=1.3, marker="o", markevery=[-1], ms=2.5, animated=True)[0]
+             for _ in range(N)]
     label = ax.text(0.5, 1.01, "", transform=ax.transAxes, ha="center", va="bottom", fontsize=9, animated=True)
     has_pred = roll.predictions is not None and roll.predictions.shape[0] == roll.u.shape[0]
     canvas = fig.canvas
@@ -140,9 +141,9 @@ def animate_swarm(roll, obstacles: list[CircleObstacle], path, d_min: float = 0.
             if has_pred and k < roll.predictions.shape[0]:
                 tr = roll.predictions[k, i]
                 preds[i].set_data(tr[:, px], tr[:, py])
-                preds[i].set_color("tab:orange" if roll.fallback[k, i] else "0.3")
+                preds[i].set_color("tab:orange" if roll.fallback[k, i] else "k")
         label.set_text(f"{title}  t = {roll.t[k]:.1f} s")
-        for artist in (*preds, *trails, *discs, label):
+        for artist in (*trails, *discs, *preds, label):  # the predicted backups on top
             ax.draw_artist(artist)
         rgb = np.asarray(canvas.buffer_rgba())[..., :3]
         images.append(Image.fromarray(rgb.copy()).quantize(colors=64, method=Image.Quantize.MEDIANCUT))

@@ -97,7 +97,7 @@ class DecentralisedCBFFilter:
         obstacles: list of `CircleObstacle` for every agent (may be empty).
         alpha: class-K gain (linear).
         d_min: robot-to-robot distance that must be kept (centre to centre; 0.16 m = 0.08 m per robot).
-        max_neighbours: most neighbours one agent's QP can hold; None = N - 1 (never exceeded).
+        max_neighbours: the largest QP holds max_neighbours (K+1) pair rows; None = N - 1 (never exceeded).
         prune: leave out neighbours that provably cannot matter (module docstring); False keeps all.
         drop_redundant: leave out pair rows that every input in U satisfies (exact; module docstring).
         travel_bound: "auto" (max_speed (K+1) Ts) or metres; see the module docstring.
@@ -122,7 +122,7 @@ class DecentralisedCBFFilter:
         if not (math.isfinite(alpha) and alpha > 0):
             raise ValueError(f"filter.alpha: must be a positive number, got {alpha}")
         if not (math.isfinite(d_min) and d_min > 0):
-            raise ValueError(f"filter.d_min: must be a positive number, got {d_min}")
+            raise ValueError(f"scenario.d_min: must be a positive number, got {d_min}")
         if ood not in ("warn", "refuse"):
             raise ValueError(f"filter.ood: must be 'warn' or 'refuse', got {ood!r}")
         self.ctrl = controller
@@ -285,10 +285,13 @@ class DecentralisedCBFFilter:
             b[:, self.n_fixed:self.n_fixed + take] = np.take_along_axis(bb.reshape(N, -1), idx, axis=1)
             hs = np.take_along_axis(hmin, order, axis=1)
             min_h = np.minimum(min_h, np.where(nb_valid, hs, np.inf).min(axis=1))
-        normalise_rows(G, b, self.row_floor)
-        if cap > 0:
-            inactive = np.arange(cap)[None, :] >= n_pair[:, None]  # (N, cap): unused rows 0 u >= -1
-            Gs, bs = G[:, self.n_fixed:], b[:, self.n_fixed:]
+        used = self.n_fixed + (min(cap, c * (K + 1)) if c > 0 else 0)  # rows written this step
+        normalise_rows(G[:, :used], b[:, :used], self.row_floor)
+        if cap > 0:  # unused rows: 0 u >= -1
+            G[:, used:] = 0.0
+            b[:, used:] = -1.0
+            inactive = np.arange(used - self.n_fixed)[None, :] >= n_pair[:, None]
+            Gs, bs = G[:, self.n_fixed:used], b[:, self.n_fixed:used]
             Gs[inactive] = 0.0
             bs[inactive] = -1.0
         t_asm = time.perf_counter()

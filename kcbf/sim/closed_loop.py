@@ -71,8 +71,14 @@ def run_episode(system, x0: np.ndarray, legacy, filt=None, duration: float = 10.
             step.append(np.nan)
         xt = torch.from_numpy(x)[None]
         ut = torch.from_numpy(u)[None]
+        backup_now = filt is not None and fb[-1]
         for _ in range(n_inner):
-            xt = system.step(xt, ut, ts)
+            if backup_now:
+                # a fallback runs the backup as the model learned it: recomputed every inner step, with its
+                # stop rule (holding pi(x) for the whole control period would leave the certified flow)
+                xt = filt.backup.snap(system.step(xt, filt.backup(xt), ts), ts)
+            else:
+                xt = system.step(xt, ut, ts)
             fine.append(xt[0].numpy().copy())
         x = xt[0].numpy().copy()
         xs.append(x)

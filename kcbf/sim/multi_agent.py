@@ -82,8 +82,11 @@ def make_swap_legacies(system, starts: np.ndarray, goals: np.ndarray, return_to_
                        **kw) -> list[GoToGoalAndReturn]:
     """One `GoToGoalAndReturn` per robot."""
     u_min, u_max = system.u_min.numpy(), system.u_max.numpy()
-    return [GoToGoalAndReturn(s, g, system.max_speed, u_min, u_max, return_to_start=return_to_start, **kw)
-            for s, g in zip(starts, goals, strict=True)]
+    try:
+        return [GoToGoalAndReturn(s, g, system.max_speed, u_min, u_max, return_to_start=return_to_start, **kw)
+                for s, g in zip(starts, goals, strict=True)]
+    except TypeError as exc:  # an unknown key in scenario.legacy
+        raise ValueError(f"scenario.legacy: {exc}") from exc
 
 
 def run_swarm_episode(system, X0: np.ndarray, legacies: list, filt=None, duration: float = 60.0, dt: float = 0.1,
