@@ -108,18 +108,31 @@ def make_world(cfg: DictConfig):
     return system, backup
 
 
+def user_path(path) -> str:
+    """A path from the command line, relative to where the user started the run (Hydra's original working
+    directory; the current one when Hydra is not running, e.g. in tests)."""
+    try:
+        from hydra.utils import to_absolute_path
+
+        return to_absolute_path(str(path))
+    except ValueError:  # Hydra not initialised
+        return str(path)
+
+
+def load_checked_controller(cfg: DictConfig, ckpt: str) -> Controller:
+    """Load a checkpoint and check it was trained for the configured system."""
+    ctrl = load_controller(ckpt)
+    if ctrl.system.name != cfg.system.name:
+        raise ValueError(f"checkpoint: trained for system {ctrl.system.name!r}, config asks for {cfg.system.name!r}")
+    return ctrl
+
+
 # ---- training -------------------------------------------------------------------------------------------
 def get_data(cfg: DictConfig, system, backup) -> TrajectoryDataset:
     """Simulate backup trajectories, or load recorded ones when `data.path` is set."""
     d = cfg.data
     if d.path is not None:
-        from hydra.utils import to_absolute_path
-
-        try:
-            path = to_absolute_path(str(d.path))
-        except ValueError:  # Hydra not initialised (called from tests)
-            path = str(d.path)
-        ds = load_dataset(path, Ts=d.get("Ts"))
+        ds = load_dataset(user_path(d.path), Ts=d.get("Ts"))
         if ds.n != system.n:
             raise ValueError(f"data.path: trajectories have {ds.n} states, system {system.name} has {system.n}")
         return ds
@@ -365,15 +378,8 @@ def evaluate(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
         raise ValueError("checkpoint: pass checkpoint=PATH/controller.pt (written by train.py)")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        from hydra.utils import to_absolute_path
-
-        ckpt = to_absolute_path(str(cfg.checkpoint))
-    except ValueError:
-        ckpt = str(cfg.checkpoint)
-    ctrl = load_controller(ckpt)
-    if ctrl.system.name != cfg.system.name:
-        raise ValueError(f"checkpoint: trained for system {ctrl.system.name!r}, config asks for {cfg.system.name!r}")
+    ckpt = user_path(cfg.checkpoint)
+    ctrl = load_checked_controller(cfg, ckpt)
     roll, metrics, obstacles, _ = run_scenario(cfg, ctrl)
     metrics = {"scenario": str(cfg.scenario.name), "checkpoint": ckpt, **metrics}
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
@@ -477,16 +483,8 @@ def swarm_controller(cfg: DictConfig, run_dir: Path) -> tuple[Controller, str]:
         train(cfg, run_dir / "train")
         ckpt = str(run_dir / "train" / "controller.pt")
     else:
-        try:
-            from hydra.utils import to_absolute_path
-
-            ckpt = to_absolute_path(str(cfg.checkpoint))
-        except ValueError:
-            ckpt = str(cfg.checkpoint)
-    ctrl = load_controller(ckpt)
-    if ctrl.system.name != cfg.system.name:
-        raise ValueError(f"checkpoint: trained for system {ctrl.system.name!r}, config asks for {cfg.system.name!r}")
-    return ctrl, ckpt
+        ckpt = user_path(cfg.checkpoint)
+    return load_checked_controller(cfg, ckpt), ckpt
 
 
 def _scalars(metrics: dict) -> dict:
