@@ -14,15 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import controller
 
-from kcbf import load_controller, pipeline
-from kcbf.config import load_config
 from kcbf.eval.metrics import swarm_metrics
 from kcbf.safety.multi_agent import DecentralisedCBFFilter
 from kcbf.sim.multi_agent import make_swap_legacies, run_swarm_episode, swap_layout
@@ -75,11 +73,7 @@ def main():
     ap.add_argument("--max-steps", type=int, default=1500)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    if args.checkpoint is None:
-        tmp = Path(tempfile.mkdtemp())
-        pipeline.train(load_config(["progress=false", "logger=none"]), tmp)
-        args.checkpoint = str(tmp / "controller.pt")
-    ctrl = load_controller(args.checkpoint)
+    ctrl = controller(args.checkpoint)
     machine = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
     rows = [bench(ctrl, N, args.max_steps) for N in args.agents]
     print(f"kcbf swarm benchmark ({machine}, {time.strftime('%Y-%m-%d')}), Dubins, K = {ctrl.K}, whole swap episodes")

@@ -12,16 +12,13 @@ from __future__ import annotations
 import argparse
 import gc
 import resource
-import tempfile
 import tracemalloc
-from pathlib import Path
 
 import numpy as np
 import torch
+from common import controller
 from tqdm.auto import tqdm
 
-from kcbf import load_controller, pipeline
-from kcbf.config import load_config
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.safety.filter import RobustCBFFilter
 from kcbf.sim.legacy import GoToGoalAndReturn
@@ -41,11 +38,7 @@ def main():
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--tracemalloc", action="store_true", help="also trace Python allocations (2-3x slower)")
     args = ap.parse_args()
-    if args.checkpoint is None:
-        tmp = Path(tempfile.mkdtemp())
-        pipeline.train(load_config(["progress=false", "logger=none"]), tmp)
-        args.checkpoint = str(tmp / "controller.pt")
-    ctrl = load_controller(args.checkpoint)
+    ctrl = controller(args.checkpoint)
     s = ctrl.system
     obstacles = [CircleObstacle(0.0, 0.0, 0.2)]
     filt = RobustCBFFilter(ctrl, obstacles, alpha=1.1)

@@ -97,6 +97,14 @@ def normalise_rows(G: np.ndarray, b: np.ndarray, floor: float) -> None:
     b /= scale
 
 
+def check_filter_args(alpha: float, ood: str) -> None:
+    """Constructor checks shared by the single- and multi-agent filters (errors name the config key)."""
+    if not (math.isfinite(alpha) and alpha > 0):
+        raise ValueError(f"filter.alpha: must be a positive number, got {alpha}")
+    if ood not in ("warn", "refuse"):
+        raise ValueError(f"filter.ood: must be 'warn' or 'refuse', got {ood!r}")
+
+
 class RobustCBFFilter:
     """Args:
         controller: a `kcbf.Controller` (model, bound, system, backup).
@@ -116,10 +124,7 @@ class RobustCBFFilter:
                  sample_margin: float | str = "auto", slack_cost: float = 1e6, slack_tol: float = 1e-6,
                  robust: bool = True, ood: str = "warn", backend: str = "clarabel", terminal: bool = True,
                  deadline: float | None = None):
-        if not (math.isfinite(alpha) and alpha > 0):
-            raise ValueError(f"filter.alpha: must be a positive number, got {alpha}")
-        if ood not in ("warn", "refuse"):
-            raise ValueError(f"filter.ood: must be 'warn' or 'refuse', got {ood!r}")
+        check_filter_args(alpha, ood)
         self.ctrl = controller
         self.system = controller.system
         self.backup = controller.backup

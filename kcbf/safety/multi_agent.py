@@ -69,7 +69,13 @@ import torch
 
 from kcbf._validate import as_state_batch
 from kcbf.safety.barriers import CircleObstacle
-from kcbf.safety.filter import FilterInfo, distance_barrier_rows, normalise_rows, terminal_barrier_rows
+from kcbf.safety.filter import (
+    FilterInfo,
+    check_filter_args,
+    distance_barrier_rows,
+    normalise_rows,
+    terminal_barrier_rows,
+)
 from kcbf.safety.qp import CBFQP
 
 log = logging.getLogger(__name__)
@@ -119,12 +125,9 @@ class DecentralisedCBFFilter:
                  drop_redundant: bool = True):
         if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
             raise ValueError(f"scenario.n_agents: must be an integer >= 1, got {n_agents!r}")
-        if not (math.isfinite(alpha) and alpha > 0):
-            raise ValueError(f"filter.alpha: must be a positive number, got {alpha}")
+        check_filter_args(alpha, ood)
         if not (math.isfinite(d_min) and d_min > 0):
             raise ValueError(f"scenario.d_min: must be a positive number, got {d_min}")
-        if ood not in ("warn", "refuse"):
-            raise ValueError(f"filter.ood: must be 'warn' or 'refuse', got {ood!r}")
         self.ctrl = controller
         self.system = controller.system
         self.backup = controller.backup

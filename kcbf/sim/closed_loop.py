@@ -32,6 +32,15 @@ class Rollout:
     infos: list = field(default_factory=list)
 
 
+def control_grid(duration: float, dt: float, ts: float) -> tuple[int, int]:
+    """Number of control periods in `duration` and inner world steps per period; checks the grid."""
+    n_steps = int(round(duration / dt))
+    n_inner = int(round(dt / ts))
+    if n_steps < 1 or n_inner < 1 or abs(n_inner * ts - dt) > 1e-9:
+        raise ValueError(f"scenario: duration {duration} and dt {dt} must be positive multiples of ts {ts}")
+    return n_steps, n_inner
+
+
 def run_episode(system, x0: np.ndarray, legacy, filt=None, duration: float = 10.0, dt: float = 0.1,
                 ts: float = 0.02, progress: bool = False, stop_when_done: bool = False) -> Rollout:
     """Simulate one agent: every `dt` the legacy input is filtered and held (ZOH), the world advances in
@@ -45,10 +54,7 @@ def run_episode(system, x0: np.ndarray, legacy, filt=None, duration: float = 10.
         raise ValueError(f"scenario.start: expected {system.n} numbers {list(system.state_names)}, got {x0.shape}")
     if not np.all(np.isfinite(x0)):
         raise ValueError(f"scenario.start: contains NaN or inf: {x0.tolist()}")
-    n_steps = int(round(duration / dt))
-    n_inner = int(round(dt / ts))
-    if n_steps < 1 or n_inner < 1 or abs(n_inner * ts - dt) > 1e-9:
-        raise ValueError(f"scenario: duration {duration} and dt {dt} must be positive multiples of ts {ts}")
+    n_steps, n_inner = control_grid(duration, dt, ts)
     K = filt.ctrl.K if filt is not None else 0
     xs, us, u0s, fine = [x0], [], [], [x0]
     fb, solve, step, preds, bounds, infos = [], [], [], [], [], []

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from kcbf.sim.closed_loop import Rollout
+from kcbf.sim.closed_loop import Rollout, control_grid
 from kcbf.sim.legacy import GoToGoalAndReturn
 
 __all__ = ["SwarmRollout", "swap_layout", "make_swap_legacies", "run_swarm_episode"]
@@ -117,10 +117,7 @@ def run_swarm_episode(system, X0: np.ndarray, legacies: list, filt=None, duratio
         raise ValueError(f"legacies: expected {N} legacy controllers (one per agent), got {len(legacies)}")
     if filt is not None and getattr(filt, "N", N) != N:
         raise ValueError(f"filt: built for {filt.N} agents, the episode has {N}")
-    n_steps = int(round(duration / dt))
-    n_inner = int(round(dt / ts))
-    if n_steps < 1 or n_inner < 1 or abs(n_inner * ts - dt) > 1e-9:
-        raise ValueError(f"scenario: duration {duration} and dt {dt} must be positive multiples of ts {ts}")
+    n_steps, n_inner = control_grid(duration, dt, ts)
     K = filt.ctrl.K if filt is not None else 0
     backup = filt.ctrl.backup if (filt is not None and backup_rate == "inner") else None
     if backup_rate not in ("inner", "outer"):
