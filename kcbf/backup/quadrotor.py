@@ -25,8 +25,10 @@ at which it fires.
 
 from __future__ import annotations
 
+import functools
 import math
 
+import numpy as np
 import torch
 
 from kcbf.backup.base import BackupPolicy
@@ -65,6 +67,73 @@ def attitude_pd_voltages(
         (u_z - u_r - u_p - u_y, u_z - u_r + u_p + u_y, u_z + u_r + u_p - u_y, u_z + u_r - u_p + u_y), dim=1
     )
     return torch.clamp(V, system.voltage_min, system.voltage_max)
+
+
+# motor mixing V = _MIX @ (u_z, u_roll, u_pitch, u_yaw)
+_MIX = np.array([[1.0, -1.0, -1.0, -1.0], [1.0, -1.0, 1.0, 1.0], [1.0, 1.0, 1.0, -1.0],
+                 [1.0, 1.0, -1.0, 1.0]])
+
+
+@functools.lru_cache(maxsize=64)
+def _pd_jacobian_constants(k_attitude: float, k_rate: float,
+                           k_yaw_rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """(4, 3) map of d e_v into dV and the constant part (4, 16) of dV for `attitude_pd_voltages_np`."""
+    M3 = np.array([[0.0, 0.0, 1.0], [0.0, -k_attitude, 0.0], [k_attitude, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    C = np.zeros((4, 16))  # d (u_z, u_r, u_p, u_y) / dx, constant part
+    C[1, 3], C[1, 9] = -k_attitude, -k_rate
+    C[2, 4], C[2, 10] = -k_attitude, -k_rate
+    C[3, 11] = -k_yaw_rate
+    out = (_MIX @ M3, _MIX @ C)
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
+def attitude_pd_voltages_np(
+    system: Quadrotor,
+    x: np.ndarray,
+    e_v: np.ndarray,
+    hover_voltage: float,
+    k_attitude: float = 10.0,
+    k_rate: float = 1.0,
+    k_yaw_rate: float = 2.0,
+    de_v: np.ndarray | None = None,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """`attitude_pd_voltages` in numpy (no input checks: callers check), optionally with its Jacobian.
+
+    Args:
+        x: (B, 16) float64 states; e_v: (B, 3) velocity command error in the yaw frame.
+        de_v: (B, 3, 16) d e_v / dx, or None.
+
+    Returns:
+        The clamped voltages V (B, 4); with `de_v`, (V, dV/dx (B, 4, 16)), whose rows are zero where the
+        voltage saturates (outside [voltage_min, voltage_max]; at the bounds the derivative is kept, as
+        torch.clamp's gradient).
+    """
+    ph, th = x[:, 3], x[:, 4]
+    cph, cth = np.cos(ph), np.cos(th)
+    roll_err = -e_v[:, 1] - ph
+    pitch_err = e_v[:, 0] - th
+    ff = hover_voltage / (cph * cth)
+    U = np.empty((x.shape[0], 4))
+    np.add(e_v[:, 2], ff, out=U[:, 0])
+    U[:, 1] = k_attitude * roll_err - k_rate * x[:, 9]
+    U[:, 2] = k_attitude * pitch_err - k_rate * x[:, 10]
+    np.multiply(x[:, 11], -k_yaw_rate, out=U[:, 3])
+    V = U @ _MIX.T
+    Vc = np.clip(V, system.voltage_min, system.voltage_max)
+    if de_v is None:
+        return Vc
+    MM, C = _pd_jacobian_constants(float(k_attitude), float(k_rate), float(k_yaw_rate))
+    dV = MM @ de_v
+    dV += C
+    # d ff / d(phi, theta) = ff (tan phi, tan theta), entering u_z (mixing column 0 is all ones)
+    dff = np.empty((x.shape[0], 1, 2))
+    np.multiply(ff, np.tan(ph), out=dff[:, 0, 0])
+    np.multiply(ff, np.tan(th), out=dff[:, 0, 1])
+    dV[:, :, 3:5] += dff
+    dV *= ((V >= system.voltage_min) & (V <= system.voltage_max))[:, :, None]
+    return Vc, dV
 
 
 def _positive(key: str, val) -> float:
@@ -111,6 +180,62 @@ class HoverPD(BackupPolicy):
         e_v = -self._velocity_gain.to(x) * yaw_frame(x, x[:, 6:9])  # (-0.7 vb_x, -0.7 vb_y, -v_z)
         return attitude_pd_voltages(self.system, x, e_v, self.hover_voltage, self.k_attitude, self.k_rate,
                                     self.k_yaw_rate)
+
+    def _check_np(self, x) -> np.ndarray:
+        if not isinstance(x, np.ndarray) or x.dtype != np.float64 or x.ndim != 2 or x.shape[1] != 16 \
+                or x.shape[0] == 0:
+            got = f"{type(x).__name__} {getattr(x, 'dtype', '')} {tuple(getattr(x, 'shape', ()))}"
+            raise ValueError(f"hover_pd: x must be a float64 numpy array of shape (B, 16), got {got}")
+        if not np.isfinite(x).all():
+            raise ValueError("hover_pd: x contains NaN or inf")
+        return x
+
+    def _error_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """e_v (B, 3) and the yaw-frame velocity vb (B, 2) with (cos psi, sin psi) (B, 2)."""
+        ps = x[:, 5]
+        cs = np.empty((x.shape[0], 2))
+        np.cos(ps, out=cs[:, 0])
+        np.sin(ps, out=cs[:, 1])
+        c, s = cs[:, 0], cs[:, 1]
+        vx, vy = x[:, 6], x[:, 7]
+        e_v = np.empty((x.shape[0], 3))
+        e_v[:, 0] = c * vx + s * vy  # vb_x
+        e_v[:, 1] = -s * vx + c * vy  # vb_y
+        vb = e_v[:, :2].copy()
+        e_v[:, :2] *= -self.k_velocity_xy
+        np.multiply(x[:, 8], -self.k_velocity_z, out=e_v[:, 2])
+        return e_v, vb, cs
+
+    def pi_np(self, x: np.ndarray) -> np.ndarray:
+        """`__call__` in numpy: (B, 16) float64 -> clamped voltages (B, 4).
+
+        Raises:
+            ValueError: wrong type, dtype or shape, non-finite entries.
+        """
+        x = self._check_np(x)
+        e_v = self._error_np(x)[0]
+        return attitude_pd_voltages_np(self.system, x, e_v, self.hover_voltage, self.k_attitude, self.k_rate,
+                                       self.k_yaw_rate)
+
+    def pi_and_jacobian_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """pi(x) (B, 4) and d pi / dx (B, 4, 16) (rows of saturated voltages are zero). x: (B, 16) float64.
+
+        Raises:
+            ValueError: wrong type, dtype or shape, non-finite entries.
+        """
+        x = self._check_np(x)
+        e_v, vb, cs = self._error_np(x)
+        kxy = self.k_velocity_xy
+        de_v = np.zeros((x.shape[0], 3, 16))
+        # vb_x = c vx + s vy, vb_y = -s vx + c vy: d/dpsi = (vb_y, -vb_x), d/d(vx, vy) = (c, s), (-s, c)
+        np.multiply(vb[:, 1], -kxy, out=de_v[:, 0, 5])
+        np.multiply(vb[:, 0], kxy, out=de_v[:, 1, 5])
+        np.multiply(cs, -kxy, out=de_v[:, 0, 6:8])
+        np.multiply(cs[:, 1], kxy, out=de_v[:, 1, 6])
+        np.multiply(cs[:, 0], -kxy, out=de_v[:, 1, 7])
+        de_v[:, 2, 8] = -self.k_velocity_z
+        return attitude_pd_voltages_np(self.system, x, e_v, self.hover_voltage, self.k_attitude, self.k_rate,
+                                       self.k_yaw_rate, de_v=de_v)
 
     def terminal_barrier(self, x: torch.Tensor):
         """h^S = s0_radius^2 - ||v||^2 - phi^2 - theta^2 and its gradient, (B,) and (B, 16)."""
