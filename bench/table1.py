@@ -1,34 +1,60 @@
 """Table I side by side: state + sensitivity over the backup horizon, per agent.
 
-    python bench/table1.py [--checkpoint PATH] [--calls N]
+    python bench/table1.py [--system {dubins,quadrotor,all}] [--checkpoint PATH ...] [--calls N]
+                           [--quad-calls N]
 
 Methods, on the same states, interleaved in one process: scipy RK45 on the augmented system [x; vec(Q)]
 (the ode45 analogue, default tolerances), CasADi's fixed-step 'rk' integrator (as the authors used it) and
 CASADI 'cvodes', and kcbf's Koopman predictor (the filter's numpy path and the batched torch path).
-Accuracy: max position error over the horizon against the true sampled-data backup flow (the closed-form
-simulator that generated the training data). Paper (MATLAB, Dubins): ode45 21.5, CasADi 1.1, Koopman 0.2 ms.
+
+Dubins: accuracy is the max position error over the horizon against the true sampled-data backup flow (the
+closed-form simulator that generated the training data). Paper (MATLAB, Dubins): ode45 21.5, CasADi 1.1,
+Koopman 0.2 ms.
+
+Quadrotor (16 states, HoverPD backup, K = 100 steps of Ts = 0.01 s): the integrators integrate the
+continuous nominal closed loop (bench/integrators.py); truth is DOP853 at rtol 1e-10, atol 1e-12 of the
+same loop. The Koopman model learned the zero-order-hold sampled flow (pi held over 1 ms, kcbf.backup.base
+.rollout, the data generator), so every method's error is reported against both: the continuous truth and
+that ZOH flow. Paper: ode45 28.0 +- 1.5, CasADi 4.5 +- 0.2, Koopman 0.2 +- 0.1 ms (mean +- std).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 
-import numpy as np
-import torch
-from common import controller, machine, peak_rss_mb, stats, timed, write
-from integrators import casadi_dubins, casadi_outputs, rk45_dubins
+# Per-agent timings are single-core: one BLAS / OpenMP / torch thread unless the environment says otherwise
+# (set before numpy and torch load). With two threads each on a 2-core machine shared with other work, the
+# single-state quadrotor predict_np median rose from ~0.5 to ~7.5 ms (torch's and OpenBLAS's worker threads
+# contending for the cores).
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from kcbf.backup.base import rollout
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from common import controller, machine, peak_rss_mb, stats, timed, write  # noqa: E402
+from integrators import (  # noqa: E402
+    casadi_dubins,
+    casadi_outputs,
+    casadi_quadrotor,
+    quadrotor_flow,
+    quadrotor_rhs,
+    rk45_dubins,
+    rk45_quadrotor,
+)
+
+from kcbf.backup.base import rollout  # noqa: E402
 
 PAPER_MS = {"rk45": 21.5, "casadi_rk": 1.1, "koopman": 0.2}
+# the paper's quadrotor row, mean and std (ms)
+PAPER_QUAD_MS = {"rk45": (28.0, 1.5), "casadi_rk": (4.5, 0.2), "koopman": (0.2, 0.1)}
+QUAD_OVERRIDES = ["progress=false", "logger=none", "system=quadrotor", "backup=hover_pd",
+                  "data=quadrotor_box", "dictionary=quadrotor47", "horizon=100",
+                  "bound.symmetry=translation_xy"]
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--checkpoint", default=None)
-    ap.add_argument("--calls", type=int, default=200)
-    args = ap.parse_args()
-    ctrl = controller(args.checkpoint)
+def run_dubins(args, checkpoint: str | None):
+    ctrl = controller(checkpoint)
     s, K, Ts = ctrl.system, ctrl.K, ctrl.Ts
     rng = np.random.default_rng(0)
     states = np.c_[rng.uniform(-1, 1, 100), rng.uniform(-1, 1, 100), rng.uniform(0.0, 0.15, 100),
@@ -85,6 +111,228 @@ def main():
     md += [f"| {B} | {v['torch_us_per_state']:.2f} | {v['numpy_us_per_state']:.2f} |" for B, v in batched.items()]
     md += ["", f"peak RSS {res['peak_rss_mb']:.0f} MB"]
     write("table1_dubins", res, "\n".join(md))
+
+
+# ---- quadrotor ------------------------------------------------------------------------------------------
+def quadrotor_model(checkpoint: str | None):
+    """The Koopman model to time and its world: (system, backup, model, K, Ts, ts, data box lo, hi (16,),
+    description). Without a checkpoint: EDMD (kcbf.pipeline.fit_model, the paper's 47 functions) on 250
+    fresh backup trajectories from conf/data/quadrotor_box.yaml (seed 0, ~3 s; refit every run, so no cache
+    can go stale)."""
+    from kcbf import load_controller, pipeline
+    from kcbf.config import load_config
+
+    cfg = load_config(QUAD_OVERRIDES)
+    lo, hi = np.asarray(cfg.data.omega_lo, dtype=np.float64), np.asarray(cfg.data.omega_hi, dtype=np.float64)
+    if checkpoint is not None:
+        c = load_controller(checkpoint, system="quadrotor")
+        return c.system, c.backup, c.model, c.K, c.Ts, c.ts, lo, hi, f"checkpoint {checkpoint}"
+    system, backup = pipeline.make_world(cfg)
+    data = pipeline.get_data(cfg, system, backup)
+    model = pipeline.fit_model(cfg, system, data, backup)
+    desc = (f"EDMD fit (kcbf.pipeline.fit_model), {cfg.dictionary.name} {model.dictionary.D} functions, "
+            f"{data.n_trajectories} trajectories of conf/data/quadrotor_box.yaml, seed {cfg.seed}")
+    return system, backup, model, int(cfg.horizon), float(cfg.data.Ts), float(cfg.data.ts), lo, hi, desc
+
+
+def _pos_err(xs: np.ndarray, ref: np.ndarray) -> float:
+    """max_k ||p_k - p_ref_k||: xs, ref (N, 16) -> float (m)."""
+    return float(np.linalg.norm(xs[:, :3] - ref[:, :3], axis=1).max())
+
+
+def _sens_err(Q: np.ndarray, ref: np.ndarray) -> float:
+    """Relative sensitivity error of the position rows: max_k ||Q_k[:3] - R_k[:3]||_F / max_k ||R_k[:3]||_F.
+    Q, ref (N, 16, 16)."""
+    return float(np.linalg.norm(Q[:, :3] - ref[:, :3], axis=(1, 2)).max()
+                 / np.linalg.norm(ref[:, :3], axis=(1, 2)).max())
+
+
+def _zoh_sensitivity(system, backup, x0: np.ndarray, ts: float, Ts: float, K: int) -> np.ndarray:
+    """dPhi/dx0 of the sampled zero-order-hold flow (kcbf.backup.base.rollout) by central differences,
+    all 2 n perturbations in one batched rollout: x0 (B, 16) -> (B, K+1, 16, 16). Step 1e-6 (1 + |x_j|)."""
+    B, n = x0.shape
+    h = 1e-6 * (1 + np.abs(x0))  # (B, n)
+    E = np.einsum("bj,jk->bjk", h, np.eye(n))  # (B, n, n): row j = h_j e_j
+    xp = np.concatenate([(x0[:, None] + E), (x0[:, None] - E)], axis=1).reshape(-1, n)
+    out = rollout(system, backup, torch.from_numpy(xp), ts, Ts, K + 1).numpy().reshape(B, 2, n, K + 1, n)
+    # (B, n_in, K+1, n_out) -> (B, K+1, n_out, n_in)
+    return ((out[:, 0] - out[:, 1]) / (2 * h[:, :, None, None])).transpose(0, 2, 3, 1)
+
+
+def run_quadrotor(args, checkpoint: str | None):
+    import time
+
+    t_start = time.perf_counter()
+    system, backup, model, K, Ts, ts, lo, hi, desc = quadrotor_model(checkpoint)
+    t_fit = time.perf_counter() - t_start
+    rng = np.random.default_rng(0)
+    states = lo + (hi - lo) * rng.random((100, 16))
+    full = np.arange(K + 1)
+    t0 = time.perf_counter()
+    truth = np.stack([quadrotor_flow(system, backup, x, K, Ts) for x in states])  # (100, K+1, 16)
+    zoh = rollout(system, backup, torch.from_numpy(states), ts, Ts, K + 1).numpy()
+    t_truth = time.perf_counter() - t0
+
+    rk20 = casadi_quadrotor(system, backup, K, Ts, "rk")  # the authors' 20 RK4 steps over the horizon
+    rkK = casadi_quadrotor(system, backup, K, Ts, "rk", steps=K)  # one RK4 step per sample
+    cv = casadi_quadrotor(system, backup, K, Ts, "cvodes")
+
+    def koop_torch(x0):
+        with torch.no_grad():
+            xs, Q = model.predict(torch.from_numpy(x0)[None])
+        return xs[0].numpy(), Q[0].numpy()
+
+    def koop_np(x0):
+        xs, Q = model.predict_np(x0[None])
+        return xs[0], Q[0]
+
+    # name -> (x0 (16,) -> (xs (N+1, 16), Q (N+1, 16, 16)), sample indices of the outputs, description)
+    methods = {
+        "rk45": (lambda x0: rk45_quadrotor(system, backup, x0, K, Ts), full,
+                 "scipy RK45, rtol 1e-3 atol 1e-6, CasADi-generated [f; grad f Q]"),
+        "casadi_rk": (rk20, rk20.ks, f"CasADi 'rk', {rk20.steps} RK4 steps / horizon (authors')"),
+        f"casadi_rk{K}": (rkK, rkK.ks, f"CasADi 'rk', {rkK.steps} RK4 steps (1 per Ts)"),
+        "casadi_cvodes": (cv, cv.ks, "CasADi 'cvodes' BDF + forward sens., reltol 1e-6 abstol 1e-8"),
+        "koopman": (koop_np, full, "kcbf predict_np, 1 state"),
+        "koopman_torch": (koop_torch, full, "kcbf torch predict, 1 state"),
+    }
+
+    # accuracy over all 100 states; sensitivities on the first n_sens of them
+    n_sens = 10
+    t0 = time.perf_counter()
+    Qref = np.stack([rk45_quadrotor(system, backup, x, K, Ts, rtol=1e-10, atol=1e-12, method="DOP853")[1]
+                     for x in states[:n_sens]])
+    Qzoh = _zoh_sensitivity(system, backup, states[:n_sens], ts, Ts, K)
+    t_sref = time.perf_counter() - t0
+    acc = {m: {"cont": [], "zoh": [], "sens_cont": [], "sens_zoh": []} for m in methods}
+    nfev = []
+    for i, x0 in enumerate(states):
+        for m, (fn, ks, _) in methods.items():
+            xs, Q = fn(x0)
+            acc[m]["cont"].append(_pos_err(xs, truth[i, ks]))
+            acc[m]["zoh"].append(_pos_err(xs, zoh[i, ks]))
+            if i < n_sens:
+                acc[m]["sens_cont"].append(_sens_err(Q, Qref[i, ks]))
+                acc[m]["sens_zoh"].append(_sens_err(Q, Qzoh[i, ks]))
+        info = {}
+        rk45_quadrotor(system, backup, x0, K, Ts, info=info)
+        nfev.append(info["nfev"])
+    rhs = quadrotor_rhs(system, backup)
+    s0 = np.concatenate([states[0], np.eye(16).ravel()])
+    rhs_us = float(np.median([timed(lambda: rhs(0.0, s0)) for _ in range(500)]) * 1e6)
+    xs_b, _ = model.predict_np(states)  # the batched path predicts the same numbers (checked below)
+    batch_err = {"cont": [_pos_err(xs_b[i], truth[i]) for i in range(100)],
+                 "zoh": [_pos_err(xs_b[i], zoh[i]) for i in range(100)]}
+    same = float(np.abs(xs_b - np.stack([koop_np(x)[0] for x in states])).max())
+
+    times = {m: [] for m in methods}
+    for c in range(args.quad_calls):  # interleaved, cycling through the states
+        x0 = states[c % len(states)]
+        for m, (fn, _, _) in methods.items():
+            times[m].append(timed(lambda fn=fn, x0=x0: fn(x0)))
+    batched = {}
+    for B in (1, 10, 100, 1000):
+        xn = np.resize(states, (B, 16))
+        xt = torch.from_numpy(xn.copy())
+        reps = 30 if B < 1000 else 10
+        t_n = [timed(lambda xn=xn: model.predict_np(xn)) / B for _ in range(reps)]
+        with torch.no_grad():
+            t_t = [timed(lambda xt=xt: model.predict(xt)) / B for _ in range(reps)]
+        batched[B] = {"numpy": stats(t_n), "torch": stats(t_t)}
+
+    res = {"machine": machine(), "system": "quadrotor", "K": K, "Ts": Ts, "ts": ts, "model": desc,
+           "states": "100 uniform in conf/data/quadrotor_box.yaml's box, numpy default_rng(0)",
+           "truth": "DOP853 rtol 1e-10 atol 1e-12 on the continuous nominal closed loop (CasADi f_pi)",
+           "zoh_vs_truth_max_position_m": float(max(_pos_err(zoh[i], truth[i]) for i in range(100))),
+           "rk45_nfev_median": float(np.median(nfev)), "rk45_nfev_range": [min(nfev), max(nfev)],
+           "rk45_rhs_us_per_call": rhs_us, "sensitivity_states": n_sens,
+           "batched_equals_single_max_abs": same, "calls": args.quad_calls,
+           "setup_s": {"fit": t_fit, "truth_and_zoh": t_truth, "sensitivity_refs": t_sref}, "methods": {}}
+    for m, (_, ks, d) in methods.items():
+        a = acc[m]
+        res["methods"][m] = {**stats(times[m]), "description": d, "outputs": len(ks),
+                             "max_position_error_continuous_m": max(a["cont"]),
+                             "median_position_error_continuous_m": float(np.median(a["cont"])),
+                             "max_position_error_zoh_m": max(a["zoh"]),
+                             "median_position_error_zoh_m": float(np.median(a["zoh"])),
+                             "sensitivity_rel_error_continuous": max(a["sens_cont"]),
+                             "sensitivity_rel_error_zoh": max(a["sens_zoh"])}
+    for B, v in batched.items():
+        res["methods"][f"koopman_batch{B}"] = {
+            **v["numpy"], "description": f"kcbf predict_np, batch of {B} (time per state)", "outputs": K + 1,
+            "max_position_error_continuous_m": max(batch_err["cont"]),
+            "median_position_error_continuous_m": float(np.median(batch_err["cont"])),
+            "max_position_error_zoh_m": max(batch_err["zoh"]),
+            "median_position_error_zoh_m": float(np.median(batch_err["zoh"])),
+            "sensitivity_rel_error_continuous": res["methods"]["koopman"]["sensitivity_rel_error_continuous"],
+            "sensitivity_rel_error_zoh": res["methods"]["koopman"]["sensitivity_rel_error_zoh"]}
+    res["batched_torch"] = {B: v["torch"] for B, v in batched.items()}
+    kmed = res["methods"]["koopman"]["median_ms"]
+    for r in res["methods"].values():
+        r["ratio_to_koopman"] = r["median_ms"] / kmed
+    res["peak_rss_mb"] = peak_rss_mb()
+
+    mc = res["machine"]
+    md = [f"Table I, quadrotor (16 states, HoverPD backup, K = {K} steps of {Ts} s), {mc['date']}, "
+          f"{mc['cpu']}, torch {mc['torch']} ({mc['torch_threads']} threads); Koopman model: {desc}", "",
+          "| method | paper mean ± std ms | median ms | mean ± std ms | ratio to kcbf 1 state | outputs | "
+          "max pos. err vs continuous truth | vs ZOH flow | sens. rel. err vs continuous / ZOH |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for m, r in res["methods"].items():
+        paper = PAPER_QUAD_MS.get(m)
+        paper = f"{paper[0]} ± {paper[1]}" if paper else ""
+        md.append(f"| {m} | {paper} | {r['median_ms']:.3f} | {r['mean_ms']:.3f} ± {r['std_ms']:.3f} | "
+                  f"{r['ratio_to_koopman']:.2f}x | {r['outputs']} | "
+                  f"{r['max_position_error_continuous_m']:.2e} m | "
+                  f"{r['max_position_error_zoh_m']:.2e} m | {r['sensitivity_rel_error_continuous']:.1e} / "
+                  f"{r['sensitivity_rel_error_zoh']:.1e} |")
+    md += ["", "| batch | numpy us/state | torch us/state |", "|---|---|---|"]
+    md += [f"| {B} | {v['numpy']['median_ms'] * 1e3:.2f} | {v['torch']['median_ms'] * 1e3:.2f} |"
+           for B, v in batched.items()]
+    md += ["",
+           "- Methods: " + "; ".join(f"{m}: {d}" for m, (_, _, d) in methods.items()) + ".",
+           f"- Timing: {args.quad_calls} calls per method, interleaved over the 100 states (koopman_batchB: "
+           f"30/10 repeats of the batch for B < 1000 / B = 1000, per-state time). rk45: median "
+           f"{res['rk45_nfev_median']:.0f} (range {min(nfev)}-{max(nfev)}) right-hand-side evaluations per "
+           f"call, "
+           f"{rhs_us:.0f} us each (one CasADi SX call from Python).",
+           f"- Accuracy: max over 100 states of max_k ||p_k - p_ref_k|| at each method's output samples "
+           f"(casadi_rk: every {K // rk20.steps}th sample, its 20 steps give no others). Continuous truth: "
+           f"{res['truth']}. ZOH flow: kcbf.backup.base.rollout (pi held over ts = {ts} s, the data the "
+           f"Koopman model was fitted to); the two references differ by up to "
+           f"{res['zoh_vs_truth_max_position_m']:.2e} m.",
+           f"- Sensitivity: max over the first {n_sens} states of max_k ||Q_k[:3] - R_k[:3]||_F / "
+           f"max_k ||R_k[:3]||_F (position rows), R from DOP853 at 1e-10/1e-12 on [x; vec(Q)] (continuous) "
+           f"or central differences of the batched ZOH rollout.",
+           f"- Batched and single-state predict_np agree to {same:.1e}.",
+           f"- Setup: model {t_fit:.1f} s, references {t_truth + t_sref:.1f} s.", "",
+           f"peak RSS {res['peak_rss_mb']:.0f} MB"]
+    write("table1_quadrotor", res, "\n".join(md))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--system", choices=("dubins", "quadrotor", "all"), default="all")
+    ap.add_argument("--checkpoint", action="append", default=[],
+                    help="kcbf controller checkpoint to time instead of training/fitting one; used for the "
+                         "row of the system it was trained for (repeat for both)")
+    ap.add_argument("--calls", type=int, default=200, help="Dubins: timed calls per method")
+    ap.add_argument("--quad-calls", type=int, default=100, help="quadrotor: timed calls per method")
+    args = ap.parse_args()
+    from kcbf import load_controller
+
+    ckpt = {}
+    for path in args.checkpoint:
+        ckpt[load_controller(path).system.name] = path
+    if args.system in ("dubins", "all"):
+        run_dubins(args, ckpt.get("dubins"))
+    if args.system in ("quadrotor", "all"):
+        try:
+            import casadi  # noqa: F401
+        except ImportError:
+            print("casadi not installed (pip install casadi): the quadrotor rows need it (its f_pi, truth)")
+            return
+        run_quadrotor(args, ckpt.get("quadrotor"))
 
 
 if __name__ == "__main__":
