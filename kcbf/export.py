@@ -3,7 +3,8 @@
 File layout (`torch.save`, loaded with ``weights_only=True``, no pickled objects):
     {"format": "kcbf-controller", "format_version": 1, "sha256": <hex of payload>, "payload": uint8 tensor}
 The payload is itself a `torch.save`d dict: config, system (name, version, config), backup, dictionary (spec
-and state_dict), A, C_x, C_x A^k, K, Ts, bound constants and the data-coverage index (the anchors).
+and state_dict), A, C_x, C_x A^k, K, Ts, bound constants and the data-coverage index (the anchors); optionally calibrated conformal margins ("margin", a
+statistical alternative to the bound, named as such).
 Writes are atomic (temporary file + rename), so an interrupted save never destroys the previous file.
 """
 
@@ -21,6 +22,7 @@ from kcbf import __version__
 from kcbf._io import atomic_write
 from kcbf._validate import as_state_batch
 from kcbf.backup import make_backup
+from kcbf.bounds.conformal import ConformalMargin
 from kcbf.bounds.error_bound import ErrorBound
 from kcbf.dictionaries.base import Dictionary
 from kcbf.dictionaries.eigenfunction import EigenfunctionDictionary
@@ -58,8 +60,9 @@ class Controller:
     """
 
     def __init__(self, system, backup, model: KoopmanModel, bound: ErrorBound, Ts: float, ts: float,
-                 cfg: dict | None = None, meta: dict | None = None):
+                 cfg: dict | None = None, meta: dict | None = None, margin: ConformalMargin | None = None):
         self.system, self.backup, self.model, self.bound = system, backup, model, bound
+        self.margin = margin  # optional calibrated (statistical, not certified) margins
         self.Ts, self.ts = float(Ts), float(ts)
         self.cfg = cfg or {}
         self.meta = meta or {}
@@ -115,6 +118,7 @@ class Controller:
                         "norm_CA": torch.linalg.matrix_norm(self.model.CA, ord=2)},  # ||C_x A^k||, k = 0..K
             "Ts": self.Ts, "ts": self.ts,
             "bound": self.bound.state(),
+            "margin": None if self.margin is None else self.margin.state(),
             "cfg": self.cfg, "meta": self.meta,
         }
 
@@ -192,8 +196,9 @@ def load_controller(path: str | os.PathLike, system: str | None = None) -> Contr
         bound = ErrorBound(b["components"], make_symmetry(b["symmetry"]), b["anchors"], b["rel_future"],
                            b["gains"], b["jump"], b["gains_certified"], backup.certified_region,
                            n_candidates=b["n_candidates"], ood_distance=b["ood_distance"], prop2=b.get("prop2"))
+        margin = ConformalMargin.from_state(p["margin"]) if p.get("margin") is not None else None
     except CheckpointError:
         raise
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: incomplete or inconsistent content ({exc!r})") from exc
-    return Controller(sys_obj, backup, model, bound, p["Ts"], p["ts"], p.get("cfg"), p.get("meta"))
+    return Controller(sys_obj, backup, model, bound, p["Ts"], p["ts"], p.get("cfg"), p.get("meta"), margin=margin)

@@ -22,6 +22,7 @@ from kcbf.data import TrajectoryDataset, collect_backup_data, load_dataset
 from kcbf.dictionaries import LEARNED, NAMES, Dictionary, make_dictionary
 from kcbf.export import Controller, load_controller
 from kcbf.koopman import KoopmanModel, fit_edmd
+from kcbf.koopman.edmd import cap_spectrum
 from kcbf.koopman.trainer import fixed_rows_of, resolve_device, train_dictionary
 from kcbf.safety.barriers import obstacles_from_list
 from kcbf.safety.filter import RobustCBFFilter
@@ -70,6 +71,9 @@ def _check_learning_config(cfg: DictConfig, need) -> None:
             integer(f"dictionary.{key}", d, 1)
     mr = cfg.edmd.get("max_spectral_radius")
     need(mr is None or float(mr) > 0, "edmd.max_spectral_radius", f"must be > 0 or null, got {mr}")
+    sc = cfg.edmd.get("spectral_cap")
+    need(sc is None or (isinstance(sc, (int, float)) and not isinstance(sc, bool) and 0 < float(sc) <= 1.5),
+         "edmd.spectral_cap", f"must be a number in (0, 1.5] or null, got {sc!r}")
     th = cfg.get("threads")
     need(th is None or (isinstance(th, int) and th >= 1), "threads",
          f"must be an integer >= 1 or null, got {th!r}")
@@ -195,8 +199,19 @@ def fit_model(cfg: DictConfig, system, data: TrajectoryDataset, backup=None, wri
         if const:
             fixed[const[0]] = np.eye(dictionary.D)[const[0]]
     A = fit_edmd(Z, Zp, ridge=float(cfg.edmd.ridge), increment=bool(cfg.edmd.increment), fixed_rows=fixed)
+    capped = {}
+    cap = cfg.edmd.get("spectral_cap")
+    if cap is not None:
+        rho_fit = float(np.abs(np.linalg.eigvals(A)).max())
+        A, moved = cap_spectrum(A, float(cap))
+        for r, row in fixed.items():
+            A[r] = row
+        capped = {"spectral_cap": float(cap), "eigenvalues_capped": moved, "spectral_radius_least_squares": rho_fit}
+        if moved:
+            log.warning("edmd.spectral_cap: least squares gave rho(A) = %.4g; %d eigenvalues shrunk to |lambda| = %g",
+                        rho_fit, moved, float(cap))
     model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
-    model.info = _check_stability(cfg, model)
+    model.info = {**_check_stability(cfg, model), **capped}
     return model
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from kcbf import pipeline
+from kcbf import pipeline, pipeline_landing
 
 log = logging.getLogger("kcbf")
 
@@ -34,9 +34,16 @@ def run(task: str, cfg: DictConfig) -> float:
 
         writer = SummaryWriter(log_dir=str(run_dir / "tb"))
     try:
-        if task == "train":
+        if task == "train" and pipeline_landing.is_landing(cfg):
+            metrics = pipeline_landing.train_landing(cfg, run_dir, writer)
+            value = metrics["margin"]["regions"][next(iter(metrics["margin"]["regions"]))]["q"]
+        elif task == "train":
             metrics = pipeline.train(cfg, run_dir, writer)
             value = metrics["val_err_mean_m"]
+        elif task == "eval" and pipeline_landing.is_landing(cfg):
+            metrics = pipeline_landing.evaluate_landing(cfg, run_dir, writer)
+            value = min(m["min_ground_barrier"] for m in metrics["variants"].values())
+            print("\n" + pipeline_landing.landing_summary(metrics))
         elif task == "eval" and pipeline.is_swarm(cfg):
             metrics = pipeline.evaluate_swarm(cfg, run_dir, writer)
             value = metrics.get("min_pairwise_distance_m", metrics.get("min_obstacle_distance_m", math.nan))

@@ -8,7 +8,7 @@ import pytest
 from _helpers import small_cfg
 from omegaconf import OmegaConf
 
-from kcbf import pipeline
+from kcbf import pipeline, pipeline_landing
 from kcbf.config import CONF_DIR
 from kcbf.safety.barriers import obstacles_from_list
 
@@ -42,6 +42,7 @@ PAIRED.update({("system", "quadrotor"): _quad("system"), ("backup", "hover_pd"):
                ("system", "quadrotor_ground_effect"): _quad("system", dictionary="quadrotor51"),
                ("dictionary", "quadrotor47"): _quad("dictionary"),
                ("dictionary", "quadrotor51"): _quad("dictionary", system="quadrotor_ground_effect")})
+PAIRED[("scenario", "landing")] = ["experiment=quadrotor_landing"]
 for _o in _options("data"):
     _d = OmegaConf.load(CONF_DIR / "data" / f"{_o}.yaml")
     if _d.get("system") is not None:  # recorded logs hold at most 100 samples: a shorter horizon
@@ -60,6 +61,12 @@ def test_every_option_composes_and_builds(group, option):
     d = pipeline.build_dictionary(cfg, system, backup)
     assert d.n == system.n
     system.symmetry(str(cfg.bound.symmetry))
+    if pipeline_landing.is_landing(cfg):  # quadrotors landing: hovering starts, variants 1-3
+        from kcbf.sim.landing import hover_starts
+
+        assert hover_starts(system, OmegaConf.to_container(cfg.scenario.starts)).shape == (3, 16)
+        assert pipeline_landing._variants(cfg) == [1, 2, 3]
+        return
     if system.name != "dubins":  # the smooth test systems are train-only (no filter scenario)
         return
     obstacles_from_list(list(cfg.scenario.obstacles))

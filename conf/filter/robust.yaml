@@ -7,6 +7,7 @@ slack_tol: 1.0e-6
 ood: warn             # warn | refuse
 backend: clarabel     # clarabel (direct) | cvxpy (DPP parameters)
 deadline: null        # seconds: a QP slower than this is not used (backup applied); null = no limit
+certificate: sound   # landing filter: sound (error bound) | statistical (conformal margins, if trained) | none
 # multi-agent only (scenario.type=swarm, kcbf.safety.multi_agent.DecentralisedCBFFilter)
 max_neighbours: null  # the largest QP holds max_neighbours (K+1) pair rows; null = N - 1 (never exceeded)
 prune: true           # leave out neighbours too far to matter within the horizon (rule in the module docstring)

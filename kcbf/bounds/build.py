@@ -29,7 +29,8 @@ def absorbing_states(policy: BackupPolicy, ts: float):
 
 def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: BackupPolicy, symmetry: Symmetry,
                       ts: float, n_candidates: int = 8, ood_margin: float = 0.05,
-                      lipschitz_box: tuple | None = None) -> ErrorBound:
+                      lipschitz_box: tuple | None = None, max_anchors: int | None = None,
+                      seed: int = 0, prop2: bool = True) -> ErrorBound:
     """Compute every offline constant of the bound.
 
     Args:
@@ -38,9 +39,17 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
         ts: inner zero-order-hold step of the data (needed by the flow gains).
         ood_margin: a state is flagged far from data when its flow term at k = K exceeds this (metres).
         lipschitz_box: (lo, hi) box for the dictionary's Lipschitz constant (default: the data's range).
+        max_anchors: keep at most this many windows as anchors (drawn at random, seeded; every anchor gives a
+            valid bound, so fewer anchors only loosen it). None keeps all: a K = 100 quadrotor data set has
+            ~10^5 windows, 100 steps each.
+        prop2: also store the constants of the paper's Proposition 2 (a diagnostic; it keeps every data
+            state in the checkpoint).
     """
     K, comps = model.K, symmetry.components
     windows, _ = data.windows(K, absorbing=absorbing_states(policy, ts))
+    if max_anchors is not None and windows.shape[0] > int(max_anchors):
+        pick = np.sort(np.random.default_rng(seed).choice(windows.shape[0], int(max_anchors), replace=False))
+        windows = windows[pick]
     win = torch.from_numpy(windows)
     rel = symmetry.relative(windows)
     times = torch.arange(K + 1, dtype=torch.float64) * data.Ts
@@ -62,6 +71,9 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
     else:
         gains, jump = res
 
+    if not prop2:
+        return ErrorBound(comps, symmetry, windows[:, 0], rel, gains, jump, certified, policy.certified_region,
+                          n_candidates=n_candidates, ood_distance=float(ood_margin))
     # Proposition 2 constants (diagnostic)
     X, Xp = data.pairs()
     d = model.dictionary
@@ -78,9 +90,9 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
         jump_full = torch.zeros(K + 1, dtype=torch.float64)
     else:
         gains_full, jump_full = full
-    prop2 = {"norms": model.norms(comps).numpy(), "L": L, "eps_max": eps_max, "data": all_states,
+    p2 = {"norms": model.norms(comps).numpy(), "L": L, "eps_max": eps_max, "data": all_states,
              "gains_full": gains_full.numpy(), "jump": jump_full.numpy()}
 
     # mu is weighted by the k = K gains, so the out-of-distribution threshold is in metres of bound
     return ErrorBound(comps, symmetry, windows[:, 0], rel, gains, jump, certified, policy.certified_region,
-                      n_candidates=n_candidates, ood_distance=float(ood_margin), prop2=prop2)
+                      n_candidates=n_candidates, ood_distance=float(ood_margin), prop2=p2)

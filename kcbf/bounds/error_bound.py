@@ -160,7 +160,9 @@ class ErrorBound:
 
     # ---- storage ---------------------------------------------------------------------------------------
     def state(self) -> dict:
-        t = torch.from_numpy
+        def t(a: np.ndarray) -> torch.Tensor:  # a copy: torch.save of a view would store its whole base array
+            return torch.from_numpy(np.array(a, copy=True))
+
         out = {"components": list(self.components), "symmetry": self.symmetry.config(),
                "anchors": t(self.anchors), "rel_future": t(self.rel_future), "gains": t(self.gains),
                "jump": t(self.jump), "gains_certified": self.gains_certified, "n_candidates": self.n_candidates,

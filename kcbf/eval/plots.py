@@ -163,3 +163,48 @@ def plot_min_distance_histogram(min_dist: np.ndarray, d_min: float, title: str =
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return fig
+
+
+def plot_landing(rolls: dict, ground: dict | None = None, land_altitude: float = 0.05):
+    """Fig. 2 of the paper: per variant (columns) altitude and vertical speed vs time of every quadrotor
+    (until it lands), and its 3-D path with the ground paraboloid. rolls: {variant: LandingRollout}."""
+    from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3-D projection)
+
+    g = {"z0": 0.04, "curvature": 5.0, **(ground or {})}
+    names = {1: "(1) collision CBF only", 2: "(2) + ground CBF, nominal model",
+             3: "(3) + ground CBF, Koopman with ground effect"}
+    cols = sorted(rolls)
+    fig = plt.figure(figsize=(4.6 * len(cols), 10))
+    colors = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple"]
+    for c, v in enumerate(cols):
+        r = rolls[v]
+        axz = fig.add_subplot(3, len(cols), 1 + c)
+        axv = fig.add_subplot(3, len(cols), 1 + len(cols) + c, sharex=axz)
+        ax3 = fig.add_subplot(3, len(cols), 1 + 2 * len(cols) + c, projection="3d")
+        for i in range(r.x.shape[1]):
+            a = np.r_[r.active[:, i], False]
+            a[1:] |= r.active[:, i]  # include the touchdown sample
+            col = colors[i % len(colors)]
+            axz.plot(r.t[a], r.x[a, i, 2], color=col, lw=1.2, label=f"quad {i + 1}")
+            axv.plot(r.t[a], r.x[a, i, 8], color=col, lw=1.2)
+            ax3.plot(r.x[a, i, 0], r.x[a, i, 1], r.x[a, i, 2], color=col, lw=1.2)
+            if r.landed[i]:
+                axv.annotate(f"{r.impact_vz[i]:.2f}", (r.t_land[i], r.impact_vz[i]), fontsize=7, color=col)
+        axz.axhline(land_altitude, color="k", lw=0.6, ls="--")
+        axz.set_yscale("log")
+        axz.set_ylim(0.03, 3)
+        axz.set_title(names.get(v, str(v)), fontsize=10)
+        axz.set_ylabel("altitude z (m)")
+        axv.axhline(-0.3, color="tab:red", lw=0.6, ls=":")
+        axv.set_ylabel("vertical speed v_z (m/s)")
+        axv.set_xlabel("time (s)")
+        if c == 0:
+            axz.legend(fontsize=8)
+        rr, th = np.meshgrid(np.linspace(0, 0.3, 8), np.linspace(0, 2 * np.pi, 24))
+        ax3.plot_surface(rr * np.cos(th), rr * np.sin(th), g["z0"] + g["curvature"] * rr**2, alpha=0.15,
+                         color="gray", lw=0)
+        ax3.set_xlabel("x")
+        ax3.set_ylabel("y")
+        ax3.set_zlabel("z")
+    fig.tight_layout()
+    return fig

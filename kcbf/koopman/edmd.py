@@ -54,6 +54,30 @@ def fit_edmd(Z: np.ndarray, Zp: np.ndarray, ridge: float = 0.0, increment: bool 
     return A
 
 
+def cap_spectrum(A: np.ndarray, cap: float, keep: float = 1e-9) -> tuple[np.ndarray, int]:
+    """Shrink every eigenvalue of A with |lambda| > cap radially onto the circle |lambda| = cap.
+
+    A stabilisation of last resort for a least-squares fit that came out unstable (the 51 quadrotor
+    functions on near-ground data: their ground-effect features grow along descending trajectories and least
+    squares gives them modes with |lambda| up to 1.5 per step). Eigenvalues within `keep` of 1 + 0j are left
+    alone (the constant feature's exact 1). The modes' eigenvectors are kept, so the fit changes only along
+    the capped modes; A stays real because complex pairs are scaled alike.
+
+    Returns:
+        (capped A (D, D), number of eigenvalues moved).
+    """
+    if not (np.isfinite(cap) and cap > 0):
+        raise ValueError(f"edmd.spectral_cap: must be a positive number, got {cap}")
+    lam, V = np.linalg.eig(A)
+    mag = np.abs(lam)
+    move = (mag > cap) & (np.abs(lam - 1.0) > keep)
+    if not move.any():
+        return A.copy(), 0
+    lam2 = np.where(move, lam / mag * cap, lam)
+    A2 = (V @ np.diag(lam2) @ np.linalg.inv(V)).real
+    return A2, int(move.sum())
+
+
 def lifted_residuals(A: np.ndarray, Z: np.ndarray, Zp: np.ndarray) -> np.ndarray:
     """One-step lifted residual norms ||A phi(x_k) - phi(x_{k+1})||, (N,)."""
     return np.linalg.norm(Z @ A.T - Zp, axis=1)

@@ -295,6 +295,8 @@ class Quadrotor(ControlAffineSystem):
           measured in the other 14 coordinates. Correct with and without ground effect.
         - 'translation': translations in (x, y, z), output p = (x, y, z), distances in the other 13. Correct
           only WITHOUT ground effect (gamma depends on z); refused when `ground_effect` is on.
+        - 'position_xy': output p = (x, y, z), x and y carried by translation (z is invariant under it),
+          distances in the other 14 coordinates. Correct with and without ground effect (the landing bound).
         - 'altitude': no symmetry used, output z only, distances in all 16 coordinates (sound; the x, y
           distances are wasted because z's flow does not depend on x, y, but the existing classes cannot
           express "output invariant under translations it does not contain").
@@ -302,7 +304,7 @@ class Quadrotor(ControlAffineSystem):
 
         The yaw symmetry is not offered: it rotates the velocity, which raw-coordinate distances can't follow.
         """
-        from kcbf.systems.symmetry import Symmetry, TranslationSymmetry
+        from kcbf.systems.symmetry import PartialTranslationSymmetry, Symmetry, TranslationSymmetry
 
         if kind == "translation_xy":
             return TranslationSymmetry(16, (0, 1), {})
@@ -311,12 +313,14 @@ class Quadrotor(ControlAffineSystem):
                 raise ValueError("bound.symmetry: 'translation' (x, y, z) is not a symmetry of the quadrotor "
                                  "with ground effect (gamma depends on z); use translation_xy/altitude/none")
             return TranslationSymmetry(16, (0, 1, 2), {})
+        if kind == "position_xy":
+            return PartialTranslationSymmetry(16, (0, 1, 2), (0, 1), {})
         if kind == "altitude":
             return Symmetry(16, (2,), {})
         if kind == "none":
             return Symmetry(16, (0, 1, 2), {})
         raise ValueError(f"bound.symmetry: unknown symmetry {kind!r} for quadrotor; "
-                         f"known: translation_xy, translation, altitude, none")
+                         f"known: translation_xy, position_xy, translation, altitude, none")
 
     def config(self) -> dict:
         keys = ("mass", "gravity", "inertia", "prop_diagonal", "k_f", "k_t", "K_v", "motor_resistance",

@@ -66,6 +66,36 @@ class TranslationSymmetry(Symmetry):
         return x[:, None, None, list(self.components)] + rel
 
 
+class PartialTranslationSymmetry(Symmetry):
+    """The flow commutes with translations of the coordinates in `translated`, a subset of the bounded
+    `components`; the other components are invariant under those translations (e.g. the quadrotor's
+    altitude under horizontal shifts). Output: all components, the translated ones relative to the start."""
+
+    kind = "partial_translation"
+
+    def __init__(self, n: int, components: tuple[int, ...], translated: tuple[int, ...],
+                 periods: dict[int, float] | None = None):
+        super().__init__(n, components, periods)
+        self.translated = tuple(int(c) for c in translated)
+        if not set(self.translated) <= set(self.components):
+            raise ValueError("PartialTranslationSymmetry: translated coordinates must be bounded components")
+        self.distance_coords = tuple(j for j in range(n) if j not in self.translated)
+        self._shift = [i for i, c in enumerate(self.components) if c in self.translated]
+
+    def relative(self, traj: np.ndarray) -> np.ndarray:
+        p = traj[..., list(self.components)].copy()
+        p[..., self._shift] -= p[:, :1, self._shift]
+        return p
+
+    def apply(self, x: np.ndarray, rel: np.ndarray) -> np.ndarray:
+        out = rel.copy()
+        out[..., self._shift] += x[:, None, None, list(self.translated)]
+        return out
+
+    def config(self) -> dict:
+        return {**super().config(), "translated": list(self.translated)}
+
+
 class SE2Symmetry(Symmetry):
     """Planar rigid motions: translations of (X, Y) and rotations of the heading theta, with positions
     rotated about the initial point. Components are (X, Y)."""
@@ -110,6 +140,8 @@ def make_symmetry(cfg: dict) -> Symmetry:
         return Symmetry(cfg["n"], comps, periods)
     if kind == "translation":
         return TranslationSymmetry(cfg["n"], comps, periods)
+    if kind == "partial_translation":
+        return PartialTranslationSymmetry(cfg["n"], comps, tuple(cfg["translated"]), periods)
     if kind == "se2":
         return SE2Symmetry(cfg["n"], comps, cfg["heading"], periods)
-    raise ValueError(f"bound.symmetry: unknown kind {kind!r}; known: none, translation, se2")
+    raise ValueError(f"bound.symmetry: unknown kind {kind!r}; known: none, translation, partial_translation, se2")

@@ -1,0 +1,40 @@
+# @package _global_
+# Paper V.C, Fig. 2: three quadrotors land on one pad (SPEC §3). train.py fits the 47-function Koopman model
+# on ground-effect data with its sound bound and calibrated conformal margins (the 51 functions' least
+# squares is unstable on these data, rho(A) = 8.3, and worse than the 47 once its spectrum is capped:
+# dictionary=quadrotor51 edmd.spectral_cap=1.0 edmd.max_spectral_radius=null to try); eval.py runs scenario.variant
+# 1, 2, 3 (default: all) and writes metrics.json, rollout_<v>.npz and landing.png. Without checkpoint= eval.py
+# trains first into <run>/train.
+defaults:
+  - override /system: quadrotor_ground_effect
+  - override /backup: hover_pd
+  - override /data: quadrotor_landing
+  - override /dictionary: quadrotor47
+  - override /scenario: landing
+horizon: 100           # K: 100 steps of Ts = 0.01 s (1 s)
+backup:
+  land_altitude: 0.041 # record the backup down to the ground barrier's base (the critical final centimetre)
+edmd:
+  ridge: 1.0e-6
+  max_spectral_radius: 1.01  # refuse an unstable fit (the 51 functions: rho = 8.3 on these data)
+bound:
+  symmetry: position_xy  # output p; x, y carried by translation; z is not (ground effect)
+  max_anchors: 10000    # ~24 MB of recorded futures in the checkpoint
+filter:
+  alpha: 2.0
+  certificate: statistical   # sound | statistical (conformal margins) | none
+  buffer: 0.01               # m, extra radius in the QP rows only (kcbf/safety/landing.py)
+  drift: shift               # drift term of the CBF condition: shift | flow | none (eq. 15 as printed)
+margin:                  # split-conformal margins (kcbf/bounds/conformal.py): statistical, not certified
+  norm_quantile: 0.99    # normaliser: this quantile of the k-step errors (per region, group, k)
+  level: 0.95            # joint coverage over k = 0..K and the groups, per region
+  calibration_scale: 1.0 # calibration trajectories per box, as a share of data.n_trajectories (fresh seed)
+  groups:                # xy: horizontal error ball; z_below / z_above: how far the true z lies below / above
+    xy: [0, 1]
+    z_below: {components: [2], side: below}
+    z_above: {components: [2], side: above}
+  regions:               # first match wins; boxes on state coordinates {index: [lo, hi]}
+    - {name: pad, box: {2: [0.0, 0.12], 8: [-0.35, 0.1]}}
+    - {name: fast_near_ground, box: {2: [0.0, 0.4], 8: [-5.0, -0.35]}}
+    - {name: final_descent, box: {2: [0.0, 0.25], 8: [-0.8, 0.3]}}
+    - {name: approach, box: {}}

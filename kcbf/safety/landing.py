@@ -1,0 +1,369 @@
+"""Safety filter for quadrotors landing on one pad (paper V.C, SPEC §3): decentralised robust CBF-QPs with a
+ground barrier and pairwise collision barriers on every agent's predicted backup trajectory.
+
+Every control step, for the active (not yet landed) agents:
+
+1. a *predictor* gives each agent's backup trajectory xs (N, K+1, n), its sensitivity Q (N, K+1, n, n) and
+   error radii (N, K+1): "xy" (horizontal error ball), "z_below" and "z_above" (how far the true altitude can
+   lie below / above the prediction; the sound bound gives one radius for all three):
+   - `KoopmanPredictor`: the learned model, with the sound bound (`certificate="sound"`, the controller's
+     `ErrorBound`) or the calibrated conformal margins (`certificate="statistical"`, `ConformalMargin`);
+   - `NominalFlowPredictor`: forward integration of the nominal model (no ground effect) with its
+     sensitivity, the model-based flow of scenario 2 (radii 0: the model is taken as truth, which it is not).
+2. agent i solves  min ||u - u0_i||^2 + c_s s  over its own voltages, u in U, s >= 0, subject to, for k = 0..K:
+
+   ground     h_g = (z_k - zb_k) - z_0 - c (r_k + rxy_k)^2 >= 0,   r_k = ||(x_k, y_k)||   (paraboloid pad)
+   pairwise   h_ij = ||p_i,k - p_j,k||^2 - (d_min + rho_i,k + rho_j,k)^2 >= 0,
+              rho = sqrt(rxy^2 + max(zb, za)^2)   (the other agent's prediction fixed)
+
+   each as a robust CBF row  grad h (x_hat_k) Q_k[pos] (f(x_i) + g(x_i) u) + alpha h + s >= 0, i.e.
+
+       grad h Q_k g (u - pi(x_i)) + grad h Q_k f_pi(x_i) + alpha h + s >= 0,
+
+   with the gradient w.r.t. the own predicted position. The drift term grad h Q_k f_pi = d/dtau h(x_hat_tau)
+   at tau = k Ts (for an exact flow Q_k f_pi(x) = f_pi(x_k)) is what eq. (15) as printed (f(x, u) - f_pi(x))
+   leaves out; it vanishes where the backup
+   trajectory has stopped (the Dubins car's), not where it is still moving at the end of the horizon (a
+   quadrotor slowly settling into hover): without it the robust barrier at k = K drifts below 0 with every
+   step while every row is met (measured in the landing). For a pair, each agent takes half of the pair's
+   drift, so the two rows add up to the pair's CBF condition with gain 2 alpha. zb, za, rxy are the radii plus the inter-sample
+   margin (m_g for the ground, m_p for pairs), 0 at k = 0 (the present is measured). The ground barrier is
+   the exact worst case over the uncertainty set (an xy disc and a z interval); the pair barrier is the worst
+   case over the ball of radius rho that contains it. (The exact worst case over the two boxes,
+   (||dxy|| - rxy_i - rxy_j)_+^2 + dist(0, dz interval)^2, is tighter but has no vertical gradient whenever
+   the vertical separation is within the uncertainty: tried, the quadrotors then could only separate
+   horizontally, through their slow attitude, and lost the certificate while the lander pulled them together.)
+
+Inter-sample margins (Assumption 1). h_g is concave in p, so on the chord between two samples it is at
+least the smaller end value; the true path leaves the chord by at most a_max Ts^2 / 8 (a_max a bound on the
+acceleration of the world), so m_g = a_max Ts^2 / 8 (0.8 mm at Ts = 0.01 s) suffices. The pairwise barrier
+is convex, so it keeps the speed margin m_p = max_speed Ts / 2 of the Dubins filter.
+
+An agent whose backup is not certified now (a robust barrier < 0 at some k, or a radius +inf: outside the
+bound's region or the margins' calibration regions), or whose QP fails or needs slack, applies its backup
+pi(x_i) and says why in its `FilterInfo`. (With h < 0 a CBF row can still be met by inputs that push h up;
+the filter does not rely on that: only a certified backup trajectory is a certificate. Tried and dropped:
+applying that "recovery" input instead of the backup; in the seeded landing it let two quadrotors come
+within 0.07 m.)
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+
+from kcbf.safety.filter import FilterInfo, check_filter_args, normalise_rows
+from kcbf.safety.qp import CBFQP
+
+__all__ = ["KoopmanPredictor", "NominalFlowPredictor", "LandingCBFFilter", "max_acceleration"]
+
+CERTIFICATES = ("sound", "statistical", "none")
+RADII = ("xy", "z_below", "z_above")  # horizontal error ball; how far the true z can lie below / above x_hat
+
+
+class KoopmanPredictor:
+    """Backup predictions of a `kcbf.Controller` with error radii per group.
+
+    certificate: "sound" (the controller's `ErrorBound`, used for every group), "statistical" (its
+    `ConformalMargin`, groups "p", "z", "xy"), or "none" (radii 0: the paper's non-robust QP).
+    """
+
+    def __init__(self, ctrl, certificate: str = "sound"):
+        if certificate not in CERTIFICATES:
+            raise ValueError(f"filter.certificate: must be one of {CERTIFICATES}, got {certificate!r}")
+        if certificate == "statistical" and getattr(ctrl, "margin", None) is None:
+            raise ValueError("filter.certificate=statistical: this checkpoint has no calibrated margins "
+                             "(train with margin.enabled=true)")
+        self.ctrl, self.certificate = ctrl, certificate
+        self.K, self.Ts = ctrl.K, ctrl.Ts
+        self.kind = f"koopman/{certificate}"
+
+    def __call__(self, X: np.ndarray):
+        """X (N, n) -> xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1), ok (N,)."""
+        ctrl = self.ctrl
+        xs, Q = ctrl.model.predict_np(X)
+        in_region = ctrl.backup.certified_region(torch.from_numpy(X)).numpy()
+        ok = in_region & np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
+        if self.certificate == "sound":
+            e, _ = ctrl.bound.evaluate_np(X, xs, in_region)
+            radii = {g: e for g in RADII}
+        elif self.certificate == "statistical":
+            m = ctrl.margin.evaluate_np(X)
+            radii = {g: m[..., ctrl.margin.group(g)] for g in RADII}
+        else:
+            z = np.zeros(xs.shape[:2])
+            radii = {g: z for g in RADII}
+        return xs, Q, radii, ok
+
+
+class NominalFlowPredictor:
+    """Model-based flow (scenario 2): the nominal model's continuous backup closed loop, integrated with
+    its sensitivity by RK4 (`kcbf.bounds.sensitivity.continuous_flow_sensitivity`; no ground effect,
+    whatever the world has). Radii are 0: the model is trusted, as in the paper's scenario 2."""
+
+    kind = "nominal-model"
+    certificate = "model"
+
+    def __init__(self, system, backup, K: int, Ts: float, substeps: int = 1):
+        from kcbf.bounds.sensitivity import continuous_flow_sensitivity
+
+        self._flow = continuous_flow_sensitivity
+        self.system, self.backup, self.K, self.Ts, self.substeps = system, backup, int(K), float(Ts), int(substeps)
+
+    def __call__(self, X: np.ndarray):
+        xs, Q = self._flow(self.system, self.backup, X, self.Ts, self.K, substeps=self.substeps)
+        ok = np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
+        z = np.zeros(xs.shape[:2])
+        return xs, Q, {g: z for g in RADII}, ok
+
+
+def max_acceleration(system) -> float:
+    """A bound on ||dv/dt|| of the quadrotor world: rotor speeds below the motor's equilibrium at full
+    voltage (from any start below it), thrust amplified by at most gamma(ground_effect_min_z), plus g."""
+    a, b = system.k_t, 1.0 / (system.K_v**2 * system.motor_resistance)
+    c = -system.voltage_max / (system.K_v * system.motor_resistance)
+    om = (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)  # k_t W + Omega / (K_v^2 R) = V / (K_v R)
+    om = max(om, 600.0)
+    gamma = 1.0
+    if getattr(system, "ground_effect", False):
+        gamma = float(system.ground_effect_gain(torch.tensor([system.ground_effect_min_z], dtype=torch.float64)))
+    return 4 * system.k_f * om**2 * gamma / system.mass + system.gravity
+
+
+class LandingCBFFilter:
+    """Args:
+        predictor: `KoopmanPredictor` or `NominalFlowPredictor`.
+        system, backup: the nominal quadrotor model and the backup policy (pi(x), g(x)).
+        n_agents: N.
+        alpha: class-K gain.
+        d_min: collision distance (m), barrier ||p_i - p_j||^2 - d_min^2.
+        ground: None (scenario 1) or {"z0": 0.04, "curvature": 5.0}: h_g = z - z0 - curvature (x^2 + y^2).
+        pair_margin: "auto" = max_speed Ts / 2. ground_margin: "auto" = a_max Ts^2 / 8.
+        buffer: extra radius (m) at k = K, growing linearly from 0 at k = 0, in the QP's rows only, not in
+            the certificate check: the QP keeps the prediction this much inside the certified set, so that the small jumps of the radii from one
+            control step to the next (region changes, a new nearest anchor) do not lose the certificate.
+        drift: the drift term d/dt h(x_hat_k) at u = pi(x) (module docstring): "shift" takes the rate of
+            the predicted trajectory along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts) (equal to Q_k f_pi(x) for
+            an exact flow; for a learned model the more accurate of the two: it needs no derivative of the
+            lift), "flow" computes Q_k f_pi(x) with the nominal f, "none" drops it (eq. 15 as printed).
+        slack_cost, slack_tol, backend, deadline: as in `RobustCBFFilter`.
+
+    Call: ``U, infos = filt(X, U0, active)`` with X (N, n), U0 (N, m) and active (N,) bool; inactive agents
+    get U0 back untouched and are not neighbours of anyone. After a call: `last_prediction`, `last_radii`,
+    `last_timing` (predict, qp, total seconds).
+    """
+
+    def __init__(self, predictor, system, backup, n_agents: int, alpha: float = 1.0, d_min: float = 0.15,
+                 ground: dict | None = None, pair_margin: float | str = "auto",
+                 ground_margin: float | str = "auto", buffer: float = 0.01, drift: str = "shift",
+                 slack_cost: float = 1e6,
+                 slack_tol: float = 1e-6, backend: str = "clarabel", deadline: float | None = None):
+        check_filter_args(alpha, "warn")
+        if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
+            raise ValueError(f"scenario.n_agents: must be an integer >= 1, got {n_agents!r}")
+        if not (math.isfinite(d_min) and d_min > 0):
+            raise ValueError(f"scenario.d_min: must be a positive number, got {d_min}")
+        self.pred, self.system, self.backup = predictor, system, backup
+        self.N, self.K, self.Ts = int(n_agents), int(predictor.K), float(predictor.Ts)
+        self.alpha, self.d_min = float(alpha), float(d_min)
+        if ground is not None:
+            ground = {"z0": float(ground.get("z0", 0.04)), "curvature": float(ground.get("curvature", 5.0))}
+            if not (math.isfinite(ground["z0"]) and ground["curvature"] >= 0):
+                raise ValueError(f"scenario.ground: need finite z0 and curvature >= 0, got {ground}")
+        self.ground = ground
+        self.pair_margin = system.max_speed * self.Ts / 2 if pair_margin == "auto" else float(pair_margin)
+        self.ground_margin = (max_acceleration(system) * self.Ts**2 / 8 if ground_margin == "auto"
+                              else float(ground_margin))
+        for key, v in (("pair_margin", self.pair_margin), ("ground_margin", self.ground_margin)):
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"filter.{key}: must be 'auto' or a number >= 0, got {v}")
+        self.buffer = float(buffer)
+        if drift not in ("shift", "flow", "none"):
+            raise ValueError(f"filter.drift: must be shift, flow or none, got {drift!r}")
+        self.drift = drift
+        if not (math.isfinite(self.buffer) and self.buffer >= 0):
+            raise ValueError(f"filter.buffer: must be a number >= 0, got {buffer}")
+        self.slack_tol, self.deadline = float(slack_tol), deadline
+        self.pos = list(system.position_coords)
+        K1 = self.K + 1
+        self.n_rows = K1 * (int(ground is not None) + self.N - 1)
+        if self.n_rows == 0:
+            raise ValueError("filter: nothing to enforce (one agent and no ground barrier)")
+        self._u_min, self._u_max = system.u_min.numpy(), system.u_max.numpy()
+        self.qp = CBFQP(system.m, self.n_rows, self._u_min, self._u_max, slack_cost=slack_cost, backend=backend,
+                        time_limit=deadline)
+        self._G = np.zeros((self.n_rows, system.m))
+        self._b = np.zeros(self.n_rows)
+        self.row_floor = 1e-4  # as the Dubins filter: smaller floors gave Clarabel DualInfeasible on benign rows
+        self.last_prediction = None
+        self.last_radii = None
+        self.last_timing: dict = {}
+
+    def ground_rows(self, P: np.ndarray, rz: np.ndarray, rxy: np.ndarray, Bm: np.ndarray, u_b: np.ndarray,
+                    D: np.ndarray | None = None):
+        """Robust ground rows, batched: P (..., K+1, 3), rz, rxy (..., K+1), Bm (..., K+1, 3, m), u_b (..., m),
+        D (..., K+1, 3) drift of the predicted positions (None: 0) -> a (..., K+1, m), b (..., K+1), h."""
+        z0, c = self.ground["z0"], self.ground["curvature"]
+        r = np.linalg.norm(P[..., :2], axis=-1)
+        R = r + rxy
+        h = P[..., 2] - rz - z0 - c * R**2
+        unit = P[..., :2] / np.maximum(r, 1e-12)[..., None]
+        grad = np.concatenate((-2 * c * R[..., None] * unit, np.ones(r.shape + (1,))), axis=-1)
+        a = np.einsum("...kp,...kpm->...km", grad, Bm)
+        b = (a * u_b[..., None, :]).sum(axis=-1) - self.alpha * h
+        if D is not None:
+            b = b - (grad * D).sum(axis=-1)
+        return a, b, h
+
+    def pair_rows(self, P: np.ndarray, pr: dict, Bm: np.ndarray, U_b: np.ndarray, i: int, others: list[int],
+                  D: np.ndarray | None = None):
+        """Robust pairwise rows of agent i against `others` (module docstring): P (N, K+1, 3), radii pr
+        (N, K+1) each, Bm (N, K+1, 3, m), U_b (N, m), D (N, K+1, 3) drifts (None: 0) -> a (J, K+1, m),
+        b (J, K+1), h (J, K+1). Each agent takes half of the pair's drift term."""
+        o = np.asarray(others)
+        rho = np.sqrt(pr["xy"] ** 2 + np.maximum(pr["z_below"], pr["z_above"]) ** 2)  # (N, K+1) ball radii
+        d = P[i][None] - P[o]  # (J, K+1, 3)
+        h = (d * d).sum(axis=-1) - (self.d_min + rho[i][None] + rho[o]) ** 2
+        grad = 2 * d
+        a = np.einsum("jkp,kpm->jkm", grad, Bm[i])
+        b = (a * U_b[i]).sum(axis=-1) - self.alpha * h
+        if D is not None:  # h depends on p_i - p_j only: grad_j h = -grad_i h
+            b = b - 0.5 * (grad * (D[i][None] - D[o])).sum(axis=-1)
+        return a, b, h
+
+    def __call__(self, X, U0, active=None) -> tuple[np.ndarray, list[FilterInfo]]:
+        t0 = time.perf_counter()
+        X = np.ascontiguousarray(np.asarray(X, dtype=np.float64))
+        U0 = np.asarray(U0, dtype=np.float64)
+        N, n, m = self.N, self.system.n, self.system.m
+        if X.shape != (N, n) or U0.shape != (N, m):
+            raise ValueError(f"X, U0: expected ({N}, {n}) and ({N}, {m}), got {X.shape} and {U0.shape}")
+        if not (np.isfinite(X).all() and np.isfinite(U0).all()):
+            raise ValueError("X, U0: contain NaN or inf")
+        active = np.ones(N, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+        U = U0.copy()
+        infos: list[FilterInfo] = [FilterInfo(status="inactive", fallback=False) for _ in range(N)]
+        ids = np.flatnonzero(active)
+        if ids.size == 0:
+            return U, infos
+        Xa = X[ids]
+        xs, Q, radii, ok = self.pred(Xa)
+        Xt = torch.from_numpy(Xa)
+        U_b = self.backup(Xt).numpy()
+        gmat = self.system.g(Xt).numpy()
+        t_pred = time.perf_counter()
+        K1 = self.K + 1
+        radii = {g: np.asarray(radii[g], dtype=np.float64) for g in RADII}
+        for g in RADII:
+            ok = ok & np.isfinite(radii[g]).all(axis=1)
+        Bm = np.einsum("bkij,bjm->bkim", Q[:, :, self.pos, :], gmat)
+        # drift of the predicted positions along the backup, Q_k f_pi(x) = d x_hat_k / dt at u = pi(x)
+        D = self._drift(xs, Q, Xa, U_b)
+        P = xs[:, :, self.pos]
+
+        def inflate(r, margin):
+            out = np.where(np.isfinite(r), r, 0.0) + margin
+            out[:, 0] = 0.0
+            return out
+
+        # rows of the QP: radii + inter-sample margin + buffer (growing with k: a row at small k has little
+        # control authority, a buffer there would make a certified state infeasible); certificate check:
+        # without the buffer
+        buf = self.buffer * np.arange(K1) / max(self.K, 1)
+        pr = {g: inflate(radii[g], self.pair_margin + buf) for g in RADII}
+        pr0 = {g: inflate(radii[g], self.pair_margin) for g in RADII}
+        if self.ground is not None:
+            zb, rxy = radii["z_below"], radii["xy"]
+            ga, gb, _ = self.ground_rows(P, inflate(zb, self.ground_margin + buf),
+                                         inflate(rxy, self.ground_margin + buf), Bm, U_b, D)
+            gh = self.ground_rows(P, inflate(zb, self.ground_margin), inflate(rxy, self.ground_margin), Bm, U_b)[2]
+        self.last_prediction, self.last_radii = xs, radii
+        qp_time = 0.0
+        for a_i, i in enumerate(ids):
+            info = infos[i]
+            info.status, info.bound_K = "", float(np.hypot(radii["xy"][a_i, -1], max(radii["z_below"][a_i, -1],
+                                                                                   radii["z_above"][a_i, -1])))
+            rows = 0
+            G, b = self._G, self._b
+            min_h = np.inf
+            if self.ground is not None:
+                G[:K1], b[:K1] = ga[a_i], gb[a_i]
+                rows = K1
+                min_h = float(gh[a_i].min())
+                info.extra["min_robust_ground"] = min_h
+            others = [j for j in range(ids.size) if j != a_i]
+            if not ok[a_i]:
+                U[i] = self._fallback(U_b[a_i], info, "prediction or error radius not certified (outside the "
+                                                      "bound's region or the margins' calibration regions)")
+                continue
+            bad = [j for j in others if not ok[j]]
+            if bad:
+                U[i] = self._fallback(U_b[a_i], info, f"neighbour {int(ids[bad[0]])}: backup prediction not "
+                                                      "certified")
+                continue
+            if others:
+                a, bb, _ = self.pair_rows(P, pr, Bm, U_b, a_i, others, D)
+                h = self.pair_rows(P, pr0, Bm, U_b, a_i, others)[2]
+                J = len(others)
+                G[rows:rows + J * K1] = a.reshape(J * K1, m)
+                b[rows:rows + J * K1] = bb.reshape(J * K1)
+                rows += J * K1
+                info.extra["min_robust_pair"] = float(h.min())
+                min_h = min(min_h, float(h.min()))
+            G[rows:], b[rows:] = 0.0, -1.0  # unused rows (landed neighbours): 0 u >= -1
+            info.min_robust_h = min_h
+            if min_h < 0:  # the backup from here is not certified: a CBF row could still be met by pushing
+                # h back up, but nothing then certifies that the backup recovers in time
+                U[i] = self._fallback(U_b[a_i], info, f"backup trajectory not certified (robust barrier "
+                                                      f"{min_h:.3g} < 0)")
+                continue
+            normalise_rows(G[:rows], b[:rows], self.row_floor)
+            ti = time.perf_counter()
+            res = self.qp.solve(G, b, U0[i])
+            qp_time += time.perf_counter() - ti
+            info.solve_time, info.status = res.solve_time, res.status
+            reason = ""
+            if not res.ok:
+                reason = f"QP failed ({res.status})"
+            elif res.u is None or not np.all(np.isfinite(res.u)):
+                reason = "QP returned a non-finite input"
+            elif self.deadline is not None and res.solve_time > self.deadline:
+                reason = f"QP took {res.solve_time * 1e3:.2f} ms > deadline {self.deadline * 1e3:.2f} ms"
+            else:
+                info.slack = res.slack
+                info.n_active = int(res.active[:rows].sum())
+                if res.slack > self.slack_tol:
+                    reason = f"no certified input (slack {res.slack:.3g} > {self.slack_tol:g})"
+            if reason:
+                U[i] = self._fallback(U_b[a_i], info, reason)
+            else:
+                U[i] = np.clip(res.u, self._u_min, self._u_max)
+        t_end = time.perf_counter()
+        self.last_timing = {"predict": t_pred - t0, "qp": qp_time, "total": t_end - t0}
+        for i in ids:
+            infos[i].step_time = (t_end - t0) / ids.size
+        return U, infos
+
+    def _drift(self, xs: np.ndarray, Q: np.ndarray, X: np.ndarray, U_b: np.ndarray) -> np.ndarray | None:
+        """d x_hat_k / dt along the backup (N, K+1, 3), or None (drift="none")."""
+        P = xs[:, :, self.pos]
+        if self.drift == "none":
+            return None
+        if self.drift == "flow":
+            from kcbf.systems.quadrotor_np import rates_np
+
+            return np.einsum("bkij,bj->bki", Q[:, :, self.pos, :], rates_np(self.system, X, U_b))
+        D = np.empty_like(P)  # "shift": the prediction's own rate along k
+        D[:, 1:-1] = (P[:, 2:] - P[:, :-2]) / (2 * self.Ts)
+        D[:, 0] = (P[:, 1] - P[:, 0]) / self.Ts
+        D[:, -1] = (P[:, -1] - P[:, -2]) / self.Ts
+        return D
+
+    def _fallback(self, u_b: np.ndarray, info: FilterInfo, reason: str) -> np.ndarray:
+        info.fallback, info.reason = True, reason
+        if not info.status:
+            info.status = "not_solved"
+        return np.clip(u_b, self._u_min, self._u_max)

@@ -1,0 +1,171 @@
+"""Quadrotors landing on one pad (paper V.C, Fig. 2): N quadrotors under their legacy landing controller,
+optionally supervised by a `kcbf.safety.landing.LandingCBFFilter`, in the world simulator (ground effect).
+
+A quadrotor has landed when z <= land_altitude (0.05 m, as the authors' code). It is then switched off and
+taken off the pad: it no longer moves and is no longer anyone's neighbour. The pad cannot hold more than one
+quadrotor at a time under both barriers (the ground barrier z >= 0.04 + 5 (x^2 + y^2) lets a quadrotor reach
+z = 0.05 only within 4.5 cm of the pad centre, and two quadrotors must stay 0.15 m apart), so the quadrotors
+land one after the other.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+__all__ = ["LandingRollout", "hover_starts", "run_landing_episode", "landing_metrics"]
+
+
+@dataclass
+class LandingRollout:
+    """t (T+1,), x (T+1, N, n) states at control instants, u and u_nominal (T, N, m), fallback and
+    intervened (T, N) bool, active (T, N) bool (airborne at the step), landed (N,) bool, t_land (N,) and
+    impact (N,) touchdown time and speed |v| (NaN if never), impact_vz (N,) vertical speed there,
+    control_step_time (T,) seconds (filter, all agents), reasons: first fallback reason per agent."""
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    u_nominal: np.ndarray
+    fallback: np.ndarray
+    intervened: np.ndarray
+    active: np.ndarray
+    landed: np.ndarray
+    t_land: np.ndarray
+    impact: np.ndarray
+    impact_vz: np.ndarray
+    control_step_time: np.ndarray
+    reasons: list = field(default_factory=list)
+
+
+def hover_starts(system, positions) -> np.ndarray:
+    """Hovering states at the given positions (N, 3) -> (N, 16): level, at rest, rotors at hover speed."""
+    P = np.asarray(positions, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or not np.isfinite(P).all():
+        raise ValueError(f"scenario.starts: expected a list of [x, y, z] positions, got {np.asarray(positions).tolist()}")
+    X = np.zeros((P.shape[0], system.n))
+    X[:, :3] = P
+    X[:, 12:16] = system.hover_speed
+    return X
+
+
+def _world_step(system, X: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:
+    try:
+        from kcbf.systems.quadrotor_np import world_step_np
+    except ImportError:  # pragma: no cover - the numpy simulator ships with kcbf
+        with torch.no_grad():
+            return system.step(torch.from_numpy(X), torch.from_numpy(U), dt).numpy()
+    return world_step_np(system, X, U, dt)
+
+
+def run_landing_episode(world, legacy, starts: np.ndarray, filt=None, duration: float = 8.0, dt: float = 5e-3,
+                        land_altitude: float = 0.05, progress: bool = False) -> LandingRollout:
+    """Simulate until every quadrotor has landed or `duration` has passed.
+
+    Args:
+        world: the world `Quadrotor` (ground effect as configured).
+        legacy: `LandingPD` (its batched `policy`).
+        starts: (N, 16) initial states.
+        filt: `LandingCBFFilter` or None (legacy alone).
+        dt: control period (s); the input is held over it.
+    """
+    X = np.array(starts, dtype=np.float64)
+    N = X.shape[0]
+    if not (duration > 0 and dt > 0):
+        raise ValueError(f"scenario: duration and dt must be positive, got {duration}, {dt}")
+    n_steps = int(round(duration / dt))
+    landed = np.zeros(N, dtype=bool)
+    t_land = np.full(N, np.nan)
+    impact = np.full(N, np.nan)
+    impact_vz = np.full(N, np.nan)
+    xs, us, u0s, fbs, ivs, acts, cst = [X.copy()], [], [], [], [], [], []
+    reasons = [""] * N
+    bar = tqdm(total=n_steps, desc="landing", disable=not progress, leave=False)
+    for step in range(n_steps):
+        active = ~landed
+        with torch.no_grad():
+            U0 = legacy.policy(torch.from_numpy(X)).numpy()
+        fb = np.zeros(N, dtype=bool)
+        if filt is not None:
+            t0 = time.perf_counter()
+            U, infos = filt(X, U0, active)
+            cst.append(time.perf_counter() - t0)
+            for i, info in enumerate(infos):
+                fb[i] = info.fallback
+                if info.fallback and not reasons[i]:
+                    reasons[i] = f"t={step * dt:.3f}s: {info.reason}"
+        else:
+            U = U0
+            cst.append(np.nan)
+        Xn = X.copy()
+        if active.any():
+            Xn[active] = _world_step(world, X[active], U[active], dt)
+        X = Xn
+        t = (step + 1) * dt
+        new = active & (X[:, 2] <= land_altitude)
+        t_land[new] = t
+        impact[new] = np.linalg.norm(X[new, 6:9], axis=1)
+        impact_vz[new] = X[new, 8]
+        landed |= new
+        xs.append(X.copy())
+        us.append(U)
+        u0s.append(U0)
+        fbs.append(fb)
+        ivs.append(active & (np.abs(U - U0).max(axis=1) > 1e-3))
+        acts.append(active)
+        bar.update(1)
+        if landed.all():
+            break
+        if not np.isfinite(X).all():
+            raise FloatingPointError(f"landing: world state became non-finite at t = {t:.3f} s")
+    bar.close()
+    T = len(us)
+    return LandingRollout(t=np.arange(T + 1) * dt, x=np.stack(xs), u=np.stack(us), u_nominal=np.stack(u0s),
+                          fallback=np.stack(fbs), intervened=np.stack(ivs), active=np.stack(acts), landed=landed,
+                          t_land=t_land, impact=impact, impact_vz=impact_vz, control_step_time=np.asarray(cst),
+                          reasons=reasons)
+
+
+def landing_metrics(roll: LandingRollout, ground: dict | None = None, d_min: float = 0.15) -> dict:
+    """Per quadrotor: landed, landing time, impact speed (|v| and v_z), min TRUE ground barrier
+    z - z0 - c (x^2 + y^2) while airborne (z0 = 0.04, c = 5 unless `ground` says otherwise), min distance to
+    any other airborne quadrotor, share of steps the filter changed the input, fallback steps."""
+    g = {"z0": 0.04, "curvature": 5.0, **(ground or {})}
+    X, act = roll.x[:-1], roll.active
+    N = X.shape[1]
+    hg = X[..., 2] - g["z0"] - g["curvature"] * (X[..., 0] ** 2 + X[..., 1] ** 2)
+    # include the touchdown sample itself
+    hg_next = roll.x[1:, :, 2] - g["z0"] - g["curvature"] * (roll.x[1:, :, 0] ** 2 + roll.x[1:, :, 1] ** 2)
+    P = roll.x[1:, :, :3]
+    D = np.linalg.norm(P[:, :, None] - P[:, None], axis=-1)  # (T, N, N)
+    both = act[:, :, None] & act[:, None, :] & ~np.eye(N, dtype=bool)
+    out = {"quadrotors": []}
+    for i in range(N):
+        a = act[:, i]
+        dmin = float(np.where(both[:, i], D[:, i], np.inf).min()) if both[:, i].any() else float("inf")
+        out["quadrotors"].append({
+            "landed": bool(roll.landed[i]),
+            "landing_time_s": float(roll.t_land[i]),
+            "impact_speed_m_s": float(roll.impact[i]),
+            "impact_vz_m_s": float(roll.impact_vz[i]),
+            "min_ground_barrier": float(min(hg[a, i].min(initial=np.inf), hg_next[a, i].min(initial=np.inf))),
+            "min_pairwise_distance_m": dmin,
+            "intervention": float(roll.intervened[a, i].mean()) if a.any() else 0.0,
+            "fallback_steps": int(roll.fallback[a, i].sum()),
+            "first_fallback": roll.reasons[i],
+        })
+    q = out["quadrotors"]
+    out["all_landed"] = all(r["landed"] for r in q)
+    out["max_impact_speed_m_s"] = max((r["impact_speed_m_s"] for r in q if r["landed"]), default=float("nan"))
+    out["min_pairwise_distance_m"] = min(r["min_pairwise_distance_m"] for r in q)
+    pair_min = np.where(both, D, np.inf).min(axis=0)  # (N, N)
+    out["collisions"] = int(np.triu(pair_min < d_min, 1).sum())  # pairs that came closer than d_min
+    out["min_ground_barrier"] = min(r["min_ground_barrier"] for r in q)
+    out["duration_s"] = float(roll.t[-1])
+    cs = roll.control_step_time[np.isfinite(roll.control_step_time)]
+    out["control_step_ms_median"] = float(np.median(cs) * 1e3) if cs.size else float("nan")
+    return out

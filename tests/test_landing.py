@@ -1,0 +1,306 @@
+"""Landing experiment pieces (issue 7): symmetry with an invariant altitude, spectrum capping, split-conformal
+margins, the landing filter's robust rows (exact worst cases, gradients by finite differences), its
+fallbacks, the acceleration bound behind the ground inter-sample margin, and the episode metrics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from kcbf.backup.base import rollout
+from kcbf.backup.quadrotor import HoverPD
+from kcbf.bounds.conformal import ConformalMargin, calibrate_conformal, group_error
+from kcbf.controllers.quadrotor import LandingPD
+from kcbf.koopman.edmd import cap_spectrum
+from kcbf.safety.landing import RADII, LandingCBFFilter, max_acceleration
+from kcbf.sim.landing import hover_starts, landing_metrics, run_landing_episode
+from kcbf.systems.quadrotor import Quadrotor
+
+
+@pytest.fixture(scope="module")
+def world():
+    return Quadrotor(ground_effect=True)
+
+
+def _states(rng, B, z=(0.1, 1.5)):
+    x = np.zeros((B, 16))
+    x[:, 0:2] = rng.uniform(-0.5, 0.5, (B, 2))
+    x[:, 2] = rng.uniform(*z, B)
+    x[:, 3:6] = rng.uniform(-0.15, 0.15, (B, 3))
+    x[:, 6:9] = rng.uniform(-0.5, 0.5, (B, 3))
+    x[:, 9:12] = rng.uniform(-0.2, 0.2, (B, 3))
+    x[:, 12:16] = rng.uniform(460, 540, (B, 4))
+    return x
+
+
+# ---------------------------------------------------------------------------------------- symmetry, EDMD
+def test_position_xy_symmetry_carries_the_ground_effect_flow(world):
+    """Phi(x + (dx, dy, 0...)) = Phi(x) + (dx, dy, 0): the altitude is invariant under horizontal shifts."""
+    sym = world.symmetry("position_xy")
+    assert sym.components == (0, 1, 2) and 0 not in sym.distance_coords and 2 in sym.distance_coords
+    rng = np.random.default_rng(0)
+    x0 = _states(rng, 3, z=(0.06, 0.4))
+    x1 = x0.copy()
+    x1[:, :2] += rng.uniform(-1, 1, (3, 2))
+    backup = HoverPD(world, land_altitude=None)
+    with torch.no_grad():
+        t0 = rollout(world, backup, torch.from_numpy(x0), 1e-3, 0.01, 21).numpy()
+        t1 = rollout(world, backup, torch.from_numpy(x1), 1e-3, 0.01, 21).numpy()
+    carried = sym.apply(x1, sym.relative(t0)[:, None])[:, 0]
+    np.testing.assert_allclose(carried, t1[..., :3], atol=1e-9)
+
+
+def test_cap_spectrum_moves_only_the_large_eigenvalues():
+    rng = np.random.default_rng(1)
+    D = 6
+    V = rng.normal(size=(D, D))
+    lam = np.array([1.0, 1.7, 0.5, 0.9, -1.3, 0.2])
+    A = V @ np.diag(lam) @ np.linalg.inv(V)
+    A2, moved = cap_spectrum(A, 0.99)
+    assert moved == 2
+    ev = np.sort(np.abs(np.linalg.eigvals(A2)))
+    np.testing.assert_allclose(ev, np.sort([1.0, 0.99, 0.5, 0.9, 0.99, 0.2]), atol=1e-9)
+    A3, moved3 = cap_spectrum(A2, 1.0)
+    assert moved3 == 0 and np.allclose(A3, A2)
+    with pytest.raises(ValueError, match="spectral_cap"):
+        cap_spectrum(A, -1.0)
+
+
+# ---------------------------------------------------------------------------------------- conformal
+GROUPS = {"xy": [0, 1], "z_below": {"components": [2], "side": "below"},
+          "z_above": {"components": [2], "side": "above"}}
+REGIONS = [{"name": "low", "box": {2: [0.0, 0.5]}}, {"name": "rest", "box": {}}]
+
+
+def _synthetic(rng, M, K=10, bias=0.0):
+    """Windows whose truth is the 'prediction' (x0 repeated) plus noise growing with k."""
+    x0 = rng.uniform(0, 1, (M, 3))
+    scale = 1e-3 * (1 + np.arange(K + 1))[None, :, None] * (1 + x0[:, None, 2:3])
+    truth = x0[:, None, :] + scale * rng.standard_t(4, (M, K + 1, 3)) + bias
+    truth[:, 0] = x0
+    return x0, truth
+
+
+def _predict(x0, K=10):
+    return np.repeat(x0[:, None, :], K + 1, axis=1)
+
+
+def test_conformal_margins_cover_jointly_over_k_and_groups():
+    rng = np.random.default_rng(2)
+    x0, truth = _synthetic(rng, 3000)
+    m = calibrate_conformal(_predict, truth, np.arange(3000), GROUPS, REGIONS, level=0.9, seed=0)
+    assert m.kind == "split-conformal" and set(m.group_names) == set(GROUPS)
+    # fresh windows from the same distribution: joint coverage >= level (minus binomial noise)
+    x1, t1 = _synthetic(rng, 4000)
+    marg = m.evaluate_np(x1)  # (B, K+1, G)
+    pred = _predict(x1)
+    ok = np.ones(4000, dtype=bool)
+    for g, spec in GROUPS.items():
+        comps = spec if isinstance(spec, list) else spec["components"]
+        side = "both" if isinstance(spec, list) else spec["side"]
+        err = group_error(pred, t1, comps, side)
+        ok &= (err <= marg[..., m.group(g)] + 1e-15).all(axis=1)
+    cover = ok.mean()
+    assert cover >= 0.9 - 3 * math.sqrt(0.09 / 4000), cover
+    assert cover <= 0.97  # and not trivially wide
+    # per-region lookup; one-sided errors
+    assert m.region_of(np.array([[0.0, 0.0, 0.2], [0.0, 0.0, 0.9]])).tolist() == [0, 1]
+    e = group_error(np.array([[[0, 0, 1.0]]]), np.array([[[0, 0, 0.7]]]), [2], "below")
+    assert e[0, 0] == pytest.approx(0.3)
+    assert group_error(np.array([[[0, 0, 1.0]]]), np.array([[[0, 0, 0.7]]]), [2], "above")[0, 0] == 0.0
+
+
+def test_conformal_state_round_trip_and_uncovered_states():
+    rng = np.random.default_rng(3)
+    x0, truth = _synthetic(rng, 400)
+    regions = [{"name": "low", "box": {2: [0.0, 0.5]}}]
+    m = calibrate_conformal(_predict, truth, np.arange(400), GROUPS, regions, level=0.8)
+    m2 = ConformalMargin.from_state(m.state())
+    x = rng.uniform(0, 1, (50, 3))
+    np.testing.assert_array_equal(m.evaluate_np(x), m2.evaluate_np(x))
+    out = m.evaluate_np(np.array([[0.0, 0.0, 0.9]]))
+    assert np.isinf(out).all()  # in no region: never a finite radius
+    # too few calibration windows for the level: +inf, never an optimistic margin
+    few = calibrate_conformal(_predict, truth[:10], np.arange(10), GROUPS, regions, level=0.99)
+    assert np.isinf(few.q).all()
+    with pytest.raises(ValueError, match="side"):
+        ConformalMargin({"z": {"components": [0, 1], "side": "below"}}, regions, np.ones((1, 1, 3)), [1.0], [5],
+                        0.9)
+
+
+# ---------------------------------------------------------------------------------------- filter rows
+class _FixedPredictor:
+    """Predictions handed in by the test."""
+
+    kind = "fixed"
+    certificate = "none"
+
+    def __init__(self, xs, Q, radii, K, Ts=0.01):
+        self.xs, self.Q, self.radii, self.K, self.Ts = xs, Q, radii, K, Ts
+
+    def __call__(self, X):
+        i = [int(np.argmin(np.abs(self.xs[:, 0] - x).sum(1))) for x in X]  # the rows of the agents asked for
+        return self.xs[i], self.Q[i], {g: r[i].copy() for g, r in self.radii.items()}, np.ones(len(i), dtype=bool)
+
+
+def _filter(world, pred, N, ground=True):
+    return LandingCBFFilter(pred, Quadrotor(), HoverPD(Quadrotor()), N, alpha=2.0, d_min=0.15,
+                            ground={"z0": 0.04, "curvature": 5.0} if ground else None)
+
+
+def test_ground_rows_are_the_exact_worst_case_and_their_gradient(world):
+    rng = np.random.default_rng(4)
+    K = 3
+    pred = _FixedPredictor(None, None, None, K)
+    f = _filter(world, pred, 1)
+    P = np.c_[rng.uniform(-0.2, 0.2, (K + 1, 2)), rng.uniform(0.05, 0.4, K + 1)][None]
+    rz = rng.uniform(0, 0.01, (1, K + 1))
+    rxy = rng.uniform(0, 0.02, (1, K + 1))
+    Bm = rng.normal(size=(1, K + 1, 3, 4))
+    ub = rng.uniform(5, 9, (1, 4))
+    a, b, h = f.ground_rows(P, rz, rxy, Bm, ub)
+    # worst case over |dz| <= rz, ||dxy|| <= rxy: brute force on the boundary
+    ang = np.linspace(0, 2 * np.pi, 721)
+    for k in range(K + 1):
+        xy = P[0, k, :2] + rxy[0, k] * np.c_[np.cos(ang), np.sin(ang)]
+        brute = (P[0, k, 2] - rz[0, k]) - 0.04 - 5 * (xy**2).sum(1)
+        assert h[0, k] <= brute.min() + 1e-12  # never optimistic
+        assert h[0, k] == pytest.approx(brute.min(), abs=1e-6)  # the angle grid misses the worst point by ~1e-7
+
+    # gradient of the robust barrier w.r.t. the predicted position, times Bm
+    def hval(p, k):
+        r = np.hypot(p[0], p[1])
+        return p[2] - rz[0, k] - 0.04 - 5 * (r + rxy[0, k]) ** 2
+
+    for k in range(K + 1):
+        g = np.array([(hval(P[0, k] + d, k) - hval(P[0, k] - d, k)) / 2e-7 for d in 1e-7 * np.eye(3)])
+        np.testing.assert_allclose(a[0, k], g @ Bm[0, k], rtol=1e-5, atol=1e-8)
+        assert b[0, k] == pytest.approx(a[0, k] @ ub[0] - 2.0 * h[0, k])
+
+
+def test_pair_rows_are_never_optimistic(world):
+    rng = np.random.default_rng(5)
+    K = 2
+    f = _filter(world, _FixedPredictor(None, None, None, K), 3, ground=False)
+    P = rng.uniform(-0.4, 0.4, (3, K + 1, 3))
+    pr = {"xy": rng.uniform(0, 0.05, (3, K + 1)), "z_below": rng.uniform(0, 0.05, (3, K + 1)),
+          "z_above": rng.uniform(0, 0.05, (3, K + 1))}
+    Bm = rng.normal(size=(3, K + 1, 3, 4))
+    ub = rng.uniform(5, 9, (3, 4))
+    a, b, h = f.pair_rows(P, pr, Bm, ub, 0, [1, 2])
+    for j_i, j in enumerate([1, 2]):
+        for k in range(K + 1):
+            # sample the uncertainty sets: xy discs, z intervals
+            n = 4000
+            t = rng.uniform(0, 2 * np.pi, (2, n))
+            rr = np.sqrt(rng.uniform(0, 1, (2, n)))
+            pi = P[0, k, :2] + (pr["xy"][0, k] * rr[0])[:, None] * np.c_[np.cos(t[0]), np.sin(t[0])]
+            pj = P[j, k, :2] + (pr["xy"][j, k] * rr[1])[:, None] * np.c_[np.cos(t[1]), np.sin(t[1])]
+            zi = P[0, k, 2] + rng.uniform(-pr["z_below"][0, k], pr["z_above"][0, k], n)
+            zj = P[j, k, 2] + rng.uniform(-pr["z_below"][j, k], pr["z_above"][j, k], n)
+            sampled = ((pi - pj) ** 2).sum(1) + (zi - zj) ** 2 - 0.15**2
+            if h[j_i, k] >= 0:  # never optimistic: a certified pair is safe for every sampled truth
+                assert sampled.min() >= 0
+            rho = [np.hypot(pr["xy"][a, k], max(pr["z_below"][a, k], pr["z_above"][a, k])) for a in (0, j)]
+            d = P[0, k] - P[j, k]
+            assert h[j_i, k] == pytest.approx(d @ d - (0.15 + sum(rho)) ** 2)
+            np.testing.assert_allclose(a[j_i, k], 2 * d @ Bm[0, k])
+
+
+def test_filter_falls_back_when_the_backup_is_not_certified(world):
+    K = 5
+    x = hover_starts(world, [[0.0, 0.0, 0.5], [0.25, 0.0, 0.5]])
+    xs = np.repeat(x[:, None], K + 1, axis=1)
+    Q = np.repeat(np.repeat(np.eye(16)[None, None], K + 1, axis=1), 2, axis=0)
+    radii = {g: np.zeros((2, K + 1)) for g in RADII}
+    u0 = np.full((2, 4), 7.0)
+    f = _filter(world, _FixedPredictor(xs, Q, radii, K), 2)
+    U, infos = f(x, u0)
+    assert not any(i.fallback for i in infos)
+    # an infinite radius: fallback to pi(x) with the reason
+    radii_inf = {g: r.copy() for g, r in radii.items()}
+    radii_inf["z_below"][0, 3] = np.inf
+    f2 = _filter(world, _FixedPredictor(xs, Q, radii_inf, K), 2)
+    U2, infos2 = f2(x, u0)
+    assert infos2[0].fallback and "not certified" in infos2[0].reason
+    assert infos2[1].fallback and "neighbour 0" in infos2[1].reason
+    pi = HoverPD(Quadrotor())(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(U2, pi)
+    # a predicted backup below the pad: robust barrier < 0
+    xs_low = xs.copy()
+    xs_low[0, 2:, 2] = 0.03
+    f3 = _filter(world, _FixedPredictor(xs_low, Q, radii, K), 2)
+    _, infos3 = f3(x, u0)
+    assert infos3[0].fallback and "robust barrier" in infos3[0].reason
+    # inactive agents are passed through and are nobody's neighbour
+    U4, infos4 = f2(x, u0, active=np.array([False, True]))
+    assert infos4[0].status == "inactive" and not infos4[1].fallback
+    np.testing.assert_array_equal(U4[0], u0[0])
+    with pytest.raises(ValueError, match="expected"):
+        f(x[:1], u0)
+
+
+def test_max_acceleration_bounds_the_world(world):
+    """The ground barrier's inter-sample margin needs |dv/dt| <= a_max: full and zero voltage near the
+    ground, from the fastest rotor speeds of the data boxes."""
+    a_max = max_acceleration(world)
+    x = hover_starts(world, [[0.0, 0.0, 0.041], [0.0, 0.0, 0.5]])
+    x[:, 12:16] = 650.0
+    for V in (14.8, 0.5):
+        xt = torch.from_numpy(x)
+        for _ in range(200):
+            acc = world.world_xdot(xt, torch.full((2, 4), V, dtype=torch.float64))[:, 6:9]
+            assert float(acc.norm(dim=1).max()) <= a_max
+            xt = world.step(xt, torch.full((2, 4), V, dtype=torch.float64), 1e-3)
+            xt[:, 2] = torch.clamp(xt[:, 2], min=0.041)
+    assert 30 < a_max < 120
+
+
+def test_legacy_alone_hits_the_ground_fast_and_metrics_say_so(world):
+    """Scenario 1 without any ground barrier: the legacy lander's 2 m/s is the impact speed (> 0.9 m/s)."""
+    starts = hover_starts(world, [[0.1299, -0.075, 0.6], [0.0, 0.15, 0.9]])
+    roll = run_landing_episode(world, LandingPD(world), starts, duration=2.0)
+    m = landing_metrics(roll)
+    assert m["all_landed"] and m["max_impact_speed_m_s"] > 0.9
+    q = m["quadrotors"]
+    assert all(r["landing_time_s"] < 2.0 for r in q)
+    assert q[0]["landing_time_s"] < q[1]["landing_time_s"]  # the lower one first
+    assert m["collisions"] == 0 and m["min_pairwise_distance_m"] > 0.15
+    # the landed quadrotor stays where it touched down
+    i_land = int(round(q[0]["landing_time_s"] / 5e-3))
+    np.testing.assert_array_equal(roll.x[i_land, 0], roll.x[-1, 0])
+    with pytest.raises(ValueError, match="starts"):
+        hover_starts(world, [[0.0, 0.0]])
+
+
+# ---------------------------------------------------------------------------------------- data
+def test_numpy_rollout_is_the_torch_rollout(world):
+    from kcbf.data.landing import rollout_np
+
+    rng = np.random.default_rng(6)
+    x0 = _states(rng, 4, z=(0.06, 0.5))
+    backup = HoverPD(world, land_altitude=None)
+    with torch.no_grad():
+        ref = rollout(world, backup, torch.from_numpy(x0), 1e-3, 0.01, 11).numpy()
+    out = rollout_np(world, backup, x0, 1e-3, 0.01, 11)
+    np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)
+    with pytest.raises(ValueError, match="multiple"):
+        rollout_np(world, backup, x0, 3e-3, 0.01, 11)
+
+
+def test_on_policy_landing_data(world):
+    from kcbf.data.landing import collect_landing_data
+
+    backup = HoverPD(world, land_altitude=0.041)
+    ds = collect_landing_data(world, backup, 40, 21, 0.01, 1e-3, seed=3, n_runs=30, near_ground_share=0.5,
+                              jitter=0.0, progress=False, run_time=1.5)
+    assert ds.x.shape == (40, 21, 16) and ds.meta["source"].startswith("simulated, on-policy")
+    x0 = ds.x[:, 0]
+    assert (x0[:, 2] < 0.25).sum() == 20  # the near-ground share
+    assert (x0[:, 8] <= 0.3).all() and (x0[:, 2] >= 0.042 - 1e-12).all()
+    ended = ds.lengths < 21
+    for i in np.flatnonzero(ended):  # ends exactly at ground contact
+        assert ds.x[i, ds.lengths[i] - 1, 2] <= 0.041 < ds.x[i, ds.lengths[i] - 2, 2]
