@@ -10,7 +10,7 @@ TORCH_VERSION ?= 2.13.0
 TORCH_PIP_ARGS ?=
 RUN ?= runs/demo
 
-.PHONY: setup demo test test-all bench bench-swarm clean
+.PHONY: setup demo test test-all bench bench-swarm bench-landing landing clean
 
 setup: $(VENV)/.installed
 
@@ -36,6 +36,13 @@ bench: setup
 	$(BIN)/python -m pip install --quiet -e ".[bench]"
 	$(BIN)/python bench/table1.py
 	$(BIN)/python bench/bench_filter.py
+
+bench-landing: setup
+	$(BIN)/python bench/bench_landing.py
+
+landing: setup
+	$(BIN)/python train.py experiment=quadrotor_landing hydra.run.dir=runs/landing/train
+	$(BIN)/python eval.py experiment=quadrotor_landing checkpoint=runs/landing/train/controller.pt hydra.run.dir=runs/landing/eval
 
 bench-swarm: setup
 	$(BIN)/python bench/bench_swarm.py --agents 5 10 20 50

@@ -195,7 +195,8 @@ def load_controller(path: str | os.PathLike, system: str | None = None) -> Contr
         b = p["bound"]
         bound = ErrorBound(b["components"], make_symmetry(b["symmetry"]), b["anchors"], b["rel_future"],
                            b["gains"], b["jump"], b["gains_certified"], backup.certified_region,
-                           n_candidates=b["n_candidates"], ood_distance=b["ood_distance"], prop2=b.get("prop2"))
+                           n_candidates=b["n_candidates"], ood_distance=b["ood_distance"], prop2=b.get("prop2"),
+                           first_order=b.get("first_order"), groups=b.get("groups"))
         margin = ConformalMargin.from_state(p["margin"]) if p.get("margin") is not None else None
     except CheckpointError:
         raise

@@ -254,8 +254,8 @@ def _check_stability(cfg: DictConfig, model: KoopmanModel) -> dict:
             f"edmd.max_spectral_radius: the fitted A has rho(A') = {summ['spectral_radius_dynamic']:.6g} > "
             f"{float(mr):g} "
             f"(A' = A without the constant's eigenvalue 1); refusing to export an unstable model. Raise "
-            f"trainer.stability.weight or lower trainer.stability.target (learned dictionaries), or "
-            f"edmd.ridge")
+            f"trainer.stability.weight or lower trainer.stability.target (learned dictionaries), raise "
+            f"edmd.ridge, or set edmd.spectral_cap")
     return summ
 
 

@@ -94,6 +94,10 @@ def _windows(data: TrajectoryDataset, K: int, backup, ts: float):
     return w, idx[:, 0]
 
 
+def _container(node):
+    return None if node is None else OmegaConf.to_container(node, resolve=True)
+
+
 # ---- training ------------------------------------------------------------------------------------------
 def train_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
     """Fit the landing controller: model, sound bound (position, x and y carried by translation) and the
@@ -110,7 +114,9 @@ def train_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> di
     t_fit = time.perf_counter()
     bound = build_error_bound(model, data, backup, system.symmetry(str(cfg.bound.symmetry)), ts=ts,
                               n_candidates=int(cfg.bound.n_candidates), ood_margin=float(cfg.bound.ood_margin),
-                              max_anchors=cfg.bound.get("max_anchors"), seed=int(cfg.seed), prop2=False)
+                              max_anchors=cfg.bound.get("max_anchors"), seed=int(cfg.seed), prop2=False,
+                              first_order=_container(cfg.bound.get("first_order")),
+                              groups=_container(cfg.bound.get("groups")))
     t_bound = time.perf_counter()
     mc = cfg.margin
     cal = collect_data(cfg, system, backup, scale=float(mc.calibration_scale), seed_offset=7919)
@@ -118,7 +124,8 @@ def train_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> di
     margin = calibrate_conformal(lambda x: model.predict_np(x)[0], wc, tc,
                                  OmegaConf.to_container(mc.groups, resolve=True),
                                  OmegaConf.to_container(mc.regions, resolve=True), level=float(mc.level),
-                                 norm_quantile=float(mc.norm_quantile), seed=int(cfg.seed))
+                                 norm_quantile=float(mc.norm_quantile), seed=int(cfg.seed),
+                                 local_k=mc.get("local_k"), local_floor=float(mc.get("local_floor", 0.05)))
     t_margin = time.perf_counter()
     meta = {"data": data.meta, "n_trajectories": int(data.n_trajectories), "trained_at": time.time(),
             "model": getattr(model, "info", {})}
@@ -174,8 +181,12 @@ def descent_certification(ctrl: Controller, world, n: int = 600, seed: int = 123
     true = rollout_np(world, ctrl.backup, X, ctrl.ts, ctrl.Ts, K + 1)
     xs, _ = ctrl.model.predict_np(X)
     in_region = ctrl.backup.certified_region(torch.from_numpy(X)).numpy()
-    e, _ = ctrl.bound.evaluate_np(X, xs, in_region)
+    e, binfo = ctrl.bound.evaluate_np(X, xs, in_region)
+    parts = binfo.get("parts", {})
+    ez, exy = parts.get("z", e), parts.get("xy", e)
     err = np.linalg.norm(xs[..., :3] - true[..., :3], axis=-1)
+    err_z = np.abs(xs[..., 2] - true[..., 2])
+    err_xy = np.linalg.norm(xs[..., :2] - true[..., :2], axis=-1)
     hg = lambda z, r: z - g["z0"] - g["curvature"] * r**2  # noqa: E731
     safe = (hg(true[..., 2], np.hypot(true[..., 0], true[..., 1])) >= 0).all(axis=1)
     r_hat = np.hypot(xs[..., 0], xs[..., 1])
@@ -186,10 +197,12 @@ def descent_certification(ctrl: Controller, world, n: int = 600, seed: int = 123
         return (hg(xs[..., 2] - zb, r_hat + rxy) >= 0).all(axis=1)
 
     out = {"n_states": n, "truly_safe": int(safe.sum()),
-           "sound_coverage_joint": float((err <= e + 1e-12).all(axis=1).mean()),
+           "sound_coverage_joint": float(((err <= e + 1e-12) & (err_z <= ez + 1e-12)
+                                          & (err_xy <= exy + 1e-12)).all(axis=1).mean()),
            "sound_bound_median_m": {f"k{k}": float(np.median(e[:, k])) for k in (1, 10, 50, K)},
-           "sound_certified_share_of_safe": float(certified(e, e)[safe].mean()) if safe.any() else float("nan"),
-           "sound_certified_unsafe": int((certified(e, e) & ~safe).sum())}
+           "sound_bound_z_median_m": {f"k{k}": float(np.median(ez[:, k])) for k in (1, 10, 50, K)},
+           "sound_certified_share_of_safe": float(certified(ez, exy)[safe].mean()) if safe.any() else float("nan"),
+           "sound_certified_unsafe": int((certified(ez, exy) & ~safe).sum())}
     if ctrl.margin is not None:
         mm = ctrl.margin.evaluate_np(X)
         zb, rxy, za = (mm[..., ctrl.margin.group(k)] for k in ("z_below", "xy", "z_above"))
@@ -225,7 +238,7 @@ def make_landing_filter(cfg: DictConfig, ctrl: Controller, variant: int, n_agent
         pred = KoopmanPredictor(ctrl, str(fc.certificate))
     return LandingCBFFilter(pred, ctrl.system, ctrl.backup, n_agents, alpha=float(fc.alpha), d_min=float(sc.d_min),
                             ground=ground, buffer=float(fc.get("buffer", 0.01)),
-                            drift=str(fc.get("drift", "shift")), slack_cost=float(fc.slack_cost),
+                            drift=str(fc.get("drift", "flow")), slack_cost=float(fc.slack_cost),
                             slack_tol=float(fc.slack_tol),
                             backend=str(fc.backend))
 

@@ -175,10 +175,27 @@ def test_ground_rows_are_the_exact_worst_case_and_their_gradient(world):
         r = np.hypot(p[0], p[1])
         return p[2] - rz[0, k] - 0.04 - 5 * (r + rxy[0, k]) ** 2
 
+    D = rng.normal(size=(1, K + 1, 3))  # drift of the predicted positions
+    _, bD, _ = f.ground_rows(P, rz, rxy, Bm, ub, D)
     for k in range(K + 1):
         g = np.array([(hval(P[0, k] + d, k) - hval(P[0, k] - d, k)) / 2e-7 for d in 1e-7 * np.eye(3)])
         np.testing.assert_allclose(a[0, k], g @ Bm[0, k], rtol=1e-5, atol=1e-8)
         assert b[0, k] == pytest.approx(a[0, k] @ ub[0] - 2.0 * h[0, k])
+        # with drift: a u >= a pi - alpha h - dh/dt along the backup
+        assert bD[0, k] == pytest.approx(b[0, k] - g @ D[0, k], rel=1e-5, abs=1e-8)
+    # the "shift" drift is the predicted trajectory's own rate along k
+    xs = np.zeros((1, K + 1, 16))
+    xs[0, :, 2] = 0.5 - 0.3 * np.arange(K + 1) * 0.01
+    f.drift = "shift"
+    Dk = f._drift(xs, None, None, None)
+    np.testing.assert_allclose(Dk[0, :, 2], -0.3)
+    # "flow": Q_k f_pi(x) with the nominal vector field; an identity sensitivity gives f_pi's velocity rows
+    f.drift = "flow"
+    x = hover_starts(world, [[0.0, 0.0, 0.5]])
+    x[0, 6:9] = (0.1, -0.2, -0.3)
+    Qi = np.repeat(np.eye(16)[None, None], K + 1, axis=1)
+    np.testing.assert_allclose(f._drift(xs, Qi, x, np.full((1, 4), 7.0)), np.broadcast_to([0.1, -0.2, -0.3],
+                                                                                       (1, K + 1, 3)))
 
 
 def test_pair_rows_are_never_optimistic(world):
@@ -304,3 +321,114 @@ def test_on_policy_landing_data(world):
     ended = ds.lengths < 21
     for i in np.flatnonzero(ended):  # ends exactly at ground contact
         assert ds.x[i, ds.lengths[i] - 1, 2] <= 0.041 < ds.x[i, ds.lengths[i] - 2, 2]
+
+
+def test_clarabel_and_cvxpy_paths_give_the_same_input(world):
+    """Issue 4: both QP paths of the landing filter return the same input to 1e-6 (active constraints)."""
+    rng = np.random.default_rng(7)
+    K = 20
+    x = hover_starts(world, [[0.0, 0.0, 0.3], [0.15, 0.05, 0.5], [-0.1, 0.2, 0.8]])
+    t = np.arange(K + 1)[None, :, None]
+    xs = np.repeat(x[:, None], K + 1, axis=1)
+    xs[:, :, 2] -= 0.012 * t[..., 0]  # predicted backups sinking towards the pad and towards each other
+    xs[:, :, 0] -= 0.004 * t[..., 0] * np.sign(x[:, None, 0] + 1e-3)
+    Q = 1e-4 * rng.normal(size=(3, K + 1, 16, 16))
+    radii = {g: np.full((3, K + 1), 0.002) for g in RADII}
+    outs = {}
+    for backend in ("clarabel", "cvxpy"):
+        f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), Quadrotor(), HoverPD(Quadrotor()), 3, alpha=2.0,
+                             ground={"z0": 0.04, "curvature": 5.0}, backend=backend, drift="none")
+        outs[backend] = f(x, np.full((3, 4), 3.0))
+    (Ua, ia), (Ub, ib) = outs["clarabel"], outs["cvxpy"]
+    assert [i.fallback for i in ia] == [i.fallback for i in ib]
+    assert sum(i.n_active > 0 for i in ia if not i.fallback) >= 1  # the comparison means something
+    np.testing.assert_allclose(Ua, Ub, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------- first-order bound
+@pytest.fixture(scope="module")
+def small_landing_bound(world):
+    """A K = 10 model and bound with first-order terms on on-policy data (small)."""
+    from kcbf import pipeline
+    from kcbf.bounds.build import build_error_bound
+    from kcbf.config import load_config
+    from kcbf.data.landing import collect_landing_data
+
+    backup = HoverPD(world, land_altitude=0.041)
+    data = collect_landing_data(world, backup, 120, 16, 0.01, 1e-3, seed=5, n_runs=40, progress=False,
+                                run_time=2.0)
+    cfg = load_config(["progress=false", "logger=none", "experiment=quadrotor_landing", "horizon=10",
+                       "edmd.max_spectral_radius=null"])
+    model = pipeline.fit_model(cfg, world, data, backup=backup)
+    kw = dict(n_candidates=8, ood_margin=0.05, prop2=False, groups={"xy": [0, 1], "z": [2]})
+    sym = world.symmetry("position_xy")
+    b1 = build_error_bound(model, data, backup, sym, ts=1e-3, first_order={"anchors": 300, "pairs": 3}, **kw)
+    b0 = build_error_bound(model, data, backup, sym, ts=1e-3, **kw)
+    return model, backup, b0, b1
+
+
+def test_first_order_bound_covers_and_is_tighter(world, small_landing_bound):
+    from kcbf.data.landing import rollout_np
+
+    model, backup, b0, b1 = small_landing_bound
+    fo = b1.first_order
+    assert fo["S"].dtype == np.float32 and fo["S"].shape[1:] == (11, 3, 14) and (fo["M"] >= 0).all()
+    # hidden states: anchors moved by a little in the distance coordinates (x, y shifted freely)
+    rng = np.random.default_rng(8)
+    xa = b1.anchors[fo["index"][:60]]
+    x = xa + 0.003 * rng.normal(size=xa.shape) * np.r_[10, 10, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 300, 300, 300, 300]
+    x[:, 2] = np.maximum(x[:, 2], 0.045)
+    true = rollout_np(world, backup, x, 1e-3, 0.01, 11)
+    xs, _ = model.predict_np(x)
+    ok = np.ones(len(x), dtype=bool)
+    e1, i1 = b1.evaluate_np(x, xs, ok)
+    e0, i0 = b0.evaluate_np(x, xs, ok)
+    err = np.linalg.norm(xs[..., :3] - true[..., :3], axis=-1)
+    assert (err <= e1 + 1e-12).all()  # sound on these states (the remainder constant is an estimate)
+    assert (np.abs(xs[..., 2] - true[..., 2]) <= i1["parts"]["z"] + 1e-12).all()
+    assert (np.linalg.norm(xs[..., :2] - true[..., :2], axis=-1) <= i1["parts"]["xy"] + 1e-12).all()
+    assert (e1 <= e0 + 1e-12).all() and np.median(e1[:, -1]) < 0.7 * np.median(e0[:, -1])
+    assert (i1["parts"]["z"] <= e1 + 1e-15).all()
+    # at an anchor itself the first-order candidate is the model's exact error there
+    xa = b1.anchors[fo["index"][:5]]
+    xs_a, _ = model.predict_np(xa)
+    e_a, _ = b1.evaluate_np(xa, xs_a, np.ones(5, dtype=bool))
+    exact = np.linalg.norm(b1.symmetry.apply(xa, b1.rel_future[fo["index"][:5], None])[:, 0] - xs_a[..., :3], axis=-1)
+    np.testing.assert_allclose(e_a, exact, atol=1e-9)
+
+
+def test_first_order_bound_survives_the_checkpoint(world, small_landing_bound, tmp_path):
+    from kcbf.export import Controller, load_controller
+
+    model, backup, _, b1 = small_landing_bound
+    ctrl = Controller(world, backup, model, b1, 0.01, 1e-3)
+    ctrl2 = load_controller(ctrl.save(tmp_path / "c.pt"))
+    x = b1.anchors[:20] + 1e-3
+    xs, _ = model.predict_np(x)
+    ok = np.ones(20, dtype=bool)
+    (e, i), (e2, i2) = b1.evaluate_np(x, xs, ok), ctrl2.bound.evaluate_np(x, xs, ok)
+    np.testing.assert_array_equal(e, e2)
+    np.testing.assert_array_equal(i["parts"]["z"], i2["parts"]["z"])
+
+
+def test_locally_normalised_margins_follow_the_difficulty():
+    """Errors twice as large where x2 > 0.5: local margins there are larger, joint coverage still holds."""
+    rng = np.random.default_rng(9)
+
+    def make(M):
+        x0, truth = _synthetic(rng, M)
+        hard = x0[:, 1] > 0.5
+        truth[hard, 1:] = x0[hard, None, :] + 2 * (truth[hard, 1:] - x0[hard, None, :])
+        return x0, truth
+
+    x0, truth = make(4000)
+    regions = [{"name": "all", "box": {}}]
+    m = calibrate_conformal(_predict, truth, np.arange(4000), GROUPS, regions, level=0.9, local_k=16)
+    m2 = ConformalMargin.from_state(m.state())
+    x1, t1 = make(4000)
+    marg = m2.evaluate_np(x1)
+    hard = x1[:, 1] > 0.5
+    ratio = np.median(marg[hard, -1, 0]) / np.median(marg[~hard, -1, 0])
+    assert 1.5 < ratio < 2.6
+    err = group_error(_predict(x1), t1, [0, 1], "both")
+    assert (err <= marg[..., m.group("xy")]).all(axis=1).mean() >= 0.85

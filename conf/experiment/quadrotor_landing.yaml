@@ -20,13 +20,21 @@ edmd:
 bound:
   symmetry: position_xy  # output p; x, y carried by translation; z is not (ground effect)
   max_anchors: 10000    # ~24 MB of recorded futures in the checkpoint
+  groups: {xy: [0, 1], z: [2]}   # separate bounds for x, y and for z
+  first_order:           # true sensitivities at these anchors: first-order flow term (kcbf/bounds/build.py)
+    anchors: 1500        # ~25 MB (float32, 101 x 3 x 14 per anchor)
+    region: {2: [0.0, 0.25], 8: [-0.8, 0.3]}   # picked here first: the final descent
+    inflate: 1.5         # on the estimated remainder constant
+    pairs: 4             # nearest picked anchors per anchor in the remainder estimate
 filter:
   alpha: 2.0
   certificate: statistical   # sound | statistical (conformal margins) | none
   buffer: 0.01               # m, extra radius in the QP rows only (kcbf/safety/landing.py)
-  drift: shift               # drift term of the CBF condition: shift | flow | none (eq. 15 as printed)
+  drift: flow                # drift term of the CBF condition: flow | shift | none (eq. 15 as printed)
 margin:                  # split-conformal margins (kcbf/bounds/conformal.py): statistical, not certified
   norm_quantile: 0.99    # normaliser: this quantile of the k-step errors (per region, group, k)
+  local_k: 8             # locally normalised: margins scale with the errors at the 8 nearest calibration starts
+  local_floor: 0.05
   level: 0.95            # joint coverage over k = 0..K and the groups, per region
   calibration_scale: 1.0 # calibration trajectories per box, as a share of data.n_trajectories (fresh seed)
   groups:                # xy: horizontal error ball; z_below / z_above: how far the true z lies below / above

@@ -30,7 +30,8 @@ def absorbing_states(policy: BackupPolicy, ts: float):
 def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: BackupPolicy, symmetry: Symmetry,
                       ts: float, n_candidates: int = 8, ood_margin: float = 0.05,
                       lipschitz_box: tuple | None = None, max_anchors: int | None = None,
-                      seed: int = 0, prop2: bool = True) -> ErrorBound:
+                      seed: int = 0, prop2: bool = True, first_order: dict | None = None,
+                      groups: dict | None = None) -> ErrorBound:
     """Compute every offline constant of the bound.
 
     Args:
@@ -44,6 +45,10 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
             ~10^5 windows, 100 steps each.
         prop2: also store the constants of the paper's Proposition 2 (a diagnostic; it keeps every data
             state in the checkpoint).
+        first_order: None, or {"anchors": N1, "region": {coord: [lo, hi]}, "inflate": 1.5, "pairs": 4}: store
+            the true flow sensitivity at N1 anchors (those in `region` first) for the first-order flow term
+            (`first_order_terms`); needs a system/policy with an exact numpy sensitivity (the quadrotor).
+        groups: {name: indices into the bounded components} bounded separately, e.g. {"xy": [0, 1], "z": [2]}.
     """
     K, comps = model.K, symmetry.components
     windows, _ = data.windows(K, absorbing=absorbing_states(policy, ts))
@@ -71,9 +76,14 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
     else:
         gains, jump = res
 
+    fo = None
+    if first_order is not None:
+        fo = first_order_terms(policy, windows, rel, symmetry, gains[-1].numpy(), ts, data.Ts, K,
+                               seed=seed, **first_order)
     if not prop2:
         return ErrorBound(comps, symmetry, windows[:, 0], rel, gains, jump, certified, policy.certified_region,
-                          n_candidates=n_candidates, ood_distance=float(ood_margin))
+                          n_candidates=n_candidates, ood_distance=float(ood_margin), first_order=fo,
+                          groups=groups)
     # Proposition 2 constants (diagnostic)
     X, Xp = data.pairs()
     d = model.dictionary
@@ -95,4 +105,56 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
 
     # mu is weighted by the k = K gains, so the out-of-distribution threshold is in metres of bound
     return ErrorBound(comps, symmetry, windows[:, 0], rel, gains, jump, certified, policy.certified_region,
-                      n_candidates=n_candidates, ood_distance=float(ood_margin), prop2=p2)
+                      n_candidates=n_candidates, ood_distance=float(ood_margin), prop2=p2, first_order=fo,
+                      groups=groups)
+
+
+def first_order_terms(policy: BackupPolicy, windows: np.ndarray, rel: np.ndarray, symmetry: Symmetry,
+                      weights: np.ndarray, ts: float, Ts: float, K: int, anchors: int = 2000,
+                      region: dict | None = None, inflate: float = 1.5, pairs: int = 4, seed: int = 0,
+                      chunk: int = 200) -> dict:
+    """Constants of the first-order flow term of `ErrorBound` (its docstring).
+
+    Picks up to `anchors` windows (those whose start lies in the box `region` first, then at random), stores
+    S = dPhi_k[components]/dx[distance coords] at their starts (float32; exact derivative of the recorded
+    zero-order-hold map, `kcbf.bounds.sensitivity.backup_flow_sensitivity`), and estimates the remainder
+    constant M_k = inflate * max over pairs of nearby picked anchors (a, b) of
+    2 ||rel_b,k - rel_a,k - S_a,k delta|| / (sum_j w_j |delta_j|)^2 (an estimate, like estimated gains).
+
+    Returns {"index", "S", "M", "weights"} for `ErrorBound(first_order=...)`.
+    """
+    from scipy.spatial import cKDTree
+
+    from kcbf.bounds.sensitivity import backup_flow_sensitivity
+
+    if not hasattr(policy, "pi_and_jacobian_np"):
+        raise ValueError("bound.first_order: needs a backup policy with an exact numpy sensitivity "
+                         "(pi_and_jacobian_np, e.g. hover_pd)")
+    rng = np.random.default_rng(seed)
+    starts = windows[:, 0]
+    inside = np.ones(starts.shape[0], dtype=bool)
+    for c, (lo, hi) in (region or {}).items():
+        inside &= (starts[:, int(c)] >= float(lo)) & (starts[:, int(c)] <= float(hi))
+    first = rng.permutation(np.flatnonzero(inside))
+    rest = rng.permutation(np.flatnonzero(~inside))
+    index = np.sort(np.concatenate([first, rest])[: int(anchors)])
+    comps, dc = list(symmetry.components), list(symmetry.distance_coords)
+    S = np.empty((index.size, K + 1, len(comps), len(dc)), dtype=np.float32)
+    for s0 in range(0, index.size, chunk):
+        sel = index[s0:s0 + chunk]
+        _, Sf = backup_flow_sensitivity(policy.system, policy, starts[sel], ts, Ts, K, scheme="rk4")
+        S[s0:s0 + sel.size] = Sf[:, :, comps][..., dc]
+    w = np.where(weights > 0, weights, 1e-12)
+    xa = starts[index][:, dc]
+    tree = cKDTree(xa * w)
+    _, nb = tree.query(xa * w, k=min(pairs + 1, index.size))
+    M = np.zeros(K + 1)
+    for col in range(1, nb.shape[1]):
+        b = nb[:, col]
+        delta = xa[b] - xa  # (N1, c)
+        lin = np.einsum("nkpq,nq->nkp", S.astype(np.float64), delta)
+        r = np.linalg.norm(rel[index[b]] - rel[index] - lin, axis=-1)  # (N1, K+1)
+        dw = np.abs(delta) @ w
+        ok = dw > 0
+        M = np.maximum(M, (2 * r[ok] / (dw[ok, None] ** 2)).max(axis=0))
+    return {"index": index, "S": S, "M": float(inflate) * M, "weights": w}

@@ -44,7 +44,7 @@ class ConformalMargin:
 
     kind = "split-conformal"
 
-    def __init__(self, groups: dict, regions: list, sigma, q, n_cal, level: float):
+    def __init__(self, groups: dict, regions: list, sigma, q, n_cal, level: float, local: dict | None = None):
         self.groups, self.sides = {}, {}
         for k, v in groups.items():
             spec = dict(v) if isinstance(v, dict) else {"components": v, "side": "both"}
@@ -68,6 +68,16 @@ class ConformalMargin:
         self.K = self.sigma.shape[2] - 1
         self.margins = self.q[:, None, None] * self.sigma  # (R, G, K+1)
         self.margins[~np.isfinite(self.margins)] = np.inf
+        # locally normalised margins: a difficulty d(x) from the k nearest fit-half windows of the region
+        self.local = None
+        if local is not None:
+            from scipy.spatial import cKDTree
+
+            lc = {"scale": np.asarray(local["scale"], dtype=np.float64), "k": int(local["k"]),
+                  "floor": float(local["floor"]), "states": [np.asarray(a, dtype=np.float64) for a in local["states"]],
+                  "scores": [np.asarray(a, dtype=np.float64) for a in local["scores"]]}
+            lc["trees"] = [cKDTree(a / lc["scale"]) if a.shape[0] else None for a in lc["states"]]
+            self.local = lc
 
     def region_of(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> (B,) region index, -1 where no region matches."""
@@ -79,12 +89,33 @@ class ConformalMargin:
             out[inside] = r
         return out
 
+    def difficulty(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """(B, n), region indices (B,) -> d(x) (B,): mean fit-half score of the k nearest calibration starts
+        of the region (scaled coordinates), at least `floor`; 1 without local normalisation."""
+        d = np.ones(x.shape[0])
+        if self.local is None:
+            return d
+        lc = self.local
+        for reg in np.unique(r[r >= 0]):
+            tree = lc["trees"][reg]
+            m = r == reg
+            if tree is None:
+                d[m] = np.inf
+                continue
+            kk = min(lc["k"], lc["states"][reg].shape[0])
+            _, nb = tree.query(x[m] / lc["scale"], k=kk)
+            nb = np.asarray(nb).reshape(int(m.sum()), -1)
+            d[m] = np.maximum(lc["scores"][reg][nb].mean(axis=1), lc["floor"])
+        return d
+
     def evaluate_np(self, x: np.ndarray) -> np.ndarray:
         """x (B, n) -> margins (B, K+1, G) (+inf outside every region)."""
         r = self.region_of(x)
         out = np.full((x.shape[0], self.K + 1, len(self.groups)), np.inf)
         ok = r >= 0
         out[ok] = np.transpose(self.margins[r[ok]], (0, 2, 1))
+        if self.local is not None and ok.any():
+            out[ok] *= self.difficulty(x[ok], r[ok])[:, None, None]
         return out
 
     def group(self, name: str) -> int:
@@ -101,8 +132,14 @@ class ConformalMargin:
                             for r, reg in enumerate(self.regions)}}
 
     def state(self) -> dict:
-        return {"kind": self.kind, "groups": {k: {"components": list(v), "side": self.sides[k]}
-                                              for k, v in self.groups.items()},
+        out_local = None
+        if self.local is not None:
+            lc = self.local
+            out_local = {"scale": torch.from_numpy(lc["scale"]), "k": lc["k"], "floor": lc["floor"],
+                         "states": [torch.from_numpy(a) for a in lc["states"]],
+                         "scores": [torch.from_numpy(a) for a in lc["scores"]]}
+        return {"kind": self.kind, "local": out_local,
+                "groups": {k: {"components": list(v), "side": self.sides[k]} for k, v in self.groups.items()},
                 "regions": [{"name": r["name"], "box": {str(c): list(b) for c, b in r["box"].items()}}
                             for r in self.regions],
                 "sigma": torch.from_numpy(self.sigma), "q": torch.from_numpy(self.q),
@@ -112,13 +149,18 @@ class ConformalMargin:
     def from_state(cls, s: dict) -> ConformalMargin:
         if s.get("kind") != cls.kind:
             raise ValueError(f"margin: unknown kind {s.get('kind')!r}")
+        local = s.get("local")
+        if local is not None:
+            local = {"scale": np.asarray(local["scale"]), "k": local["k"], "floor": local["floor"],
+                     "states": [np.asarray(a) for a in local["states"]],
+                     "scores": [np.asarray(a) for a in local["scores"]]}
         return cls(s["groups"], s["regions"], np.asarray(s["sigma"]), np.asarray(s["q"]), np.asarray(s["n_cal"]),
-                   s["level"])
+                   s["level"], local=local)
 
 
 def calibrate_conformal(predict, windows: np.ndarray, traj_index: np.ndarray, groups: dict, regions: list,
                         level: float = 0.99, norm_quantile: float = 0.99, floor: float = 2e-4,
-                        seed: int = 0) -> ConformalMargin:
+                        seed: int = 0, local_k: int | None = None, local_floor: float = 0.05) -> ConformalMargin:
     """Calibrate `ConformalMargin` on held-out windows.
 
     Args:
@@ -130,6 +172,11 @@ def calibrate_conformal(predict, windows: np.ndarray, traj_index: np.ndarray, gr
         norm_quantile: quantile of the errors used as normaliser.
         floor: smallest normaliser (m). One-sided errors are often exactly 0; a tiny floor would let one
             window's 0.1 mm decide q for every group.
+        local_k: None, or k for locally normalised margins: the score of a second-half window is divided by
+            d(x) = the mean first-half score of its k nearest first-half starts (coordinates scaled by their
+            spread), and the margin at x is q d(x) sigma. Still split conformal (d uses the first half only),
+            with margins that shrink where the model is accurate (a hovering quadrotor) and grow where it is
+            not. local_floor: smallest d.
     """
     if not 0 < level < 1:
         raise ValueError(f"margin.level: must be in (0, 1), got {level}")
@@ -142,6 +189,9 @@ def calibrate_conformal(predict, windows: np.ndarray, traj_index: np.ndarray, gr
     sigma = np.full((len(regions), len(groups), K1), np.inf)
     q = np.full(len(regions), np.inf)
     n_cal = np.zeros(len(regions), dtype=np.int64)
+    scale = np.maximum(windows[:, 0].std(axis=0), 1e-9)
+    loc_states = [np.zeros((0, windows.shape[2])) for _ in regions]
+    loc_scores = [np.zeros(0) for _ in regions]
     for r in range(len(regions)):
         idx = np.flatnonzero(reg == r)
         if idx.size == 0:
@@ -160,11 +210,23 @@ def calibrate_conformal(predict, windows: np.ndarray, traj_index: np.ndarray, gr
         s = np.maximum(np.quantile(err[:half], norm_quantile, axis=0), floor)  # (G, K+1)
         sigma[r] = s
         scores = (err[half:] / s).max(axis=(1, 2))
+        if local_k is not None:
+            from scipy.spatial import cKDTree
+
+            first = windows[idx[:half], 0]
+            first_scores = (err[:half] / s).max(axis=(1, 2))
+            kk = min(int(local_k), half)
+            _, nb = cKDTree(first / scale).query(windows[idx[half:], 0] / scale, k=kk)
+            nb = np.asarray(nb).reshape(scores.size, -1)
+            scores = scores / np.maximum(first_scores[nb].mean(axis=1), local_floor)
+            loc_states[r], loc_scores[r] = first, first_scores
         n = scores.size
         rank = math.ceil((n + 1) * level)
         n_cal[r] = n
         q[r] = np.sort(scores)[rank - 1] if rank <= n else np.inf
-    return ConformalMargin(groups, regions, sigma, q, n_cal, level)
+    local = None if local_k is None else {"scale": scale, "k": int(local_k), "floor": float(local_floor),
+                                          "states": loc_states, "scores": loc_scores}
+    return ConformalMargin(groups, regions, sigma, q, n_cal, level, local=local)
 
 
 def group_error(pred: np.ndarray, true: np.ndarray, components, side: str = "both") -> np.ndarray:

@@ -18,6 +18,20 @@ discontinuity of the sampled flow. Every anchor gives a valid bound, so the mini
 is valid too. Outside the policy's certified region the bound is +inf (the filter then cannot certify and
 falls back to the backup).
 
+First-order flow term (optional, `first_order`). For anchors that also store the TRUE sensitivity
+S_a,k = dPhi_k/dx at x_a (distance coordinates only, from the simulator's variational equation), the first
+bracket is S_a,k delta + R_k with delta = x - x_a' and ||R_k|| <= M_k / 2 (sum_j w_j |delta_j|)^2, so
+
+    ||Xi_k(x)|| <= || g Phi_k(x_d) + S_a,k delta - x_hat_k(x) || + M_k / 2 (sum_j w_j |delta_j|)^2,
+
+the linear part computed exactly and only the second-order remainder bounded (M_k estimated from pairs of
+nearby anchors and flagged like estimated gains; w the k = K flow gains, so the distance is in metres). Both
+kinds of candidates give valid bounds; the minimum is taken over all of them.
+
+Groups (optional, `groups`): the same minimum with the model terms restricted to a subset of the components
+(e.g. z alone and x, y alone), each also capped by the whole-output bound; `evaluate` then returns them in
+info["parts"].
+
 `prop2` evaluates the paper's bound with the corrected residual sum, for comparison:
     ||C_h A^k|| L mu + eps_max sum_{i=0}^{k-1} ||C_h A^i|| + sum_j G_kj |x_j - x_d,j|,
 with mu the full-state distance to the nearest data point, L a certified Lipschitz constant of phi on the
@@ -49,10 +63,14 @@ class ErrorBound:
         ood_distance: weighted distance (metres of bound at k = K) above which a state is flagged as far
             from the data.
         prop2: optional dict with norms (K+1,), L, eps_max, data (M, n), gains_full (K+1, n), jump.
+        first_order: optional dict with index (N1,) anchors that have sensitivities, S (N1, K+1, p, c)
+            (float32), M (K+1,) remainder constants, weights (c,) of the remainder's distance.
+        groups: optional {name: indices into components} bounded separately (info["parts"]).
     """
 
     def __init__(self, components, symmetry, anchors, rel_future, gains, jump, gains_certified: bool,
-                 region_fn, n_candidates: int = 8, ood_distance: float = math.inf, prop2: dict | None = None):
+                 region_fn, n_candidates: int = 8, ood_distance: float = math.inf, prop2: dict | None = None,
+                 first_order: dict | None = None, groups: dict | None = None):
         self.components = tuple(int(c) for c in components)
         self.symmetry = symmetry
         self.anchors = _np(anchors)
@@ -75,6 +93,19 @@ class ErrorBound:
         self.weights = w
         self._tree = cKDTree(self._embed(self.anchors)) if self.dcoords else None
         self._full_tree = None
+        # output groups bounded separately (indices into `components`), e.g. {"xy": [0, 1], "z": [2]}
+        self.groups = {str(g): [int(i) for i in v] for g, v in (groups or {}).items()}
+        self.first_order = None
+        if first_order is not None:
+            fo = {k: (_np(v) if k != "S" else np.asarray(v.numpy() if isinstance(v, torch.Tensor) else v,
+                                                           dtype=np.float32)) for k, v in first_order.items()}
+            fo["index"] = fo["index"].astype(np.int64)
+            if fo["S"].shape != (fo["index"].size, self.K + 1, len(self.components), len(self.dcoords)):
+                raise ValueError(f"bound.first_order: sensitivities of shape {fo['S'].shape} do not match "
+                                 f"{fo['index'].size} anchors x {self.K + 1} steps x {len(self.components)} x "
+                                 f"{len(self.dcoords)}")
+            self.first_order = fo
+            self._fo_tree = cKDTree(self._embed(self.anchors[fo["index"]]))
 
     # ---- nearest-anchor search -------------------------------------------------------------------------
     def _embed(self, x: np.ndarray) -> np.ndarray:
@@ -127,21 +158,73 @@ class ErrorBound:
             e = np.full((B, self.K + 1), np.inf)
             mu = np.full(B, np.inf)
             nearest = np.full(B, -1, dtype=np.int64)
+            parts = {g: np.full((B, self.K + 1), np.inf) for g in self.groups}
             if ok.any():
                 e_ok, info_ok = self.evaluate_np(x[ok], xs[ok], in_region[ok])
                 e[ok], mu[ok], nearest[ok] = e_ok, info_ok["mu"], info_ok["nearest"]
-            return e, {"mu": mu, "nearest": nearest, "in_region": in_region, "far_from_data": mu > self.ood_distance}
+                for g in parts:
+                    parts[g][ok] = info_ok["parts"][g]
+            info = {"mu": mu, "nearest": nearest, "in_region": in_region, "far_from_data": mu > self.ood_distance}
+            if self.groups:
+                info["parts"] = parts
+            return e, info
         idx = self._candidates(x)  # (B, C)
         carried = self.symmetry.apply(x, self.rel_future[idx])  # (B, C, K+1, p)
         diff = carried - xs[:, None, :, self.components]
         model_term = np.sqrt(np.einsum("bckp,bckp->bck", diff, diff))
         dist = self._coord_distance(x, self.anchors[idx])  # (B, C, c)
-        total = model_term + dist @ self.gains.T + self.jump
+        flow0 = dist @ self.gains.T + self.jump  # (B, C, K+1)
+        total = model_term + flow0
         total[np.isnan(total)] = np.inf
         e = total.min(axis=1)
         mu = (dist @ self.weights).min(axis=1) if self.dcoords else np.zeros(B)
         info = {"mu": mu, "nearest": idx[:, 0], "in_region": in_region, "far_from_data": mu > self.ood_distance}
+        fo = self._first_order_terms(x, xs) if self.first_order is not None else None
+        if fo is not None:
+            e = np.minimum(e, fo["total"])
+        if self.groups:
+            parts = {}
+            for g, cols in self.groups.items():
+                mt = np.sqrt(np.einsum("bckp,bckp->bck", diff[..., cols], diff[..., cols]))
+                tg = mt + flow0
+                tg[np.isnan(tg)] = np.inf
+                eg = tg.min(axis=1)
+                if fo is not None:
+                    eg = np.minimum(eg, fo["parts"][g])
+                parts[g] = np.minimum(eg, e)  # a bound on the whole output bounds every part
+            info["parts"] = parts
         return e, info
+
+    def _first_order_terms(self, x: np.ndarray, xs: np.ndarray) -> dict:
+        """Candidates with a stored true sensitivity S (first-order flow term, the class docstring):
+        || g Phi_k(x_a) + S_a,k delta - x_hat_k(x) || + M_k / 2 (sum_j w_j |delta_j|)^2, delta = (x - x_a) in
+        the distance coordinates. Returns {"total": (B, K+1), "parts": {group: (B, K+1)}}."""
+        fo = self.first_order
+        C1 = int(min(self.n_candidates, fo["index"].size))
+        _, j = self._fo_tree.query(self._embed(x), k=C1)
+        j = np.asarray(j, dtype=np.int64).reshape(x.shape[0], -1)
+        j = np.where(j < fo["index"].size, j, j[:, :1] % fo["index"].size)
+        idx = fo["index"][j]  # (B, C1) anchor indices
+        xa = self.anchors[idx]
+        delta = x[:, None, self.dcoords] - xa[..., self.dcoords]  # (B, C1, c), signed
+        P = self.periods
+        if (P > 0).any():
+            Ps = np.where(P > 0, P, 1.0)
+            delta = np.where(P > 0, delta - Ps * np.floor(delta / Ps + 0.5), delta)
+        carried = self.symmetry.apply(x, self.rel_future[idx])  # (B, C1, K+1, p)
+        lin = np.einsum("bckpc_,bcc_->bckp".replace("c_", "q").replace("bckpq", "bckpq"),
+                        fo["S"][j].astype(np.float64), delta) if False else             np.einsum("bckpq,bcq->bckp", fo["S"][j].astype(np.float64), delta)
+        diff = carried + lin - xs[:, None, :, self.components]
+        dw = np.abs(delta) @ fo["weights"]  # (B, C1) metres
+        rem = 0.5 * fo["M"][None, None, :] * (dw**2)[:, :, None]  # (B, C1, K+1)
+        total = np.sqrt(np.einsum("bckp,bckp->bck", diff, diff)) + rem
+        total[np.isnan(total)] = np.inf
+        out = {"total": total.min(axis=1), "parts": {}}
+        for g, cols in self.groups.items():
+            tg = np.sqrt(np.einsum("bckp,bckp->bck", diff[..., cols], diff[..., cols])) + rem
+            tg[np.isnan(tg)] = np.inf
+            out["parts"][g] = tg.min(axis=1)
+        return out
 
     def prop2(self, x: torch.Tensor) -> torch.Tensor:
         """The paper's Proposition 2 (corrected sum) at x: (B, n) -> (B, K+1)."""
@@ -169,6 +252,10 @@ class ErrorBound:
                "ood_distance": self.ood_distance}
         if self.prop2_data is not None:
             out["prop2"] = {k: (t(v) if isinstance(v, np.ndarray) else v) for k, v in self.prop2_data.items()}
+        if self.groups:
+            out["groups"] = {g: list(v) for g, v in self.groups.items()}
+        if self.first_order is not None:
+            out["first_order"] = {k: t(v) for k, v in self.first_order.items()}
         return out
 
 

@@ -88,8 +88,10 @@ class KoopmanPredictor:
         in_region = ctrl.backup.certified_region(torch.from_numpy(X)).numpy()
         ok = in_region & np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
         if self.certificate == "sound":
-            e, _ = ctrl.bound.evaluate_np(X, xs, in_region)
-            radii = {g: e for g in RADII}
+            e, info = ctrl.bound.evaluate_np(X, xs, in_region)
+            parts = info.get("parts", {})
+            ez, exy = parts.get("z", e), parts.get("xy", e)
+            radii = {"xy": exy, "z_below": ez, "z_above": ez}
         elif self.certificate == "statistical":
             m = ctrl.margin.evaluate_np(X)
             radii = {g: m[..., ctrl.margin.group(g)] for g in RADII}
@@ -145,10 +147,11 @@ class LandingCBFFilter:
         buffer: extra radius (m) at k = K, growing linearly from 0 at k = 0, in the QP's rows only, not in
             the certificate check: the QP keeps the prediction this much inside the certified set, so that the small jumps of the radii from one
             control step to the next (region changes, a new nearest anchor) do not lose the certificate.
-        drift: the drift term d/dt h(x_hat_k) at u = pi(x) (module docstring): "shift" takes the rate of
-            the predicted trajectory along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts) (equal to Q_k f_pi(x) for
-            an exact flow; for a learned model the more accurate of the two: it needs no derivative of the
-            lift), "flow" computes Q_k f_pi(x) with the nominal f, "none" drops it (eq. 15 as printed).
+        drift: the drift term d/dt h(x_hat_k) at u = pi(x) (module docstring): "flow" computes Q_k f_pi(x)
+            with the nominal f, the exact rate of the model's own prediction (measured along a descent: it and
+            the input term give the one-step change of x_hat_k to ~1%); "shift" the predicted trajectory's rate
+            along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned model
+            (off by up to 2x, often in sign, in the same measurement); "none" drops it (eq. 15 as printed).
         slack_cost, slack_tol, backend, deadline: as in `RobustCBFFilter`.
 
     Call: ``U, infos = filt(X, U0, active)`` with X (N, n), U0 (N, m) and active (N,) bool; inactive agents
@@ -158,7 +161,7 @@ class LandingCBFFilter:
 
     def __init__(self, predictor, system, backup, n_agents: int, alpha: float = 1.0, d_min: float = 0.15,
                  ground: dict | None = None, pair_margin: float | str = "auto",
-                 ground_margin: float | str = "auto", buffer: float = 0.01, drift: str = "shift",
+                 ground_margin: float | str = "auto", buffer: float = 0.01, drift: str = "flow",
                  slack_cost: float = 1e6,
                  slack_tol: float = 1e-6, backend: str = "clarabel", deadline: float | None = None):
         check_filter_args(alpha, "warn")
