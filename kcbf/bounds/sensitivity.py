@@ -410,31 +410,17 @@ def continuous_flow_sensitivity(system: Quadrotor, policy, x0: np.ndarray, Ts: f
     B = x0.shape[0]
     stage = _ContinuousStage(system, policy, B)
     h = Ts / substeps
-    a, b = 0.5 * h, h / 6.0
     # state and tangent side by side, Z = [x | S] (B, 16, 17): one array operation updates both
     Z = np.empty((B, 16, 17))
     Z[:, :, 0] = x0
     Z[:, :, 1:] = np.eye(16)
-    Y, k1, k2, k3, k4 = (np.empty_like(Z) for _ in range(5))
+    rk4 = _RK4Stacked(stage, Z.shape)
+    k1 = np.empty_like(Z)
     out = np.empty((B, K + 1, 16, 17))
     out[:, 0] = Z
     for k in range(K):
         for _ in range(substeps):
             stage(Z, k1)
-            np.multiply(k1, a, out=Y)
-            Y += Z
-            stage(Y, k2)
-            np.multiply(k2, a, out=Y)
-            Y += Z
-            stage(Y, k3)
-            np.multiply(k3, h, out=Y)
-            Y += Z
-            stage(Y, k4)
-            k2 += k3  # Z + (h/6) (k1 + 2 (k2 + k3) + k4)
-            k2 *= 2.0
-            k2 += k1
-            k2 += k4
-            k2 *= b
-            Z += k2
+            rk4(Z, h, k1, Z)
         out[:, k + 1] = Z
     return np.ascontiguousarray(out[..., 0]), np.ascontiguousarray(out[..., 1:])

@@ -133,6 +133,16 @@ def _as_tangent(a, rows: int, name: str, B: int, cols: int | None = None) -> np.
 
 
 # ------------------------------------------------------------------------------------------------ field
+def _checked_state_input(system, x, u):
+    """Constants of `system` and the validated states (B, 16) and inputs (B, 4) or None."""
+    c = _consts(system)
+    x = _as_batch(x, (16,), "x")
+    B = x.shape[0]
+    if u is not None:
+        u = _as_batch(u, (4,), "u", B)
+    return c, x, u, B
+
+
 def _gamma(c: _Consts, z: np.ndarray) -> np.ndarray:
     """gamma(max(z, zmin)) with the operation order of `Quadrotor.ground_effect_gain`. (B,) -> (B,)."""
     z = np.maximum(z, c.zmin)
@@ -228,11 +238,7 @@ def rates_np(system: Quadrotor, x: np.ndarray, u: np.ndarray | None = None,
     Raises:
         ValueError: not a Quadrotor, wrong shapes or dtypes, non-finite entries.
     """
-    c = _consts(system)
-    x = _as_batch(x, (16,), "x")
-    B = x.shape[0]
-    if u is not None:
-        u = _as_batch(u, (4,), "u", B)
+    c, x, u, B = _checked_state_input(system, x, u)
     if extra is not None:
         extra = _as_batch(extra, (), "extra", B)
     return _rates(c, x, u, extra)
@@ -374,11 +380,7 @@ def rates_and_tangent_np(system: Quadrotor, x: np.ndarray, u: np.ndarray | None,
     Raises:
         ValueError: not a Quadrotor, wrong shapes or dtypes, non-finite entries.
     """
-    c = _consts(system)
-    x = _as_batch(x, (16,), "x")
-    B = x.shape[0]
-    if u is not None:
-        u = _as_batch(u, (4,), "u", B)
+    c, x, u, B = _checked_state_input(system, x, u)
     dx = _as_tangent(dx, 16, "dx", B)
     if du is not None:
         du = _as_tangent(du, 4, "du", B, dx.shape[2])
