@@ -43,6 +43,7 @@ PAIRED.update({("system", "quadrotor"): _quad("system"), ("backup", "hover_pd"):
                ("dictionary", "quadrotor47"): _quad("dictionary"),
                ("dictionary", "quadrotor51"): _quad("dictionary", system="quadrotor_ground_effect")})
 PAIRED[("scenario", "landing")] = ["experiment=quadrotor_landing"]
+PAIRED[("scenario", "quadrotor_swap")] = ["experiment=quadrotor_landing"]
 for _o in _options("data"):
     _d = OmegaConf.load(CONF_DIR / "data" / f"{_o}.yaml")
     if _d.get("system") is not None:  # recorded logs hold at most 100 samples: a shorter horizon
@@ -62,10 +63,14 @@ def test_every_option_composes_and_builds(group, option):
     assert d.n == system.n
     system.symmetry(str(cfg.bound.symmetry))
     if pipeline_landing.is_landing(cfg):  # quadrotors landing: hovering starts, variants 1-3
+        import torch
+
+        from kcbf.controllers.quadrotor import LandingPD
         from kcbf.sim.landing import hover_starts
 
-        assert hover_starts(system, OmegaConf.to_container(cfg.scenario.starts)).shape == (3, 16)
-        assert pipeline_landing._variants(cfg) == [1, 2, 3]
+        starts = hover_starts(system, OmegaConf.to_container(cfg.scenario.starts))
+        assert starts.shape[1] == 16 and set(pipeline_landing._variants(cfg)) <= {1, 2, 3}
+        LandingPD(system, **OmegaConf.to_container(cfg.scenario.legacy)).policy(torch.from_numpy(starts))
         return
     if system.name != "dubins":  # the smooth test systems are train-only (no filter scenario)
         return

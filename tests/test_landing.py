@@ -432,3 +432,13 @@ def test_locally_normalised_margins_follow_the_difficulty():
     assert 1.5 < ratio < 2.6
     err = group_error(_predict(x1), t1, [0, 1], "both")
     assert (err <= marg[..., m.group("xy")]).all(axis=1).mean() >= 0.85
+
+
+def test_legacy_with_one_target_per_agent(world):
+    """The swap's lander: each quadrotor tracks its own target; hovering at it asks for the hover input."""
+    lp = LandingPD(world, target_position=[[0.6, 0.0, 1.0], [-0.6, 0.0, 1.0]], target_velocity=[0.0, 0.0, 0.0])
+    x = hover_starts(world, [[0.6, 0.0, 1.0], [-0.6, 0.0, 1.0]])
+    u = lp.policy(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(u, 7.58648, atol=1e-12)
+    with pytest.raises(ValueError, match="per-agent targets"):
+        lp.policy(torch.from_numpy(np.repeat(x[:1], 3, axis=0)))

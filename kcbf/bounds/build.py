@@ -64,7 +64,8 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
     estimate: dict = {}
 
     def estimated(coords) -> torch.Tensor:
-        # one autograd pass over all coordinates serves both the bound and the Prop. 2 diagnostic
+        # one sensitivity pass (autograd, or the exact numpy variational equation for the quadrotor) over all
+        # coordinates serves both the bound and the Prop. 2 diagnostic
         if "full" not in estimate:
             estimate["full"] = estimate_flow_gain(policy, win[:, 0], ts, data.Ts, K, all_coords, comps)
         return estimate["full"][:, list(coords)]

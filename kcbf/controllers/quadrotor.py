@@ -41,7 +41,8 @@ class LandingPD:
 
     Args:
         system: a `Quadrotor` (input bounds).
-        target_position, target_velocity: r_d (m) and v_d (m/s), world frame.
+        target_position, target_velocity: r_d (m) and v_d (m/s), world frame; target_position may be one
+            [x, y, z] per agent (N, 3).
         k_position_xy, k_position_z, k_velocity_xy, k_velocity_z: Kpxy, Kpz, KpVxy, KpVz.
         hover_voltage, k_attitude, k_rate, k_yaw_rate: as in `HoverPD`.
     """
@@ -63,7 +64,12 @@ class LandingPD:
         if not isinstance(system, Quadrotor):
             raise ValueError("legacy: LandingPD needs a Quadrotor system")
         self.system = system
-        self.target_position = _vec3("target_position", target_position)
+        tp = np.asarray(target_position, dtype=object)
+        if tp.ndim == 2:  # one target per agent (e.g. the two-quadrotor swap)
+            rows = [_vec3(f"target_position[{i}]", r) for i, r in enumerate(target_position)]
+            self.target_position = torch.stack(rows)
+        else:
+            self.target_position = _vec3("target_position", target_position)
         self.target_velocity = _vec3("target_velocity", target_velocity)
         gains = {
             "k_position_xy": k_position_xy,
@@ -92,7 +98,10 @@ class LandingPD:
 
     def policy(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 16) -> (B, 4) voltages inside [voltage_min, voltage_max]."""
-        e_p = yaw_frame(x, self.target_position.to(x) - x[:, 0:3])
+        tp = self.target_position.to(x)
+        if tp.ndim == 2 and tp.shape[0] != x.shape[0]:
+            raise ValueError(f"legacy.target_position: {tp.shape[0]} per-agent targets for {x.shape[0]} agents")
+        e_p = yaw_frame(x, tp - x[:, 0:3])
         e_v = yaw_frame(x, self.target_velocity.to(x) - x[:, 6:9])
         e = self._kp.to(x) * e_p + self._kv.to(x) * e_v
         return attitude_pd_voltages(

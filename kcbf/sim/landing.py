@@ -166,6 +166,7 @@ def landing_metrics(roll: LandingRollout, ground: dict | None = None, d_min: flo
     out["collisions"] = int(np.triu(pair_min < d_min, 1).sum())  # pairs that came closer than d_min
     out["min_ground_barrier"] = min(r["min_ground_barrier"] for r in q)
     out["duration_s"] = float(roll.t[-1])
+    out["final_positions"] = roll.x[-1, :, :3].tolist()
     cs = roll.control_step_time[np.isfinite(roll.control_step_time)]
     out["control_step_ms_median"] = float(np.median(cs) * 1e3) if cs.size else float("nan")
     return out

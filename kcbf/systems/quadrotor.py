@@ -269,7 +269,8 @@ class Quadrotor(ControlAffineSystem):
         over the step, and redrawn every `noise_hold`). (B, 16), (B, 4) -> (B, 16).
 
         Substeps of length h <= `integration_step`, each a classical RK4 step of h extrapolated with two RK4
-        steps of h/2 (local Richardson extrapolation, y = y2 + (y2 - y1) / 15: fifth order, 12 evaluations).
+        steps of h/2 (local Richardson extrapolation, y = y2 + (y2 - y1) / 15: fifth order, 11 evaluations,
+        the first stage being shared).
         Measured against the authors' recorded (exact) zero-order-hold flow with h = 1e-3 s: max error
         ~5e-9 (rotor speeds) over 1 s, versus 4e-6 for plain RK4 at h = 1e-3 and 5e-10 for RK4 at h = 1e-4
         (40 evaluations)."""
