@@ -196,11 +196,12 @@ def descent_certification(ctrl: Controller, world, n: int = 600, seed: int = 123
         zb[:, 0] = rxy[:, 0] = 0.0
         return (hg(xs[..., 2] - zb, r_hat + rxy) >= 0).all(axis=1)
 
+    ks = sorted({min(k, K) for k in (1, 10, 50, K)})
     out = {"n_states": n, "truly_safe": int(safe.sum()),
            "sound_coverage_joint": float(((err <= e + 1e-12) & (err_z <= ez + 1e-12)
                                           & (err_xy <= exy + 1e-12)).all(axis=1).mean()),
-           "sound_bound_median_m": {f"k{k}": float(np.median(e[:, k])) for k in (1, 10, 50, K)},
-           "sound_bound_z_median_m": {f"k{k}": float(np.median(ez[:, k])) for k in (1, 10, 50, K)},
+           "sound_bound_median_m": {f"k{k}": float(np.median(e[:, k])) for k in ks},
+           "sound_bound_z_median_m": {f"k{k}": float(np.median(ez[:, k])) for k in ks},
            "sound_certified_share_of_safe": float(certified(ez, exy)[safe].mean()) if safe.any() else float("nan"),
            "sound_certified_unsafe": int((certified(ez, exy) & ~safe).sum())}
     if ctrl.margin is not None:

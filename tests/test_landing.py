@@ -442,3 +442,35 @@ def test_legacy_with_one_target_per_agent(world):
     np.testing.assert_allclose(u, 7.58648, atol=1e-12)
     with pytest.raises(ValueError, match="per-agent targets"):
         lp.policy(torch.from_numpy(np.repeat(x[:1], 3, axis=0)))
+
+
+# ---------------------------------------------------------------------------------------- pipeline
+def test_landing_pipeline_end_to_end_small(tmp_path):
+    """train_landing -> controller.pt (bound with first-order terms and groups, conformal margins) ->
+    evaluate_landing for the three variants -> metrics.json, rollouts, Fig. 2; at a tiny size."""
+    import json
+
+    from kcbf import pipeline_landing
+    from kcbf.config import load_config
+    from kcbf.export import load_controller
+
+    ov = ["progress=false", "logger=none", "experiment=quadrotor_landing", "horizon=20", "data.n_samples=31",
+          "data.n_trajectories=160", "data.n_runs=30", "data.descent.run_time=1.5", "bound.max_anchors=800",
+          "bound.first_order.anchors=60", "margin.calibration_scale=1.0", "margin.descent_states=50",
+          "scenario.duration=0.3", "edmd.max_spectral_radius=null"]
+    cfg = load_config(ov)
+    m = pipeline_landing.train_landing(cfg, tmp_path / "train")
+    assert m["final_descent"]["n_states"] == 50 and 0 <= m["final_descent"]["sound_coverage_joint"] <= 1
+    ctrl = load_controller(tmp_path / "train" / "controller.pt", system="quadrotor")
+    assert ctrl.margin is not None and ctrl.margin.kind == "split-conformal" and ctrl.bound.first_order is not None
+    cfg = load_config([*ov, f"checkpoint={tmp_path / 'train' / 'controller.pt'}"])
+    out = pipeline_landing.evaluate_landing(cfg, tmp_path / "eval")
+    saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert set(saved["variants"]) == {"1", "2", "3"} and saved["variants"]["3"]["certificate"] == "statistical"
+    assert saved["variants"]["2"]["certificate"] == "model"
+    for v in ("1", "2", "3"):
+        q = out["variants"][v]["quadrotors"]
+        assert len(q) == 3 and all(k in q[0] for k in ("landed", "impact_speed_m_s", "min_ground_barrier",
+                                                       "min_pairwise_distance_m", "intervention"))
+        assert (tmp_path / "eval" / f"rollout_{v}.npz").exists()
+    assert (tmp_path / "eval" / "landing.png").stat().st_size > 10_000

@@ -35,6 +35,7 @@ margin:                  # split-conformal margins (kcbf/bounds/conformal.py): s
   norm_quantile: 0.99    # normaliser: this quantile of the k-step errors (per region, group, k)
   local_k: 8             # locally normalised: margins scale with the errors at the 8 nearest calibration starts
   local_floor: 0.05
+  descent_states: 600    # hidden final-descent states on which train.py reports both certificates
   level: 0.95            # joint coverage over k = 0..K and the groups, per region
   calibration_scale: 1.0 # calibration trajectories per box, as a share of data.n_trajectories (fresh seed)
   groups:                # xy: horizontal error ball; z_below / z_above: how far the true z lies below / above
