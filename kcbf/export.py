@@ -99,7 +99,7 @@ class Controller:
         """numpy fast path for one control step: x (B, n) float64 (already validated) ->
         xs (B, K+1, n), Q (B, K+1, n, n), e (B, K+1), info dict of numpy arrays."""
         xs, Q = self.model.predict_np(x)
-        in_region = self.backup.certified_region(torch.from_numpy(x)).numpy()
+        in_region = self.backup.certified_region_np(x)
         e, info = self.bound.evaluate_np(x, xs, in_region)
         return xs, Q, e, info
 

@@ -474,3 +474,24 @@ def test_landing_pipeline_end_to_end_small(tmp_path):
                                                        "min_pairwise_distance_m", "intervention"))
         assert (tmp_path / "eval" / f"rollout_{v}.npz").exists()
     assert (tmp_path / "eval" / "landing.png").stat().st_size > 10_000
+
+
+def test_numpy_step_methods_equal_the_torch_ones(world):
+    """The filters' per-step path uses pi_np, g_np, terminal_barrier_np, certified_region_np."""
+    from kcbf.backup.dubins import BrakeAndTurn
+    from kcbf.systems.dubins import DubinsCar
+
+    rng = np.random.default_rng(10)
+    car = DubinsCar()
+    cases = [(car, BrakeAndTurn(car), np.c_[rng.uniform(-1, 1, (50, 2)), rng.uniform(-0.3, 0.3, 50),
+                                            rng.uniform(-4, 4, 50)]),
+             (world, HoverPD(world), _states(rng, 50))]
+    for system, policy, x in cases:
+        xt = torch.from_numpy(x)
+        np.testing.assert_allclose(policy.pi_np(x), policy(xt).numpy(), rtol=1e-14, atol=1e-12)
+        np.testing.assert_array_equal(system.g_np(x), system.g(xt).numpy())
+        h, gh = policy.terminal_barrier_np(x)
+        ht, ght = policy.terminal_barrier(xt)
+        np.testing.assert_allclose(h, ht.numpy(), rtol=1e-15)
+        np.testing.assert_allclose(gh, ght.numpy(), rtol=1e-15)
+        np.testing.assert_array_equal(policy.certified_region_np(x), policy.certified_region(xt).numpy())

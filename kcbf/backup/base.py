@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import abc
 
+import numpy as np
 import torch
 
 from kcbf.systems.base import ControlAffineSystem
@@ -55,6 +56,21 @@ class BackupPolicy(abc.ABC):
         """(B, n) -> (B,) bool: states at which a recorded backup trajectory ends (e.g. ground contact), or
         None (the default) when trajectories never end early. Applied by `kcbf.data.collect_backup_data`."""
         return None
+
+    # ---- numpy versions for the per-control-step path (defaults wrap the torch methods) -------------------
+    def pi_np(self, x: np.ndarray) -> np.ndarray:
+        """pi(x) in numpy: (B, n) float64 -> (B, m)."""
+        with torch.no_grad():
+            return self(torch.from_numpy(x)).numpy()
+
+    def terminal_barrier_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """`terminal_barrier` in numpy: (B,) and (B, n), or None."""
+        out = self.terminal_barrier(torch.from_numpy(x))
+        return None if out is None else (out[0].numpy(), out[1].numpy())
+
+    def certified_region_np(self, x: np.ndarray) -> np.ndarray:
+        """`certified_region` in numpy: (B, n) -> (B,) bool."""
+        return self.certified_region(torch.from_numpy(x)).numpy()
 
     def config(self) -> dict:
         return {}

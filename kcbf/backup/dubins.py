@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from kcbf.backup.base import BackupPolicy
@@ -61,6 +62,20 @@ class BrakeAndTurn(BackupPolicy):
 
     def certified_region(self, x: torch.Tensor) -> torch.Tensor:
         return x[:, 2].abs() <= self.system.v_max * (1 + 1e-12)
+
+    def pi_np(self, x: np.ndarray) -> np.ndarray:
+        s = self.system
+        v = x[:, 2]
+        return np.stack((-s.a_max * np.sign(v), np.abs(v) * (s.r_max / s.v_max)), axis=1)
+
+    def terminal_barrier_np(self, x: np.ndarray):
+        v = x[:, 2]
+        grad = np.zeros_like(x)
+        grad[:, 2] = -2 * v
+        return self.s0_speed**2 - v**2, grad
+
+    def certified_region_np(self, x: np.ndarray) -> np.ndarray:
+        return np.abs(x[:, 2]) <= self.system.v_max * (1 + 1e-12)
 
     def flow_gain(self, times: torch.Tensor, coords: tuple[int, ...], components: tuple[int, ...],
                   ts: float = 0.02, cells: int = 4000):

@@ -250,6 +250,17 @@ class HoverPD(BackupPolicy):
         half = math.pi / 2
         return (x[:, 3].abs() < half) & (x[:, 4].abs() < half) & torch.isfinite(x).all(dim=1)
 
+    def terminal_barrier_np(self, x: np.ndarray):
+        sel = [3, 4, 6, 7, 8]
+        y = x[:, sel]
+        grad = np.zeros_like(x)
+        grad[:, sel] = -2 * y
+        return self.s0_radius**2 - (y * y).sum(1), grad
+
+    def certified_region_np(self, x: np.ndarray) -> np.ndarray:
+        half = math.pi / 2
+        return (np.abs(x[:, 3]) < half) & (np.abs(x[:, 4]) < half) & np.isfinite(x).all(axis=1)
+
     def terminate(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 16) -> (B,) bool: ground contact, z <= land_altitude (all False when land_altitude is None)."""
         if self.land_altitude is None:

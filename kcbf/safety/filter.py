@@ -81,9 +81,9 @@ def terminal_barrier_rows(backup, x_K: np.ndarray, Q_K: np.ndarray, gmat: np.nda
                           alpha: float):
     """Rows of the terminal constraint on h^S(x_hat_K), batched: x_K (B, n), Q_K (B, n, n), gmat (B, n, m),
     u_b (B, m) -> a (B, m), b (B,)."""
-    hS, gS = backup.terminal_barrier(torch.from_numpy(x_K))
-    a = np.einsum("bi,bij,bjm->bm", gS.numpy(), Q_K, gmat)
-    b = np.einsum("bm,bm->b", a, u_b) - alpha * hS.numpy()
+    hS, gS = backup.terminal_barrier_np(x_K)
+    a = np.einsum("bi,bij,bjm->bm", gS, Q_K, gmat)
+    b = np.einsum("bm,bm->b", a, u_b) - alpha * hS
     return a, b
 
 
@@ -174,8 +174,8 @@ class RobustCBFFilter:
             raise ValueError("u0: nominal input contains NaN or inf")
         xn = xt.numpy()
         xs_b, Q_b, e_b, binfo = self.ctrl.step_quantities(xn)
-        u_b = self.backup(xt)[0].numpy()
-        gmat = self.system.g(xt)[0].numpy()  # (n, m)
+        u_b = self.backup.pi_np(xn)[0]
+        gmat = self.system.g_np(xn)[0]  # (n, m)
         xs_np, Q_np = xs_b[0], Q_b[0]
         e_np = e_b[0] if self.robust else np.zeros(e_b.shape[1])
         self.last_prediction = xs_np

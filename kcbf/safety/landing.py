@@ -85,7 +85,7 @@ class KoopmanPredictor:
         """X (N, n) -> xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1), ok (N,)."""
         ctrl = self.ctrl
         xs, Q = ctrl.model.predict_np(X)
-        in_region = ctrl.backup.certified_region(torch.from_numpy(X)).numpy()
+        in_region = ctrl.backup.certified_region_np(X)
         ok = in_region & np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
         if self.certificate == "sound":
             e, info = ctrl.bound.evaluate_np(X, xs, in_region)
@@ -254,9 +254,8 @@ class LandingCBFFilter:
             return U, infos
         Xa = X[ids]
         xs, Q, radii, ok = self.pred(Xa)
-        Xt = torch.from_numpy(Xa)
-        U_b = self.backup(Xt).numpy()
-        gmat = self.system.g(Xt).numpy()
+        U_b = self.backup.pi_np(Xa)
+        gmat = self.system.g_np(Xa)
         t_pred = time.perf_counter()
         K1 = self.K + 1
         radii = {g: np.asarray(radii[g], dtype=np.float64) for g in RADII}

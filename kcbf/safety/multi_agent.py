@@ -216,9 +216,8 @@ class DecentralisedCBFFilter:
         N, K, pos = self.N, self.K, self.pos
         # 1. one batched prediction for every agent
         xs, Q, e_b, binfo = self.ctrl.step_quantities(Xn)
-        Xt = torch.from_numpy(Xn)
-        U_b = self.backup(Xt).numpy()  # (N, m)
-        gmat = self.system.g(Xt).numpy()  # (N, n, m)
+        U_b = self.backup.pi_np(Xn)  # (N, m)
+        gmat = self.system.g_np(Xn)  # (N, n, m)
         self.last_prediction, self.last_bound = xs, e_b
         t_pred = time.perf_counter()
         e = e_b if self.robust else np.zeros_like(e_b)

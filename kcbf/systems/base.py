@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import abc
 
+import numpy as np
 import torch
 
 
@@ -47,6 +48,11 @@ class ControlAffineSystem(abc.ABC):
     @abc.abstractmethod
     def g(self, x: torch.Tensor) -> torch.Tensor:
         """Input matrix. x: (B, n) -> (B, n, m)."""
+
+    def g_np(self, x: np.ndarray) -> np.ndarray:
+        """`g` in numpy for the per-control-step path: (B, n) float64 -> (B, n, m)."""
+        with torch.no_grad():
+            return self.g(torch.from_numpy(x)).numpy()
 
     def xdot(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Vector field. x: (B, n), u: (B, m) -> (B, n)."""

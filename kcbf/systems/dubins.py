@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from kcbf.systems.base import ControlAffineSystem
@@ -74,6 +75,12 @@ class DubinsCar(ControlAffineSystem):
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
         G = x.new_zeros(x.shape[0], 4, 2)
+        G[:, 2, 0] = 1.0
+        G[:, 3, 1] = 1.0
+        return G
+
+    def g_np(self, x: np.ndarray) -> np.ndarray:
+        G = np.zeros((x.shape[0], 4, 2))
         G[:, 2, 0] = 1.0
         G[:, 3, 1] = 1.0
         return G

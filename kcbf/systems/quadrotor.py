@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from kcbf.systems.base import ControlAffineSystem
@@ -207,6 +208,11 @@ class Quadrotor(ControlAffineSystem):
         eye = torch.eye(4, dtype=x.dtype, device=x.device) * self.input_gain
         G = torch.cat((torch.zeros(12, 4, dtype=x.dtype, device=x.device), eye), dim=0)
         return G.expand(x.shape[0], 16, 4).clone()
+
+    def g_np(self, x: np.ndarray) -> np.ndarray:
+        G = np.zeros((x.shape[0], 16, 4))
+        G[:, 12:16, :] = np.eye(4) * self.input_gain
+        return G
 
     def xdot(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Nominal vector field f(x) + g(x) u (no ground effect, no noise). (B, 16), (B, 4) -> (B, 16)."""
