@@ -45,7 +45,7 @@ def main():
     step = {b: [] for b in filters}
     parts = {k: [] for k in ("predict", "qp")}
     max_diff = 0.0
-    for i in range(args.steps):
+    for _ in range(args.steps):
         U0 = legacy.policy(torch.from_numpy(X)).numpy()
         out = {}
         for b, f in filters.items():
@@ -60,16 +60,31 @@ def main():
             if not (ia[j].fallback or ib[j].fallback):
                 max_diff = max(max_diff, float(np.abs(Ua[j] - Ub[j]).max()))
         X = world_step_np(world, X, Ua, 0.005)
-    res = {"machine": machine(), "K": ctrl.K, "agents": 3, "steps": args.steps,
-           "max_input_difference_between_paths_V": max_diff, "peak_rss_mb": peak_rss_mb(),
-           **{b: stats(step[b]) for b in filters}, "clarabel_parts": {k: stats(v) for k, v in parts.items()}}
-    md = [f"Filter step, three quadrotors, K = {ctrl.K} (all agents together), {res['machine']['date']}, "
-          f"{res['machine']['cpu']}", "", "| QP path | step median ms | step p99 ms |", "|---|---|---|"]
+    res = {
+        "machine": machine(),
+        "K": ctrl.K,
+        "agents": 3,
+        "steps": args.steps,
+        "max_input_difference_between_paths_V": max_diff,
+        "peak_rss_mb": peak_rss_mb(),
+        **{b: stats(step[b]) for b in filters},
+        "clarabel_parts": {k: stats(v) for k, v in parts.items()},
+    }
+    md = [
+        f"Filter step, three quadrotors, K = {ctrl.K} (all agents together), {res['machine']['date']}, "
+        f"{res['machine']['cpu']}",
+        "",
+        "| QP path | step median ms | step p99 ms |",
+        "|---|---|---|",
+    ]
     for b in filters:
         md.append(f"| {b} | {res[b]['median_ms']:.2f} | {res[b]['p99_ms']:.2f} |")
-    md += ["", f"clarabel path: prediction + margins {res['clarabel_parts']['predict']['median_ms']:.2f} ms, "
-               f"three QPs {res['clarabel_parts']['qp']['median_ms']:.2f} ms (medians); same input from both "
-               f"paths: max |u_clarabel - u_cvxpy| = {max_diff:.1e} V; peak RSS {res['peak_rss_mb']:.0f} MB"]
+    md += [
+        "",
+        f"clarabel path: prediction + margins {res['clarabel_parts']['predict']['median_ms']:.2f} ms, "
+        f"three QPs {res['clarabel_parts']['qp']['median_ms']:.2f} ms (medians); same input from both "
+        f"paths: max |u_clarabel - u_cvxpy| = {max_diff:.1e} V; peak RSS {res['peak_rss_mb']:.0f} MB",
+    ]
     write("filter_step_landing", res, "\n".join(md))
 
 

@@ -32,8 +32,11 @@ from kcbf.systems import make_system
 
 log = logging.getLogger(__name__)
 
-VARIANTS = {1: "collision barrier only", 2: "+ ground barrier, nominal-model flow (no ground effect)",
-            3: "+ ground barrier, Koopman model learned with ground effect"}
+VARIANTS = {
+    1: "collision barrier only",
+    2: "+ ground barrier, nominal-model flow (no ground effect)",
+    3: "+ ground barrier, Koopman model learned with ground effect",
+}
 
 
 def is_landing(cfg: DictConfig) -> bool:
@@ -43,8 +46,14 @@ def is_landing(cfg: DictConfig) -> bool:
 # ---- data ---------------------------------------------------------------------------------------------
 def _boxes(cfg: DictConfig) -> list[dict]:
     d = cfg.data
-    boxes = [{"name": "main", "omega_lo": list(d.omega_lo), "omega_hi": list(d.omega_hi),
-              "n_trajectories": int(d.n_trajectories)}]
+    boxes = [
+        {
+            "name": "main",
+            "omega_lo": list(d.omega_lo),
+            "omega_hi": list(d.omega_hi),
+            "n_trajectories": int(d.n_trajectories),
+        }
+    ]
     for i, b in enumerate(d.get("extra_boxes") or []):
         b = OmegaConf.to_container(b, resolve=True)
         for key in ("omega_lo", "omega_hi", "n_trajectories"):
@@ -54,30 +63,52 @@ def _boxes(cfg: DictConfig) -> list[dict]:
     return boxes
 
 
-def collect_data(cfg: DictConfig, system, backup, scale: float = 1.0, seed_offset: int = 0) -> TrajectoryDataset:
+def collect_data(
+    cfg: DictConfig, system, backup, scale: float = 1.0, seed_offset: int = 0
+) -> TrajectoryDataset:
     """The landing data: on-policy starts (`data.source: on_policy`, kcbf/data/landing.py) or boxes."""
     d = cfg.data
     if str(d.get("source", "boxes")) != "on_policy":
         return collect_boxes(cfg, system, backup, scale, seed_offset)[0]
     n = max(2, int(round(scale * int(d.n_trajectories))))
-    return collect_landing_data(system, backup, n, int(d.n_samples), float(d.Ts), float(d.ts),
-                                seed=int(cfg.seed) + seed_offset, n_runs=int(d.n_runs),
-                                near_ground_share=float(d.near_ground_share), near_ground_z=float(d.near_ground_z),
-                                jitter=float(d.jitter), progress=bool(cfg.get("progress", True)),
-                                **OmegaConf.to_container(d.descent, resolve=True))
+    return collect_landing_data(
+        system,
+        backup,
+        n,
+        int(d.n_samples),
+        float(d.Ts),
+        float(d.ts),
+        seed=int(cfg.seed) + seed_offset,
+        n_runs=int(d.n_runs),
+        near_ground_share=float(d.near_ground_share),
+        near_ground_z=float(d.near_ground_z),
+        jitter=float(d.jitter),
+        progress=bool(cfg.get("progress", True)),
+        **OmegaConf.to_container(d.descent, resolve=True),
+    )
 
 
-def collect_boxes(cfg: DictConfig, system, backup, scale: float = 1.0, seed_offset: int = 0) -> tuple[
-        TrajectoryDataset, np.ndarray]:
+def collect_boxes(
+    cfg: DictConfig, system, backup, scale: float = 1.0, seed_offset: int = 0
+) -> tuple[TrajectoryDataset, np.ndarray]:
     """Backup trajectories from every box (`scale` x its n_trajectories); returns the dataset and the box
     index of each trajectory."""
     xs, lengths, which = [], [], []
     L = int(cfg.data.n_samples)
     for i, b in enumerate(_boxes(cfg)):
         n = max(2, int(round(scale * b["n_trajectories"])))
-        ds = collect_backup_data(system, backup, b["omega_lo"], b["omega_hi"], n, L, float(cfg.data.Ts),
-                                 float(cfg.data.ts), seed=int(cfg.seed) + 1000 * i + seed_offset,
-                                 progress=bool(cfg.get("progress", True)))
+        ds = collect_backup_data(
+            system,
+            backup,
+            b["omega_lo"],
+            b["omega_hi"],
+            n,
+            L,
+            float(cfg.data.Ts),
+            float(cfg.data.ts),
+            seed=int(cfg.seed) + 1000 * i + seed_offset,
+            progress=bool(cfg.get("progress", True)),
+        )
         xs.append(ds.x)
         lengths.append(ds.lengths)
         which.append(np.full(n, i))
@@ -85,8 +116,9 @@ def collect_boxes(cfg: DictConfig, system, backup, scale: float = 1.0, seed_offs
     meta = {**meta, "boxes": _boxes(cfg)}
     meta.pop("omega_lo", None)
     meta.pop("omega_hi", None)
-    return TrajectoryDataset(np.concatenate(xs), np.concatenate(lengths), float(cfg.data.Ts), meta), \
-        np.concatenate(which)
+    return TrajectoryDataset(
+        np.concatenate(xs), np.concatenate(lengths), float(cfg.data.Ts), meta
+    ), np.concatenate(which)
 
 
 def _windows(data: TrajectoryDataset, K: int, backup, ts: float):
@@ -112,38 +144,83 @@ def train_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> di
     t_data = time.perf_counter()
     model = fit_model(cfg, system, data, backup=backup)
     t_fit = time.perf_counter()
-    bound = build_error_bound(model, data, backup, system.symmetry(str(cfg.bound.symmetry)), ts=ts,
-                              n_candidates=int(cfg.bound.n_candidates), ood_margin=float(cfg.bound.ood_margin),
-                              max_anchors=cfg.bound.get("max_anchors"), seed=int(cfg.seed), prop2=False,
-                              first_order=_container(cfg.bound.get("first_order")),
-                              groups=_container(cfg.bound.get("groups")))
+    bound = build_error_bound(
+        model,
+        data,
+        backup,
+        system.symmetry(str(cfg.bound.symmetry)),
+        ts=ts,
+        n_candidates=int(cfg.bound.n_candidates),
+        ood_margin=float(cfg.bound.ood_margin),
+        max_anchors=cfg.bound.get("max_anchors"),
+        seed=int(cfg.seed),
+        prop2=False,
+        first_order=_container(cfg.bound.get("first_order")),
+        groups=_container(cfg.bound.get("groups")),
+    )
     t_bound = time.perf_counter()
     mc = cfg.margin
     cal = collect_data(cfg, system, backup, scale=float(mc.calibration_scale), seed_offset=7919)
     wc, tc = _windows(cal, K, backup, ts)
-    margin = calibrate_conformal(lambda x: model.predict_np(x)[0], wc, tc,
-                                 OmegaConf.to_container(mc.groups, resolve=True),
-                                 OmegaConf.to_container(mc.regions, resolve=True), level=float(mc.level),
-                                 norm_quantile=float(mc.norm_quantile), seed=int(cfg.seed),
-                                 local_k=mc.get("local_k"), local_floor=float(mc.get("local_floor", 0.05)))
+    margin = calibrate_conformal(
+        lambda x: model.predict_np(x)[0],
+        wc,
+        tc,
+        OmegaConf.to_container(mc.groups, resolve=True),
+        OmegaConf.to_container(mc.regions, resolve=True),
+        level=float(mc.level),
+        norm_quantile=float(mc.norm_quantile),
+        seed=int(cfg.seed),
+        local_k=mc.get("local_k"),
+        local_floor=float(mc.get("local_floor", 0.05)),
+    )
     t_margin = time.perf_counter()
-    meta = {"data": data.meta, "n_trajectories": int(data.n_trajectories), "trained_at": time.time(),
-            "model": getattr(model, "info", {})}
-    ctrl = Controller(system, backup, model, bound, Ts=data.Ts, ts=ts, cfg=OmegaConf.to_container(cfg, resolve=True),
-                      meta=meta, margin=margin)
+    meta = {
+        "data": data.meta,
+        "n_trajectories": int(data.n_trajectories),
+        "trained_at": time.time(),
+        "model": getattr(model, "info", {}),
+    }
+    ctrl = Controller(
+        system,
+        backup,
+        model,
+        bound,
+        Ts=data.Ts,
+        ts=ts,
+        cfg=OmegaConf.to_container(cfg, resolve=True),
+        meta=meta,
+        margin=margin,
+    )
     ctrl.save(run_dir / "controller.pt")
     t_cert = time.perf_counter()
-    cert = descent_certification(ctrl, system, n=int(mc.get("descent_states", 600)), seed=int(cfg.seed) + 12345)
-    log.info("final descent (%d hidden states): sound bound coverage %.3f, certifies %.1f%% of the %d safe; "
-             "margins certify %.1f%%", cert["n_states"], cert["sound_coverage_joint"],
-             100 * cert["sound_certified_share_of_safe"], cert["truly_safe"],
-             100 * cert.get("margin_certified_share_of_safe", float("nan")))
-    metrics = {"final_descent": cert, "time_descent_check_s": time.perf_counter() - t_cert,"train_trajectories": int(data.n_trajectories), "calibration_trajectories": int(cal.n_trajectories),
-               "anchors": int(bound.anchors.shape[0]), "dictionary_size": int(model.dictionary.D),
-               "time_data_s": t_data - t0, "time_fit_s": t_fit - t_data, "time_bound_s": t_bound - t_fit,
-               "time_margin_s": t_margin - t_bound, "gains_certified": bound.gains_certified,
-               **{k: v for k, v in model.info.items() if isinstance(v, (int, float, bool))},
-               "margin": margin.summary()}
+    cert = descent_certification(
+        ctrl, system, n=int(mc.get("descent_states", 600)), seed=int(cfg.seed) + 12345
+    )
+    log.info(
+        "final descent (%d hidden states): sound bound coverage %.3f, certifies %.1f%% of the %d safe; "
+        "margins certify %.1f%%",
+        cert["n_states"],
+        cert["sound_coverage_joint"],
+        100 * cert["sound_certified_share_of_safe"],
+        cert["truly_safe"],
+        100 * cert.get("margin_certified_share_of_safe", float("nan")),
+    )
+    metrics = {
+        "final_descent": cert,
+        "time_descent_check_s": time.perf_counter() - t_cert,
+        "train_trajectories": int(data.n_trajectories),
+        "calibration_trajectories": int(cal.n_trajectories),
+        "anchors": int(bound.anchors.shape[0]),
+        "dictionary_size": int(model.dictionary.D),
+        "time_data_s": t_data - t0,
+        "time_fit_s": t_fit - t_data,
+        "time_bound_s": t_bound - t_fit,
+        "time_margin_s": t_margin - t_bound,
+        "gains_certified": bound.gains_certified,
+        **{k: v for k, v in model.info.items() if isinstance(v, (int, float, bool))},
+        "margin": margin.summary(),
+    }
     (run_dir / "train_metrics.json").write_text(json.dumps(metrics, indent=2))
     if writer is not None:
         writer.add_text("train/metrics", json.dumps(metrics, indent=2))
@@ -166,8 +243,14 @@ def final_descent_states(n: int, seed: int = 0, hover_speed: float = 497.61) -> 
     return X
 
 
-def descent_certification(ctrl: Controller, world, n: int = 600, seed: int = 12345, ground: dict | None = None,
-                          margin_m: float | None = None) -> dict:
+def descent_certification(
+    ctrl: Controller,
+    world,
+    n: int = 600,
+    seed: int = 12345,
+    ground: dict | None = None,
+    margin_m: float | None = None,
+) -> dict:
     """On `final_descent_states`: does the sound bound cover the true backup (jointly over k), and which
     share of the truly safe states (true backup keeps z - z0 - c (x^2 + y^2) >= 0 for 1 s) do the sound
     bound and the conformal margins certify (robust ground barrier >= 0 at every k)?"""
@@ -197,13 +280,19 @@ def descent_certification(ctrl: Controller, world, n: int = 600, seed: int = 123
         return (hg(xs[..., 2] - zb, r_hat + rxy) >= 0).all(axis=1)
 
     ks = sorted({min(k, K) for k in (1, 10, 50, K)})
-    out = {"n_states": n, "truly_safe": int(safe.sum()),
-           "sound_coverage_joint": float(((err <= e + 1e-12) & (err_z <= ez + 1e-12)
-                                          & (err_xy <= exy + 1e-12)).all(axis=1).mean()),
-           "sound_bound_median_m": {f"k{k}": float(np.median(e[:, k])) for k in ks},
-           "sound_bound_z_median_m": {f"k{k}": float(np.median(ez[:, k])) for k in ks},
-           "sound_certified_share_of_safe": float(certified(ez, exy)[safe].mean()) if safe.any() else float("nan"),
-           "sound_certified_unsafe": int((certified(ez, exy) & ~safe).sum())}
+    out = {
+        "n_states": n,
+        "truly_safe": int(safe.sum()),
+        "sound_coverage_joint": float(
+            ((err <= e + 1e-12) & (err_z <= ez + 1e-12) & (err_xy <= exy + 1e-12)).all(axis=1).mean()
+        ),
+        "sound_bound_median_m": {f"k{k}": float(np.median(e[:, k])) for k in ks},
+        "sound_bound_z_median_m": {f"k{k}": float(np.median(ez[:, k])) for k in ks},
+        "sound_certified_share_of_safe": float(certified(ez, exy)[safe].mean())
+        if safe.any()
+        else float("nan"),
+        "sound_certified_unsafe": int((certified(ez, exy) & ~safe).sum()),
+    }
     if ctrl.margin is not None:
         mm = ctrl.margin.evaluate_np(X)
         zb, rxy, za = (mm[..., ctrl.margin.group(k)] for k in ("z_below", "xy", "z_above"))
@@ -211,9 +300,13 @@ def descent_certification(ctrl: Controller, world, n: int = 600, seed: int = 123
         rxy_err = np.linalg.norm(xs[..., :2] - true[..., :2], axis=-1)
         covered = ((np.maximum(dz, 0) <= zb) & (np.maximum(-dz, 0) <= za) & (rxy_err <= rxy)).all(axis=1)
         cert = certified(zb, rxy)
-        out.update({"margin_coverage_joint": float(covered.mean()),
-                    "margin_certified_share_of_safe": float(cert[safe].mean()) if safe.any() else float("nan"),
-                    "margin_certified_unsafe": int((cert & ~safe).sum())})
+        out.update(
+            {
+                "margin_coverage_joint": float(covered.mean()),
+                "margin_certified_share_of_safe": float(cert[safe].mean()) if safe.any() else float("nan"),
+                "margin_certified_unsafe": int((cert & ~safe).sum()),
+            }
+        )
     return out
 
 
@@ -237,11 +330,20 @@ def make_landing_filter(cfg: DictConfig, ctrl: Controller, variant: int, n_agent
         pred = NominalFlowPredictor(nominal, ctrl.backup, ctrl.K, ctrl.Ts, substeps=int(sc.nominal_substeps))
     else:
         pred = KoopmanPredictor(ctrl, str(fc.certificate))
-    return LandingCBFFilter(pred, ctrl.system, ctrl.backup, n_agents, alpha=float(fc.alpha), d_min=float(sc.d_min),
-                            ground=ground, buffer=float(fc.get("buffer", 0.01)),
-                            drift=str(fc.get("drift", "flow")), slack_cost=float(fc.slack_cost),
-                            slack_tol=float(fc.slack_tol),
-                            backend=str(fc.backend))
+    return LandingCBFFilter(
+        pred,
+        ctrl.system,
+        ctrl.backup,
+        n_agents,
+        alpha=float(fc.alpha),
+        d_min=float(sc.d_min),
+        ground=ground,
+        buffer=float(fc.get("buffer", 0.01)),
+        drift=str(fc.get("drift", "flow")),
+        slack_cost=float(fc.slack_cost),
+        slack_tol=float(fc.slack_tol),
+        backend=str(fc.backend),
+    )
 
 
 def landing_controller(cfg: DictConfig, run_dir: Path) -> tuple[Controller, str]:
@@ -273,29 +375,67 @@ def evaluate_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) ->
     for v in _variants(cfg):
         filt = make_landing_filter(cfg, ctrl, v, starts.shape[0])
         t0 = time.perf_counter()
-        roll = run_landing_episode(world, legacy, starts, filt=filt, duration=float(sc.duration), dt=float(sc.dt),
-                                   land_altitude=float(sc.land_altitude), progress=bool(cfg.get("progress", True)))
+        roll = run_landing_episode(
+            world,
+            legacy,
+            starts,
+            filt=filt,
+            duration=float(sc.duration),
+            dt=float(sc.dt),
+            land_altitude=float(sc.land_altitude),
+            progress=bool(cfg.get("progress", True)),
+        )
         wall = time.perf_counter() - t0
         m = landing_metrics(roll, OmegaConf.to_container(sc.ground, resolve=True), float(sc.d_min))
-        m.update({"variant": v, "description": VARIANTS[v], "predictor": filt.pred.kind,
-                  "certificate": getattr(filt.pred, "certificate", "none"),
-                  "certificate_meaning": _meaning(getattr(filt.pred, "certificate", "none"), ctrl),
-                  "wall_time_s": wall, "control_steps": int(roll.u.shape[0]),
-                  "ground_margin_m": filt.ground_margin, "pair_margin_m": filt.pair_margin})
+        m.update(
+            {
+                "variant": v,
+                "description": VARIANTS[v],
+                "predictor": filt.pred.kind,
+                "certificate": getattr(filt.pred, "certificate", "none"),
+                "certificate_meaning": _meaning(getattr(filt.pred, "certificate", "none"), ctrl),
+                "wall_time_s": wall,
+                "control_steps": int(roll.u.shape[0]),
+                "ground_margin_m": filt.ground_margin,
+                "pair_margin_m": filt.pair_margin,
+            }
+        )
         out["variants"][str(v)] = m
         rolls[v] = roll
-        np.savez_compressed(run_dir / f"rollout_{v}.npz", t=roll.t, x=roll.x, u=roll.u, u_nominal=roll.u_nominal,
-                            fallback=roll.fallback, intervened=roll.intervened, active=roll.active,
-                            landed=roll.landed, t_land=roll.t_land, impact=roll.impact,
-                            control_step_time=roll.control_step_time)
-        log.info("variant %d (%s): landed %s, impact %s m/s, min ground barrier %.4g, min distance %.3f m",
-                 v, VARIANTS[v], roll.landed.tolist(), np.round(roll.impact, 3).tolist(), m["min_ground_barrier"],
-                 m["min_pairwise_distance_m"])
+        np.savez_compressed(
+            run_dir / f"rollout_{v}.npz",
+            t=roll.t,
+            x=roll.x,
+            u=roll.u,
+            u_nominal=roll.u_nominal,
+            fallback=roll.fallback,
+            intervened=roll.intervened,
+            active=roll.active,
+            landed=roll.landed,
+            t_land=roll.t_land,
+            impact=roll.impact,
+            control_step_time=roll.control_step_time,
+        )
+        log.info(
+            "variant %d (%s): landed %s, impact %s m/s, min ground barrier %.4g, min distance %.3f m",
+            v,
+            VARIANTS[v],
+            roll.landed.tolist(),
+            np.round(roll.impact, 3).tolist(),
+            m["min_ground_barrier"],
+            m["min_pairwise_distance_m"],
+        )
         if writer is not None:
-            for key in ("max_impact_speed_m_s", "min_pairwise_distance_m", "min_ground_barrier",
-                        "control_step_ms_median"):
+            for key in (
+                "max_impact_speed_m_s",
+                "min_pairwise_distance_m",
+                "min_ground_barrier",
+                "control_step_ms_median",
+            ):
                 writer.add_scalar(f"landing/variant{v}/{key}", float(np.nan_to_num(m[key], nan=-1.0)), 0)
-    fig = plot_landing(rolls, ground=OmegaConf.to_container(sc.ground, resolve=True), land_altitude=float(sc.land_altitude))
+    fig = plot_landing(
+        rolls, ground=OmegaConf.to_container(sc.ground, resolve=True), land_altitude=float(sc.land_altitude)
+    )
     fig.savefig(run_dir / "landing.png", dpi=120)
     if writer is not None:
         writer.add_figure("landing/fig2", fig)
@@ -305,22 +445,31 @@ def evaluate_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) ->
 
 def _meaning(certificate: str, ctrl: Controller) -> str:
     if certificate == "sound":
-        return ("worst-case error bound (nearest anchor + flow gains; gains " +
-                ("certified" if ctrl.bound.gains_certified else "estimated from true sensitivities") + ")")
+        return (
+            "worst-case error bound (nearest anchor + flow gains; gains "
+            + ("certified" if ctrl.bound.gains_certified else "estimated from true sensitivities")
+            + ")"
+        )
     if certificate == "statistical":
         m = ctrl.margin
-        return (f"split-conformal margins, joint coverage over k and groups >= {m.level:g} on the calibration "
-                "distribution (a statistical guarantee, not a certificate)")
+        return (
+            f"split-conformal margins, joint coverage over k and groups >= {m.level:g} on the calibration "
+            "distribution (a statistical guarantee, not a certificate)"
+        )
     if certificate == "model":
         return "nominal model taken as exact (no error radius)"
     return "no error radius (non-robust)"
 
 
 def landing_summary(metrics: dict) -> str:
-    lines = ["| variant | landed | max impact (m/s) | min ground barrier | min distance (m) | certificate |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| variant | landed | max impact (m/s) | min ground barrier | min distance (m) | certificate |",
+        "|---|---|---|---|---|---|",
+    ]
     for v, m in metrics["variants"].items():
         landed = sum(q["landed"] for q in m["quadrotors"])
-        lines.append(f"| {v} | {landed}/{len(m['quadrotors'])} | {m['max_impact_speed_m_s']:.3f} | "
-                     f"{m['min_ground_barrier']:.4f} | {m['min_pairwise_distance_m']:.3f} | {m['certificate']} |")
+        lines.append(
+            f"| {v} | {landed}/{len(m['quadrotors'])} | {m['max_impact_speed_m_s']:.3f} | "
+            f"{m['min_ground_barrier']:.4f} | {m['min_pairwise_distance_m']:.3f} | {m['certificate']} |"
+        )
     return "\n".join(lines)

@@ -70,8 +70,11 @@ def test_cap_spectrum_moves_only_the_large_eigenvalues():
 
 
 # ---------------------------------------------------------------------------------------- conformal
-GROUPS = {"xy": [0, 1], "z_below": {"components": [2], "side": "below"},
-          "z_above": {"components": [2], "side": "above"}}
+GROUPS = {
+    "xy": [0, 1],
+    "z_below": {"components": [2], "side": "below"},
+    "z_above": {"components": [2], "side": "above"},
+}
 REGIONS = [{"name": "low", "box": {2: [0.0, 0.5]}}, {"name": "rest", "box": {}}]
 
 
@@ -127,8 +130,9 @@ def test_conformal_state_round_trip_and_uncovered_states():
     few = calibrate_conformal(_predict, truth[:10], np.arange(10), GROUPS, regions, level=0.99)
     assert np.isinf(few.q).all()
     with pytest.raises(ValueError, match="side"):
-        ConformalMargin({"z": {"components": [0, 1], "side": "below"}}, regions, np.ones((1, 1, 3)), [1.0], [5],
-                        0.9)
+        ConformalMargin(
+            {"z": {"components": [0, 1], "side": "below"}}, regions, np.ones((1, 1, 3)), [1.0], [5], 0.9
+        )
 
 
 # ---------------------------------------------------------------------------------------- filter rows
@@ -143,12 +147,24 @@ class _FixedPredictor:
 
     def __call__(self, X):
         i = [int(np.argmin(np.abs(self.xs[:, 0] - x).sum(1))) for x in X]  # the rows of the agents asked for
-        return self.xs[i], self.Q[i], {g: r[i].copy() for g, r in self.radii.items()}, np.ones(len(i), dtype=bool)
+        return (
+            self.xs[i],
+            self.Q[i],
+            {g: r[i].copy() for g, r in self.radii.items()},
+            np.ones(len(i), dtype=bool),
+        )
 
 
 def _filter(world, pred, N, ground=True):
-    return LandingCBFFilter(pred, Quadrotor(), HoverPD(Quadrotor()), N, alpha=2.0, d_min=0.15,
-                            ground={"z0": 0.04, "curvature": 5.0} if ground else None)
+    return LandingCBFFilter(
+        pred,
+        Quadrotor(),
+        HoverPD(Quadrotor()),
+        N,
+        alpha=2.0,
+        d_min=0.15,
+        ground={"z0": 0.04, "curvature": 5.0} if ground else None,
+    )
 
 
 def test_ground_rows_are_the_exact_worst_case_and_their_gradient(world):
@@ -168,7 +184,9 @@ def test_ground_rows_are_the_exact_worst_case_and_their_gradient(world):
         xy = P[0, k, :2] + rxy[0, k] * np.c_[np.cos(ang), np.sin(ang)]
         brute = (P[0, k, 2] - rz[0, k]) - 0.04 - 5 * (xy**2).sum(1)
         assert h[0, k] <= brute.min() + 1e-12  # never optimistic
-        assert h[0, k] == pytest.approx(brute.min(), abs=1e-6)  # the angle grid misses the worst point by ~1e-7
+        assert h[0, k] == pytest.approx(
+            brute.min(), abs=1e-6
+        )  # the angle grid misses the worst point by ~1e-7
 
     # gradient of the robust barrier w.r.t. the predicted position, times Bm
     def hval(p, k):
@@ -194,8 +212,9 @@ def test_ground_rows_are_the_exact_worst_case_and_their_gradient(world):
     x = hover_starts(world, [[0.0, 0.0, 0.5]])
     x[0, 6:9] = (0.1, -0.2, -0.3)
     Qi = np.repeat(np.eye(16)[None, None], K + 1, axis=1)
-    np.testing.assert_allclose(f._drift(xs, Qi, x, np.full((1, 4), 7.0)), np.broadcast_to([0.1, -0.2, -0.3],
-                                                                                       (1, K + 1, 3)))
+    np.testing.assert_allclose(
+        f._drift(xs, Qi, x, np.full((1, 4), 7.0)), np.broadcast_to([0.1, -0.2, -0.3], (1, K + 1, 3))
+    )
 
 
 def test_pair_rows_are_never_optimistic(world):
@@ -203,8 +222,11 @@ def test_pair_rows_are_never_optimistic(world):
     K = 2
     f = _filter(world, _FixedPredictor(None, None, None, K), 3, ground=False)
     P = rng.uniform(-0.4, 0.4, (3, K + 1, 3))
-    pr = {"xy": rng.uniform(0, 0.05, (3, K + 1)), "z_below": rng.uniform(0, 0.05, (3, K + 1)),
-          "z_above": rng.uniform(0, 0.05, (3, K + 1))}
+    pr = {
+        "xy": rng.uniform(0, 0.05, (3, K + 1)),
+        "z_below": rng.uniform(0, 0.05, (3, K + 1)),
+        "z_above": rng.uniform(0, 0.05, (3, K + 1)),
+    }
     Bm = rng.normal(size=(3, K + 1, 3, 4))
     ub = rng.uniform(5, 9, (3, 4))
     a, b, h = f.pair_rows(P, pr, Bm, ub, 0, [1, 2])
@@ -312,8 +334,20 @@ def test_on_policy_landing_data(world):
     from kcbf.data.landing import collect_landing_data
 
     backup = HoverPD(world, land_altitude=0.041)
-    ds = collect_landing_data(world, backup, 40, 21, 0.01, 1e-3, seed=3, n_runs=30, near_ground_share=0.5,
-                              jitter=0.0, progress=False, run_time=1.5)
+    ds = collect_landing_data(
+        world,
+        backup,
+        40,
+        21,
+        0.01,
+        1e-3,
+        seed=3,
+        n_runs=30,
+        near_ground_share=0.5,
+        jitter=0.0,
+        progress=False,
+        run_time=1.5,
+    )
     assert ds.x.shape == (40, 21, 16) and ds.meta["source"].startswith("simulated, on-policy")
     x0 = ds.x[:, 0]
     assert (x0[:, 2] < 0.25).sum() == 20  # the near-ground share
@@ -336,8 +370,16 @@ def test_clarabel_and_cvxpy_paths_give_the_same_input(world):
     radii = {g: np.full((3, K + 1), 0.002) for g in RADII}
     outs = {}
     for backend in ("clarabel", "cvxpy"):
-        f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), Quadrotor(), HoverPD(Quadrotor()), 3, alpha=2.0,
-                             ground={"z0": 0.04, "curvature": 5.0}, backend=backend, drift="none")
+        f = LandingCBFFilter(
+            _FixedPredictor(xs, Q, radii, K),
+            Quadrotor(),
+            HoverPD(Quadrotor()),
+            3,
+            alpha=2.0,
+            ground={"z0": 0.04, "curvature": 5.0},
+            backend=backend,
+            drift="none",
+        )
         outs[backend] = f(x, np.full((3, 4), 3.0))
     (Ua, ia), (Ub, ib) = outs["clarabel"], outs["cvxpy"]
     assert [i.fallback for i in ia] == [i.fallback for i in ib]
@@ -355,10 +397,18 @@ def small_landing_bound(world):
     from kcbf.data.landing import collect_landing_data
 
     backup = HoverPD(world, land_altitude=0.041)
-    data = collect_landing_data(world, backup, 120, 16, 0.01, 1e-3, seed=5, n_runs=40, progress=False,
-                                run_time=2.0)
-    cfg = load_config(["progress=false", "logger=none", "experiment=quadrotor_landing", "horizon=10",
-                       "edmd.max_spectral_radius=null"])
+    data = collect_landing_data(
+        world, backup, 120, 16, 0.01, 1e-3, seed=5, n_runs=40, progress=False, run_time=2.0
+    )
+    cfg = load_config(
+        [
+            "progress=false",
+            "logger=none",
+            "experiment=quadrotor_landing",
+            "horizon=10",
+            "edmd.max_spectral_radius=null",
+        ]
+    )
     model = pipeline.fit_model(cfg, world, data, backup=backup)
     kw = dict(n_candidates=8, ood_margin=0.05, prop2=False, groups={"xy": [0, 1], "z": [2]})
     sym = world.symmetry("position_xy")
@@ -376,7 +426,10 @@ def test_first_order_bound_covers_and_is_tighter(world, small_landing_bound):
     # hidden states: anchors moved by a little in the distance coordinates (x, y shifted freely)
     rng = np.random.default_rng(8)
     xa = b1.anchors[fo["index"][:60]]
-    x = xa + 0.003 * rng.normal(size=xa.shape) * np.r_[10, 10, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 300, 300, 300, 300]
+    x = (
+        xa
+        + 0.003 * rng.normal(size=xa.shape) * np.r_[10, 10, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 300, 300, 300, 300]
+    )
     x[:, 2] = np.maximum(x[:, 2], 0.045)
     true = rollout_np(world, backup, x, 1e-3, 0.01, 11)
     xs, _ = model.predict_np(x)
@@ -393,7 +446,9 @@ def test_first_order_bound_covers_and_is_tighter(world, small_landing_bound):
     xa = b1.anchors[fo["index"][:5]]
     xs_a, _ = model.predict_np(xa)
     e_a, _ = b1.evaluate_np(xa, xs_a, np.ones(5, dtype=bool))
-    exact = np.linalg.norm(b1.symmetry.apply(xa, b1.rel_future[fo["index"][:5], None])[:, 0] - xs_a[..., :3], axis=-1)
+    exact = np.linalg.norm(
+        b1.symmetry.apply(xa, b1.rel_future[fo["index"][:5], None])[:, 0] - xs_a[..., :3], axis=-1
+    )
     np.testing.assert_allclose(e_a, exact, atol=1e-9)
 
 
@@ -436,7 +491,9 @@ def test_locally_normalised_margins_follow_the_difficulty():
 
 def test_legacy_with_one_target_per_agent(world):
     """The swap's lander: each quadrotor tracks its own target; hovering at it asks for the hover input."""
-    lp = LandingPD(world, target_position=[[0.6, 0.0, 1.0], [-0.6, 0.0, 1.0]], target_velocity=[0.0, 0.0, 0.0])
+    lp = LandingPD(
+        world, target_position=[[0.6, 0.0, 1.0], [-0.6, 0.0, 1.0]], target_velocity=[0.0, 0.0, 0.0]
+    )
     x = hover_starts(world, [[0.6, 0.0, 1.0], [-0.6, 0.0, 1.0]])
     u = lp.policy(torch.from_numpy(x)).numpy()
     np.testing.assert_allclose(u, 7.58648, atol=1e-12)
@@ -454,24 +511,50 @@ def test_landing_pipeline_end_to_end_small(tmp_path):
     from kcbf.config import load_config
     from kcbf.export import load_controller
 
-    ov = ["progress=false", "logger=none", "experiment=quadrotor_landing", "horizon=20", "data.n_samples=31",
-          "data.n_trajectories=160", "data.n_runs=30", "data.descent.run_time=1.5", "bound.max_anchors=800",
-          "bound.first_order.anchors=60", "margin.calibration_scale=1.0", "margin.descent_states=50",
-          "scenario.duration=0.3", "edmd.max_spectral_radius=null"]
+    ov = [
+        "progress=false",
+        "logger=none",
+        "experiment=quadrotor_landing",
+        "horizon=20",
+        "data.n_samples=31",
+        "data.n_trajectories=160",
+        "data.n_runs=30",
+        "data.descent.run_time=1.5",
+        "bound.max_anchors=800",
+        "bound.first_order.anchors=60",
+        "margin.calibration_scale=1.0",
+        "margin.descent_states=50",
+        "scenario.duration=0.3",
+        "edmd.max_spectral_radius=null",
+    ]
     cfg = load_config(ov)
     m = pipeline_landing.train_landing(cfg, tmp_path / "train")
     assert m["final_descent"]["n_states"] == 50 and 0 <= m["final_descent"]["sound_coverage_joint"] <= 1
     ctrl = load_controller(tmp_path / "train" / "controller.pt", system="quadrotor")
-    assert ctrl.margin is not None and ctrl.margin.kind == "split-conformal" and ctrl.bound.first_order is not None
+    assert (
+        ctrl.margin is not None
+        and ctrl.margin.kind == "split-conformal"
+        and ctrl.bound.first_order is not None
+    )
     cfg = load_config([*ov, f"checkpoint={tmp_path / 'train' / 'controller.pt'}"])
     out = pipeline_landing.evaluate_landing(cfg, tmp_path / "eval")
     saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())
-    assert set(saved["variants"]) == {"1", "2", "3"} and saved["variants"]["3"]["certificate"] == "statistical"
+    assert (
+        set(saved["variants"]) == {"1", "2", "3"} and saved["variants"]["3"]["certificate"] == "statistical"
+    )
     assert saved["variants"]["2"]["certificate"] == "model"
     for v in ("1", "2", "3"):
         q = out["variants"][v]["quadrotors"]
-        assert len(q) == 3 and all(k in q[0] for k in ("landed", "impact_speed_m_s", "min_ground_barrier",
-                                                       "min_pairwise_distance_m", "intervention"))
+        assert len(q) == 3 and all(
+            k in q[0]
+            for k in (
+                "landed",
+                "impact_speed_m_s",
+                "min_ground_barrier",
+                "min_pairwise_distance_m",
+                "intervention",
+            )
+        )
         assert (tmp_path / "eval" / f"rollout_{v}.npz").exists()
     assert (tmp_path / "eval" / "landing.png").stat().st_size > 10_000
 
@@ -483,9 +566,14 @@ def test_numpy_step_methods_equal_the_torch_ones(world):
 
     rng = np.random.default_rng(10)
     car = DubinsCar()
-    cases = [(car, BrakeAndTurn(car), np.c_[rng.uniform(-1, 1, (50, 2)), rng.uniform(-0.3, 0.3, 50),
-                                            rng.uniform(-4, 4, 50)]),
-             (world, HoverPD(world), _states(rng, 50))]
+    cases = [
+        (
+            car,
+            BrakeAndTurn(car),
+            np.c_[rng.uniform(-1, 1, (50, 2)), rng.uniform(-0.3, 0.3, 50), rng.uniform(-4, 4, 50)],
+        ),
+        (world, HoverPD(world), _states(rng, 50)),
+    ]
     for system, policy, x in cases:
         xt = torch.from_numpy(x)
         np.testing.assert_allclose(policy.pi_np(x), policy(xt).numpy(), rtol=1e-14, atol=1e-12)
@@ -495,3 +583,22 @@ def test_numpy_step_methods_equal_the_torch_ones(world):
         np.testing.assert_allclose(h, ht.numpy(), rtol=1e-15)
         np.testing.assert_allclose(gh, ght.numpy(), rtol=1e-15)
         np.testing.assert_array_equal(policy.certified_region_np(x), policy.certified_region(xt).numpy())
+
+
+@pytest.mark.slow
+def test_sound_bound_covers_the_hidden_final_descent(tmp_path):
+    """Issue 7 at full size (~2 min): on >= 500 hidden states of a slow final descent the sound bound (with
+    its first-order term) covers the true backup jointly over k = 0..100, certifies no unsafe state, and
+    certifies more of the truly safe ones than the zeroth-order bound's 0-18% baseline lower end."""
+    from kcbf import pipeline_landing
+    from kcbf.config import load_config
+
+    m = pipeline_landing.train_landing(
+        load_config(["progress=false", "logger=none", "experiment=quadrotor_landing"]), tmp_path
+    )
+    fd = m["final_descent"]
+    print("\nfinal descent:", fd)
+    assert fd["n_states"] >= 500 and fd["truly_safe"] >= 400
+    assert fd["sound_coverage_joint"] == 1.0 and fd["sound_certified_unsafe"] == 0
+    assert fd["sound_certified_share_of_safe"] > 0.05
+    assert fd["margin_certified_unsafe"] == 0

@@ -51,20 +51,28 @@ class ConformalMargin:
             side = str(spec.get("side", "both"))
             comps = tuple(int(c) for c in spec["components"])
             if side not in ("both", "below", "above") or (side != "both" and len(comps) != 1):
-                raise ValueError(f"margin.groups.{k}: side must be both, below or above (one component), got "
-                                 f"{side!r} with {list(comps)}")
+                raise ValueError(
+                    f"margin.groups.{k}: side must be both, below or above (one component), got "
+                    f"{side!r} with {list(comps)}"
+                )
             self.groups[str(k)], self.sides[str(k)] = comps, side
         self.group_names = list(self.groups)
-        self.regions = [{"name": str(r["name"]), "box": {int(c): (float(b[0]), float(b[1]))
-                                                         for c, b in r.get("box", {}).items()}} for r in regions]
+        self.regions = [
+            {
+                "name": str(r["name"]),
+                "box": {int(c): (float(b[0]), float(b[1])) for c, b in r.get("box", {}).items()},
+            }
+            for r in regions
+        ]
         self.sigma = np.asarray(sigma, dtype=np.float64)
         self.q = np.asarray(q, dtype=np.float64)
         self.n_cal = np.asarray(n_cal, dtype=np.int64)
         self.level = float(level)
         R, G = len(self.regions), len(self.groups)
         if self.sigma.shape[:2] != (R, G) or self.q.shape != (R,):
-            raise ValueError(f"margin: sigma {self.sigma.shape} / q {self.q.shape} do not match {R} regions x "
-                             f"{G} groups")
+            raise ValueError(
+                f"margin: sigma {self.sigma.shape} / q {self.q.shape} do not match {R} regions x {G} groups"
+            )
         self.K = self.sigma.shape[2] - 1
         self.margins = self.q[:, None, None] * self.sigma  # (R, G, K+1)
         self.margins[~np.isfinite(self.margins)] = np.inf
@@ -73,9 +81,13 @@ class ConformalMargin:
         if local is not None:
             from scipy.spatial import cKDTree
 
-            lc = {"scale": np.asarray(local["scale"], dtype=np.float64), "k": int(local["k"]),
-                  "floor": float(local["floor"]), "states": [np.asarray(a, dtype=np.float64) for a in local["states"]],
-                  "scores": [np.asarray(a, dtype=np.float64) for a in local["scores"]]}
+            lc = {
+                "scale": np.asarray(local["scale"], dtype=np.float64),
+                "k": int(local["k"]),
+                "floor": float(local["floor"]),
+                "states": [np.asarray(a, dtype=np.float64) for a in local["states"]],
+                "scores": [np.asarray(a, dtype=np.float64) for a in local["scores"]],
+            }
             lc["trees"] = [cKDTree(a / lc["scale"]) if a.shape[0] else None for a in lc["states"]]
             self.local = lc
 
@@ -124,26 +136,47 @@ class ConformalMargin:
         return self.group_names.index(name)
 
     def summary(self) -> dict:
-        return {"kind": self.kind, "level": self.level,
-                "regions": {reg["name"]: {"n_calibration": int(self.n_cal[r]), "q": float(self.q[r]),
-                                          **{f"margin_{g}_k{k}_m": float(self.margins[r, i, k])
-                                             for i, g in enumerate(self.group_names)
-                                             for k in sorted({1, min(10, self.K), self.K})}}
-                            for r, reg in enumerate(self.regions)}}
+        return {
+            "kind": self.kind,
+            "level": self.level,
+            "regions": {
+                reg["name"]: {
+                    "n_calibration": int(self.n_cal[r]),
+                    "q": float(self.q[r]),
+                    **{
+                        f"margin_{g}_k{k}_m": float(self.margins[r, i, k])
+                        for i, g in enumerate(self.group_names)
+                        for k in sorted({1, min(10, self.K), self.K})
+                    },
+                }
+                for r, reg in enumerate(self.regions)
+            },
+        }
 
     def state(self) -> dict:
         out_local = None
         if self.local is not None:
             lc = self.local
-            out_local = {"scale": torch.from_numpy(lc["scale"]), "k": lc["k"], "floor": lc["floor"],
-                         "states": [torch.from_numpy(a) for a in lc["states"]],
-                         "scores": [torch.from_numpy(a) for a in lc["scores"]]}
-        return {"kind": self.kind, "local": out_local,
-                "groups": {k: {"components": list(v), "side": self.sides[k]} for k, v in self.groups.items()},
-                "regions": [{"name": r["name"], "box": {str(c): list(b) for c, b in r["box"].items()}}
-                            for r in self.regions],
-                "sigma": torch.from_numpy(self.sigma), "q": torch.from_numpy(self.q),
-                "n_cal": torch.from_numpy(self.n_cal), "level": self.level}
+            out_local = {
+                "scale": torch.from_numpy(lc["scale"]),
+                "k": lc["k"],
+                "floor": lc["floor"],
+                "states": [torch.from_numpy(a) for a in lc["states"]],
+                "scores": [torch.from_numpy(a) for a in lc["scores"]],
+            }
+        return {
+            "kind": self.kind,
+            "local": out_local,
+            "groups": {k: {"components": list(v), "side": self.sides[k]} for k, v in self.groups.items()},
+            "regions": [
+                {"name": r["name"], "box": {str(c): list(b) for c, b in r["box"].items()}}
+                for r in self.regions
+            ],
+            "sigma": torch.from_numpy(self.sigma),
+            "q": torch.from_numpy(self.q),
+            "n_cal": torch.from_numpy(self.n_cal),
+            "level": self.level,
+        }
 
     @classmethod
     def from_state(cls, s: dict) -> ConformalMargin:
@@ -151,16 +184,37 @@ class ConformalMargin:
             raise ValueError(f"margin: unknown kind {s.get('kind')!r}")
         local = s.get("local")
         if local is not None:
-            local = {"scale": np.asarray(local["scale"]), "k": local["k"], "floor": local["floor"],
-                     "states": [np.asarray(a) for a in local["states"]],
-                     "scores": [np.asarray(a) for a in local["scores"]]}
-        return cls(s["groups"], s["regions"], np.asarray(s["sigma"]), np.asarray(s["q"]), np.asarray(s["n_cal"]),
-                   s["level"], local=local)
+            local = {
+                "scale": np.asarray(local["scale"]),
+                "k": local["k"],
+                "floor": local["floor"],
+                "states": [np.asarray(a) for a in local["states"]],
+                "scores": [np.asarray(a) for a in local["scores"]],
+            }
+        return cls(
+            s["groups"],
+            s["regions"],
+            np.asarray(s["sigma"]),
+            np.asarray(s["q"]),
+            np.asarray(s["n_cal"]),
+            s["level"],
+            local=local,
+        )
 
 
-def calibrate_conformal(predict, windows: np.ndarray, traj_index: np.ndarray, groups: dict, regions: list,
-                        level: float = 0.99, norm_quantile: float = 0.99, floor: float = 2e-4,
-                        seed: int = 0, local_k: int | None = None, local_floor: float = 0.05) -> ConformalMargin:
+def calibrate_conformal(
+    predict,
+    windows: np.ndarray,
+    traj_index: np.ndarray,
+    groups: dict,
+    regions: list,
+    level: float = 0.99,
+    norm_quantile: float = 0.99,
+    floor: float = 2e-4,
+    seed: int = 0,
+    local_k: int | None = None,
+    local_floor: float = 0.05,
+) -> ConformalMargin:
     """Calibrate `ConformalMargin` on held-out windows.
 
     Args:
@@ -183,8 +237,14 @@ def calibrate_conformal(predict, windows: np.ndarray, traj_index: np.ndarray, gr
     windows = np.asarray(windows, dtype=np.float64)
     M, K1, _ = windows.shape
     rng = np.random.default_rng(seed)
-    proto = ConformalMargin(groups, regions, np.ones((len(regions), len(groups), K1)), np.ones(len(regions)),
-                            np.zeros(len(regions)), level)
+    proto = ConformalMargin(
+        groups,
+        regions,
+        np.ones((len(regions), len(groups), K1)),
+        np.ones(len(regions)),
+        np.zeros(len(regions)),
+        level,
+    )
     reg = proto.region_of(windows[:, 0])
     sigma = np.full((len(regions), len(groups), K1), np.inf)
     q = np.full(len(regions), np.inf)
@@ -204,8 +264,9 @@ def calibrate_conformal(predict, windows: np.ndarray, traj_index: np.ndarray, gr
         if idx.size < 4:
             continue
         xs = predict(windows[idx, 0])
-        err = np.stack([group_error(xs, windows[idx], c, proto.sides[g]) for g, c in proto.groups.items()],
-                       axis=1)  # (m, G, K+1)
+        err = np.stack(
+            [group_error(xs, windows[idx], c, proto.sides[g]) for g, c in proto.groups.items()], axis=1
+        )  # (m, G, K+1)
         half = idx.size // 2
         s = np.maximum(np.quantile(err[:half], norm_quantile, axis=0), floor)  # (G, K+1)
         sigma[r] = s
@@ -224,8 +285,17 @@ def calibrate_conformal(predict, windows: np.ndarray, traj_index: np.ndarray, gr
         rank = math.ceil((n + 1) * level)
         n_cal[r] = n
         q[r] = np.sort(scores)[rank - 1] if rank <= n else np.inf
-    local = None if local_k is None else {"scale": scale, "k": int(local_k), "floor": float(local_floor),
-                                          "states": loc_states, "scores": loc_scores}
+    local = (
+        None
+        if local_k is None
+        else {
+            "scale": scale,
+            "k": int(local_k),
+            "floor": float(local_floor),
+            "states": loc_states,
+            "scores": loc_scores,
+        }
+    )
     return ConformalMargin(groups, regions, sigma, q, n_cal, level, local=local)
 
 

@@ -47,7 +47,6 @@ import torch
 from scipy.spatial import cKDTree
 
 
-
 class ErrorBound:
     """Online evaluation of the bound from stored constants (float64; numpy inside, for speed).
 
@@ -212,8 +211,7 @@ class ErrorBound:
             Ps = np.where(P > 0, P, 1.0)
             delta = np.where(P > 0, delta - Ps * np.floor(delta / Ps + 0.5), delta)
         carried = self.symmetry.apply(x, self.rel_future[idx])  # (B, C1, K+1, p)
-        lin = np.einsum("bckpc_,bcc_->bckp".replace("c_", "q").replace("bckpq", "bckpq"),
-                        fo["S"][j].astype(np.float64), delta) if False else             np.einsum("bckpq,bcq->bckp", fo["S"][j].astype(np.float64), delta)
+        lin = np.einsum("bckpq,bcq->bckp", fo["S"][j].astype(np.float64), delta)  # S_a,k delta
         diff = carried + lin - xs[:, None, :, self.components]
         dw = np.abs(delta) @ fo["weights"]  # (B, C1) metres
         rem = 0.5 * fo["M"][None, None, :] * (dw**2)[:, :, None]  # (B, C1, K+1)

@@ -42,10 +42,21 @@ def rollout_np(system, policy, x0: np.ndarray, ts: float, Ts: float, n_samples: 
     return out
 
 
-def simulate_descents(system, backup, n_runs: int, rng: np.random.Generator, xy: float = 0.3,
-                      z_range=(0.15, 2.2), descent_speed=(0.1, 2.5), blend=(0.0, 1.0), run_time: float = 3.0,
-                      dt: float = 0.01, record_every: float = 0.05, floor: float = 0.045,
-                      progress: bool = False) -> np.ndarray:
+def simulate_descents(
+    system,
+    backup,
+    n_runs: int,
+    rng: np.random.Generator,
+    xy: float = 0.3,
+    z_range=(0.15, 2.2),
+    descent_speed=(0.1, 2.5),
+    blend=(0.0, 1.0),
+    run_time: float = 3.0,
+    dt: float = 0.01,
+    record_every: float = 0.05,
+    floor: float = 0.045,
+    progress: bool = False,
+) -> np.ndarray:
     """Recorded states (S, 16) of blended legacy/backup descents (module docstring, step 1)."""
     from kcbf.systems.quadrotor_np import world_step_np
 
@@ -71,7 +82,9 @@ def simulate_descents(system, backup, n_runs: int, rng: np.random.Generator, xy:
             e = kp * yaw_frame(x, -x[:, 0:3]) + kv * yaw_frame(x, v_target - x[:, 6:9])
             u_leg = attitude_pd_voltages(system, x, e, backup.hover_voltage)
             u = lam_t * u_leg + (1 - lam_t) * backup(x)
-            x = torch.where(alive[:, None], torch.from_numpy(world_step_np(system, x.numpy(), u.numpy(), dt)), x)
+            x = torch.where(
+                alive[:, None], torch.from_numpy(world_step_np(system, x.numpy(), u.numpy(), dt)), x
+            )
             alive &= x[:, 2] >= floor
             if s % every == 0:
                 out.append(x[alive].numpy().copy())
@@ -80,10 +93,21 @@ def simulate_descents(system, backup, n_runs: int, rng: np.random.Generator, xy:
     return np.concatenate(out)
 
 
-def collect_landing_data(system, backup, n_trajectories: int, n_samples: int, Ts: float, ts: float,
-                         seed: int = 0, n_runs: int = 400, near_ground_share: float = 0.5,
-                         near_ground_z: float = 0.25, jitter: float = 0.02, progress: bool = True,
-                         **descent) -> TrajectoryDataset:
+def collect_landing_data(
+    system,
+    backup,
+    n_trajectories: int,
+    n_samples: int,
+    Ts: float,
+    ts: float,
+    seed: int = 0,
+    n_runs: int = 400,
+    near_ground_share: float = 0.5,
+    near_ground_z: float = 0.25,
+    jitter: float = 0.02,
+    progress: bool = True,
+    **descent,
+) -> TrajectoryDataset:
     """On-policy backup data (module docstring). `descent` goes to `simulate_descents`."""
     if n_trajectories < 2:
         raise ValueError(f"data.n_trajectories: must be >= 2, got {n_trajectories}")
@@ -92,21 +116,36 @@ def collect_landing_data(system, backup, n_trajectories: int, n_samples: int, Ts
     low = np.flatnonzero(pool[:, 2] < near_ground_z)
     high = np.flatnonzero(pool[:, 2] >= near_ground_z)
     n_low = min(low.size, int(round(near_ground_share * n_trajectories)))
-    pick = np.concatenate([rng.choice(low, n_low, replace=low.size < n_low) if n_low else np.zeros(0, int),
-                           rng.choice(high, n_trajectories - n_low, replace=high.size < n_trajectories - n_low)])
+    pick = np.concatenate(
+        [
+            rng.choice(low, n_low, replace=low.size < n_low) if n_low else np.zeros(0, int),
+            rng.choice(high, n_trajectories - n_low, replace=high.size < n_trajectories - n_low),
+        ]
+    )
     x0 = pool[pick]
     width = pool.max(axis=0) - pool.min(axis=0)
     x0 = x0 + jitter * width * rng.uniform(-1, 1, x0.shape)
     x0[:, 2] = np.maximum(x0[:, 2], descent.get("floor", 0.045) - 0.003)
     chunks = []
-    for s in tqdm(range(0, n_trajectories, 512), desc="collect backup data", disable=not progress, unit="batch"):
-        chunks.append(rollout_np(system, backup, x0[s:s + 512], ts, Ts, n_samples))
+    for s in tqdm(
+        range(0, n_trajectories, 512), desc="collect backup data", disable=not progress, unit="batch"
+    ):
+        chunks.append(rollout_np(system, backup, x0[s : s + 512], ts, Ts, n_samples))
     x = torch.from_numpy(np.concatenate(chunks))
     lengths = np.full(n_trajectories, n_samples)
     stop = backup.terminate(x.reshape(-1, system.n))
-    meta = {"system": system.name, "system_config": system.config(), "backup": backup.name, "Ts": Ts, "ts": ts,
-            "seed": int(seed), "source": "simulated, on-policy starts (kcbf.data.landing)", "n_runs": int(n_runs),
-            "near_ground_share": near_ground_share, "jitter": jitter}
+    meta = {
+        "system": system.name,
+        "system_config": system.config(),
+        "backup": backup.name,
+        "Ts": Ts,
+        "ts": ts,
+        "seed": int(seed),
+        "source": "simulated, on-policy starts (kcbf.data.landing)",
+        "n_runs": int(n_runs),
+        "near_ground_share": near_ground_share,
+        "jitter": jitter,
+    }
     if stop is not None:
         stop = stop.reshape(n_trajectories, n_samples).clone()
         stop[:, 0] = False

@@ -10,7 +10,8 @@ Every control step, for the active (not yet landed) agents:
      `ErrorBound`) or the calibrated conformal margins (`certificate="statistical"`, `ConformalMargin`);
    - `NominalFlowPredictor`: forward integration of the nominal model (no ground effect) with its
      sensitivity, the model-based flow of scenario 2 (radii 0: the model is taken as truth, which it is not).
-2. agent i solves  min ||u - u0_i||^2 + c_s s  over its own voltages, u in U, s >= 0, subject to, for k = 0..K:
+2. agent i solves  min ||u - u0_i||^2 + c_s s  over its own voltages, u in U, s >= 0, subject to, for
+   k = 0..K:
 
    ground     h_g = (z_k - zb_k) - z_0 - c (r_k + rxy_k)^2 >= 0,   r_k = ||(x_k, y_k)||   (paraboloid pad)
    pairwise   h_ij = ||p_i,k - p_j,k||^2 - (d_min + rho_i,k + rho_j,k)^2 >= 0,
@@ -22,13 +23,12 @@ Every control step, for the active (not yet landed) agents:
 
    with the gradient w.r.t. the own predicted position. The drift term grad h Q_k f_pi = d/dtau h(x_hat_tau)
    at tau = k Ts (for an exact flow Q_k f_pi(x) = f_pi(x_k)) is what eq. (15) as printed (f(x, u) - f_pi(x))
-   leaves out; it vanishes where the backup
-   trajectory has stopped (the Dubins car's), not where it is still moving at the end of the horizon (a
-   quadrotor slowly settling into hover): without it the robust barrier at k = K drifts below 0 with every
-   step while every row is met (measured in the landing). For a pair, each agent takes half of the pair's
-   drift, so the two rows add up to the pair's CBF condition with gain 2 alpha. zb, za, rxy are the radii plus the inter-sample
-   margin (m_g for the ground, m_p for pairs), 0 at k = 0 (the present is measured). The ground barrier is
-   the exact worst case over the uncertainty set (an xy disc and a z interval); the pair barrier is the worst
+   leaves out; it vanishes where the backup trajectory has stopped (the Dubins car's), not where it is still
+   moving at the end of the horizon (a quadrotor slowly settling into hover): without it the robust barrier
+   at k = K drifts below 0 with every step while every row is met (measured in the landing). For a pair,
+   each agent takes half of the pair's drift, so the two rows add up to the pair's CBF condition with gain
+   2 alpha. zb, za, rxy are the radii plus the inter-sample margin (m_g for the ground, m_p for pairs), 0 at
+   k = 0 (the present is measured). The ground barrier is the exact worst case over the uncertainty set (an xy disc and a z interval); the pair barrier is the worst
    case over the ball of radius rho that contains it. (The exact worst case over the two boxes,
    (||dxy|| - rxy_i - rxy_j)_+^2 + dist(0, dz interval)^2, is tighter but has no vertical gradient whenever
    the vertical separation is within the uncertainty: tried, the quadrotors then could only separate
@@ -75,8 +75,10 @@ class KoopmanPredictor:
         if certificate not in CERTIFICATES:
             raise ValueError(f"filter.certificate: must be one of {CERTIFICATES}, got {certificate!r}")
         if certificate == "statistical" and getattr(ctrl, "margin", None) is None:
-            raise ValueError("filter.certificate=statistical: this checkpoint has no calibrated margins "
-                             "(train with margin.enabled=true)")
+            raise ValueError(
+                "filter.certificate=statistical: this checkpoint has no calibrated margins "
+                "(train with margin.enabled=true)"
+            )
         self.ctrl, self.certificate = ctrl, certificate
         self.K, self.Ts = ctrl.K, ctrl.Ts
         self.kind = f"koopman/{certificate}"
@@ -113,7 +115,13 @@ class NominalFlowPredictor:
         from kcbf.bounds.sensitivity import continuous_flow_sensitivity
 
         self._flow = continuous_flow_sensitivity
-        self.system, self.backup, self.K, self.Ts, self.substeps = system, backup, int(K), float(Ts), int(substeps)
+        self.system, self.backup, self.K, self.Ts, self.substeps = (
+            system,
+            backup,
+            int(K),
+            float(Ts),
+            int(substeps),
+        )
 
     def __call__(self, X: np.ndarray):
         xs, Q = self._flow(self.system, self.backup, X, self.Ts, self.K, substeps=self.substeps)
@@ -131,7 +139,9 @@ def max_acceleration(system) -> float:
     om = max(om, 600.0)
     gamma = 1.0
     if getattr(system, "ground_effect", False):
-        gamma = float(system.ground_effect_gain(torch.tensor([system.ground_effect_min_z], dtype=torch.float64)))
+        gamma = float(
+            system.ground_effect_gain(torch.tensor([system.ground_effect_min_z], dtype=torch.float64))
+        )
     return 4 * system.k_f * om**2 * gamma / system.mass + system.gravity
 
 
@@ -145,8 +155,9 @@ class LandingCBFFilter:
         ground: None (scenario 1) or {"z0": 0.04, "curvature": 5.0}: h_g = z - z0 - curvature (x^2 + y^2).
         pair_margin: "auto" = max_speed Ts / 2. ground_margin: "auto" = a_max Ts^2 / 8.
         buffer: extra radius (m) at k = K, growing linearly from 0 at k = 0, in the QP's rows only, not in
-            the certificate check: the QP keeps the prediction this much inside the certified set, so that the small jumps of the radii from one
-            control step to the next (region changes, a new nearest anchor) do not lose the certificate.
+            the certificate check: the QP keeps the prediction this much inside the certified set, so that
+            the small jumps of the radii from one control step to the next (region changes, a new nearest
+            anchor) do not lose the certificate.
         drift: the drift term d/dt h(x_hat_k) at u = pi(x) (module docstring): "flow" computes Q_k f_pi(x)
             with the nominal f, the exact rate of the model's own prediction (measured along a descent: it and
             the input term give the one-step change of x_hat_k to ~1%); "shift" the predicted trajectory's rate
@@ -159,11 +170,24 @@ class LandingCBFFilter:
     `last_timing` (predict, qp, total seconds).
     """
 
-    def __init__(self, predictor, system, backup, n_agents: int, alpha: float = 1.0, d_min: float = 0.15,
-                 ground: dict | None = None, pair_margin: float | str = "auto",
-                 ground_margin: float | str = "auto", buffer: float = 0.01, drift: str = "flow",
-                 slack_cost: float = 1e6,
-                 slack_tol: float = 1e-6, backend: str = "clarabel", deadline: float | None = None):
+    def __init__(
+        self,
+        predictor,
+        system,
+        backup,
+        n_agents: int,
+        alpha: float = 1.0,
+        d_min: float = 0.15,
+        ground: dict | None = None,
+        pair_margin: float | str = "auto",
+        ground_margin: float | str = "auto",
+        buffer: float = 0.01,
+        drift: str = "flow",
+        slack_cost: float = 1e6,
+        slack_tol: float = 1e-6,
+        backend: str = "clarabel",
+        deadline: float | None = None,
+    ):
         check_filter_args(alpha, "warn")
         if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
             raise ValueError(f"scenario.n_agents: must be an integer >= 1, got {n_agents!r}")
@@ -178,8 +202,9 @@ class LandingCBFFilter:
                 raise ValueError(f"scenario.ground: need finite z0 and curvature >= 0, got {ground}")
         self.ground = ground
         self.pair_margin = system.max_speed * self.Ts / 2 if pair_margin == "auto" else float(pair_margin)
-        self.ground_margin = (max_acceleration(system) * self.Ts**2 / 8 if ground_margin == "auto"
-                              else float(ground_margin))
+        self.ground_margin = (
+            max_acceleration(system) * self.Ts**2 / 8 if ground_margin == "auto" else float(ground_margin)
+        )
         for key, v in (("pair_margin", self.pair_margin), ("ground_margin", self.ground_margin)):
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"filter.{key}: must be 'auto' or a number >= 0, got {v}")
@@ -196,17 +221,33 @@ class LandingCBFFilter:
         if self.n_rows == 0:
             raise ValueError("filter: nothing to enforce (one agent and no ground barrier)")
         self._u_min, self._u_max = system.u_min.numpy(), system.u_max.numpy()
-        self.qp = CBFQP(system.m, self.n_rows, self._u_min, self._u_max, slack_cost=slack_cost, backend=backend,
-                        time_limit=deadline)
+        self.qp = CBFQP(
+            system.m,
+            self.n_rows,
+            self._u_min,
+            self._u_max,
+            slack_cost=slack_cost,
+            backend=backend,
+            time_limit=deadline,
+        )
         self._G = np.zeros((self.n_rows, system.m))
         self._b = np.zeros(self.n_rows)
-        self.row_floor = 1e-4  # as the Dubins filter: smaller floors gave Clarabel DualInfeasible on benign rows
+        self.row_floor = (
+            1e-4  # as the Dubins filter: smaller floors gave Clarabel DualInfeasible on benign rows
+        )
         self.last_prediction = None
         self.last_radii = None
         self.last_timing: dict = {}
 
-    def ground_rows(self, P: np.ndarray, rz: np.ndarray, rxy: np.ndarray, Bm: np.ndarray, u_b: np.ndarray,
-                    D: np.ndarray | None = None):
+    def ground_rows(
+        self,
+        P: np.ndarray,
+        rz: np.ndarray,
+        rxy: np.ndarray,
+        Bm: np.ndarray,
+        u_b: np.ndarray,
+        D: np.ndarray | None = None,
+    ):
         """Robust ground rows, batched: P (..., K+1, 3), rz, rxy (..., K+1), Bm (..., K+1, 3, m), u_b (..., m),
         D (..., K+1, 3) drift of the predicted positions (None: 0) -> a (..., K+1, m), b (..., K+1), h."""
         z0, c = self.ground["z0"], self.ground["curvature"]
@@ -221,8 +262,16 @@ class LandingCBFFilter:
             b = b - (grad * D).sum(axis=-1)
         return a, b, h
 
-    def pair_rows(self, P: np.ndarray, pr: dict, Bm: np.ndarray, U_b: np.ndarray, i: int, others: list[int],
-                  D: np.ndarray | None = None):
+    def pair_rows(
+        self,
+        P: np.ndarray,
+        pr: dict,
+        Bm: np.ndarray,
+        U_b: np.ndarray,
+        i: int,
+        others: list[int],
+        D: np.ndarray | None = None,
+    ):
         """Robust pairwise rows of agent i against `others` (module docstring): P (N, K+1, 3), radii pr
         (N, K+1) each, Bm (N, K+1, 3, m), U_b (N, m), D (N, K+1, 3) drifts (None: 0) -> a (J, K+1, m),
         b (J, K+1), h (J, K+1). Each agent takes half of the pair's drift term."""
@@ -279,15 +328,22 @@ class LandingCBFFilter:
         pr0 = {g: inflate(radii[g], self.pair_margin) for g in RADII}
         if self.ground is not None:
             zb, rxy = radii["z_below"], radii["xy"]
-            ga, gb, _ = self.ground_rows(P, inflate(zb, self.ground_margin + buf),
-                                         inflate(rxy, self.ground_margin + buf), Bm, U_b, D)
-            gh = self.ground_rows(P, inflate(zb, self.ground_margin), inflate(rxy, self.ground_margin), Bm, U_b)[2]
+            ga, gb, _ = self.ground_rows(
+                P, inflate(zb, self.ground_margin + buf), inflate(rxy, self.ground_margin + buf), Bm, U_b, D
+            )
+            gh = self.ground_rows(
+                P, inflate(zb, self.ground_margin), inflate(rxy, self.ground_margin), Bm, U_b
+            )[2]
         self.last_prediction, self.last_radii = xs, radii
         qp_time = 0.0
         for a_i, i in enumerate(ids):
             info = infos[i]
-            info.status, info.bound_K = "", float(np.hypot(radii["xy"][a_i, -1], max(radii["z_below"][a_i, -1],
-                                                                                   radii["z_above"][a_i, -1])))
+            info.status, info.bound_K = (
+                "",
+                float(
+                    np.hypot(radii["xy"][a_i, -1], max(radii["z_below"][a_i, -1], radii["z_above"][a_i, -1]))
+                ),
+            )
             rows = 0
             G, b = self._G, self._b
             min_h = np.inf
@@ -298,20 +354,25 @@ class LandingCBFFilter:
                 info.extra["min_robust_ground"] = min_h
             others = [j for j in range(ids.size) if j != a_i]
             if not ok[a_i]:
-                U[i] = self._fallback(U_b[a_i], info, "prediction or error radius not certified (outside the "
-                                                      "bound's region or the margins' calibration regions)")
+                U[i] = self._fallback(
+                    U_b[a_i],
+                    info,
+                    "prediction or error radius not certified (outside the "
+                    "bound's region or the margins' calibration regions)",
+                )
                 continue
             bad = [j for j in others if not ok[j]]
             if bad:
-                U[i] = self._fallback(U_b[a_i], info, f"neighbour {int(ids[bad[0]])}: backup prediction not "
-                                                      "certified")
+                U[i] = self._fallback(
+                    U_b[a_i], info, f"neighbour {int(ids[bad[0]])}: backup prediction not certified"
+                )
                 continue
             if others:
                 a, bb, _ = self.pair_rows(P, pr, Bm, U_b, a_i, others, D)
                 h = self.pair_rows(P, pr0, Bm, U_b, a_i, others)[2]
                 J = len(others)
-                G[rows:rows + J * K1] = a.reshape(J * K1, m)
-                b[rows:rows + J * K1] = bb.reshape(J * K1)
+                G[rows : rows + J * K1] = a.reshape(J * K1, m)
+                b[rows : rows + J * K1] = bb.reshape(J * K1)
                 rows += J * K1
                 info.extra["min_robust_pair"] = float(h.min())
                 min_h = min(min_h, float(h.min()))
@@ -319,8 +380,9 @@ class LandingCBFFilter:
             info.min_robust_h = min_h
             if min_h < 0:  # the backup from here is not certified: a CBF row could still be met by pushing
                 # h back up, but nothing then certifies that the backup recovers in time
-                U[i] = self._fallback(U_b[a_i], info, f"backup trajectory not certified (robust barrier "
-                                                      f"{min_h:.3g} < 0)")
+                U[i] = self._fallback(
+                    U_b[a_i], info, f"backup trajectory not certified (robust barrier {min_h:.3g} < 0)"
+                )
                 continue
             normalise_rows(G[:rows], b[:rows], self.row_floor)
             ti = time.perf_counter()

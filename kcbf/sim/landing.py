@@ -46,7 +46,9 @@ def hover_starts(system, positions) -> np.ndarray:
     """Hovering states at the given positions (N, 3) -> (N, 16): level, at rest, rotors at hover speed."""
     P = np.asarray(positions, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3 or not np.isfinite(P).all():
-        raise ValueError(f"scenario.starts: expected a list of [x, y, z] positions, got {np.asarray(positions).tolist()}")
+        raise ValueError(
+            f"scenario.starts: expected a list of [x, y, z] positions, got {np.asarray(positions).tolist()}"
+        )
     X = np.zeros((P.shape[0], system.n))
     X[:, :3] = P
     X[:, 12:16] = system.hover_speed
@@ -62,8 +64,16 @@ def _world_step(system, X: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:
     return world_step_np(system, X, U, dt)
 
 
-def run_landing_episode(world, legacy, starts: np.ndarray, filt=None, duration: float = 8.0, dt: float = 5e-3,
-                        land_altitude: float = 0.05, progress: bool = False) -> LandingRollout:
+def run_landing_episode(
+    world,
+    legacy,
+    starts: np.ndarray,
+    filt=None,
+    duration: float = 8.0,
+    dt: float = 5e-3,
+    land_altitude: float = 0.05,
+    progress: bool = False,
+) -> LandingRollout:
     """Simulate until every quadrotor has landed or `duration` has passed.
 
     Args:
@@ -124,10 +134,21 @@ def run_landing_episode(world, legacy, starts: np.ndarray, filt=None, duration: 
             raise FloatingPointError(f"landing: world state became non-finite at t = {t:.3f} s")
     bar.close()
     T = len(us)
-    return LandingRollout(t=np.arange(T + 1) * dt, x=np.stack(xs), u=np.stack(us), u_nominal=np.stack(u0s),
-                          fallback=np.stack(fbs), intervened=np.stack(ivs), active=np.stack(acts), landed=landed,
-                          t_land=t_land, impact=impact, impact_vz=impact_vz, control_step_time=np.asarray(cst),
-                          reasons=reasons)
+    return LandingRollout(
+        t=np.arange(T + 1) * dt,
+        x=np.stack(xs),
+        u=np.stack(us),
+        u_nominal=np.stack(u0s),
+        fallback=np.stack(fbs),
+        intervened=np.stack(ivs),
+        active=np.stack(acts),
+        landed=landed,
+        t_land=t_land,
+        impact=impact,
+        impact_vz=impact_vz,
+        control_step_time=np.asarray(cst),
+        reasons=reasons,
+    )
 
 
 def landing_metrics(roll: LandingRollout, ground: dict | None = None, d_min: float = 0.15) -> dict:
@@ -147,17 +168,21 @@ def landing_metrics(roll: LandingRollout, ground: dict | None = None, d_min: flo
     for i in range(N):
         a = act[:, i]
         dmin = float(np.where(both[:, i], D[:, i], np.inf).min()) if both[:, i].any() else float("inf")
-        out["quadrotors"].append({
-            "landed": bool(roll.landed[i]),
-            "landing_time_s": float(roll.t_land[i]),
-            "impact_speed_m_s": float(roll.impact[i]),
-            "impact_vz_m_s": float(roll.impact_vz[i]),
-            "min_ground_barrier": float(min(hg[a, i].min(initial=np.inf), hg_next[a, i].min(initial=np.inf))),
-            "min_pairwise_distance_m": dmin,
-            "intervention": float(roll.intervened[a, i].mean()) if a.any() else 0.0,
-            "fallback_steps": int(roll.fallback[a, i].sum()),
-            "first_fallback": roll.reasons[i],
-        })
+        out["quadrotors"].append(
+            {
+                "landed": bool(roll.landed[i]),
+                "landing_time_s": float(roll.t_land[i]),
+                "impact_speed_m_s": float(roll.impact[i]),
+                "impact_vz_m_s": float(roll.impact_vz[i]),
+                "min_ground_barrier": float(
+                    min(hg[a, i].min(initial=np.inf), hg_next[a, i].min(initial=np.inf))
+                ),
+                "min_pairwise_distance_m": dmin,
+                "intervention": float(roll.intervened[a, i].mean()) if a.any() else 0.0,
+                "fallback_steps": int(roll.fallback[a, i].sum()),
+                "first_fallback": roll.reasons[i],
+            }
+        )
     q = out["quadrotors"]
     out["all_landed"] = all(r["landed"] for r in q)
     out["max_impact_speed_m_s"] = max((r["impact_speed_m_s"] for r in q if r["landed"]), default=float("nan"))
