@@ -339,7 +339,7 @@ def make_landing_filter(cfg: DictConfig, ctrl: Controller, variant: int, n_agent
         d_min=float(sc.d_min),
         ground=ground,
         buffer=float(fc.get("buffer", 0.01)),
-        drift=str(fc.get("drift", "flow")),
+        drift=str(fc.get("drift", "end")),
         slack_cost=float(fc.slack_cost),
         slack_tol=float(fc.slack_tol),
         backend=str(fc.backend),

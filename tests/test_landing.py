@@ -215,6 +215,11 @@ def test_ground_rows_are_the_exact_worst_case_and_their_gradient(world):
     np.testing.assert_allclose(
         f._drift(xs, Qi, x, np.full((1, 4), 7.0)), np.broadcast_to([0.1, -0.2, -0.3], (1, K + 1, 3))
     )
+    # "end" (default): only the last step, where the horizon's end brings new trajectory into view
+    f.drift = "end"
+    De = f._drift(xs, Qi, x, np.full((1, 4), 7.0))
+    np.testing.assert_array_equal(De[0, :-1], 0.0)
+    np.testing.assert_allclose(De[0, -1], [0.1, -0.2, -0.3])
 
 
 def test_pair_rows_are_never_optimistic(world):

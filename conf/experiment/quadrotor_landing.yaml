@@ -30,7 +30,7 @@ filter:
   alpha: 2.0
   certificate: statistical   # sound | statistical (conformal margins) | none
   buffer: 0.01               # m, extra radius in the QP rows only (kcbf/safety/landing.py)
-  drift: flow                # drift term of the CBF condition: flow | shift | none (eq. 15 as printed)
+  drift: end                 # drift term of the CBF condition: at k = K only (end) | every k (flow) | shift | none (eq. 15)
 margin:                  # split-conformal margins (kcbf/bounds/conformal.py): statistical, not certified
   norm_quantile: 0.99    # normaliser: this quantile of the k-step errors (per region, group, k)
   local_k: 8             # locally normalised: margins scale with the errors at the 8 nearest calibration starts

@@ -27,7 +27,8 @@ Every control step, for the active (not yet landed) agents:
    moving at the end of the horizon (a quadrotor slowly settling into hover): without it the robust barrier
    at k = K drifts below 0 with every step while every row is met (measured in the landing). For a pair,
    each agent takes half of the pair's drift, so the two rows add up to the pair's CBF condition with gain
-   2 alpha. zb, za, rxy are the radii plus the inter-sample margin (m_g for the ground, m_p for pairs), 0 at
+   2 alpha. At interior k the time shift only re-indexes the same predicted trajectory, so the default
+   (`drift="end"`) adds the term at k = K only (see `LandingCBFFilter`). zb, za, rxy are the radii plus the inter-sample margin (m_g for the ground, m_p for pairs), 0 at
    k = 0 (the present is measured). The ground barrier is the exact worst case over the uncertainty set (an xy disc and a z interval); the pair barrier is the worst
    case over the ball of radius rho that contains it. (The exact worst case over the two boxes,
    (||dxy|| - rxy_i - rxy_j)_+^2 + dist(0, dz interval)^2, is tighter but has no vertical gradient whenever
@@ -158,7 +159,11 @@ class LandingCBFFilter:
             the certificate check: the QP keeps the prediction this much inside the certified set, so that
             the small jumps of the radii from one control step to the next (region changes, a new nearest
             anchor) do not lose the certificate.
-        drift: the drift term d/dt h(x_hat_k) at u = pi(x) (module docstring): "flow" computes Q_k f_pi(x)
+        drift: the drift term d/dt h(x_hat_k) at u = pi(x) (module docstring): "end" (default) adds it at
+            k = K only, where the horizon's end brings new, unchecked trajectory into view; at interior k the
+            time shift only re-indexes the same trajectory (its minimum over k does not move), and there the
+            term would make u = pi(x) violate rows wherever the backup still approaches a barrier (QPs
+            infeasible while the backup is certified: measured in the landing). "flow" computes Q_k f_pi(x)
             with the nominal f, the exact rate of the model's own prediction (measured along a descent: it and
             the input term give the one-step change of x_hat_k to ~1%); "shift" the predicted trajectory's rate
             along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned model
@@ -182,7 +187,7 @@ class LandingCBFFilter:
         pair_margin: float | str = "auto",
         ground_margin: float | str = "auto",
         buffer: float = 0.01,
-        drift: str = "flow",
+        drift: str = "end",
         slack_cost: float = 1e6,
         slack_tol: float = 1e-6,
         backend: str = "clarabel",
@@ -209,8 +214,8 @@ class LandingCBFFilter:
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"filter.{key}: must be 'auto' or a number >= 0, got {v}")
         self.buffer = float(buffer)
-        if drift not in ("shift", "flow", "none"):
-            raise ValueError(f"filter.drift: must be shift, flow or none, got {drift!r}")
+        if drift not in ("end", "flow", "shift", "none"):
+            raise ValueError(f"filter.drift: must be end, flow, shift or none, got {drift!r}")
         self.drift = drift
         if not (math.isfinite(self.buffer) and self.buffer >= 0):
             raise ValueError(f"filter.buffer: must be a number >= 0, got {buffer}")
@@ -416,10 +421,13 @@ class LandingCBFFilter:
         P = xs[:, :, self.pos]
         if self.drift == "none":
             return None
-        if self.drift == "flow":
+        if self.drift in ("flow", "end"):
             from kcbf.systems.quadrotor_np import rates_np
 
-            return np.einsum("bkij,bj->bki", Q[:, :, self.pos, :], rates_np(self.system, X, U_b))
+            D = np.einsum("bkij,bj->bki", Q[:, :, self.pos, :], rates_np(self.system, X, U_b))
+            if self.drift == "end":
+                D[:, :-1] = 0.0
+            return D
         D = np.empty_like(P)  # "shift": the prediction's own rate along k
         D[:, 1:-1] = (P[:, 2:] - P[:, :-2]) / (2 * self.Ts)
         D[:, 0] = (P[:, 1] - P[:, 0]) / self.Ts
