@@ -132,16 +132,20 @@ def load_checked_controller(cfg: DictConfig, ckpt: str) -> Controller:
 
 
 # ---- training -------------------------------------------------------------------------------------------
-def get_data(cfg: DictConfig, system, backup) -> TrajectoryDataset:
-    """Simulate backup trajectories, or load recorded ones when `data.path` is set."""
+def get_data(cfg: DictConfig, system, backup, seed: int | None = None,
+             n_trajectories: int | None = None) -> TrajectoryDataset:
+    """Simulate backup trajectories, or load recorded ones when `data.path` is set. `seed` and
+    `n_trajectories` override cfg.seed and data.n_trajectories (e.g. for a calibration set)."""
     d = cfg.data
     if d.path is not None:
         ds = load_dataset(user_path(d.path), Ts=d.get("Ts"))
         if ds.n != system.n:
             raise ValueError(f"data.path: trajectories have {ds.n} states, system {system.name} has {system.n}")
         return ds
-    return collect_backup_data(system, backup, list(d.omega_lo), list(d.omega_hi), int(d.n_trajectories),
-                               int(d.n_samples), float(d.Ts), float(d.ts), seed=int(cfg.seed),
+    n = int(d.n_trajectories) if n_trajectories is None else int(n_trajectories)
+    return collect_backup_data(system, backup, list(d.omega_lo), list(d.omega_hi), n,
+                               int(d.n_samples), float(d.Ts), float(d.ts),
+                               seed=int(cfg.seed) if seed is None else int(seed),
                                progress=bool(cfg.get("progress", True)))
 
 

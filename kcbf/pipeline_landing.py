@@ -2,7 +2,7 @@
 conformal margins, and the three scenarios. The only module besides `kcbf.pipeline` that knows both the
 task side (systems, data, simulation) and the method side (Koopman model, bound, filter).
 
-    train_landing(cfg, run_dir)     data from every box of `data` (+ `data.extra_boxes`), EDMD (with
+    train_landing(cfg, run_dir)     on-policy (or box) data, EDMD (with
                                     `edmd.spectral_cap`), sound bound, conformal margins -> controller.pt
     evaluate_landing(cfg, run_dir)  scenario.variant 1, 2, 3 (or "all") -> metrics.json, rollout_<v>.npz,
                                     landing.png (Fig. 2)
@@ -22,10 +22,10 @@ from omegaconf import DictConfig, OmegaConf
 from kcbf.bounds.build import absorbing_states, build_error_bound
 from kcbf.bounds.conformal import calibrate_conformal
 from kcbf.controllers.quadrotor import LandingPD
-from kcbf.data import TrajectoryDataset, collect_backup_data
+from kcbf.data import TrajectoryDataset
 from kcbf.data.landing import collect_landing_data
 from kcbf.export import Controller
-from kcbf.pipeline import fit_model, load_checked_controller, make_world, user_path
+from kcbf.pipeline import fit_model, get_data, load_checked_controller, make_world, user_path
 from kcbf.safety.landing import KoopmanPredictor, LandingCBFFilter, NominalFlowPredictor
 from kcbf.sim.landing import hover_starts, landing_metrics, run_landing_episode
 from kcbf.systems import make_system
@@ -44,33 +44,15 @@ def is_landing(cfg: DictConfig) -> bool:
 
 
 # ---- data ---------------------------------------------------------------------------------------------
-def _boxes(cfg: DictConfig) -> list[dict]:
-    d = cfg.data
-    boxes = [
-        {
-            "name": "main",
-            "omega_lo": list(d.omega_lo),
-            "omega_hi": list(d.omega_hi),
-            "n_trajectories": int(d.n_trajectories),
-        }
-    ]
-    for i, b in enumerate(d.get("extra_boxes") or []):
-        b = OmegaConf.to_container(b, resolve=True)
-        for key in ("omega_lo", "omega_hi", "n_trajectories"):
-            if key not in b:
-                raise ValueError(f"data.extra_boxes[{i}]: missing {key}")
-        boxes.append({"name": b.get("name", f"box{i + 1}"), **b})
-    return boxes
-
-
 def collect_data(
     cfg: DictConfig, system, backup, scale: float = 1.0, seed_offset: int = 0
 ) -> TrajectoryDataset:
-    """The landing data: on-policy starts (`data.source: on_policy`, kcbf/data/landing.py) or boxes."""
+    """The landing data: on-policy starts (`data.source: on_policy`, kcbf/data/landing.py) or a data box
+    (any other data config). `scale` x data.n_trajectories trajectories, seed cfg.seed + seed_offset."""
     d = cfg.data
-    if str(d.get("source", "boxes")) != "on_policy":
-        return collect_boxes(cfg, system, backup, scale, seed_offset)[0]
     n = max(2, int(round(scale * int(d.n_trajectories))))
+    if str(d.get("source", "box")) != "on_policy":  # a data box, as kcbf.pipeline.get_data
+        return get_data(cfg, system, backup, seed=int(cfg.seed) + seed_offset, n_trajectories=n)
     return collect_landing_data(
         system,
         backup,
@@ -86,39 +68,6 @@ def collect_data(
         progress=bool(cfg.get("progress", True)),
         **OmegaConf.to_container(d.descent, resolve=True),
     )
-
-
-def collect_boxes(
-    cfg: DictConfig, system, backup, scale: float = 1.0, seed_offset: int = 0
-) -> tuple[TrajectoryDataset, np.ndarray]:
-    """Backup trajectories from every box (`scale` x its n_trajectories); returns the dataset and the box
-    index of each trajectory."""
-    xs, lengths, which = [], [], []
-    L = int(cfg.data.n_samples)
-    for i, b in enumerate(_boxes(cfg)):
-        n = max(2, int(round(scale * b["n_trajectories"])))
-        ds = collect_backup_data(
-            system,
-            backup,
-            b["omega_lo"],
-            b["omega_hi"],
-            n,
-            L,
-            float(cfg.data.Ts),
-            float(cfg.data.ts),
-            seed=int(cfg.seed) + 1000 * i + seed_offset,
-            progress=bool(cfg.get("progress", True)),
-        )
-        xs.append(ds.x)
-        lengths.append(ds.lengths)
-        which.append(np.full(n, i))
-        meta = ds.meta
-    meta = {**meta, "boxes": _boxes(cfg)}
-    meta.pop("omega_lo", None)
-    meta.pop("omega_hi", None)
-    return TrajectoryDataset(
-        np.concatenate(xs), np.concatenate(lengths), float(cfg.data.Ts), meta
-    ), np.concatenate(which)
 
 
 def _windows(data: TrajectoryDataset, K: int, backup, ts: float):

@@ -182,15 +182,6 @@ class ConformalMargin:
     def from_state(cls, s: dict) -> ConformalMargin:
         if s.get("kind") != cls.kind:
             raise ValueError(f"margin: unknown kind {s.get('kind')!r}")
-        local = s.get("local")
-        if local is not None:
-            local = {
-                "scale": np.asarray(local["scale"]),
-                "k": local["k"],
-                "floor": local["floor"],
-                "states": [np.asarray(a) for a in local["states"]],
-                "scores": [np.asarray(a) for a in local["scores"]],
-            }
         return cls(
             s["groups"],
             s["regions"],
@@ -198,7 +189,7 @@ class ConformalMargin:
             np.asarray(s["q"]),
             np.asarray(s["n_cal"]),
             s["level"],
-            local=local,
+            local=s.get("local"),
         )
 
 

@@ -97,6 +97,23 @@ def normalise_rows(G: np.ndarray, b: np.ndarray, floor: float) -> None:
     b /= scale
 
 
+def margin_value(value, auto: float, key: str) -> float:
+    """A margin option: "auto" gives `auto`, else a number >= 0 (ValueError naming `key`)."""
+    out = auto if value == "auto" else value
+    try:
+        out = float(out)
+    except (TypeError, ValueError):
+        out = math.nan
+    if not (math.isfinite(out) and out >= 0):
+        raise ValueError(f"{key}: must be 'auto' or a number >= 0, got {value!r}")
+    return out
+
+
+def has_terminal_barrier(backup, n: int) -> bool:
+    """Whether the backup policy defines h^S (its `terminal_barrier_np` is not None)."""
+    return backup.terminal_barrier_np(np.zeros((1, n))) is not None
+
+
 def check_filter_args(alpha: float, ood: str) -> None:
     """Constructor checks shared by the single- and multi-agent filters (errors name the config key)."""
     if not (math.isfinite(alpha) and alpha > 0):
@@ -130,22 +147,19 @@ class RobustCBFFilter:
         self.backup = controller.backup
         self.obstacles = list(obstacles)
         self.alpha = float(alpha)
-        if sample_margin == "auto":
-            sample_margin = self.system.max_speed * controller.Ts / 2
-        self.sample_margin = float(sample_margin)
-        if not (math.isfinite(self.sample_margin) and self.sample_margin >= 0):
-            raise ValueError(f"filter.sample_margin: must be >= 0, got {sample_margin}")
+        self.sample_margin = margin_value(sample_margin, self.system.max_speed * controller.Ts / 2,
+                                          "filter.sample_margin")
         self.slack_tol = float(slack_tol)
         self.robust = bool(robust)
         self.ood = ood
-        self.terminal = bool(terminal) and self.backup.terminal_barrier(torch.zeros(1, self.system.n,
-                                                                                     dtype=torch.float64)) is not None
+        self.terminal = bool(terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)
         K = controller.K
         self.n_rows = len(self.obstacles) * (K + 1) + int(self.terminal)
         if self.n_rows == 0:
             raise ValueError("filter: nothing to enforce (no obstacles and no terminal barrier)")
-        self.qp = CBFQP(self.system.m, self.n_rows, self.system.u_min.numpy(), self.system.u_max.numpy(),
+        self._u_min, self._u_max = self.system.u_min.numpy(), self.system.u_max.numpy()
+        self.qp = CBFQP(self.system.m, self.n_rows, self._u_min, self._u_max,
                         slack_cost=slack_cost, backend=backend, time_limit=deadline)
         self.deadline = deadline
         self._centers = np.array([[o.cx, o.cy] for o in self.obstacles]).reshape(-1, 2)
@@ -231,7 +245,7 @@ class RobustCBFFilter:
         info.n_active = int(res.active.sum())
         if res.slack > self.slack_tol:
             return self._fallback(u_b, info, f"no certified input (slack {res.slack:.3g} > {self.slack_tol:g})", t0)
-        u = np.clip(res.u, self.system.u_min.numpy(), self.system.u_max.numpy())
+        u = np.clip(res.u, self._u_min, self._u_max)
         info.step_time = time.perf_counter() - t0
         return u, info
 
@@ -240,7 +254,7 @@ class RobustCBFFilter:
         info.reason = reason
         if not info.status:
             info.status = "not_solved"
-        u = np.clip(u_b, self.system.u_min.numpy(), self.system.u_max.numpy())
+        u = np.clip(u_b, self._u_min, self._u_max)
         if not np.all(np.isfinite(u)):  # pragma: no cover - pi(x) of a finite state is finite
             raise RuntimeError("backup policy returned a non-finite input")
         info.step_time = time.perf_counter() - t0

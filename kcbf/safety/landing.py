@@ -56,7 +56,7 @@ import time
 import numpy as np
 import torch
 
-from kcbf.safety.filter import FilterInfo, check_filter_args, normalise_rows
+from kcbf.safety.filter import FilterInfo, check_filter_args, margin_value, normalise_rows
 from kcbf.safety.qp import CBFQP
 
 __all__ = ["KoopmanPredictor", "NominalFlowPredictor", "LandingCBFFilter", "max_acceleration"]
@@ -68,8 +68,9 @@ RADII = ("xy", "z_below", "z_above")  # horizontal error ball; how far the true 
 class KoopmanPredictor:
     """Backup predictions of a `kcbf.Controller` with error radii per group.
 
-    certificate: "sound" (the controller's `ErrorBound`, used for every group), "statistical" (its
-    `ConformalMargin`, groups "p", "z", "xy"), or "none" (radii 0: the paper's non-robust QP).
+    certificate: "sound" (the controller's `ErrorBound`: its z and xy parts when it has groups, else the
+    position bound for every radius), "statistical" (its `ConformalMargin`, groups "xy", "z_below",
+    "z_above"), or "none" (radii 0: the paper's non-robust QP).
     """
 
     def __init__(self, ctrl, certificate: str = "sound"):
@@ -78,7 +79,7 @@ class KoopmanPredictor:
         if certificate == "statistical" and getattr(ctrl, "margin", None) is None:
             raise ValueError(
                 "filter.certificate=statistical: this checkpoint has no calibrated margins "
-                "(train with margin.enabled=true)"
+                "(train it with experiment=quadrotor_landing, whose `margin` section calibrates them)"
             )
         self.ctrl, self.certificate = ctrl, certificate
         self.K, self.Ts = ctrl.K, ctrl.Ts
@@ -87,11 +88,14 @@ class KoopmanPredictor:
     def __call__(self, X: np.ndarray):
         """X (N, n) -> xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1), ok (N,)."""
         ctrl = self.ctrl
-        xs, Q = ctrl.model.predict_np(X)
-        in_region = ctrl.backup.certified_region_np(X)
+        if self.certificate == "sound":
+            xs, Q, e, info = ctrl.step_quantities(X)
+            in_region = info["in_region"]
+        else:  # the bound is not needed: skip its evaluation
+            xs, Q = ctrl.model.predict_np(X)
+            in_region = ctrl.backup.certified_region_np(X)
         ok = in_region & np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
         if self.certificate == "sound":
-            e, info = ctrl.bound.evaluate_np(X, xs, in_region)
             parts = info.get("parts", {})
             ez, exy = parts.get("z", e), parts.get("xy", e)
             radii = {"xy": exy, "z_below": ez, "z_above": ez}
@@ -206,13 +210,9 @@ class LandingCBFFilter:
             if not (math.isfinite(ground["z0"]) and ground["curvature"] >= 0):
                 raise ValueError(f"scenario.ground: need finite z0 and curvature >= 0, got {ground}")
         self.ground = ground
-        self.pair_margin = system.max_speed * self.Ts / 2 if pair_margin == "auto" else float(pair_margin)
-        self.ground_margin = (
-            max_acceleration(system) * self.Ts**2 / 8 if ground_margin == "auto" else float(ground_margin)
-        )
-        for key, v in (("pair_margin", self.pair_margin), ("ground_margin", self.ground_margin)):
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"filter.{key}: must be 'auto' or a number >= 0, got {v}")
+        self.pair_margin = margin_value(pair_margin, system.max_speed * self.Ts / 2, "filter.pair_margin")
+        self.ground_margin = margin_value(ground_margin, max_acceleration(system) * self.Ts**2 / 8,
+                                          "filter.ground_margin")
         self.buffer = float(buffer)
         if drift not in ("end", "flow", "shift", "none"):
             raise ValueError(f"filter.drift: must be end, flow, shift or none, got {drift!r}")
@@ -244,6 +244,22 @@ class LandingCBFFilter:
         self.last_radii = None
         self.last_timing: dict = {}
 
+    def ground_value(self, P: np.ndarray, rz: np.ndarray, rxy: np.ndarray) -> np.ndarray:
+        """Robust ground barrier (z - rz) - z0 - c (||(x, y)|| + rxy)^2: P (..., K+1, 3), rz, rxy (..., K+1)."""
+        r = np.linalg.norm(P[..., :2], axis=-1)
+        return P[..., 2] - rz - self.ground["z0"] - self.ground["curvature"] * (r + rxy) ** 2
+
+    @staticmethod
+    def ball_radii(pr: dict) -> np.ndarray:
+        """Radius of the ball containing the xy disc and the z interval, (N, K+1)."""
+        return np.sqrt(pr["xy"] ** 2 + np.maximum(pr["z_below"], pr["z_above"]) ** 2)
+
+    def pair_value(self, P: np.ndarray, rho: np.ndarray, i: int, others) -> np.ndarray:
+        """Robust pair barriers of agent i against `others`: P (N, K+1, 3), rho (N, K+1) -> (J, K+1)."""
+        o = np.asarray(others)
+        d = P[i][None] - P[o]
+        return (d * d).sum(axis=-1) - (self.d_min + rho[i][None] + rho[o]) ** 2
+
     def ground_rows(
         self,
         P: np.ndarray,
@@ -255,10 +271,10 @@ class LandingCBFFilter:
     ):
         """Robust ground rows, batched: P (..., K+1, 3), rz, rxy (..., K+1), Bm (..., K+1, 3, m), u_b (..., m),
         D (..., K+1, 3) drift of the predicted positions (None: 0) -> a (..., K+1, m), b (..., K+1), h."""
-        z0, c = self.ground["z0"], self.ground["curvature"]
+        c = self.ground["curvature"]
         r = np.linalg.norm(P[..., :2], axis=-1)
         R = r + rxy
-        h = P[..., 2] - rz - z0 - c * R**2
+        h = self.ground_value(P, rz, rxy)
         unit = P[..., :2] / np.maximum(r, 1e-12)[..., None]
         grad = np.concatenate((-2 * c * R[..., None] * unit, np.ones(r.shape + (1,))), axis=-1)
         a = np.einsum("...kp,...kpm->...km", grad, Bm)
@@ -281,9 +297,8 @@ class LandingCBFFilter:
         (N, K+1) each, Bm (N, K+1, 3, m), U_b (N, m), D (N, K+1, 3) drifts (None: 0) -> a (J, K+1, m),
         b (J, K+1), h (J, K+1). Each agent takes half of the pair's drift term."""
         o = np.asarray(others)
-        rho = np.sqrt(pr["xy"] ** 2 + np.maximum(pr["z_below"], pr["z_above"]) ** 2)  # (N, K+1) ball radii
         d = P[i][None] - P[o]  # (J, K+1, 3)
-        h = (d * d).sum(axis=-1) - (self.d_min + rho[i][None] + rho[o]) ** 2
+        h = self.pair_value(P, self.ball_radii(pr), i, o)
         grad = 2 * d
         a = np.einsum("jkp,kpm->jkm", grad, Bm[i])
         b = (a * U_b[i]).sum(axis=-1) - self.alpha * h
@@ -330,15 +345,13 @@ class LandingCBFFilter:
         # without the buffer
         buf = self.buffer * np.arange(K1) / max(self.K, 1)
         pr = {g: inflate(radii[g], self.pair_margin + buf) for g in RADII}
-        pr0 = {g: inflate(radii[g], self.pair_margin) for g in RADII}
+        rho0 = self.ball_radii({g: inflate(radii[g], self.pair_margin) for g in RADII})
         if self.ground is not None:
             zb, rxy = radii["z_below"], radii["xy"]
             ga, gb, _ = self.ground_rows(
                 P, inflate(zb, self.ground_margin + buf), inflate(rxy, self.ground_margin + buf), Bm, U_b, D
             )
-            gh = self.ground_rows(
-                P, inflate(zb, self.ground_margin), inflate(rxy, self.ground_margin), Bm, U_b
-            )[2]
+            gh = self.ground_value(P, inflate(zb, self.ground_margin), inflate(rxy, self.ground_margin))
         self.last_prediction, self.last_radii = xs, radii
         qp_time = 0.0
         for a_i, i in enumerate(ids):
@@ -374,7 +387,7 @@ class LandingCBFFilter:
                 continue
             if others:
                 a, bb, _ = self.pair_rows(P, pr, Bm, U_b, a_i, others, D)
-                h = self.pair_rows(P, pr0, Bm, U_b, a_i, others)[2]
+                h = self.pair_value(P, rho0, a_i, others)
                 J = len(others)
                 G[rows : rows + J * K1] = a.reshape(J * K1, m)
                 b[rows : rows + J * K1] = bb.reshape(J * K1)

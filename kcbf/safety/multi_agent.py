@@ -73,6 +73,8 @@ from kcbf.safety.filter import (
     FilterInfo,
     check_filter_args,
     distance_barrier_rows,
+    has_terminal_barrier,
+    margin_value,
     normalise_rows,
     terminal_barrier_rows,
 )
@@ -148,17 +150,12 @@ class DecentralisedCBFFilter:
         self.travel_bound = float(travel_bound)
         if not (math.isfinite(self.travel_bound) and self.travel_bound >= 0):
             raise ValueError(f"filter.travel_bound: must be 'auto' or a number >= 0, got {travel_bound}")
-        if sample_margin == "auto":
-            sample_margin = self.system.max_speed * Ts / 2
-        self.sample_margin = float(sample_margin)
-        if not (math.isfinite(self.sample_margin) and self.sample_margin >= 0):
-            raise ValueError(f"filter.sample_margin: must be >= 0, got {sample_margin}")
+        self.sample_margin = margin_value(sample_margin, self.system.max_speed * Ts / 2, "filter.sample_margin")
         self.slack_tol = float(slack_tol)
         self.robust = bool(robust)
         self.ood = ood
         self.deadline = deadline
-        self.terminal = bool(terminal) and self.backup.terminal_barrier(
-            torch.zeros(1, self.system.n, dtype=torch.float64)) is not None
+        self.terminal = bool(terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)
         self.K = K
         self.n_fixed = len(self.obstacles) * (K + 1) + int(self.terminal)  # obstacle + terminal rows

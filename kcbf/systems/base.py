@@ -34,8 +34,9 @@ class ControlAffineSystem(abc.ABC):
         raise NotImplementedError(f"{type(self).__name__} does not state a maximum speed")
 
     @property
-    @abc.abstractmethod
-    def u_min(self) -> torch.Tensor: ...
+    def u_min(self) -> torch.Tensor:
+        """Lower input bounds (m,); symmetric bounds (-u_max) unless a system overrides it."""
+        return -self.u_max
 
     @property
     @abc.abstractmethod

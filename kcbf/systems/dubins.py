@@ -61,10 +61,6 @@ class DubinsCar(ControlAffineSystem):
         return self.v_max
 
     @property
-    def u_min(self) -> torch.Tensor:
-        return -self._u_max
-
-    @property
     def u_max(self) -> torch.Tensor:
         return self._u_max
 

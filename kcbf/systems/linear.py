@@ -44,10 +44,6 @@ class _SmoothTestSystem(ControlAffineSystem):
         return self._max_speed
 
     @property
-    def u_min(self) -> torch.Tensor:
-        return -self._u_max
-
-    @property
     def u_max(self) -> torch.Tensor:
         return self._u_max
 
