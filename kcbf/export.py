@@ -26,9 +26,11 @@ from kcbf.bounds.conformal import ConformalMargin
 from kcbf.bounds.error_bound import ErrorBound
 from kcbf.dictionaries.base import Dictionary
 from kcbf.dictionaries.eigenfunction import EigenfunctionDictionary
+from kcbf.dictionaries.gated import GatedDictionary
 from kcbf.dictionaries.neural import NeuralDictionary
 from kcbf.dictionaries.polytrig import PolyTrigDictionary
 from kcbf.dictionaries.quadrotor import QuadrotorDictionary
+from kcbf.koopman.frame import YawFrameModel
 from kcbf.koopman.model import KoopmanModel
 from kcbf.systems import make_system
 from kcbf.systems.symmetry import make_symmetry
@@ -50,6 +52,17 @@ def register_dictionary_type(name: str, factory) -> None:
 register_dictionary_type("neural", NeuralDictionary.from_spec)
 register_dictionary_type("eigenfunction", EigenfunctionDictionary.from_spec)
 register_dictionary_type(QuadrotorDictionary.TYPE, QuadrotorDictionary.from_spec)
+
+
+def _gated_from_spec(spec: dict) -> GatedDictionary:
+    base = spec["base"]
+    if base.get("type") not in DICTIONARY_TYPES:
+        raise CheckpointError(f"checkpoint: gated dictionary with unknown base type {base.get('type')!r}")
+    return GatedDictionary(DICTIONARY_TYPES[base["type"]](base), int(spec["coord"]), list(spec["edges"]),
+                           float(spec["width"]))
+
+
+register_dictionary_type(GatedDictionary.TYPE, _gated_from_spec)
 
 
 class Controller:
@@ -95,6 +108,14 @@ class Controller:
             e, info = self.bound.evaluate(x, xs)
         return xs, Q, e, info
 
+    def margins_np(self, x: np.ndarray) -> np.ndarray:
+        """The calibrated margins (B, K+1, G) at x (B, n), read at the model's canonical state when it
+        predicts in a moving frame (as they were calibrated)."""
+        if self.margin is None:
+            raise ValueError("this controller has no calibrated margins")
+        at = getattr(self.model, "canonical_np", None)
+        return self.margin.evaluate_np(x if at is None else at(x))
+
     def step_quantities(self, x: np.ndarray):
         """numpy fast path for one control step: x (B, n) float64 (already validated) ->
         xs (B, K+1, n), Q (B, K+1, n, n), e (B, K+1), info dict of numpy arrays."""
@@ -115,7 +136,8 @@ class Controller:
                         "spectral_radius": self.model.spectral_radius(),
                         "norm_A": float(torch.linalg.matrix_norm(self.model.A, ord=2)),
                         "spectral_radius_dynamic": self.model.spectral_summary()["spectral_radius_dynamic"],
-                        "norm_CA": torch.linalg.matrix_norm(self.model.CA, ord=2)},  # ||C_x A^k||, k = 0..K
+                        "norm_CA": torch.linalg.matrix_norm(self.model.CA, ord=2),  # ||C_x A^k||, k = 0..K
+                        "frame": getattr(self.model, "frame", "world")},  # "yaw": kcbf.koopman.frame
             "Ts": self.Ts, "ts": self.ts,
             "bound": self.bound.state(),
             "margin": None if self.margin is None else self.margin.state(),
@@ -192,6 +214,11 @@ def load_controller(path: str | os.PathLike, system: str | None = None) -> Contr
         dictionary = _build_dictionary(p["dictionary"])
         kp = p["koopman"]
         model = KoopmanModel(dictionary, kp["A"], int(kp["K"]))
+        frame = kp.get("frame", "world")
+        if frame == "yaw":
+            model = YawFrameModel(model)
+        elif frame != "world":
+            raise CheckpointError(f"checkpoint {path}: unknown prediction frame {frame!r} (world | yaw)")
         b = p["bound"]
         bound = ErrorBound(b["components"], make_symmetry(b["symmetry"]), b["anchors"], b["rel_future"],
                            b["gains"], b["jump"], b["gains_certified"], backup.certified_region,

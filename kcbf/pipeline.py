@@ -22,7 +22,7 @@ from kcbf.data import TrajectoryDataset, collect_backup_data, load_dataset
 from kcbf.dictionaries import LEARNED, NAMES, Dictionary, make_dictionary
 from kcbf.export import Controller, load_controller
 from kcbf.koopman import KoopmanModel, fit_edmd
-from kcbf.koopman.edmd import cap_spectrum
+from kcbf.koopman.edmd import cap_spectrum, fit_gated
 from kcbf.koopman.trainer import fixed_rows_of, resolve_device, train_dictionary
 from kcbf.safety.barriers import obstacles_from_list
 from kcbf.safety.filter import RobustCBFFilter
@@ -154,7 +154,7 @@ def build_dictionary(cfg: DictConfig, system, backup=None,
     """The configured dictionary for `system`; learned ones are normalised on the box of `data` if given."""
     dc = OmegaConf.to_container(cfg.dictionary, resolve=True)
     name = dc.pop("name")
-    if name == "handcrafted":
+    if name in ("handcrafted", "gated"):
         dc["system"] = system.name
     if name in LEARNED:
         dc.setdefault("seed", int(cfg.seed))
@@ -194,6 +194,8 @@ def fit_model(cfg: DictConfig, system, data: TrajectoryDataset, backup=None, wri
         return _fit_learned(cfg, system, data, backup, writer, run_dir)
     dictionary = build_dictionary(cfg, system, backup, data)
     X, Xp = data.pairs()
+    if name == "gated":
+        return _fit_gated(cfg, dictionary, X, Xp)
     with torch.no_grad():
         Z = dictionary(torch.from_numpy(X)).numpy()
         Zp = dictionary(torch.from_numpy(Xp)).numpy()
@@ -216,6 +218,21 @@ def fit_model(cfg: DictConfig, system, data: TrajectoryDataset, backup=None, wri
                         rho_fit, moved, float(cap))
     model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
     model.info = {**_check_stability(cfg, model), **capped}
+    return model
+
+
+def _fit_gated(cfg: DictConfig, dictionary, X: np.ndarray, Xp: np.ndarray) -> KoopmanModel:
+    """One closed-form EDMD block per band (`dictionary.fit_bands`, kcbf/koopman/edmd.py `fit_gated`)."""
+    bands = cfg.dictionary.get("fit_bands")
+    if bands is None:
+        raise ValueError("dictionary=gated: needs fit_bands, one [lo, hi] (null: unbounded) per block")
+    bands = [tuple(b) for b in OmegaConf.to_container(bands, resolve=True)]
+    if cfg.edmd.get("spectral_cap") is not None:
+        raise ValueError("dictionary=gated: edmd.spectral_cap is not supported (it would mix the blocks)")
+    A = fit_gated(dictionary, X, Xp, bands, ridge=float(cfg.edmd.ridge), increment=bool(cfg.edmd.increment),
+                  fix_constant=bool(cfg.edmd.fix_constant))
+    model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
+    model.info = {**_check_stability(cfg, model), "blocks": dictionary.P}
     return model
 
 

@@ -21,6 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from kcbf.bounds.build import absorbing_states, build_error_bound
 from kcbf.bounds.conformal import calibrate_conformal
+from kcbf.koopman.frame import YawFrameModel
 from kcbf.controllers.quadrotor import LandingPD
 from kcbf.data import TrajectoryDataset
 from kcbf.data.landing import collect_landing_data
@@ -92,6 +93,11 @@ def train_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> di
     data = collect_data(cfg, system, backup)
     t_data = time.perf_counter()
     model = fit_model(cfg, system, data, backup=backup)
+    frame = str(cfg.get("predict_frame", "world"))
+    if frame == "yaw":  # predictions from the canonical state (kcbf/koopman/frame.py)
+        model = YawFrameModel(model)
+    elif frame != "world":
+        raise ValueError(f"predict_frame: must be world or yaw, got {frame!r}")
     t_fit = time.perf_counter()
     bound = build_error_bound(
         model,
@@ -122,6 +128,11 @@ def train_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> di
         seed=int(cfg.seed),
         local_k=mc.get("local_k"),
         local_floor=float(mc.get("local_floor", 0.05)),
+        local_model=str(mc.get("local_model", "knn")),
+        local_ridge=float(mc.get("local_ridge", 0.01)),
+        local_coords=_container(mc.get("local_coords")),
+        at=getattr(model, "canonical_np", None),
+        support_pad=mc.get("support_pad"),
     )
     t_margin = time.perf_counter()
     meta = {
@@ -243,7 +254,7 @@ def descent_certification(
         "sound_certified_unsafe": int((certified(ez, exy) & ~safe).sum()),
     }
     if ctrl.margin is not None:
-        mm = ctrl.margin.evaluate_np(X)
+        mm = ctrl.margins_np(X)
         zb, rxy, za = (mm[..., ctrl.margin.group(k)] for k in ("z_below", "xy", "z_above"))
         dz = xs[..., 2] - true[..., 2]
         rxy_err = np.linalg.norm(xs[..., :2] - true[..., :2], axis=-1)

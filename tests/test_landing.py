@@ -494,6 +494,96 @@ def test_locally_normalised_margins_follow_the_difficulty():
     assert (err <= marg[..., m.group("xy")]).all(axis=1).mean() >= 0.85
 
 
+def test_ridge_difficulty_is_smooth_covers_and_follows_the_errors():
+    """Ridge-normalised margins (margin.local_model=ridge): errors grow like 1 + 3 x2^2, so the fitted
+    difficulty must rise with x2 (smoothly: its gradient matches finite differences), joint coverage holds on
+    fresh windows, and it survives the checkpoint state."""
+    rng = np.random.default_rng(11)
+
+    def make(M):
+        x0, truth = _synthetic(rng, M)
+        f = 1 + 3 * x0[:, 1] ** 2
+        truth[:, 1:] = x0[:, None, :] + f[:, None, None] * (truth[:, 1:] - x0[:, None, :])
+        return x0, truth
+
+    x0, truth = make(4000)
+    regions = [{"name": "all", "box": {}}]
+    m = calibrate_conformal(_predict, truth, np.arange(4000), GROUPS, regions, level=0.9, local_model="ridge",
+                            local_coords=[1, 2], local_floor=0.01)
+    m2 = ConformalMargin.from_state(m.state())
+    x1, t1 = make(4000)
+    marg = m2.evaluate_np(x1)
+    np.testing.assert_array_equal(marg, m.evaluate_np(x1))
+    lo, hi = x1[:, 1] < 0.3, x1[:, 1] > 0.7
+    ratio = np.median(marg[hi, -1, 0]) / np.median(marg[lo, -1, 0])
+    assert 1.6 < ratio < 3.5  # true ratio of the error scales ~ (1 + 3 * 0.85^2) / (1 + 3 * 0.15^2) = 2.8
+    covered = np.ones(4000, dtype=bool)
+    for g, c in GROUPS.items():
+        comps, side = (c["components"], c["side"]) if isinstance(c, dict) else (c, "both")
+        covered &= (group_error(_predict(x1), t1, comps, side) <= marg[..., m.group(g)] + 1e-12).all(axis=1)
+    assert covered.mean() >= 0.88
+    # gradient of log d: finite differences, 0 along coordinates it does not use
+    x = rng.uniform(0.2, 0.8, (5, 3))
+    r = np.zeros(5, dtype=np.int64)
+    val, grad = m.log_difficulty_and_grad(x, r)
+    h = 1e-6
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = h
+        fd = (m.log_difficulty_and_grad(x + e, r)[0] - m.log_difficulty_and_grad(x - e, r)[0]) / (2 * h)
+        np.testing.assert_allclose(grad[:, j], fd, rtol=1e-5, atol=1e-8)
+    assert (grad[:, 0] == 0).all()
+    with pytest.raises(ValueError, match="local_model"):
+        calibrate_conformal(_predict, truth, np.arange(4000), GROUPS, regions, local_model="gp")
+    with pytest.raises(ValueError, match="local_coords"):
+        calibrate_conformal(_predict, truth, np.arange(4000), GROUPS, regions, local_model="ridge",
+                            local_coords=[7])
+
+
+def test_margins_are_infinite_outside_the_calibrated_support():
+    """support_pad: states outside the box of the calibration starts get +inf (not certified); `at` reads
+    regions and support at a mapped state (here: x2 folded into [0, 1] by |x2|)."""
+    rng = np.random.default_rng(12)
+    x0, truth = _synthetic(rng, 1000)
+    regions = [{"name": "all", "box": {}}]
+    m = calibrate_conformal(_predict, truth, np.arange(1000), GROUPS, regions, level=0.9, support_pad=0.0)
+    m2 = ConformalMargin.from_state(m.state())
+    inside = np.array([[0.5, 0.5, 0.5]])
+    outside = np.array([[0.5, 1.2, 0.5]])
+    assert np.isfinite(m2.evaluate_np(inside)).all() and np.isinf(m2.evaluate_np(outside)).all()
+    np.testing.assert_allclose(m2.support[0], x0.min(axis=0))
+    np.testing.assert_allclose(m2.support[1], x0.max(axis=0))
+    fold = lambda x: np.abs(x)  # noqa: E731
+    ma = calibrate_conformal(_predict, truth, np.arange(1000), GROUPS, regions, level=0.9, support_pad=0.0,
+                             at=fold)
+    assert np.isfinite(ma.evaluate_np(fold(-inside))).all() and np.isinf(ma.evaluate_np(-inside)).all()
+    no_support = calibrate_conformal(_predict, truth, np.arange(1000), GROUPS, regions, level=0.9)
+    assert no_support.support is None and np.isfinite(no_support.evaluate_np(outside)).all()
+
+
+def test_descents_with_input_noise_leave_the_lander_and_keep_the_voltage_bounds(world):
+    """data.descent.input_noise: the recorded descents cover rotor speeds and body rates the noiseless
+    lander never reaches (what a safety filter's voltages do), and 0 reproduces the noiseless pool."""
+    from kcbf.data.landing import simulate_descents
+
+    backup = HoverPD(world, land_altitude=0.041)
+    kw = dict(run_time=0.6, record_every=0.05, descent_speed=(1.0, 2.0), z_range=(0.8, 1.5))
+    quiet = simulate_descents(world, backup, 20, np.random.default_rng(5), **kw)
+    again = simulate_descents(world, backup, 20, np.random.default_rng(5), input_noise=0.0, **kw)
+    np.testing.assert_array_equal(quiet, again)
+    noisy = simulate_descents(world, backup, 20, np.random.default_rng(5), input_noise=6.0, **kw)
+    spread = lambda a, c: a[:, c].max() - a[:, c].min()  # noqa: E731
+    assert spread(noisy, 12) > 1.5 * spread(quiet, 12)  # rotor speed 1
+    assert np.abs(noisy[:, 9:11]).max() > 2 * np.abs(quiet[:, 9:11]).max()  # roll / pitch rates
+    # the voltages stay in [u_min, u_max]: rotor speeds stay below the full-voltage equilibrium
+    a, b = world.k_t, 1.0 / (world.K_v**2 * world.motor_resistance)
+    c = -world.voltage_max / (world.K_v * world.motor_resistance)
+    om_max = (-b + np.sqrt(b * b - 4 * a * c)) / (2 * a)
+    assert noisy[:, 12:16].max() <= om_max + 1e-6
+    with pytest.raises(ValueError, match="input_noise"):
+        simulate_descents(world, backup, 2, np.random.default_rng(0), input_noise=-1.0, **kw)
+
+
 def test_legacy_with_one_target_per_agent(world):
     """The swap's lander: each quadrotor tracks its own target; hovering at it asks for the hover input."""
     lp = LandingPD(

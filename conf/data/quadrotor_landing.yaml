@@ -22,4 +22,6 @@ descent:               # kcbf.data.landing.simulate_descents
   run_time: 3.0        # s
   record_every: 0.05   # s
   floor: 0.045         # m, a run ends below this altitude
+  input_noise: 4.0     # V: per run a ~ U[0, input_noise]; each rotor's voltage + U[-a, a], new every noise_hold
+  noise_hold: 0.03     # s   (the filter's voltages leave the lander's; kcbf/data/landing.py)
 val_fraction: 0.0

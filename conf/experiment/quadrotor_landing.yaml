@@ -9,9 +9,10 @@ defaults:
   - override /system: quadrotor_ground_effect
   - override /backup: hover_pd
   - override /data: quadrotor_landing
-  - override /dictionary: quadrotor47
+  - override /dictionary: quadrotor47_gated
   - override /scenario: landing
 horizon: 100           # K: 100 steps of Ts = 0.01 s (1 s)
+predict_frame: yaw     # predict from the canonical state (p_xy = 0, psi = 0; kcbf/koopman/frame.py) | world
 backup:
   land_altitude: 0.041 # record the backup down to the ground barrier's base (the critical final centimetre)
 edmd:
@@ -35,6 +36,7 @@ margin:                  # split-conformal margins (kcbf/bounds/conformal.py): s
   norm_quantile: 0.99    # normaliser: this quantile of the k-step errors (per region, group, k)
   local_k: 8             # locally normalised: margins scale with the errors at the 8 nearest calibration starts
   local_floor: 0.05
+  support_pad: 0.0       # +inf margins outside the box of the calibration starts (null: no such check)
   descent_states: 600    # hidden final-descent states on which train.py reports both certificates
   level: 0.95            # joint coverage over k = 0..K and the groups, per region
   calibration_scale: 1.0 # calibration trajectories per box, as a share of data.n_trajectories (fresh seed)

@@ -44,7 +44,8 @@ class ConformalMargin:
 
     kind = "split-conformal"
 
-    def __init__(self, groups: dict, regions: list, sigma, q, n_cal, level: float, local: dict | None = None):
+    def __init__(self, groups: dict, regions: list, sigma, q, n_cal, level: float, local: dict | None = None,
+                 support=None):
         self.groups, self.sides = {}, {}
         for k, v in groups.items():
             spec = dict(v) if isinstance(v, dict) else {"components": v, "side": "both"}
@@ -74,14 +75,26 @@ class ConformalMargin:
                 f"margin: sigma {self.sigma.shape} / q {self.q.shape} do not match {R} regions x {G} groups"
             )
         self.K = self.sigma.shape[2] - 1
+        # the box of the calibration starts: the margins say nothing outside it (+inf there)
+        self.support = None if support is None else np.asarray(support, dtype=np.float64).reshape(2, -1)
         self.margins = self.q[:, None, None] * self.sigma  # (R, G, K+1)
         self.margins[~np.isfinite(self.margins)] = np.inf
         # locally normalised margins: a difficulty d(x) from the k nearest fit-half windows of the region
         self.local = None
-        if local is not None:
+        if local is not None and local.get("kind", "knn") == "ridge":
+            self.local = {
+                "kind": "ridge",
+                "mean": np.asarray(local["mean"], dtype=np.float64),
+                "scale": np.asarray(local["scale"], dtype=np.float64),
+                "weights": np.asarray(local["weights"], dtype=np.float64),  # (R, 1 + 2 c)
+                "log_range": np.asarray(local["log_range"], dtype=np.float64),  # (R, 2)
+                "coords": np.asarray(local["coords"], dtype=np.int64),  # (c,) the state coordinates used
+            }
+        elif local is not None:
             from scipy.spatial import cKDTree
 
             lc = {
+                "kind": "knn",
                 "scale": np.asarray(local["scale"], dtype=np.float64),
                 "k": int(local["k"]),
                 "floor": float(local["floor"]),
@@ -92,22 +105,48 @@ class ConformalMargin:
             self.local = lc
 
     def region_of(self, x: np.ndarray) -> np.ndarray:
-        """(B, n) -> (B,) region index, -1 where no region matches."""
+        """(B, n) -> (B,) region index, -1 where no region matches or x lies outside the support box."""
         out = np.full(x.shape[0], -1, dtype=np.int64)
+        if self.support is not None:
+            out[((x < self.support[0]) | (x > self.support[1])).any(axis=1)] = -2
         for r, reg in enumerate(self.regions):
-            inside = out < 0
+            inside = out == -1
             for c, (lo, hi) in reg["box"].items():
                 inside &= (x[:, c] >= lo) & (x[:, c] <= hi)
             out[inside] = r
+        out[out == -2] = -1
         return out
 
+    def log_difficulty_and_grad(self, x: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ridge difficulty: (B, n), region indices (B,) -> log d(x) (B,) and its gradient (B, n) (how fast
+        the margins change along a motion: d margin / dx = margin * grad log d).
+
+        log d = w_r . [1, s, s^2] with s = (x_c - mean_c) / scale_c over the coordinates c = `coords`,
+        clipped to the range seen on the fit half (gradient 0 where clipped)."""
+        lc = self.local
+        c = lc["coords"]
+        s = (x[:, c] - lc["mean"][c]) / lc["scale"][c]
+        n = c.size
+        w = lc["weights"][r]  # (B, 1 + 2c)
+        raw = w[:, 0] + (w[:, 1 : 1 + n] * s).sum(axis=1) + (w[:, 1 + n :] * s * s).sum(axis=1)
+        lo, hi = lc["log_range"][r, 0], lc["log_range"][r, 1]
+        val = np.clip(raw, lo, hi)
+        grad = np.zeros(x.shape)
+        grad[:, c] = (w[:, 1 : 1 + n] + 2 * w[:, 1 + n :] * s) / lc["scale"][c]
+        grad[(raw < lo) | (raw > hi)] = 0.0
+        return val, grad
+
     def difficulty(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """(B, n), region indices (B,) -> d(x) (B,): mean fit-half score of the k nearest calibration starts
-        of the region (scaled coordinates), at least `floor`; 1 without local normalisation."""
+        """(B, n), region indices (B,) -> d(x) (B,): 1 without local normalisation; "knn": mean fit-half
+        score of the k nearest calibration starts of the region (scaled coordinates), at least `floor`
+        (piecewise constant in x); "ridge": exp of a ridge fit of the log fit-half scores on [1, s, s^2]
+        (smooth in x, `log_difficulty_and_grad`)."""
         d = np.ones(x.shape[0])
         if self.local is None:
             return d
         lc = self.local
+        if lc["kind"] == "ridge":
+            return np.exp(self.log_difficulty_and_grad(x, r)[0])
         for reg in np.unique(r[r >= 0]):
             tree = lc["trees"][reg]
             m = r == reg
@@ -155,9 +194,12 @@ class ConformalMargin:
 
     def state(self) -> dict:
         out_local = None
-        if self.local is not None:
+        if self.local is not None and self.local["kind"] == "ridge":
+            out_local = {k: v if k == "kind" else torch.from_numpy(v) for k, v in self.local.items()}
+        elif self.local is not None:
             lc = self.local
             out_local = {
+                "kind": "knn",
                 "scale": torch.from_numpy(lc["scale"]),
                 "k": lc["k"],
                 "floor": lc["floor"],
@@ -176,6 +218,7 @@ class ConformalMargin:
             "q": torch.from_numpy(self.q),
             "n_cal": torch.from_numpy(self.n_cal),
             "level": self.level,
+            "support": None if self.support is None else torch.from_numpy(self.support),
         }
 
     @classmethod
@@ -190,6 +233,7 @@ class ConformalMargin:
             np.asarray(s["n_cal"]),
             s["level"],
             local=s.get("local"),
+            support=None if s.get("support") is None else np.asarray(s["support"]),
         )
 
 
@@ -205,6 +249,11 @@ def calibrate_conformal(
     seed: int = 0,
     local_k: int | None = None,
     local_floor: float = 0.05,
+    local_model: str = "knn",
+    local_ridge: float = 0.01,
+    local_coords=None,
+    at=None,
+    support_pad: float | None = None,
 ) -> ConformalMargin:
     """Calibrate `ConformalMargin` on held-out windows.
 
@@ -222,9 +271,28 @@ def calibrate_conformal(
             spread), and the margin at x is q d(x) sigma. Still split conformal (d uses the first half only),
             with margins that shrink where the model is accurate (a hovering quadrotor) and grow where it is
             not. local_floor: smallest d.
+        local_model: "knn" (above; d is piecewise constant in x: it jumps when the nearest starts change) or
+            "ridge": log d(x) = a ridge regression (penalty `local_ridge`, standardised coordinates s) of the
+            log first-half scores (floored at `local_floor`) on [1, s, s^2], clipped to the range of its
+            fitted values. Smooth in x (`ConformalMargin.log_difficulty_and_grad` gives its gradient); still
+            split conformal (fitted on the first half only). local_k is ignored for "ridge".
+        local_coords: the state coordinates the ridge difficulty uses (None: all). The landing uses the
+            altitude and the velocity: they change slowly (no direct input), so the margins do too.
+        at: None, or a map x (B, n) -> (B, n) of the state the margins are read at (regions, difficulty): the
+            canonical state of a `kcbf.koopman.frame.YawFrameModel`. The margins must then be read there too
+            (`kcbf.export.Controller.margins_np`).
+        support_pad: None, or the margins are +inf outside the box of the calibration starts (read where
+            `at` says), widened by this share of each coordinate's range: a closed loop that leaves the data
+            (a lander's saturated voltages tilting the quadrotor beyond anything calibrated) is then not
+            certified, and the filter falls back to the backup while it can still recover.
     """
     if not 0 < level < 1:
         raise ValueError(f"margin.level: must be in (0, 1), got {level}")
+    if local_model not in ("knn", "ridge"):
+        raise ValueError(f"margin.local_model: must be knn or ridge, got {local_model!r}")
+    if not (math.isfinite(local_ridge) and local_ridge >= 0):
+        raise ValueError(f"margin.local_ridge: must be a number >= 0, got {local_ridge}")
+    ridge = local_model == "ridge"
     windows = np.asarray(windows, dtype=np.float64)
     M, K1, _ = windows.shape
     rng = np.random.default_rng(seed)
@@ -236,11 +304,27 @@ def calibrate_conformal(
         np.zeros(len(regions)),
         level,
     )
-    reg = proto.region_of(windows[:, 0])
+    # the states the margins are read at
+    S = windows[:, 0] if at is None else np.asarray(at(windows[:, 0]), dtype=np.float64)
+    reg = proto.region_of(S)
     sigma = np.full((len(regions), len(groups), K1), np.inf)
     q = np.full(len(regions), np.inf)
     n_cal = np.zeros(len(regions), dtype=np.int64)
-    scale = np.maximum(windows[:, 0].std(axis=0), 1e-9)
+    if support_pad is None:
+        support = None
+    else:
+        span = S.max(axis=0) - S.min(axis=0)
+        support = np.stack((S.min(axis=0) - support_pad * span, S.max(axis=0) + support_pad * span))
+    scale = np.maximum(S.std(axis=0), 1e-9)
+    mean = S.mean(axis=0)
+    n_x = windows.shape[2]
+    coords = np.arange(n_x) if local_coords is None else np.asarray(list(local_coords), dtype=np.int64)
+    if coords.size == 0 or coords.min() < 0 or coords.max() >= n_x or np.unique(coords).size != coords.size:
+        raise ValueError(
+            f"margin.local_coords: need distinct state indices in [0, {n_x}), got {local_coords}"
+        )
+    weights = np.zeros((len(regions), 1 + 2 * coords.size))
+    log_range = np.zeros((len(regions), 2))
     loc_states = [np.zeros((0, windows.shape[2])) for _ in regions]
     loc_scores = [np.zeros(0) for _ in regions]
     for r in range(len(regions)):
@@ -262,13 +346,25 @@ def calibrate_conformal(
         s = np.maximum(np.quantile(err[:half], norm_quantile, axis=0), floor)  # (G, K+1)
         sigma[r] = s
         scores = (err[half:] / s).max(axis=(1, 2))
-        if local_k is not None:
+        if ridge:
+            first_scores = (err[:half] / s).max(axis=(1, 2))
+            w, lr = _fit_log_difficulty(S[idx[:half]][:, coords], first_scores, mean[coords],
+                                        scale[coords], local_ridge, local_floor)
+            weights[r], log_range[r] = w, lr
+            tmp = ConformalMargin(
+                groups, regions, sigma, q, n_cal, level,
+                local={"kind": "ridge", "mean": mean, "scale": scale, "weights": weights,
+                       "log_range": log_range, "coords": coords},
+            )
+            rr = np.full(scores.size, r)
+            scores = scores / tmp.difficulty(S[idx[half:]], rr)
+        elif local_k is not None:
             from scipy.spatial import cKDTree
 
-            first = windows[idx[:half], 0]
+            first = S[idx[:half]]
             first_scores = (err[:half] / s).max(axis=(1, 2))
             kk = min(int(local_k), half)
-            _, nb = cKDTree(first / scale).query(windows[idx[half:], 0] / scale, k=kk)
+            _, nb = cKDTree(first / scale).query(S[idx[half:]] / scale, k=kk)
             nb = np.asarray(nb).reshape(scores.size, -1)
             scores = scores / np.maximum(first_scores[nb].mean(axis=1), local_floor)
             loc_states[r], loc_scores[r] = first, first_scores
@@ -276,10 +372,15 @@ def calibrate_conformal(
         rank = math.ceil((n + 1) * level)
         n_cal[r] = n
         q[r] = np.sort(scores)[rank - 1] if rank <= n else np.inf
+    if ridge:
+        local = {"kind": "ridge", "mean": mean, "scale": scale, "weights": weights, "log_range": log_range,
+                 "coords": coords}
+        return ConformalMargin(groups, regions, sigma, q, n_cal, level, local=local, support=support)
     local = (
         None
         if local_k is None
         else {
+            "kind": "knn",
             "scale": scale,
             "k": int(local_k),
             "floor": float(local_floor),
@@ -287,7 +388,7 @@ def calibrate_conformal(
             "scores": loc_scores,
         }
     )
-    return ConformalMargin(groups, regions, sigma, q, n_cal, level, local=local)
+    return ConformalMargin(groups, regions, sigma, q, n_cal, level, local=local, support=support)
 
 
 def group_error(pred: np.ndarray, true: np.ndarray, components, side: str = "both") -> np.ndarray:
@@ -297,3 +398,16 @@ def group_error(pred: np.ndarray, true: np.ndarray, components, side: str = "bot
         return np.linalg.norm(pred[..., c] - true[..., c], axis=-1)
     d = pred[..., c[0]] - true[..., c[0]]
     return np.maximum(d, 0.0) if side == "below" else np.maximum(-d, 0.0)
+
+
+def _fit_log_difficulty(x, scores, mean, scale, penalty, floor):
+    """Ridge fit of log max(scores, floor) on [1, s, s^2], s = (x - mean) / scale (intercept unpenalised)
+    -> weights (1 + 2n,), the fitted values' range [lo, hi] (the clip of `log_difficulty_and_grad`)."""
+    s = (x - mean) / scale
+    F = np.concatenate((np.ones((x.shape[0], 1)), s, s * s), axis=1)
+    y = np.log(np.maximum(scores, floor))
+    P = penalty * np.eye(F.shape[1])
+    P[0, 0] = 0.0
+    w = np.linalg.solve(F.T @ F + P, F.T @ y)
+    fit = F @ w
+    return w, np.array([max(fit.min(), math.log(floor)), fit.max()])

@@ -16,6 +16,8 @@ visited states poorly. Here the starts of the recorded backup trajectories are d
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from tqdm.auto import tqdm
@@ -55,9 +57,20 @@ def simulate_descents(
     dt: float = 0.01,
     record_every: float = 0.05,
     floor: float = 0.045,
+    input_noise: float = 0.0,
+    noise_hold: float = 0.03,
     progress: bool = False,
 ) -> np.ndarray:
-    """Recorded states (S, 16) of blended legacy/backup descents (module docstring, step 1)."""
+    """Recorded states (S, 16) of blended legacy/backup descents (module docstring, step 1).
+
+    input_noise: per run an amplitude a ~ U[0, input_noise] (V); every `noise_hold` seconds each rotor's
+    voltage gets a fresh offset ~ U[-a, a] (clipped to the voltage bounds). A safety filter changes the
+    lander's voltages, up to the bounds; without such perturbations its closed loop leaves the data (rotor
+    speeds and body rates never seen), where the model and its calibrated margins do not hold."""
+    if not (math.isfinite(input_noise) and input_noise >= 0 and noise_hold > 0):
+        raise ValueError(
+            f"data.descent: need input_noise >= 0 and noise_hold > 0, got {input_noise}, {noise_hold}"
+        )
     from kcbf.systems.quadrotor_np import world_step_np
 
     B = int(n_runs)
@@ -77,11 +90,19 @@ def simulate_descents(
     out = []
     every = max(1, int(round(record_every / dt)))
     steps = int(round(run_time / dt))
+    amp = rng.uniform(0.0, input_noise, (B, 1)) if input_noise > 0 else np.zeros((B, 1))
+    hold = max(1, int(round(noise_hold / dt)))
+    u_lo, u_hi = system.u_min.numpy(), system.u_max.numpy()
+    offset = np.zeros((B, 4))
     with torch.no_grad():
         for s in tqdm(range(steps), desc="landing descents", disable=not progress, leave=False):
             e = kp * yaw_frame(x, -x[:, 0:3]) + kv * yaw_frame(x, v_target - x[:, 6:9])
             u_leg = attitude_pd_voltages(system, x, e, backup.hover_voltage)
             u = lam_t * u_leg + (1 - lam_t) * backup(x)
+            if input_noise > 0:
+                if s % hold == 0:
+                    offset = amp * rng.uniform(-1.0, 1.0, (B, 4))
+                u = torch.from_numpy(np.clip(u.numpy() + offset, u_lo, u_hi))
             x = torch.where(
                 alive[:, None], torch.from_numpy(world_step_np(system, x.numpy(), u.numpy(), dt)), x
             )

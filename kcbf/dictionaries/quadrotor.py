@@ -267,6 +267,18 @@ class QuadrotorDictionary(Dictionary):
                 M[out] += abs(coef) * float(np.prod(sup[fids]))  # 0 * inf (a pole) gives NaN: reported inf
         return torch.from_numpy(M.reshape(self.D, self.n))
 
+    def feature_sup(self, lo, hi) -> np.ndarray:
+        """(D,) with |phi_i(x)| <= sup_i on the box [lo, hi] (sum of |coef| times the factors' suprema)."""
+        lo = np.asarray(lo, dtype=np.float64).ravel()
+        hi = np.asarray(hi, dtype=np.float64).ravel()
+        self.entry_bounds(lo, hi)  # validates the box
+        sup = np.array([self._factor_sup(k, float(lo[c]), float(hi[c])) for k, c in self._factors])
+        out = np.zeros(self.D)
+        with np.errstate(invalid="ignore"):
+            for i, coef, fids in self._terms:
+                out[i] += abs(coef) * float(np.prod(sup[fids]))
+        return out
+
     def lipschitz_bound(self, lo, hi) -> float:
         M = self.entry_bounds(lo, hi)
         if not bool(torch.isfinite(M).all()):

@@ -12,6 +12,7 @@ forming normal equations.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 
 def fit_edmd(Z: np.ndarray, Zp: np.ndarray, ridge: float = 0.0, increment: bool = True,
@@ -51,6 +52,42 @@ def fit_edmd(Z: np.ndarray, Zp: np.ndarray, ridge: float = 0.0, increment: bool 
         A = A + np.eye(D)
     for r, row in (fixed_rows or {}).items():
         A[r] = np.asarray(row, dtype=np.float64)
+    return A
+
+
+def fit_gated(dictionary, X: np.ndarray, Xp: np.ndarray, bands, ridge: float = 0.0, increment: bool = True,
+              fix_constant: bool = True) -> np.ndarray:
+    """A = blockdiag(A_1, ..., A_P) for a `kcbf.dictionaries.gated.GatedDictionary`: block p is `fit_edmd` of
+    the base dictionary on the pairs whose start x[coord] lies in bands[p] = (lo, hi) (None: unbounded), so
+    each block is the plain EDMD model of its band.
+
+    Args:
+        X, Xp: (N, n) state pairs x_k, x_{k+1}.
+        bands: P pairs (lo, hi).
+        fix_constant: keep each block's constant feature (the base's `constant_index`) at e_1.
+    """
+    P, base = dictionary.P, dictionary.base
+    if len(bands) != P:
+        raise ValueError(f"dictionary.fit_bands: need {P} bands (one per block), got {len(bands)}")
+    X, Xp = np.asarray(X, dtype=np.float64), np.asarray(Xp, dtype=np.float64)
+    c = dictionary.coord
+    A = np.zeros((dictionary.D, dictionary.D))
+    ci = getattr(base, "constant_index", None) if fix_constant else None
+    for p, (lo, hi) in enumerate(bands):
+        m = np.ones(X.shape[0], dtype=bool)
+        if lo is not None:
+            m &= X[:, c] >= float(lo)
+        if hi is not None:
+            m &= X[:, c] <= float(hi)
+        if m.sum() < 2 * base.D:
+            raise ValueError(f"dictionary.fit_bands[{p}] = [{lo}, {hi}]: only {int(m.sum())} samples of "
+                             f"x[{c}] there, need >= {2 * base.D}")
+        with torch.no_grad():
+            Z = base(torch.from_numpy(X[m])).numpy()
+            Zp = base(torch.from_numpy(Xp[m])).numpy()
+        fixed = {ci: np.eye(base.D)[ci]} if ci is not None else None
+        A[dictionary.block(p), dictionary.block(p)] = fit_edmd(Z, Zp, ridge=ridge, increment=increment,
+                                                               fixed_rows=fixed)
     return A
 
 

@@ -100,7 +100,7 @@ class KoopmanPredictor:
             ez, exy = parts.get("z", e), parts.get("xy", e)
             radii = {"xy": exy, "z_below": ez, "z_above": ez}
         elif self.certificate == "statistical":
-            m = ctrl.margin.evaluate_np(X)
+            m = ctrl.margins_np(X)
             radii = {g: m[..., ctrl.margin.group(g)] for g in RADII}
         else:
             z = np.zeros(xs.shape[:2])
@@ -220,6 +220,7 @@ class LandingCBFFilter:
         if not (math.isfinite(self.buffer) and self.buffer >= 0):
             raise ValueError(f"filter.buffer: must be a number >= 0, got {buffer}")
         self.slack_tol, self.deadline = float(slack_tol), deadline
+
         self.pos = list(system.position_coords)
         K1 = self.K + 1
         self.n_rows = K1 * (int(ground is not None) + self.N - 1)
