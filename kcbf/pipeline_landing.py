@@ -303,6 +303,8 @@ def make_landing_filter(cfg: DictConfig, ctrl: Controller, variant: int, n_agent
         slack_cost=float(fc.slack_cost),
         slack_tol=float(fc.slack_tol),
         backend=str(fc.backend),
+        torque_weight=float(fc.get("torque_weight", 1.0)),
+        pair_alpha=None if fc.get("pair_alpha") is None else float(fc.pair_alpha),
     )
 
 

@@ -392,6 +392,68 @@ def test_clarabel_and_cvxpy_paths_give_the_same_input(world):
     np.testing.assert_allclose(Ua, Ub, atol=1e-6)
 
 
+def test_torque_weighted_qp_moves_the_collective_and_keeps_every_row(world):
+    """filter.torque_weight: the QP in collective / roll / pitch / yaw voltage patterns. Its input meets every
+    row and the voltage box; with weight 1 it is the plain QP's input; with weight 100 almost all of the
+    change from the lander's input is collective (the lander here asks for an asymmetric, tilting input)."""
+    rng = np.random.default_rng(8)
+    K = 20
+    x = hover_starts(world, [[0.0, 0.0, 0.3]])
+    t = np.arange(K + 1)[None, :, None]
+    xs = np.repeat(x[:, None], K + 1, axis=1)
+    xs[:, :, 2] -= 0.012 * t[..., 0]  # the predicted backup sinks towards the pad
+    Q = 1e-4 * rng.normal(size=(1, K + 1, 16, 16))
+    Q[:, :, 2, 12:16] += 2e-4 * t[0, :, :1] / K  # rotor speeds raise the predicted altitude
+    radii = {g: np.full((1, K + 1), 0.002) for g in RADII}
+    u0 = np.array([[1.0, 6.0, 2.0, 5.0]])
+
+    def run(w):
+        f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 1, alpha=2.0,
+                             ground={"z0": 0.04, "curvature": 5.0}, drift="none", torque_weight=w)
+        U, info = f(x, u0)
+        G, b = f._G[: K + 1].copy(), f._b[: K + 1].copy()  # normalised rows of the last solve
+        return U[0], info[0], G, b
+
+    u1, i1, G, b = run(1.0)
+    plain = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 1, alpha=2.0,
+                             ground={"z0": 0.04, "curvature": 5.0}, drift="none")
+    np.testing.assert_allclose(u1, plain(x, u0)[0][0], atol=1e-6)
+    u100, i100, G, b = run(100.0)
+    assert not i1.fallback and not i100.fallback and i100.n_active > 0
+    assert (G @ u100 >= b - 1e-6).all()
+    assert (u100 >= world.u_min.numpy() - 1e-9).all() and (u100 <= world.u_max.numpy() + 1e-9).all()
+    mix = 0.5 * np.array([[1, -1, -1, -1], [1, -1, 1, 1], [1, 1, 1, -1], [1, 1, -1, 1]], dtype=float)
+    d1, d100 = mix.T @ (u1 - u0[0]), mix.T @ (u100 - u0[0])  # change in (collective, roll, pitch, yaw)
+    assert np.abs(d100[1:]).max() < 0.05 * abs(d100[0]) and np.abs(d1[1:]).max() > 0.1 * abs(d1[0])
+    with pytest.raises(ValueError, match="torque_weight"):
+        LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 1, torque_weight=0.5,
+                         ground={"z0": 0.04, "curvature": 5.0})
+
+
+def test_pair_rows_use_their_own_class_k_gain(world):
+    """filter.pair_alpha: the pairwise rows' -alpha h term uses pair_alpha, the ground rows alpha."""
+    K = 10
+    x = hover_starts(world, [[0.0, 0.0, 0.5], [0.2, 0.0, 0.5]])
+    xs = np.repeat(x[:, None], K + 1, axis=1)
+    Q = np.zeros((2, K + 1, 16, 16))
+    radii = {g: np.full((2, K + 1), 0.01) for g in RADII}
+    kw = dict(ground={"z0": 0.04, "curvature": 5.0}, drift="none")
+    f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 2, alpha=150.0,
+                         pair_alpha=2.0, **kw)
+    g = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 2, alpha=150.0, **kw)
+    P = xs[:, :, :3]
+    Bm = np.zeros((2, K + 1, 3, 4))
+    pr = {k: v.copy() for k, v in radii.items()}
+    ub = np.full((2, 4), 7.0)
+    _, bf, h = f.pair_rows(P, pr, Bm, ub, 0, [1])
+    _, bg, _ = g.pair_rows(P, pr, Bm, ub, 0, [1])
+    np.testing.assert_allclose(bf, -2.0 * h)
+    np.testing.assert_allclose(bg, -150.0 * h)
+    zb = np.full((2, K + 1), 0.01)
+    _, b_ground, hg = f.ground_rows(P, zb, zb, Bm, ub)
+    np.testing.assert_allclose(b_ground, -150.0 * hg)
+
+
 # ---------------------------------------------------------------------------------------- first-order bound
 @pytest.fixture(scope="module")
 def small_landing_bound(world):

@@ -28,14 +28,21 @@ bound:
     inflate: 1.5         # on the estimated remainder constant
     pairs: 4             # nearest picked anchors per anchor in the remainder estimate
 filter:
-  alpha: 2.0
+  alpha: 150.0               # ground rows: at 2 the quadrotor hovers at 0.11 m (the rows cap how far the voltage may
+                             # drop below the backup's, which climbs in the ground effect); 50: 0.051 m; 150 lands
+  pair_alpha: 2.0            # pairwise rows: at 150 the agents close in fast, then jumps of the radii lose the pair
+  torque_weight: 10.0        # QP cost collective^2 + 10 (roll^2 + pitch^2 + yaw^2) in voltage patterns: at 1 the QP
+                             # passes the lander's saturated torques through and tilts the quadrotor off the data
   certificate: statistical   # sound | statistical (conformal margins) | none
   buffer: 0.01               # m, extra radius in the QP rows only (kcbf/safety/landing.py)
   drift: end                 # drift term of the CBF condition: at k = K only (end) | every k (flow) | shift | none (eq. 15)
 margin:                  # split-conformal margins (kcbf/bounds/conformal.py): statistical, not certified
   norm_quantile: 0.99    # normaliser: this quantile of the k-step errors (per region, group, k)
-  local_k: 8             # locally normalised: margins scale with the errors at the 8 nearest calibration starts
+  local_k: 8             # knn: margins scale with the errors at the 8 nearest calibration starts
   local_floor: 0.05
+  local_model: ridge     # knn (mean score of the local_k nearest starts) | ridge (smooth: log-score ridge fit)
+  local_coords: [2, 6, 7, 8]   # ridge: z and the velocity (they change slowly, so do the margins)
+  local_ridge: 0.01
   support_pad: 0.0       # +inf margins outside the box of the calibration starts (null: no such check)
   descent_states: 600    # hidden final-descent states on which train.py reports both certificates
   level: 0.95            # joint coverage over k = 0..K and the groups, per region

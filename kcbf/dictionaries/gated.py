@@ -49,7 +49,9 @@ class GatedDictionary(Dictionary):
             raise ValueError(f"dictionary.edges: need one or more finite, increasing band edges, got {edges}")
         if isinstance(coord, bool) or not isinstance(coord, (int, np.integer)) or not 0 <= coord < base.n:
             raise ValueError(f"dictionary.coord: must be a state index in [0, {base.n}), got {coord!r}")
-        if not (isinstance(width, (int, float)) and math.isfinite(width) and width > 0):
+        if isinstance(width, bool) or not (
+            isinstance(width, (int, float)) and math.isfinite(width) and width > 0
+        ):
             raise ValueError(f"dictionary.width: must be a positive number, got {width!r}")
         self.base, self.coord, self.edges, self.width = base, int(coord), edges, float(width)
         self.n, self.P = base.n, len(edges) + 1
@@ -131,6 +133,8 @@ class GatedDictionary(Dictionary):
         if not hasattr(self.base, "feature_sup"):
             return math.inf
         sup_phi = float(np.linalg.norm(np.asarray(self.base.feature_sup(lo, hi), dtype=np.float64)))
+        if not (math.isfinite(L) and math.isfinite(sup_phi)):  # a pole (feature_sup's 0 * inf is NaN)
+            return math.inf
         dw = [3.0 / (4 * self.width)] * 2 + [3.0 / (2 * self.width)] * (self.P - 2)
         return L + sup_phi * math.sqrt(sum(d * d for d in dw))
 

@@ -277,6 +277,7 @@ class QuadrotorDictionary(Dictionary):
         with np.errstate(invalid="ignore"):
             for i, coef, fids in self._terms:
                 out[i] += abs(coef) * float(np.prod(sup[fids]))
+        out[np.isnan(out)] = np.inf  # 0 * inf (a pole times a pinned coordinate): no finite bound claimed
         return out
 
     def lipschitz_bound(self, lo, hi) -> float:

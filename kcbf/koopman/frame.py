@@ -49,6 +49,10 @@ class YawFrameModel:
             raise AttributeError(name)
         return getattr(self.model, name)
 
+    def to(self, device) -> YawFrameModel:
+        """The wrapped model on `device`, still predicting in the yaw frame (numpy path only)."""
+        return YawFrameModel(self.model.to(device), self.pos, self.vel, self.yaw)
+
     def canonical_np(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> c(x) (B, n)."""
         R, _ = _rot(x[:, self.yaw])

@@ -196,8 +196,12 @@ class LandingCBFFilter:
         slack_tol: float = 1e-6,
         backend: str = "clarabel",
         deadline: float | None = None,
+        torque_weight: float = 1.0,
+        pair_alpha: float | None = None,
     ):
         check_filter_args(alpha, "warn")
+        if pair_alpha is not None:
+            check_filter_args(pair_alpha, "warn")
         if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
             raise ValueError(f"scenario.n_agents: must be an integer >= 1, got {n_agents!r}")
         if not (math.isfinite(d_min) and d_min > 0):
@@ -205,6 +209,7 @@ class LandingCBFFilter:
         self.pred, self.system, self.backup = predictor, system, backup
         self.N, self.K, self.Ts = int(n_agents), int(predictor.K), float(predictor.Ts)
         self.alpha, self.d_min = float(alpha), float(d_min)
+        self.pair_alpha = self.alpha if pair_alpha is None else float(pair_alpha)
         if ground is not None:
             ground = {"z0": float(ground.get("z0", 0.04)), "curvature": float(ground.get("curvature", 5.0))}
             if not (math.isfinite(ground["z0"]) and ground["curvature"] >= 0):
@@ -227,11 +232,24 @@ class LandingCBFFilter:
         if self.n_rows == 0:
             raise ValueError("filter: nothing to enforce (one agent and no ground barrier)")
         self._u_min, self._u_max = system.u_min.numpy(), system.u_max.numpy()
+        if not (math.isfinite(torque_weight) and torque_weight >= 1.0):
+            raise ValueError(f"filter.torque_weight: must be a number >= 1, got {torque_weight}")
+        self.torque_weight = float(torque_weight)
+        self._M = None
+        qp_rows, qp_lo, qp_hi = self.n_rows, self._u_min, self._u_max
+        if self.torque_weight != 1.0:
+            if system.m != 4:
+                raise ValueError("filter.torque_weight: needs the quadrotor's 4 voltages")
+            # orthonormal collective / roll / pitch / yaw voltage patterns (the PD mixers' columns)
+            mix = 0.5 * np.array([[1, -1, -1, -1], [1, -1, 1, 1], [1, 1, 1, -1], [1, 1, -1, 1]], dtype=float)
+            self._M = mix * np.array([1.0] + [1.0 / math.sqrt(self.torque_weight)] * 3)[None]
+            qp_rows += 2 * system.m  # the voltage box becomes rows in the weighted coordinates
+            qp_lo, qp_hi = np.full(system.m, -1e3), np.full(system.m, 1e3)
         self.qp = CBFQP(
             system.m,
-            self.n_rows,
-            self._u_min,
-            self._u_max,
+            qp_rows,
+            qp_lo,
+            qp_hi,
             slack_cost=slack_cost,
             backend=backend,
             time_limit=deadline,
@@ -302,7 +320,7 @@ class LandingCBFFilter:
         h = self.pair_value(P, self.ball_radii(pr), i, o)
         grad = 2 * d
         a = np.einsum("jkp,kpm->jkm", grad, Bm[i])
-        b = (a * U_b[i]).sum(axis=-1) - self.alpha * h
+        b = (a * U_b[i]).sum(axis=-1) - self.pair_alpha * h
         if D is not None:  # h depends on p_i - p_j only: grad_j h = -grad_i h
             b = b - 0.5 * (grad * (D[i][None] - D[o])).sum(axis=-1)
         return a, b, h
@@ -405,7 +423,15 @@ class LandingCBFFilter:
                 continue
             normalise_rows(G[:rows], b[:rows], self.row_floor)
             ti = time.perf_counter()
-            res = self.qp.solve(G, b, U0[i])
+            if self._M is None:
+                res = self.qp.solve(G, b, U0[i])
+            else:  # u = u0 + M d, min ||d||^2 = collective^2 + torque_weight (roll^2 + pitch^2 + yaw^2)
+                M = self._M
+                Gw = np.concatenate((G @ M, M, -M))
+                bw = np.concatenate((b - G @ U0[i], self._u_min - U0[i], U0[i] - self._u_max))
+                res = self.qp.solve(Gw, bw, np.zeros(m))
+                if res.u is not None:
+                    res.u = U0[i] + M @ res.u
             qp_time += time.perf_counter() - ti
             info.solve_time, info.status = res.solve_time, res.status
             reason = ""
