@@ -430,6 +430,34 @@ def test_torque_weighted_qp_moves_the_collective_and_keeps_every_row(world):
                          ground={"z0": 0.04, "curvature": 5.0})
 
 
+def test_dropping_box_redundant_rows_keeps_the_input(world):
+    """filter.drop_redundant (default): rows every voltage in the box meets are left out and a smaller
+    prebuilt QP is solved; the input is the full QP's (three agents, ground and pair rows, both costs)."""
+    rng = np.random.default_rng(7)
+    K = 20
+    x = hover_starts(world, [[0.0, 0.0, 0.3], [0.15, 0.05, 0.5], [-0.1, 0.2, 0.8]])
+    t = np.arange(K + 1)[None, :, None]
+    xs = np.repeat(x[:, None], K + 1, axis=1)
+    xs[:, :, 2] -= 0.012 * t[..., 0]
+    xs[:, :, 0] -= 0.004 * t[..., 0] * np.sign(x[:, None, 0] + 1e-3)
+    Q = 3e-6 * rng.normal(size=(3, K + 1, 16, 16))  # weak authority: far rows hold for every voltage
+    radii = {g: np.full((3, K + 1), 0.002) for g in RADII}
+    for w in (1.0, 10.0):
+        out = {}
+        for drop in (False, True):
+            f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 3, alpha=2.0,
+                                 ground={"z0": 0.04, "curvature": 5.0}, drift="none", torque_weight=w,
+                                 drop_redundant=drop)
+            out[drop] = f(x, np.full((3, 4), 3.0))
+        (Ua, ia), (Ub, ib) = out[False], out[True]
+        assert [i.fallback for i in ia] == [i.fallback for i in ib]
+        solved = [i for i in ib if not i.fallback]
+        assert solved and all(i.extra["qp_rows"] < 3 * (K + 1) for i in solved)  # rows were dropped
+        assert any(i.extra["qp_rows"] > 0 for i in solved)  # and some kept
+        assert sum(i.n_active > 0 for i in ib if not i.fallback) >= 1  # the comparison means something
+        np.testing.assert_allclose(Ua, Ub, atol=1e-6)
+
+
 def test_pair_rows_use_their_own_class_k_gain(world):
     """filter.pair_alpha: the pairwise rows' -alpha h term uses pair_alpha, the ground rows alpha."""
     K = 10

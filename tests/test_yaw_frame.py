@@ -125,7 +125,7 @@ def test_canonical_state_is_the_heading_frame(model):
 
 def test_identity_at_the_canonical_state(model):
     """At psi = 0, p_xy = 0 the wrapper's predictions are the model's, exactly; so are the sensitivities in
-    every column but p_xy and psi, which are the symmetry's: d x_k/d p_xy = (I on p_xy), and
+    every column but p_xy and psi (to rounding), which are the symmetry's: d x_k/d p_xy = (I on p_xy), and
     d x_k/d psi = (-p~_y, p~_x | -v~_y, v~_x | 1) + Q~_k[:, v] (v_y, -v_x)."""
     y = YawFrameModel(model)
     x = _states(np.random.default_rng(3), 8)
@@ -144,7 +144,8 @@ def test_identity_at_the_canonical_state(model):
     gen[..., YAW] = 1.0
     dv = np.stack((x[:, 7], -x[:, 6]), -1)  # d(Rz(psi)^T v)/dpsi at psi = 0
     ref_y = gen + np.einsum("bkij,bj->bki", Qm[..., VEL], dv)
-    np.testing.assert_allclose(Q[..., YAW], ref_y, rtol=1e-14, atol=1e-14)
+    # the wrapper multiplies dc/dx into the dictionary's Jacobian before the GEMM: rounding differs
+    np.testing.assert_allclose(Q[..., YAW], ref_y, rtol=1e-12, atol=1e-12 * np.abs(ref_y).max())
 
 
 @pytest.mark.parametrize("a,shift", [(0.3, (0.4, -1.1)), (-1.2, (2.0, 0.5)), (2.5, (-3.0, 7.0))])

@@ -69,12 +69,7 @@ class YawFrameModel:
         psi = x[:, self.yaw]
         R, dR = _rot(psi)
         c = self.canonical_np(x)
-        xt, Qt = self.model.predict_np(c)
         p, v, y = self.pos, self.vel, self.yaw
-        xs = xt.copy()
-        xs[..., p] = x[:, None, p] + np.einsum("bij,bkj->bki", R, xt[..., p])
-        xs[..., v] = np.einsum("bij,bkj->bki", R, xt[..., v])
-        xs[..., y] = psi[:, None] + xt[..., y]
         # dc/dx (B, n, n)
         dc = np.broadcast_to(np.eye(n), (B, n, n)).copy()
         dc[:, p, :] = 0.0
@@ -82,10 +77,15 @@ class YawFrameModel:
         dc[:, v[0], v[0]], dc[:, v[0], v[1]] = R[:, 0, 0], R[:, 1, 0]  # rows of Rz(psi)^T
         dc[:, v[1], v[0]], dc[:, v[1], v[1]] = R[:, 0, 1], R[:, 1, 1]
         dc[:, v, y] = np.einsum("bji,bj->bi", dR, x[:, v])  # d(Rz(psi)^T v)/dpsi
-        G = np.einsum("bkij,bjl->bkil", Qt, dc)  # Q~_k dc/dx
-        Q = G.copy()
-        Q[:, :, p, :] = np.einsum("bij,bkjl->bkil", R, G[:, :, p, :])
-        Q[:, :, v, :] = np.einsum("bij,bkjl->bkil", R, G[:, :, v, :])
+        xt, G = self._predict_canonical(c, dc)  # G = Q~_k dc/dx
+        xs = xt.copy()
+        xs[..., p] = x[:, None, p] + np.einsum("bij,bkj->bki", R, xt[..., p])
+        xs[..., v] = np.einsum("bij,bkj->bki", R, xt[..., v])
+        xs[..., y] = psi[:, None] + xt[..., y]
+        Q = G
+        Rb = R[:, None]  # (B, 1, 2, 2)
+        Q[:, :, p, :] = np.matmul(Rb, G[:, :, p, :])
+        Q[:, :, v, :] = np.matmul(Rb, G[:, :, v, :])
         # dT/dx at fixed P~: p_xy,k depends on p_xy and psi; v_xy,k and psi_k on psi
         Q[:, :, p[0], p[0]] += 1.0
         Q[:, :, p[1], p[1]] += 1.0
@@ -93,6 +93,23 @@ class YawFrameModel:
         Q[:, :, v, y] += np.einsum("bij,bkj->bki", dR, xt[..., v])
         Q[:, :, y, y] += 1.0
         return xs, Q
+
+    def _predict_canonical(self, c: np.ndarray, dc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Prediction from c (B, n) and its sensitivity times dc (B, n, n): the dictionary's Jacobian is
+        multiplied by dc before the one GEMM with C_x A^k (cheaper than on the (B, K+1, n, n) result)."""
+        m = self.model
+        d = m.dictionary
+        if not hasattr(d, "features_and_jacobian_np"):
+            xt, Qt = m.predict_np(c)
+            return xt, np.matmul(Qt, dc[:, None])
+        with np.errstate(over="ignore", invalid="ignore"):
+            z, J = d.features_and_jacobian_np(c)
+            J = np.matmul(J, dc)  # (B, D, n)
+            B, D = z.shape
+            K1, n = m.K + 1, m.n
+            xt = (z @ m._CA_flat.T).reshape(B, K1, n)
+            G = (m._CA_flat @ J.transpose(1, 0, 2).reshape(D, B * n)).reshape(K1, n, B, n)
+        return xt, np.ascontiguousarray(G.transpose(2, 0, 1, 3))
 
     def predict(self, x: torch.Tensor, with_sensitivity: bool = True):
         """torch in and out (through the numpy path; no autograd)."""

@@ -173,6 +173,16 @@ class LandingCBFFilter:
             along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned model
             (off by up to 2x, often in sign, in the same measurement); "none" drops it (eq. 15 as printed).
         slack_cost, slack_tol, backend, deadline: as in `RobustCBFFilter`.
+        torque_weight: >= 1; the QP's cost is collective^2 + torque_weight (roll^2 + pitch^2 + yaw^2) of the
+            change from the lander's voltages, in orthonormal voltage patterns (the PD mixers' columns), so
+            the filter moves the collective thrust rather than passing a lander's saturated torques through
+            (measured in the landing: 817 fallbacks from 1 m at 1, none at 10). 1: the plain ||u - u0||^2.
+        pair_alpha: class-K gain of the pairwise rows (None: alpha). The landing uses alpha = 150 on the
+            ground (at 2 the quadrotor hovers at 0.11 m: the rows cap how far the voltage may drop below the
+            backup's, which climbs in the ground effect) and 2 on pairs (at 150 the agents close in fast and
+            the next jump of the radii loses the pair).
+        drop_redundant: leave out rows that every voltage of the box meets and solve the smallest prebuilt
+            QP (8, 16, 32, ... rows) that holds the rest: the same feasible set and solution, fewer rows.
 
     Call: ``U, infos = filt(X, U0, active)`` with X (N, n), U0 (N, m) and active (N,) bool; inactive agents
     get U0 back untouched and are not neighbours of anyone. After a call: `last_prediction`, `last_radii`,
@@ -198,6 +208,7 @@ class LandingCBFFilter:
         deadline: float | None = None,
         torque_weight: float = 1.0,
         pair_alpha: float | None = None,
+        drop_redundant: bool = True,
     ):
         check_filter_args(alpha, "warn")
         if pair_alpha is not None:
@@ -245,15 +256,12 @@ class LandingCBFFilter:
             self._M = mix * np.array([1.0] + [1.0 / math.sqrt(self.torque_weight)] * 3)[None]
             qp_rows += 2 * system.m  # the voltage box becomes rows in the weighted coordinates
             qp_lo, qp_hi = np.full(system.m, -1e3), np.full(system.m, 1e3)
-        self.qp = CBFQP(
-            system.m,
-            qp_rows,
-            qp_lo,
-            qp_hi,
-            slack_cost=slack_cost,
-            backend=backend,
-            time_limit=deadline,
-        )
+        self._extra = qp_rows - self.n_rows
+        self._qp_args = dict(slack_cost=slack_cost, backend=backend, time_limit=deadline)
+        self._qp_box = (qp_lo, qp_hi)
+        self.drop_redundant = bool(drop_redundant)
+        self._qps: dict[int, CBFQP] = {}
+        self.qp = self._qp_for(qp_rows)  # the largest; smaller ones are built when first needed
         self._G = np.zeros((self.n_rows, system.m))
         self._b = np.zeros(self.n_rows)
         self.row_floor = (
@@ -421,17 +429,28 @@ class LandingCBFFilter:
                     U_b[a_i], info, f"backup trajectory not certified (robust barrier {min_h:.3g} < 0)"
                 )
                 continue
-            normalise_rows(G[:rows], b[:rows], self.row_floor)
+            Ga, ba = G[:rows], b[:rows]
+            if self.drop_redundant:  # rows every voltage in the box meets: same feasible set, same QP
+                need = ~self._redundant(Ga, ba)
+                Ga, ba = Ga[need], ba[need]
+            n_need = Ga.shape[0]
+            normalise_rows(Ga, ba, self.row_floor)
             ti = time.perf_counter()
             if self._M is None:
-                res = self.qp.solve(G, b, U0[i])
+                Gq, bq, uq = Ga, ba, U0[i]
             else:  # u = u0 + M d, min ||d||^2 = collective^2 + torque_weight (roll^2 + pitch^2 + yaw^2)
                 M = self._M
-                Gw = np.concatenate((G @ M, M, -M))
-                bw = np.concatenate((b - G @ U0[i], self._u_min - U0[i], U0[i] - self._u_max))
-                res = self.qp.solve(Gw, bw, np.zeros(m))
-                if res.u is not None:
-                    res.u = U0[i] + M @ res.u
+                Gq = np.concatenate((Ga @ M, M, -M))
+                bq = np.concatenate((ba - Ga @ U0[i], self._u_min - U0[i], U0[i] - self._u_max))
+                uq = np.zeros(m)
+            qp = self._qp_for(Gq.shape[0])
+            pad = qp.n_constraints - Gq.shape[0]
+            if pad:  # inactive rows 0 u >= -1 up to the QP's size
+                Gq = np.concatenate((Gq, np.zeros((pad, m))))
+                bq = np.concatenate((bq, np.full(pad, -1.0)))
+            res = qp.solve(Gq, bq, uq)
+            if res.u is not None and self._M is not None:
+                res.u = U0[i] + self._M @ res.u
             qp_time += time.perf_counter() - ti
             info.solve_time, info.status = res.solve_time, res.status
             reason = ""
@@ -443,7 +462,8 @@ class LandingCBFFilter:
                 reason = f"QP took {res.solve_time * 1e3:.2f} ms > deadline {self.deadline * 1e3:.2f} ms"
             else:
                 info.slack = res.slack
-                info.n_active = int(res.active[:rows].sum())
+                info.n_active = int(res.active[:n_need].sum())
+                info.extra["qp_rows"] = n_need
                 if res.slack > self.slack_tol:
                     reason = f"no certified input (slack {res.slack:.3g} > {self.slack_tol:g})"
             if reason:
@@ -455,6 +475,20 @@ class LandingCBFFilter:
         for i in ids:
             infos[i].step_time = (t_end - t0) / ids.size
         return U, infos
+
+    def _qp_for(self, rows: int) -> CBFQP:
+        """The prebuilt QP with the fewest rows >= `rows` (sizes 8, 16, 32, ... and the full size; each is built
+        once, its data overwritten in full on every solve)."""
+        full = self.n_rows + self._extra
+        size = full if not self.drop_redundant else min(full, max(8, 1 << max(0, int(rows - 1).bit_length())))
+        if size not in self._qps:
+            self._qps[size] = CBFQP(self.system.m, size, *self._qp_box, **self._qp_args)
+        return self._qps[size]
+
+    def _redundant(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Rows a u >= b that every u in the voltage box meets (min over the box, at a vertex, >= b)."""
+        lo = np.where(a > 0, a * self._u_min, a * self._u_max).sum(axis=-1)
+        return lo >= b + 1e-9 * np.maximum(1.0, np.abs(b))
 
     def _drift(self, xs: np.ndarray, Q: np.ndarray, X: np.ndarray, U_b: np.ndarray) -> np.ndarray | None:
         """d x_hat_k / dt along the backup (N, K+1, 3), or None (drift="none")."""
