@@ -422,7 +422,7 @@ def test_torque_weighted_qp_moves_the_collective_and_keeps_every_row(world):
     assert not i1.fallback and not i100.fallback and i100.n_active > 0
     assert (G @ u100 >= b - 1e-6).all()
     assert (u100 >= world.u_min.numpy() - 1e-9).all() and (u100 <= world.u_max.numpy() + 1e-9).all()
-    mix = 0.5 * np.array([[1, -1, -1, -1], [1, -1, 1, 1], [1, 1, 1, -1], [1, 1, -1, 1]], dtype=float)
+    mix = 0.5 * np.array([[1, -1, -1, -1], [1, -1, 1, 1], [1, 1, 1, -1], [1, 1, -1, 1]], dtype=float)  # SPEC
     d1, d100 = mix.T @ (u1 - u0[0]), mix.T @ (u100 - u0[0])  # change in (collective, roll, pitch, yaw)
     assert np.abs(d100[1:]).max() < 0.05 * abs(d100[0]) and np.abs(d1[1:]).max() > 0.1 * abs(d1[0])
     with pytest.raises(ValueError, match="torque_weight"):
@@ -771,19 +771,30 @@ def test_numpy_step_methods_equal_the_torch_ones(world):
 
 
 @pytest.mark.slow
-def test_sound_bound_covers_the_hidden_final_descent(tmp_path):
+def test_seeded_landing_bound_and_scenario_3(tmp_path):
     """Issue 7 at full size (~2 min): on >= 500 hidden states of a slow final descent the sound bound (with
     its first-order term) covers the true backup jointly over k = 0..100, certifies no unsafe state, and
-    certifies more of the truly safe ones than the zeroth-order bound's 0-18% baseline lower end."""
+    certifies more of the truly safe ones than the zeroth-order bound's 0-18% baseline lower end; then the
+    seeded scenario 3 lands all three quadrotors at <= 0.3 m/s, 0.15 m apart or more, true ground barrier
+    >= 0 until touchdown, under the statistical margins (metrics say so)."""
+    import json
+
     from kcbf import pipeline_landing
     from kcbf.config import load_config
 
-    m = pipeline_landing.train_landing(
-        load_config(["progress=false", "logger=none", "experiment=quadrotor_landing"]), tmp_path
-    )
+    cfg = load_config(["progress=false", "logger=none", "experiment=quadrotor_landing"])
+    m = pipeline_landing.train_landing(cfg, tmp_path / "train")
     fd = m["final_descent"]
     print("\nfinal descent:", fd)
     assert fd["n_states"] >= 500 and fd["truly_safe"] >= 400
     assert fd["sound_coverage_joint"] == 1.0 and fd["sound_certified_unsafe"] == 0
     assert fd["sound_certified_share_of_safe"] > 0.05
     assert fd["margin_certified_unsafe"] == 0
+    cfg = load_config(["progress=false", "logger=none", "experiment=quadrotor_landing", "scenario.variant=3",
+                       f"checkpoint={tmp_path / 'train' / 'controller.pt'}"])
+    pipeline_landing.evaluate_landing(cfg, tmp_path / "eval")
+    v3 = json.loads((tmp_path / "eval" / "metrics.json").read_text())["variants"]["3"]
+    print("scenario 3:", [(q["landing_time_s"], q["impact_speed_m_s"]) for q in v3["quadrotors"]])
+    assert v3["all_landed"] and v3["certificate"] == "statistical"
+    assert v3["max_impact_speed_m_s"] <= 0.3 and v3["collisions"] == 0
+    assert v3["min_pairwise_distance_m"] >= 0.15 and v3["min_ground_barrier"] >= 0.0

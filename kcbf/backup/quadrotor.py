@@ -72,6 +72,7 @@ def attitude_pd_voltages(
 # motor mixing V = _MIX @ (u_z, u_roll, u_pitch, u_yaw)
 _MIX = np.array([[1.0, -1.0, -1.0, -1.0], [1.0, -1.0, 1.0, 1.0], [1.0, 1.0, 1.0, -1.0],
                  [1.0, 1.0, -1.0, 1.0]])
+MOTOR_MIX = _MIX  # public: the same mixer, e.g. for the landing filter's torque-weighted QP
 
 
 @functools.lru_cache(maxsize=64)

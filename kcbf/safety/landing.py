@@ -236,7 +236,6 @@ class LandingCBFFilter:
         if not (math.isfinite(self.buffer) and self.buffer >= 0):
             raise ValueError(f"filter.buffer: must be a number >= 0, got {buffer}")
         self.slack_tol, self.deadline = float(slack_tol), deadline
-
         self.pos = list(system.position_coords)
         K1 = self.K + 1
         self.n_rows = K1 * (int(ground is not None) + self.N - 1)
@@ -251,9 +250,10 @@ class LandingCBFFilter:
         if self.torque_weight != 1.0:
             if system.m != 4:
                 raise ValueError("filter.torque_weight: needs the quadrotor's 4 voltages")
-            # orthonormal collective / roll / pitch / yaw voltage patterns (the PD mixers' columns)
-            mix = 0.5 * np.array([[1, -1, -1, -1], [1, -1, 1, 1], [1, 1, 1, -1], [1, 1, -1, 1]], dtype=float)
-            self._M = mix * np.array([1.0] + [1.0 / math.sqrt(self.torque_weight)] * 3)[None]
+            from kcbf.backup.quadrotor import MOTOR_MIX
+
+            # orthonormal collective / roll / pitch / yaw voltage patterns (the PD mixer's columns / 2)
+            self._M = 0.5 * MOTOR_MIX * np.array([1.0] + [1.0 / math.sqrt(self.torque_weight)] * 3)[None]
             qp_rows += 2 * system.m  # the voltage box becomes rows in the weighted coordinates
             qp_lo, qp_hi = np.full(system.m, -1e3), np.full(system.m, 1e3)
         self._extra = qp_rows - self.n_rows
