@@ -119,22 +119,10 @@ class ConformalMargin:
 
     def log_difficulty_and_grad(self, x: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ridge difficulty: (B, n), region indices (B,) -> log d(x) (B,) and its gradient (B, n) (how fast
-        the margins change along a motion: d margin / dx = margin * grad log d).
-
-        log d = w_r . [1, s, s^2] with s = (x_c - mean_c) / scale_c over the coordinates c = `coords`,
-        clipped to the range seen on the fit half (gradient 0 where clipped)."""
+        the margins change along a motion: d margin / dx = margin * grad log d); `_ridge_log_difficulty`."""
         lc = self.local
-        c = lc["coords"]
-        s = (x[:, c] - lc["mean"][c]) / lc["scale"][c]
-        n = c.size
-        w = lc["weights"][r]  # (B, 1 + 2c)
-        raw = w[:, 0] + (w[:, 1 : 1 + n] * s).sum(axis=1) + (w[:, 1 + n :] * s * s).sum(axis=1)
-        lo, hi = lc["log_range"][r, 0], lc["log_range"][r, 1]
-        val = np.clip(raw, lo, hi)
-        grad = np.zeros(x.shape)
-        grad[:, c] = (w[:, 1 : 1 + n] + 2 * w[:, 1 + n :] * s) / lc["scale"][c]
-        grad[(raw < lo) | (raw > hi)] = 0.0
-        return val, grad
+        return _ridge_log_difficulty(x, lc["weights"][r], lc["log_range"][r], lc["coords"], lc["mean"],
+                                     lc["scale"])
 
     def difficulty(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
         """(B, n), region indices (B,) -> d(x) (B,): 1 without local normalisation; "knn": mean fit-half
@@ -351,13 +339,10 @@ def calibrate_conformal(
             w, lr = _fit_log_difficulty(S[idx[:half]][:, coords], first_scores, mean[coords],
                                         scale[coords], local_ridge, local_floor)
             weights[r], log_range[r] = w, lr
-            tmp = ConformalMargin(
-                groups, regions, sigma, q, n_cal, level,
-                local={"kind": "ridge", "mean": mean, "scale": scale, "weights": weights,
-                       "log_range": log_range, "coords": coords},
-            )
-            rr = np.full(scores.size, r)
-            scores = scores / tmp.difficulty(S[idx[half:]], rr)
+            B2 = scores.size
+            logd, _ = _ridge_log_difficulty(S[idx[half:]], np.repeat(w[None], B2, 0),
+                                            np.repeat(lr[None], B2, 0), coords, mean, scale)
+            scores = scores / np.exp(logd)
         elif local_k is not None:
             from scipy.spatial import cKDTree
 
@@ -398,6 +383,19 @@ def group_error(pred: np.ndarray, true: np.ndarray, components, side: str = "bot
         return np.linalg.norm(pred[..., c] - true[..., c], axis=-1)
     d = pred[..., c[0]] - true[..., c[0]]
     return np.maximum(d, 0.0) if side == "below" else np.maximum(-d, 0.0)
+
+
+def _ridge_log_difficulty(x, w, log_range, coords, mean, scale):
+    """log d = w . [1, s, s^2] with s = (x_c - mean_c) / scale_c over the coordinates c = `coords`, clipped
+    to log_range (gradient 0 where clipped): x (B, n), w (B, 1 + 2c), log_range (B, 2) -> (B,), (B, n)."""
+    s = (x[:, coords] - mean[coords]) / scale[coords]
+    n = coords.size
+    raw = w[:, 0] + (w[:, 1 : 1 + n] * s).sum(axis=1) + (w[:, 1 + n :] * s * s).sum(axis=1)
+    lo, hi = log_range[:, 0], log_range[:, 1]
+    grad = np.zeros(x.shape)
+    grad[:, coords] = (w[:, 1 : 1 + n] + 2 * w[:, 1 + n :] * s) / scale[coords]
+    grad[(raw < lo) | (raw > hi)] = 0.0
+    return np.clip(raw, lo, hi), grad
 
 
 def _fit_log_difficulty(x, scores, mean, scale, penalty, floor):
