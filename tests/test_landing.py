@@ -303,6 +303,23 @@ def test_max_acceleration_bounds_the_world(world):
     assert 30 < a_max < 120
 
 
+def test_landing_episode_applies_the_worlds_seeded_thrust_noise():
+    """system.thrust_noise reaches the landing simulation (it once silently did not): a noisy world's episode
+    differs from the noiseless one, is reproducible (the noise restarts at noise_seed every episode), and
+    a different seed gives a different path."""
+    starts = [[0.1, 0.0, 0.5], [-0.1, 0.1, 0.8]]
+
+    def run(**kw):
+        w = Quadrotor(ground_effect=True, **kw)
+        return run_landing_episode(w, LandingPD(w), hover_starts(w, starts), duration=0.3).x
+
+    quiet, noisy = run(), run(thrust_noise=0.5)
+    again, other = run(thrust_noise=0.5), run(thrust_noise=0.5, noise_seed=1)
+    np.testing.assert_array_equal(noisy, again)
+    assert np.abs(noisy[..., 2] - quiet[..., 2]).max() > 1e-4
+    assert np.abs(noisy[..., 2] - other[..., 2]).max() > 1e-5
+
+
 def test_legacy_alone_hits_the_ground_fast_and_metrics_say_so(world):
     """Scenario 1 without any ground barrier: the legacy lander's 2 m/s is the impact speed (> 0.9 m/s)."""
     starts = hover_starts(world, [[0.1299, -0.075, 0.6], [0.0, 0.15, 0.9]])

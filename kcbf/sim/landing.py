@@ -56,12 +56,14 @@ def hover_starts(system, positions) -> np.ndarray:
 
 
 def _world_step(system, X: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:
-    try:
-        from kcbf.systems.quadrotor_np import world_step_np
-    except ImportError:  # pragma: no cover - the numpy simulator ships with kcbf
+    """The world's step (numpy), with the system's thrust noise drawn as `Quadrotor.step` draws it."""
+    from kcbf.systems.quadrotor_np import world_step_np
+
+    noise = None
+    if getattr(system, "thrust_noise", 0.0) > 0:
         with torch.no_grad():
-            return system.step(torch.from_numpy(X), torch.from_numpy(U), dt).numpy()
-    return world_step_np(system, X, U, dt)
+            noise = system._draw_noise(torch.from_numpy(X), dt).numpy()
+    return world_step_np(system, X, U, dt, noise)
 
 
 def run_landing_episode(
@@ -85,6 +87,8 @@ def run_landing_episode(
     """
     X = np.array(starts, dtype=np.float64)
     N = X.shape[0]
+    if hasattr(world, "reset_noise"):
+        world.reset_noise()  # every episode sees the same seeded noise (system.noise_seed)
     if not (duration > 0 and dt > 0):
         raise ValueError(f"scenario: duration and dt must be positive, got {duration}, {dt}")
     n_steps = int(round(duration / dt))
