@@ -350,6 +350,14 @@ def test_numpy_rollout_is_the_torch_rollout(world):
     np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)
     with pytest.raises(ValueError, match="multiple"):
         rollout_np(world, backup, x0, 3e-3, 0.01, 11)
+    # with thrust noise: the same seeded process as Quadrotor.step, so the same noisy trajectories
+    noisy = Quadrotor(ground_effect=True, thrust_noise=0.5)
+    with torch.no_grad():
+        ref_n = rollout(noisy, backup, torch.from_numpy(x0), 1e-3, 0.01, 11).numpy()
+    noisy.reset_noise()
+    out_n = rollout_np(noisy, backup, x0, 1e-3, 0.01, 11)
+    np.testing.assert_allclose(out_n, ref_n, rtol=1e-12, atol=1e-9)
+    assert np.abs(out_n - out).max() > 1e-5  # and the noise is really there
 
 
 def test_on_policy_landing_data(world):

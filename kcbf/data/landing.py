@@ -27,9 +27,10 @@ from kcbf.data.dataset import TrajectoryDataset
 
 
 def rollout_np(system, policy, x0: np.ndarray, ts: float, Ts: float, n_samples: int) -> np.ndarray:
-    """`kcbf.backup.base.rollout` in numpy for the quadrotor (`world_step_np`, `policy.pi_np`), ~10x faster:
-    x0 (B, 16) -> (B, n_samples, 16). The input is recomputed and held every ts, states recorded every Ts."""
-    from kcbf.systems.quadrotor_np import world_step_np
+    """`kcbf.backup.base.rollout` in numpy for the quadrotor (`world_step_drawn_np`, `policy.pi_np`), ~10x
+    faster: x0 (B, 16) -> (B, n_samples, 16). The input is recomputed and held every ts, states recorded every
+    Ts; the system's thrust noise, if any, is drawn as `Quadrotor.step` draws it."""
+    from kcbf.systems.quadrotor_np import world_step_drawn_np
 
     n_inner = round(Ts / ts)
     if n_inner < 1 or abs(n_inner * ts - Ts) > 1e-12:
@@ -39,7 +40,7 @@ def rollout_np(system, policy, x0: np.ndarray, ts: float, Ts: float, n_samples: 
     out[:, 0] = x
     for k in range(1, n_samples):
         for _ in range(n_inner):
-            x = world_step_np(system, x, policy.pi_np(x), ts)
+            x = world_step_drawn_np(system, x, policy.pi_np(x), ts)
         out[:, k] = x
     return out
 
@@ -71,7 +72,7 @@ def simulate_descents(
         raise ValueError(
             f"data.descent: need input_noise >= 0 and noise_hold > 0, got {input_noise}, {noise_hold}"
         )
-    from kcbf.systems.quadrotor_np import world_step_np
+    from kcbf.systems.quadrotor_np import world_step_drawn_np
 
     B = int(n_runs)
     X = np.zeros((B, 16))
@@ -104,7 +105,7 @@ def simulate_descents(
                     offset = amp * rng.uniform(-1.0, 1.0, (B, 4))
                 u = torch.from_numpy(np.clip(u.numpy() + offset, u_lo, u_hi))
             x = torch.where(
-                alive[:, None], torch.from_numpy(world_step_np(system, x.numpy(), u.numpy(), dt)), x
+                alive[:, None], torch.from_numpy(world_step_drawn_np(system, x.numpy(), u.numpy(), dt)), x
             )
             alive &= x[:, 2] >= floor
             if s % every == 0:

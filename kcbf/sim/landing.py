@@ -56,14 +56,9 @@ def hover_starts(system, positions) -> np.ndarray:
 
 
 def _world_step(system, X: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:
-    """The world's step (numpy), with the system's thrust noise drawn as `Quadrotor.step` draws it."""
-    from kcbf.systems.quadrotor_np import world_step_np
+    from kcbf.systems.quadrotor_np import world_step_drawn_np
 
-    noise = None
-    if getattr(system, "thrust_noise", 0.0) > 0:
-        with torch.no_grad():
-            noise = system._draw_noise(torch.from_numpy(X), dt).numpy()
-    return world_step_np(system, X, U, dt, noise)
+    return world_step_drawn_np(system, X, U, dt)
 
 
 def run_landing_episode(

@@ -9,6 +9,7 @@ too slow (hundreds of states, thousands of steps).
 - `rates_and_tangent_np`: the world vector field (nominal + ground effect when configured + an optional held
   noise force) and its directional derivatives J_x dx + J_u du for tangent matrices dx (B, 16, c),
   du (B, 4, c).
+- `world_step_drawn_np`: `Quadrotor.step` in numpy, the system's thrust noise drawn as it draws it.
 - `world_step_np`: `Quadrotor.step` with the noise off (or a given held noise force): Richardson-extrapolated
   RK4 substeps no longer than `integration_step`.
 
@@ -37,7 +38,8 @@ import numpy as np
 
 from kcbf.systems.quadrotor import Quadrotor
 
-__all__ = ["rates_np", "rates_and_tangent_np", "world_step_np", "ground_effect_gain_np"]
+__all__ = ["rates_np", "rates_and_tangent_np", "world_step_np", "world_step_drawn_np",
+           "ground_effect_gain_np"]
 
 
 # ------------------------------------------------------------------------------------------------ constants
@@ -673,3 +675,18 @@ def _jacobian_polys(polys: list[dict], row_offset: int = 0) -> tuple[list[dict],
                 out.append(d)
                 idx.append((row_offset + i) * 16 + j)
     return out, idx
+
+
+def world_step_drawn_np(system: Quadrotor, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """`Quadrotor.step` in numpy, noise included: with `system.thrust_noise > 0` the force along b3 is drawn
+    from the system's own seeded process (held, redrawn every noise_hold, as `Quadrotor.step` does), then
+    `world_step_np`. The simulators and data collectors call this, so `system.thrust_noise` is never
+    silently ignored."""
+    noise = None
+    if getattr(system, "thrust_noise", 0.0) > 0:
+        import torch
+
+        with torch.no_grad():
+            xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64))
+            noise = system._draw_noise(xt, dt).numpy()
+    return world_step_np(system, x, u, dt, noise)
