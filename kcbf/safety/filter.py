@@ -97,6 +97,14 @@ def normalise_rows(G: np.ndarray, b: np.ndarray, floor: float) -> None:
     b /= scale
 
 
+def box_redundant(a: np.ndarray, b: np.ndarray, u_min: np.ndarray, u_max: np.ndarray) -> np.ndarray:
+    """Rows a u >= b (a (..., m), b (...)) that EVERY u of the box [u_min, u_max] meets: the minimum of a . u
+    over the box (at a vertex, exactly) is >= b, with a small margin. Leaving them out of a QP changes neither
+    its feasible set nor its solution."""
+    lo = np.where(a > 0, a * u_min, a * u_max).sum(axis=-1)
+    return lo >= b + 1e-9 * np.maximum(1.0, np.abs(b))
+
+
 def margin_value(value, auto: float, key: str) -> float:
     """A margin option: "auto" gives `auto`, else a number >= 0 (ValueError naming `key`)."""
     out = auto if value == "auto" else value

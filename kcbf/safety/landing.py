@@ -56,7 +56,7 @@ import time
 import numpy as np
 import torch
 
-from kcbf.safety.filter import FilterInfo, check_filter_args, margin_value, normalise_rows
+from kcbf.safety.filter import FilterInfo, box_redundant, check_filter_args, margin_value, normalise_rows
 from kcbf.safety.qp import CBFQP
 
 __all__ = ["KoopmanPredictor", "NominalFlowPredictor", "LandingCBFFilter", "max_acceleration"]
@@ -260,8 +260,9 @@ class LandingCBFFilter:
         self._qp_args = dict(slack_cost=slack_cost, backend=backend, time_limit=deadline)
         self._qp_box = (qp_lo, qp_hi)
         self.drop_redundant = bool(drop_redundant)
-        self._qps: dict[int, CBFQP] = {}
-        self.qp = self._qp_for(qp_rows)  # the largest; smaller ones are built when first needed
+        self._qps: dict[int, tuple[CBFQP, np.ndarray, np.ndarray]] = {}
+        self.qp = self._qp_for(qp_rows)[0]  # the largest; smaller ones are built when first needed
+        self._d0 = np.zeros(system.m)
         self._G = np.zeros((self.n_rows, system.m))
         self._b = np.zeros(self.n_rows)
         self.row_floor = (
@@ -431,23 +432,24 @@ class LandingCBFFilter:
                 continue
             Ga, ba = G[:rows], b[:rows]
             if self.drop_redundant:  # rows every voltage in the box meets: same feasible set, same QP
-                need = ~self._redundant(Ga, ba)
+                need = ~box_redundant(Ga, ba, self._u_min, self._u_max)
                 Ga, ba = Ga[need], ba[need]
             n_need = Ga.shape[0]
             normalise_rows(Ga, ba, self.row_floor)
             ti = time.perf_counter()
+            qp, Gq, bq = self._qp_for(n_need + self._extra)  # its prebuilt data buffers, filled in place
+            k = n_need
             if self._M is None:
-                Gq, bq, uq = Ga, ba, U0[i]
+                Gq[:k], bq[:k], uq = Ga, ba, U0[i]
             else:  # u = u0 + M d, min ||d||^2 = collective^2 + torque_weight (roll^2 + pitch^2 + yaw^2)
                 M = self._M
-                Gq = np.concatenate((Ga @ M, M, -M))
-                bq = np.concatenate((ba - Ga @ U0[i], self._u_min - U0[i], U0[i] - self._u_max))
-                uq = np.zeros(m)
-            qp = self._qp_for(Gq.shape[0])
-            pad = qp.n_constraints - Gq.shape[0]
-            if pad:  # inactive rows 0 u >= -1 up to the QP's size
-                Gq = np.concatenate((Gq, np.zeros((pad, m))))
-                bq = np.concatenate((bq, np.full(pad, -1.0)))
+                np.matmul(Ga, M, out=Gq[:k])
+                bq[:k] = ba - Ga @ U0[i]
+                Gq[k : k + m], Gq[k + m : k + 2 * m] = M, -M  # the voltage box in these coordinates
+                bq[k : k + m], bq[k + m : k + 2 * m] = self._u_min - U0[i], U0[i] - self._u_max
+                k += 2 * m
+                uq = self._d0
+            Gq[k:], bq[k:] = 0.0, -1.0  # inactive rows 0 u >= -1 up to the QP's size
             res = qp.solve(Gq, bq, uq)
             if res.u is not None and self._M is not None:
                 res.u = U0[i] + self._M @ res.u
@@ -476,19 +478,16 @@ class LandingCBFFilter:
             infos[i].step_time = (t_end - t0) / ids.size
         return U, infos
 
-    def _qp_for(self, rows: int) -> CBFQP:
+    def _qp_for(self, rows: int) -> tuple[CBFQP, np.ndarray, np.ndarray]:
         """The prebuilt QP with the fewest rows >= `rows` (sizes 8, 16, 32, ... and the full size; each is built
-        once, its data overwritten in full on every solve)."""
+        once, its data overwritten in full on every solve) and its (size, m) / (size,) data buffers."""
         full = self.n_rows + self._extra
         size = full if not self.drop_redundant else min(full, max(8, 1 << max(0, int(rows - 1).bit_length())))
         if size not in self._qps:
-            self._qps[size] = CBFQP(self.system.m, size, *self._qp_box, **self._qp_args)
+            m = self.system.m
+            qp = CBFQP(m, size, *self._qp_box, **self._qp_args)
+            self._qps[size] = (qp, np.zeros((size, m)), np.full(size, -1.0))
         return self._qps[size]
-
-    def _redundant(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Rows a u >= b that every u in the voltage box meets (min over the box, at a vertex, >= b)."""
-        lo = np.where(a > 0, a * self._u_min, a * self._u_max).sum(axis=-1)
-        return lo >= b + 1e-9 * np.maximum(1.0, np.abs(b))
 
     def _drift(self, xs: np.ndarray, Q: np.ndarray, X: np.ndarray, U_b: np.ndarray) -> np.ndarray | None:
         """d x_hat_k / dt along the backup (N, K+1, 3), or None (drift="none")."""

@@ -71,6 +71,7 @@ from kcbf._validate import as_state_batch
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.safety.filter import (
     FilterInfo,
+    box_redundant,
     check_filter_args,
     distance_barrier_rows,
     has_terminal_barrier,
@@ -274,7 +275,7 @@ class DecentralisedCBFFilter:
             a, bb, h = distance_barrier_rows(d, Bm[:, None], Rs, U_b[:, None, None], self.alpha)
             need = np.broadcast_to(nb_valid[:, :, None], bb.shape)
             if self.drop_redundant:
-                need = need & ~self._redundant(a, bb)
+                need = need & ~box_redundant(a, bb, self._u_min, self._u_max)
             need = need.reshape(N, c * (K + 1))
             n_pair = need.sum(axis=1)
             take = min(cap, c * (K + 1))
@@ -327,12 +328,6 @@ class DecentralisedCBFFilter:
         self.last_timing = {"predict": t_pred - t0, "assemble": t_asm - t_pred, "qp": qp_time,
                             "total": t_end - t0}
         return U, infos
-
-    def _redundant(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Rows a u >= b that EVERY input of the box U satisfies: min over the box of a . u (at a vertex,
-        exactly) >= b with a margin. Leaving them out changes neither the feasible set nor the solution."""
-        lo = np.where(a > 0, a * self._u_min, a * self._u_max).sum(axis=-1)
-        return lo >= b + 1e-9 * np.maximum(1.0, np.abs(b))
 
     def _reason(self, i: int, ok, in_region, far, keep, n_pair: int, cap: int) -> str:
         if not in_region[i]:

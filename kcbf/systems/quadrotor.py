@@ -250,7 +250,7 @@ class Quadrotor(ControlAffineSystem):
         """Vector field of the world simulator without noise: nominal + ground effect (when on)."""
         return self._rates(x, u, self._extra_thrust(x, None))
 
-    def _draw_noise(self, x: torch.Tensor, dt: float) -> torch.Tensor | None:
+    def draw_noise(self, x: torch.Tensor, dt: float) -> torch.Tensor | None:
         """Noise force along b3 (N, (B,)) for the next step of length dt: m thrust_noise max(0, 1 - z) xi,
         with xi ~ N(0, 1) per state, redrawn every `noise_hold` seconds of simulated time (and whenever the
         batch size changes), held in between."""
@@ -282,7 +282,7 @@ class Quadrotor(ControlAffineSystem):
         (40 evaluations)."""
         n_sub = max(1, math.ceil(dt / self.integration_step - 1e-9))
         h = dt / n_sub
-        noise = self._draw_noise(x, dt)
+        noise = self.draw_noise(x, dt)
         if not self.ground_effect and noise is None:
             rates = lambda y: self._rates(y, u, None)  # noqa: E731
         else:

@@ -688,5 +688,5 @@ def world_step_drawn_np(system: Quadrotor, x: np.ndarray, u: np.ndarray, dt: flo
 
         with torch.no_grad():
             xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64))
-            noise = system._draw_noise(xt, dt).numpy()
+            noise = system.draw_noise(xt, dt).numpy()
     return world_step_np(system, x, u, dt, noise)
