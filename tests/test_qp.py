@@ -9,7 +9,7 @@ import pytest
 
 from kcbf.safety.qp import CBFQP, QPResult, project_halfspace
 
-BACKENDS = ["clarabel", "cvxpy"]
+BACKENDS = ["active_set", "clarabel", "cvxpy"]
 BIG = 1e6  # "huge" box half-width
 ATOL = 1e-6
 # With a positive slack the objective is dominated by slack_cost * s (~5e5 here), so the solver's
@@ -155,12 +155,17 @@ def test_backends_agree_on_random_feasible_problems(m, n_c):
     lo, hi = _box(m, 2.0)
     qp_cl = CBFQP(m, n_c, lo, hi, backend="clarabel")
     qp_cv = CBFQP(m, n_c, lo, hi, backend="cvxpy")
+    qp_as = CBFQP(m, n_c, lo, hi, backend="active_set")
     for _ in range(50):
         G, b, u0 = _random_feasible(rng, m, n_c)
         r_cl = qp_cl.solve(G, b, u0)
         r_cv = qp_cv.solve(G, b, u0)
-        assert r_cl.ok and r_cv.ok, (r_cl.status, r_cv.status)
+        r_as = qp_as.solve(G, b, u0)
+        assert r_cl.ok and r_cv.ok and r_as.ok, (r_cl.status, r_cv.status, r_as.status)
+        assert qp_as.last_path == "active_set"
         np.testing.assert_allclose(r_cl.u, r_cv.u, rtol=0, atol=ATOL)
+        np.testing.assert_allclose(r_as.u, r_cl.u, rtol=0, atol=ATOL)
+        np.testing.assert_array_equal(r_as.active, r_cl.active)
         # feasible problems: no slack, constraints and box hold
         assert abs(r_cl.slack) <= 1e-7 and abs(r_cv.slack) <= 1e-7
         assert np.all(G @ r_cl.u >= b - 1e-7)
@@ -215,8 +220,8 @@ def test_clarabel_rebuild_fallback_matches_update_path(monkeypatch):
     rng = np.random.default_rng(11)
     m, n_c = 2, 17
     lo, hi = _box(m, 2.0)
-    fast = CBFQP(m, n_c, lo, hi)
-    slow = CBFQP(m, n_c, lo, hi)
+    fast = CBFQP(m, n_c, lo, hi, backend="clarabel")
+    slow = CBFQP(m, n_c, lo, hi, backend="clarabel")
     monkeypatch.setattr(slow, "data_updates", False)  # as if Clarabel refused data updates
     first_solver = slow.solver
     for _ in range(5):
@@ -228,7 +233,7 @@ def test_clarabel_rebuild_fallback_matches_update_path(monkeypatch):
 
 
 def test_clarabel_handles_all_zero_G():
-    qp = CBFQP(2, 3, *_box(2, 1.0))
+    qp = CBFQP(2, 3, *_box(2, 1.0), backend="clarabel")
     res = qp.solve(np.zeros((3, 2)), np.array([-1.0, 0.5, -2.0]), np.array([0.2, 3.0]))
     # 0 >= 0.5 - s  ->  s = 0.5; u is the clipped u0.
     assert res.ok
@@ -326,7 +331,7 @@ def _problem_data():
 
 
 def test_clarabel_solver_exception_is_caught(monkeypatch):
-    qp = CBFQP(2, 1, *_box(2, 1.0))
+    qp = CBFQP(2, 1, *_box(2, 1.0), backend="clarabel")
 
     def boom(real):
         raise RuntimeError("injected failure")
@@ -340,7 +345,7 @@ def test_clarabel_solver_exception_is_caught(monkeypatch):
 
 
 def test_clarabel_nan_solution_is_rejected(monkeypatch):
-    qp = CBFQP(2, 1, *_box(2, 1.0))
+    qp = CBFQP(2, 1, *_box(2, 1.0), backend="clarabel")
 
     def nan_solution(real):
         sol = real.solve()  # a genuine Solved status ...
@@ -356,7 +361,7 @@ def test_clarabel_nan_solution_is_rejected(monkeypatch):
 def test_clarabel_non_optimal_status_is_rejected(monkeypatch):
     import clarabel
 
-    qp = CBFQP(2, 1, *_box(2, 1.0))
+    qp = CBFQP(2, 1, *_box(2, 1.0), backend="clarabel")
     fake = types.SimpleNamespace(status=clarabel.SolverStatus.NumericalError, x=[0.0, 0.0, 0.0])
     monkeypatch.setattr(qp, "solver", _SolverProxy(qp.solver, lambda real: fake))
     res = qp.solve(*_problem_data())
@@ -364,7 +369,7 @@ def test_clarabel_non_optimal_status_is_rejected(monkeypatch):
     assert res.status == "not_solved: NumericalError"
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", ["clarabel", "cvxpy"])
 def test_iteration_limit_gives_not_solved(backend):
     qp = CBFQP(2, 1, *_box(2, 1.0), backend=backend, max_iter=1)
     res = qp.solve(*_problem_data())

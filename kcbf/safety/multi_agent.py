@@ -124,7 +124,7 @@ class DecentralisedCBFFilter:
                  d_min: float = 0.16, max_neighbours: int | None = None, prune: bool = True,
                  travel_bound: float | str = "auto", sample_margin: float | str = "auto",
                  slack_cost: float = 1e6, slack_tol: float = 1e-6, robust: bool = True, ood: str = "warn",
-                 backend: str = "clarabel", terminal: bool = True, deadline: float | None = None,
+                 backend: str = "active_set", terminal: bool = True, deadline: float | None = None,
                  drop_redundant: bool = True):
         if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
             raise ValueError(f"scenario.n_agents: must be an integer >= 1, got {n_agents!r}")

@@ -13,9 +13,17 @@ with ``m`` inputs and ``n_c`` constraint rows. The number of rows is fixed at
 construction so that the solver can be set up once and only its data updated
 per call.
 
-Two backends are provided:
+Three backends are provided:
 
-* ``"clarabel"`` (default): calls Clarabel directly. The solver is built once
+* ``"active_set"`` (default): the exact dual active-set method of
+  :mod:`kcbf.safety.active_set` on the hard-constrained problem (slack at zero),
+  in tens of microseconds for the filters' few inputs. A problem it finds
+  infeasible (it then needs the slack) or cannot finish goes to the Clarabel
+  path below, so results and statuses are those of the slack-relaxed problem.
+  One difference, on purpose: a feasible problem whose multipliers sum beyond
+  ``slack_cost`` gets its exact hard-constrained solution (slack 0), where the
+  penalty formulation would trade a small slack for cost.
+* ``"clarabel"``: calls Clarabel directly. The solver is built once
   with a fixed sparsity pattern (the ``G`` block is stored densely, explicit
   zeros included) and each :meth:`CBFQP.solve` only pushes new ``q``, ``A``
   values and ``b`` into it via ``DefaultSolver.update``.
@@ -38,7 +46,7 @@ import numpy as np
 
 __all__ = ["QPResult", "CBFQP", "project_halfspace"]
 
-_BACKENDS = ("clarabel", "cvxpy")
+_BACKENDS = ("active_set", "clarabel", "cvxpy")
 
 # Interior-point tolerances (Clarabel's duality-gap / feasibility tolerances). Tighter than
 # Clarabel's 1e-8 default: the slack penalty (~1e6) makes the KKT system badly scaled, and at 1e-8
@@ -48,6 +56,10 @@ _BACKENDS = ("clarabel", "cvxpy")
 _TOL_GAP_ABS = 1e-10
 _TOL_GAP_REL = 1e-10
 _TOL_FEAS = 1e-10
+# Interior-point answers with slack below _POLISH_SLACK are polished to the exact KKT point of the rows within
+# _POLISH_BAND (relative) of equality (CBFQP._polish); the polished point must lie within 10 bands of u.
+_POLISH_SLACK = 1e-9
+_POLISH_BAND = 1e-4
 
 
 @dataclass
@@ -135,7 +147,7 @@ class CBFQP:
             the slack an exact penalty: it is zero whenever the constraints are
             feasible within the box (for slack_cost above the optimal
             multiplier sum).
-        backend: ``"clarabel"`` (direct, default) or ``"cvxpy"``.
+        backend: ``"active_set"`` (exact, default), ``"clarabel"`` (direct) or ``"cvxpy"``.
         active_tol: Relative tolerance for the ``active`` mask (>= 0).
         max_iter: Interior-point iteration limit (>= 1).
         time_limit: Optional solver time limit in seconds (> 0).
@@ -161,7 +173,7 @@ class CBFQP:
         u_min,
         u_max,
         slack_cost: float = 1e6,
-        backend: str = "clarabel",
+        backend: str = "active_set",
         active_tol: float = 1e-6,
         max_iter: int = 200,
         time_limit: float | None = None,
@@ -215,6 +227,8 @@ class CBFQP:
 
         if backend == "clarabel":
             self._init_clarabel()
+        elif backend == "active_set":
+            self._init_active_set()
         else:
             self._init_cvxpy()
 
@@ -335,6 +349,44 @@ class CBFQP:
             return f"solver_error: {type(exc).__name__}: {exc}", False
         return "solved", True
 
+    # ---------------------------------------------------------------- active set
+    def _init_active_set(self) -> None:
+        """The rows of the exact dual active-set path (kcbf.safety.active_set): with v = u - u0,
+
+            [G; I; -I] v >= [b; u_min; -u_max] - [G; I; -I] u0,
+
+        the slack at zero. Clarabel (the slack-relaxed problem) is built too and solves the problems that the
+        active-set path finds infeasible, or cannot finish: those need the slack, and its value."""
+        m, n_c = self.m, self.n_constraints
+        self._rows = np.zeros((n_c + 2 * m, m))
+        self._rows[n_c : n_c + m] = np.eye(m)
+        self._rows[n_c + m :] = -np.eye(m)
+        self._rhs = np.empty(n_c + 2 * m)
+        self._rhs[n_c : n_c + m] = self.u_min
+        self._rhs[n_c + m :] = -self.u_max
+        self._init_clarabel()
+        self.last_path = ""
+
+    def _solve_active_set(self, G: np.ndarray, b: np.ndarray, u0: np.ndarray) -> tuple[str, bool]:
+        """Exact nearest point of the rows and the box to u0; Clarabel when that needs the slack."""
+        from kcbf.safety.active_set import nearest_point
+
+        m, n_c = self.m, self.n_constraints
+        rows, rhs = self._rows, self._rhs
+        rows[:n_c] = G
+        rhs[:n_c] = b
+        try:
+            v, _, _, status = nearest_point(rows, rhs - rows @ u0, max_iter=4 * (n_c + 3 * m))
+        except Exception:  # never raise from the solver path: Clarabel decides
+            status = "error"
+        if status == "solved" and np.isfinite(v).all():
+            self._x[:m] = u0 + v
+            self._x[m] = 0.0
+            self.last_path = "active_set"
+            return "solved", True
+        self.last_path = "clarabel"
+        return self._solve_clarabel(G, b, u0)
+
     # --------------------------------------------------------------------- cvxpy
     def _init_cvxpy(self) -> None:
         import cvxpy as cp
@@ -389,6 +441,37 @@ class CBFQP:
             return f"solver_error: {type(exc).__name__}: {exc}", False
         return "solved", True
 
+    def _polish(self, G: np.ndarray, b: np.ndarray, u0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The exact KKT point on the rows the interior-point answer ``u`` (slack ~0) holds nearly active.
+
+        Interior-point solvers stop a little inside the constraints; at a weakly active row (u0 itself on
+        the box edge: zero multiplier) the distance is ~sqrt(gap), 1e-5 in u at Clarabel's 1e-10 gap. The
+        rows within ``_POLISH_BAND`` of equality at ``u`` are taken as the active set S; u0 projected onto
+        {A_S u = c_S} (least squares, multipliers lam) replaces ``u`` when lam >= 0 and every row holds: the
+        KKT conditions of the hard-constrained problem, so that point is its exact solution. Rows with
+        lam < 0 leave S one at a time; otherwise ``u`` is kept as it is."""
+        m, n_c = self.m, self.n_constraints
+        A = np.empty((n_c + 2 * m, m))
+        A[:n_c], A[n_c : n_c + m], A[n_c + m :] = G, np.eye(m), -np.eye(m)
+        c = np.concatenate([b, self.u_min, -self.u_max])
+        scale = np.maximum(1.0, np.abs(c))
+        S = np.flatnonzero(A @ u - c <= _POLISH_BAND * scale)
+        for _ in range(m + 2):
+            if S.size == 0:
+                cand = u0
+                break
+            N = A[S]
+            lam = np.linalg.lstsq(N @ N.T, c[S] - N @ u0, rcond=None)[0]
+            if (lam >= -1e-12).all():
+                cand = u0 + N.T @ lam
+                break
+            S = np.delete(S, int(np.argmin(lam)))
+        else:
+            return u
+        feasible = bool((A @ cand - c >= -1e-11 * scale).all())
+        close = float(np.abs(cand - u).max()) <= 10 * _POLISH_BAND
+        return cand if feasible and close and np.isfinite(cand).all() else u
+
     # --------------------------------------------------------------------- public
     def _fail(self, status: str, t0: float) -> QPResult:
         return QPResult(
@@ -431,7 +514,9 @@ class CBFQP:
         if not (np.isfinite(G).all() and np.isfinite(b).all() and np.isfinite(u0).all()):
             return self._fail("nonfinite_data", t0)
 
-        if self.backend == "clarabel":
+        if self.backend == "active_set":
+            status, ok = self._solve_active_set(G, b, u0)
+        elif self.backend == "clarabel":
             status, ok = self._solve_clarabel(G, b, u0)
         else:
             status, ok = self._solve_cvxpy(G, b, u0)
@@ -443,6 +528,8 @@ class CBFQP:
 
         u = x[:m].copy()
         s = float(x[m])
+        if self.backend != "active_set" and s <= _POLISH_SLACK:
+            u = self._polish(G, b, u0, u)
         resid = G @ u
         resid += s
         resid -= b
