@@ -40,6 +40,34 @@ def as_state_batch(x, n: int, name: str = "x", allow_nonfinite: bool = False) ->
     return x
 
 
+def as_state_array(x, n: int, name: str = "x", allow_nonfinite: bool = False) -> np.ndarray:
+    """`as_state_batch` returning a numpy array: the same checks and error messages, done with numpy for a
+    numpy input (no conversion to torch; the per-step path of the filter).
+
+    Args:
+        x: (B, n) float64 numpy array or torch tensor (then checked by `as_state_batch`).
+        n, name, allow_nonfinite: as in `as_state_batch`.
+
+    Returns:
+        (B, n) float64 numpy array (the input itself for a numpy array; a view of a CPU tensor).
+
+    Raises:
+        ValueError: wrong type, dtype, shape, or non-finite entries.
+    """
+    if not isinstance(x, np.ndarray):
+        return as_state_batch(x, n, name, allow_nonfinite).numpy()
+    if x.dtype != np.float64:
+        raise ValueError(f"{name}: expected dtype float64, got numpy {x.dtype}")
+    if x.ndim != 2 or x.shape[1] != n:
+        raise ValueError(f"{name}: expected shape (B, {n}), got {tuple(x.shape)}")
+    if x.shape[0] == 0:
+        raise ValueError(f"{name}: empty batch (B = 0)")
+    if not allow_nonfinite and not np.isfinite(x).all():
+        bad = np.argwhere(~np.isfinite(x))[0].tolist()
+        raise ValueError(f"{name}: contains NaN or inf (first at index {tuple(bad)})")
+    return x
+
+
 def check_finite_array(a: np.ndarray, name: str) -> None:
     """Raise ValueError naming `name` if `a` has NaN or inf."""
     if not np.all(np.isfinite(a)):

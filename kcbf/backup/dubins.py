@@ -64,14 +64,20 @@ class BrakeAndTurn(BackupPolicy):
         return x[:, 2].abs() <= self.system.v_max * (1 + 1e-12)
 
     def pi_np(self, x: np.ndarray) -> np.ndarray:
+        """(B, n) -> (B, 2): the formulas of `__call__`, written into one array (no stack)."""
         s = self.system
         v = x[:, 2]
-        return np.stack((-s.a_max * np.sign(v), np.abs(v) * (s.r_max / s.v_max)), axis=1)
+        out = np.empty((x.shape[0], 2))
+        np.sign(v, out=out[:, 0])
+        out[:, 0] *= -s.a_max
+        np.abs(v, out=out[:, 1])
+        out[:, 1] *= s.r_max / s.v_max
+        return out
 
     def terminal_barrier_np(self, x: np.ndarray):
         v = x[:, 2]
-        grad = np.zeros_like(x)
-        grad[:, 2] = -2 * v
+        grad = np.zeros(x.shape)
+        np.multiply(v, -2, out=grad[:, 2])
         return self.s0_speed**2 - v**2, grad
 
     def certified_region_np(self, x: np.ndarray) -> np.ndarray:

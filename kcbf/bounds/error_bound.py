@@ -87,10 +87,18 @@ class ErrorBound:
                                                       for k, v in prop2.items()}
         self.dcoords = list(symmetry.distance_coords)
         self.periods = np.asarray(symmetry.periods, dtype=np.float64)
+        self._periodic = self.periods > 0
+        self._any_periodic = bool(self._periodic.any())
+        self._comp = _index(self.components)
+        self._anchor_d = np.ascontiguousarray(self.anchors[:, self.dcoords])  # (N, c)
+        self._dcols = _index(self.dcoords)
         w = self.gains[-1].copy() if self.dcoords else np.zeros(0)
         w[~(w > 0)] = 1e-12
         self.weights = w
         self._tree = cKDTree(self._embed(self.anchors)) if self.dcoords else None
+        # one non-periodic distance coordinate (e.g. the Dubins speed under SE(2)): single queries on a line
+        line = self._tree is not None and self._tree.m == 1 and bool(np.isfinite(self._tree.data).all())
+        self._line = _LineIndex(self._tree.data[:, 0]) if line else None
         self._full_tree = None
         # output groups bounded separately (indices into `components`), e.g. {"xy": [0, 1], "z": [2]}
         self.groups = {str(g): [int(i) for i in v] for g, v in (groups or {}).items()}
@@ -108,6 +116,10 @@ class ErrorBound:
 
     # ---- nearest-anchor search -------------------------------------------------------------------------
     def _embed(self, x: np.ndarray) -> np.ndarray:
+        """(B, n) -> (B, e) search coordinates: w_j x_j for each distance coordinate, and for a periodic one
+        the point (R cos a, R sin a), a = 2 pi x_j / P_j, on a circle of radius R = w_j P_j / (2 pi)."""
+        if not self._any_periodic:
+            return x[:, self.dcoords] * self.weights
         cols = []
         for j, c in enumerate(self.dcoords):
             w, P = self.weights[j], self.periods[j]
@@ -120,21 +132,27 @@ class ErrorBound:
         return np.stack(cols, axis=1)
 
     def _candidates(self, x: np.ndarray) -> np.ndarray:
+        """(B, n) -> (B, C) indices of the C nearest anchors in the search coordinates, nearest first."""
         if self._tree is None:
             return np.zeros((x.shape[0], 1), dtype=np.int64)
+        if self._line is not None and x.shape[0] == 1:  # same answer as the tree, without its call overhead
+            idx = self._line.query(float(x[0, self.dcoords[0]] * self.weights[0]), self.n_candidates)
+            if idx is not None:
+                return idx
         _, idx = self._tree.query(self._embed(x), k=self.n_candidates)
         idx = np.asarray(idx, dtype=np.int64).reshape(x.shape[0], -1)
         # the tree answers len(anchors) for neighbours it cannot reach (distances overflowing to inf)
         return np.where(idx < self.anchors.shape[0], idx, idx[:, :1] % self.anchors.shape[0])
 
-    def _coord_distance(self, x: np.ndarray, xa: np.ndarray) -> np.ndarray:
-        """|x_j - xa_j| over distance coords with periodic wrap: x (B, n), xa (B, C, n) -> (B, C, c)."""
-        d = x[:, None, self.dcoords] - xa[..., self.dcoords]
-        P = self.periods
-        if (P > 0).any():
+    def _coord_delta(self, x: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Signed x_j - xa_j over the distance coords, periodic ones wrapped to about [-P/2, P/2], for the
+        anchors idx: x (B, n), idx (B, C) -> (B, C, c)."""
+        d = x[:, self._dcols][:, None] - self._anchor_d.take(idx, axis=0)
+        if self._any_periodic:
+            P = self.periods
             Ps = np.where(P > 0, P, 1.0)
-            d = np.where(P > 0, d - Ps * np.floor(d / Ps + 0.5), d)
-        return np.abs(d)
+            d = np.where(self._periodic, d - Ps * np.floor(d / Ps + 0.5), d)
+        return d
 
     # ---- the bound -------------------------------------------------------------------------------------
     def evaluate(self, x: torch.Tensor, xs: torch.Tensor) -> tuple[torch.Tensor, dict]:
@@ -151,46 +169,58 @@ class ErrorBound:
 
         States outside the certified region, or whose prediction is not finite, get +inf (never NaN)
         without touching the anchor index."""
-        B = x.shape[0]
-        ok = in_region & np.isfinite(xs[:, :, self.components]).all(axis=(1, 2)) & np.isfinite(x).all(axis=1)
-        if not ok.all():
-            e = np.full((B, self.K + 1), np.inf)
-            mu = np.full(B, np.inf)
-            nearest = np.full(B, -1, dtype=np.int64)
-            parts = {g: np.full((B, self.K + 1), np.inf) for g in self.groups}
-            if ok.any():
-                e_ok, info_ok = self.evaluate_np(x[ok], xs[ok], in_region[ok])
-                e[ok], mu[ok], nearest[ok] = e_ok, info_ok["mu"], info_ok["nearest"]
-                for g in parts:
-                    parts[g][ok] = info_ok["parts"][g]
-            info = {"mu": mu, "nearest": nearest, "in_region": in_region, "far_from_data": mu > self.ood_distance}
-            if self.groups:
-                info["parts"] = parts
-            return e, info
+        xs_c = xs[:, :, self._comp]  # (B, K+1, p)
+        if not (in_region.all() and np.isfinite(xs_c).all() and np.isfinite(x).all()):
+            return self._evaluate_partly(x, xs, in_region)
         idx = self._candidates(x)  # (B, C)
-        carried = self.symmetry.apply(x, self.rel_future[idx])  # (B, C, K+1, p)
-        diff = carried - xs[:, None, :, self.components]
-        model_term = np.sqrt(np.einsum("bckp,bckp->bck", diff, diff))
-        dist = self._coord_distance(x, self.anchors[idx])  # (B, C, c)
-        flow0 = dist @ self.gains.T + self.jump  # (B, C, K+1)
-        total = model_term + flow0
-        total[np.isnan(total)] = np.inf
-        e = total.min(axis=1)
-        mu = (dist @ self.weights).min(axis=1) if self.dcoords else np.zeros(B)
-        info = {"mu": mu, "nearest": idx[:, 0], "in_region": in_region, "far_from_data": mu > self.ood_distance}
+        carried = self.symmetry.apply(x, self.rel_future.take(idx, axis=0))  # (B, C, K+1, p)
+        diff = carried - xs_c[:, None]
+        total, flow0, dist = self._totals(diff, x, idx)  # (B, C, K+1) each, dist (B, C, c)
+        e = np.minimum.reduce(total, axis=1)
+        mu = np.minimum.reduce(dist @ self.weights, axis=1) if self.dcoords else np.zeros(x.shape[0])
+        info = {"mu": mu, "nearest": idx[:, 0], "in_region": in_region,
+                "far_from_data": mu > self.ood_distance}
         fo = self._first_order_terms(x, xs) if self.first_order is not None else None
         if fo is not None:
             e = np.minimum(e, fo["total"])
         if self.groups:
             parts = {}
             for g, cols in self.groups.items():
-                mt = np.sqrt(np.einsum("bckp,bckp->bck", diff[..., cols], diff[..., cols]))
-                tg = mt + flow0
-                tg[np.isnan(tg)] = np.inf
-                eg = tg.min(axis=1)
+                eg = _min_candidates(_norm(diff[..., cols]) + flow0)
                 if fo is not None:
                     eg = np.minimum(eg, fo["parts"][g])
                 parts[g] = np.minimum(eg, e)  # a bound on the whole output bounds every part
+            info["parts"] = parts
+        return e, info
+
+    def _totals(self, diff: np.ndarray, x: np.ndarray, idx: np.ndarray):
+        """Candidate bounds ||diff|| + sum_j G_kj |x_j - xa_j| + jump_k with NaN -> +inf: diff (B, C, K+1, p),
+        x (B, n), idx (B, C) -> total and the flow term (B, C, K+1), the distances (B, C, c)."""
+        dist = np.abs(self._coord_delta(x, idx))
+        flow0 = dist @ self.gains.T
+        flow0 += self.jump
+        total = _norm(diff)
+        total += flow0
+        total[np.isnan(total)] = np.inf
+        return total, flow0, dist
+
+    def _evaluate_partly(self, x: np.ndarray, xs: np.ndarray, in_region: np.ndarray):
+        """`evaluate_np` when some states are outside the region or have a non-finite prediction: +inf there
+        (mu too, nearest -1), the others evaluated."""
+        B = x.shape[0]
+        ok = in_region & np.isfinite(xs[:, :, self._comp]).all(axis=(1, 2)) & np.isfinite(x).all(axis=1)
+        e = np.full((B, self.K + 1), np.inf)
+        mu = np.full(B, np.inf)
+        nearest = np.full(B, -1, dtype=np.int64)
+        parts = {g: np.full((B, self.K + 1), np.inf) for g in self.groups}
+        if ok.any():
+            e_ok, info_ok = self.evaluate_np(x[ok], xs[ok], in_region[ok])
+            e[ok], mu[ok], nearest[ok] = e_ok, info_ok["mu"], info_ok["nearest"]
+            for g in parts:
+                parts[g][ok] = info_ok["parts"][g]
+        info = {"mu": mu, "nearest": nearest, "in_region": in_region,
+                "far_from_data": mu > self.ood_distance}
+        if self.groups:
             info["parts"] = parts
         return e, info
 
@@ -204,24 +234,15 @@ class ErrorBound:
         j = np.asarray(j, dtype=np.int64).reshape(x.shape[0], -1)
         j = np.where(j < fo["index"].size, j, j[:, :1] % fo["index"].size)
         idx = fo["index"][j]  # (B, C1) anchor indices
-        xa = self.anchors[idx]
-        delta = x[:, None, self.dcoords] - xa[..., self.dcoords]  # (B, C1, c), signed
-        P = self.periods
-        if (P > 0).any():
-            Ps = np.where(P > 0, P, 1.0)
-            delta = np.where(P > 0, delta - Ps * np.floor(delta / Ps + 0.5), delta)
-        carried = self.symmetry.apply(x, self.rel_future[idx])  # (B, C1, K+1, p)
+        delta = self._coord_delta(x, idx)  # (B, C1, c), signed
+        carried = self.symmetry.apply(x, self.rel_future.take(idx, axis=0))  # (B, C1, K+1, p)
         lin = np.einsum("bckpq,bcq->bckp", fo["S"][j].astype(np.float64), delta)  # S_a,k delta
-        diff = carried + lin - xs[:, None, :, self.components]
+        diff = carried + lin - xs[:, None, :, self._comp]
         dw = np.abs(delta) @ fo["weights"]  # (B, C1) metres
         rem = 0.5 * fo["M"][None, None, :] * (dw**2)[:, :, None]  # (B, C1, K+1)
-        total = np.sqrt(np.einsum("bckp,bckp->bck", diff, diff)) + rem
-        total[np.isnan(total)] = np.inf
-        out = {"total": total.min(axis=1), "parts": {}}
+        out = {"total": _min_candidates(_norm(diff) + rem), "parts": {}}
         for g, cols in self.groups.items():
-            tg = np.sqrt(np.einsum("bckp,bckp->bck", diff[..., cols], diff[..., cols])) + rem
-            tg[np.isnan(tg)] = np.inf
-            out["parts"][g] = tg.min(axis=1)
+            out["parts"][g] = _min_candidates(_norm(diff[..., cols]) + rem)
         return out
 
     def prop2(self, x: torch.Tensor) -> torch.Tensor:
@@ -255,6 +276,50 @@ class ErrorBound:
         if self.first_order is not None:
             out["first_order"] = {k: t(v) for k, v in self.first_order.items()}
         return out
+
+
+def _norm(d: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis: (..., p) -> (...)."""
+    return np.sqrt(np.einsum("...p,...p->...", d, d))
+
+
+def _min_candidates(total: np.ndarray) -> np.ndarray:
+    """Minimum over the candidate axis with NaN counted as +inf: (B, C, K+1) -> (B, K+1)."""
+    total[np.isnan(total)] = np.inf
+    return total.min(axis=1)
+
+
+def _index(cols: tuple[int, ...]):
+    """A slice when `cols` are consecutive (a view instead of a copy), else the list."""
+    if cols and list(cols) == list(range(cols[0], cols[0] + len(cols))):
+        return slice(cols[0], cols[0] + len(cols))
+    return list(cols)
+
+
+class _LineIndex:
+    """The k nearest neighbours of one query among finite points on a line, exactly as a kd-tree answers
+    them, or None when ties make that answer depend on the tree's search order (then ask the tree).
+
+    The k nearest are unique when the k-th and (k+1)-th smallest squared distances differ, and the first is
+    unique when the two smallest differ; the order of the others does not matter (the bound is a minimum)."""
+
+    def __init__(self, values: np.ndarray):
+        self._order = np.argsort(values, kind="stable")
+        self._sorted = values[self._order]
+
+    def query(self, q: float, k: int) -> np.ndarray | None:
+        """q: the query point; 1 <= k <= number of points -> (1, k) int64 indices, nearest first, or None."""
+        if not math.isfinite(q):
+            return None
+        i = int(self._sorted.searchsorted(q))
+        lo = max(0, i - k - 1)  # the k + 1 nearest lie in [i - k - 1, i + k + 1)
+        d2 = [(a - q) * (a - q) for a in self._sorted[lo:i + k + 1].tolist()]  # squared, as the tree compares
+        rank = sorted(range(len(d2)), key=d2.__getitem__)
+        if len(rank) > k and d2[rank[k - 1]] == d2[rank[k]]:
+            return None
+        if k > 1 and d2[rank[0]] == d2[rank[1]]:
+            return None
+        return self._order[lo:lo + len(d2)].take(rank[:k])[None]
 
 
 def _np(a) -> np.ndarray:

@@ -85,58 +85,35 @@ class PolyTrigDictionary(Dictionary):
         return J + (mono * dT)[..., None] * onehot[None]
 
     # numpy fast path (same formulas; used by the filter's per-step path, checked against torch in tests).
-    # Per call: a table of x_j^p and p x_j^(p-1) (cumulative products) and of [1, cos, sin] / [0, -sin, cos]
-    # per coordinate, then every factor of every feature and of its derivatives is one `np.take` with
-    # precomputed flat indices; no float powers, no Python loops over features.
+    # Per call: a small table of the distinct factors (1, 0, x_l, the powers x_l^p and p x_l^(p-1) that
+    # occur, cos / sin / -sin of the trig coordinates), one row per factor and one column per state; then
+    # every value and derivative entry is the product of S table rows, gathered with one `np.take` of
+    # precomputed indices (`_StackPlan`). No Python loops over features or states.
     def _load_from_state_dict(self, *args, **kwargs):
         self.__dict__.pop("_np_plan", None)  # buffers change: rebuild the numpy plan
         super()._load_from_state_dict(*args, **kwargs)
 
-    def _plan(self) -> dict:
+    def _plan(self) -> _StackPlan:
         plan = self.__dict__.get("_np_plan")
         if plan is None:
-            E = self.E.numpy().astype(np.int64)
-            kind, tc = self.kind.numpy(), self.tcoord.numpy()
-            n, D = self.n, self.D
-            w = int(E.max(initial=0)) + 1  # powers 0..pmax
-            l_idx = np.arange(n)
-            base = l_idx[None, :] * 2 * w + E  # (D, n): offset of x_l^{E_il} in the flat table
-            deriv = np.eye(n, dtype=bool)[None]  # (1, n(j), n(l))
-            idx_j = np.where(deriv, base[:, None, :] + w, base[:, None, :])  # (D, n, n)
-            onehot = np.zeros((D, n))
-            rows = np.flatnonzero(kind > 0)
-            onehot[rows, tc[rows]] = 1.0
-            plan = {"w": w, "idx0": base, "idxJ": idx_j, "tidx": tc * 3 + kind, "onehot": onehot,
-                    "p": np.arange(1, w, dtype=np.float64), "pw": np.arange(w, dtype=np.float64)}
+            plan = _StackPlan(self.E.numpy().astype(np.int64), self.kind.numpy(), self.tcoord.numpy())
             self.__dict__["_np_plan"] = plan
         return plan
 
+    def stack_np(self, x: np.ndarray) -> np.ndarray:
+        """(B, n) float64 numpy -> (D, 1 + n, B): column 0 is phi(x), column 1 + j is d phi / dx_j.
+
+        Feature-major with the states last: `KoopmanModel.predict_np` multiplies it by C_x A^k without
+        copying it first (the result is a view into a slightly larger array)."""
+        return self._plan().stack(x)
+
     def features_and_jacobian_np(self, x: np.ndarray, jacobian: bool = True):
-        """(B, n) float64 numpy -> phi (B, D) and, if asked, d phi/dx (B, D, n)."""
+        """(B, n) float64 numpy -> phi (B, D) and, if asked, d phi/dx (B, D, n) (C-contiguous)."""
         p = self._plan()
-        B, n, w = x.shape[0], self.n, p["w"]
-        tab = np.empty((B, n, 2, w))
-        np.power(x[:, :, None], p["pw"], out=tab[:, :, 0, :])  # x^0 .. x^pmax (integer-valued exponents)
-        tab[:, :, 1, 0] = 0.0
-        np.multiply(tab[:, :, 0, :-1], p["p"], out=tab[:, :, 1, 1:])  # d/dx x^p = p x^(p-1)
-        flat = tab.reshape(B, -1)
-        mono = _prod_last(np.take(flat, p["idx0"], axis=1))  # (B, D)
-        trig = np.empty((B, n, 2, 3))  # [1, cos, sin] and their derivatives [0, -sin, cos]
-        trig[:, :, 0, 0], trig[:, :, 1, 0] = 1.0, 0.0
-        np.cos(x, out=trig[:, :, 0, 1])
-        np.sin(x, out=trig[:, :, 0, 2])
-        np.negative(trig[:, :, 0, 2], out=trig[:, :, 1, 1])
-        trig[:, :, 1, 2] = trig[:, :, 0, 1]
-        tflat = trig.reshape(B, n, 6)
-        T = np.take(tflat[:, :, :3].reshape(B, -1), p["tidx"], axis=1)
-        z = mono * T
         if not jacobian:
-            return z, None
-        dT = np.take(tflat[:, :, 3:].reshape(B, -1), p["tidx"], axis=1)
-        J = _prod_last(np.take(flat, p["idxJ"], axis=1))  # (B, D, n): d mono / dx_j
-        J *= T[..., None]
-        J += (mono * dT)[..., None] * p["onehot"]
-        return z, J
+            return np.ascontiguousarray(p.values(x).T), None
+        s = p.stack(x)
+        return np.ascontiguousarray(s[:, 0].T), np.ascontiguousarray(s[:, 1:].transpose(2, 0, 1))
 
     def forward_np(self, x: np.ndarray) -> np.ndarray:
         """(B, n) float64 numpy -> (B, D)."""
@@ -171,14 +148,110 @@ class PolyTrigDictionary(Dictionary):
         return cls(spec["exponents"], spec["trig"], spec["trig_coord"], spec.get("names"))
 
 
-def _prod_last(a: np.ndarray) -> np.ndarray:
-    """Product over a short last axis: numpy's reduction for small arrays, explicit multiplies for large ones
-    (the reduction over a length-4 axis is slow per element, the loop costs per call)."""
-    if a.size < 4096:
-        return a.prod(axis=-1)
-    out = a[..., 0].copy()
-    for j in range(1, a.shape[-1]):
-        out *= a[..., j]
+class _StackPlan:
+    """Gather plan of `PolyTrigDictionary.stack_np` for exponents E (D, n), trig kinds and coordinates (D,).
+
+    Table rows (one column per state): ONE, ZERO, x_l (n rows), x_l^p and p x_l^(p-1) for every power
+    p >= 2 that occurs, then cos, sin and -sin of each coordinate used inside a trig factor. Each entry is
+    the product of `S` rows, factors in the order of the torch formulas (coordinates ascending, then the
+    trig factor); factors x_l^0 (exactly 1, even for inf / NaN) are left out, lists padded with ONE:
+
+        value  phi_i         = prod_l x_l^E_il * T_i
+        part1  d/dx_j        = prod_{l != j} x_l^E_il * E_ij x_j^(E_ij - 1) * T_i
+        part2  (mono dT)_i   = prod_l x_l^E_il * dT_i, added to column tcoord_i when kind_i > 0.
+    """
+
+    ONE, ZERO, X0 = 0, 1, 2
+
+    def __init__(self, E: np.ndarray, kind: np.ndarray, tcoord: np.ndarray):
+        D, n = E.shape
+        self.n = n
+        pows = [(l, p) for l in range(n) for p in range(2, int(E[:, l].max(initial=0)) + 1)]
+        tco = sorted({int(tcoord[i]) for i in range(D) if kind[i] > 0})
+        self.p0 = self.X0 + n  # powers, then their derivatives, then cos, sin, -sin
+        self.d0 = self.p0 + len(pows)
+        self.c0 = self.d0 + len(pows)
+        self.s0 = self.c0 + len(tco)
+        self.m0 = self.s0 + len(tco)
+        self.rows = self.m0 + len(tco)
+        row = {lp: self.p0 + k for k, lp in enumerate(pows)}
+        tpos = {a: k for k, a in enumerate(tco)}
+
+        def power(l, p):
+            return self.ONE if p == 0 else self.X0 + l if p == 1 else row[(l, p)]
+
+        def dpower(l, p):
+            return self.ZERO if p == 0 else self.ONE if p == 1 else row[(l, p)] + len(pows)
+
+        def trig(i, derivative):
+            if kind[i] == 0:
+                return self.ZERO if derivative else self.ONE
+            k = tpos[int(tcoord[i])]
+            if kind[i] == 1:  # cos: d = -sin
+                return self.m0 + k if derivative else self.c0 + k
+            return self.c0 + k if derivative else self.s0 + k  # sin: d = cos
+
+        self.pow_coord = np.array([l for l, _ in pows], dtype=np.int64)
+        self.pow_exp = np.array([p for _, p in pows], dtype=np.float64)[:, None]  # (powers, 1)
+        self.dpow_src = np.array([power(l, p - 1) for l, p in pows], dtype=np.int64)
+        self.trig_coord = np.array(tco, dtype=np.int64)
+        entries = []  # (D, n + 2) lists of rows: value, part1 for j = 0..n-1, part2
+        for i in range(D):
+            mono = [power(l, E[i, l]) for l in range(n) if E[i, l] > 0]
+            part1 = [[dpower(l, E[i, l]) if l == j else power(l, E[i, l]) for l in range(n)
+                      if E[i, l] > 0 or l == j] + [trig(i, False)] for j in range(n)]
+            entries.append([mono + [trig(i, False)], *part1, mono + [trig(i, True)]])
+        self.idx = _padded(entries)  # (S, D, n + 2)
+        self.idx_value = _padded([[e[0]] for e in entries])[:, :, 0].copy()  # (S0, D)
+        onehot = np.zeros((D, n, 1))
+        hit = np.flatnonzero(kind > 0)
+        onehot[hit, tcoord[hit], 0] = 1.0
+        self.onehot = onehot
+        self._consts = np.array([[1.0], [0.0]])  # rows ONE, ZERO
+
+    def table(self, x: np.ndarray) -> np.ndarray:
+        """(B, n) -> (rows, B) factor table."""
+        xT = x.T
+        tab = np.empty((self.rows, x.shape[0]))
+        tab[:self.X0] = self._consts
+        tab[self.X0:self.p0] = xT
+        if self.pow_coord.size:
+            np.power(xT.take(self.pow_coord, 0), self.pow_exp, out=tab[self.p0:self.d0])
+            np.multiply(tab.take(self.dpow_src, 0), self.pow_exp, out=tab[self.d0:self.c0])  # p x^(p-1)
+        if self.trig_coord.size:
+            a = xT.take(self.trig_coord, 0)
+            np.cos(a, out=tab[self.c0:self.s0])
+            np.sin(a, out=tab[self.s0:self.m0])
+            np.negative(tab[self.s0:self.m0], out=tab[self.m0:])
+        return tab
+
+    def stack(self, x: np.ndarray) -> np.ndarray:
+        """(B, n) -> (D, 1 + n, B): values and Jacobian columns (see `PolyTrigDictionary.stack_np`)."""
+        n = self.n
+        P = _product(self.table(x).take(self.idx, 0))  # (D, n + 2, B)
+        P[:, 1:n + 1] += P[:, n + 1:] * self.onehot
+        return P[:, :n + 1]
+
+    def values(self, x: np.ndarray) -> np.ndarray:
+        """(B, n) -> phi (D, B)."""
+        return _product(self.table(x).take(self.idx_value, 0))
+
+
+def _product(g: np.ndarray) -> np.ndarray:
+    """Product over the first axis (length >= 2), left to right: (S, ...) -> (...)."""
+    out = np.multiply(g[0], g[1])
+    for s in range(2, g.shape[0]):
+        out *= g[s]
+    return out
+
+
+def _padded(entries: list) -> np.ndarray:
+    """Nested lists [D][c] of row lists -> (S, D, c) int64, S >= 2, each list padded with `_StackPlan.ONE`."""
+    S = max(2, *(len(r) for e in entries for r in e))  # `_product` takes two factors or more
+    out = np.full((S, len(entries), len(entries[0])), _StackPlan.ONE, dtype=np.int64)
+    for i, e in enumerate(entries):
+        for c, r in enumerate(e):
+            out[:len(r), i, c] = r
     return out
 
 

@@ -53,11 +53,14 @@ class KoopmanModel:
 
     def predict_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """numpy fast path of `predict` for small batches: (B, n) -> xs (B, K+1, n), Q (B, K+1, n, n).
-        Uses the dictionary's `features_and_jacobian_np` when it has one, else its torch path."""
+        Uses the dictionary's `stack_np` (values and Jacobians in one array) or `features_and_jacobian_np`
+        when it has one, else its torch path. Q is a transposed view."""
         d = self.dictionary
         # extreme states may overflow to inf/NaN here; callers (the bound, the filter) treat non-finite
         # predictions as "cannot certify", so the floating-point warnings are silenced, not the results
         with np.errstate(over="ignore", invalid="ignore"):
+            if hasattr(d, "stack_np"):
+                return self._predict_stacked(d.stack_np(x))
             if hasattr(d, "features_and_jacobian_np"):
                 z, J = d.features_and_jacobian_np(x)
             else:
@@ -70,6 +73,19 @@ class KoopmanModel:
             m = J.shape[2]
             Q = (self._CA_flat @ J.transpose(1, 0, 2).reshape(D, B * m)).reshape(self.K + 1, self.n, B, m)
             Q = Q.transpose(2, 0, 1, 3)
+        return xs, Q
+
+    def _predict_stacked(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """s (D, 1 + m, B) = [phi | d phi/dx] per state -> xs (B, K+1, n), Q (B, K+1, n, m).
+
+        The same two products as the `features_and_jacobian_np` path (z C_x A^k, and C_x A^k times the
+        Jacobians of all states side by side), so the results are the same to the last bit; one GEMM over
+        [z | J] would save ~2 us for one state but rounds differently (another BLAS kernel for one row)."""
+        D, c, B = s.shape
+        K1, n = self.K + 1, self.n
+        xs = (s[:, 0, :].T @ self._CA_flat.T).reshape(B, K1, n)
+        J = s[:, 1:, :].transpose(0, 2, 1).reshape(D, B * (c - 1))  # (D, B m), state-major like J.transpose
+        Q = (self._CA_flat @ J).reshape(K1, n, B, c - 1).transpose(2, 0, 1, 3)
         return xs, Q
 
     def spectral_radius(self) -> float:

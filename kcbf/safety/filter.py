@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from kcbf._validate import as_state_batch
+from kcbf._validate import as_state_array
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.safety.qp import CBFQP
 
@@ -92,7 +92,8 @@ def normalise_rows(G: np.ndarray, b: np.ndarray, floor: float) -> None:
 
     Positive row scaling leaves the feasible set unchanged and keeps the interior-point solver well
     conditioned (unscaled rows made Clarabel need ~400 iterations on benign 2-input problems)."""
-    scale = np.maximum(np.linalg.norm(G, axis=-1), floor)
+    scale = np.sqrt(np.add.reduce(G * G, axis=-1))  # the row norms, as np.linalg.norm(G, axis=-1)
+    np.maximum(scale, floor, out=scale)
     G /= scale[..., None]
     b /= scale
 
@@ -140,14 +141,15 @@ class RobustCBFFilter:
         slack_tol: slack above which the QP solution is not a certificate.
         robust: use the error bound (False gives the non-robust paper QP, for comparison only).
         ood: "warn" (flag states far from data) or "refuse" (apply the backup there).
-        backend: "clarabel" (direct, data updated in place) or "cvxpy" (DPP Parameters).
+        backend: "active_set" (exact dual active set, default; Clarabel for problems that need the slack),
+            "clarabel" (direct, data updated in place) or "cvxpy" (DPP Parameters).
         deadline: seconds; passed to the solver as its time limit, and a solve that still took longer
             (e.g. a stalled process) is not used: the backup is applied instead.
     """
 
     def __init__(self, controller, obstacles: list[CircleObstacle], alpha: float = 1.0,
                  sample_margin: float | str = "auto", slack_cost: float = 1e6, slack_tol: float = 1e-6,
-                 robust: bool = True, ood: str = "warn", backend: str = "clarabel", terminal: bool = True,
+                 robust: bool = True, ood: str = "warn", backend: str = "active_set", terminal: bool = True,
                  deadline: float | None = None):
         check_filter_args(alpha, ood)
         self.ctrl = controller
@@ -182,19 +184,12 @@ class RobustCBFFilter:
     def __call__(self, x, u0) -> tuple[np.ndarray, FilterInfo]:
         """x: (n,) or (1, n) float64 state; u0: (m,) nominal input -> applied input (m,) and info."""
         t0 = time.perf_counter()
-        if not isinstance(x, (np.ndarray, torch.Tensor)):
-            x = np.asarray(x, dtype=np.float64)  # lists / tuples of numbers
-        if x.ndim == 1:
-            x = x[None]
-        xt = as_state_batch(x, self.system.n, name="x")
-        if xt.shape[0] != 1:
-            raise ValueError(f"x: the filter takes one state, (n,) or (1, n); got {tuple(xt.shape)}")
+        xn = _one_state(x, self.system.n)
         u0 = np.asarray(u0, dtype=np.float64)
         if u0.shape != (self.system.m,):
             raise ValueError(f"u0: expected shape ({self.system.m},), got {u0.shape}")
-        if not np.all(np.isfinite(u0)):
+        if not np.isfinite(u0).all():
             raise ValueError("u0: nominal input contains NaN or inf")
-        xn = xt.numpy()
         xs_b, Q_b, e_b, binfo = self.ctrl.step_quantities(xn)
         u_b = self.backup.pi_np(xn)[0]
         gmat = self.system.g_np(xn)[0]  # (n, m)
@@ -203,27 +198,28 @@ class RobustCBFFilter:
         self.last_prediction = xs_np
         self.last_bound = e_b[0]
         info = FilterInfo(status="", fallback=False, mu=float(binfo["mu"][0]),
-                          in_region=bool(binfo["in_region"][0]), far_from_data=bool(binfo["far_from_data"][0]),
-                          bound_K=float(e_np[-1]))
+                          in_region=bool(binfo["in_region"][0]),
+                          far_from_data=bool(binfo["far_from_data"][0]), bound_K=float(e_np[-1]))
         if info.far_from_data and not self._warned_ood:
             log.warning("state %s is far from the training data (mu = %.3g m of bound inflation)",
-                        np.array2string(xt[0].numpy(), precision=3), info.mu)
+                        np.array2string(xn[0], precision=3), info.mu)
             self._warned_ood = True
         reason = ""
         if not info.in_region:
             reason = "state outside the certified region of the error bound"
         elif self.ood == "refuse" and info.far_from_data:
             reason = "state far from the training data (filter.ood=refuse)"
-        elif not (np.all(np.isfinite(xs_np)) and np.all(np.isfinite(Q_np)) and np.all(np.isfinite(e_np))):
+        elif not (np.isfinite(xs_np).all() and np.isfinite(Q_np).all() and np.isfinite(e_np).all()):
             reason = "non-finite prediction or bound"
         if reason:
             return self._fallback(u_b, info, reason, t0)
 
         rho = e_np + self.sample_margin  # (K+1,)
         rho[0] = 0.0  # the present state is measured, not predicted
-        B = Q_np[:, self.pos, :] @ gmat  # (K+1, 2, m): d position_k / d u-direction
+        pos = _index(self.pos)
+        B = Q_np[:, pos, :] @ gmat  # (K+1, 2, m): d position_k / d u-direction
         G, b = self._G, self._b
-        pk = xs_np[:, self.pos]  # (K+1, 2)
+        pk = xs_np[:, pos]  # (K+1, 2)
         rows = 0
         min_h = np.inf
         if self.obstacles:  # rows ordered obstacle-major: obstacle j, step k at row j (K+1) + k
@@ -234,7 +230,8 @@ class RobustCBFFilter:
             b[:rows] = bb.reshape(rows)
             min_h = float(h.min())
         if self.terminal:
-            a, bb = terminal_barrier_rows(self.backup, xs_np[-1:], Q_np[-1:], gmat[None], u_b[None], self.alpha)
+            a, bb = terminal_barrier_rows(self.backup, xs_np[-1:], Q_np[-1:], gmat[None], u_b[None],
+                                          self.alpha)
             G[rows] = a[0]
             b[rows] = bb[0]
         info.min_robust_h = min_h
@@ -246,14 +243,15 @@ class RobustCBFFilter:
                                              f"{self.deadline * 1e3:.2f} ms", t0)
         if not res.ok:
             return self._fallback(u_b, info, f"QP failed ({res.status})", t0)
-        if res.u is None or not np.all(np.isfinite(res.u)):
+        if res.u is None or not np.isfinite(res.u).all():
             return self._fallback(u_b, info, "QP returned a non-finite input", t0)
         info.slack = res.slack
         info.active = res.active
-        info.n_active = int(res.active.sum())
+        info.n_active = int(np.count_nonzero(res.active))
         if res.slack > self.slack_tol:
-            return self._fallback(u_b, info, f"no certified input (slack {res.slack:.3g} > {self.slack_tol:g})", t0)
-        u = np.clip(res.u, self._u_min, self._u_max)
+            return self._fallback(u_b, info, f"no certified input (slack {res.slack:.3g} > "
+                                             f"{self.slack_tol:g})", t0)
+        u = np.minimum(np.maximum(res.u, self._u_min), self._u_max)  # = np.clip for a finite u, cheaper
         info.step_time = time.perf_counter() - t0
         return u, info
 
@@ -267,3 +265,23 @@ class RobustCBFFilter:
             raise RuntimeError("backup policy returned a non-finite input")
         info.step_time = time.perf_counter() - t0
         return u, info
+
+
+def _one_state(x, n: int) -> np.ndarray:
+    """The filter's state argument, (n,) or (1, n) float64 (numpy, torch, or a list of numbers) -> checked
+    (1, n) numpy array (ValueError naming x otherwise)."""
+    if not isinstance(x, (np.ndarray, torch.Tensor)):
+        x = np.asarray(x, dtype=np.float64)  # lists / tuples of numbers
+    if x.ndim == 1:
+        x = x[None]
+    xn = as_state_array(x, n, name="x")
+    if xn.shape[0] != 1:
+        raise ValueError(f"x: the filter takes one state, (n,) or (1, n); got {tuple(xn.shape)}")
+    return xn
+
+
+def _index(cols: list[int]):
+    """Consecutive columns as a slice (indexing gives a view), others as the list."""
+    if cols and cols == list(range(cols[0], cols[0] + len(cols))):
+        return slice(cols[0], cols[0] + len(cols))
+    return cols
