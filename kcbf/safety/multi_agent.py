@@ -67,7 +67,7 @@ import time
 import numpy as np
 import torch
 
-from kcbf._validate import as_state_batch
+from kcbf._validate import as_state_array
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.safety.filter import (
     FilterInfo,
@@ -197,15 +197,15 @@ class DecentralisedCBFFilter:
         N, n, m = self.N, self.system.n, self.system.m
         if not isinstance(X, (np.ndarray, torch.Tensor)):
             X = np.asarray(X, dtype=np.float64)
-        Xt = as_state_batch(X, n, name="X")
-        if Xt.shape[0] != N:
-            raise ValueError(f"X: expected shape ({N}, {n}) (one state per agent), got {tuple(Xt.shape)}")
+        Xn = as_state_array(X, n, name="X")
+        if Xn.shape[0] != N:
+            raise ValueError(f"X: expected shape ({N}, {n}) (one state per agent), got {tuple(Xn.shape)}")
         U0 = np.asarray(U0, dtype=np.float64)
         if U0.shape != (N, m):
             raise ValueError(f"U0: expected shape ({N}, {m}) (one legacy input per agent), got {U0.shape}")
         if not np.all(np.isfinite(U0)):
             raise ValueError("U0: legacy inputs contain NaN or inf")
-        return np.ascontiguousarray(Xt.numpy()), U0
+        return np.ascontiguousarray(Xn), U0
 
     def __call__(self, X, U0) -> tuple[np.ndarray, list[FilterInfo]]:
         """X: (N, n) float64 states; U0: (N, m) legacy inputs -> applied inputs (N, m), infos (N,)."""
