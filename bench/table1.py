@@ -1,11 +1,13 @@
 """Table I side by side: state + sensitivity over the backup horizon, per agent.
 
     python bench/table1.py [--system {dubins,quadrotor,all}] [--checkpoint PATH ...] [--calls N]
-                           [--quad-calls N]
+                           [--quad-calls N] [--turn T]
 
 Methods, on the same states, interleaved in one process: scipy RK45 on the augmented system [x; vec(Q)]
 (the ode45 analogue, default tolerances), CasADi's fixed-step 'rk' integrator (as the authors used it) and
 CASADI 'cvodes', and kcbf's Koopman predictor (the filter's numpy path and the batched torch path).
+Timed twice: call by call (each call after one call of every other method, with the caches they left) and
+in turns of T consecutive calls per method (default 10: what a control loop calling one method sees).
 
 Dubins: accuracy is the max position error over the horizon against the true sampled-data backup flow (the
 closed-form simulator that generated the training data). Paper (MATLAB, Dubins): ode45 21.5, CasADi 1.1,
@@ -53,6 +55,20 @@ QUAD_OVERRIDES = ["progress=false", "logger=none", "system=quadrotor", "backup=h
                   "bound.symmetry=translation_xy"]
 
 
+def interleaved(methods: dict, states: np.ndarray, calls: int, turn: int) -> dict:
+    """Time every method on the same states, taking turns of `turn` consecutive calls (turn = 1: call by call,
+    each call after the other methods' calls, with the caches they left). -> {method: [seconds]}."""
+    times = {m: [] for m in methods}
+    c = 0
+    while c < calls:
+        batch = [states[(c + j) % len(states)] for j in range(min(turn, calls - c))]
+        for m, fn in methods.items():
+            for x0 in batch:
+                times[m].append(timed(lambda fn=fn, x0=x0: fn(x0)))
+        c += len(batch)
+    return times
+
+
 def run_dubins(args, checkpoint: str | None):
     ctrl = controller(checkpoint)
     s, K, Ts = ctrl.system, ctrl.K, ctrl.Ts
@@ -77,17 +93,17 @@ def run_dubins(args, checkpoint: str | None):
         for m, fn in methods.items():
             xs = fn(x0)
             err[m] = max(err[m], float(np.linalg.norm(xs[:, :2] - truth[i], axis=1).max()))
-    times = {m: [] for m in methods}
-    for c in range(args.calls):  # interleaved
-        x0 = states[c % len(states)]
-        for m, fn in methods.items():
-            times[m].append(timed(lambda fn=fn, x0=x0: fn(x0)))
-    res = {"machine": machine(), "system": "dubins", "K": K, "Ts": Ts, "methods": {}}
+    times = interleaved(methods, states, args.calls, 1)
+    warm = interleaved(methods, states, args.calls, args.turn)
+    res = {"machine": machine(), "system": "dubins", "K": K, "Ts": Ts, "turn": args.turn, "methods": {}}
     for m in methods:
-        res["methods"][m] = {**stats(times[m]), "max_position_error_m": err[m]}
+        res["methods"][m] = {**stats(times[m]), "max_position_error_m": err[m], "in_turns": stats(warm[m])}
     kmed = res["methods"]["koopman"]["median_ms"]
+    kwarm = res["methods"]["koopman"]["in_turns"]["median_ms"]
     for m in methods:
-        res["methods"][m]["ratio_to_koopman"] = res["methods"][m]["median_ms"] / kmed
+        r = res["methods"][m]
+        r["ratio_to_koopman"] = r["median_ms"] / kmed
+        r["in_turns"]["ratio_to_koopman"] = r["in_turns"]["median_ms"] / kwarm
     batched = {}
     for B in (1, 10, 100, 1000):
         xb = torch.from_numpy(np.resize(states, (B, 4)).copy())
@@ -101,12 +117,15 @@ def run_dubins(args, checkpoint: str | None):
 
     md = [f"Table I, Dubins car (K = {K} steps of {Ts} s), {res['machine']['date']}, {res['machine']['cpu']}, "
           f"torch {res['machine']['torch']} ({res['machine']['torch_threads']} threads)", "",
-          "| method | median ms | mean ± std ms | ratio to Koopman | max position error vs true flow | paper (ms) |",
-          "|---|---|---|---|---|---|"]
+          f"| method | median ms, call by call | mean ± std ms | ratio to Koopman | median ms, turns of "
+          f"{args.turn} | ratio | max position error vs true flow | paper (ms) |",
+          "|---|---|---|---|---|---|---|---|"]
     for m, r in res["methods"].items():
         paper = PAPER_MS.get(m, "")
+        w = r["in_turns"]
         md.append(f"| {m} | {r['median_ms']:.3f} | {r['mean_ms']:.3f} ± {r['std_ms']:.3f} | "
-                  f"{r['ratio_to_koopman']:.1f}x | {r['max_position_error_m']:.2e} m | {paper} |")
+                  f"{r['ratio_to_koopman']:.1f}x | {w['median_ms']:.3f} | {w['ratio_to_koopman']:.1f}x | "
+                  f"{r['max_position_error_m']:.2e} m | {paper} |")
     md += ["", "| batch | torch us/state | numpy us/state |", "|---|---|---|"]
     md += [f"| {B} | {v['torch_us_per_state']:.2f} | {v['numpy_us_per_state']:.2f} |" for B, v in batched.items()]
     md += ["", f"peak RSS {res['peak_rss_mb']:.0f} MB"]
@@ -225,11 +244,9 @@ def run_quadrotor(args, checkpoint: str | None):
                  "zoh": [_pos_err(xs_b[i], zoh[i]) for i in range(100)]}
     same = float(np.abs(xs_b - np.stack([koop_np(x)[0] for x in states])).max())
 
-    times = {m: [] for m in methods}
-    for c in range(args.quad_calls):  # interleaved, cycling through the states
-        x0 = states[c % len(states)]
-        for m, (fn, _, _) in methods.items():
-            times[m].append(timed(lambda fn=fn, x0=x0: fn(x0)))
+    fns = {m: fn for m, (fn, _, _) in methods.items()}
+    times = interleaved(fns, states, args.quad_calls, 1)
+    warm = interleaved(fns, states, args.quad_calls, args.turn)
     batched = {}
     for B in (1, 10, 100, 1000):
         xn = np.resize(states, (B, 16))
@@ -250,7 +267,7 @@ def run_quadrotor(args, checkpoint: str | None):
            "setup_s": {"fit": t_fit, "truth_and_zoh": t_truth, "sensitivity_refs": t_sref}, "methods": {}}
     for m, (_, ks, d) in methods.items():
         a = acc[m]
-        res["methods"][m] = {**stats(times[m]), "description": d, "outputs": len(ks),
+        res["methods"][m] = {**stats(times[m]), "in_turns": stats(warm[m]), "description": d, "outputs": len(ks),
                              "max_position_error_continuous_m": max(a["cont"]),
                              "median_position_error_continuous_m": float(np.median(a["cont"])),
                              "max_position_error_zoh_m": max(a["zoh"]),
@@ -268,21 +285,27 @@ def run_quadrotor(args, checkpoint: str | None):
             "sensitivity_rel_error_zoh": res["methods"]["koopman"]["sensitivity_rel_error_zoh"]}
     res["batched_torch"] = {B: v["torch"] for B, v in batched.items()}
     kmed = res["methods"]["koopman"]["median_ms"]
+    kwarm = res["methods"]["koopman"]["in_turns"]["median_ms"]
     for r in res["methods"].values():
         r["ratio_to_koopman"] = r["median_ms"] / kmed
+        if "in_turns" in r:
+            r["in_turns"]["ratio_to_koopman"] = r["in_turns"]["median_ms"] / kwarm
     res["peak_rss_mb"] = peak_rss_mb()
 
     mc = res["machine"]
     md = [f"Table I, quadrotor (16 states, HoverPD backup, K = {K} steps of {Ts} s), {mc['date']}, "
           f"{mc['cpu']}, torch {mc['torch']} ({mc['torch_threads']} threads); Koopman model: {desc}", "",
-          "| method | paper mean ± std ms | median ms | mean ± std ms | ratio to kcbf 1 state | outputs | "
+          "| method | paper mean ± std ms | median ms, call by call | mean ± std ms | ratio to kcbf 1 state | "
+          f"median ms, turns of {args.turn} | ratio | outputs | "
           "max pos. err vs continuous truth | vs ZOH flow | sens. rel. err vs continuous / ZOH |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m, r in res["methods"].items():
         paper = PAPER_QUAD_MS.get(m)
         paper = f"{paper[0]} ± {paper[1]}" if paper else ""
+        w = r.get("in_turns")
+        wcol = f"{w['median_ms']:.3f} | {w['ratio_to_koopman']:.2f}x" if w else " | "
         md.append(f"| {m} | {paper} | {r['median_ms']:.3f} | {r['mean_ms']:.3f} ± {r['std_ms']:.3f} | "
-                  f"{r['ratio_to_koopman']:.2f}x | {r['outputs']} | "
+                  f"{r['ratio_to_koopman']:.2f}x | {wcol} | {r['outputs']} | "
                   f"{r['max_position_error_continuous_m']:.2e} m | "
                   f"{r['max_position_error_zoh_m']:.2e} m | {r['sensitivity_rel_error_continuous']:.1e} / "
                   f"{r['sensitivity_rel_error_zoh']:.1e} |")
@@ -291,7 +314,8 @@ def run_quadrotor(args, checkpoint: str | None):
            for B, v in batched.items()]
     md += ["",
            "- Methods: " + "; ".join(f"{m}: {d}" for m, (_, _, d) in methods.items()) + ".",
-           f"- Timing: {args.quad_calls} calls per method, interleaved over the 100 states (koopman_batchB: "
+           f"- Timing: {args.quad_calls} calls per method, interleaved over the 100 states, call by call and "
+           f"in turns of {args.turn} consecutive calls per method (koopman_batchB: "
            f"30/10 repeats of the batch for B < 1000 / B = 1000, per-state time). rk45: median "
            f"{res['rk45_nfev_median']:.0f} (range {min(nfev)}-{max(nfev)}) right-hand-side evaluations per "
            f"call, "
@@ -318,6 +342,8 @@ def main():
                          "row of the system it was trained for (repeat for both)")
     ap.add_argument("--calls", type=int, default=200, help="Dubins: timed calls per method")
     ap.add_argument("--quad-calls", type=int, default=100, help="quadrotor: timed calls per method")
+    ap.add_argument("--turn", type=int, default=10,
+                    help="second timing: methods take turns of this many consecutive calls")
     args = ap.parse_args()
     from kcbf import load_controller
 
