@@ -106,16 +106,28 @@ class ConformalMargin:
 
     def region_of(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> (B,) region index, -1 where no region matches or x lies outside the support box."""
-        out = np.full(x.shape[0], -1, dtype=np.int64)
+        coords, lo, hi, free = self._region_boxes()
+        xr = x[:, None, coords]
+        inside = (((xr >= lo) & (xr <= hi)) | free).all(axis=2)  # (B, R); a region's free coordinates match
+        out = np.where(inside.any(axis=1), inside.argmax(axis=1), -1)  # the first match wins
         if self.support is not None:
-            out[((x < self.support[0]) | (x > self.support[1])).any(axis=1)] = -2
-        for r, reg in enumerate(self.regions):
-            inside = out == -1
-            for c, (lo, hi) in reg["box"].items():
-                inside &= (x[:, c] >= lo) & (x[:, c] <= hi)
-            out[inside] = r
-        out[out == -2] = -1
+            out[((x < self.support[0]) | (x > self.support[1])).any(axis=1)] = -1
         return out
+
+    def _region_boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The regions' boxes as arrays over the coordinates any region boxes, (c,): coords, then (R, c): lo,
+        hi and whether the region leaves the coordinate free; cached."""
+        cache = self.__dict__.get("_boxes")
+        if cache is None:
+            coords = sorted({c for reg in self.regions for c in reg["box"]})
+            R, n = len(self.regions), len(coords)
+            lo, hi, free = np.zeros((R, n)), np.zeros((R, n)), np.ones((R, n), dtype=bool)
+            for r, reg in enumerate(self.regions):
+                for c, (a, b) in reg["box"].items():
+                    q = coords.index(c)
+                    lo[r, q], hi[r, q], free[r, q] = a, b, False
+            cache = self.__dict__["_boxes"] = (np.array(coords, dtype=np.int64), lo, hi, free)
+        return cache
 
     def log_difficulty_and_grad(self, x: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ridge difficulty: (B, n), region indices (B,) -> log d(x) (B,) and its gradient (B, n) (how fast
@@ -134,7 +146,9 @@ class ConformalMargin:
             return d
         lc = self.local
         if lc["kind"] == "ridge":
-            return np.exp(self.log_difficulty_and_grad(x, r)[0])
+            logd, _ = _ridge_log_difficulty(x, lc["weights"][r], lc["log_range"][r], lc["coords"], lc["mean"],
+                                            lc["scale"], with_grad=False)
+            return np.exp(logd)
         for reg in np.unique(r[r >= 0]):
             tree = lc["trees"][reg]
             m = r == reg
@@ -150,11 +164,14 @@ class ConformalMargin:
     def evaluate_np(self, x: np.ndarray) -> np.ndarray:
         """x (B, n) -> margins (B, K+1, G) (+inf outside every region)."""
         r = self.region_of(x)
+        sel = np.flatnonzero(r >= 0)
+        m = self.margins[r[sel]].transpose(0, 2, 1)  # (B', K+1, G)
+        if self.local is not None and sel.size:
+            m = m * self.difficulty(x[sel], r[sel])[:, None, None]
+        if sel.size == x.shape[0]:
+            return np.ascontiguousarray(m)
         out = np.full((x.shape[0], self.K + 1, len(self.groups)), np.inf)
-        ok = r >= 0
-        out[ok] = np.transpose(self.margins[r[ok]], (0, 2, 1))
-        if self.local is not None and ok.any():
-            out[ok] *= self.difficulty(x[ok], r[ok])[:, None, None]
+        out[sel] = m
         return out
 
     def group(self, name: str) -> int:
@@ -385,13 +402,16 @@ def group_error(pred: np.ndarray, true: np.ndarray, components, side: str = "bot
     return np.maximum(d, 0.0) if side == "below" else np.maximum(-d, 0.0)
 
 
-def _ridge_log_difficulty(x, w, log_range, coords, mean, scale):
+def _ridge_log_difficulty(x, w, log_range, coords, mean, scale, with_grad: bool = True):
     """log d = w . [1, s, s^2] with s = (x_c - mean_c) / scale_c over the coordinates c = `coords`, clipped
-    to log_range (gradient 0 where clipped): x (B, n), w (B, 1 + 2c), log_range (B, 2) -> (B,), (B, n)."""
+    to log_range (gradient 0 where clipped): x (B, n), w (B, 1 + 2c), log_range (B, 2) -> (B,), (B, n) (None
+    without `with_grad`)."""
     s = (x[:, coords] - mean[coords]) / scale[coords]
     n = coords.size
     raw = w[:, 0] + (w[:, 1 : 1 + n] * s).sum(axis=1) + (w[:, 1 + n :] * s * s).sum(axis=1)
     lo, hi = log_range[:, 0], log_range[:, 1]
+    if not with_grad:
+        return np.clip(raw, lo, hi), None
     grad = np.zeros(x.shape)
     grad[:, coords] = (w[:, 1 : 1 + n] + 2 * w[:, 1 + n :] * s) / scale[coords]
     grad[(raw < lo) | (raw > hi)] = 0.0

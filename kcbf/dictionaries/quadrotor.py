@@ -153,9 +153,18 @@ class QuadrotorDictionary(Dictionary):
             for r, (out, coef, _) in enumerate(tl):
                 sel[r, out] += coef
             self._np[f"{name}_idx"], self._np[f"{name}_sel"] = idx, sel
+            # the numpy path sums the terms into the outputs that have any (most Jacobian entries have none)
+            outs = np.flatnonzero(np.abs(sel).sum(0))
+            self._np[f"{name}_outs"], self._np[f"{name}_sel_used"] = outs, np.ascontiguousarray(sel[:, outs])
             self.register_buffer(f"_{name}_idx", torch.from_numpy(idx), persistent=False)
             self.register_buffer(f"_{name}_sel", torch.from_numpy(sel), persistent=False)
         self.register_buffer("_state_index", torch.arange(1, 17, dtype=torch.long), persistent=False)
+        # numpy factor plan: one gather of every factor's coordinate, then each kind in place on its slice
+        self._np["coords"] = np.array([c for _, c in self._factors], dtype=np.int64)
+        self._np["slices"], start = [], 0
+        for kind, coords in self._kind_coords:
+            self._np["slices"].append((kind, slice(start, start + len(coords))))
+            start += len(coords)
 
     @property
     def state_index(self) -> torch.Tensor:
@@ -204,15 +213,51 @@ class QuadrotorDictionary(Dictionary):
         """Exact analytic Jacobian (B, 16) -> (B, D, 16)."""
         return self._evaluate(x, "jac").reshape(x.shape[0], self.D, self.n)
 
+    def _factor_values_np(self, x: np.ndarray) -> np.ndarray:
+        """`_factor_values` in numpy, the same operations on one gathered array: (B, 16) -> (B, n_factors)."""
+        F = x[:, self._np["coords"]]
+        a2 = (self.rotor_radius / 4) ** 2
+        for kind, sl in self._np["slices"]:
+            f = F[:, sl]
+            if kind == _ONE:
+                f[...] = 1.0
+            elif kind == _SQ:
+                np.multiply(f, f, out=f)
+            elif kind == _SIN:
+                np.sin(f, out=f)
+            elif kind == _COS:
+                np.cos(f, out=f)
+            elif kind == _TAN:
+                np.tan(f, out=f)
+            elif kind == _SEC:
+                np.divide(1.0, np.cos(f), out=f)
+            elif kind == _GE:
+                z2 = f * f
+                np.divide(z2, z2 - a2, out=f)
+            elif kind == _DGE:
+                f[...] = -2 * a2 * f / (f * f - a2) ** 2
+        return F
+
+    def _terms_np(self, F: np.ndarray, which: str) -> np.ndarray:
+        """The terms of `which` ("feat" or "jac") summed into their outputs: factor values F (B, n_factors)
+        -> (B, D) or (B, D n)."""
+        P = self._np
+        vals = np.take(F, P[f"{which}_idx"], axis=1).prod(axis=-1)  # (B, T)
+        n_out = P[f"{which}_sel"].shape[1]
+        outs = P[f"{which}_outs"]
+        if outs.size == n_out:
+            return vals @ P[f"{which}_sel_used"]
+        out = np.zeros((F.shape[0], n_out))
+        out[:, outs] = vals @ P[f"{which}_sel_used"]
+        return out
+
     def features_and_jacobian_np(self, x: np.ndarray, jacobian: bool = True):
         """numpy fast path: (B, 16) float64 -> phi (B, D) and, if asked, dphi/dx (B, D, 16)."""
-        F = self._factor_values(x, np)
-        P = self._np
-        z = F[:, P["feat_idx"]].prod(axis=-1) @ P["feat_sel"]
+        F = self._factor_values_np(x)
+        z = self._terms_np(F, "feat")
         if not jacobian:
             return z, None
-        J = (F[:, P["jac_idx"]].prod(axis=-1) @ P["jac_sel"]).reshape(x.shape[0], self.D, self.n)
-        return z, J
+        return z, self._terms_np(F, "jac").reshape(x.shape[0], self.D, self.n)
 
     def forward_np(self, x: np.ndarray) -> np.ndarray:
         return self.features_and_jacobian_np(x, jacobian=False)[0]

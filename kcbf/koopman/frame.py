@@ -14,6 +14,10 @@ world frame predicted a hovering quadrotor 1.1 m lower than it flew).
 
 Sensitivities follow by the chain rule: with x_hat_k = T(x, P~_k(c(x))),
     Q_k = dT/dx + dT/dP~ Q~_k dc/dx.
+
+A filter needs only a few rows of this (the positions) times a few directions (g(x), f_pi(x)):
+`predict_rows_np` multiplies dc/dx and the directions into the dictionary's Jacobian first and takes only
+those rows of C_x A^k into the GEMM (the landing filter: 3 of 16 rows, 5 of 16 columns).
 """
 
 from __future__ import annotations
@@ -25,9 +29,20 @@ import torch
 def _rot(psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rz(psi) and its derivative, (B, 2, 2) each."""
     c, s = np.cos(psi), np.sin(psi)
-    R = np.stack((np.stack((c, -s), -1), np.stack((s, c), -1)), -2)
-    dR = np.stack((np.stack((-s, -c), -1), np.stack((c, -s), -1)), -2)
+    R, dR = np.empty(psi.shape + (2, 2)), np.empty(psi.shape + (2, 2))
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1] = c, -s, s, c
+    dR[..., 0, 0], dR[..., 0, 1], dR[..., 1, 0], dR[..., 1, 1] = -s, -c, c, -s
     return R, dR
+
+
+def _turn_back(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rz(psi)^T v: R (B, 2, 2), v (B, 2) -> (B, 2)."""
+    return np.matmul(v[:, None, :], R)[:, 0]
+
+
+def _pair_index(i: int, j: int):
+    """Index of the entries i, j of an axis: a slice when they are adjacent (a view, no copy)."""
+    return slice(i, i + 2) if j == i + 1 else [i, j]
 
 
 class YawFrameModel:
@@ -55,33 +70,55 @@ class YawFrameModel:
 
     def canonical_np(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> c(x) (B, n)."""
-        R, _ = _rot(x[:, self.yaw])
+        return self._canonical(x, _rot(x[:, self.yaw])[0])
+
+    def _canonical(self, x: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """c(x) (B, n) from x (B, n) and Rz(psi) (B, 2, 2)."""
+        p, v = _pair_index(*self.pos), _pair_index(*self.vel)
         c = np.array(x, dtype=np.float64, copy=True)
-        c[:, self.pos] = 0.0
-        c[:, self.vel] = np.einsum("bji,bj->bi", R, x[:, self.vel])  # Rz(-psi) v = Rz(psi)^T v
+        c[:, p] = 0.0
+        c[:, v] = _turn_back(R, x[:, v])  # Rz(-psi) v = Rz(psi)^T v
         c[:, self.yaw] = 0.0
         return c
 
-    def predict_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(B, n) -> xs (B, K+1, n), Q (B, K+1, n, n), in the world frame."""
-        x = np.asarray(x, dtype=np.float64)
+    def _frame(self, x: np.ndarray):
+        """x (B, n) -> psi (B,), Rz(psi) and its derivative (B, 2, 2), c(x) (B, n), dc/dx (B, n, n)."""
         B, n = x.shape
         psi = x[:, self.yaw]
         R, dR = _rot(psi)
-        c = self.canonical_np(x)
-        p, v, y = self.pos, self.vel, self.yaw
-        # dc/dx (B, n, n)
-        dc = np.broadcast_to(np.eye(n), (B, n, n)).copy()
-        dc[:, p, :] = 0.0
-        dc[:, y, :] = 0.0
+        v, y = self.vel, self.yaw
+        dc = np.repeat(self._dc_template(n)[None], B, axis=0)
         dc[:, v[0], v[0]], dc[:, v[0], v[1]] = R[:, 0, 0], R[:, 1, 0]  # rows of Rz(psi)^T
         dc[:, v[1], v[0]], dc[:, v[1], v[1]] = R[:, 0, 1], R[:, 1, 1]
-        dc[:, v, y] = np.einsum("bji,bj->bi", dR, x[:, v])  # d(Rz(psi)^T v)/dpsi
-        xt, G = self._predict_canonical(c, dc)  # G = Q~_k dc/dx
+        dv = _turn_back(dR, x[:, v])  # d(Rz(psi)^T v)/dpsi
+        dc[:, v[0], y], dc[:, v[1], y] = dv[:, 0], dv[:, 1]
+        return psi, R, dR, self._canonical(x, R), dc
+
+    def _dc_template(self, n: int) -> np.ndarray:
+        """The constant part of dc/dx (n, n): the identity without the rows p_xy, v_xy and psi; cached."""
+        cache = self.__dict__.setdefault("_dc0", {})
+        if n not in cache:
+            T = np.eye(n)
+            T[self.pos + self.vel + [self.yaw]] = 0.0
+            cache[n] = T
+        return cache[n]
+
+    def _carry_states(self, x: np.ndarray, psi: np.ndarray, R: np.ndarray, xt: np.ndarray) -> np.ndarray:
+        """Canonical predictions xt (B, K+1, n) -> world-frame predictions (B, K+1, n)."""
+        p, v, y = self.pos, self.vel, self.yaw
         xs = xt.copy()
         xs[..., p] = x[:, None, p] + np.einsum("bij,bkj->bki", R, xt[..., p])
         xs[..., v] = np.einsum("bij,bkj->bki", R, xt[..., v])
         xs[..., y] = psi[:, None] + xt[..., y]
+        return xs
+
+    def predict_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B, n) -> xs (B, K+1, n), Q (B, K+1, n, n), in the world frame."""
+        x = np.asarray(x, dtype=np.float64)
+        psi, R, dR, c, dc = self._frame(x)
+        p, v, y = self.pos, self.vel, self.yaw
+        xt, G = self._predict_canonical(c, dc)  # G = Q~_k dc/dx
+        xs = self._carry_states(x, psi, R, xt)
         Q = G
         Rb = R[:, None]  # (B, 1, 2, 2)
         Q[:, :, p, :] = np.matmul(Rb, G[:, :, p, :])
@@ -93,6 +130,83 @@ class YawFrameModel:
         Q[:, :, v, y] += np.einsum("bij,bkj->bki", dR, xt[..., v])
         Q[:, :, y, y] += 1.0
         return xs, Q
+
+    def predict_rows_np(self, x: np.ndarray, rows, right: np.ndarray):
+        """What a filter needs of `predict_np`, for less: x (B, n), rows (r,) state indices, right
+        (B, n, c) -> xs[:, :, rows] (B, K+1, r), Q[:, :, rows] @ right (B, K+1, r, c) (views, k innermost in
+        memory), and finite (B,): whether all of predict_np's xs and Q are finite. dc/dx and `right` are
+        multiplied into the dictionary's Jacobian first, and the one GEMM takes only the rows of C_x A^k that
+        these rows need (with their partners under the rotation)."""
+        x = np.asarray(x, dtype=np.float64)
+        rows = [int(r) for r in rows]
+        m, d = self.model, self.model.dictionary
+        if not hasattr(d, "features_and_jacobian_np"):
+            xs, Q = self.predict_np(x)
+            return xs[:, :, rows], np.matmul(Q[:, :, rows], right[:, None]), _all_finite(xs, Q)
+        psi, R, dR, c, dc = self._frame(x)
+        need, CA_need, ca_row_sum = self._row_plan(rows)
+        B, K1, r, cols = x.shape[0], m.K + 1, len(need), right.shape[2]
+        with np.errstate(over="ignore", invalid="ignore"):
+            z, J = d.features_and_jacobian_np(c)
+            D = z.shape[1]
+            rhs = np.empty((D, B, 1 + cols))  # per sample: z, then the Jacobian times dc/dx right
+            rhs[:, :, 0] = z.T
+            rhs[:, :, 1:] = np.matmul(J, np.matmul(dc, right)).transpose(1, 0, 2)
+            O = (CA_need @ rhs.reshape(D, -1)).reshape(K1, r, B, 1 + cols)  # canonical [x~_k, Q~_k dc right]
+            O = np.ascontiguousarray(O.transpose(2, 1, 3, 0))  # (B, r', 1 + c, K+1): long inner loops
+            self._carry_rows(O, need, x, psi, R, dR, right)
+            # predict_np's J dc, C_x A^k J dc and C_x A^k z have entries below `bound`: all finite below 1e300
+            dc_col_sum = np.abs(dc).sum(axis=1).max()
+            bound = ca_row_sum * np.maximum(np.abs(z).max(), np.abs(J).max() * dc_col_sum)  # NaN stays
+        sel = [need.index(j) for j in rows]
+        O = O[:, sel] if sel != list(range(r)) else O
+        xs, S = O[:, :, 0].transpose(0, 2, 1), O[:, :, 1:].transpose(0, 3, 1, 2)  # views, k innermost
+        finite = np.full(B, bound < 1e300)  # False for NaN
+        if not finite.all():  # rare (a pole of the dictionary, an overflow): exactly as predict_np says
+            bad = np.flatnonzero(~finite)
+            xs_b, Q_b = self.predict_np(x[bad])
+            finite[bad] = _all_finite(xs_b, Q_b)
+            xs[bad], S[bad] = xs_b[:, :, rows], np.matmul(Q_b[:, :, rows], right[bad][:, None])
+        return xs, S, finite
+
+    def _row_plan(self, rows: list[int]):
+        """The canonical rows that world rows `rows` need (sorted), their C_x A^k ((K+1) r', D) and the
+        largest absolute row sum of all of C_x A^k; cached per `rows` (and per C_x A^k array)."""
+        plans = self.__dict__.setdefault("_row_plans", {})
+        key, CA = tuple(rows), self.model._CA_np
+        if key not in plans or plans[key][0] is not CA:
+            need = set(rows)
+            for group in (self.pos, self.vel):
+                if need & set(group):
+                    need |= set(group)
+            need = sorted(need)
+            CA_need = np.ascontiguousarray(CA[:, need, :].reshape(-1, CA.shape[-1]))
+            plans[key] = (CA, need, CA_need, float(np.abs(self.model._CA_flat).sum(1).max()))
+        return plans[key][1:]
+
+    def _carry_rows(self, O, need, x, psi, R, dR, right) -> None:
+        """Rows `need` of the canonical [x~_k, Q~_k dc/dx right], O (B, r', 1 + c, K+1), -> the same rows of
+        the world's [x_hat_k, Q_k right], in place, with Q_k = dT/dx + dT/dP~ Q~_k dc/dx as in `predict_np`:
+        p_xy,k = p_xy + Rz(psi) p~_k, v_xy,k = Rz(psi) v~_k, psi_k = psi + psi~_k. x (B, n), psi (B,), R, dR
+        (B, 2, 2), right (B, n, c)."""
+        p, v, y = self.pos, self.vel, self.yaw
+        at = {j: i for i, j in enumerate(need)}
+        B = x.shape[0]
+        for group in (p, v):
+            if group[0] not in at:
+                continue
+            ig = _pair_index(at[group[0]], at[group[1]])
+            Og = O[:, ig]  # (B, 2, 1 + c, K+1)
+            out = np.matmul(R, Og.reshape(B, 2, -1)).reshape(Og.shape)
+            # d/dpsi Rz(psi) x~_k times the yaw row of `right`
+            out[:, :, 1:] += np.matmul(dR, Og[:, :, 0])[:, :, None] * right[:, None, y, :, None]
+            if group == p:  # dT/dx: the translation (p_xy,k moves with p_xy)
+                out[:, :, 0] += x[:, p, None]
+                out[:, :, 1:] += right[:, p, :, None]
+            O[:, ig] = out
+        if y in at:
+            O[:, at[y], 0] += psi[:, None]
+            O[:, at[y], 1:] += right[:, y, :, None]
 
     def _predict_canonical(self, c: np.ndarray, dc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Prediction from c (B, n) and its sensitivity times dc (B, n, n): the dictionary's Jacobian is
@@ -116,3 +230,8 @@ class YawFrameModel:
         xs, Q = self.predict_np(x.detach().cpu().numpy().astype(np.float64))
         xs = torch.from_numpy(xs).to(x)
         return (xs, torch.from_numpy(Q).to(x)) if with_sensitivity else (xs, None)
+
+
+def _all_finite(xs: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """(B,) whether xs (B, K+1, n) and Q (B, K+1, n, n) are finite."""
+    return np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))

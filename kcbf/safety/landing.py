@@ -50,6 +50,7 @@ within 0.07 m.)
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -71,6 +72,9 @@ class KoopmanPredictor:
     certificate: "sound" (the controller's `ErrorBound`: its z and xy parts when it has groups, else the
     position bound for every radius), "statistical" (its `ConformalMargin`, groups "xy", "z_below",
     "z_above"), or "none" (radii 0: the paper's non-robust QP).
+
+    The filter asks for `rows`: the position rows of the prediction and of its sensitivity times [g, f_pi]
+    only, which a `YawFrameModel` computes for a fraction of the full prediction's cost.
     """
 
     def __init__(self, ctrl, certificate: str = "sound"):
@@ -99,13 +103,29 @@ class KoopmanPredictor:
             parts = info.get("parts", {})
             ez, exy = parts.get("z", e), parts.get("xy", e)
             radii = {"xy": exy, "z_below": ez, "z_above": ez}
-        elif self.certificate == "statistical":
-            m = ctrl.margins_np(X)
-            radii = {g: m[..., ctrl.margin.group(g)] for g in RADII}
         else:
-            z = np.zeros(xs.shape[:2])
-            radii = {g: z for g in RADII}
+            radii = self._radii(X, xs.shape[:2])
         return xs, Q, radii, ok
+
+    def rows(self, X: np.ndarray, rows, right: np.ndarray):
+        """What the filter needs, for less: X (N, n), rows (r,) state indices, right (N, n, c) ->
+        xs[:, :, rows] (N, K+1, r), Q[:, :, rows] @ right (N, K+1, r, c), radii, ok (N,) as `__call__`. Only
+        the model's `predict_rows_np` (a `YawFrameModel`) makes it cheaper; else it is `__call__` sliced."""
+        model = self.ctrl.model
+        if self.certificate == "sound" or not hasattr(model, "predict_rows_np"):
+            xs, Q, radii, ok = self(X)
+            return xs[:, :, rows], np.matmul(Q[:, :, rows], right[:, None]), radii, ok
+        P, S, finite = model.predict_rows_np(X, rows, right)
+        ok = self.ctrl.backup.certified_region_np(X) & finite
+        return P, S, self._radii(X, P.shape[:2]), ok
+
+    def _radii(self, X: np.ndarray, shape: tuple[int, int]) -> dict:
+        """The statistical margins or zero radii (certificate "none"), (N, K+1) each."""
+        if self.certificate == "statistical":
+            m = self.ctrl.margins_np(X)
+            return {g: m[..., self.ctrl.margin.group(g)] for g in RADII}
+        z = np.zeros(shape)
+        return {g: z for g in RADII}
 
 
 class NominalFlowPredictor:
@@ -254,6 +274,7 @@ class LandingCBFFilter:
 
             # orthonormal collective / roll / pitch / yaw voltage patterns (the PD mixer's columns / 2)
             self._M = 0.5 * MOTOR_MIX * np.array([1.0] + [1.0 / math.sqrt(self.torque_weight)] * 3)[None]
+            self._M_neg = -self._M
             qp_rows += 2 * system.m  # the voltage box becomes rows in the weighted coordinates
             qp_lo, qp_hi = np.full(system.m, -1e3), np.full(system.m, 1e3)
         self._extra = qp_rows - self.n_rows
@@ -268,14 +289,17 @@ class LandingCBFFilter:
         self.row_floor = (
             1e-4  # as the Dubins filter: smaller floors gave Clarabel DualInfeasible on benign rows
         )
-        self.last_prediction = None
+        self._last = (None, None)  # the active agents' states of the last call, their predictions or None
         self.last_radii = None
         self.last_timing: dict = {}
 
     def ground_value(self, P: np.ndarray, rz: np.ndarray, rxy: np.ndarray) -> np.ndarray:
         """Robust ground barrier (z - rz) - z0 - c (||(x, y)|| + rxy)^2: P (..., K+1, 3), rz, rxy (..., K+1)."""
-        r = np.linalg.norm(P[..., :2], axis=-1)
-        return P[..., 2] - rz - self.ground["z0"] - self.ground["curvature"] * (r + rxy) ** 2
+        return self._ground_h(_k_last(P), rz, rxy)
+
+    def _ground_h(self, P: np.ndarray, rz: np.ndarray, rxy: np.ndarray) -> np.ndarray:
+        """`ground_value` of positions P (..., 3, K+1) (k last, as all the filter's own arrays)."""
+        return P[..., 2, :] - rz - self.ground["z0"] - self.ground["curvature"] * (_xy_norm(P) + rxy) ** 2
 
     @staticmethod
     def ball_radii(pr: dict) -> np.ndarray:
@@ -285,8 +309,8 @@ class LandingCBFFilter:
     def pair_value(self, P: np.ndarray, rho: np.ndarray, i: int, others) -> np.ndarray:
         """Robust pair barriers of agent i against `others`: P (N, K+1, 3), rho (N, K+1) -> (J, K+1)."""
         o = np.asarray(others)
-        d = P[i][None] - P[o]
-        return (d * d).sum(axis=-1) - (self.d_min + rho[i][None] + rho[o]) ** 2
+        d = _k_last(P[i][None] - P[o])
+        return self._pair_terms(d, rho[i][None], rho[o], None)[1]
 
     def ground_rows(
         self,
@@ -299,17 +323,24 @@ class LandingCBFFilter:
     ):
         """Robust ground rows, batched: P (..., K+1, 3), rz, rxy (..., K+1), Bm (..., K+1, 3, m), u_b (..., m),
         D (..., K+1, 3) drift of the predicted positions (None: 0) -> a (..., K+1, m), b (..., K+1), h."""
-        c = self.ground["curvature"]
-        r = np.linalg.norm(P[..., :2], axis=-1)
+        grad, h, drift = self._ground_terms(_k_last(P), rz, rxy, None if D is None else _k_last(D))
+        a, b = _cbf_rows(grad, h, drift, np.moveaxis(Bm, -3, -1), u_b, self.alpha)
+        return _k_last(a), b, h
+
+    def _ground_terms(self, P, rz, rxy, D):
+        """The ground barrier h (..., K+1) (`ground_value`), its gradient in the predicted position
+        (..., 3, K+1) and its drift term grad h . D (..., K+1) (None without D): P (..., 3, K+1), rz, rxy
+        (..., K+1), D (..., 3, K+1) or None -> grad, h, drift."""
+        r = _xy_norm(P)
         R = r + rxy
-        h = self.ground_value(P, rz, rxy)
-        unit = P[..., :2] / np.maximum(r, 1e-12)[..., None]
-        grad = np.concatenate((-2 * c * R[..., None] * unit, np.ones(r.shape + (1,))), axis=-1)
-        a = np.einsum("...kp,...kpm->...km", grad, Bm)
-        b = (a * u_b[..., None, :]).sum(axis=-1) - self.alpha * h
-        if D is not None:
-            b = b - (grad * D).sum(axis=-1)
-        return a, b, h
+        h = self._ground_h(P, rz, rxy)
+        g = -2 * self.ground["curvature"] * R
+        rm = np.maximum(r, 1e-12)
+        grad = np.empty(P.shape)
+        grad[..., 0, :] = g * (P[..., 0, :] / rm)
+        grad[..., 1, :] = g * (P[..., 1, :] / rm)
+        grad[..., 2, :] = 1.0
+        return grad, h, None if D is None else np.einsum("...pk,...pk->...k", grad, D)
 
     def pair_rows(
         self,
@@ -325,14 +356,30 @@ class LandingCBFFilter:
         (N, K+1) each, Bm (N, K+1, 3, m), U_b (N, m), D (N, K+1, 3) drifts (None: 0) -> a (J, K+1, m),
         b (J, K+1), h (J, K+1). Each agent takes half of the pair's drift term."""
         o = np.asarray(others)
-        d = P[i][None] - P[o]  # (J, K+1, 3)
-        h = self.pair_value(P, self.ball_radii(pr), i, o)
+        rho = self.ball_radii(pr)
+        dD = None if D is None else _k_last(D[i][None] - D[o])
+        grad, h, drift = self._pair_terms(_k_last(P[i][None] - P[o]), rho[i][None], rho[o], dD)
+        a, b = _cbf_rows(grad, h, drift, np.moveaxis(Bm[i], -3, -1), U_b[i], self.pair_alpha)
+        return _k_last(a), b, h
+
+    def _pair_terms(self, d, rho_i, rho_j, dD):
+        """The pair barrier h, its gradient in p_i and agent i's half of the drift term, broadcast over
+        leading dimensions: d = p_i - p_j (..., 3, K+1), rho_i, rho_j (..., K+1), dD = D_i - D_j (..., 3, K+1)
+        or None -> grad (..., 3, K+1), h (..., K+1), drift (..., K+1) or None."""
+        h = np.einsum("...pk,...pk->...k", d, d) - (self.d_min + rho_i + rho_j) ** 2
         grad = 2 * d
-        a = np.einsum("jkp,kpm->jkm", grad, Bm[i])
-        b = (a * U_b[i]).sum(axis=-1) - self.pair_alpha * h
-        if D is not None:  # h depends on p_i - p_j only: grad_j h = -grad_i h
-            b = b - 0.5 * (grad * (D[i][None] - D[o])).sum(axis=-1)
-        return a, b, h
+        # h depends on p_i - p_j only: grad_j h = -grad_i h
+        return grad, h, None if dD is None else 0.5 * np.einsum("...pk,...pk->...k", grad, dD)
+
+    @property
+    def last_prediction(self) -> np.ndarray | None:
+        """The predicted backups xs (N_active, K+1, n) of the last call; predicted again on first access when
+        the predictor gave the filter its position rows only (`KoopmanPredictor.rows`)."""
+        X, xs = self._last
+        if xs is None and X is not None:
+            xs = self.pred(X)[0]
+            self._last = (X, xs)
+        return xs
 
     def __call__(self, X, U0, active=None) -> tuple[np.ndarray, list[FilterInfo]]:
         t0 = time.perf_counter()
@@ -350,133 +397,194 @@ class LandingCBFFilter:
         if ids.size == 0:
             return U, infos
         Xa = X[ids]
-        xs, Q, radii, ok = self.pred(Xa)
         U_b = self.backup.pi_np(Xa)
-        gmat = self.system.g_np(Xa)
+        P, Bm, D, radii, ok = self._predict(Xa, U_b)
         t_pred = time.perf_counter()
-        K1 = self.K + 1
-        radii = {g: np.asarray(radii[g], dtype=np.float64) for g in RADII}
-        for g in RADII:
-            ok = ok & np.isfinite(radii[g]).all(axis=1)
-        Bm = np.einsum("bkij,bjm->bkim", Q[:, :, self.pos, :], gmat)
-        # drift of the predicted positions along the backup, Q_k f_pi(x) = d x_hat_k / dt at u = pi(x)
-        D = self._drift(xs, Q, Xa, U_b)
-        P = xs[:, :, self.pos]
-
-        def inflate(r, margin):
-            out = np.where(np.isfinite(r), r, 0.0) + margin
-            out[:, 0] = 0.0
-            return out
-
-        # rows of the QP: radii + inter-sample margin + buffer (growing with k: a row at small k has little
-        # control authority, a buffer there would make a certified state infeasible); certificate check:
-        # without the buffer
-        buf = self.buffer * np.arange(K1) / max(self.K, 1)
-        pr = {g: inflate(radii[g], self.pair_margin + buf) for g in RADII}
-        rho0 = self.ball_radii({g: inflate(radii[g], self.pair_margin) for g in RADII})
-        if self.ground is not None:
-            zb, rxy = radii["z_below"], radii["xy"]
-            ga, gb, _ = self.ground_rows(
-                P, inflate(zb, self.ground_margin + buf), inflate(rxy, self.ground_margin + buf), Bm, U_b, D
-            )
-            gh = self.ground_value(P, inflate(zb, self.ground_margin), inflate(rxy, self.ground_margin))
-        self.last_prediction, self.last_radii = xs, radii
+        self.last_radii = radii
+        rows = self._rows(P, Bm, D, radii, ok, U_b)
+        self._qp_rows(rows, U0[ids])
+        xy_K, zb_K, za_K = (radii[g][:, -1].tolist() for g in RADII)
         qp_time = 0.0
         for a_i, i in enumerate(ids):
             info = infos[i]
-            info.status, info.bound_K = (
-                "",
-                float(
-                    np.hypot(radii["xy"][a_i, -1], max(radii["z_below"][a_i, -1], radii["z_above"][a_i, -1]))
-                ),
-            )
-            rows = 0
-            G, b = self._G, self._b
-            min_h = np.inf
-            if self.ground is not None:
-                G[:K1], b[:K1] = ga[a_i], gb[a_i]
-                rows = K1
-                min_h = float(gh[a_i].min())
-                info.extra["min_robust_ground"] = min_h
-            others = [j for j in range(ids.size) if j != a_i]
-            if not ok[a_i]:
-                U[i] = self._fallback(
-                    U_b[a_i],
-                    info,
-                    "prediction or error radius not certified (outside the "
-                    "bound's region or the margins' calibration regions)",
-                )
-                continue
-            bad = [j for j in others if not ok[j]]
-            if bad:
-                U[i] = self._fallback(
-                    U_b[a_i], info, f"neighbour {int(ids[bad[0]])}: backup prediction not certified"
-                )
-                continue
-            if others:
-                a, bb, _ = self.pair_rows(P, pr, Bm, U_b, a_i, others, D)
-                h = self.pair_value(P, rho0, a_i, others)
-                J = len(others)
-                G[rows : rows + J * K1] = a.reshape(J * K1, m)
-                b[rows : rows + J * K1] = bb.reshape(J * K1)
-                rows += J * K1
-                info.extra["min_robust_pair"] = float(h.min())
-                min_h = min(min_h, float(h.min()))
-            G[rows:], b[rows:] = 0.0, -1.0  # unused rows (landed neighbours): 0 u >= -1
-            info.min_robust_h = min_h
-            if min_h < 0:  # the backup from here is not certified: a CBF row could still be met by pushing
-                # h back up, but nothing then certifies that the backup recovers in time
-                U[i] = self._fallback(
-                    U_b[a_i], info, f"backup trajectory not certified (robust barrier {min_h:.3g} < 0)"
-                )
-                continue
-            Ga, ba = G[:rows], b[:rows]
-            if self.drop_redundant:  # rows every voltage in the box meets: same feasible set, same QP
-                need = ~box_redundant(Ga, ba, self._u_min, self._u_max)
-                Ga, ba = Ga[need], ba[need]
-            n_need = Ga.shape[0]
-            normalise_rows(Ga, ba, self.row_floor)
-            ti = time.perf_counter()
-            qp, Gq, bq = self._qp_for(n_need + self._extra)  # its prebuilt data buffers, filled in place
-            k = n_need
-            if self._M is None:
-                Gq[:k], bq[:k], uq = Ga, ba, U0[i]
-            else:  # u = u0 + M d, min ||d||^2 = collective^2 + torque_weight (roll^2 + pitch^2 + yaw^2)
-                M = self._M
-                np.matmul(Ga, M, out=Gq[:k])
-                bq[:k] = ba - Ga @ U0[i]
-                Gq[k : k + m], Gq[k + m : k + 2 * m] = M, -M  # the voltage box in these coordinates
-                bq[k : k + m], bq[k + m : k + 2 * m] = self._u_min - U0[i], U0[i] - self._u_max
-                k += 2 * m
-                uq = self._d0
-            Gq[k:], bq[k:] = 0.0, -1.0  # inactive rows 0 u >= -1 up to the QP's size
-            res = qp.solve(Gq, bq, uq)
-            if res.u is not None and self._M is not None:
-                res.u = U0[i] + self._M @ res.u
-            qp_time += time.perf_counter() - ti
-            info.solve_time, info.status = res.solve_time, res.status
-            reason = ""
-            if not res.ok:
-                reason = f"QP failed ({res.status})"
-            elif res.u is None or not np.all(np.isfinite(res.u)):
-                reason = "QP returned a non-finite input"
-            elif self.deadline is not None and res.solve_time > self.deadline:
-                reason = f"QP took {res.solve_time * 1e3:.2f} ms > deadline {self.deadline * 1e3:.2f} ms"
-            else:
-                info.slack = res.slack
-                info.n_active = int(res.active[:n_need].sum())
-                info.extra["qp_rows"] = n_need
-                if res.slack > self.slack_tol:
-                    reason = f"no certified input (slack {res.slack:.3g} > {self.slack_tol:g})"
+            info.status, info.bound_K = "", float(np.hypot(xy_K[a_i], max(zb_K[a_i], za_K[a_i])))
+            reason = self._certify(a_i, ids, rows, info)
+            if reason is None:
+                ti = time.perf_counter()
+                u, reason = self._solve(a_i, rows, U0[i], info)
+                qp_time += time.perf_counter() - ti
+            U[i] = _clip(U_b[a_i], self._u_min, self._u_max) if reason else u
             if reason:
-                U[i] = self._fallback(U_b[a_i], info, reason)
-            else:
-                U[i] = np.clip(res.u, self._u_min, self._u_max)
+                info.fallback, info.reason = True, reason
+                info.status = info.status or "not_solved"
         t_end = time.perf_counter()
         self.last_timing = {"predict": t_pred - t0, "qp": qp_time, "total": t_end - t0}
         for i in ids:
             infos[i].step_time = (t_end - t0) / ids.size
         return U, infos
+
+    def _certify(self, a_i: int, ids: np.ndarray, rows: dict, info: FilterInfo) -> str | None:
+        """Whether active agent a_i's backup is certified (its prediction, its neighbours', its robust
+        barriers): None, or the reason for the fallback. Records the barriers in `info` and the agent's
+        normalised rows in `_G`, `_b` (unused rows 0 u >= -1)."""
+        min_h = np.inf
+        if self.ground is not None:
+            min_h = info.extra["min_robust_ground"] = float(rows["min_ground"][a_i])
+        ok = rows["ok"]
+        if not ok[a_i]:
+            return ("prediction or error radius not certified (outside the bound's region or the margins' "
+                    "calibration regions)")
+        bad = [j for j in range(ids.size) if j != a_i and not ok[j]]
+        if bad:
+            return f"neighbour {int(ids[bad[0]])}: backup prediction not certified"
+        if ids.size > 1:
+            min_p = info.extra["min_robust_pair"] = float(rows["min_pair"][a_i])
+            min_h = min(min_h, min_p)
+        n_r = rows["b_n"].shape[1]
+        self._G[:n_r], self._b[:n_r] = rows["a_n"][a_i], rows["b_n"][a_i]
+        self._G[n_r:], self._b[n_r:] = 0.0, -1.0
+        info.min_robust_h = min_h
+        if min_h < 0:  # the backup from here is not certified: a CBF row could still be met by pushing
+            # h back up, but nothing then certifies that the backup recovers in time
+            return f"backup trajectory not certified (robust barrier {min_h:.3g} < 0)"
+        return None
+
+    def _solve(self, a_i: int, rows: dict, u0: np.ndarray, info: FilterInfo):
+        """Agent a_i's QP (nominal input u0 (m,)) on its rows that are not box-redundant, in the smallest
+        prebuilt QP that holds them -> (u (m,), "") or (None, the reason for the fallback)."""
+        m = self.system.m
+        need, k = rows["need"][a_i], int(rows["n_need"][a_i])
+        qp, Gq, bq = self._qp_for(k + self._extra)  # its prebuilt data buffers, filled in place
+        np.compress(need, rows["G_qp"][a_i], axis=0, out=Gq[:k])  # the rows in the QP's coordinates
+        np.compress(need, rows["b_qp"][a_i], out=bq[:k])
+        if self._M is None:
+            uq = u0
+        else:  # u = u0 + M d, min ||d||^2 = collective^2 + torque_weight (roll^2 + pitch^2 + yaw^2)
+            # the voltage box in these coordinates
+            Gq[k : k + m], Gq[k + m : k + 2 * m] = self._M, self._M_neg
+            bq[k : k + m], bq[k + m : k + 2 * m] = self._u_min - u0, u0 - self._u_max
+            uq = self._d0
+        Gq[k + self._extra :], bq[k + self._extra :] = 0.0, -1.0  # unused rows 0 u >= -1 up to the QP's size
+        res = qp.solve(Gq, bq, uq)
+        if res.u is not None and self._M is not None:
+            res.u = u0 + self._M @ res.u
+        info.solve_time, info.status = res.solve_time, res.status
+        if not res.ok:
+            return None, f"QP failed ({res.status})"
+        if res.u is None or not np.all(np.isfinite(res.u)):
+            return None, "QP returned a non-finite input"
+        if self.deadline is not None and res.solve_time > self.deadline:
+            return None, f"QP took {res.solve_time * 1e3:.2f} ms > deadline {self.deadline * 1e3:.2f} ms"
+        info.slack = res.slack
+        info.n_active = int(res.active[:k].sum())
+        info.extra["qp_rows"] = k
+        if res.slack > self.slack_tol:
+            return None, f"no certified input (slack {res.slack:.3g} > {self.slack_tol:g})"
+        return _clip(res.u, self._u_min, self._u_max), ""
+
+    def _predict(self, X: np.ndarray, U_b: np.ndarray):
+        """Backup predictions of the active agents X (N, n) with backup inputs U_b (N, m) -> positions P
+        (N, 3, K+1), Bm = Q_k[pos] g(x) (N, 3, m, K+1), drifts D (N, 3, K+1) or None, radii (N, K+1) each, ok
+        (N,); k last (numpy's loops run along it). With a predictor's `rows` only the position rows of Q,
+        times [g, f_pi], are computed; else they are taken from its full Q."""
+        m = self.system.m
+        right = self.system.g_np(X)  # (N, n, m), with f_pi(x) as a last column when the drift needs it
+        if self.drift in ("flow", "end"):
+            from kcbf.systems.quadrotor_np import rates_np
+
+            right = np.concatenate((right, rates_np(self.system, X, U_b)[:, :, None]), axis=2)
+        if hasattr(self.pred, "rows"):
+            P, S, radii, ok = self.pred.rows(X, self.pos, right)
+            self._last = (X, None)  # the full prediction only when asked for (`last_prediction`)
+        else:
+            xs, Q, radii, ok = self.pred(X)
+            P, S = xs[:, :, self.pos], np.matmul(Q[:, :, self.pos], right[:, None])
+            self._last = (X, xs)
+        P, S = np.ascontiguousarray(_k_last(P)), np.ascontiguousarray(np.moveaxis(S, 1, -1))
+        radii = {g: np.asarray(radii[g], dtype=np.float64) for g in RADII}
+        if self.drift == "none":
+            D = None
+        elif self.drift == "shift":
+            D = self._shift_drift(P)
+        else:  # Q_k f_pi(x) = d x_hat_k / dt at u = pi(x)
+            D = np.array(S[:, :, m], copy=True)
+            if self.drift == "end":
+                D[..., :-1] = 0.0
+        return P, S[:, :, :m], D, radii, ok
+
+    def _rows(self, P, Bm, D, radii: dict, ok: np.ndarray, U_b: np.ndarray) -> dict:
+        """Every active agent's QP rows and certificate values at once: P (N, 3, K+1), Bm (N, 3, m, K+1), D
+        (N, 3, K+1) or None, radii (N, K+1) each, ok (N,), U_b (N, m) -> dict of
+            a_n (N, r, m), b_n (N, r): the rows a u >= b, normalised (`normalise_rows`), ground first (K+1),
+                then each other agent's (K+1) in increasing order; need (N, r): not box-redundant (all True
+                without drop_redundant), n_need (N,) their number;
+            min_ground, min_pair (N,): the smallest robust barriers of the certificate (without the buffer);
+            ok (N,): ok and every radius finite.
+        Rows use radii + inter-sample margin + buffer (growing with k: a row at small k has little control
+        authority, a buffer there would make a certified state infeasible); the certificate check is made
+        without the buffer. Radii are 0 at k = 0 (the present is measured)."""
+        K1, Na = self.K + 1, P.shape[0]
+        R3 = np.stack([radii[g] for g in RADII])  # (3, N, K+1): xy, z_below, z_above
+        finite = np.isfinite(R3)
+        if not finite.all():
+            ok = ok & finite.all(axis=(0, 2))
+            R3 = np.where(finite, R3, 0.0)
+        xy, zb, za = R3
+        z_ball = np.maximum(zb, za)  # max(zb + c, za + c) = max(zb, za) + c, rounding included
+        buf = self.buffer * np.arange(K1) / max(self.K, 1)
+
+        def inflate(r, margin):
+            out = r + margin
+            out[:, 0] = 0.0
+            return out
+
+        out = {"ok": ok}
+        G = int(self.ground is not None) + Na - 1  # groups of K+1 rows: the ground, every other agent
+        grad, h = np.empty((Na, G, 3, K1)), np.empty((Na, G, K1))
+        drift = None if D is None else np.empty((Na, G, K1))
+        alpha = np.full((G, 1), self.pair_alpha)
+        with np.errstate(invalid="ignore", over="ignore"):
+            if self.ground is not None:
+                gm = self.ground_margin
+                gg, gh, gd = self._ground_terms(P, inflate(zb, gm + buf), inflate(xy, gm + buf), D)
+                grad[:, 0], h[:, 0], alpha[0] = gg, gh, self.alpha
+                if D is not None:
+                    drift[:, 0] = gd
+                out["min_ground"] = self._ground_h(P, inflate(zb, gm), inflate(xy, gm)).min(axis=1)
+            if Na > 1:
+                pm = self.pair_margin
+                rho = np.sqrt(inflate(xy, pm + buf) ** 2 + inflate(z_ball, pm + buf) ** 2)
+                rho0 = np.sqrt(inflate(xy, pm) ** 2 + inflate(z_ball, pm) ** 2)
+                i, j = _ordered_pairs(Na)
+                d = P[i] - P[j]
+                pg, ph, pd = self._pair_terms(d, rho[i], rho[j], None if D is None else D[i] - D[j])
+                g0 = G - (Na - 1)
+                grad[:, g0:], h[:, g0:] = pg.reshape(Na, Na - 1, 3, K1), ph.reshape(Na, Na - 1, K1)
+                if D is not None:
+                    drift[:, g0:] = pd.reshape(Na, Na - 1, K1)
+                h0 = self._pair_terms(d, rho0[i], rho0[j], None)[1]
+                out["min_pair"] = h0.reshape(Na, -1).min(axis=1)
+            a, b = _cbf_rows(grad, h, drift, Bm[:, None], U_b[:, None], alpha)  # (N, G, m, K+1), (N, G, K+1)
+            rows = _k_last(a)  # (N, G, K+1, m), a view
+            if self.drop_redundant:
+                need = ~box_redundant(rows, b, self._u_min, self._u_max)
+            else:
+                need = np.ones(b.shape, dtype=bool)
+            normalise_rows(rows, b, self.row_floor)
+        m = Bm.shape[2]
+        out["a_n"], out["b_n"] = np.ascontiguousarray(rows).reshape(Na, -1, m), b.reshape(Na, -1)
+        out["need"] = need.reshape(Na, -1)
+        out["n_need"] = out["need"].sum(axis=1)
+        return out
+
+    def _qp_rows(self, rows: dict, U0: np.ndarray) -> None:
+        """The normalised rows a_n u >= b_n (N, r, m), (N, r) of `_rows` in the QP's coordinates, added to
+        `rows` as G_qp, b_qp: themselves, or with torque_weight rows in d for u = u0 + M d (U0 (N, m))."""
+        if self._M is None:
+            rows["G_qp"], rows["b_qp"] = rows["a_n"], rows["b_n"]
+            return
+        rows["G_qp"] = rows["a_n"] @ self._M
+        rows["b_qp"] = rows["b_n"] - (rows["a_n"] @ U0[:, :, None])[..., 0]
 
     def _qp_for(self, rows: int) -> tuple[CBFQP, np.ndarray, np.ndarray]:
         """The prebuilt QP with the fewest rows >= `rows` (sizes 8, 16, 32, ... and the full size; each is built
@@ -490,7 +598,8 @@ class LandingCBFFilter:
         return self._qps[size]
 
     def _drift(self, xs: np.ndarray, Q: np.ndarray, X: np.ndarray, U_b: np.ndarray) -> np.ndarray | None:
-        """d x_hat_k / dt along the backup (N, K+1, 3), or None (drift="none")."""
+        """d x_hat_k / dt along the backup (N, K+1, 3), or None (drift="none"), from a full prediction xs
+        (N, K+1, n), Q (N, K+1, n, n). (The filter takes Q_k f_pi from the position rows: `_predict`.)"""
         P = xs[:, :, self.pos]
         if self.drift == "none":
             return None
@@ -501,14 +610,44 @@ class LandingCBFFilter:
             if self.drift == "end":
                 D[:, :-1] = 0.0
             return D
-        D = np.empty_like(P)  # "shift": the prediction's own rate along k
-        D[:, 1:-1] = (P[:, 2:] - P[:, :-2]) / (2 * self.Ts)
-        D[:, 0] = (P[:, 1] - P[:, 0]) / self.Ts
-        D[:, -1] = (P[:, -1] - P[:, -2]) / self.Ts
+        return _k_last(self._shift_drift(_k_last(P)))
+
+    def _shift_drift(self, P: np.ndarray) -> np.ndarray:
+        """drift="shift": the predicted positions' own rate along k, P (N, 3, K+1) -> (N, 3, K+1)."""
+        D = np.empty_like(P)
+        D[..., 1:-1] = (P[..., 2:] - P[..., :-2]) / (2 * self.Ts)
+        D[..., 0] = (P[..., 1] - P[..., 0]) / self.Ts
+        D[..., -1] = (P[..., -1] - P[..., -2]) / self.Ts
         return D
 
-    def _fallback(self, u_b: np.ndarray, info: FilterInfo, reason: str) -> np.ndarray:
-        info.fallback, info.reason = True, reason
-        if not info.status:
-            info.status = "not_solved"
-        return np.clip(u_b, self._u_min, self._u_max)
+
+
+@functools.cache
+def _ordered_pairs(N: int) -> tuple[np.ndarray, np.ndarray]:
+    """The N (N - 1) ordered pairs (i, j), i != j, i major, j increasing: i, j (N (N - 1),) each."""
+    return np.nonzero(~np.eye(N, dtype=bool))
+
+
+def _k_last(a: np.ndarray) -> np.ndarray:
+    """The last two axes swapped, a view: (..., K+1, 3) <-> (..., 3, K+1)."""
+    return np.swapaxes(a, -1, -2)
+
+
+def _xy_norm(P: np.ndarray) -> np.ndarray:
+    """||(x, y)|| of positions P (..., 3, K+1) -> (..., K+1)."""
+    x, y = P[..., 0, :], P[..., 1, :]
+    return np.sqrt(x * x + y * y)
+
+
+def _cbf_rows(grad, h, drift, Bm, u_b, alpha):
+    """Robust CBF rows grad h Q_k g (u - pi(x)) + drift + alpha h >= 0 as a u >= b, broadcast over leading
+    dimensions: grad (..., 3, K+1), h (..., K+1), drift (..., K+1) or None, Bm (..., 3, m, K+1), u_b (..., m)
+    the backup input, alpha a gain (broadcast with h) -> a (..., m, K+1), b (..., K+1)."""
+    a = np.einsum("...pk,...pmk->...mk", grad, Bm)
+    b = np.einsum("...mk,...m->...k", a, u_b) - alpha * h
+    return a, b if drift is None else b - drift
+
+
+def _clip(u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """np.clip(u, lo, hi), without its wrapper's overhead."""
+    return np.minimum(np.maximum(u, lo), hi)
