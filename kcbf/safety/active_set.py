@@ -83,6 +83,8 @@ def nearest_point(A: np.ndarray, c: np.ndarray, tol: float = 1e-11, max_iter: in
         "solved", "infeasible" (no v meets every row; v is then the last iterate) or "iteration_limit".
     """
     r, m = A.shape
+    if c.max() <= tol:  # every row met at v = 0 (c_i <= tol <= tol max(1, |c_i|)): the common case
+        return np.zeros(m), [], [], "solved"
     thr = tol * np.maximum(1.0, np.abs(c))
     s = -c  # A v - c at v = 0
     p = int(np.argmin(s + thr))

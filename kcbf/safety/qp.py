@@ -531,7 +531,8 @@ class CBFQP:
         if self.backend != "active_set" and s <= _POLISH_SLACK:
             u = self._polish(G, b, u0, u)
         resid = G @ u
-        resid += s
+        if s != 0.0:
+            resid += s
         resid -= b
         active = resid <= self.active_tol * np.maximum(1.0, np.abs(b))
         return QPResult(
