@@ -55,18 +55,23 @@ QUAD_OVERRIDES = ["progress=false", "logger=none", "system=quadrotor", "backup=h
                   "bound.symmetry=translation_xy"]
 
 
-def interleaved(methods: dict, states: np.ndarray, calls: int, turn: int) -> dict:
-    """Time every method on the same states, taking turns of `turn` consecutive calls (turn = 1: call by call,
-    each call after the other methods' calls, with the caches they left). -> {method: [seconds]}."""
-    times = {m: [] for m in methods}
+def interleaved(methods: dict, states: np.ndarray, calls: int, turn: int) -> tuple[dict, dict]:
+    """Time every method on the same states in two ways, alternating block by block so that both see the same
+    drift of the machine: call by call (each call after one call of every other method, with the caches they
+    left) and in turns of `turn` consecutive calls per method. -> ({method: [seconds]}, same in turns)."""
+    single = {m: [] for m in methods}
+    turns = {m: [] for m in methods}
     c = 0
     while c < calls:
         batch = [states[(c + j) % len(states)] for j in range(min(turn, calls - c))]
+        for x0 in batch:
+            for m, fn in methods.items():
+                single[m].append(timed(lambda fn=fn, x0=x0: fn(x0)))
         for m, fn in methods.items():
             for x0 in batch:
-                times[m].append(timed(lambda fn=fn, x0=x0: fn(x0)))
+                turns[m].append(timed(lambda fn=fn, x0=x0: fn(x0)))
         c += len(batch)
-    return times
+    return single, turns
 
 
 def run_dubins(args, checkpoint: str | None):
@@ -93,8 +98,7 @@ def run_dubins(args, checkpoint: str | None):
         for m, fn in methods.items():
             xs = fn(x0)
             err[m] = max(err[m], float(np.linalg.norm(xs[:, :2] - truth[i], axis=1).max()))
-    times = interleaved(methods, states, args.calls, 1)
-    warm = interleaved(methods, states, args.calls, args.turn)
+    times, warm = interleaved(methods, states, args.calls, args.turn)
     res = {"machine": machine(), "system": "dubins", "K": K, "Ts": Ts, "turn": args.turn, "methods": {}}
     for m in methods:
         res["methods"][m] = {**stats(times[m]), "max_position_error_m": err[m], "in_turns": stats(warm[m])}
@@ -245,8 +249,7 @@ def run_quadrotor(args, checkpoint: str | None):
     same = float(np.abs(xs_b - np.stack([koop_np(x)[0] for x in states])).max())
 
     fns = {m: fn for m, (fn, _, _) in methods.items()}
-    times = interleaved(fns, states, args.quad_calls, 1)
-    warm = interleaved(fns, states, args.quad_calls, args.turn)
+    times, warm = interleaved(fns, states, args.quad_calls, args.turn)
     batched = {}
     for B in (1, 10, 100, 1000):
         xn = np.resize(states, (B, 16))

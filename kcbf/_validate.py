@@ -23,17 +23,12 @@ def as_state_batch(x, n: int, name: str = "x", allow_nonfinite: bool = False) ->
         ValueError: wrong type, dtype, shape, or non-finite entries.
     """
     if isinstance(x, np.ndarray):
-        if x.dtype != np.float64:
-            raise ValueError(f"{name}: expected dtype float64, got numpy {x.dtype}")
-        x = torch.from_numpy(x)
+        return torch.from_numpy(as_state_array(x, n, name, allow_nonfinite))
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"{name}: expected a (B, {n}) float64 torch.Tensor, got {type(x).__name__}")
     if x.dtype != torch.float64:
         raise ValueError(f"{name}: expected dtype torch.float64, got {x.dtype}")
-    if x.ndim != 2 or x.shape[1] != n:
-        raise ValueError(f"{name}: expected shape (B, {n}), got {tuple(x.shape)}")
-    if x.shape[0] == 0:
-        raise ValueError(f"{name}: empty batch (B = 0)")
+    _check_shape(tuple(x.shape), n, name)
     if not allow_nonfinite and not bool(torch.isfinite(x).all()):
         bad = (~torch.isfinite(x)).nonzero()[0].tolist()
         raise ValueError(f"{name}: contains NaN or inf (first at index {tuple(bad)})")
@@ -42,7 +37,8 @@ def as_state_batch(x, n: int, name: str = "x", allow_nonfinite: bool = False) ->
 
 def as_state_array(x, n: int, name: str = "x", allow_nonfinite: bool = False) -> np.ndarray:
     """`as_state_batch` returning a numpy array: the same checks and error messages, done with numpy for a
-    numpy input (no conversion to torch; the per-step path of the filter).
+    numpy input (no conversion to torch; the per-step path of the filter; `as_state_batch` checks numpy
+    input through it).
 
     Args:
         x: (B, n) float64 numpy array or torch tensor (then checked by `as_state_batch`).
@@ -58,14 +54,19 @@ def as_state_array(x, n: int, name: str = "x", allow_nonfinite: bool = False) ->
         return as_state_batch(x, n, name, allow_nonfinite).numpy()
     if x.dtype != np.float64:
         raise ValueError(f"{name}: expected dtype float64, got numpy {x.dtype}")
-    if x.ndim != 2 or x.shape[1] != n:
-        raise ValueError(f"{name}: expected shape (B, {n}), got {tuple(x.shape)}")
-    if x.shape[0] == 0:
-        raise ValueError(f"{name}: empty batch (B = 0)")
+    _check_shape(x.shape, n, name)
     if not allow_nonfinite and not np.isfinite(x).all():
         bad = np.argwhere(~np.isfinite(x))[0].tolist()
         raise ValueError(f"{name}: contains NaN or inf (first at index {tuple(bad)})")
     return x
+
+
+def _check_shape(shape: tuple, n: int, name: str) -> None:
+    """(B, n) with B >= 1, else ValueError naming `name`."""
+    if len(shape) != 2 or shape[1] != n:
+        raise ValueError(f"{name}: expected shape (B, {n}), got {tuple(shape)}")
+    if shape[0] == 0:
+        raise ValueError(f"{name}: empty batch (B = 0)")
 
 
 def check_finite_array(a: np.ndarray, name: str) -> None:

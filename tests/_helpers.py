@@ -21,3 +21,19 @@ def train_small(run_dir: Path, *overrides: str):
     cfg = small_cfg(*overrides)
     metrics = pipeline.train(cfg, run_dir)
     return run_dir / "controller.pt", metrics
+
+
+def quad_starts(rng, B: int, z=(0.5, 1.5), psi: float = 0.05):
+    """(B, 16) quadrotor backup starts: x, y in +-0.5 m, altitude uniform in z, small roll / pitch,
+    |yaw| < psi, velocities +-0.5 m/s, rates +-0.3 rad/s, rotor speeds 497 +- 20 rad/s (hover ~496)."""
+    import numpy as np
+
+    x = np.zeros((B, 16))
+    x[:, 0:2] = rng.uniform(-0.5, 0.5, (B, 2))
+    x[:, 2] = rng.uniform(*z, B)
+    x[:, 3:5] = rng.uniform(-0.15, 0.15, (B, 2))
+    x[:, 5] = rng.uniform(-psi, psi, B)
+    x[:, 6:9] = rng.uniform(-0.5, 0.5, (B, 3))
+    x[:, 9:12] = rng.uniform(-0.3, 0.3, (B, 3))
+    x[:, 12:16] = rng.uniform(477, 517, (B, 4))
+    return x

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _helpers import quad_starts
 
 from kcbf.backup import make_backup
 from kcbf.bounds.conformal import ConformalMargin
@@ -37,16 +38,8 @@ def world():
 
 
 def _states(rng, B, z=(0.3, 1.2), psi=1.0):
-    """Backup starts: small angles and rates, yaw up to +-psi, rotor speeds 497 +- 20 rad/s."""
-    x = np.zeros((B, 16))
-    x[:, 0:2] = rng.uniform(-0.5, 0.5, (B, 2))
-    x[:, 2] = rng.uniform(*z, B)
-    x[:, 3:5] = rng.uniform(-0.15, 0.15, (B, 2))
-    x[:, 5] = rng.uniform(-psi, psi, B)
-    x[:, 6:9] = rng.uniform(-0.5, 0.5, (B, 3))
-    x[:, 9:12] = rng.uniform(-0.3, 0.3, (B, 3))
-    x[:, 12:16] = rng.uniform(477, 517, (B, 4))
-    return x
+    """Backup starts (`quad_starts`), by default yawed up to +-1 rad, 0.3-1.2 m up."""
+    return quad_starts(rng, B, z, psi)
 
 
 @pytest.fixture(scope="module")

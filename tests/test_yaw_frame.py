@@ -15,6 +15,7 @@ import pickle
 import numpy as np
 import pytest
 import torch
+from _helpers import quad_starts
 
 from kcbf.backup import make_backup
 from kcbf.data.landing import rollout_np
@@ -34,16 +35,8 @@ def world():
 
 
 def _states(rng, B, psi=0.05):
-    """Backup starts: small angles and rates, |psi| < psi, rotor speeds 497 +- 20 rad/s (hover ~496)."""
-    x = np.zeros((B, 16))
-    x[:, 0:2] = rng.uniform(-0.5, 0.5, (B, 2))
-    x[:, 2] = rng.uniform(0.5, 1.5, B)
-    x[:, 3:5] = rng.uniform(-0.15, 0.15, (B, 2))
-    x[:, 5] = rng.uniform(-psi, psi, B)
-    x[:, 6:9] = rng.uniform(-0.5, 0.5, (B, 3))
-    x[:, 9:12] = rng.uniform(-0.3, 0.3, (B, 3))
-    x[:, 12:16] = rng.uniform(477, 517, (B, 4))
-    return x
+    """Backup starts (`quad_starts`) with |psi| < psi."""
+    return quad_starts(rng, B, psi=psi)
 
 
 @pytest.fixture(scope="module")
