@@ -100,7 +100,8 @@ def main():
                   f"{pa['predict']['median_ms']:.2f} | {pa['qp']['median_ms']:.2f} |")
     md += [
         "",
-        "same input as Clarabel's: " + ", ".join(f"max |u_{b} - u_clarabel| = {v:.1e} V" for b, v in max_diff.items())
+        "same input as Clarabel's: "
+        + ", ".join(f"max |u_{b} - u_clarabel| = {v:.1e} V" for b, v in max_diff.items())
         + f"; fallback share {100 * res['fallback_share']:.1f}%; peak RSS {res['peak_rss_mb']:.0f} MB",
     ]
     write("filter_step_landing", res, "\n".join(md))

@@ -270,7 +270,8 @@ def run_quadrotor(args, checkpoint: str | None):
            "setup_s": {"fit": t_fit, "truth_and_zoh": t_truth, "sensitivity_refs": t_sref}, "methods": {}}
     for m, (_, ks, d) in methods.items():
         a = acc[m]
-        res["methods"][m] = {**stats(times[m]), "in_turns": stats(warm[m]), "description": d, "outputs": len(ks),
+        res["methods"][m] = {**stats(times[m]), "in_turns": stats(warm[m]), "description": d,
+                             "outputs": len(ks),
                              "max_position_error_continuous_m": max(a["cont"]),
                              "median_position_error_continuous_m": float(np.median(a["cont"])),
                              "max_position_error_zoh_m": max(a["zoh"]),
@@ -298,7 +299,8 @@ def run_quadrotor(args, checkpoint: str | None):
     mc = res["machine"]
     md = [f"Table I, quadrotor (16 states, HoverPD backup, K = {K} steps of {Ts} s), {mc['date']}, "
           f"{mc['cpu']}, torch {mc['torch']} ({mc['torch_threads']} threads); Koopman model: {desc}", "",
-          "| method | paper mean ± std ms | median ms, call by call | mean ± std ms | ratio to kcbf 1 state | "
+          "| method | paper mean ± std ms | median ms, call by call | mean ± std ms | "
+          "ratio to kcbf 1 state | "
           f"median ms, turns of {args.turn} | ratio | outputs | "
           "max pos. err vs continuous truth | vs ZOH flow | sens. rel. err vs continuous / ZOH |",
           "|---|---|---|---|---|---|---|---|---|---|---|"]

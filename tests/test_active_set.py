@@ -130,7 +130,10 @@ def test_backend_uses_clarabel_when_the_active_set_cannot_finish(monkeypatch):
     import kcbf.safety.active_set as mod
 
     qp = CBFQP(2, 1, -np.ones(2), np.ones(2))
-    monkeypatch.setattr(mod, "nearest_point", lambda A, c, **kw: (np.full(2, np.nan), [], [], "iteration_limit"))
+    def unfinished(A, c, **kw):
+        return np.full(2, np.nan), [], [], "iteration_limit"
+
+    monkeypatch.setattr(mod, "nearest_point", unfinished)
     # (the backend imports nearest_point from the module at call time, so the patch reaches it)
     res = qp.solve(np.array([[1.0, 0.0]]), np.array([0.5]), np.zeros(2))
     assert res.ok and qp.last_path == "clarabel"
