@@ -134,7 +134,7 @@ def test_backend_uses_clarabel_when_the_active_set_cannot_finish(monkeypatch):
         return np.full(2, np.nan), [], [], "iteration_limit"
 
     monkeypatch.setattr(mod, "nearest_point", unfinished)
-    # (the backend imports nearest_point from the module at call time, so the patch reaches it)
+    # (the backend calls it through the module, so the patch reaches it)
     res = qp.solve(np.array([[1.0, 0.0]]), np.array([0.5]), np.zeros(2))
     assert res.ok and qp.last_path == "clarabel"
     np.testing.assert_allclose(res.u, [0.5, 0.0], rtol=0, atol=1e-7)

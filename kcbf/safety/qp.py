@@ -44,6 +44,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kcbf.safety import active_set
+
 __all__ = ["QPResult", "CBFQP", "project_halfspace"]
 
 _BACKENDS = ("active_set", "clarabel", "cvxpy")
@@ -369,14 +371,12 @@ class CBFQP:
 
     def _solve_active_set(self, G: np.ndarray, b: np.ndarray, u0: np.ndarray) -> tuple[str, bool]:
         """Exact nearest point of the rows and the box to u0; Clarabel when that needs the slack."""
-        from kcbf.safety.active_set import nearest_point
-
         m, n_c = self.m, self.n_constraints
         rows, rhs = self._rows, self._rhs
         rows[:n_c] = G
         rhs[:n_c] = b
         try:
-            v, _, _, status = nearest_point(rows, rhs - rows @ u0, max_iter=4 * (n_c + 3 * m))
+            v, _, _, status = active_set.nearest_point(rows, rhs - rows @ u0, max_iter=4 * (n_c + 3 * m))
         except Exception:  # never raise from the solver path: Clarabel decides
             status = "error"
         if status == "solved" and np.isfinite(v).all():
@@ -451,9 +451,11 @@ class CBFQP:
         KKT conditions of the hard-constrained problem, so that point is its exact solution. Rows with
         lam < 0 leave S one at a time; otherwise ``u`` is kept as it is."""
         m, n_c = self.m, self.n_constraints
-        A = np.empty((n_c + 2 * m, m))
-        A[:n_c], A[n_c : n_c + m], A[n_c + m :] = G, np.eye(m), -np.eye(m)
-        c = np.concatenate([b, self.u_min, -self.u_max])
+        if not hasattr(self, "_polish_rows"):  # [G; I; -I] >= [b; u_min; -u_max], G and b filled per call
+            self._polish_rows = np.concatenate([np.zeros((n_c, m)), np.eye(m), -np.eye(m)])
+            self._polish_rhs = np.concatenate([np.zeros(n_c), self.u_min, -self.u_max])
+        A, c = self._polish_rows, self._polish_rhs
+        A[:n_c], c[:n_c] = G, b
         scale = np.maximum(1.0, np.abs(c))
         S = np.flatnonzero(A @ u - c <= _POLISH_BAND * scale)
         for _ in range(m + 2):
