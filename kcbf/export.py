@@ -70,6 +70,12 @@ class Controller:
 
     predict(x)      x: (B, n) float64 -> xs (B, K+1, n), Q (B, K+1, n, n); index 0 is the present.
     error_bound(x)  -> (B, K+1) bound on ||x_k - xs[:, k]|| over the components `bound_components`.
+
+    Periodic coordinates (`system.periodic_coords`, e.g. the Dubins heading): the flow commutes with a shift
+    by the period, Phi_k(x + P e_j) = Phi_k(x) + P e_j, but a lift with the coordinate itself as a feature
+    does not. A coordinate more than half a period beyond the range of the data (the bound's anchors; a
+    robot whose heading winds up on a long patrol) is shifted by a multiple of P towards the data's middle
+    before the lift, and the prediction shifted back (Q is unchanged). Inside that range nothing changes.
     """
 
     def __init__(self, system, backup, model: KoopmanModel, bound: ErrorBound, Ts: float, ts: float,
@@ -79,6 +85,7 @@ class Controller:
         self.Ts, self.ts = float(Ts), float(ts)
         self.cfg = cfg or {}
         self.meta = meta or {}
+        self._periodic = self._periodic_plan()
 
     @property
     def n(self) -> int:
@@ -92,10 +99,41 @@ class Controller:
     def bound_components(self) -> tuple[int, ...]:
         return self.bound.components
 
+    def _periodic_plan(self) -> list[tuple[int, float, float, float, float]]:
+        """(coordinate, period P, lowest and highest value left alone, middle of the data) for each periodic
+        coordinate; left alone: within P / 2 of the range of the bound's anchors."""
+        anchors = getattr(self.bound, "anchors", None)
+        plan = []
+        for j, P in sorted(getattr(self.system, "periodic_coords", {}).items()):
+            j, P = int(j), float(P)
+            lo, hi = (float(anchors[:, j].min()), float(anchors[:, j].max())) if anchors is not None else (0, 0)
+            plan.append((j, P, lo - P / 2, hi + P / 2, (lo + hi) / 2))
+        return plan
+
+    def _shifts(self, x: np.ndarray) -> np.ndarray | None:
+        """x (B, n) -> the multiples of their periods (B, n) to take off the periodic coordinates that lie
+        beyond half a period of the data, or None when every coordinate is left alone (the common case)."""
+        shift = None
+        for j, P, a, b, mid in self._periodic:
+            col = x[:, j]
+            out = (col < a) | (col > b)
+            if out.any():
+                shift = np.zeros(x.shape) if shift is None else shift
+                shift[out, j] = P * np.round((col[out] - mid) / P)
+        return shift
+
+    def _predict_torch(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        shift = self._shifts(x.detach().cpu().numpy()) if self._periodic else None
+        if shift is None:
+            return self.model.predict(x)
+        s = torch.from_numpy(shift).to(x)
+        xs, Q = self.model.predict(x - s)
+        return xs + s[:, None, :], Q
+
     def predict(self, x) -> tuple[torch.Tensor, torch.Tensor]:
         x = as_state_batch(x, self.n)
         with torch.no_grad():
-            return self.model.predict(x)
+            return self._predict_torch(x)
 
     def error_bound(self, x) -> torch.Tensor:
         return self.predict_with_bound(x)[2]
@@ -104,7 +142,7 @@ class Controller:
         """One lift for everything the filter needs: xs, Q, bound e (B, K+1) and the bound's info dict."""
         x = as_state_batch(x, self.n)
         with torch.no_grad():
-            xs, Q = self.model.predict(x)
+            xs, Q = self._predict_torch(x)
             e, info = self.bound.evaluate(x, xs)
         return xs, Q, e, info
 
@@ -119,7 +157,12 @@ class Controller:
     def step_quantities(self, x: np.ndarray):
         """numpy fast path for one control step: x (B, n) float64 (already validated) ->
         xs (B, K+1, n), Q (B, K+1, n, n), e (B, K+1), info dict of numpy arrays."""
-        xs, Q = self.model.predict_np(x)
+        shift = self._shifts(x) if self._periodic else None
+        if shift is None:
+            xs, Q = self.model.predict_np(x)
+        else:
+            xs, Q = self.model.predict_np(x - shift)
+            xs = xs + shift[:, None, :]
         in_region = self.backup.certified_region_np(x)
         e, info = self.bound.evaluate_np(x, xs, in_region)
         return xs, Q, e, info

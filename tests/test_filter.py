@@ -186,3 +186,46 @@ def test_ood_refuse_policy(ctrl):
     finally:
         f.ctrl.bound.ood_distance = saved
     assert info.far_from_data and info.fallback and "far from the training data" in info.reason
+
+
+def test_wound_up_heading_predicts_as_its_wrapped_twin(ctrl):
+    """The flow is 2 pi periodic in theta, the paper's lift is not (theta is a feature): a heading wound up
+    by many turns is predicted from its twin near the data, so any two windings give the same prediction,
+    bound and filter input, close to those of the heading inside the data (to the lift's own
+    non-periodicity), where the unwrapped lift drifts by millimetres."""
+    rng = np.random.default_rng(4)
+    x = np.c_[rng.uniform(-0.6, 0.3, 20), rng.uniform(-0.2, 0.2, 20), rng.uniform(0, 0.15, 20),
+              rng.uniform(0, 2 * np.pi, 20)]
+    t1 = rng.integers(300, 500, 20) * rng.choice([-1, 1], 20)
+    t2 = t1 + rng.integers(3, 50, 20)
+    w1, w2 = x.copy(), x.copy()
+    w1[:, 3] += 2 * np.pi * t1
+    w2[:, 3] += 2 * np.pi * t2
+    x1, Q1, e1, _ = ctrl.step_quantities(w1)
+    x2, Q2, e2, _ = ctrl.step_quantities(w2)
+    np.testing.assert_allclose(x2[..., :3], x1[..., :3], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(x2[..., 3] - x1[..., 3], np.broadcast_to(2 * np.pi * (t2 - t1)[:, None], (20, 17)),
+                               rtol=0, atol=1e-8)
+    np.testing.assert_allclose(Q2, Q1, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(e2, e1, rtol=0, atol=1e-9)
+    xt, _ = ctrl.predict(torch.from_numpy(w1))  # the torch path wraps the same way
+    np.testing.assert_allclose(xt.numpy(), x1, rtol=0, atol=1e-9)
+    xs, _, e, _ = ctrl.step_quantities(x)
+    raw, _ = ctrl.model.predict_np(w1)  # the lift without the wrap
+    assert np.abs(x1[..., :2] - xs[..., :2]).max() < 1e-4
+    assert np.abs(raw[..., :2] - xs[..., :2]).max() > 1e-3
+    assert np.abs(e1 - e).max() < 1e-4
+    f = RobustCBFFilter(ctrl, OBS, alpha=2.0)
+    for a, b in zip(w1, w2):
+        ua, ia = f(a, np.array([0.05, 0.0]))
+        ub, ib = f(b, np.array([0.05, 0.0]))
+        assert ia.fallback == ib.fallback
+        np.testing.assert_allclose(ub, ua, rtol=0, atol=1e-9)
+
+
+def test_headings_near_the_data_are_left_alone(ctrl):
+    x = np.array([[-0.5, 0.0, 0.1, -2.0], [-0.5, 0.0, 0.1, 8.0], [-0.5, 0.0, 0.1, 0.3]])
+    xs, Q = ctrl.model.predict_np(x)
+    xw, Qw, _, _ = ctrl.step_quantities(x)
+    np.testing.assert_array_equal(xw, xs)
+    np.testing.assert_array_equal(Qw, Q)

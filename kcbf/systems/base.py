@@ -18,6 +18,9 @@ class ControlAffineSystem(abc.ABC):
         state_names, input_names: labels for plots and metrics.
         u_min, u_max: (m,) float64 input bounds (the set U of the paper).
         position_coords: indices of the Cartesian position in x (used by barriers and bounds).
+        periodic_coords: {index: period} of coordinates the flow is periodic in (Phi(x + P e_j) =
+            Phi(x) + P e_j), e.g. a heading angle; the controller predicts from such a coordinate wrapped
+            towards its data (`kcbf.export.Controller`).
     """
 
     name: str
@@ -27,6 +30,7 @@ class ControlAffineSystem(abc.ABC):
     state_names: tuple[str, ...]
     input_names: tuple[str, ...]
     position_coords: tuple[int, ...]
+    periodic_coords: dict[int, float] = {}
 
     @property
     def max_speed(self) -> float:

@@ -48,6 +48,7 @@ class DubinsCar(ControlAffineSystem):
     state_names = ("X", "Y", "v", "theta")
     input_names = ("a", "r")
     position_coords = (0, 1)
+    periodic_coords = {3: 2 * math.pi}  # the heading theta
 
     def __init__(self, v_max: float = 0.15, a_max: float = 0.1, r_max: float = math.pi):
         for key, val in (("v_max", v_max), ("a_max", a_max), ("r_max", r_max)):
