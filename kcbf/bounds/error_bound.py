@@ -46,6 +46,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from kcbf._arrays import as_index
+
 
 class ErrorBound:
     """Online evaluation of the bound from stored constants (float64; numpy inside, for speed).
@@ -89,9 +91,9 @@ class ErrorBound:
         self.periods = np.asarray(symmetry.periods, dtype=np.float64)
         self._periodic = self.periods > 0
         self._any_periodic = bool(self._periodic.any())
-        self._comp = _index(self.components)
+        self._comp = as_index(self.components)
         self._anchor_d = np.ascontiguousarray(self.anchors[:, self.dcoords])  # (N, c)
-        self._dcols = _index(self.dcoords)
+        self._dcols = as_index(self.dcoords)
         w = self.gains[-1].copy() if self.dcoords else np.zeros(0)
         w[~(w > 0)] = 1e-12
         self.weights = w
@@ -287,13 +289,6 @@ def _min_candidates(total: np.ndarray) -> np.ndarray:
     """Minimum over the candidate axis with NaN counted as +inf: (B, C, K+1) -> (B, K+1)."""
     total[np.isnan(total)] = np.inf
     return total.min(axis=1)
-
-
-def _index(cols: tuple[int, ...]):
-    """A slice when `cols` are consecutive (a view instead of a copy), else the list."""
-    if cols and list(cols) == list(range(cols[0], cols[0] + len(cols))):
-        return slice(cols[0], cols[0] + len(cols))
-    return list(cols)
 
 
 class _LineIndex:

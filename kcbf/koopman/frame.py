@@ -25,6 +25,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from kcbf._arrays import as_index
+
 
 def _rot(psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rz(psi) and its derivative, (B, 2, 2) each."""
@@ -38,11 +40,6 @@ def _rot(psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _turn_back(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rz(psi)^T v: R (B, 2, 2), v (B, 2) -> (B, 2)."""
     return np.matmul(v[:, None, :], R)[:, 0]
-
-
-def _pair_index(i: int, j: int):
-    """Index of the entries i, j of an axis: a slice when they are adjacent (a view, no copy)."""
-    return slice(i, i + 2) if j == i + 1 else [i, j]
 
 
 class YawFrameModel:
@@ -74,7 +71,7 @@ class YawFrameModel:
 
     def _canonical(self, x: np.ndarray, R: np.ndarray) -> np.ndarray:
         """c(x) (B, n) from x (B, n) and Rz(psi) (B, 2, 2)."""
-        p, v = _pair_index(*self.pos), _pair_index(*self.vel)
+        p, v = as_index(self.pos), as_index(self.vel)
         c = np.array(x, dtype=np.float64, copy=True)
         c[:, p] = 0.0
         c[:, v] = _turn_back(R, x[:, v])  # Rz(-psi) v = Rz(psi)^T v
@@ -195,7 +192,7 @@ class YawFrameModel:
         for group in (p, v):
             if group[0] not in at:
                 continue
-            ig = _pair_index(at[group[0]], at[group[1]])
+            ig = as_index([at[group[0]], at[group[1]]])
             Og = O[:, ig]  # (B, 2, 1 + c, K+1)
             out = np.matmul(R, Og.reshape(B, 2, -1)).reshape(Og.shape)
             # d/dpsi Rz(psi) x~_k times the yaw row of `right`

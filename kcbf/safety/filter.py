@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from kcbf._arrays import as_index
 from kcbf._validate import as_state_array
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.safety.qp import CBFQP
@@ -164,6 +165,7 @@ class RobustCBFFilter:
         self.ood = ood
         self.terminal = bool(terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)
+        self._pos = as_index(self.pos)  # a slice for consecutive coordinates: views, not copies, per step
         K = controller.K
         self.n_rows = len(self.obstacles) * (K + 1) + int(self.terminal)
         if self.n_rows == 0:
@@ -216,7 +218,7 @@ class RobustCBFFilter:
 
         rho = e_np + self.sample_margin  # (K+1,)
         rho[0] = 0.0  # the present state is measured, not predicted
-        pos = _index(self.pos)
+        pos = self._pos
         B = Q_np[:, pos, :] @ gmat  # (K+1, 2, m): d position_k / d u-direction
         G, b = self._G, self._b
         pk = xs_np[:, pos]  # (K+1, 2)
@@ -279,9 +281,3 @@ def _one_state(x, n: int) -> np.ndarray:
         raise ValueError(f"x: the filter takes one state, (n,) or (1, n); got {tuple(xn.shape)}")
     return xn
 
-
-def _index(cols: list[int]):
-    """Consecutive columns as a slice (indexing gives a view), others as the list."""
-    if cols and cols == list(range(cols[0], cols[0] + len(cols))):
-        return slice(cols[0], cols[0] + len(cols))
-    return cols
