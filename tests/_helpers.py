@@ -23,17 +23,22 @@ def train_small(run_dir: Path, *overrides: str):
     return run_dir / "controller.pt", metrics
 
 
-def quad_starts(rng, B: int, z=(0.5, 1.5), psi: float = 0.05):
-    """(B, 16) quadrotor backup starts: x, y in +-0.5 m, altitude uniform in z, small roll / pitch,
-    |yaw| < psi, velocities +-0.5 m/s, rates +-0.3 rad/s, rotor speeds 497 +- 20 rad/s (hover ~496)."""
+def quad_starts(rng, B: int, z=(0.5, 1.5), psi: float | None = 0.05, tilt: float = 0.15, rates: float = 0.3,
+                rotors=(477.0, 517.0)):
+    """(B, 16) quadrotor backup starts: x, y in +-0.5 m, altitude uniform in z, roll and pitch in +-tilt,
+    yaw in +-psi (psi None: yaw drawn with roll and pitch, in +-tilt), velocities +-0.5 m/s, rates +-rates
+    rad/s, rotor speeds uniform in `rotors` rad/s (hover ~496)."""
     import numpy as np
 
     x = np.zeros((B, 16))
     x[:, 0:2] = rng.uniform(-0.5, 0.5, (B, 2))
     x[:, 2] = rng.uniform(*z, B)
-    x[:, 3:5] = rng.uniform(-0.15, 0.15, (B, 2))
-    x[:, 5] = rng.uniform(-psi, psi, B)
+    if psi is None:
+        x[:, 3:6] = rng.uniform(-tilt, tilt, (B, 3))
+    else:
+        x[:, 3:5] = rng.uniform(-tilt, tilt, (B, 2))
+        x[:, 5] = rng.uniform(-psi, psi, B)
     x[:, 6:9] = rng.uniform(-0.5, 0.5, (B, 3))
-    x[:, 9:12] = rng.uniform(-0.3, 0.3, (B, 3))
-    x[:, 12:16] = rng.uniform(477, 517, (B, 4))
+    x[:, 9:12] = rng.uniform(-rates, rates, (B, 3))
+    x[:, 12:16] = rng.uniform(*rotors, (B, 4))
     return x

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _helpers import quad_starts
 
 from kcbf.dictionaries import GatedDictionary, make_dictionary, quadrotor_dictionary
 from kcbf.koopman import KoopmanModel, fit_edmd
@@ -31,14 +32,7 @@ def gated():
 
 def _states(rng, B, z=(0.1, 1.5)):
     """Quadrotor-like states: small angles and rates, rotor speeds 497 +- 20 rad/s."""
-    x = np.zeros((B, 16))
-    x[:, 0:2] = rng.uniform(-0.5, 0.5, (B, 2))
-    x[:, 2] = rng.uniform(*z, B)
-    x[:, 3:6] = rng.uniform(-0.2, 0.2, (B, 3))
-    x[:, 6:9] = rng.uniform(-0.5, 0.5, (B, 3))
-    x[:, 9:12] = rng.uniform(-0.3, 0.3, (B, 3))
-    x[:, 12:16] = rng.uniform(477, 517, (B, 4))
-    return x
+    return quad_starts(rng, B, z, psi=None, tilt=0.2)
 
 
 def _close(a, b, tol, scale):

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _helpers import quad_starts
 
 from kcbf.backup.base import rollout
 from kcbf.backup.quadrotor import HoverPD
@@ -26,14 +27,7 @@ def world():
 
 
 def _states(rng, B, z=(0.1, 1.5)):
-    x = np.zeros((B, 16))
-    x[:, 0:2] = rng.uniform(-0.5, 0.5, (B, 2))
-    x[:, 2] = rng.uniform(*z, B)
-    x[:, 3:6] = rng.uniform(-0.15, 0.15, (B, 3))
-    x[:, 6:9] = rng.uniform(-0.5, 0.5, (B, 3))
-    x[:, 9:12] = rng.uniform(-0.2, 0.2, (B, 3))
-    x[:, 12:16] = rng.uniform(460, 540, (B, 4))
-    return x
+    return quad_starts(rng, B, z, psi=None, rates=0.2, rotors=(460.0, 540.0))
 
 
 # ---------------------------------------------------------------------------------------- symmetry, EDMD
@@ -201,25 +195,28 @@ def test_ground_rows_are_the_exact_worst_case_and_their_gradient(world):
         assert b[0, k] == pytest.approx(a[0, k] @ ub[0] - 2.0 * h[0, k])
         # with drift: a u >= a pi - alpha h - dh/dt along the backup
         assert bD[0, k] == pytest.approx(b[0, k] - g @ D[0, k], rel=1e-5, abs=1e-8)
-    # the "shift" drift is the predicted trajectory's own rate along k
+    # the drifts as the filter's prediction step computes them (`_predict`: D (N, 3, K+1), k last)
     xs = np.zeros((1, K + 1, 16))
     xs[0, :, 2] = 0.5 - 0.3 * np.arange(K + 1) * 0.01
-    f.drift = "shift"
-    Dk = f._drift(xs, None, None, None)
-    np.testing.assert_allclose(Dk[0, :, 2], -0.3)
-    # "flow": Q_k f_pi(x) with the nominal vector field; an identity sensitivity gives f_pi's velocity rows
-    f.drift = "flow"
     x = hover_starts(world, [[0.0, 0.0, 0.5]])
     x[0, 6:9] = (0.1, -0.2, -0.3)
     Qi = np.repeat(np.eye(16)[None, None], K + 1, axis=1)
+    f.pred = _FixedPredictor(xs, Qi, {g: np.zeros((1, K + 1)) for g in RADII}, K)
+    u_b = np.full((1, 4), 7.0)
+    # the "shift" drift is the predicted trajectory's own rate along k
+    f.drift = "shift"
+    Dk = f._predict(x, u_b)[2]
+    np.testing.assert_allclose(Dk[0, 2, :], -0.3)
+    # "flow": Q_k f_pi(x) with the nominal vector field; an identity sensitivity gives f_pi's velocity rows
+    f.drift = "flow"
     np.testing.assert_allclose(
-        f._drift(xs, Qi, x, np.full((1, 4), 7.0)), np.broadcast_to([0.1, -0.2, -0.3], (1, K + 1, 3))
+        f._predict(x, u_b)[2], np.broadcast_to([0.1, -0.2, -0.3], (1, K + 1, 3)).transpose(0, 2, 1)
     )
     # "end" (default): only the last step, where the horizon's end brings new trajectory into view
     f.drift = "end"
-    De = f._drift(xs, Qi, x, np.full((1, 4), 7.0))
-    np.testing.assert_array_equal(De[0, :-1], 0.0)
-    np.testing.assert_allclose(De[0, -1], [0.1, -0.2, -0.3])
+    De = f._predict(x, u_b)[2]
+    np.testing.assert_array_equal(De[0, :, :-1], 0.0)
+    np.testing.assert_allclose(De[0, :, -1], [0.1, -0.2, -0.3])
 
 
 def test_pair_rows_are_never_optimistic(world):

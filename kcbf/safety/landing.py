@@ -59,6 +59,7 @@ import torch
 
 from kcbf.safety.filter import FilterInfo, box_redundant, check_filter_args, margin_value, normalise_rows
 from kcbf.safety.qp import CBFQP
+from kcbf.systems.quadrotor_np import rates_np
 
 __all__ = ["KoopmanPredictor", "NominalFlowPredictor", "LandingCBFFilter", "max_acceleration"]
 
@@ -490,8 +491,6 @@ class LandingCBFFilter:
         m = self.system.m
         right = self.system.g_np(X)  # (N, n, m), with f_pi(x) as a last column when the drift needs it
         if self.drift in ("flow", "end"):
-            from kcbf.systems.quadrotor_np import rates_np
-
             right = np.concatenate((right, rates_np(self.system, X, U_b)[:, :, None]), axis=2)
         if hasattr(self.pred, "rows"):
             P, S, radii, ok = self.pred.rows(X, self.pos, right)
@@ -596,21 +595,6 @@ class LandingCBFFilter:
             qp = CBFQP(m, size, *self._qp_box, **self._qp_args)
             self._qps[size] = (qp, np.zeros((size, m)), np.full(size, -1.0))
         return self._qps[size]
-
-    def _drift(self, xs: np.ndarray, Q: np.ndarray, X: np.ndarray, U_b: np.ndarray) -> np.ndarray | None:
-        """d x_hat_k / dt along the backup (N, K+1, 3), or None (drift="none"), from a full prediction xs
-        (N, K+1, n), Q (N, K+1, n, n). (The filter takes Q_k f_pi from the position rows: `_predict`.)"""
-        P = xs[:, :, self.pos]
-        if self.drift == "none":
-            return None
-        if self.drift in ("flow", "end"):
-            from kcbf.systems.quadrotor_np import rates_np
-
-            D = np.einsum("bkij,bj->bki", Q[:, :, self.pos, :], rates_np(self.system, X, U_b))
-            if self.drift == "end":
-                D[:, :-1] = 0.0
-            return D
-        return _k_last(self._shift_drift(_k_last(P)))
 
     def _shift_drift(self, P: np.ndarray) -> np.ndarray:
         """drift="shift": the predicted positions' own rate along k, P (N, 3, K+1) -> (N, 3, K+1)."""
