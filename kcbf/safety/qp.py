@@ -233,6 +233,9 @@ class CBFQP:
             self._init_active_set()
         else:
             self._init_cvxpy()
+        if backend != "active_set":  # the polish's rows [G; I; -I] >= [b; u_min; -u_max], G and b per call
+            self._polish_rows = np.concatenate([np.zeros((n_c, m)), np.eye(m), -np.eye(m)])
+            self._polish_rhs = np.concatenate([np.zeros(n_c), self.u_min, -self.u_max])
 
     # ------------------------------------------------------------------ clarabel
     def _init_clarabel(self) -> None:
@@ -451,9 +454,6 @@ class CBFQP:
         KKT conditions of the hard-constrained problem, so that point is its exact solution. Rows with
         lam < 0 leave S one at a time; otherwise ``u`` is kept as it is."""
         m, n_c = self.m, self.n_constraints
-        if not hasattr(self, "_polish_rows"):  # [G; I; -I] >= [b; u_min; -u_max], G and b filled per call
-            self._polish_rows = np.concatenate([np.zeros((n_c, m)), np.eye(m), -np.eye(m)])
-            self._polish_rhs = np.concatenate([np.zeros(n_c), self.u_min, -self.u_max])
         A, c = self._polish_rows, self._polish_rhs
         A[:n_c], c[:n_c] = G, b
         scale = np.maximum(1.0, np.abs(c))
