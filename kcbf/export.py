@@ -37,6 +37,7 @@ from kcbf.systems.symmetry import make_symmetry
 
 FORMAT = "kcbf-controller"
 FORMAT_VERSION = 1
+PERIODIC_RANGE = 1e5  # periods: the certified range |x_j| <= PERIODIC_RANGE P of a periodic coordinate
 DICTIONARY_TYPES = {"polytrig": PolyTrigDictionary.from_spec}
 
 
@@ -76,6 +77,11 @@ class Controller:
     does not. A coordinate more than half a period beyond the range of the data (the bound's anchors; a
     robot whose heading winds up on a long patrol) is shifted by a multiple of P towards the data's middle
     before the lift, and the prediction shifted back (Q is unchanged). Inside that range nothing changes.
+
+    Certified range of a periodic coordinate: |x_j| <= PERIODIC_RANGE periods (6.3e5 rad for a heading).
+    Beyond it float64 cannot carry the state's own evolution (at |theta| = 1e13 rad one unit in the last
+    place is 2e-3 rad, the size of a heading increment's rounding): the bound is +inf there, as outside
+    the backup's certified region (`certified_region_np`), and a filter applies the backup.
     """
 
     def __init__(self, system, backup, model: KoopmanModel, bound: ErrorBound, Ts: float, ts: float,
@@ -98,6 +104,14 @@ class Controller:
     @property
     def bound_components(self) -> tuple[int, ...]:
         return self.bound.components
+
+    def certified_region_np(self, x: np.ndarray) -> np.ndarray:
+        """States where the bound holds: the backup's certified region, with every periodic coordinate
+        within PERIODIC_RANGE periods (class docstring). x (B, n) -> (B,) bool."""
+        ok = np.asarray(self.backup.certified_region_np(x), dtype=bool)
+        for j, P, *_ in self._periodic:
+            ok = ok & (np.abs(x[:, j]) <= PERIODIC_RANGE * P)
+        return ok
 
     def _periodic_plan(self) -> list[tuple[int, float, float, float, float]]:
         """(coordinate, period P, lowest and highest value left alone, middle of the data) for each periodic
@@ -143,8 +157,9 @@ class Controller:
         x = as_state_batch(x, self.n)
         with torch.no_grad():
             xs, Q = self._predict_torch(x)
-            e, info = self.bound.evaluate(x, xs)
-        return xs, Q, e, info
+        x_np = x.detach().cpu().numpy()
+        e, info = self.bound.evaluate_np(x_np, xs.numpy(), self.certified_region_np(x_np))
+        return xs, Q, torch.from_numpy(e), _as_tensors(info)
 
     def margins_np(self, x: np.ndarray) -> np.ndarray:
         """The calibrated margins (B, K+1, G) at x (B, n), read at the model's canonical state when it
@@ -163,8 +178,7 @@ class Controller:
         else:
             xs, Q = self.model.predict_np(x - shift)
             xs = xs + shift[:, None, :]
-        in_region = self.backup.certified_region_np(x)
-        e, info = self.bound.evaluate_np(x, xs, in_region)
+        e, info = self.bound.evaluate_np(x, xs, self.certified_region_np(x))
         return xs, Q, e, info
 
     # ---- persistence -----------------------------------------------------------------------------------
@@ -189,6 +203,11 @@ class Controller:
 
     def save(self, path: str | os.PathLike) -> Path:
         return save_checkpoint(self.state(), path)
+
+
+def _as_tensors(info: dict) -> dict:
+    """The bound's info dict with its numpy arrays (nested dicts too) as tensors."""
+    return {k: _as_tensors(v) if isinstance(v, dict) else torch.from_numpy(np.asarray(v)) for k, v in info.items()}
 
 
 def save_checkpoint(payload: dict, path: str | os.PathLike) -> Path:

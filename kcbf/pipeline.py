@@ -383,10 +383,11 @@ def _learning_metrics(cfg: DictConfig, ctrl: Controller, data: TrajectoryDataset
 
 # ---- evaluation -----------------------------------------------------------------------------------------
 def make_filter(cfg: DictConfig, ctrl: Controller, obstacles) -> RobustCBFFilter:
+    """The single-agent filter of `cfg.filter` (the filter checks every option, naming its key)."""
     f = cfg.filter
-    return RobustCBFFilter(ctrl, obstacles, alpha=float(f.alpha), sample_margin=f.sample_margin,
-                           slack_cost=float(f.slack_cost), slack_tol=float(f.slack_tol), robust=bool(f.robust),
-                           ood=str(f.ood), backend=str(f.backend), deadline=f.get("deadline"))
+    return RobustCBFFilter(ctrl, obstacles, alpha=f.alpha, sample_margin=f.sample_margin, slack_cost=f.slack_cost,
+                           slack_tol=f.slack_tol, robust=f.robust, ood=f.ood, backend=f.backend,
+                           deadline=f.get("deadline"))
 
 
 def run_scenario(cfg: DictConfig, ctrl: Controller, filtered: bool = True):
@@ -482,14 +483,14 @@ def swarm_layout(cfg: DictConfig, rng: np.random.Generator | None = None, start_
 
 
 def make_swarm_filter(cfg: DictConfig, ctrl: Controller, n_agents: int, obstacles):
+    """The decentralised filter of `cfg.filter` (the filter checks every option, naming its key)."""
     from kcbf.safety.multi_agent import DecentralisedCBFFilter
 
     f = cfg.filter
-    return DecentralisedCBFFilter(ctrl, n_agents, obstacles, alpha=float(f.alpha), d_min=float(cfg.scenario.d_min),
-                                  max_neighbours=f.get("max_neighbours"), prune=bool(f.get("prune", True)),
-                                  sample_margin=f.sample_margin, slack_cost=float(f.slack_cost),
-                                  slack_tol=float(f.slack_tol), robust=bool(f.robust), ood=str(f.ood),
-                                  backend=str(f.backend), deadline=f.get("deadline"))
+    return DecentralisedCBFFilter(ctrl, n_agents, obstacles, alpha=f.alpha, d_min=cfg.scenario.d_min,
+                                  max_neighbours=f.get("max_neighbours"), prune=f.get("prune", True),
+                                  sample_margin=f.sample_margin, slack_cost=f.slack_cost, slack_tol=f.slack_tol,
+                                  robust=f.robust, ood=f.ood, backend=f.backend, deadline=f.get("deadline"))
 
 
 def run_swarm(cfg: DictConfig, ctrl: Controller, filtered: bool = True, rng: np.random.Generator | None = None,

@@ -10,7 +10,9 @@ so the robust constraint uses h_rho(p) = ||p - c||^2 - (r + rho)^2 with gradient
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from numbers import Real
 
 import numpy as np
 
@@ -24,8 +26,10 @@ class CircleObstacle:
     r: float
 
     def __post_init__(self):
-        if not (np.isfinite([self.cx, self.cy, self.r]).all() and self.r > 0):
-            raise ValueError(f"scenario.obstacles: need finite [cx, cy, r] with r > 0, got {[self.cx, self.cy, self.r]}")
+        vals = [self.cx, self.cy, self.r]
+        if not (all(isinstance(v, Real) and not isinstance(v, bool) for v in vals)
+                and np.isfinite(vals).all() and self.r > 0):
+            raise ValueError(f"scenario.obstacles: need finite [cx, cy, r] with r > 0, got {vals}")
 
     def h(self, p: np.ndarray, rho: np.ndarray | float = 0.0) -> np.ndarray:
         """Robust barrier value. p: (..., 2), rho broadcastable to p[..., 0] -> (...)."""
@@ -37,13 +41,24 @@ class CircleObstacle:
         return 2.0 * (p - np.array([self.cx, self.cy]))
 
 
-def obstacles_from_list(items) -> list[CircleObstacle]:
-    """[[cx, cy, r], ...] -> obstacles (empty list allowed)."""
+def obstacles_from_list(items, key: str = "scenario.obstacles") -> list[CircleObstacle]:
+    """[[cx, cy, r], ...] -> obstacles (empty list allowed); ValueError naming `key` for anything else, e.g.
+    a flat list [cx, cy, r] (one obstacle is [[cx, cy, r]])."""
+    if items is None:
+        return []
+    if isinstance(items, (str, bytes)) or not isinstance(items, Sequence):
+        raise ValueError(f"{key}: expected a list of [cx, cy, r] triples, got {items!r}")
     out = []
-    for i, o in enumerate(items or []):
+    for i, o in enumerate(items):
+        if isinstance(o, CircleObstacle):
+            out.append(o)
+            continue
+        if isinstance(o, (str, bytes)) or not isinstance(o, Sequence):
+            raise ValueError(f"{key}: expected a list of [cx, cy, r] triples, e.g. [[0.5, 0.0, 0.05]]; item "
+                             f"{i} is {o!r} (a flat list [cx, cy, r] is one obstacle without its brackets)")
         vals = list(o)
-        if len(vals) != 3:
-            raise ValueError(f"scenario.obstacles[{i}]: expected [cx, cy, r], got {vals}")
+        if len(vals) != 3 or not all(isinstance(v, Real) and not isinstance(v, bool) for v in vals):
+            raise ValueError(f"{key}[{i}]: expected [cx, cy, r] (three numbers), got {vals}")
         out.append(CircleObstacle(*(float(v) for v in vals)))
     return out
 

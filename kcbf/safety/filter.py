@@ -28,7 +28,18 @@ import torch
 
 from kcbf._arrays import as_index
 from kcbf._validate import as_state_array
-from kcbf.safety.barriers import CircleObstacle
+from kcbf.safety.barriers import CircleObstacle, obstacles_from_list
+from kcbf.safety.certify import (
+    OUTSIDE_REGION,
+    barrier_violation,
+    choice,
+    deadline_option,
+    flag,
+    number,
+    rows_met,
+    slack_tolerance,
+)
+from kcbf.safety.qp import _BACKENDS as QP_BACKENDS
 from kcbf.safety.qp import CBFQP
 
 log = logging.getLogger(__name__)
@@ -124,22 +135,50 @@ def has_terminal_barrier(backup, n: int) -> bool:
     return backup.terminal_barrier_np(np.zeros((1, n))) is not None
 
 
-def check_filter_args(alpha: float, ood: str) -> None:
-    """Constructor checks shared by the single- and multi-agent filters (errors name the config key)."""
-    if not (math.isfinite(alpha) and alpha > 0):
-        raise ValueError(f"filter.alpha: must be a positive number, got {alpha}")
-    if ood not in ("warn", "refuse"):
-        raise ValueError(f"filter.ood: must be 'warn' or 'refuse', got {ood!r}")
+def check_filter_args(alpha, ood) -> tuple[float, str]:
+    """Constructor checks shared by the filters (errors name the config key) -> (alpha, ood)."""
+    alpha = number("filter.alpha", alpha, low=0.0, low_open=True)
+    return alpha, choice("filter.ood", ood, ("warn", "refuse"))
+
+
+def qp_options(slack_cost, slack_tol, backend, deadline_s) -> tuple[float, float, str, float | None]:
+    """The QP options every filter takes, checked (errors name the config key) -> (slack_cost, slack_tol,
+    backend, deadline)."""
+    return (number("filter.slack_cost", slack_cost, low=0.0, low_open=True), slack_tolerance(slack_tol),
+            choice("filter.backend", backend, QP_BACKENDS), deadline_option(deadline_s))
+
+
+def check_planar_controller(controller, kind: str) -> None:
+    """The planar filters (disc obstacles, planar pairs) need a system with two position coordinates and an
+    error bound on exactly those (ValueError naming the filter kind otherwise, e.g. for a quadrotor)."""
+    pos = tuple(int(c) for c in controller.system.position_coords)
+    comps = tuple(int(c) for c in controller.bound_components)
+    if len(pos) != 2:
+        raise ValueError(f"{kind}: needs a planar system (2 position coordinates); "
+                         f"{controller.system.name!r} has position coordinates {list(pos)}")
+    if comps != pos:
+        raise ValueError(f"{kind}: the checkpoint's error bound covers state components {list(comps)}, the "
+                         f"filter needs a bound on the position coordinates {list(pos)}")
+
+
+def as_obstacles(obstacles) -> list[CircleObstacle]:
+    """`CircleObstacle`s, or [cx, cy, r] triples converted (ValueError naming scenario.obstacles)."""
+    items = list(obstacles or [])
+    if all(isinstance(o, CircleObstacle) for o in items):
+        return items
+    return [o if isinstance(o, CircleObstacle) else obstacles_from_list([o])[0] for o in items]
 
 
 class RobustCBFFilter:
     """Args:
         controller: a `kcbf.Controller` (model, bound, system, backup).
-        obstacles: list of `CircleObstacle` (may be empty: then only the terminal constraint remains).
-        alpha: class-K gain (linear, alpha(h) = alpha h).
+        obstacles: list of `CircleObstacle` or [cx, cy, r] (may be empty: then only the terminal constraint
+            remains).
+        alpha: class-K gain (linear, alpha(h) = alpha h), > 0.
         sample_margin: inter-sample margin in metres; "auto" = max speed * Ts / 2.
         slack_cost: cost on the shared slack (the authors' 1e6).
-        slack_tol: slack above which the QP solution is not a certificate.
+        slack_tol: relative row tolerance in [0, 1e-3]: the QP's input is a certificate only when every row
+            a u >= b holds up to slack_tol (|a| . |u| + |b|) (`kcbf.safety.certify`).
         robust: use the error bound (False gives the non-robust paper QP, for comparison only).
         ood: "warn" (flag states far from data) or "refuse" (apply the backup there).
         backend: "active_set" (exact dual active set, default; Clarabel for problems that need the slack),
@@ -152,18 +191,17 @@ class RobustCBFFilter:
                  sample_margin: float | str = "auto", slack_cost: float = 1e6, slack_tol: float = 1e-6,
                  robust: bool = True, ood: str = "warn", backend: str = "active_set", terminal: bool = True,
                  deadline: float | None = None):
-        check_filter_args(alpha, ood)
+        self.alpha, self.ood = check_filter_args(alpha, ood)
+        slack_cost, self.slack_tol, backend, deadline = qp_options(slack_cost, slack_tol, backend, deadline)
+        check_planar_controller(controller, "filter=robust")
         self.ctrl = controller
         self.system = controller.system
         self.backup = controller.backup
-        self.obstacles = list(obstacles)
-        self.alpha = float(alpha)
+        self.obstacles = as_obstacles(obstacles)
         self.sample_margin = margin_value(sample_margin, self.system.max_speed * controller.Ts / 2,
                                           "filter.sample_margin")
-        self.slack_tol = float(slack_tol)
-        self.robust = bool(robust)
-        self.ood = ood
-        self.terminal = bool(terminal) and has_terminal_barrier(self.backup, self.system.n)
+        self.robust = flag("filter.robust", robust)
+        self.terminal = flag("filter.terminal", terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)
         self._pos = as_index(self.pos)  # a slice for consecutive coordinates: views, not copies, per step
         K = controller.K
@@ -208,7 +246,7 @@ class RobustCBFFilter:
             self._warned_ood = True
         reason = ""
         if not info.in_region:
-            reason = "state outside the certified region of the error bound"
+            reason = OUTSIDE_REGION
         elif self.ood == "refuse" and info.far_from_data:
             reason = "state far from the training data (filter.ood=refuse)"
         elif not (np.isfinite(xs_np).all() and np.isfinite(Q_np).all() and np.isfinite(e_np).all()):
@@ -223,14 +261,16 @@ class RobustCBFFilter:
         G, b = self._G, self._b
         pk = xs_np[:, pos]  # (K+1, 2)
         rows = 0
-        min_h = np.inf
+        min_h = h_now = h_k0 = np.inf
         if self.obstacles:  # rows ordered obstacle-major: obstacle j, step k at row j (K+1) + k
             d = pk[None] - self._centers[:, None]  # (M, K+1, 2)
             a, bb, h = distance_barrier_rows(d, B, self._radii[:, None] + rho, u_b, self.alpha)
             rows = a.shape[0] * a.shape[1]
             G[:rows] = a.reshape(rows, -1)
             b[:rows] = bb.reshape(rows)
-            min_h = float(h.min())
+            min_h, h_k0 = float(h.min()), float(h[:, 0].min())
+            d_now = xn[0, pos] - self._centers  # the measured position: the true barriers now
+            h_now = float((np.einsum("ji,ji->j", d_now, d_now) - self._radii**2).min())
         if self.terminal:
             a, bb = terminal_barrier_rows(self.backup, xs_np[-1:], Q_np[-1:], gmat[None], u_b[None],
                                           self.alpha)
@@ -238,6 +278,9 @@ class RobustCBFFilter:
             b[rows] = bb[0]
         info.min_robust_h = min_h
         normalise_rows(G, b, self.row_floor)
+        reason = barrier_violation(h_now, h_k0)
+        if reason:
+            return self._fallback(u_b, info, reason, t0)
         res = self.qp.solve(G, b, u0)
         info.solve_time, info.status = res.solve_time, res.status
         if res.ok and self.deadline is not None and res.solve_time > self.deadline:
@@ -250,10 +293,10 @@ class RobustCBFFilter:
         info.slack = res.slack
         info.active = res.active
         info.n_active = int(np.count_nonzero(res.active))
-        if res.slack > self.slack_tol:
-            return self._fallback(u_b, info, f"no certified input (slack {res.slack:.3g} > "
-                                             f"{self.slack_tol:g})", t0)
         u = np.minimum(np.maximum(res.u, self._u_min), self._u_max)  # = np.clip for a finite u, cheaper
+        if not rows_met(G, b, u, self.slack_tol):
+            return self._fallback(u_b, info, f"no certified input (a row is missed beyond the relative "
+                                             f"tolerance {self.slack_tol:g}; QP slack {res.slack:.3g})", t0)
         info.step_time = time.perf_counter() - t0
         return u, info
 

@@ -53,11 +53,28 @@ from __future__ import annotations
 import functools
 import math
 import time
+from collections.abc import Mapping
 
 import numpy as np
 import torch
 
-from kcbf.safety.filter import FilterInfo, box_redundant, check_filter_args, margin_value, normalise_rows
+from kcbf.safety.certify import (
+    barrier_violation,
+    bounded_nominal,
+    choice,
+    flag,
+    nominal_reach,
+    number,
+    rows_met,
+)
+from kcbf.safety.filter import (
+    FilterInfo,
+    box_redundant,
+    check_filter_args,
+    margin_value,
+    normalise_rows,
+    qp_options,
+)
 from kcbf.safety.qp import CBFQP
 from kcbf.systems.quadrotor_np import rates_np
 
@@ -98,7 +115,7 @@ class KoopmanPredictor:
             in_region = info["in_region"]
         else:  # the bound is not needed: skip its evaluation
             xs, Q = ctrl.model.predict_np(X)
-            in_region = ctrl.backup.certified_region_np(X)
+            in_region = ctrl.certified_region_np(X)
         ok = in_region & np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
         if self.certificate == "sound":
             parts = info.get("parts", {})
@@ -117,7 +134,7 @@ class KoopmanPredictor:
             xs, Q, radii, ok = self(X)
             return xs[:, :, rows], np.matmul(Q[:, :, rows], right[:, None]), radii, ok
         P, S, finite = model.predict_rows_np(X, rows, right)
-        ok = self.ctrl.backup.certified_region_np(X) & finite
+        ok = self.ctrl.certified_region_np(X) & finite
         return P, S, self._radii(X, P.shape[:2]), ok
 
     def _radii(self, X: np.ndarray, shape: tuple[int, int]) -> dict:
@@ -231,41 +248,35 @@ class LandingCBFFilter:
         pair_alpha: float | None = None,
         drop_redundant: bool = True,
     ):
-        check_filter_args(alpha, "warn")
-        if pair_alpha is not None:
-            check_filter_args(pair_alpha, "warn")
-        if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
-            raise ValueError(f"scenario.n_agents: must be an integer >= 1, got {n_agents!r}")
-        if not (math.isfinite(d_min) and d_min > 0):
-            raise ValueError(f"scenario.d_min: must be a positive number, got {d_min}")
+        self.alpha = check_filter_args(alpha, "warn")[0]
+        slack_cost, self.slack_tol, backend, self.deadline = qp_options(slack_cost, slack_tol, backend, deadline)
+        self.N = number("scenario.n_agents", n_agents, low=1, integer=True)
+        self.d_min = number("scenario.d_min", d_min, low=0.0, low_open=True)
+        if len(tuple(system.position_coords)) != 3:
+            raise ValueError(f"filter=landing: needs a system with 3 position coordinates (x, y, z); "
+                             f"{system.name!r} has {list(system.position_coords)}")
         self.pred, self.system, self.backup = predictor, system, backup
-        self.N, self.K, self.Ts = int(n_agents), int(predictor.K), float(predictor.Ts)
-        self.alpha, self.d_min = float(alpha), float(d_min)
-        self.pair_alpha = self.alpha if pair_alpha is None else float(pair_alpha)
+        self.K, self.Ts = int(predictor.K), float(predictor.Ts)
+        self.pair_alpha = self.alpha if pair_alpha is None else number("filter.pair_alpha", pair_alpha, low=0.0,
+                                                                         low_open=True)
         if ground is not None:
-            ground = {"z0": float(ground.get("z0", 0.04)), "curvature": float(ground.get("curvature", 5.0))}
-            if not (math.isfinite(ground["z0"]) and ground["curvature"] >= 0):
-                raise ValueError(f"scenario.ground: need finite z0 and curvature >= 0, got {ground}")
+            if not isinstance(ground, Mapping):
+                raise ValueError(f"scenario.ground: must be a mapping {{z0, curvature}}, got {ground!r}")
+            ground = {"z0": number("scenario.ground.z0", ground.get("z0", 0.04)),
+                      "curvature": number("scenario.ground.curvature", ground.get("curvature", 5.0), low=0.0)}
         self.ground = ground
         self.pair_margin = margin_value(pair_margin, system.max_speed * self.Ts / 2, "filter.pair_margin")
         self.ground_margin = margin_value(ground_margin, max_acceleration(system) * self.Ts**2 / 8,
                                           "filter.ground_margin")
-        self.buffer = float(buffer)
-        if drift not in ("end", "flow", "shift", "none"):
-            raise ValueError(f"filter.drift: must be end, flow, shift or none, got {drift!r}")
-        self.drift = drift
-        if not (math.isfinite(self.buffer) and self.buffer >= 0):
-            raise ValueError(f"filter.buffer: must be a number >= 0, got {buffer}")
-        self.slack_tol, self.deadline = float(slack_tol), deadline
+        self.buffer = number("filter.buffer", buffer, low=0.0)
+        self.drift = choice("filter.drift", drift, ("end", "flow", "shift", "none"))
         self.pos = list(system.position_coords)
         K1 = self.K + 1
         self.n_rows = K1 * (int(ground is not None) + self.N - 1)
         if self.n_rows == 0:
             raise ValueError("filter: nothing to enforce (one agent and no ground barrier)")
         self._u_min, self._u_max = system.u_min.numpy(), system.u_max.numpy()
-        if not (math.isfinite(torque_weight) and torque_weight >= 1.0):
-            raise ValueError(f"filter.torque_weight: must be a number >= 1, got {torque_weight}")
-        self.torque_weight = float(torque_weight)
+        self.torque_weight = number("filter.torque_weight", torque_weight, low=1.0)
         self._M = None
         qp_rows, qp_lo, qp_hi = self.n_rows, self._u_min, self._u_max
         if self.torque_weight != 1.0:
@@ -281,7 +292,8 @@ class LandingCBFFilter:
         self._extra = qp_rows - self.n_rows
         self._qp_args = dict(slack_cost=slack_cost, backend=backend, time_limit=deadline)
         self._qp_box = (qp_lo, qp_hi)
-        self.drop_redundant = bool(drop_redundant)
+        self.drop_redundant = flag("filter.drop_redundant", drop_redundant)
+        self._reach = nominal_reach(self._u_min, self._u_max)
         self._qps: dict[int, tuple[CBFQP, np.ndarray, np.ndarray]] = {}
         self.qp = self._qp_for(qp_rows)[0]  # the largest; smaller ones are built when first needed
         self._d0 = np.zeros(system.m)
@@ -398,12 +410,14 @@ class LandingCBFFilter:
         if ids.size == 0:
             return U, infos
         Xa = X[ids]
+        U0a = bounded_nominal(U0[ids], self._u_min, self._u_max, self._reach)  # a huge U0: same answer
         U_b = self.backup.pi_np(Xa)
         P, Bm, D, radii, ok = self._predict(Xa, U_b)
         t_pred = time.perf_counter()
         self.last_radii = radii
         rows = self._rows(P, Bm, D, radii, ok, U_b)
-        self._qp_rows(rows, U0[ids])
+        rows["h_now"], rows["h_k0"] = self._present_barriers(Xa[:, self.pos], P[..., 0])
+        self._qp_rows(rows, U0a)
         xy_K, zb_K, za_K = (radii[g][:, -1].tolist() for g in RADII)
         qp_time = 0.0
         for a_i, i in enumerate(ids):
@@ -412,7 +426,7 @@ class LandingCBFFilter:
             reason = self._certify(a_i, ids, rows, info)
             if reason is None:
                 ti = time.perf_counter()
-                u, reason = self._solve(a_i, rows, U0[i], info)
+                u, reason = self._solve(a_i, rows, U0a[a_i], info)
                 qp_time += time.perf_counter() - ti
             U[i] = _clip(U_b[a_i], self._u_min, self._u_max) if reason else u
             if reason:
@@ -445,10 +459,31 @@ class LandingCBFFilter:
         self._G[:n_r], self._b[:n_r] = rows["a_n"][a_i], rows["b_n"][a_i]
         self._G[n_r:], self._b[n_r:] = 0.0, -1.0
         info.min_robust_h = min_h
+        reason = barrier_violation(float(rows["h_now"][a_i]), float(rows["h_k0"][a_i]))
+        if reason:
+            return reason
         if min_h < 0:  # the backup from here is not certified: a CBF row could still be met by pushing
             # h back up, but nothing then certifies that the backup recovers in time
             return f"backup trajectory not certified (robust barrier {min_h:.3g} < 0)"
         return None
+
+    def _present_barriers(self, p: np.ndarray, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The active agents' smallest barriers now (`kcbf.safety.certify`, conditions 1-2): the ground and
+        every other active agent, at the measured positions p (N, 3) and at the predictions of the present
+        P0 (N, 3) (error radius 0; a NaN there counts as a violation) -> (h_now (N,), h_k0 (N,))."""
+        out = []
+        for q in (p, P0):
+            h = np.full(q.shape[0], np.inf)
+            if self.ground is not None:
+                g = self.ground
+                h = np.minimum(h, q[:, 2] - g["z0"] - g["curvature"] * (q[:, 0] ** 2 + q[:, 1] ** 2))
+            if q.shape[0] > 1:
+                d = q[:, None] - q[None]
+                hp = np.einsum("ijp,ijp->ij", d, d) - self.d_min**2
+                np.fill_diagonal(hp, np.inf)
+                h = np.minimum(h, hp.min(axis=1))
+            out.append(np.where(np.isnan(h), -np.inf, h))
+        return out[0], out[1]
 
     def _solve(self, a_i: int, rows: dict, u0: np.ndarray, info: FilterInfo):
         """Agent a_i's QP (nominal input u0 (m,)) on its rows that are not box-redundant, in the smallest
@@ -479,9 +514,11 @@ class LandingCBFFilter:
         info.slack = res.slack
         info.n_active = int(res.active[:k].sum())
         info.extra["qp_rows"] = k
-        if res.slack > self.slack_tol:
-            return None, f"no certified input (slack {res.slack:.3g} > {self.slack_tol:g})"
-        return _clip(res.u, self._u_min, self._u_max), ""
+        u = _clip(res.u, self._u_min, self._u_max)
+        if not rows_met(rows["a_n"][a_i], rows["b_n"][a_i], u, self.slack_tol):
+            return None, (f"no certified input (a row is missed beyond the relative tolerance "
+                          f"{self.slack_tol:g}; QP slack {res.slack:.3g})")
+        return u, ""
 
     def _predict(self, X: np.ndarray, U_b: np.ndarray):
         """Backup predictions of the active agents X (N, n) with backup inputs U_b (N, m) -> positions P

@@ -61,7 +61,6 @@ that agent applies its backup.
 from __future__ import annotations
 
 import logging
-import math
 import time
 
 import numpy as np
@@ -69,14 +68,18 @@ import torch
 
 from kcbf._validate import as_state_array
 from kcbf.safety.barriers import CircleObstacle
+from kcbf.safety.certify import OUTSIDE_REGION, barrier_violation, flag, number, rows_met
 from kcbf.safety.filter import (
     FilterInfo,
+    as_obstacles,
     box_redundant,
     check_filter_args,
+    check_planar_controller,
     distance_barrier_rows,
     has_terminal_barrier,
     margin_value,
     normalise_rows,
+    qp_options,
     terminal_barrier_rows,
 )
 from kcbf.safety.qp import CBFQP
@@ -126,37 +129,31 @@ class DecentralisedCBFFilter:
                  slack_cost: float = 1e6, slack_tol: float = 1e-6, robust: bool = True, ood: str = "warn",
                  backend: str = "active_set", terminal: bool = True, deadline: float | None = None,
                  drop_redundant: bool = True):
-        if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
-            raise ValueError(f"scenario.n_agents: must be an integer >= 1, got {n_agents!r}")
-        check_filter_args(alpha, ood)
-        if not (math.isfinite(d_min) and d_min > 0):
-            raise ValueError(f"scenario.d_min: must be a positive number, got {d_min}")
+        N = number("scenario.n_agents", n_agents, low=1, integer=True)
+        self.alpha, self.ood = check_filter_args(alpha, ood)
+        slack_cost, self.slack_tol, backend, deadline = qp_options(slack_cost, slack_tol, backend, deadline)
+        self.d_min = number("scenario.d_min", d_min, low=0.0, low_open=True)
+        check_planar_controller(controller, "filter=swarm")
         self.ctrl = controller
         self.system = controller.system
         self.backup = controller.backup
-        self.N = int(n_agents)
-        self.obstacles = list(obstacles)
-        self.alpha = float(alpha)
-        self.d_min = float(d_min)
+        self.N = N
+        self.obstacles = as_obstacles(obstacles)
         if max_neighbours is None:
             max_neighbours = self.N - 1
-        if isinstance(max_neighbours, bool) or not isinstance(max_neighbours, (int, np.integer)) or max_neighbours < 0:
-            raise ValueError(f"filter.max_neighbours: must be null or an integer >= 0, got {max_neighbours!r}")
-        self.max_neighbours = min(int(max_neighbours), self.N - 1)
-        self.prune = bool(prune)
-        self.drop_redundant = bool(drop_redundant)
+        max_neighbours = number("filter.max_neighbours", max_neighbours, low=0, integer=True)
+        self.max_neighbours = min(max_neighbours, self.N - 1)
+        self.prune = flag("filter.prune", prune)
+        self.drop_redundant = flag("filter.drop_redundant", drop_redundant)
         K, Ts = controller.K, controller.Ts
         if travel_bound == "auto":
             travel_bound = self.system.max_speed * (K + 1) * Ts
-        self.travel_bound = float(travel_bound)
-        if not (math.isfinite(self.travel_bound) and self.travel_bound >= 0):
-            raise ValueError(f"filter.travel_bound: must be 'auto' or a number >= 0, got {travel_bound}")
-        self.sample_margin = margin_value(sample_margin, self.system.max_speed * Ts / 2, "filter.sample_margin")
-        self.slack_tol = float(slack_tol)
-        self.robust = bool(robust)
-        self.ood = ood
+        self.travel_bound = number("filter.travel_bound", travel_bound, low=0.0)
+        self.sample_margin = margin_value(sample_margin, self.system.max_speed * Ts / 2,
+                                          "filter.sample_margin")
+        self.robust = flag("filter.robust", robust)
         self.deadline = deadline
-        self.terminal = bool(terminal) and has_terminal_barrier(self.backup, self.system.n)
+        self.terminal = flag("filter.terminal", terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)
         self.K = K
         self.n_fixed = len(self.obstacles) * (K + 1) + int(self.terminal)  # obstacle + terminal rows
@@ -250,6 +247,7 @@ class DecentralisedCBFFilter:
         # neighbours: current distances (measured), pruning, most critical first
         p0 = Xn[:, pos]
         D = np.linalg.norm(p0[:, None] - p0[None], axis=-1)  # (N, N)
+        h_now, h_k0 = self._present_barriers(p0, D, P[:, 0])
         keep = ~self._eye
         if self.prune:
             rho_max = rho[:, 1:].max(axis=1) if K > 0 else np.zeros(N)
@@ -307,7 +305,8 @@ class DecentralisedCBFFilter:
                               far_from_data=bool(far[i]), bound_K=float(e[i, -1]), min_robust_h=float(min_h[i]),
                               extra={"neighbours": int(n_keep[i]), "pruned": int(N - 1 - n_keep[i]),
                                      "rows": int(n_pair[i]), "slots": 0})
-            reason = self._reason(i, ok, in_region, far, keep, n_pair[i], cap)
+            reason = self._reason(i, ok, in_region, far, keep, n_pair[i], cap) \
+                or barrier_violation(h_now[i], h_k0[i])
             if reason:
                 U[i] = self._fallback(U_b[i], info, reason)
             else:
@@ -329,9 +328,28 @@ class DecentralisedCBFFilter:
                             "total": t_end - t0}
         return U, infos
 
+    def _present_barriers(self, p0: np.ndarray, D: np.ndarray, P0: np.ndarray):
+        """Each agent's smallest barrier now (obstacles and every other agent; `kcbf.safety.certify`,
+        conditions 1-2): measured positions p0 (N, p) with their distances D (N, N), and the predictions of
+        the present P0 (N, p) (error radius 0; a non-finite one counts as no constraint: that agent falls
+        back by itself) -> (h_now (N,), h_k0 (N,))."""
+        N = self.N
+        h_now, h_k0 = np.full(N, np.inf), np.full(N, np.inf)
+        if self.obstacles:
+            for h, p in ((h_now, p0), (h_k0, P0)):
+                d = p[:, None] - self._centers[None]
+                np.minimum(h, (np.einsum("ijp,ijp->ij", d, d) - self._radii**2).min(axis=1), out=h)
+        if N > 1:
+            off = ~self._eye
+            np.minimum(h_now, np.where(off, D**2 - self.d_min**2, np.inf).min(axis=1), out=h_now)
+            d = P0[:, None] - P0[None]
+            hp = np.einsum("ijp,ijp->ij", d, d) - self.d_min**2
+            np.minimum(h_k0, np.where(off & ~np.isnan(hp), hp, np.inf).min(axis=1), out=h_k0)
+        return h_now, h_k0
+
     def _reason(self, i: int, ok, in_region, far, keep, n_pair: int, cap: int) -> str:
         if not in_region[i]:
-            return "state outside the certified region of the error bound"
+            return OUTSIDE_REGION
         if not ok[i]:
             return "non-finite prediction or bound"
         if self.ood == "refuse" and far[i]:
@@ -360,12 +378,12 @@ class DecentralisedCBFFilter:
             info.slack = res.slack
             info.active = res.active
             info.n_active = int(res.active.sum())
-            if res.slack > self.slack_tol:
-                reason = f"no certified input (slack {res.slack:.3g} > {self.slack_tol:g})"
+            u = np.clip(res.u, self._u_min, self._u_max)
+            if not rows_met(G, b, u, self.slack_tol):
+                reason = (f"no certified input (a row is missed beyond the relative tolerance "
+                          f"{self.slack_tol:g}; QP slack {res.slack:.3g})")
         if reason:
             u = self._fallback(u_b, info, reason)
-        else:
-            u = np.clip(res.u, self._u_min, self._u_max)
         info.step_time = time.perf_counter() - t0
         return u
 

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kcbf.safety import active_set
+from kcbf.safety.certify import bounded_nominal, nominal_reach
 
 __all__ = ["QPResult", "CBFQP", "project_halfspace"]
 
@@ -226,6 +227,7 @@ class CBFQP:
         self.solver = None
         self.problem = None
         self.data_updates = False
+        self.nominal_reach = nominal_reach(u_min, u_max)  # kcbf.safety.certify.bounded_nominal
 
         if backend == "clarabel":
             self._init_clarabel()
@@ -491,7 +493,10 @@ class CBFQP:
         Args:
             G: ``(n_c, m)`` constraint matrix (rows ``G_i u + s >= b_i``).
             b: ``(n_c,)`` constraint right-hand sides.
-            u0: ``(m,)`` nominal (desired) input.
+            u0: ``(m,)`` nominal (desired) input. One farther outside the box than
+                ``NOMINAL_REACH`` box widths is first moved along its direction to that distance
+                (:func:`kcbf.safety.certify.bounded_nominal`: the solution is unchanged, the solver's
+                data stay well scaled).
 
         Returns:
             A :class:`QPResult`. Non-finite data, solver exceptions, non-optimal
@@ -515,6 +520,7 @@ class CBFQP:
             raise ValueError(f"u0 must have shape ({m},), got {u0.shape}")
         if not (np.isfinite(G).all() and np.isfinite(b).all() and np.isfinite(u0).all()):
             return self._fail("nonfinite_data", t0)
+        u0 = bounded_nominal(u0, self.u_min, self.u_max, self.nominal_reach)  # a huge u0: same answer
 
         if self.backend == "active_set":
             status, ok = self._solve_active_set(G, b, u0)
