@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import math
 import os
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -93,10 +96,15 @@ class TrajectoryDataset:
         """Split by trajectory into (first, second) with `fraction` of the trajectories in the first."""
         rng = np.random.default_rng(seed)
         perm = rng.permutation(self.n_trajectories)
-        k = int(round(fraction * self.n_trajectories))
+        k = self.split_size(self.n_trajectories, fraction)
         a, b = np.sort(perm[:k]), np.sort(perm[k:])
         mk = lambda ix: TrajectoryDataset(self.x[ix], self.lengths[ix], self.Ts, dict(self.meta))  # noqa: E731
         return mk(a), mk(b)
+
+    @staticmethod
+    def split_size(n_trajectories: int, fraction: float) -> int:
+        """Trajectories `split(fraction)` puts in its first part, out of `n_trajectories`."""
+        return int(round(fraction * n_trajectories))
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write `.npz` atomically (temporary file + rename): an interrupted save leaves no partial file."""
@@ -107,7 +115,18 @@ class TrajectoryDataset:
 
 
 def load_dataset(path: str | os.PathLike, Ts: float | None = None) -> TrajectoryDataset:
-    """Load a `.npz` written by `TrajectoryDataset.save` or a `.mat` in the reference layout."""
+    """Load a `.npz` written by `TrajectoryDataset.save` or a `.mat` in the reference layout.
+
+    Args:
+        path: the file (`data.path`).
+        Ts: the configured sampling period (`data.Ts`); None takes the file's. A file that records another
+            period is refused.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: naming `data.path` for an unknown suffix, a truncated or corrupted file or missing arrays,
+            and `data.Ts` when the file's period contradicts `Ts`.
+    """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"data.path: no such file {str(path)!r}")
@@ -117,9 +136,35 @@ def load_dataset(path: str | os.PathLike, Ts: float | None = None) -> Trajectory
         return load_mat_trajectories(path, Ts=Ts)
     if path.suffix != ".npz":
         raise ValueError(f"data.path: expected a .npz or .mat file, got {path.suffix!r}")
-    with np.load(path, allow_pickle=False) as z:
-        missing = {"x", "lengths", "Ts"} - set(z.files)
-        if missing:
-            raise ValueError(f"data.path: {path} lacks arrays {sorted(missing)}")
-        meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
-        return TrajectoryDataset(z["x"], z["lengths"], float(z["Ts"]), meta)
+    arrays = _read_npz(path)
+    missing = {"x", "lengths", "Ts"} - set(arrays)
+    if missing:
+        raise ValueError(f"data.path: {path} lacks arrays {sorted(missing)}")
+    file_Ts = float(arrays["Ts"])
+    check_sampling_period(path, file_Ts, Ts)
+    try:
+        meta = json.loads(str(arrays["meta"])) if "meta" in arrays else {}
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"data.path: {path} is corrupted (its meta is not JSON: {exc})") from exc
+    return TrajectoryDataset(arrays["x"], arrays["lengths"], file_Ts, meta)
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    """Every array of the archive, read in full (so a damaged member fails here, with a message)."""
+    try:
+        if not zipfile.is_zipfile(path):
+            raise zipfile.BadZipFile("not a zip archive")
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, EOFError, zlib.error, OSError, ValueError, KeyError, NotImplementedError,
+            RuntimeError) as exc:  # what zipfile, zlib and numpy raise for damaged archives
+        raise ValueError(f"data.path: cannot read {path}: the .npz file is truncated or corrupted "
+                         f"({type(exc).__name__}: {exc}); record or copy it again") from exc
+
+
+def check_sampling_period(path: str | os.PathLike, file_Ts: float, Ts: float | None) -> None:
+    """Refuse a configured `data.Ts` that contradicts the period `file_Ts` recorded in `path`."""
+    if Ts is not None and not math.isclose(float(Ts), file_Ts, rel_tol=1e-9, abs_tol=0.0):
+        raise ValueError(
+            f"data.Ts: {path} was recorded every {file_Ts:g} s but the config says data.Ts={float(Ts):g}; "
+            f"set data.Ts={file_Ts:g}, or data.Ts=null to take the file's")

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
-from kcbf.data.dataset import TrajectoryDataset
+from kcbf.data.dataset import TrajectoryDataset, check_sampling_period
 
 
 def load_mat_trajectories(path: str | os.PathLike, Ts: float | None = None, n: int | None = None,
@@ -17,17 +17,19 @@ def load_mat_trajectories(path: str | os.PathLike, Ts: float | None = None, n: i
     """Read `key` (cell (1, M) of (L_i, n)) into a `TrajectoryDataset`.
 
     Args:
-        Ts: sampling period; inferred from `T_train` when omitted.
+        Ts: sampling period; inferred from `T_train` when omitted, checked against it when both are there.
         n: expected state dimension (checked when given).
 
     Raises:
-        ValueError: naming the index of a ragged-width, non-finite or too short trajectory.
+        ValueError: naming the index of a ragged-width, non-finite or too short trajectory; `data.path` for a
+            file scipy cannot read (truncated or corrupted); `data.Ts` when `Ts` contradicts `T_train`.
     """
     path = Path(path)
     try:
         raw = scipy.io.loadmat(path)
     except Exception as exc:  # scipy raises several types for corrupt files
-        raise ValueError(f"data.path: cannot read MATLAB file {path}: {exc}") from exc
+        raise ValueError(f"data.path: cannot read MATLAB file {path}: it is truncated or corrupted "
+                         f"({type(exc).__name__}: {exc}); record or copy it again") from exc
     if key not in raw:
         raise ValueError(f"data.path: {path} has no variable {key!r} (found {sorted(k for k in raw if k[0] != '_')})")
     cells = np.asarray(raw[key]).ravel()
@@ -47,11 +49,13 @@ def load_mat_trajectories(path: str | os.PathLike, Ts: float | None = None, n: i
         trajs.append(a)
     if not trajs:
         raise ValueError(f"{key}: no trajectories in {path}")
-    if Ts is None:
-        if "T_train" not in raw:
-            raise ValueError(f"data.Ts: {path} has no T_train; pass Ts explicitly")
+    if "T_train" in raw:
         t = np.asarray(np.asarray(raw["T_train"]).ravel()[0], dtype=np.float64).ravel()
-        Ts = float(np.round(np.median(np.diff(t)), 12))
+        file_Ts = float(np.round(np.median(np.diff(t)), 12))
+        check_sampling_period(path, file_Ts, Ts)
+        Ts = file_Ts if Ts is None else Ts
+    elif Ts is None:
+        raise ValueError(f"data.Ts: {path} has no T_train to take the sampling period from; set data.Ts")
     L = max(a.shape[0] for a in trajs)
     x = np.full((len(trajs), L, n), np.nan)
     for i, a in enumerate(trajs):
