@@ -5,19 +5,23 @@
 Every job folder (``<sweep>/<num>/``) holding a ``train_metrics.json`` gives one row: its overrides, the
 k-step error on held-out trajectories (mean and max at k = K), the bound's coverage (jointly over k) and
 tightness (median bound / true error), rho(A') and rho(A), and the training time. A second table groups
-runs that differ only in ``seed`` (mean +- std). Jobs without metrics are listed as failed. Writes ``sweep_table.md`` and
-``sweep_table.csv`` into the sweep folder (or --out) and prints the markdown.
+runs that differ only in ``seed`` (mean +- std). Jobs without metrics are listed as failed; a metric that is
+null in train_metrics.json (not measured, e.g. a bound that is infinite everywhere) shows as "—". Writes
+``sweep_table.md`` and ``sweep_table.csv`` into the sweep folder (or --out) and prints the markdown.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import math
 from pathlib import Path
 
 import numpy as np
+
+from kcbf._io import write_text
 
 COLUMNS = [  # (metrics key, header, format)
     ("val_err_K_mean_m", "k-step err at K, mean (mm)", lambda v: f"{1e3 * v:.3f}"),
@@ -120,10 +124,10 @@ def aggregate(sweep_dir: str | Path, out_dir: str | Path | None = None) -> str:
     rows = collect(sweep_dir)
     md, csv_rows = tables(rows)
     out = Path(out_dir) if out_dir is not None else Path(sweep_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sweep_table.md").write_text(md)
-    with open(out / "sweep_table.csv", "w", newline="") as fh:
-        csv.writer(fh).writerows(csv_rows)
+    buf = io.StringIO(newline="")
+    csv.writer(buf).writerows(csv_rows)
+    write_text(out / "sweep_table.md", md)
+    write_text(out / "sweep_table.csv", buf.getvalue())
     return md
 
 

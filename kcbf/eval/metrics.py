@@ -1,4 +1,9 @@
-"""Episode metrics, always computed from the TRUE simulated states (never from predictions)."""
+"""Episode metrics, always computed from the TRUE simulated states (never from predictions).
+
+Missing values: a time of an event that did not happen (goal not reached, not back, not all tasks done, no
+deadlock) is NaN in the returned dict and ``null`` in the JSON files of a run (`kcbf._io.write_json` writes
+every non-finite number as null): null means "did not happen / not measured", never a number.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +16,11 @@ from kcbf.sim.closed_loop import Rollout
 
 
 def episode_metrics(roll: Rollout, obstacles: list[CircleObstacle], legacy=None, position=(0, 1)) -> dict:
-    """Flat dict of scalars for one single-agent episode."""
+    """Flat dict of scalars for one single-agent episode.
+
+    `time_to_goal_s` / `time_to_return_s` are NaN (null in metrics.json) when the goal was not reached / the
+    robot did not return within the episode; `goal_reached` / `returned` say which.
+    """
     p = roll.x_fine[:, 0, list(position)]
     out: dict = {"n_steps": int(roll.u.shape[0]), "duration_s": float(roll.t[-1])}
     if obstacles:
@@ -71,6 +80,10 @@ def swarm_metrics(roll, obstacles: list[CircleObstacle], legacies=None, d_min: f
     counted as entries into the unsafe set, per pair. Tasks: a robot completed its task when it reached its
     goal and came back. Timing: `control_step_ms_*` is the filter's wall time for ALL agents together
     (prediction + assembly + N QPs) per control step; `per_agent_ms_median` is that divided by N.
+
+    Missing times are NaN (null in metrics.json and episodes.jsonl): `time_to_complete_s` unless every robot
+    completed its task, `mean_time_to_goal_s` when no robot reached its goal, `deadlock_at_s` without a
+    deadlock.
     """
     p = roll.x_fine[:, :, list(position)]  # (T_fine, N, 2)
     N = p.shape[1]

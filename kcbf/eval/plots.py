@@ -8,6 +8,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from kcbf._io import atomic_write  # noqa: E402
 from kcbf.safety.barriers import CircleObstacle  # noqa: E402
 from kcbf.sim.closed_loop import Rollout  # noqa: E402
 
@@ -148,8 +149,8 @@ def animate_swarm(roll, obstacles: list[CircleObstacle], path, d_min: float = 0.
         rgb = np.asarray(canvas.buffer_rgba())[..., :3]
         images.append(Image.fromarray(rgb.copy()).quantize(colors=64, method=Image.Quantize.MEDIANCUT))
     plt.close(fig)
-    images[0].save(str(path), save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0,
-                   optimize=False)
+    atomic_write(path, lambda fh: images[0].save(fh, format="GIF", save_all=True, append_images=images[1:],
+                                                 duration=int(1000 / fps), loop=0, optimize=False))
 
 
 def plot_min_distance_histogram(min_dist: np.ndarray, d_min: float, title: str = ""):

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from kcbf._io import atomic_write
+from kcbf._io import atomic_write, save_figure
 from kcbf.data.dataset import TrajectoryDataset
 from kcbf.dictionaries.base import Dictionary
 from kcbf.koopman.head import ridge_head, spectral_norm_estimate, spectral_summary, stability_penalty
@@ -429,7 +429,7 @@ def _train(dictionary, data_train, data_val, cfg, writer, run_dir, resume):
             writer.add_figure("charts/backup_predictions", fig, max(best_epoch, 0))
         if ckdir is not None:
             ckdir.mkdir(parents=True, exist_ok=True)
-            fig.savefig(ckdir / "predictions.png", dpi=110)
+            save_figure(fig, ckdir / "predictions.png", dpi=110)
         import matplotlib.pyplot as plt
 
         plt.close(fig)
