@@ -1,5 +1,6 @@
 # kcbf: the two commands of the README.
-#   make demo   set up a virtual environment, train the Dubins model, run the obstacle scenario
+#   make demo   set up a virtual environment, train the Dubins model, run the obstacle scenario (into the
+#               fixed folders $(RUN)/*, replaced at every run: overwrite=true)
 #   make test   set up the same environment and run the default test suite
 # Elsewhere than on our build machines, get the CPU build of PyTorch with
 #   make demo TORCH_PIP_ARGS="--index-url https://download.pytorch.org/whl/cpu"
@@ -21,9 +22,11 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: setup
-	$(BIN)/python train.py experiment=dubins_obstacle hydra.run.dir=$(RUN)/train
-	$(BIN)/python eval.py experiment=dubins_obstacle checkpoint=$(RUN)/train/controller.pt hydra.run.dir=$(RUN)/eval
-	$(BIN)/python eval.py experiment=dubins_robotarium checkpoint=$(RUN)/train/controller.pt hydra.run.dir=$(RUN)/eval_robotarium
+	$(BIN)/python train.py experiment=dubins_obstacle hydra.run.dir=$(RUN)/train overwrite=true
+	$(BIN)/python eval.py experiment=dubins_obstacle checkpoint=$(RUN)/train/controller.pt hydra.run.dir=$(RUN)/eval \
+		overwrite=true
+	$(BIN)/python eval.py experiment=dubins_robotarium checkpoint=$(RUN)/train/controller.pt \
+		hydra.run.dir=$(RUN)/eval_robotarium overwrite=true
 	@echo "plots: $(RUN)/eval/path.png $(RUN)/eval_robotarium/path.png; TensorBoard: $(BIN)/tensorboard --logdir $(RUN)"
 
 test: setup
@@ -41,8 +44,9 @@ bench-landing: setup
 	$(BIN)/python bench/bench_landing.py
 
 landing: setup
-	$(BIN)/python train.py experiment=quadrotor_landing hydra.run.dir=runs/landing/train
-	$(BIN)/python eval.py experiment=quadrotor_landing checkpoint=runs/landing/train/controller.pt hydra.run.dir=runs/landing/eval
+	$(BIN)/python train.py experiment=quadrotor_landing hydra.run.dir=runs/landing/train overwrite=true
+	$(BIN)/python eval.py experiment=quadrotor_landing checkpoint=runs/landing/train/controller.pt \
+		hydra.run.dir=runs/landing/eval overwrite=true
 
 bench-swarm: setup
 	$(BIN)/python bench/bench_swarm.py --agents 5 10 20 50

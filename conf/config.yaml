@@ -18,6 +18,9 @@ defaults:
 seed: 0
 horizon: 16        # K: predicted backup steps of Ts (16 x 0.1 s = 1.6 s, enough to stop from v_max)
 checkpoint: null   # eval.py: path to a controller.pt written by train.py
+overwrite: false   # a run folder (hydra.run.dir) holding outputs of an earlier run is refused; true: delete
+                   # those outputs (controller.pt, dataset.npz, metrics, rollouts, figures, trainer/, train/,
+                   # tb/; never .hydra/ or *.log) first
 progress: true     # tqdm progress bars
 mc:                # montecarlo.py (swarm scenarios): seeded episodes with random start perturbations
   episodes: 50

@@ -6,7 +6,6 @@ Both take an OmegaConf config (the Hydra one, or `kcbf.config.load_config(...)` 
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -16,14 +15,17 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from kcbf._io import save_figure, save_npz, write_json, write_jsonl, write_text
 from kcbf.backup import make_backup
 from kcbf.bounds.build import build_error_bound
+from kcbf.config_checks import flag, number, positive, require, vector
 from kcbf.data import TrajectoryDataset, collect_backup_data, load_dataset
 from kcbf.dictionaries import LEARNED, NAMES, Dictionary, make_dictionary
 from kcbf.export import Controller, load_controller
 from kcbf.koopman import KoopmanModel, fit_edmd
 from kcbf.koopman.edmd import cap_spectrum, fit_gated
 from kcbf.koopman.trainer import fixed_rows_of, resolve_device, train_dictionary
+from kcbf.rundir import prepare_run_dir
 from kcbf.safety.barriers import obstacles_from_list
 from kcbf.safety.filter import RobustCBFFilter
 from kcbf.sim.closed_loop import run_episode
@@ -35,20 +37,48 @@ log = logging.getLogger(__name__)
 
 # ---- config checks --------------------------------------------------------------------------------------
 def check_config(cfg: DictConfig) -> None:
-    """Fail at start, naming the key, on impossible values."""
-    def need(cond: bool, key: str, msg: str):
-        if not cond:
-            raise ValueError(f"{key}: {msg}")
-
-    need(int(cfg.horizon) >= 1, "horizon", f"must be >= 1, got {cfg.horizon}")
-    need(float(cfg.edmd.ridge) >= 0, "edmd.ridge", f"must be >= 0, got {cfg.edmd.ridge}")
-    need(0 <= float(cfg.data.val_fraction) < 1, "data.val_fraction", "must be in [0, 1)")
-    need(int(cfg.bound.n_candidates) >= 1, "bound.n_candidates", "must be >= 1")
+    """Fail at start, naming the key, on impossible values (numbers that are not numbers included)."""
+    need = require
+    horizon = number(cfg, "horizon", integer=True)
+    need(horizon >= 1, "horizon", f"must be >= 1, got {horizon}")
+    number(cfg, "seed", integer=True)
+    flag(cfg, "overwrite")
+    need(number(cfg, "edmd.ridge") >= 0, "edmd.ridge", f"must be >= 0, got {cfg.edmd.ridge}")
+    need(0 <= number(cfg, "data.val_fraction") < 1, "data.val_fraction", "must be in [0, 1)")
+    need(number(cfg, "bound.n_candidates", integer=True) >= 1, "bound.n_candidates", "must be >= 1")
+    number(cfg, "bound.ood_margin", finite=False)
+    anchors = number(cfg, "bound.max_anchors", integer=True, allow_none=True)
+    need(anchors is None or anchors >= 1, "bound.max_anchors", f"must be >= 1 or null, got {anchors}")
+    need(number(cfg, "data.ts") > 0, "data.ts", f"must be > 0, got {cfg.data.ts}")
+    Ts = number(cfg, "data.Ts", allow_none=cfg.data.path is not None)  # null: the recorded file's
+    need(Ts is None or Ts > 0, "data.Ts", f"must be > 0, got {Ts}")
     if cfg.data.path is None:
-        need(int(cfg.data.n_trajectories) >= 2, "data.n_trajectories", "must be >= 2")
-        need(int(cfg.data.n_samples) >= int(cfg.horizon) + 1, "data.n_samples",
-             f"must be >= horizon + 1 = {int(cfg.horizon) + 1} so every anchor has a recorded K-step future")
+        need(number(cfg, "data.n_trajectories", integer=True) >= 2, "data.n_trajectories", "must be >= 2")
+        need(number(cfg, "data.n_samples", integer=True) >= horizon + 1, "data.n_samples",
+             f"must be >= horizon + 1 = {horizon + 1} so every anchor has a recorded K-step future")
     _check_learning_config(cfg, need)
+
+
+def check_split(cfg: DictConfig, n_trajectories: int, source: str = "data.n_trajectories") -> None:
+    """The training / validation split of `data.val_fraction` (and, for learned dictionaries, the trainer's
+    own early-stopping split of the training part) must leave trajectories on each side.
+
+    Args:
+        cfg: the config.
+        n_trajectories: trajectories to split.
+        source: where they come from, for the message (data.n_trajectories, or data.path's file).
+    """
+    vf, key = float(cfg.data.val_fraction), "data.n_trajectories / data.val_fraction"
+    n_train = TrajectoryDataset.split_size(n_trajectories, 1 - vf) if vf > 0 else n_trajectories
+    n_val = n_trajectories - n_train
+    require(n_train >= 1 and (n_val >= 1 or vf == 0), key,
+            f"{n_trajectories} trajectories ({source}) split with data.val_fraction={vf:g} leave {n_train} "
+            f"for training and {n_val} for validation; need >= 1 on each side (record more trajectories or "
+            f"change data.val_fraction)")
+    if str(cfg.dictionary.name) in LEARNED:
+        require(n_train >= 2, key,
+                f"{n_trajectories} trajectories ({source}) leave {n_train} for training; a learned "
+                f"dictionary needs >= 2 to hold some out for early stopping (trainer.val_fraction)")
 
 
 def _check_learning_config(cfg: DictConfig, need) -> None:
@@ -69,38 +99,57 @@ def _check_learning_config(cfg: DictConfig, need) -> None:
     if d.name == "eigenfunction":
         for key in ("degree", "width", "depth"):
             integer(f"dictionary.{key}", d, 1)
-    mr = cfg.edmd.get("max_spectral_radius")
-    need(mr is None or float(mr) > 0, "edmd.max_spectral_radius", f"must be > 0 or null, got {mr}")
+    mr = number(cfg, "edmd.max_spectral_radius", allow_none=True)
+    need(mr is None or mr > 0, "edmd.max_spectral_radius", f"must be > 0 or null, got {mr}")
     sc = cfg.edmd.get("spectral_cap")
     need(sc is None or (isinstance(sc, (int, float)) and not isinstance(sc, bool) and 0 < float(sc) <= 1.5),
          "edmd.spectral_cap", f"must be a number in (0, 1.5] or null, got {sc!r}")
     th = cfg.get("threads")
     need(th is None or (isinstance(th, int) and th >= 1), "threads",
          f"must be an integer >= 1 or null, got {th!r}")
-    t = cfg.get("trainer")
-    if t is not None and d.name in LEARNED:
-        integer("trainer.epochs", t, 1)
-        integer("trainer.patience", t, 1)
-        integer("trainer.batch_size", t, 0)
-        need(float(t.lr) > 0, "trainer.lr", f"must be > 0, got {t.lr}")
-        need(float(t.weight_decay) >= 0, "trainer.weight_decay", f"must be >= 0, got {t.weight_decay}")
-        need(float(t.ridge) >= 0, "trainer.ridge", f"must be >= 0, got {t.ridge}")
-        need(0 < float(t.val_fraction) < 1, "trainer.val_fraction",
-             f"must be in (0, 1), got {t.val_fraction}")
-        need(float(t.min_delta) >= 0, "trainer.min_delta", f"must be >= 0, got {t.min_delta}")
-        need(float(t.eigen_weight) >= 0, "trainer.eigen_weight", f"must be >= 0, got {t.eigen_weight}")
-        need(str(t.stability.kind) in ("radius", "norm"), "trainer.stability.kind",
-             f"unknown {t.stability.kind!r}; known: radius, norm")
-        need(float(t.stability.weight) >= 0, "trainer.stability.weight",
-             f"must be >= 0, got {t.stability.weight}")
-        need(float(t.stability.target) > 0, "trainer.stability.target",
-             f"must be > 0, got {t.stability.target}")
-        integer("trainer.stability.log2_power", t.stability, 0)
-        need(float(t.lipschitz.weight) >= 0, "trainer.lipschitz.weight",
-             f"must be >= 0, got {t.lipschitz.weight}")
-        need(float(t.lipschitz.target) >= 0, "trainer.lipschitz.target",
-             f"must be >= 0, got {t.lipschitz.target}")
+    if cfg.get("trainer") is not None and d.name in LEARNED:
+        _check_trainer_config(cfg, need, integer)
     resolve_device(str(cfg.get("device", "cpu")))
+
+
+def _check_trainer_config(cfg: DictConfig, need, integer) -> None:
+    t = cfg.trainer
+    integer("trainer.epochs", t, 1)
+    integer("trainer.patience", t, 1)
+    integer("trainer.batch_size", t, 0)
+    integer("trainer.stability.log2_power", t.stability, 0)
+    for key, least in (("lr", None), ("weight_decay", 0), ("ridge", 0), ("min_delta", 0), ("eigen_weight", 0),
+                       ("stability.weight", 0), ("stability.target", None), ("lipschitz.weight", 0),
+                       ("lipschitz.target", 0)):
+        val = number(cfg, f"trainer.{key}")
+        if least is None:
+            need(val > 0, f"trainer.{key}", f"must be > 0, got {val}")
+        else:
+            need(val >= least, f"trainer.{key}", f"must be >= {least}, got {val}")
+    need(0 < number(cfg, "trainer.val_fraction") < 1, "trainer.val_fraction",
+         f"must be in (0, 1), got {t.val_fraction}")
+    need(str(t.stability.kind) in ("radius", "norm"), "trainer.stability.kind",
+         f"unknown {t.stability.kind!r}; known: radius, norm")
+
+
+def check_scenario(cfg: DictConfig) -> None:
+    """Fail at start, naming the key, on impossible values of `cfg.scenario` (single-agent or swarm; the
+    landing scenarios: `kcbf.pipeline_landing.check_landing_scenario`). Obstacles are checked where they are
+    built (kcbf.safety.barriers)."""
+    positive(cfg, "scenario.duration")
+    if is_swarm(cfg):
+        positive(cfg, "scenario.n_agents", integer=True)
+        positive(cfg, "scenario.radius")
+        positive(cfg, "scenario.d_min")
+        positive(cfg, "scenario.deadlock_time", allow_none=True)
+        tol = number(cfg, "scenario.progress_tol")
+        require(tol >= 0, "scenario.progress_tol", f"must be >= 0, got {tol}")
+        vector(cfg, "scenario.center", 2)
+        return
+    sc = OmegaConf.to_container(cfg.system, resolve=True)
+    n = make_system(sc.pop("name"), **sc).n
+    vector(cfg, "scenario.start", n)
+    vector(cfg, "scenario.goal", 2)
 
 
 def make_world(cfg: DictConfig):
@@ -283,8 +332,9 @@ def _check_stability(cfg: DictConfig, model: KoopmanModel) -> dict:
 def fit_controller(cfg: DictConfig, system, backup, data: TrajectoryDataset, writer=None,
                    run_dir: str | Path | None = None) -> Controller:
     ts = float(cfg.data.ts)
-    if abs(data.Ts - float(cfg.data.Ts)) > 1e-12:
-        log.info("data sampled every %g s (config says %g): using the data's", data.Ts, cfg.data.Ts)
+    cfg_Ts = cfg.data.get("Ts")
+    if cfg_Ts is None or abs(data.Ts - float(cfg_Ts)) > 1e-12:
+        log.info("data sampled every %g s (data.Ts=%s): using the data's", data.Ts, cfg_Ts)
     model = fit_model(cfg, system, data, backup=backup, writer=writer, run_dir=run_dir)
     bound = build_error_bound(model, data, backup, system.symmetry(str(cfg.bound.symmetry)), ts=ts,
                               n_candidates=int(cfg.bound.n_candidates), ood_margin=float(cfg.bound.ood_margin))
@@ -327,21 +377,41 @@ def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
     }
 
 
+def prepare_run(cfg: DictConfig, run_dir: str | Path, inputs: dict | None = None,
+                keep: tuple[str, ...] = ()) -> Path:
+    """`kcbf.rundir.prepare_run_dir` with the config's `overwrite`: refuse a run folder holding outputs of an
+    earlier run, or (overwrite=true) delete them. `inputs`: {key: path} the run reads (never deleted)."""
+    return prepare_run_dir(run_dir, flag(cfg, "overwrite"), inputs or {}, keep)
+
+
+def data_inputs(cfg: DictConfig) -> dict:
+    return {"data.path": None if cfg.data.path is None else user_path(cfg.data.path)}
+
+
+def _resumed_outputs(cfg: DictConfig) -> tuple[str, ...]:
+    """What a resumed training (trainer.resume=true, learned dictionaries) keeps of its folder."""
+    resume = cfg.dictionary.name in LEARNED and flag(cfg, "trainer.resume")
+    return ("trainer", "tb") if resume else ()
+
+
 def train(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
-    """Collect or load data, fit the model and the bound, write `controller.pt`, `dataset.npz` and
-    `train_metrics.json` into `run_dir`; return the metrics."""
+    """Collect or load data, fit the model and the bound, write `controller.pt`, then `dataset.npz` and
+    `train_metrics.json` into `run_dir` (a failed run leaves no dataset that claims to be the run's); return
+    the metrics. The run folder must hold no outputs of an earlier run (`overwrite=true` deletes them)."""
     check_config(cfg)
+    if cfg.data.path is None:
+        check_split(cfg, int(cfg.data.n_trajectories))
     if cfg.get("threads") is not None:
         torch.set_num_threads(int(cfg.threads))
     torch.manual_seed(int(cfg.seed))
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     system, backup = make_world(cfg)
-    if cfg.dictionary.name == "eigenfunction":
+    if cfg.dictionary.name == "eigenfunction" and cfg.data.get("Ts") is not None:
         build_dictionary(cfg, system, backup)  # refuses a backup loop without a hyperbolic equilibrium, early
+    run_dir = prepare_run(cfg, run_dir, data_inputs(cfg), keep=_resumed_outputs(cfg))
     t0 = time.perf_counter()
     data = get_data(cfg, system, backup)
-    data.save(run_dir / "dataset.npz")
+    if cfg.data.path is not None:
+        check_split(cfg, data.n_trajectories, f"in data.path {cfg.data.path}")
     train_data, val_data = data.split(1 - float(cfg.data.val_fraction), seed=int(cfg.seed)) \
         if float(cfg.data.val_fraction) > 0 else (data, data)
     t_fit = time.perf_counter()
@@ -351,7 +421,8 @@ def train(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
                **validate_controller(ctrl, val_data), **_learning_metrics(cfg, ctrl, train_data, t_fit)}
     ctrl.meta["train_metrics"] = metrics
     ctrl.save(run_dir / "controller.pt")
-    (run_dir / "train_metrics.json").write_text(json.dumps(metrics, indent=2))
+    data.save(run_dir / "dataset.npz")
+    write_json(run_dir / "train_metrics.json", metrics)
     if writer is not None:
         writer.add_text("config", "```\n" + OmegaConf.to_yaml(cfg) + "\n```")
         for k, v in metrics.items():
@@ -412,25 +483,26 @@ def evaluate(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
 
     if cfg.get("checkpoint") is None:
         raise ValueError("checkpoint: pass checkpoint=PATH/controller.pt (written by train.py)")
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    check_scenario(cfg)
     ckpt = user_path(cfg.checkpoint)
+    run_dir = prepare_run(cfg, run_dir, {"checkpoint": ckpt})
     ctrl = load_checked_controller(cfg, ckpt)
     roll, metrics, obstacles, _ = run_scenario(cfg, ctrl)
     metrics = {"scenario": str(cfg.scenario.name), "checkpoint": ckpt, **metrics}
-    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    np.savez(run_dir / "rollout.npz", t=roll.t, x=roll.x, u=roll.u, u_nominal=roll.u_nominal, x_fine=roll.x_fine,
-             fallback=roll.fallback, predictions=roll.predictions, bounds=roll.bounds,
+    write_json(run_dir / "metrics.json", metrics)
+    save_npz(run_dir / "rollout.npz", t=roll.t, x=roll.x, u=roll.u, u_nominal=roll.u_nominal,
+             x_fine=roll.x_fine, fallback=roll.fallback, predictions=roll.predictions, bounds=roll.bounds,
              obstacles=np.array([[o.cx, o.cy, o.r] for o in obstacles]).reshape(-1, 3))
     fig = plot_path(roll, obstacles, start=list(cfg.scenario.start), goal=list(cfg.scenario.goal),
                     title=f"{cfg.scenario.name}: robust Koopman CBF filter")
-    fig.savefig(run_dir / "path.png", dpi=130)
+    save_figure(fig, run_dir / "path.png", dpi=130)
     if writer is not None:
         writer.add_text("config", "```\n" + OmegaConf.to_yaml(cfg) + "\n```")
         writer.add_figure("charts/path", fig)
         hmin = _per_step_min_barrier(roll, obstacles)
         for i in range(roll.u.shape[0]):
-            writer.add_scalar("charts/min_true_barrier", hmin[i], i)
+            if np.isfinite(hmin[i]):  # NaN without obstacles
+                writer.add_scalar("charts/min_true_barrier", hmin[i], i)
             writer.add_scalar("charts/intervention", float(np.linalg.norm(roll.u[i, 0] - roll.u_nominal[i, 0])), i)
             if np.isfinite(roll.bounds[i, 0, -1]):
                 writer.add_scalar("charts/bound_K", float(roll.bounds[i, 0, -1]), i)
@@ -514,7 +586,7 @@ def run_swarm(cfg: DictConfig, ctrl: Controller, filtered: bool = True, rng: np.
 def swarm_controller(cfg: DictConfig, run_dir: Path) -> tuple[Controller, str]:
     """The checkpoint of `cfg.checkpoint`; when it is null, train one with this same config into
     `run_dir/train` (the default: the checkpoint is the one trained by the same experiment)."""
-    if cfg.get("checkpoint") is None:
+    if cfg.get("checkpoint") is None:  # train() refuses a `train` folder of an earlier run
         log.info("checkpoint=null: training a controller with this config into %s", run_dir / "train")
         train(cfg, run_dir / "train")
         ckpt = str(run_dir / "train" / "controller.pt")
@@ -528,6 +600,18 @@ def _scalars(metrics: dict) -> dict:
             if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
 
 
+def _prepare_swarm_run(cfg: DictConfig, run_dir: str | Path) -> Path:
+    """Scenario (and, without a checkpoint, training) config checked, then the run folder prepared."""
+    check_scenario(cfg)
+    if cfg.get("checkpoint") is None:
+        check_config(cfg)
+        if cfg.data.path is None:
+            check_split(cfg, int(cfg.data.n_trajectories))
+        return prepare_run(cfg, run_dir, data_inputs(cfg))
+    ckpt = user_path(cfg.checkpoint)
+    return prepare_run(cfg, run_dir, {"checkpoint": ckpt})
+
+
 def evaluate_swarm(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
     """One swarm episode with the decentralised filter: writes `metrics.json`, `rollout.npz`, `paths.png`
     (Fig. 1 (b)/(c)) and, with `scenario.animation`, `swap.gif` into `run_dir`; returns the metrics."""
@@ -538,21 +622,20 @@ def evaluate_swarm(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> d
 
     if not is_swarm(cfg):
         raise ValueError(f"scenario.type: evaluate_swarm needs a swarm scenario, got {cfg.scenario.name!r}")
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir = _prepare_swarm_run(cfg, run_dir)
     ctrl, ckpt = swarm_controller(cfg, run_dir)
     roll, metrics, obstacles, _ = run_swarm(cfg, ctrl)
     metrics = {"scenario": str(cfg.scenario.name), "checkpoint": ckpt, "alpha": float(cfg.filter.alpha), **metrics}
-    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    np.savez(run_dir / "rollout.npz", t=roll.t, x=roll.x, u=roll.u, u_nominal=roll.u_nominal, fallback=roll.fallback,
-             predictions=roll.predictions, bounds=roll.bounds, phase=roll.phase, starts=roll.starts,
-             goals=roll.goals, control_step_time=roll.control_step_time,
+    write_json(run_dir / "metrics.json", metrics)
+    save_npz(run_dir / "rollout.npz", t=roll.t, x=roll.x, u=roll.u, u_nominal=roll.u_nominal,
+             fallback=roll.fallback, predictions=roll.predictions, bounds=roll.bounds, phase=roll.phase,
+             starts=roll.starts, goals=roll.goals, control_step_time=roll.control_step_time,
              obstacles=np.array([[o.cx, o.cy, o.r] for o in obstacles]).reshape(-1, 3))
     d_min = float(cfg.scenario.d_min)
     title = (f"{cfg.scenario.name}: {roll.x.shape[1]} robots, min distance "
              f"{metrics.get('min_pairwise_distance_m', float('nan')):.3f} m, collisions {metrics['collisions']}")
     fig = plot_swarm(roll, obstacles, d_min=d_min, title=title)
-    fig.savefig(run_dir / "paths.png", dpi=110)
+    save_figure(fig, run_dir / "paths.png", dpi=110)
     if bool(cfg.scenario.get("animation", False)):
         animate_swarm(roll, obstacles, run_dir / "swap.gif", d_min=d_min, title=str(cfg.scenario.name))
     if writer is not None:
@@ -592,33 +675,31 @@ def monte_carlo(cfg: DictConfig, run_dir: str | Path = ".", episodes: int | None
     if not is_swarm(cfg):
         raise ValueError(f"scenario.type: Monte Carlo runs need a swarm scenario (experiment=dubins_swarm), "
                          f"got {cfg.scenario.name!r}")
-    E = int(episodes if episodes is not None else cfg.mc.episodes)
+    E = int(episodes) if episodes is not None else number(cfg, "mc.episodes", integer=True)
     if E < 1:
         raise ValueError(f"mc.episodes: must be >= 1, got {E}")
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir = _prepare_swarm_run(cfg, run_dir)
     ctrl, ckpt = swarm_controller(cfg, run_dir)
     noise = OmegaConf.to_container(cfg.mc.start_noise, resolve=True)
     rows, worst = [], None
     t0 = time.perf_counter()
     from tqdm.auto import tqdm
 
-    with (run_dir / "episodes.jsonl").open("w") as fh:
-        for e in tqdm(range(E), desc="monte carlo", disable=not bool(cfg.get("progress", True)), unit="episode"):
-            rng = np.random.default_rng([int(cfg.seed), e])
-            roll, m, obstacles, _ = run_swarm(cfg, ctrl, rng=rng, start_noise=noise, record_predictions=False,
-                                              progress=False)
-            m = {"episode": e, "seed": [int(cfg.seed), e], **m}
-            fh.write(json.dumps(m) + "\n")
-            rows.append(m)
-            key = m.get("min_pairwise_distance_m", m.get("min_obstacle_distance_m", 0.0))
-            if worst is None or key < worst[0]:
-                worst = (key, e, roll, obstacles)
-            if writer is not None:
-                for k in ("min_pairwise_distance_m", "min_obstacle_distance_m", "collisions", "completion_rate",
-                          "control_step_ms_median", "fallback_steps"):
-                    if k in m and math.isfinite(float(m[k])):
-                        writer.add_scalar(f"mc/{k}", float(m[k]), e)
+    for e in tqdm(range(E), desc="monte carlo", disable=not bool(cfg.get("progress", True)), unit="episode"):
+        rng = np.random.default_rng([int(cfg.seed), e])
+        roll, m, obstacles, _ = run_swarm(cfg, ctrl, rng=rng, start_noise=noise, record_predictions=False,
+                                          progress=False)
+        m = {"episode": e, "seed": [int(cfg.seed), e], **m}
+        rows.append(m)
+        key = m.get("min_pairwise_distance_m", m.get("min_obstacle_distance_m", 0.0))
+        if worst is None or key < worst[0]:
+            worst = (key, e, roll, obstacles)
+        if writer is not None:
+            for k in ("min_pairwise_distance_m", "min_obstacle_distance_m", "collisions", "completion_rate",
+                      "control_step_ms_median", "fallback_steps"):
+                if k in m and math.isfinite(float(m[k])):
+                    writer.add_scalar(f"mc/{k}", float(m[k]), e)
+    write_jsonl(run_dir / "episodes.jsonl", rows)  # all episodes or none: no half-written file
     wall = time.perf_counter() - t0
     coll = [r["collisions"] for r in rows]
     done = [r["all_completed"] for r in rows]
@@ -642,18 +723,18 @@ def monte_carlo(cfg: DictConfig, run_dir: str | Path = ".", episodes: int | None
         "per_agent_ms_median": float(np.median([r.get("per_agent_ms_median", np.nan) for r in rows])),
         "wall_time_s": wall,
     }
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    (run_dir / "summary.md").write_text(format_mc_summary(summary) + "\n")
+    write_json(run_dir / "summary.json", summary)
+    write_text(run_dir / "summary.md", format_mc_summary(summary) + "\n")
     d_min = float(cfg.scenario.d_min)
     mins = [r["min_pairwise_distance_m"] for r in rows if "min_pairwise_distance_m" in r]
     if mins:
         fig = plot_min_distance_histogram(np.array(mins), d_min,
                                           title=f"{cfg.scenario.name}, {summary['n_agents']} robots, {E} episodes")
-        fig.savefig(run_dir / "min_distance_hist.png", dpi=110)
+        save_figure(fig, run_dir / "min_distance_hist.png", dpi=110)
         plt.close(fig)
     _, e_w, roll_w, obs_w = worst
     fig = plot_swarm(roll_w, obs_w, d_min=d_min, title=f"{cfg.scenario.name}: closest episode ({e_w})")
-    fig.savefig(run_dir / "worst_paths.png", dpi=110)
+    save_figure(fig, run_dir / "worst_paths.png", dpi=110)
     plt.close(fig)
     if writer is not None:
         writer.add_text("config", "```\n" + OmegaConf.to_yaml(cfg) + "\n```")

@@ -10,8 +10,8 @@ task side (systems, data, simulation) and the method side (Koopman model, bound,
 
 from __future__ import annotations
 
-import json
 import logging
+import math
 import time
 from pathlib import Path
 
@@ -19,14 +19,25 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from kcbf._io import json_text, save_figure, save_npz, write_json
 from kcbf.bounds.build import absorbing_states, build_error_bound
 from kcbf.bounds.conformal import calibrate_conformal
-from kcbf.koopman.frame import YawFrameModel
+from kcbf.config_checks import number, points, positive, require
 from kcbf.controllers.quadrotor import LandingPD
 from kcbf.data import TrajectoryDataset
 from kcbf.data.landing import collect_landing_data
 from kcbf.export import Controller
-from kcbf.pipeline import fit_model, get_data, load_checked_controller, make_world, user_path
+from kcbf.koopman.frame import YawFrameModel
+from kcbf.pipeline import (
+    check_config,
+    data_inputs,
+    fit_model,
+    get_data,
+    load_checked_controller,
+    make_world,
+    prepare_run,
+    user_path,
+)
 from kcbf.safety.landing import KoopmanPredictor, LandingCBFFilter, NominalFlowPredictor
 from kcbf.sim.landing import hover_starts, landing_metrics, run_landing_episode
 from kcbf.systems import make_system
@@ -83,9 +94,10 @@ def _container(node):
 # ---- training ------------------------------------------------------------------------------------------
 def train_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
     """Fit the landing controller: model, sound bound (position, x and y carried by translation) and the
-    conformal margins of `cfg.margin`. Writes controller.pt and train_metrics.json."""
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    conformal margins of `cfg.margin`. Writes controller.pt and train_metrics.json. The run folder must hold
+    no outputs of an earlier run (`overwrite=true` deletes them)."""
+    check_config(cfg)
+    run_dir = prepare_run(cfg, run_dir, data_inputs(cfg))
     torch.manual_seed(int(cfg.seed))
     t0 = time.perf_counter()
     system, backup = make_world(cfg)
@@ -181,9 +193,9 @@ def train_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> di
         **{k: v for k, v in model.info.items() if isinstance(v, (int, float, bool))},
         "margin": margin.summary(),
     }
-    (run_dir / "train_metrics.json").write_text(json.dumps(metrics, indent=2))
+    write_json(run_dir / "train_metrics.json", metrics)
     if writer is not None:
-        writer.add_text("train/metrics", json.dumps(metrics, indent=2))
+        writer.add_text("train/metrics", json_text(metrics))
     log.info("landing controller: %s", run_dir / "controller.pt")
     return metrics
 
@@ -308,16 +320,31 @@ def make_landing_filter(cfg: DictConfig, ctrl: Controller, variant: int, n_agent
     )
 
 
+def check_landing_scenario(cfg: DictConfig) -> None:
+    """Fail at start, naming the key, on impossible values of a landing scenario (scenario.type: landing)."""
+    _variants(cfg)
+    positive(cfg, "scenario.dt")
+    positive(cfg, "scenario.duration")
+    positive(cfg, "scenario.d_min")
+    alt = number(cfg, "scenario.land_altitude")
+    require(alt >= 0, "scenario.land_altitude", f"must be >= 0, got {alt}")
+    starts = points(cfg, "scenario.starts", 3)
+    for i, p in enumerate(starts):
+        require(p[2] > alt, f"scenario.starts[{i}]", f"z = {p[2]:g} m is at or below scenario.land_altitude "
+                f"= {alt:g} m (it would count as landed at once)")
+
+
 def landing_controller(cfg: DictConfig, run_dir: Path) -> tuple[Controller, str]:
+    """The checkpoint of `cfg.checkpoint`; when it is null, one trained with this config into
+    `run_dir/train`."""
     from kcbf.export import load_controller
 
     if cfg.checkpoint is not None:
         path = user_path(cfg.checkpoint)
         return load_checked_controller(cfg, path), path
-    path = run_dir / "train" / "controller.pt"
-    if not path.exists():
-        log.info("no checkpoint given: training one into %s", path.parent)
-        train_landing(cfg, path.parent)
+    path = run_dir / "train" / "controller.pt"  # train_landing refuses a `train` folder of an earlier run
+    log.info("no checkpoint given: training one into %s", path.parent)
+    train_landing(cfg, path.parent)
     return load_controller(path, system="quadrotor"), str(path)
 
 
@@ -325,8 +352,11 @@ def evaluate_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) ->
     """Run the configured variants; metrics.json holds, per variant and per quadrotor, what the issue asks."""
     from kcbf.eval.plots import plot_landing
 
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    check_landing_scenario(cfg)
+    if cfg.checkpoint is None:
+        check_config(cfg)
+    ckpt_in = None if cfg.checkpoint is None else user_path(cfg.checkpoint)
+    run_dir = prepare_run(cfg, run_dir, {"checkpoint": ckpt_in})
     ctrl, ckpt = landing_controller(cfg, run_dir)
     sc = cfg.scenario
     world, _ = make_world(cfg)  # the world simulator (ground effect as configured)
@@ -364,8 +394,9 @@ def evaluate_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) ->
         )
         out["variants"][str(v)] = m
         rolls[v] = roll
-        np.savez_compressed(
+        save_npz(
             run_dir / f"rollout_{v}.npz",
+            compressed=True,
             t=roll.t,
             x=roll.x,
             u=roll.u,
@@ -394,14 +425,15 @@ def evaluate_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) ->
                 "min_ground_barrier",
                 "control_step_ms_median",
             ):
-                writer.add_scalar(f"landing/variant{v}/{key}", float(np.nan_to_num(m[key], nan=-1.0)), 0)
+                if math.isfinite(m[key]):  # no landing, no pair, ...: nothing to log
+                    writer.add_scalar(f"landing/variant{v}/{key}", float(m[key]), 0)
     fig = plot_landing(
         rolls, ground=OmegaConf.to_container(sc.ground, resolve=True), land_altitude=float(sc.land_altitude)
     )
-    fig.savefig(run_dir / "landing.png", dpi=120)
+    save_figure(fig, run_dir / "landing.png", dpi=120)
     if writer is not None:
         writer.add_figure("landing/fig2", fig)
-    (run_dir / "metrics.json").write_text(json.dumps(out, indent=2))
+    write_json(run_dir / "metrics.json", out)
     return out
 
 

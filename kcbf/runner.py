@@ -22,17 +22,33 @@ def _run_dir() -> Path:
         return Path.cwd()
 
 
+class LazyWriter:
+    """A TensorBoard `SummaryWriter` made on first use: it creates `<run>/tb` only after the pipeline has
+    checked the run folder (and, with overwrite=true, removed the previous run's `tb`)."""
+
+    def __init__(self, log_dir: Path):
+        self._log_dir = log_dir
+        self._writer = None
+
+    def __getattr__(self, name: str):
+        if self._writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(log_dir=str(self._log_dir))
+        return getattr(self._writer, name)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+
+
 def run(task: str, cfg: DictConfig) -> float:
     """task 'train', 'eval' or 'montecarlo'. Returns the number a sweeper would optimise (held-out k-step
     error for training, minimum true barrier for evaluation, minimum pairwise distance for a swarm
     evaluation, collision rate for a Monte Carlo run). A scenario with `type: swarm` is evaluated with the
     decentralised multi-agent filter."""
     run_dir = _run_dir()
-    writer = None
-    if cfg.logger.enabled:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(log_dir=str(run_dir / "tb"))
+    writer = LazyWriter(run_dir / "tb") if cfg.logger.enabled else None
     try:
         if task == "train" and pipeline_landing.is_landing(cfg):
             metrics = pipeline_landing.train_landing(cfg, run_dir, writer)

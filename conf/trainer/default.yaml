@@ -20,7 +20,8 @@ stability:            # linear hinge on the dynamic part A' of A (the constant's
 lipschitz:            # hinge penalty on the certified network Lipschitz product L_N
   target: 50.0
   weight: 1.0e-4      # 0 disables it
-resume: false         # continue from <run>/trainer/last.pt
+resume: false         # continue from <run>/trainer/last.pt (the run folder keeps trainer/ and tb/; any other
+                      # output of the earlier run still needs overwrite=true)
 log_every: 10         # epochs between empirical Lipschitz estimates (TensorBoard)
 plot_coords: [0, 1]   # state coordinates of the predicted-vs-true figure
 threads: 1            # torch CPU threads while training (small tensors: 1 is fastest and robust to a busy machine)
