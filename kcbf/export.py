@@ -3,8 +3,8 @@
 File layout (`torch.save`, loaded with ``weights_only=True``, no pickled objects):
     {"format": "kcbf-controller", "format_version": 1, "sha256": <hex of payload>, "payload": uint8 tensor}
 The payload is itself a `torch.save`d dict: config, system (name, version, config), backup, dictionary (spec
-and state_dict), A, C_x, C_x A^k, K, Ts, bound constants and the data-coverage index (the anchors); optionally calibrated conformal margins ("margin", a
-statistical alternative to the bound, named as such).
+and state_dict), A, C_x, C_x A^k, K, Ts, bound constants and the data-coverage index (the anchors); optionally
+calibrated conformal margins ("margin", a statistical alternative to the bound, named as such).
 Writes are atomic (temporary file + rename), so an interrupted save never destroys the previous file.
 """
 
@@ -106,7 +106,8 @@ class Controller:
         plan = []
         for j, P in sorted(getattr(self.system, "periodic_coords", {}).items()):
             j, P = int(j), float(P)
-            lo, hi = (float(anchors[:, j].min()), float(anchors[:, j].max())) if anchors is not None else (0, 0)
+            lo, hi = ((float(anchors[:, j].min()), float(anchors[:, j].max())) if anchors is not None
+                      else (0, 0))
             plan.append((j, P, lo - P / 2, hi + P / 2, (lo + hi) / 2))
         return plan
 
@@ -172,7 +173,8 @@ class Controller:
         d = self.model.dictionary
         return {
             "kcbf_version": __version__,
-            "system": {"name": self.system.name, "version": self.system.version, "config": self.system.config()},
+            "system": {"name": self.system.name, "version": self.system.version,
+                       "config": self.system.config()},
             "backup": {"name": self.backup.name, "config": self.backup.config()},
             "dictionary": {"spec": d.spec(), "state_dict": d.state_dict()},
             "koopman": {"A": self.model.A, "C": self.model.C, "CA": self.model.CA, "K": self.model.K,
@@ -210,7 +212,8 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     try:
         outer = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise CheckpointError(f"checkpoint {path}: truncated or corrupted file ({type(exc).__name__}: {exc})") from exc
+        raise CheckpointError(
+            f"checkpoint {path}: truncated or corrupted file ({type(exc).__name__}: {exc})") from exc
     if not isinstance(outer, dict) or outer.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path}: not a kcbf controller checkpoint")
     ver = outer.get("format_version")
@@ -231,7 +234,8 @@ def _build_dictionary(entry: dict) -> Dictionary:
     spec = entry["spec"]
     kind = spec.get("type")
     if kind not in DICTIONARY_TYPES:
-        raise CheckpointError(f"checkpoint: unknown dictionary type {kind!r}; known: {sorted(DICTIONARY_TYPES)}")
+        raise CheckpointError(
+            f"checkpoint: unknown dictionary type {kind!r}; known: {sorted(DICTIONARY_TYPES)}")
     d = DICTIONARY_TYPES[kind](spec)
     d.load_state_dict(entry["state_dict"])
     return d.to(torch.float64)
@@ -247,7 +251,8 @@ def load_controller(path: str | os.PathLike, system: str | None = None) -> Contr
     try:
         sysinfo = p["system"]
         if system is not None and sysinfo["name"] != system:
-            raise CheckpointError(f"checkpoint {path}: trained for system {sysinfo['name']!r}, not {system!r}")
+            raise CheckpointError(
+                f"checkpoint {path}: trained for system {sysinfo['name']!r}, not {system!r}")
         sys_obj = make_system(sysinfo["name"], **sysinfo["config"])
         if sys_obj.version != sysinfo["version"]:
             raise CheckpointError(
@@ -265,11 +270,12 @@ def load_controller(path: str | os.PathLike, system: str | None = None) -> Contr
         b = p["bound"]
         bound = ErrorBound(b["components"], make_symmetry(b["symmetry"]), b["anchors"], b["rel_future"],
                            b["gains"], b["jump"], b["gains_certified"], backup.certified_region,
-                           n_candidates=b["n_candidates"], ood_distance=b["ood_distance"], prop2=b.get("prop2"),
-                           first_order=b.get("first_order"), groups=b.get("groups"))
+                           n_candidates=b["n_candidates"], ood_distance=b["ood_distance"],
+                           prop2=b.get("prop2"), first_order=b.get("first_order"), groups=b.get("groups"))
         margin = ConformalMargin.from_state(p["margin"]) if p.get("margin") is not None else None
     except CheckpointError:
         raise
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: incomplete or inconsistent content ({exc!r})") from exc
-    return Controller(sys_obj, backup, model, bound, p["Ts"], p["ts"], p.get("cfg"), p.get("meta"), margin=margin)
+    return Controller(sys_obj, backup, model, bound, p["Ts"], p["ts"], p.get("cfg"), p.get("meta"),
+                      margin=margin)
