@@ -13,6 +13,8 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+import pickle
+import re
 from pathlib import Path
 
 import numpy as np
@@ -205,29 +207,87 @@ def save_checkpoint(payload: dict, path: str | os.PathLike) -> Path:
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:
-    """Load and verify a checkpoint's payload dict (raises `CheckpointError` with the reason)."""
+    """Load and verify a checkpoint's payload dict (raises `CheckpointError` with the reason).
+
+    Both layers are unpickled with ``weights_only=True``: a file that holds pickled code or objects is refused
+    as unsafe, never run. This checks the file's integrity (layout, version, checksum), not what the payload
+    means.
+    """
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint: no such file {str(path)!r}")
-    try:
-        outer = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
+    outer = _safe_load(path, path, "file")
+    if not isinstance(outer, dict) or "format" not in outer:
+        raise CheckpointError(f"checkpoint {path}: not a kcbf controller checkpoint (no 'format' key)")
+    if outer["format"] != FORMAT:
         raise CheckpointError(
-            f"checkpoint {path}: truncated or corrupted file ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(outer, dict) or outer.get("format") != FORMAT:
-        raise CheckpointError(f"checkpoint {path}: not a kcbf controller checkpoint")
-    ver = outer.get("format_version")
+            f"checkpoint {path}: not a kcbf controller checkpoint (format {outer['format']!r})")
+    for key in ("format_version", "sha256", "payload"):
+        if key not in outer:
+            raise CheckpointError(f"checkpoint {path}: missing key {key!r} (a {FORMAT} file has format, "
+                                  "format_version, sha256 and payload)")
+    ver = outer["format_version"]
     if ver != FORMAT_VERSION:
         raise CheckpointError(
             f"checkpoint {path}: format version {ver} is not supported by kcbf {__version__} "
             f"(reads version {FORMAT_VERSION}); re-export it with a matching kcbf")
-    raw = outer["payload"].numpy().tobytes()
-    if hashlib.sha256(raw).hexdigest() != outer.get("sha256"):
+    packed = outer["payload"]
+    if not (isinstance(packed, torch.Tensor) and packed.dtype == torch.uint8 and packed.dim() == 1):
+        raise CheckpointError(f"checkpoint {path}: payload: must be a 1-D uint8 tensor, got "
+                              f"{_describe(packed)}")
+    if not isinstance(outer["sha256"], str):
+        raise CheckpointError(
+            f"checkpoint {path}: sha256: must be a hex string, got {_describe(outer['sha256'])}")
+    raw = packed.numpy().tobytes()
+    if hashlib.sha256(raw).hexdigest() != outer["sha256"]:
         raise CheckpointError(f"checkpoint {path}: checksum mismatch, the file is corrupted")
+    payload = _safe_load(io.BytesIO(raw), path, "payload")
+    if not isinstance(payload, dict):
+        raise CheckpointError(f"checkpoint {path}: payload: must be a dict, got {type(payload).__name__}")
+    return payload
+
+
+# torch names the first global it refused: "Unsupported global: GLOBAL mod.Name was not an allowed global"
+# or "Trying to load unsupported GLOBAL posix.system whose module posix is blocked"
+_REFUSED_GLOBAL = re.compile(r"GLOBAL (\S+)")
+
+
+def _safe_load(src: Path | io.BytesIO, path: Path, what: str):
+    """``torch.load(src, weights_only=True)``, its failures as `CheckpointError`.
+
+    A pickle that needs a global torch does not allowlist (a class, or a function such as ``os.system`` that
+    a ``__reduce__`` would call) is reported as refused and unsafe, apart from a damaged file.
+
+    Args:
+        src: the file, or the payload's bytes.
+        path: the checkpoint file, for the messages.
+        what: "file" (the outer layer) or "payload".
+    """
     try:
-        return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+        return torch.load(src, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        hit = _REFUSED_GLOBAL.search(str(exc))
+        if hit is None:
+            raise _damaged(path, what, exc) from exc
+        where = "" if what == "file" else f"{what} "
+        raise CheckpointError(
+            f"checkpoint {path}: {where}refused as unsafe (it contains pickled code/objects: "
+            f"{hit.group(1).rstrip('.,')}), not loaded") from exc
     except Exception as exc:
-        raise CheckpointError(f"checkpoint {path}: payload unreadable ({exc})") from exc
+        raise _damaged(path, what, exc) from exc
+
+
+def _damaged(path: Path, what: str, exc: Exception) -> CheckpointError:
+    if what == "file":
+        return CheckpointError(
+            f"checkpoint {path}: truncated or corrupted file ({type(exc).__name__}: {exc})")
+    return CheckpointError(f"checkpoint {path}: {what} unreadable ({exc})")
+
+
+def _describe(v) -> str:
+    if isinstance(v, torch.Tensor):
+        return f"a {v.dtype} tensor of shape {tuple(v.shape)}"
+    return type(v).__name__
 
 
 def _build_dictionary(entry: dict) -> Dictionary:
