@@ -5,6 +5,8 @@ File layout (`torch.save`, loaded with ``weights_only=True``, no pickled objects
 The payload is itself a `torch.save`d dict: config, system (name, version, config), backup, dictionary (spec
 and state_dict), A, C_x, C_x A^k, K, Ts, bound constants and the data-coverage index (the anchors); optionally
 calibrated conformal margins ("margin", a statistical alternative to the bound, named as such).
+`load_controller` checks the checksum (`read_checkpoint`), then what the payload means (`check_payload`),
+before it builds anything.
 Writes are atomic (temporary file + rename), so an interrupted save never destroys the previous file.
 """
 
@@ -12,10 +14,13 @@ from __future__ import annotations
 
 import hashlib
 import io
+import math
 import os
 import pickle
 import re
+from collections import Counter
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 import torch
@@ -23,7 +28,7 @@ import torch
 from kcbf import __version__
 from kcbf._io import atomic_write
 from kcbf._validate import as_state_batch
-from kcbf.backup import make_backup
+from kcbf.backup import BACKUPS, make_backup
 from kcbf.bounds.conformal import ConformalMargin
 from kcbf.bounds.error_bound import ErrorBound
 from kcbf.dictionaries.base import Dictionary
@@ -34,7 +39,7 @@ from kcbf.dictionaries.polytrig import PolyTrigDictionary
 from kcbf.dictionaries.quadrotor import QuadrotorDictionary
 from kcbf.koopman.frame import YawFrameModel
 from kcbf.koopman.model import KoopmanModel
-from kcbf.systems import make_system
+from kcbf.systems import SYSTEMS, make_system
 from kcbf.systems.symmetry import make_symmetry
 
 FORMAT = "kcbf-controller"
@@ -210,8 +215,8 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     """Load and verify a checkpoint's payload dict (raises `CheckpointError` with the reason).
 
     Both layers are unpickled with ``weights_only=True``: a file that holds pickled code or objects is refused
-    as unsafe, never run. This checks the file's integrity (layout, version, checksum), not what the payload
-    means.
+    as unsafe, never run. This checks the file's integrity (layout, version, checksum); `check_payload` checks
+    what the payload means.
     """
     path = Path(path)
     if not path.exists():
@@ -290,6 +295,369 @@ def _describe(v) -> str:
     return type(v).__name__
 
 
+# ---- what the payload means ----------------------------------------------------------------------------
+SYMMETRY_KINDS = ("none", "translation", "partial_translation", "se2")
+FRAMES = ("world", "yaw")
+
+
+class _Fields:
+    """Typed reads of payload fields, each failure a `CheckpointError` naming the file and the field."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = path
+        self.shapes: dict[str, tuple[int, ...]] = {}
+
+    def fail(self, field: str, msg: str) -> NoReturn:
+        raise CheckpointError(f"checkpoint {self.path}: {field}: {msg}")
+
+    def entry(self, d: dict, key: str, field: str):
+        if key not in d:
+            self.fail(field, "missing (incomplete checkpoint)")
+        return d[key]
+
+    def table(self, d: dict, key: str, field: str) -> dict:
+        v = self.entry(d, key, field)
+        if not isinstance(v, dict):
+            self.fail(field, f"must be a dict, got {type(v).__name__}")
+        return v
+
+    def integer(self, v, field: str, lo: int | None = None) -> int:
+        if isinstance(v, torch.Tensor) and v.numel() == 1 and not (v.is_floating_point() or v.is_complex()):
+            v = v.item()
+        if isinstance(v, bool) or not isinstance(v, int | np.integer):
+            self.fail(field, f"must be an integer, got {v!r}")
+        if lo is not None and v < lo:
+            self.fail(field, f"must be >= {lo}, got {v}")
+        return int(v)
+
+    def real(self, v, field: str) -> float:
+        if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+            self.fail(field, f"must be a number, got {v!r}")
+        return float(v)
+
+    def array(self, v, field: str, ndim: int) -> np.ndarray:
+        """A real tensor (or nested list) with `ndim` dimensions, as a numpy array: float64, or float32
+        without a copy (the first-order sensitivities are stored so)."""
+        if isinstance(v, torch.Tensor):
+            if v.is_complex():
+                self.fail(field, f"must be real, got {v.dtype}")
+            keep = v.dtype in (torch.float64, torch.float32)
+            a = v.detach().cpu().to(v.dtype if keep else torch.float64).numpy()
+        else:
+            try:
+                a = np.asarray(v, dtype=np.float64)
+            except (TypeError, ValueError):
+                self.fail(field, f"must be a numeric array, got {type(v).__name__}")
+        if a.ndim != ndim:
+            self.fail(field, f"must have {ndim} dimension(s), got shape {a.shape}")
+        self.shapes[field] = a.shape
+        return a
+
+    def shape(self, a: np.ndarray, field: str, expected: tuple[int, ...], meaning: str) -> None:
+        if a.shape != expected:
+            self.fail(field, f"expected shape {expected} ({meaning}), got {a.shape}")
+
+    def values(self, a: np.ndarray, field: str, lo: float | None = None, strict: bool = False,
+               allow_inf: bool = False) -> None:
+        """Every entry finite (or +inf where allowed; NaN never) and >= lo (> lo when strict)."""
+        bad = np.isnan(a) | (np.isneginf(a) if allow_inf else ~np.isfinite(a))
+        cond = "not NaN" if allow_inf else "finite"
+        if lo is not None:
+            cond += f" and {'>' if strict else '>='} {lo:g}"
+        if bad.any():
+            self.fail(field, f"must be {cond} (has {a[bad].flat[0]})")
+        if lo is not None and a.size and (a.min() <= lo if strict else a.min() < lo):
+            self.fail(field, f"must be {cond} (min {a.min():g})")
+
+    def indices(self, v, field: str, size: int, of: str) -> list[int]:
+        """A non-empty list of distinct integers in [0, size)."""
+        if isinstance(v, torch.Tensor):
+            if v.is_floating_point() or v.is_complex() or v.dim() != 1:
+                self.fail(field, f"must be a list of integers, got {_describe(v)}")
+            v = v.tolist()
+        if not isinstance(v, list | tuple) or not v:
+            self.fail(field, f"must be a non-empty list of indices, got {v!r}")
+        out = [self.integer(c, field) for c in v]
+        if min(out) < 0 or max(out) >= size:
+            self.fail(field, f"indices {out} must lie in [0, {size}) ({of})")
+        if len(set(out)) != len(out):
+            self.fail(field, f"indices {out} repeat")
+        return out
+
+    def agree(self, symbol: str, values: dict[str, int]) -> int:
+        """The size several fields must share (n, D or K), or a failure naming the odd ones out."""
+        counts = Counter(values.values()).most_common()
+        if len(counts) == 1:
+            return counts[0][0]
+        if counts[0][1] == counts[1][1]:
+            said = ", ".join(f"{f} {symbol} = {v}" for f, v in values.items())
+            self.fail(", ".join(values), f"disagree on {symbol}: {said}")
+        top = counts[0][0]
+        bad = [f for f, v in values.items() if v != top]
+        good = [f for f, v in values.items() if v == top]
+        shape = f" (shape {self.shapes[bad[0]]})" if bad[0] in self.shapes else ""
+        self.fail(", ".join(bad),
+                  f"{symbol} = {values[bad[0]]}{shape}, but {', '.join(good)} have {symbol} = {top}")
+
+
+def check_payload(p: dict, path: str | os.PathLike) -> None:
+    """Check what a verified payload means before anything is built from it.
+
+    The checksum only says that the file is what was written. This says that it can be used: every size
+    agrees (state n, features D, horizon K), indices lie in the state, times are positive and the sampling
+    period an integer multiple of the inner step, and the bound's constants are finite and non-negative (a
+    negative gain would make the certified bound negative). +inf stays allowed where it is meaningful (the
+    conformal margins of a region without enough calibration data, an unlimited `ood_distance`).
+
+    Args:
+        p: the payload, as `read_checkpoint` returns it.
+        path: the checkpoint file, for the messages.
+
+    Raises:
+        CheckpointError: naming the file and the first field found wrong.
+    """
+    f = _Fields(path)
+    for key in ("system", "backup", "dictionary", "koopman", "bound"):
+        f.table(p, key, key)
+    Ts, ts = f.real(f.entry(p, "Ts", "Ts"), "Ts"), f.real(f.entry(p, "ts", "ts"), "ts")
+    for name, v in (("Ts", Ts), ("ts", ts)):
+        if not (math.isfinite(v) and v > 0):
+            f.fail(name, f"must be a finite time > 0 (s), got {v}")
+    ratio = Ts / ts
+    if not math.isfinite(ratio) or round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
+        f.fail("Ts", f"must be an integer multiple of ts = {ts:g} s, got Ts = {Ts:g} s ({ratio:.12g} steps)")
+
+    sysinfo = p["system"]
+    name = f.entry(sysinfo, "name", "system.name")
+    if name not in SYSTEMS:
+        f.fail("system.name", f"unknown system {name!r}; known: {sorted(SYSTEMS)}")
+    f.entry(sysinfo, "version", "system.version")
+    f.table(sysinfo, "config", "system.config")
+    backup = p["backup"]
+    if f.entry(backup, "name", "backup.name") not in BACKUPS:
+        f.fail("backup.name", f"unknown backup policy {backup['name']!r}; known: {sorted(BACKUPS)}")
+    f.table(backup, "config", "backup.config")
+    _check_dictionary(f, p["dictionary"])
+
+    kp, b = p["koopman"], p["bound"]
+    A = f.array(f.entry(kp, "A", "koopman.A"), "koopman.A", 2)
+    C = f.array(f.entry(kp, "C", "koopman.C"), "koopman.C", 2)
+    CA = f.array(f.entry(kp, "CA", "koopman.CA"), "koopman.CA", 3)
+    K = f.integer(f.entry(kp, "K", "koopman.K"), "koopman.K", lo=1)
+    if kp.get("frame", "world") not in FRAMES:
+        f.fail("koopman.frame", f"unknown prediction frame {kp['frame']!r} ({' | '.join(FRAMES)})")
+    sym = f.table(b, "symmetry", "bound.symmetry")
+    anchors = f.array(f.entry(b, "anchors", "bound.anchors"), "bound.anchors", 2)
+    rel = f.array(f.entry(b, "rel_future", "bound.rel_future"), "bound.rel_future", 3)
+    gains = f.array(f.entry(b, "gains", "bound.gains"), "bound.gains", 2)
+    jump = f.array(f.entry(b, "jump", "bound.jump"), "bound.jump", 1)
+    fo, margin = b.get("first_order"), p.get("margin")
+    if fo is not None and not isinstance(fo, dict):
+        f.fail("bound.first_order", f"must be a dict, got {type(fo).__name__}")
+    if margin is not None and not isinstance(margin, dict):
+        f.fail("margin", f"must be a dict, got {type(margin).__name__}")
+
+    sym_n = f.integer(f.entry(sym, "n", "bound.symmetry.n"), "bound.symmetry.n")
+    n = f.agree("n", {"koopman.C": C.shape[0], "koopman.CA": CA.shape[1], "bound.anchors": anchors.shape[1],
+                      "bound.symmetry.n": sym_n})
+    if A.shape[0] != A.shape[1]:
+        f.fail("koopman.A", f"must be square (D, D), got shape {A.shape}")
+    f.agree("D", {"koopman.A": A.shape[0], "koopman.C": C.shape[1], "koopman.CA": CA.shape[2]})
+    steps = {"koopman.K": K, "koopman.CA": CA.shape[0] - 1, "bound.rel_future": rel.shape[1] - 1,
+             "bound.gains": gains.shape[0] - 1, "bound.jump": jump.shape[0] - 1}
+    if fo is not None:
+        M = f.array(f.entry(fo, "M", "bound.first_order.M"), "bound.first_order.M", 1)
+        steps["bound.first_order.M"] = M.shape[0] - 1
+    if margin is not None:
+        sigma = f.array(f.entry(margin, "sigma", "margin.sigma"), "margin.sigma", 3)
+        steps["margin.sigma"] = sigma.shape[2] - 1
+    f.agree("K", steps)
+    for field, a in (("koopman.A", A), ("koopman.C", C), ("koopman.CA", CA)):  # shapes agree: n, D, K
+        f.values(a, field)
+
+    comps = f.indices(f.entry(b, "components", "bound.components"), "bound.components", n, f"the {n} states")
+    symmetry = _check_symmetry(f, sym, n, comps)
+    c, N = len(symmetry.distance_coords), anchors.shape[0]
+    if N < 1:
+        f.fail("bound.anchors", "needs at least one anchor, got none")
+    f.shape(rel, "bound.rel_future", (N, K + 1, len(comps)), "anchors x (K+1) x components")
+    f.shape(gains, "bound.gains", (K + 1, c), "(K+1) x distance coordinates of the symmetry")
+    for field, a in (("bound.anchors", anchors), ("bound.rel_future", rel)):
+        f.values(a, field)
+    for field, a in (("bound.gains", gains), ("bound.jump", jump)):
+        f.values(a, field, lo=0)
+    if not isinstance(f.entry(b, "gains_certified", "bound.gains_certified"), bool):
+        f.fail("bound.gains_certified", f"must be true or false, got {b['gains_certified']!r}")
+    f.integer(f.entry(b, "n_candidates", "bound.n_candidates"), "bound.n_candidates", lo=1)
+    ood = np.array([f.real(f.entry(b, "ood_distance", "bound.ood_distance"), "bound.ood_distance")])
+    f.values(ood, "bound.ood_distance", lo=0, allow_inf=True)
+    groups = b.get("groups")
+    if groups is not None:
+        if not isinstance(groups, dict):
+            f.fail("bound.groups", f"must be a dict, got {type(groups).__name__}")
+        for g, idx in groups.items():
+            f.indices(idx, f"bound.groups.{g}", len(comps), f"indices into the {len(comps)} bound components")
+    if fo is not None:
+        _check_first_order(f, fo, N, K, len(comps), c)
+    if margin is not None:
+        _check_margin(f, margin, n, K)
+
+
+def _check_dictionary(f: _Fields, entry: dict) -> None:
+    spec = f.table(entry, "spec", "dictionary.spec")
+    kind, field = spec.get("type"), "dictionary.spec.type"
+    while kind == GatedDictionary.TYPE:  # a gated dictionary wraps a base spec
+        spec, field = f.table(spec, "base", field[:-len("type")] + "base"), field[:-len("type")] + "base.type"
+        kind = spec.get("type")
+    if kind not in DICTIONARY_TYPES:
+        f.fail(field, f"unknown dictionary type {kind!r}; known: {sorted(DICTIONARY_TYPES)}")
+    for key, v in f.table(entry, "state_dict", "dictionary.state_dict").items():
+        if isinstance(v, torch.Tensor) and v.is_floating_point():
+            f.values(f.array(v, f"dictionary.state_dict.{key}", v.dim()), f"dictionary.state_dict.{key}")
+
+
+def _check_symmetry(f: _Fields, sym: dict, n: int, comps: list[int]):
+    """The symmetry's coordinates lie in the state and bound what the bound bounds; returns it, rebuilt."""
+    kind = sym.get("kind")
+    if kind not in SYMMETRY_KINDS:
+        f.fail("bound.symmetry.kind", f"unknown kind {kind!r}; known: {', '.join(SYMMETRY_KINDS)}")
+    states = f"the {n} states"
+    field = "bound.symmetry.components"
+    scomps = f.indices(f.entry(sym, "components", field), field, n, states)
+    if scomps != comps:
+        f.fail("bound.symmetry.components", f"{scomps} differ from bound.components {comps}")
+    if kind == "partial_translation":
+        field = "bound.symmetry.translated"
+        moved = f.indices(f.entry(sym, "translated", field), field, n, states)
+        if not set(moved) <= set(comps):
+            f.fail("bound.symmetry.translated", f"{moved} must be bound components {comps}")
+    if kind == "se2":
+        heading = f.integer(f.entry(sym, "heading", "bound.symmetry.heading"), "bound.symmetry.heading")
+        if not 0 <= heading < n or heading in comps:
+            f.fail("bound.symmetry.heading", f"{heading} must be a state index in [0, {n}) outside {comps}")
+    periods = sym.get("periods", {})
+    if not isinstance(periods, dict):
+        f.fail("bound.symmetry.periods", f"must be a dict, got {type(periods).__name__}")
+    for j, P in periods.items():
+        field = f"bound.symmetry.periods.{j}"
+        if not (str(j).isdigit() and int(j) < n):
+            f.fail(field, f"{j!r} is not a state index in [0, {n})")
+        f.values(np.array([f.real(P, field)]), field, lo=0)
+    try:
+        return make_symmetry(sym)
+    except (KeyError, TypeError, ValueError) as exc:
+        f.fail("bound.symmetry", f"cannot rebuild it ({exc})")
+
+
+def _check_first_order(f: _Fields, fo: dict, N: int, K: int, p: int, c: int) -> None:
+    """The first-order flow term: index (N1,) into the anchors, S (N1, K+1, p, c), M (K+1,), weights (c,)."""
+    raw = f.entry(fo, "index", "bound.first_order.index")
+    if isinstance(raw, torch.Tensor) and raw.is_floating_point():
+        f.fail("bound.first_order.index", f"must hold integers, got {raw.dtype}")
+    index = f.array(raw, "bound.first_order.index", 1)
+    if not np.array_equal(index, np.round(index)):
+        f.fail("bound.first_order.index", "must hold integers")
+    if index.size < 1:
+        f.fail("bound.first_order.index", "needs at least one anchor, got none")
+    if index.min() < 0 or index.max() >= N:
+        f.fail("bound.first_order.index", f"must lie in [0, {N}) (the anchors), got [{index.min():g}, "
+                                          f"{index.max():g}]")
+    S = f.array(f.entry(fo, "S", "bound.first_order.S"), "bound.first_order.S", 4)
+    f.shape(S, "bound.first_order.S", (index.size, K + 1, p, c),
+            "index x (K+1) x components x distance coordinates")
+    f.values(S, "bound.first_order.S")
+    f.values(f.array(fo["M"], "bound.first_order.M", 1), "bound.first_order.M", lo=0)
+    w = f.array(f.entry(fo, "weights", "bound.first_order.weights"), "bound.first_order.weights", 1)
+    f.shape(w, "bound.first_order.weights", (c,), "distance coordinates of the symmetry")
+    f.values(w, "bound.first_order.weights", lo=0, strict=True)
+
+
+def _check_margin(f: _Fields, m: dict, n: int, K: int) -> None:
+    """Conformal margins (`kcbf.bounds.conformal.ConformalMargin.state`): only what is certainly wrong fails
+    (NaN, negative scales or quantiles, indices outside the state); +inf is a legitimate margin (a region
+    with too few calibration windows)."""
+    if m.get("kind") != ConformalMargin.kind:
+        f.fail("margin.kind", f"must be {ConformalMargin.kind!r}, got {m.get('kind')!r}")
+    level = f.real(f.entry(m, "level", "margin.level"), "margin.level")
+    if not 0 < level < 1:
+        f.fail("margin.level", f"must lie in (0, 1), got {level}")
+    groups = f.table(m, "groups", "margin.groups")
+    states = f"the {n} states"
+    for g, spec in groups.items():
+        spec = spec if isinstance(spec, dict) else {"components": spec}
+        field = f"margin.groups.{g}.components"
+        f.indices(f.entry(spec, "components", field), field, n, states)
+    regions = f.entry(m, "regions", "margin.regions")
+    if not isinstance(regions, list) or not regions:
+        f.fail("margin.regions", f"must be a non-empty list, got {regions!r}")
+    for r, reg in enumerate(regions):
+        box = reg.get("box", {}) if isinstance(reg, dict) else None
+        if not isinstance(box, dict):
+            f.fail(f"margin.regions[{r}]", f"must be a dict with a box dict, got {reg!r}")
+        for j, lim in box.items():
+            field = f"margin.regions[{r}].box.{j}"
+            if not (str(j).isdigit() and int(j) < n):
+                f.fail(field, f"{j!r} is not a state index in [0, {n})")
+            f.shape(f.array(lim, field, 1), field, (2,), "lo, hi")
+            f.values(f.array(lim, field, 1), field, allow_inf=True)
+    R, G = len(regions), len(groups)
+    sigma = f.array(m["sigma"], "margin.sigma", 3)
+    f.shape(sigma, "margin.sigma", (R, G, K + 1), "regions x groups x (K+1)")
+    f.values(sigma, "margin.sigma", lo=0, allow_inf=True)
+    q = f.array(f.entry(m, "q", "margin.q"), "margin.q", 1)
+    f.shape(q, "margin.q", (R,), "regions")
+    f.values(q, "margin.q", lo=0, allow_inf=True)
+    n_cal = f.array(f.entry(m, "n_cal", "margin.n_cal"), "margin.n_cal", 1)
+    f.shape(n_cal, "margin.n_cal", (R,), "regions")
+    f.values(n_cal, "margin.n_cal", lo=0)
+    if m.get("support") is not None:
+        support = f.array(m["support"], "margin.support", 2)
+        f.shape(support, "margin.support", (2, n), "lo, hi x states")
+        f.values(support, "margin.support", allow_inf=True)
+    if m.get("local") is not None:
+        _check_local(f, m["local"], n, R)
+
+
+def _check_local(f: _Fields, lc: dict, n: int, R: int) -> None:
+    """The local difficulty of the margins: a ridge fit per region, or the k nearest calibration windows."""
+    if not isinstance(lc, dict):
+        f.fail("margin.local", f"must be a dict, got {type(lc).__name__}")
+    scale = f.array(f.entry(lc, "scale", "margin.local.scale"), "margin.local.scale", 1)
+    f.shape(scale, "margin.local.scale", (n,), "states")
+    f.values(scale, "margin.local.scale", lo=0, strict=True)
+    kind = lc.get("kind", "knn")
+    if kind == "ridge":
+        coords = f.indices(f.entry(lc, "coords", "margin.local.coords"), "margin.local.coords", n,
+                           f"the {n} states")
+        mean = f.array(f.entry(lc, "mean", "margin.local.mean"), "margin.local.mean", 1)
+        f.shape(mean, "margin.local.mean", (n,), "states")
+        weights = f.array(f.entry(lc, "weights", "margin.local.weights"), "margin.local.weights", 2)
+        f.shape(weights, "margin.local.weights", (R, 1 + 2 * len(coords)), "regions x [1, s, s^2]")
+        log_range = f.array(f.entry(lc, "log_range", "margin.local.log_range"), "margin.local.log_range", 2)
+        f.shape(log_range, "margin.local.log_range", (R, 2), "regions x lo, hi")
+        for field, a in (("margin.local.mean", mean), ("margin.local.weights", weights),
+                         ("margin.local.log_range", log_range)):
+            f.values(a, field)
+    elif kind == "knn":
+        f.integer(f.entry(lc, "k", "margin.local.k"), "margin.local.k", lo=1)
+        f.values(np.array([f.real(f.entry(lc, "floor", "margin.local.floor"), "margin.local.floor")]),
+                 "margin.local.floor", lo=0)
+        states = f.entry(lc, "states", "margin.local.states")
+        scores = f.entry(lc, "scores", "margin.local.scores")
+        for field, v in (("margin.local.states", states), ("margin.local.scores", scores)):
+            if not isinstance(v, list) or len(v) != R:
+                f.fail(field, f"must be a list of {R} arrays (one per region), got {_describe(v)}")
+        for r in range(R):
+            xs = f.array(states[r], f"margin.local.states[{r}]", 2)
+            f.shape(xs, f"margin.local.states[{r}]", (xs.shape[0], n), "windows x states")
+            f.values(xs, f"margin.local.states[{r}]")
+            sc = f.array(scores[r], f"margin.local.scores[{r}]", 1)
+            f.shape(sc, f"margin.local.scores[{r}]", (xs.shape[0],), "one per window")
+            f.values(sc, f"margin.local.scores[{r}]", lo=0, allow_inf=True)
+    else:
+        f.fail("margin.local.kind", f"must be ridge or knn, got {kind!r}")
+
+
 def _build_dictionary(entry: dict) -> Dictionary:
     spec = entry["spec"]
     kind = spec.get("type")
@@ -304,37 +672,61 @@ def _build_dictionary(entry: dict) -> Dictionary:
 def load_controller(path: str | os.PathLike, system: str | None = None) -> Controller:
     """Rebuild a `Controller` from a checkpoint.
 
+    The file is verified (`read_checkpoint`) and its content checked (`check_payload`) before anything is
+    built from it; the objects it rebuilds (system, backup, dictionary) must then agree with the arrays.
+
     Args:
+        path: the checkpoint file.
         system: if given, the system name the checkpoint must be for.
+
+    Raises:
+        CheckpointError: naming the file and, for bad content, the field.
     """
     p = read_checkpoint(path)
+    check_payload(p, path)
+    sysinfo = p["system"]
+    if system is not None and sysinfo["name"] != system:
+        raise CheckpointError(f"checkpoint {path}: trained for system {sysinfo['name']!r}, not {system!r}")
+    n, D = int(p["bound"]["symmetry"]["n"]), len(p["koopman"]["A"])  # sizes check_payload agreed on
     try:
-        sysinfo = p["system"]
-        if system is not None and sysinfo["name"] != system:
-            raise CheckpointError(
-                f"checkpoint {path}: trained for system {sysinfo['name']!r}, not {system!r}")
         sys_obj = make_system(sysinfo["name"], **sysinfo["config"])
-        if sys_obj.version != sysinfo["version"]:
-            raise CheckpointError(
-                f"checkpoint {path}: made for {sysinfo['name']} dynamics version {sysinfo['version']}, "
-                f"this kcbf has version {sys_obj.version}")
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(
+            f"checkpoint {path}: system.config: cannot rebuild {sysinfo['name']!r} ({exc})") from exc
+    if sys_obj.version != sysinfo["version"]:
+        raise CheckpointError(
+            f"checkpoint {path}: made for {sysinfo['name']} dynamics version {sysinfo['version']}, "
+            f"this kcbf has version {sys_obj.version}")
+    if sys_obj.n != n:
+        raise CheckpointError(
+            f"checkpoint {path}: system.config: gives a {sys_obj.n}-state {sysinfo['name']}, the"
+            f" checkpoint's arrays have n = {n}")
+    try:
         backup = make_backup(p["backup"]["name"], sys_obj, **p["backup"]["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(
+            f"checkpoint {path}: backup.config: cannot rebuild {p['backup']['name']!r} ({exc})") from exc
+    try:
         dictionary = _build_dictionary(p["dictionary"])
+    except CheckpointError:
+        raise
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # load_state_dict raises RuntimeError
+        raise CheckpointError(f"checkpoint {path}: dictionary: cannot rebuild it ({exc})") from exc
+    if (dictionary.n, dictionary.D) != (n, D):
+        raise CheckpointError(
+            f"checkpoint {path}: dictionary.spec: lifts n = {dictionary.n} states to D = {dictionary.D} "
+            f"features, the checkpoint's arrays have n = {n}, D = {D}")
+    try:
         kp = p["koopman"]
         model = KoopmanModel(dictionary, kp["A"], int(kp["K"]))
-        frame = kp.get("frame", "world")
-        if frame == "yaw":
+        if kp.get("frame", "world") == "yaw":
             model = YawFrameModel(model)
-        elif frame != "world":
-            raise CheckpointError(f"checkpoint {path}: unknown prediction frame {frame!r} (world | yaw)")
         b = p["bound"]
         bound = ErrorBound(b["components"], make_symmetry(b["symmetry"]), b["anchors"], b["rel_future"],
                            b["gains"], b["jump"], b["gains_certified"], backup.certified_region,
                            n_candidates=b["n_candidates"], ood_distance=b["ood_distance"],
                            prop2=b.get("prop2"), first_order=b.get("first_order"), groups=b.get("groups"))
         margin = ConformalMargin.from_state(p["margin"]) if p.get("margin") is not None else None
-    except CheckpointError:
-        raise
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: incomplete or inconsistent content ({exc!r})") from exc
     return Controller(sys_obj, backup, model, bound, p["Ts"], p["ts"], p.get("cfg"), p.get("meta"),
