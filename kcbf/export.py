@@ -359,8 +359,8 @@ class _Fields:
 
     def values(self, a: np.ndarray, field: str, lo: float | None = None, strict: bool = False,
                allow_inf: bool = False) -> None:
-        """Every entry finite (or +inf where allowed; NaN never) and >= lo (> lo when strict)."""
-        bad = np.isnan(a) | (np.isneginf(a) if allow_inf else ~np.isfinite(a))
+        """Every entry finite (or infinite where allowed; NaN never) and >= lo (> lo when strict)."""
+        bad = np.isnan(a) if allow_inf else ~np.isfinite(a)
         cond = "not NaN" if allow_inf else "finite"
         if lo is not None:
             cond += f" and {'>' if strict else '>='} {lo:g}"
@@ -406,8 +406,9 @@ def check_payload(p: dict, path: str | os.PathLike) -> None:
     The checksum only says that the file is what was written. This says that it can be used: every size
     agrees (state n, features D, horizon K), indices lie in the state, times are positive and the sampling
     period an integer multiple of the inner step, and the bound's constants are finite and non-negative (a
-    negative gain would make the certified bound negative). +inf stays allowed where it is meaningful (the
-    conformal margins of a region without enough calibration data, an unlimited `ood_distance`).
+    negative gain would make the certified bound negative). Infinities stay allowed where they are meaningful
+    (the conformal margins of a region without enough calibration data, unbounded sides of the margins'
+    regions and support box, an unlimited `ood_distance`).
 
     Args:
         p: the payload, as `read_checkpoint` returns it.
@@ -575,7 +576,7 @@ def _check_first_order(f: _Fields, fo: dict, N: int, K: int, p: int, c: int) -> 
 def _check_margin(f: _Fields, m: dict, n: int, K: int) -> None:
     """Conformal margins (`kcbf.bounds.conformal.ConformalMargin.state`): only what is certainly wrong fails
     (NaN, negative scales or quantiles, indices outside the state); +inf is a legitimate margin (a region
-    with too few calibration windows)."""
+    with too few calibration windows), +-inf a legitimate side of a region or of the support box."""
     if m.get("kind") != ConformalMargin.kind:
         f.fail("margin.kind", f"must be {ConformalMargin.kind!r}, got {m.get('kind')!r}")
     level = f.real(f.entry(m, "level", "margin.level"), "margin.level")

@@ -58,20 +58,33 @@ def _with_first_order(p: dict) -> None:
     p["bound"]["groups"] = {"x": [0], "y": [1]}
 
 
-def _with_margin(p: dict) -> None:
-    """Add valid conformal margins (ridge difficulty, support box) to a Dubins payload. The second region
-    had too few calibration windows: its normaliser and quantile are +inf, as `calibrate_conformal` stores
-    them."""
-    K = p["koopman"]["K"]
-    sigma = np.full((2, 2, K + 1), 0.01)
-    sigma[1] = np.inf
-    local = {"kind": "ridge", "mean": np.zeros(4), "scale": np.ones(4), "weights": np.zeros((2, 3)),
-             "log_range": np.zeros((2, 2)), "coords": np.array([2])}
-    m = ConformalMargin({"xy": (0, 1), "v_below": {"components": [2], "side": "below"}},
-                        [{"name": "slow", "box": {2: [0.0, 0.05]}}, {"name": "rest", "box": {}}], sigma,
-                        np.array([1.5, np.inf]), np.array([40, 2]), 0.9, local=local,
-                        support=np.array([[-2.0, -2.0, 0.0, -10.0], [2.0, 2.0, 0.2, 10.0]]))
-    p["margin"] = m.state()
+def _margin(local: str = "ridge") -> Callable[[dict], None]:
+    """An edit adding valid conformal margins to a Dubins payload, with a `local` ("ridge" or "knn")
+    difficulty and a support box. The second region had too few calibration windows: its normaliser and
+    quantile are +inf, as `calibrate_conformal` stores them; the first region's box and the support leave
+    sides open (+-inf)."""
+
+    def edit(p: dict) -> None:
+        K = p["koopman"]["K"]
+        sigma = np.full((2, 2, K + 1), 0.01)
+        sigma[1] = np.inf
+        if local == "ridge":
+            lc = {"kind": "ridge", "mean": np.zeros(4), "scale": np.ones(4), "weights": np.zeros((2, 3)),
+                  "log_range": np.zeros((2, 2)), "coords": np.array([2])}
+        else:  # the second region kept no fit-half windows
+            starts = np.random.default_rng(0).uniform(-1.0, 1.0, (5, 4))
+            lc = {"kind": "knn", "scale": np.ones(4), "k": 3, "floor": 0.05,
+                  "states": [starts, np.zeros((0, 4))], "scores": [np.linspace(0.5, 1.5, 5), np.zeros(0)]}
+        regions = [{"name": "slow", "box": {2: [-np.inf, 0.05]}}, {"name": "rest", "box": {}}]
+        m = ConformalMargin({"xy": (0, 1), "v_below": {"components": [2], "side": "below"}}, regions, sigma,
+                            np.array([1.5, np.inf]), np.array([40, 2]), 0.9, local=lc,
+                            support=np.array([[-np.inf, -2.0, 0.0, -10.0], [np.inf, 2.0, 0.2, 10.0]]))
+        p["margin"] = m.state()
+
+    return edit
+
+
+_with_margin = _margin("ridge")
 
 
 def _save(payload: dict, tmp_path: Path, *edits: Callable[[dict], None]) -> Path:
@@ -126,10 +139,12 @@ def test_valid_checkpoint_passes_and_loads_unchanged(ckpt, payload, tmp_path):
         assert torch.equal(u, v)
 
 
-def test_optional_sections_and_legitimate_infinities_load(payload, tmp_path):
-    """first_order, groups, margins with +inf (a region without enough calibration data), an unlimited
-    ood_distance and the yaw-free frame entry all load: the checks refuse only what is certainly wrong."""
-    path = _save(payload, tmp_path, _with_first_order, _with_margin,
+@pytest.mark.parametrize("local", ["ridge", "knn"])
+def test_optional_sections_and_legitimate_infinities_load(payload, tmp_path, local):
+    """first_order, groups, margins with infinities (a region without enough calibration data, open sides
+    of a region and of the support) and an unlimited ood_distance all load: the checks refuse only what is
+    certainly wrong."""
+    path = _save(payload, tmp_path, _with_first_order, _margin(local),
                  _set("bound", "ood_distance", value=math.inf))
     ctrl = load_controller(path)
     assert ctrl.bound.first_order is not None and set(ctrl.bound.groups) == {"x", "y"}
@@ -340,6 +355,21 @@ def test_missing_section_names_it(payload, tmp_path):
         "kind"])
 def test_margin_content(payload, tmp_path, edit, field, detail):
     _refused(_save(payload, tmp_path, _with_margin, edit), field, detail)
+
+
+@pytest.mark.parametrize(("edit", "field", "detail"), [
+    (_set("margin", "local", "k", value=0), r"margin\.local\.k", r"must be >= 1, got 0"),
+    (_set("margin", "local", "scores", value=lambda v: [-v[0], v[1]]), r"margin\.local\.scores\[0\]",
+     r"must be not NaN and >= 0 \(min -1\.5\)"),
+    (_set("margin", "local", "states", value=lambda v: [v[0].clone().fill_(math.nan), v[1]]),
+     r"margin\.local\.states\[0\]", r"must be finite"),
+    (_set("margin", "local", "states", value=lambda v: v[:1]), r"margin\.local\.states",
+     r"must be a list of 2 arrays"),
+    (_set("margin", "local", "scores", value=lambda v: [v[0][:4], v[1]]), r"margin\.local\.scores\[0\]",
+     r"expected shape \(5,\)"),
+], ids=["k-zero", "scores-negative", "states-nan", "states-per-region", "scores-per-window"])
+def test_knn_margin_content(payload, tmp_path, edit, field, detail):
+    _refused(_save(payload, tmp_path, _margin("knn"), edit), field, detail)
 
 
 # ---- 6. the outer layer ----------------------------------------------------------------------------------
