@@ -71,7 +71,7 @@ def test_uncertifiable_state_falls_back_to_backup(ctrl):
     x = np.array([0.43, 0.0, 0.15, 0.0])
     u, info = f(x, np.array([0.1, 0.0]))
     ub = ctrl.backup(torch.tensor(x)[None])[0].numpy()
-    assert info.fallback and "no certified input" in info.reason
+    assert info.fallback and "not certified" in info.reason and info.min_robust_h < 0
     np.testing.assert_allclose(u, ub)
 
 

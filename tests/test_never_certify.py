@@ -54,7 +54,7 @@ def _backup_input(ctrl, x):
     return np.clip(ctrl.backup.pi_np(np.atleast_2d(x))[0], lo, hi)
 
 
-# ---- the issue's reproductions ------------------------------------------------------------------------------
+# ---- the issue's reproductions -------------------------------------------------------------------------
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), 1e300, -1.0, 0.5, "abc", True, None])
 def test_slack_tol_is_validated_by_every_filter(ctrl, bad):
     with pytest.raises(ValueError, match="filter.slack_tol"):
@@ -66,8 +66,9 @@ def test_slack_tol_is_validated_by_every_filter(ctrl, bad):
 
 
 @pytest.mark.parametrize(("key", "kwargs"), [
-    ("filter.alpha", {"alpha": "abc"}), ("filter.alpha", {"alpha": float("nan")}), ("filter.alpha", {"alpha": 0.0}),
-    ("filter.alpha", {"alpha": -1.0}), ("filter.ood", {"ood": "maybe"}), ("filter.backend", {"backend": "osqp"}),
+    ("filter.alpha", {"alpha": "abc"}), ("filter.alpha", {"alpha": float("nan")}),
+    ("filter.alpha", {"alpha": 0.0}), ("filter.alpha", {"alpha": -1.0}), ("filter.ood", {"ood": "maybe"}),
+    ("filter.backend", {"backend": "osqp"}),
     ("filter.robust", {"robust": "false"}), ("filter.deadline", {"deadline": -1.0}),
     ("filter.deadline", {"deadline": float("nan")}), ("filter.slack_cost", {"slack_cost": 0.0}),
     ("filter.sample_margin", {"sample_margin": -0.1}), ("filter.terminal", {"terminal": 1}),
@@ -80,15 +81,17 @@ def test_filter_options_are_validated_naming_the_key(ctrl, key, kwargs):
 
 
 def test_swarm_and_landing_options_are_validated(ctrl):
-    for kwargs, key in (({"d_min": float("nan")}, "scenario.d_min"), ({"max_neighbours": 1.5}, "max_neighbours"),
+    for kwargs, key in (({"d_min": float("nan")}, "scenario.d_min"),
+                        ({"max_neighbours": 1.5}, "max_neighbours"),
                         ({"prune": "no"}, "filter.prune"), ({"travel_bound": -1}, "filter.travel_bound"),
                         ({"n_agents": 0}, "scenario.n_agents")):
         args = {"n_agents": 2, "alpha": 1.0, **kwargs}
         with pytest.raises(ValueError, match=key):
             DecentralisedCBFFilter(ctrl, args.pop("n_agents"), [], **args)
     q = Quadrotor()
-    for kwargs, key in (({"pair_alpha": 0.0}, "filter.pair_alpha"), ({"buffer": float("inf")}, "filter.buffer"),
-                        ({"drift": "sideways"}, "filter.drift"), ({"torque_weight": 0.5}, "filter.torque_weight"),
+    for kwargs, key in (({"pair_alpha": 0.0}, "filter.pair_alpha"),
+                        ({"buffer": float("inf")}, "filter.buffer"), ({"drift": "sideways"}, "filter.drift"),
+                        ({"torque_weight": 0.5}, "filter.torque_weight"),
                         ({"ground": {"z0": float("nan")}}, "scenario.ground.z0"),
                         ({"alpha": "abc"}, "filter.alpha"), ({"deadline": 0.0}, "filter.deadline")):
         with pytest.raises(ValueError, match=key):
@@ -114,6 +117,18 @@ def test_a_state_inside_the_obstacle_is_never_certified(ctrl, backend, alpha):
     x = np.array([0.5, 0.0, 0.1, 0.0])
     u, info = filt(x, np.array([0.1, 0.0]))
     assert info.fallback and "violates a barrier" in info.reason
+    np.testing.assert_array_equal(u, _backup_input(ctrl, x))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("alpha", [1e-9, 2.0, 1e3])
+def test_a_backup_that_is_not_certified_is_never_overridden(ctrl, backend, alpha):
+    """From [0.42, 0, 0.15, 0] the braking robot cannot clear the obstacle's robust ball: no input is a
+    certificate, whatever alpha lets the QP accept (with h < 0 a row can be met by pushing h up)."""
+    filt = RobustCBFFilter(ctrl, [CircleObstacle(0.5, 0, 0.05)], alpha=alpha, backend=backend)
+    x = np.array([0.42, 0.0, 0.15, 0.0])
+    u, info = filt(x, np.array([0.1, 0.0]))
+    assert info.fallback and info.min_robust_h < 0
     np.testing.assert_array_equal(u, _backup_input(ctrl, x))
 
 
@@ -197,7 +212,7 @@ def test_heading_beyond_its_range_is_not_certified(ctrl):
         np.testing.assert_array_equal(u, _backup_input(ctrl, xb[0]))
 
 
-# ---- the hypothesis suite -----------------------------------------------------------------------------------
+# ---- the hypothesis suite ------------------------------------------------------------------------------
 def _settings(n: int):
     return settings(max_examples=n, deadline=None, derandomize=True, database=None,
                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -205,7 +220,8 @@ def _settings(n: int):
 
 alphas = st.floats(-12.0, 3.0).map(lambda e: 10.0**e)
 slack_tols = st.sampled_from([0.0, 1e-12, 1e-9, 1e-6, 1e-4, 1e-3])
-inputs = st.one_of(st.floats(-1.0, 1.0), st.floats(-1e3, 1e3), st.sampled_from([1e8, -1e8, 1e20, -1e20, 1e300]))
+inputs = st.one_of(st.floats(-1.0, 1.0), st.floats(-1e3, 1e3),
+                   st.sampled_from([1e8, -1e8, 1e20, -1e20, 1e300]))
 radii = st.floats(-4.0, -0.5).map(lambda e: 10.0**e)  # 0.1 mm .. 0.3 m
 near = st.floats(-2.0, 2.0)  # offsets in obstacle radii: states inside and outside
 
@@ -218,7 +234,8 @@ def _rows_hold(a: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
 def _obstacle_rows(ctrl, x: np.ndarray, obstacles, alpha: float, margin: float, P_other=None, rho_other=None,
                    d_min: float = 0.0):
     """The robust CBF rows of one Dubins agent, rebuilt from the controller: obstacles, the terminal row and
-    (P_other (J, K+1, 2), rho_other (J, K+1)) other agents' predicted backups -> a (r, m), b (r,)."""
+    (P_other (J, K+1, 2), rho_other (J, K+1)) other agents' predicted backups -> a (r, m), b (r,), and the
+    smallest robust barrier over the horizon."""
     xs, Q, e, _ = ctrl.step_quantities(x[None])
     xs, Q, e = xs[0], Q[0], e[0]
     g = ctrl.system.g_np(x[None])[0]
@@ -226,13 +243,14 @@ def _obstacle_rows(ctrl, x: np.ndarray, obstacles, alpha: float, margin: float, 
     rho = e + margin
     rho[0] = 0.0
     B = Q[:, :2, :] @ g  # (K+1, 2, m)
-    a_rows, b_rows = [], []
+    a_rows, b_rows, h_min = [], [], [np.inf]
 
     def add(d, R):  # h = |d|^2 - R^2, a = 2 d^T B
         h = np.einsum("ki,ki->k", d, d) - R**2
         a = np.einsum("ki,kim->km", 2 * d, B)
         a_rows.append(a)
         b_rows.append(a @ pi - alpha * h)
+        h_min.append(float(h.min()))
 
     for o in obstacles:
         add(xs[:, :2] - [o.cx, o.cy], o.r + rho)
@@ -242,7 +260,7 @@ def _obstacle_rows(ctrl, x: np.ndarray, obstacles, alpha: float, margin: float, 
     aS = gS[0] @ Q[-1] @ g
     a_rows.append(aS[None])
     b_rows.append(np.array([aS @ pi - alpha * hS[0]]))
-    return np.concatenate(a_rows), np.concatenate(b_rows)
+    return np.concatenate(a_rows), np.concatenate(b_rows), min(h_min)
 
 
 def _tally(counts: dict, violating: bool, fallback: bool) -> None:
@@ -277,7 +295,8 @@ def _single_case(ctrl, counts, alpha, slack_tol, backend, obst, offset, v, theta
         assert info.fallback and info.reason
         np.testing.assert_array_equal(u, _backup_input(ctrl, x))
     if not info.fallback:
-        a, b = _obstacle_rows(ctrl, x, obstacles, alpha, filt.sample_margin)
+        a, b, h_min = _obstacle_rows(ctrl, x, obstacles, alpha, filt.sample_margin)
+        assert h_min >= -1e-12, "certified although the predicted backup violates a robust barrier"
         assert _rows_hold(a, b, u, slack_tol), "a certified input misses a robust CBF row"
     else:
         assert info.reason
@@ -315,8 +334,9 @@ def _multi_case(ctrl, counts, alpha, slack_tol, backend, n, spread, seed, obst, 
             np.testing.assert_array_equal(U[i], _backup_input(ctrl, X[i]))
         if not infos[i].fallback:
             nb = filt.last_neighbours[i]
-            a, b = _obstacle_rows(ctrl, X[i], obstacles, alpha, filt.sample_margin, xs[nb][:, :, :2], rho[nb],
-                                  d_min)
+            a, b, h_min = _obstacle_rows(ctrl, X[i], obstacles, alpha, filt.sample_margin, xs[nb][:, :, :2],
+                                         rho[nb], d_min)
+            assert h_min >= -1e-12, f"agent {i}: certified although its predicted backup is not"
             assert _rows_hold(a, b, U[i], slack_tol), f"agent {i}: a certified input misses a robust row"
 
 
@@ -362,7 +382,8 @@ def _landing_case(quad, counts, alpha, slack_tol, backend, n, seed, radius, torq
     ground = {"z0": 0.04, "curvature": 5.0}
     d_min = 0.15
     filt = LandingCBFFilter(_StubPredictor(radius), system, backup, n, alpha=alpha, pair_alpha=alpha,
-                            d_min=d_min, ground=ground, slack_tol=slack_tol, backend=backend, torque_weight=torque,
+                            d_min=d_min, ground=ground, slack_tol=slack_tol, backend=backend,
+                            torque_weight=torque,
                             drift="none")
     U, infos = filt(X, U0)
     lo, hi = _box(system)

@@ -39,17 +39,20 @@ SWARMS = {
                               "fallback_steps": 6, "collisions": 0, "all_completed": True, "detours": 2},
 }
 # Monte Carlo episodes e = 0, 1, ... (start noise drawn with seed (0, e)): (min pairwise distance, min
-# obstacle distance or None, all completed, time to complete or None, fallback steps)
+# obstacle distance or None, all completed, time to complete or None, fallback steps). Two episodes were
+# re-recorded after issue 13 made a negative robust barrier anywhere on the horizon a fallback in every filter
+# (kcbf/safety/certify.py, condition 2): there a perturbed start met a certified-looking QP with h < 0.
 MC = {
     "swarm5": (["experiment=dubins_swarm"], [
         (0.20255731771573096, None, True, 26.2, 0), (0.20684593580242455, None, True, 25.8, 0),
         (0.20637834295166152, None, True, 26.1, 0)]),
     "swarm5_obstacle": (["experiment=dubins_swarm_obstacle"], [
         (0.18713273499241104, 0.009891783266216175, True, 36.4, 5),
-        (0.18932837639866917, 0.00923423410355037, True, 35.7, 4),
+        (0.18932837639866917, 0.009960748320195001, True, 36.0, 6),  # before issue 13: 9.23 mm, 35.7 s, 4
         (0.1884222782548777, 0.009569100308450568, True, 37.8, 7)]),
     "swarm10": (["experiment=dubins_swarm", "scenario.n_agents=10"], [
-        (0.17707709783803963, None, True, 36.0, 20), (0.19278030969123136, None, True, 31.8, 0)]),
+        (0.17707709783803963, None, True, 36.4, 22),  # before issue 13: 36.0 s, 20 fallbacks
+        (0.19278030969123136, None, True, 31.8, 0)]),
 }
 LANDING_V3 = {"times": (1.465, 2.715, 3.925), "impacts": (0.0318933156399518, 0.01886926001239072,
                                                           0.01935647469054685),

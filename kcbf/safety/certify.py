@@ -5,7 +5,8 @@ whatever options it was built with:
 
     The QP's input is applied (``info.fallback = False``) only when
       1. every true barrier at the MEASURED state is >= 0 (obstacles, other agents, the ground),
-      2. every robust barrier at k = 0 is >= 0 (the prediction of the present; its error radius is 0),
+      2. every robust barrier of the predicted backup is >= 0, at k = 0 (the prediction of the present; its
+         error radius is 0) and at every k of the horizon (the backup from here is certified safe),
       3. the prediction, its sensitivity and every error radius the rows use are finite, and
       4. the solver's input meets every constraint row a_i u >= b_i up to a tolerance RELATIVE to the row's
          own scale, a_i u - b_i >= -slack_tol (|a_i| . |u| + |b_i|) (`rows_met`; the input checked is the
@@ -17,6 +18,9 @@ Why relative: the rows are CBF conditions grad h Q g (u - pi) + alpha h >= 0, so
 accept an uncertified state scales with alpha |h|. An absolute tolerance (say 1e-6) lets a small alpha
 (1e-9) certify a state that is already in collision: the slack it would need, alpha |h|, is below the
 tolerance. Condition 1 closes that gap for the present; condition 4 for the rows of the predicted future.
+Why condition 2 over the whole horizon: with a robust barrier h < 0 at some k a CBF row can still be met by
+an input that pushes h up, but nothing then certifies that the backup recovers in time; only a certified
+backup trajectory is a certificate (in the seeded paper experiments no certified step ever had h < 0).
 
 What the options may be is checked at construction (`number`, `flag`, `slack_tolerance`): a wrong value
 raises ValueError naming the config key (``filter.slack_tol`` ...), never at the first call, never silently.
@@ -103,12 +107,15 @@ def rows_met(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
     return bool((lhs >= scale).all())
 
 
-def barrier_violation(h_now: float, h_robust_0: float) -> str:
-    """Conditions 1-2: "" when both barrier minima are >= 0, else the reason for the fallback (NaN fails)."""
-    if h_now >= 0 and h_robust_0 >= 0:
-        return ""
-    return (f"the measured state violates a barrier (true h = {h_now:.3g}, robust h at k = 0 = "
-            f"{h_robust_0:.3g}): it is already unsafe, nothing can be certified")
+def barrier_violation(h_now: float, h_k0: float, h_min: float = math.inf) -> str:
+    """Conditions 1-2: "" when the true barriers now (h_now), the robust barriers of the present (h_k0) and
+    of the whole predicted horizon (h_min) are all >= 0, else the reason for the fallback (NaN fails)."""
+    if not (h_now >= 0 and h_k0 >= 0):
+        return (f"the measured state violates a barrier (true h = {h_now:.3g}, robust h at k = 0 = "
+                f"{h_k0:.3g}): it is already unsafe, nothing can be certified")
+    if not h_min >= 0:
+        return f"backup trajectory not certified (robust barrier {h_min:.3g} < 0 within the horizon)"
+    return ""
 
 
 def bounded_nominal(u0: np.ndarray, lo: np.ndarray, hi: np.ndarray, reach: float) -> np.ndarray:

@@ -278,7 +278,7 @@ class RobustCBFFilter:
             b[rows] = bb[0]
         info.min_robust_h = min_h
         normalise_rows(G, b, self.row_floor)
-        reason = barrier_violation(h_now, h_k0)
+        reason = barrier_violation(h_now, h_k0, min_h)
         if reason:
             return self._fallback(u_b, info, reason, t0)
         res = self.qp.solve(G, b, u0)

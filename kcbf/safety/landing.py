@@ -459,13 +459,7 @@ class LandingCBFFilter:
         self._G[:n_r], self._b[:n_r] = rows["a_n"][a_i], rows["b_n"][a_i]
         self._G[n_r:], self._b[n_r:] = 0.0, -1.0
         info.min_robust_h = min_h
-        reason = barrier_violation(float(rows["h_now"][a_i]), float(rows["h_k0"][a_i]))
-        if reason:
-            return reason
-        if min_h < 0:  # the backup from here is not certified: a CBF row could still be met by pushing
-            # h back up, but nothing then certifies that the backup recovers in time
-            return f"backup trajectory not certified (robust barrier {min_h:.3g} < 0)"
-        return None
+        return barrier_violation(float(rows["h_now"][a_i]), float(rows["h_k0"][a_i]), min_h) or None
 
     def _present_barriers(self, p: np.ndarray, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The active agents' smallest barriers now (`kcbf.safety.certify`, conditions 1-2): the ground and

@@ -306,7 +306,7 @@ class DecentralisedCBFFilter:
                               extra={"neighbours": int(n_keep[i]), "pruned": int(N - 1 - n_keep[i]),
                                      "rows": int(n_pair[i]), "slots": 0})
             reason = self._reason(i, ok, in_region, far, keep, n_pair[i], cap) \
-                or barrier_violation(h_now[i], h_k0[i])
+                or barrier_violation(h_now[i], h_k0[i], min_h[i])
             if reason:
                 U[i] = self._fallback(U_b[i], info, reason)
             else:
