@@ -30,7 +30,7 @@ from kcbf._io import atomic_write
 from kcbf._validate import as_state_batch
 from kcbf.backup import BACKUPS, make_backup
 from kcbf.bounds.conformal import ConformalMargin
-from kcbf.bounds.error_bound import ErrorBound
+from kcbf.bounds.error_bound import ErrorBound, as_tensors
 from kcbf.dictionaries.base import Dictionary
 from kcbf.dictionaries.eigenfunction import EigenfunctionDictionary
 from kcbf.dictionaries.gated import GatedDictionary
@@ -167,7 +167,7 @@ class Controller:
             xs, Q = self._predict_torch(x)
         x_np = x.detach().cpu().numpy()
         e, info = self.bound.evaluate_np(x_np, xs.numpy(), self.certified_region_np(x_np))
-        return xs, Q, torch.from_numpy(e), _as_tensors(info)
+        return xs, Q, torch.from_numpy(e), as_tensors(info)
 
     def margins_np(self, x: np.ndarray) -> np.ndarray:
         """The calibrated margins (B, K+1, G) at x (B, n), read at the model's canonical state when it
@@ -212,11 +212,6 @@ class Controller:
 
     def save(self, path: str | os.PathLike) -> Path:
         return save_checkpoint(self.state(), path)
-
-
-def _as_tensors(info: dict) -> dict:
-    """The bound's info dict with its numpy arrays (nested dicts too) as tensors."""
-    return {k: _as_tensors(v) if isinstance(v, dict) else torch.from_numpy(np.asarray(v)) for k, v in info.items()}
 
 
 def save_checkpoint(payload: dict, path: str | os.PathLike) -> Path:

@@ -164,7 +164,7 @@ class ErrorBound:
         its index, in_region (B,), far_from_data (B,) mu > ood_distance.
         """
         e, info = self.evaluate_np(x.detach().numpy(), xs.detach().numpy(), self.region_fn(x).numpy())
-        return torch.from_numpy(e), {k: torch.from_numpy(np.asarray(v)) for k, v in info.items()}
+        return torch.from_numpy(e), as_tensors(info)
 
     def evaluate_np(self, x: np.ndarray, xs: np.ndarray, in_region: np.ndarray) -> tuple[np.ndarray, dict]:
         """numpy version of `evaluate` (the filter's per-step path); in_region (B,) bool.
@@ -278,6 +278,11 @@ class ErrorBound:
         if self.first_order is not None:
             out["first_order"] = {k: t(v) for k, v in self.first_order.items()}
         return out
+
+
+def as_tensors(info: dict) -> dict:
+    """The bound's info dict with its numpy arrays (nested dicts too, e.g. "parts") as tensors."""
+    return {k: as_tensors(v) if isinstance(v, dict) else torch.from_numpy(np.asarray(v)) for k, v in info.items()}
 
 
 def _norm(d: np.ndarray) -> np.ndarray:
