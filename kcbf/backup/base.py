@@ -18,7 +18,12 @@ class BackupPolicy(abc.ABC):
     flow, see `kcbf.bounds`), `certified_region` and `terminate` (early end of recorded trajectories).
     """
 
-    name: str
+    version: str = "0"  # bump whenever the policy changes, so old checkpoints are recognised
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "name" not in cls.__dict__:  # each class its own default label (stored in checkpoints)
+            cls.name = cls.__name__
 
     def __init__(self, system: ControlAffineSystem):
         self.system = system

@@ -9,28 +9,56 @@ import torch
 
 
 class ControlAffineSystem(abc.ABC):
-    """Contract for every system.
+    """Contract for every system, shipped or a user's: everything the pipeline reads is declared here, with
+    a default that is correct or loud.
 
     Attributes:
-        name: registry name, stored in checkpoints.
-        version: bumped whenever the dynamics change, so old checkpoints are recognised.
-        n, m: state and input dimensions.
-        state_names, input_names: labels for plots and metrics.
-        u_min, u_max: (m,) float64 input bounds (the set U of the paper).
-        position_coords: indices of the Cartesian position in x (used by barriers and bounds).
+        name: a label stored in checkpoints and printed in messages (default: the class name).
+        version: bump whenever the dynamics change, so old checkpoints are recognised (default "0").
+        n, m: state and input dimensions (required).
+        state_names, input_names: labels for plots and metrics (default x0.., u0..).
+        u_min, u_max: (m,) float64 input bounds (the set U of the paper); u_max is required.
+        position_coords: indices of the Cartesian position in x: what barriers constrain and what the error
+            bound bounds (default (): a system without one has no obstacle scenario).
         periodic_coords: {index: period} of coordinates the flow is periodic in (Phi(x + P e_j) =
-            Phi(x) + P e_j), e.g. a heading angle; the controller predicts from such a coordinate wrapped
-            towards its data (`kcbf.export.Controller`).
+            Phi(x) + P e_j), e.g. a heading angle. Generic dictionaries lift them as angles (cos, sin); the
+            controller predicts from such a coordinate wrapped towards its data (`kcbf.export.Controller`).
+        translation_coords: the coordinates the closed-loop flow is equivariant to under shifts
+            (Phi(x + d e_j) = Phi(x) + d e_j; positions of a robot whose dynamics and backup ignore where it
+            is). The error bound carries recorded futures along them instead of measuring a distance there
+            (`symmetry`); declaring none is correct but makes the bound much larger (default ()).
+        prediction_frames: {name: keyword arguments} of frames a model may predict in (e.g. the quadrotor's
+            "yaw" frame, `kcbf.koopman.frame`); default {}.
     """
 
-    name: str
-    version: str
+    version: str = "0"
     n: int
     m: int
-    state_names: tuple[str, ...]
-    input_names: tuple[str, ...]
-    position_coords: tuple[int, ...]
+    position_coords: tuple[int, ...] = ()
     periodic_coords: dict[int, float] = {}
+    translation_coords: tuple[int, ...] = ()
+    prediction_frames: dict[str, dict] = {}
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "name" not in cls.__dict__:  # each class its own default label
+            cls.name = cls.__name__
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return self.__dict__.get("_state_names") or tuple(f"x{i}" for i in range(self.n))
+
+    @state_names.setter
+    def state_names(self, names) -> None:
+        self.__dict__["_state_names"] = tuple(names)
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return self.__dict__.get("_input_names") or tuple(f"u{i}" for i in range(self.m))
+
+    @input_names.setter
+    def input_names(self, names) -> None:
+        self.__dict__["_input_names"] = tuple(names)
 
     @property
     def max_speed(self) -> float:
@@ -83,6 +111,51 @@ class ControlAffineSystem(abc.ABC):
         """Clamp inputs to [u_min, u_max]. (B, m) -> (B, m)."""
         return torch.maximum(torch.minimum(u, self.u_max), self.u_min)
 
+    def xdot_np(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """`xdot` in numpy: (B, n), (B, m) float64 -> (B, n)."""
+        with torch.no_grad():
+            return self.xdot(torch.from_numpy(x), torch.from_numpy(u)).numpy()
+
+    # ---- what the method side asks of a system ---------------------------------------------------------
+    symmetry_kinds: tuple[str, ...] = ("auto", "translation", "none")
+
+    def symmetry(self, kind: str = "auto"):
+        """The flow symmetry the error bound uses (`bound.symmetry`), on the position coordinates:
+
+        - "translation": shifts of `translation_coords` (they must be position coordinates); the other
+          position coordinates are bounded as they are;
+        - "none": no symmetry, distances measured in every coordinate (sound, larger);
+        - "auto" (the default): "translation" when the system declares translation coordinates, else "none".
+        Systems with more symmetry (the Dubins car's SE(2)) override this and extend `symmetry_kinds`.
+        """
+        from kcbf.systems.symmetry import PartialTranslationSymmetry, Symmetry, TranslationSymmetry
+
+        pos, tr = tuple(self.position_coords), tuple(self.translation_coords)
+        if kind == "auto":
+            kind = "translation" if tr else "none"
+        if not pos:
+            raise ValueError(f"bound.symmetry: system {self.name} declares no position_coords, the bound's "
+                             f"output; declare them in the system class")
+        periods = dict(self.periodic_coords)
+        if kind == "none":
+            return Symmetry(self.n, pos, periods)
+        if kind == "translation":
+            if not tr or not set(tr) <= set(pos):
+                raise ValueError(f"bound.symmetry=translation: system {self.name} declares "
+                                 f"translation_coords {list(tr)}; they must be non-empty position coordinates "
+                                 f"{list(pos)}")
+            if set(tr) == set(pos):
+                return TranslationSymmetry(self.n, pos, periods)
+            return PartialTranslationSymmetry(self.n, pos, tr, periods)
+        raise ValueError(f"bound.symmetry: unknown symmetry {kind!r} for {self.name}; known: "
+                         f"{', '.join(self.symmetry_kinds)}")
+
+    def handcrafted_dictionary(self, **kwargs):
+        """The hand-crafted lift of this system (`dictionary=handcrafted`), if it has one."""
+        raise ValueError(f"dictionary=handcrafted: system {self.name} has no hand-crafted dictionary; use "
+                         f"dictionary=monomial or dictionary=neural")
+
     def config(self) -> dict:
-        """Constructor keyword arguments (plain types), stored in checkpoints."""
+        """Constructor keyword arguments (plain types), stored in checkpoints so that `load_controller` can
+        rebuild the system; a system whose constructor takes arguments must return them."""
         return {}

@@ -49,6 +49,7 @@ class DubinsCar(ControlAffineSystem):
     input_names = ("a", "r")
     position_coords = (0, 1)
     periodic_coords = {3: 2 * math.pi}  # the heading theta
+    translation_coords = (0, 1)  # the backup flow ignores where the car is (and its heading: se2 below)
 
     def __init__(self, v_max: float = 0.15, a_max: float = 0.1, r_max: float = math.pi):
         for key, val in (("v_max", v_max), ("a_max", a_max), ("r_max", r_max)):
@@ -102,19 +103,26 @@ class DubinsCar(ControlAffineSystem):
         v = x[:, 2].clamp(-self.v_max, self.v_max)
         return torch.cat((x[:, :2], v[:, None], x[:, 3:]), dim=1)
 
-    def symmetry(self, kind: str = "se2"):
-        """Symmetries of the Dubins flow under any policy that ignores X, Y and theta (as the backup does):
-        'se2' (translations and rotations), 'translation' (X, Y only; theta periodic), 'none'."""
-        from kcbf.systems.symmetry import SE2Symmetry, Symmetry, TranslationSymmetry
+    symmetry_kinds = ("auto", "se2", "translation", "none")
 
-        two_pi = {3: 2 * math.pi}
-        if kind == "se2":
+    def symmetry(self, kind: str = "auto"):
+        """Symmetries of the Dubins flow under any policy that ignores X, Y and theta (as the backup does):
+        'se2' (translations and rotations; what 'auto' gives), 'translation' (X, Y only; theta periodic),
+        'none'."""
+        from kcbf.systems.symmetry import SE2Symmetry
+
+        if kind in ("auto", "se2"):
             return SE2Symmetry(4, (0, 1), heading=3)
-        if kind == "translation":
-            return TranslationSymmetry(4, (0, 1), two_pi)
-        if kind == "none":
-            return Symmetry(4, (0, 1), two_pi)
-        raise ValueError(f"bound.symmetry: unknown symmetry {kind!r} for dubins; known: se2, translation, none")
+        return super().symmetry(kind)
+
+    def handcrafted_dictionary(self, **kwargs):
+        """The paper's 21 functions (`kcbf.dictionaries.polytrig.dubins_dictionary`)."""
+        from kcbf.dictionaries.polytrig import dubins_dictionary
+
+        if kwargs:
+            raise ValueError(f"dictionary=handcrafted: the Dubins dictionary takes no options, got "
+                             f"{sorted(kwargs)}")
+        return dubins_dictionary()
 
     def config(self) -> dict:
         return {"v_max": self.v_max, "a_max": self.a_max, "r_max": self.r_max}

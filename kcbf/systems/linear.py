@@ -47,12 +47,7 @@ class _SmoothTestSystem(ControlAffineSystem):
     def u_max(self) -> torch.Tensor:
         return self._u_max
 
-    def symmetry(self, kind: str = "none"):
-        from kcbf.systems.symmetry import Symmetry
-
-        if kind == "none":
-            return Symmetry(self.n, self.position_coords, {})
-        raise ValueError(f"bound.symmetry: unknown symmetry {kind!r} for {self.name}; known: none")
+    symmetry_kinds = ("auto", "none")
 
 
 class LinearSystem(_SmoothTestSystem):

@@ -94,6 +94,8 @@ class Quadrotor(ControlAffineSystem):
                    "Omega1", "Omega2", "Omega3", "Omega4")
     input_names = ("V1", "V2", "V3", "V4")
     position_coords = (0, 1, 2)
+    translation_coords = (0, 1)  # horizontal shifts (the ground effect depends on z)
+    prediction_frames = {"yaw": {"position": (0, 1), "velocity": (6, 7), "yaw": 5}}  # kcbf.koopman.frame
 
     def __init__(self, mass: float = 2.424, gravity: float = 9.80665,
                  inertia: tuple[float, float, float] | list[float] = (0.026644, 0.029230, 0.046516),
@@ -295,15 +297,25 @@ class Quadrotor(ControlAffineSystem):
             x = fine + (fine - coarse) / 15.0
         return x
 
-    def symmetry(self, kind: str = "translation_xy"):
+    symmetry_kinds = ("auto", "translation_xy", "position_xy", "translation", "altitude", "none")
+
+    def handcrafted_dictionary(self, **kwargs):
+        """The paper's 47 functions, or 51 with the ground-effect terms (`variant`,
+        `kcbf.dictionaries.quadrotor.quadrotor_dictionary`)."""
+        from kcbf.dictionaries.quadrotor import quadrotor_dictionary
+
+        return quadrotor_dictionary(**kwargs)
+
+    def symmetry(self, kind: str = "auto"):
         """Symmetries of the backup flow usable by the error bound (kcbf/systems/symmetry.py classes):
 
         - 'translation_xy': TranslationSymmetry over (x, y); the bounded output is (x, y) and distances are
           measured in the other 14 coordinates. Correct with and without ground effect.
         - 'translation': translations in (x, y, z), output p = (x, y, z), distances in the other 13. Correct
           only WITHOUT ground effect (gamma depends on z); refused when `ground_effect` is on.
-        - 'position_xy': output p = (x, y, z), x and y carried by translation (z is invariant under it),
-          distances in the other 14 coordinates. Correct with and without ground effect (the landing bound).
+        - 'position_xy' (what 'auto' gives): output p = (x, y, z), x and y carried by translation (z is
+          invariant under it), distances in the other 14 coordinates. Correct with and without ground effect
+          (the landing bound).
         - 'altitude': no symmetry used, output z only, distances in all 16 coordinates (sound; the x, y
           distances are wasted because z's flow does not depend on x, y, but the existing classes cannot
           express "output invariant under translations it does not contain").
@@ -320,14 +332,14 @@ class Quadrotor(ControlAffineSystem):
                 raise ValueError("bound.symmetry: 'translation' (x, y, z) is not a symmetry of the quadrotor "
                                  "with ground effect (gamma depends on z); use translation_xy/altitude/none")
             return TranslationSymmetry(16, (0, 1, 2), {})
-        if kind == "position_xy":
+        if kind in ("auto", "position_xy"):
             return PartialTranslationSymmetry(16, (0, 1, 2), (0, 1), {})
         if kind == "altitude":
             return Symmetry(16, (2,), {})
         if kind == "none":
             return Symmetry(16, (0, 1, 2), {})
         raise ValueError(f"bound.symmetry: unknown symmetry {kind!r} for quadrotor; "
-                         f"known: translation_xy, position_xy, translation, altitude, none")
+                         f"known: {', '.join(self.symmetry_kinds)}")
 
     def config(self) -> dict:
         keys = ("mass", "gravity", "inertia", "prop_diagonal", "k_f", "k_t", "K_v", "motor_resistance",
