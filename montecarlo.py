@@ -7,10 +7,10 @@ writes episodes.jsonl, summary.json, summary.md and figures into the Hydra run f
 import hydra
 from omegaconf import DictConfig
 
-from kcbf.runner import run
+from kcbf.pipeline import run
 
 
-@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+@hydra.main(config_path="kcbf/conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     return run("montecarlo", cfg)
 

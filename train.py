@@ -6,10 +6,10 @@
 import hydra
 from omegaconf import DictConfig
 
-from kcbf.runner import run
+from kcbf.pipeline import run
 
 
-@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+@hydra.main(config_path="kcbf/conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     return run("train", cfg)
 

@@ -19,7 +19,7 @@ from common import machine, peak_rss_mb, stats, write
 
 from kcbf import pipeline, pipeline_landing
 from kcbf.config import load_config
-from kcbf.controllers.quadrotor import LandingPD
+from kcbf.legacy import LandingPD
 from kcbf.export import load_controller
 from kcbf.sim.landing import hover_starts
 from kcbf.systems.quadrotor_np import world_step_np

@@ -88,7 +88,11 @@ def positive(cfg: DictConfig, key: str, *, allow_none: bool = False,
 
 def points(cfg: DictConfig, key: str, dim: int) -> list[list[float]]:
     """The non-empty list of `dim`-vectors of finite numbers at dotted `key`."""
-    val = value(cfg, key)
+    return as_points(value(cfg, key), key, dim)
+
+
+def as_points(val, key: str, dim: int) -> list[list[float]]:
+    """`points` for a value at hand (a list of `dim`-lists), named `key` in errors."""
     is_list = OmegaConf.is_list(val) or isinstance(val, (list, tuple))
     require(is_list and len(val) > 0, key, f"must be a non-empty list of {dim}-vectors, got {val!r}")
     out = []

@@ -684,7 +684,7 @@ def _build_dictionary(entry: dict) -> Dictionary:
     return d.to(torch.float64)
 
 
-def load_controller(path: str | os.PathLike, system: str | None = None) -> Controller:
+def load_controller(path: str | os.PathLike, system: str | None = None, allow_imports: bool = False) -> Controller:
     """Rebuild a `Controller` from a checkpoint.
 
     The file is verified (`read_checkpoint`) and its content checked (`check_payload`) before anything is

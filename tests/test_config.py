@@ -1,4 +1,4 @@
-"""Every config option composes, and every group option builds its object."""
+"""Every config option composes, and every group option builds its object through its ``_target_``."""
 
 from __future__ import annotations
 
@@ -8,11 +8,13 @@ import pytest
 from _helpers import small_cfg
 from omegaconf import OmegaConf
 
-from kcbf import pipeline, pipeline_landing
+from kcbf import pipeline
 from kcbf.config import CONF_DIR
-from kcbf.safety.barriers import obstacles_from_list
+from kcbf.pipeline.plugins import target_of
+from kcbf.pipeline.scenarios import Scenario, make_scenario
 
 GROUPS = sorted(p.name for p in CONF_DIR.iterdir() if p.is_dir())
+PLUGIN_GROUPS = ("system", "backup", "dictionary", "filter", "scenario")
 
 
 def _options(group: str) -> list[str]:
@@ -24,14 +26,20 @@ def test_groups_present():
         assert g in GROUPS and _options(g), g
 
 
+@pytest.mark.parametrize("group", PLUGIN_GROUPS)
+def test_plugin_options_carry_a_target(group):
+    for option in _options(group):
+        node = OmegaConf.load(CONF_DIR / group / f"{option}.yaml")
+        if "defaults" in node and "_target_" not in node:  # extends another option of the group
+            continue
+        assert isinstance(target_of(node, group), type) or callable(target_of(node, group)), option
+
+
 # options that belong to another system than the default Dubins car are composed with their experiment
 PAIRED = {("system", "linear"): ["experiment=linear_oscillator"],
           ("system", "slow_manifold"): ["experiment=slow_manifold"]}
-# quadrotor options (issue 7) compose with the quadrotor's companion options until its experiment exists
-# (never with another option of their own group); a data option names the system option it is for in a
-# `system:` key
 _QUAD = {"system": "quadrotor", "backup": "hover_pd", "data": "quadrotor_box", "dictionary": "quadrotor47",
-         "bound.symmetry": "translation_xy", "horizon": "100"}
+         "bound.symmetry": "translation_xy", "horizon": "100", "scenario": "landing", "filter": "landing"}
 
 
 def _quad(group: str, **extra: str) -> list[str]:
@@ -41,13 +49,23 @@ def _quad(group: str, **extra: str) -> list[str]:
 PAIRED.update({("system", "quadrotor"): _quad("system"), ("backup", "hover_pd"): _quad("backup"),
                ("system", "quadrotor_ground_effect"): _quad("system", dictionary="quadrotor51"),
                ("dictionary", "quadrotor47"): _quad("dictionary"),
-               ("dictionary", "quadrotor51"): _quad("dictionary", system="quadrotor_ground_effect")})
-PAIRED[("scenario", "landing")] = ["experiment=quadrotor_landing"]
-PAIRED[("scenario", "quadrotor_swap")] = ["experiment=quadrotor_landing"]
+               ("dictionary", "quadrotor51"): _quad("dictionary", system="quadrotor_ground_effect"),
+               ("dictionary", "quadrotor47_gated"): _quad("dictionary"),
+               ("filter", "landing"): ["experiment=quadrotor_landing"],
+               ("filter", "swarm"): ["experiment=dubins_swarm"],
+               ("scenario", "landing"): ["experiment=quadrotor_landing"],
+               ("scenario", "quadrotor_swap"): ["experiment=quadrotor_landing"],
+               ("scenario", "swarm"): ["experiment=dubins_swarm"],
+               ("scenario", "obstacles"): ["scenario.start=[0,0,0.1,0]", "scenario.goal=[1,0]",
+                                           "scenario.duration=5", "scenario.legacy._target_="
+                                           "kcbf.legacy.GoToGoalAndReturn"]})
 for _o in _options("data"):
     _d = OmegaConf.load(CONF_DIR / "data" / f"{_o}.yaml")
-    if _d.get("system") is not None:  # recorded logs hold at most 100 samples: a shorter horizon
-        PAIRED[("data", _o)] = _quad("data", system=str(_d.system), **({"horizon": "50"} if _d.path else {}))
+    if _d.get("for_system") == "quadrotor":  # recorded logs hold at most 100 samples: a shorter horizon
+        PAIRED[("data", _o)] = _quad("data", **({"horizon": "50"} if _d.path else {}))
+    elif _d.get("for_system") in ("linear", "slow_manifold"):
+        PAIRED[("data", _o)] = [{"linear": "experiment=linear_oscillator",
+                                 "slow_manifold": "experiment=slow_manifold"}[_d.for_system]]
 
 
 @pytest.mark.parametrize("group,option", [(g, o) for g in GROUPS for o in _options(g)])
@@ -55,32 +73,22 @@ def test_every_option_composes_and_builds(group, option):
     cfg = small_cfg(f"{group}={option}", *PAIRED.get((group, option), []))
     system, backup = pipeline.make_world(cfg)
     pipeline.check_config(cfg)
-    if cfg.dictionary.name == "eigenfunction" and system.name == "dubins":
+    if cfg.dictionary._target_.endswith("eigenfunction") and system.name == "dubins":
         with pytest.raises(ValueError, match="not differentiable at its equilibrium"):
             pipeline.build_dictionary(cfg, system, backup)  # brake-and-turn is not smooth at v = 0
         return
     d = pipeline.build_dictionary(cfg, system, backup)
     assert d.n == system.n
     system.symmetry(str(cfg.bound.symmetry))
-    if pipeline_landing.is_landing(cfg):  # quadrotors landing: hovering starts, variants 1-3
-        import torch
-
-        from kcbf.controllers.quadrotor import LandingPD
-        from kcbf.sim.landing import hover_starts
-
-        starts = hover_starts(system, OmegaConf.to_container(cfg.scenario.starts))
-        assert starts.shape[1] == 16 and set(pipeline_landing._variants(cfg)) <= {1, 2, 3}
-        LandingPD(system, **OmegaConf.to_container(cfg.scenario.legacy)).policy(torch.from_numpy(starts))
+    if cfg.data.get("for_system") is not None:
+        assert cfg.data.for_system == system.name
+    if system.name not in ("dubins", "quadrotor"):  # the smooth test systems are train-only (no scenario)
         return
-    if system.name != "dubins":  # the smooth test systems are train-only (no filter scenario)
-        return
-    obstacles_from_list(list(cfg.scenario.obstacles))
-    if pipeline.is_swarm(cfg):  # multi-agent: starts and goals come from the swap layout
-        starts, goals, _ = pipeline.swarm_layout(cfg)
-        assert starts.shape == (int(cfg.scenario.n_agents), system.n) and goals.shape == (starts.shape[0], 2)
-    else:
-        assert len(cfg.scenario.start) == system.n
-    assert float(cfg.filter.alpha) > 0
+    scenario = make_scenario(cfg)
+    assert isinstance(scenario, Scenario)
+    scenario.check(system)
+    scenario.filter_class(cfg.filter)
+    assert scenario.variants()
 
 
 def test_experiments_set_the_paper_parameters():
@@ -89,6 +97,8 @@ def test_experiments_set_the_paper_parameters():
     c = small_cfg("experiment=dubins_robotarium")
     assert list(c.scenario.obstacles) == [[0.0, 0.0, 0.2]] and c.filter.alpha == 1.1
     assert Path(small_cfg("experiment=dubins_reference").data.path).name == "dubin_train_data.mat"
+    c = small_cfg("experiment=dubins_swarm")
+    assert c.filter.alpha == 1.1 and c.filter.pair_alpha == 1.1 and c.filter._target_.endswith("CBFFilter")
 
 
 def test_unknown_option_is_rejected():

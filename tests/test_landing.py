@@ -14,7 +14,7 @@ from _helpers import quad_starts
 from kcbf.backup.base import rollout
 from kcbf.backup.quadrotor import HoverPD
 from kcbf.bounds.conformal import ConformalMargin, calibrate_conformal, group_error
-from kcbf.controllers.quadrotor import LandingPD
+from kcbf.legacy import LandingPD
 from kcbf.koopman.edmd import cap_spectrum
 from kcbf.safety.landing import RADII, LandingCBFFilter, max_acceleration
 from kcbf.sim.landing import hover_starts, landing_metrics, run_landing_episode
@@ -373,7 +373,7 @@ def test_on_policy_landing_data(world):
         near_ground_share=0.5,
         jitter=0.0,
         progress=False,
-        run_time=1.5,
+        descent={"run_time": 1.5},
     )
     assert ds.x.shape == (40, 21, 16) and ds.meta["source"].startswith("simulated, on-policy")
     x0 = ds.x[:, 0]
@@ -515,7 +515,7 @@ def small_landing_bound(world):
 
     backup = HoverPD(world, land_altitude=0.041)
     data = collect_landing_data(
-        world, backup, 120, 16, 0.01, 1e-3, seed=5, n_runs=40, progress=False, run_time=2.0
+        world, backup, 120, 16, 0.01, 1e-3, seed=5, n_runs=40, progress=False, descent={"run_time": 2.0}
     )
     cfg = load_config(
         [
@@ -710,11 +710,11 @@ def test_legacy_with_one_target_per_agent(world):
 
 # ---------------------------------------------------------------------------------------- pipeline
 def test_landing_pipeline_end_to_end_small(tmp_path):
-    """train_landing -> controller.pt (bound with first-order terms and groups, conformal margins) ->
-    evaluate_landing for the three variants -> metrics.json, rollouts, Fig. 2; at a tiny size."""
+    """train -> controller.pt (bound with first-order terms and groups, conformal margins) -> evaluate for the
+    three variants -> metrics.json, rollouts, Fig. 2; at a tiny size, through the one training pipeline."""
     import json
 
-    from kcbf import pipeline_landing
+    from kcbf import pipeline
     from kcbf.config import load_config
     from kcbf.export import load_controller
 
@@ -725,17 +725,17 @@ def test_landing_pipeline_end_to_end_small(tmp_path):
         "horizon=20",
         "data.n_samples=31",
         "data.n_trajectories=160",
-        "data.n_runs=30",
-        "data.descent.run_time=1.5",
+        "data.collector.n_runs=30",
+        "data.collector.descent.run_time=1.5",
         "bound.max_anchors=800",
         "bound.first_order.anchors=60",
         "margin.calibration_scale=1.0",
-        "margin.descent_states=50",
+        "scenario.descent_states=50",
         "scenario.duration=0.3",
         "edmd.max_spectral_radius=null",
     ]
     cfg = load_config(ov)
-    m = pipeline_landing.train_landing(cfg, tmp_path / "train")
+    m = pipeline.train(cfg, tmp_path / "train")
     assert m["final_descent"]["n_states"] == 50 and 0 <= m["final_descent"]["sound_coverage_joint"] <= 1
     ctrl = load_controller(tmp_path / "train" / "controller.pt", system="quadrotor")
     assert (
@@ -744,24 +744,18 @@ def test_landing_pipeline_end_to_end_small(tmp_path):
         and ctrl.bound.first_order is not None
     )
     cfg = load_config([*ov, f"checkpoint={tmp_path / 'train' / 'controller.pt'}"])
-    out = pipeline_landing.evaluate_landing(cfg, tmp_path / "eval")
+    out = pipeline.evaluate(cfg, tmp_path / "eval")
     saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert (
         set(saved["variants"]) == {"1", "2", "3"} and saved["variants"]["3"]["certificate"] == "statistical"
     )
     assert saved["variants"]["2"]["certificate"] == "model"
     for v in ("1", "2", "3"):
-        q = out["variants"][v]["quadrotors"]
-        assert len(q) == 3 and all(
-            k in q[0]
-            for k in (
-                "landed",
-                "impact_speed_m_s",
-                "min_ground_barrier",
-                "min_pairwise_distance_m",
-                "intervention",
-            )
-        )
+        m = out["variants"][v]
+        for q in range(3):
+            keys = ("landed", "impact_speed_m_s", "min_ground_barrier", "min_pairwise_distance_m", "intervention")
+            assert all(f"q{q}_{k}" in m for k in keys)
+        assert "q3_landed" not in m
         assert (tmp_path / "eval" / f"rollout_{v}.npz").exists()
     assert (tmp_path / "eval" / "landing.png").stat().st_size > 10_000
 
@@ -801,11 +795,11 @@ def test_seeded_landing_bound_and_scenario_3(tmp_path):
     >= 0 until touchdown, under the statistical margins (metrics say so)."""
     import json
 
-    from kcbf import pipeline_landing
+    from kcbf import pipeline
     from kcbf.config import load_config
 
     cfg = load_config(["progress=false", "logger=none", "experiment=quadrotor_landing"])
-    m = pipeline_landing.train_landing(cfg, tmp_path / "train")
+    m = pipeline.train(cfg, tmp_path / "train")
     fd = m["final_descent"]
     print("\nfinal descent:", fd)
     assert fd["n_states"] >= 500 and fd["truly_safe"] >= 400
@@ -814,9 +808,9 @@ def test_seeded_landing_bound_and_scenario_3(tmp_path):
     assert fd["margin_certified_unsafe"] == 0
     cfg = load_config(["progress=false", "logger=none", "experiment=quadrotor_landing", "scenario.variant=3",
                        f"checkpoint={tmp_path / 'train' / 'controller.pt'}"])
-    pipeline_landing.evaluate_landing(cfg, tmp_path / "eval")
-    v3 = json.loads((tmp_path / "eval" / "metrics.json").read_text())["variants"]["3"]
-    print("scenario 3:", [(q["landing_time_s"], q["impact_speed_m_s"]) for q in v3["quadrotors"]])
+    pipeline.evaluate(cfg, tmp_path / "eval")
+    v3 = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    print("scenario 3:", [(v3[f"q{q}_landing_time_s"], v3[f"q{q}_impact_speed_m_s"]) for q in range(3)])
     assert v3["all_landed"] and v3["certificate"] == "statistical"
     assert v3["max_impact_speed_m_s"] <= 0.3 and v3["collisions"] == 0
     assert v3["min_pairwise_distance_m"] >= 0.15 and v3["min_ground_barrier"] >= 0.0

@@ -10,7 +10,7 @@ import pytest
 import scipy.io
 from _helpers import small_cfg, train_small
 
-from kcbf import load_controller, pipeline, pipeline_landing
+from kcbf import load_controller, pipeline
 from kcbf.config import load_config
 from kcbf.data import TrajectoryDataset
 
@@ -77,7 +77,7 @@ NAMED_LATE = [("scenario.n_agents=0", "scenario.n_agents"), ("scenario.radius=-0
               ("scenario.d_min=nan", "scenario.d_min")]
 
 
-@pytest.mark.parametrize("run,override,key", [("evaluate_swarm", *b) for b in SWARM_BAD]
+@pytest.mark.parametrize("run,override,key", [("evaluate", *b) for b in SWARM_BAD]
                          + [("monte_carlo", *b) for b in SWARM_BAD + NAMED_LATE])
 def test_swarm_scenario_values_name_the_key(trained, tmp_path, override, key, run):
     cfg = small_cfg("experiment=dubins_swarm", f"checkpoint={trained[0]}", "mc.episodes=1", override)
@@ -100,7 +100,7 @@ def test_landing_scenario_values_name_the_key_before_the_checkpoint_is_read(tmp_
                        f"checkpoint={missing}", override])
     run = tmp_path / "eval"
     with pytest.raises(ValueError, match=_key(key)):
-        pipeline_landing.evaluate_landing(cfg, run)
+        pipeline.evaluate(cfg, run)
     assert not run.exists()
 
 

@@ -378,7 +378,7 @@ def test_obstacle_swap_and_metrics(ckpt):
 
 def test_evaluate_swarm_trains_when_no_checkpoint_and_writes_outputs(tmp_path):
     cfg = small_cfg("experiment=dubins_swarm", "scenario.n_agents=3", "scenario.duration=4", "mc.episodes=1")
-    m = pipeline.evaluate_swarm(cfg, tmp_path)
+    m = pipeline.evaluate(cfg, tmp_path)
     assert (tmp_path / "train" / "controller.pt").exists() and m["checkpoint"].endswith("controller.pt")
     for f in ("metrics.json", "rollout.npz", "paths.png", "swap.gif"):
         assert (tmp_path / f).stat().st_size > 1000, f

@@ -15,14 +15,15 @@ import numpy as np
 import pytest
 from _helpers import REPO, small_cfg, train_small
 
-from kcbf import load_controller, pipeline, pipeline_landing
+from kcbf import load_controller, pipeline
 from kcbf._io import strict_json, write_json, write_jsonl
 from kcbf.config import load_config
 from kcbf.rundir import prepare_run_dir
 
 LANDING_TINY = ["progress=false", "logger=none", "experiment=quadrotor_landing", "horizon=10",
-                "data.n_samples=21", "data.n_trajectories=60", "data.n_runs=10", "data.descent.run_time=1.0",
-                "bound.max_anchors=200", "bound.first_order.anchors=20", "margin.descent_states=20",
+                "data.n_samples=21", "data.n_trajectories=60", "data.collector.n_runs=10",
+                "data.collector.descent.run_time=1.0",
+                "bound.max_anchors=200", "bound.first_order.anchors=20", "scenario.descent_states=20",
                 "scenario.duration=0.1", "edmd.max_spectral_radius=null", "scenario.variant=3"]
 
 
@@ -70,10 +71,10 @@ def runs(tmp_path_factory):
     pipeline.evaluate(small_cfg("experiment=dubins_obstacle", f"checkpoint={ckpt}", "scenario.duration=2"),
                       root / "eval_short")
     swarm = ("experiment=dubins_swarm", f"checkpoint={ckpt}", "scenario.n_agents=3", "scenario.duration=3")
-    pipeline.evaluate_swarm(small_cfg(*swarm), root / "swarm")
+    pipeline.evaluate(small_cfg(*swarm), root / "swarm")
     pipeline.monte_carlo(small_cfg(*swarm, "scenario.animation=false"), root / "mc", episodes=2)
-    pipeline_landing.train_landing(load_config(LANDING_TINY), root / "landing_train")
-    pipeline_landing.evaluate_landing(
+    pipeline.train(load_config(LANDING_TINY), root / "landing_train")
+    pipeline.evaluate(
         load_config([*LANDING_TINY, f"checkpoint={root / 'landing_train' / 'controller.pt'}"]),
         root / "landing_eval")
     return root
@@ -90,7 +91,7 @@ def test_run_outputs_are_strict_json_and_complete(runs):
     episodes = parsed["mc/episodes.jsonl"]
     assert len(episodes) == 2 and all(e["time_to_complete_s"] is None for e in episodes)
     assert parsed["mc/summary.json"]["time_to_complete_s"] == {}  # no episode completed
-    landing = parsed["landing_eval/metrics.json"]["variants"]["3"]
+    landing = parsed["landing_eval/metrics.json"]
     assert not landing["all_landed"] and landing["max_impact_speed_m_s"] is None
     # the other outputs: complete files, no temporary file left beside them
     assert not list(runs.rglob("*.tmp"))
@@ -113,15 +114,18 @@ class _Recorder:
     def add_figure(self, *args, **kwargs):
         pass
 
+    def add_text(self, *args, **kwargs):
+        pass
+
 
 def test_landing_tensorboard_skips_missing_values(runs, tmp_path):
     rec = _Recorder()
     cfg = load_config([*LANDING_TINY, f"checkpoint={runs / 'landing_train' / 'controller.pt'}"])
-    out = pipeline_landing.evaluate_landing(cfg, tmp_path, writer=rec)
-    assert math.isnan(out["variants"]["3"]["max_impact_speed_m_s"])  # nobody landed in 0.1 s
+    out = pipeline.evaluate(cfg, tmp_path, writer=rec)
+    assert math.isnan(out["max_impact_speed_m_s"])  # nobody landed in 0.1 s
     assert "landing/variant3/max_impact_speed_m_s" not in rec.scalars
     assert rec.scalars["landing/variant3/min_pairwise_distance_m"] == pytest.approx(
-        out["variants"]["3"]["min_pairwise_distance_m"], rel=1e-12)
+        out["min_pairwise_distance_m"], rel=1e-12)
 
 
 # ---- atomic writes ----------------------------------------------------------------------------------------
@@ -239,7 +243,7 @@ def test_eval_refuses_a_stale_nested_training_folder(tmp_path):
     (tmp_path / "train").mkdir()
     (tmp_path / "train" / "controller.pt").write_bytes(b"old")
     with pytest.raises(ValueError, match=r"already holds outputs .*train/"):
-        pipeline.evaluate_swarm(small_cfg("experiment=dubins_swarm", "scenario.n_agents=2"), tmp_path)
+        pipeline.evaluate(small_cfg("experiment=dubins_swarm", "scenario.n_agents=2"), tmp_path)
 
 
 def test_overwrite_never_deletes_the_checkpoint_it_reads(tmp_path):
@@ -261,7 +265,7 @@ def test_failed_training_leaves_no_dataset(tmp_path, monkeypatch):
     def fail(*args, **kwargs):
         raise RuntimeError("fit failed")
 
-    monkeypatch.setattr(pipeline, "fit_controller", fail)
+    monkeypatch.setattr("kcbf.pipeline.training.fit_controller", fail)
     with pytest.raises(RuntimeError, match="fit failed"):
         pipeline.train(small_cfg(), tmp_path)
     assert list(tmp_path.iterdir()) == []

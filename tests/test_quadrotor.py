@@ -16,7 +16,7 @@ from scipy.integrate import solve_ivp
 
 from kcbf.backup import HoverPD, make_backup
 from kcbf.backup.base import rollout
-from kcbf.controllers import LandingPD
+from kcbf.legacy import LandingPD
 from kcbf.data import collect_backup_data, load_mat_trajectories
 from kcbf.dictionaries import QuadrotorDictionary, make_dictionary, quadrotor_dictionary
 from kcbf.koopman import fit_edmd
@@ -541,7 +541,8 @@ def test_landing_pd_lands_fast(quad_ge):
     x = torch.zeros(1, 16, dtype=F64)
     x[0, :3] = torch.tensor([0.1299, -0.075, 1.0])
     x[0, 12:] = quad_ge.hover_speed
-    np.testing.assert_allclose(ctrl(x[0].numpy(), 0.0), ctrl.policy(x)[0].numpy(), rtol=0, atol=0)
+    np.testing.assert_allclose(ctrl(0.0, x[0].numpy()), ctrl.policy(x)[0].numpy(), rtol=0, atol=0)
+    np.testing.assert_allclose(ctrl(0.0, x.numpy()), ctrl.policy(x).numpy(), rtol=0, atol=0)  # (N, 16) too
     with torch.no_grad():
         for _ in range(400):  # control every 5 ms, inner step 1 ms
             u = ctrl.policy(x)

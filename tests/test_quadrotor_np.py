@@ -23,7 +23,7 @@ from kcbf.systems import DubinsCar, Quadrotor
 from kcbf.systems.quadrotor_np import ground_effect_gain_np, rates_and_tangent_np, rates_np, world_step_np
 
 TS, TS_INNER = 0.01, 1e-3
-_BOX_YAML = Path(__file__).resolve().parents[1] / "conf" / "data" / "quadrotor_box.yaml"
+_BOX_YAML = Path(__file__).resolve().parents[1] / "kcbf" / "conf" / "data" / "quadrotor_box.yaml"
 _BOX = yaml.safe_load(_BOX_YAML.read_text())
 BOX_LO, BOX_HI = np.array(_BOX["omega_lo"], dtype=np.float64), np.array(_BOX["omega_hi"], dtype=np.float64)
 

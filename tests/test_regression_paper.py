@@ -101,7 +101,7 @@ def test_demo_scenarios_are_reproduced(demo_ckpt, tmp_path, experiment):
 def test_swarm_swaps_are_reproduced(demo_ckpt, tmp_path, experiment):
     ckpt, _ = demo_ckpt
     cfg = _cfg(f"experiment={experiment}", f"checkpoint={ckpt}", "scenario.animation=false")
-    m = pipeline.evaluate_swarm(cfg, tmp_path)
+    m = pipeline.evaluate(cfg, tmp_path)
     for key, want in SWARMS[experiment].items():
         tol = STEP if key.startswith("time_") else DIST if isinstance(want, float) else 0
         tol = 2 if key == "fallback_steps" else tol
@@ -127,16 +127,12 @@ def test_monte_carlo_episodes_are_reproduced(demo_ckpt, tmp_path, name):
 @pytest.mark.slow
 def test_landing_scenario_3_is_reproduced(tmp_path):
     """~4 min: the landing controller's training and scenario 3 (paper V.C, Fig. 2)."""
-    from kcbf import pipeline_landing
-
-    pipeline_landing.train_landing(_cfg("experiment=quadrotor_landing"), tmp_path / "train")
-    out = pipeline_landing.evaluate_landing(_cfg("experiment=quadrotor_landing", "scenario.variant=3",
-                                                 f"checkpoint={tmp_path / 'train' / 'controller.pt'}"),
-                                            tmp_path / "eval")
-    v3 = out["variants"]["3"]
-    assert v3["all_landed"] and v3["collisions"] == 0
-    for q, t, v in zip(v3["quadrotors"], LANDING_V3["times"], LANDING_V3["impacts"], strict=True):
-        _close(q["landing_time_s"], t, 0.005 + 1e-9, "landing_time_s")
-        _close(q["impact_speed_m_s"], v, 1e-4, "impact_speed_m_s")
+    pipeline.train(_cfg("experiment=quadrotor_landing"), tmp_path / "train")
+    v3 = pipeline.evaluate(_cfg("experiment=quadrotor_landing", "scenario.variant=3",
+                                f"checkpoint={tmp_path / 'train' / 'controller.pt'}"), tmp_path / "eval")
+    assert v3["variant"] == 3 and v3["all_landed"] and v3["collisions"] == 0
+    for q, (t, v) in enumerate(zip(LANDING_V3["times"], LANDING_V3["impacts"], strict=True)):
+        _close(v3[f"q{q}_landing_time_s"], t, 0.005 + 1e-9, "landing_time_s")
+        _close(v3[f"q{q}_impact_speed_m_s"], v, 1e-4, "impact_speed_m_s")
     _close(v3["min_pairwise_distance_m"], LANDING_V3["min_pairwise_distance_m"], DIST, "min_pair_distance")
     _close(v3["min_ground_barrier"], LANDING_V3["min_ground_barrier"], DIST, "min_ground_barrier")

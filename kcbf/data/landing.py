@@ -128,13 +128,14 @@ def collect_landing_data(
     near_ground_z: float = 0.25,
     jitter: float = 0.02,
     progress: bool = True,
-    **descent,
+    descent: dict | None = None,
 ) -> TrajectoryDataset:
-    """On-policy backup data (module docstring). `descent` goes to `simulate_descents`."""
+    """On-policy backup data (module docstring); `descent` holds the keyword arguments of `simulate_descents`
+    (xy, z_range, descent_speed, blend, run_time, record_every, floor, input_noise, noise_hold)."""
     if n_trajectories < 2:
         raise ValueError(f"data.n_trajectories: must be >= 2, got {n_trajectories}")
     rng = np.random.default_rng(seed)
-    pool = simulate_descents(system, backup, n_runs, rng, progress=progress, **descent)
+    pool = simulate_descents(system, backup, n_runs, rng, progress=progress, **(descent or {}))
     low = np.flatnonzero(pool[:, 2] < near_ground_z)
     high = np.flatnonzero(pool[:, 2] >= near_ground_z)
     n_low = min(low.size, int(round(near_ground_share * n_trajectories)))

@@ -15,12 +15,12 @@ from kcbf.safety.barriers import CircleObstacle
 from kcbf.sim.closed_loop import Rollout
 
 
-def episode_metrics(roll: Rollout, obstacles: list[CircleObstacle], legacy=None, position=(0, 1)) -> dict:
-    """Flat dict of scalars for one single-agent episode.
-
-    `time_to_goal_s` / `time_to_return_s` are NaN (null in metrics.json) when the goal was not reached / the
-    robot did not return within the episode; `goal_reached` / `returned` say which.
-    """
+def episode_metrics(roll: Rollout, obstacles: list[CircleObstacle], goal=None, start=None, tol: float = 0.05,
+                    return_to_start: bool = False, position=(0, 1)) -> dict:
+    """Flat dict of scalars for one single-agent episode, from the true states. With a `goal` (2,): whether
+    and when the position came closer than `tol` to it at a control instant (``time_to_goal_s`` is NaN when
+    it never did: null in metrics.json); with `return_to_start` and the `start` position, likewise for the
+    way back after the goal."""
     p = roll.x_fine[:, 0, list(position)]
     out: dict = {"n_steps": int(roll.u.shape[0]), "duration_s": float(roll.t[-1])}
     if obstacles:
@@ -30,11 +30,16 @@ def episode_metrics(roll: Rollout, obstacles: list[CircleObstacle], legacy=None,
         out["min_obstacle_distance_m"] = float(dist.min())
         out["violation_samples"] = int((h < 0).any(axis=1).sum())
         out["collisions"] = int(_count_entries(h.min(axis=1) < 0))
-    if legacy is not None:
-        out["goal_reached"] = legacy.reached_goal_at is not None
-        out["time_to_goal_s"] = float(legacy.reached_goal_at) if legacy.reached_goal_at is not None else float("nan")
-        out["returned"] = legacy.returned_at is not None
-        out["time_to_return_s"] = float(legacy.returned_at) if legacy.returned_at is not None else float("nan")
+    if goal is not None:
+        pc = roll.x[:-1, 0, list(position)]  # the states the legacy controller saw, one per control step
+        reached = _first_within(pc, goal, tol)
+        out["goal_reached"] = reached is not None
+        out["time_to_goal_s"] = float(roll.t[reached]) if reached is not None else float("nan")
+        if return_to_start and start is not None:
+            back = None if reached is None else _first_within(pc[reached + 1:], start, tol)
+            back = None if back is None else reached + 1 + back
+            out["returned"] = back is not None
+            out["time_to_return_s"] = float(roll.t[back]) if back is not None else float("nan")
     du = np.linalg.norm(roll.u[:, 0] - roll.u_nominal[:, 0], axis=1)
     out["mean_intervention"] = float(du.mean())
     out["max_intervention"] = float(du.max())
@@ -55,6 +60,13 @@ def episode_metrics(roll: Rollout, obstacles: list[CircleObstacle], legacy=None,
         out["bound_K_median_m"] = float(np.median(b))
         out["bound_K_max_m"] = float(b.max())
     return out
+
+
+def _first_within(p: np.ndarray, target, tol: float) -> int | None:
+    """Index of the first position of p (T, 2) closer than tol to target (2,), or None."""
+    d = np.hypot(*(p - np.asarray(target, dtype=np.float64)[:2]).T)
+    hit = np.flatnonzero(d < tol)
+    return int(hit[0]) if hit.size else None
 
 
 def _count_entries(mask: np.ndarray) -> int:

@@ -187,6 +187,8 @@ class RobustCBFFilter:
             (e.g. a stalled process) is not used: the backup is applied instead.
     """
 
+    kind = "robust"  # what a scenario asks for (filter=...)
+
     def __init__(self, controller, obstacles: list[CircleObstacle], alpha: float = 1.0,
                  sample_margin: float | str = "auto", slack_cost: float = 1e6, slack_tol: float = 1e-6,
                  robust: bool = True, ood: str = "warn", backend: str = "active_set", terminal: bool = True,

@@ -227,6 +227,8 @@ class LandingCBFFilter:
     `last_timing` (predict, qp, total seconds).
     """
 
+    kind = "landing"  # what a scenario asks for (filter=...)
+
     def __init__(
         self,
         predictor,

@@ -107,7 +107,8 @@ class DecentralisedCBFFilter:
         controller: a `kcbf.Controller` (model, bound, system, backup), shared by all agents.
         n_agents: N (>= 1), fixed at construction.
         obstacles: list of `CircleObstacle` for every agent (may be empty).
-        alpha: class-K gain (linear).
+        alpha: class-K gain (linear) of the obstacle and terminal rows.
+        pair_alpha: class-K gain of the robot-robot rows (None: alpha).
         d_min: robot-to-robot distance that must be kept (centre to centre; 0.16 m = 0.08 m per robot).
         max_neighbours: the largest QP holds max_neighbours (K+1) pair rows; None = N - 1 (never exceeded).
         prune: leave out neighbours that provably cannot matter (module docstring); False keeps all.
@@ -123,14 +124,18 @@ class DecentralisedCBFFilter:
     arrays), `last_timing` (seconds: predict, assemble, qp, total, all agents together).
     """
 
+    kind = "swarm"
+
     def __init__(self, controller, n_agents: int, obstacles: list[CircleObstacle] = (), alpha: float = 1.0,
-                 d_min: float = 0.16, max_neighbours: int | None = None, prune: bool = True,
+                 pair_alpha: float | None = None, d_min: float = 0.16, max_neighbours: int | None = None, prune: bool = True,
                  travel_bound: float | str = "auto", sample_margin: float | str = "auto",
                  slack_cost: float = 1e6, slack_tol: float = 1e-6, robust: bool = True, ood: str = "warn",
                  backend: str = "active_set", terminal: bool = True, deadline: float | None = None,
                  drop_redundant: bool = True):
         N = number("scenario.n_agents", n_agents, low=1, integer=True)
         self.alpha, self.ood = check_filter_args(alpha, ood)
+        self.pair_alpha = self.alpha if pair_alpha is None else number("filter.pair_alpha", pair_alpha, low=0.0,
+                                                                         low_open=True)
         slack_cost, self.slack_tol, backend, deadline = qp_options(slack_cost, slack_tol, backend, deadline)
         self.d_min = number("scenario.d_min", d_min, low=0.0, low_open=True)
         check_planar_controller(controller, "filter=swarm")
@@ -270,7 +275,7 @@ class DecentralisedCBFFilter:
             nb_valid = np.take_along_axis(keep, order, axis=1)  # (N, c)
             d = np.take_along_axis(d_all, order[:, :, None, None], axis=1)  # (N, c, K+1, p)
             Rs = np.take_along_axis(R_all, order[:, :, None], axis=1)
-            a, bb, h = distance_barrier_rows(d, Bm[:, None], Rs, U_b[:, None, None], self.alpha)
+            a, bb, h = distance_barrier_rows(d, Bm[:, None], Rs, U_b[:, None, None], self.pair_alpha)
             need = np.broadcast_to(nb_valid[:, :, None], bb.shape)
             if self.drop_redundant:
                 need = need & ~box_redundant(a, bb, self._u_min, self._u_max)

@@ -47,7 +47,8 @@ def run_episode(system, x0: np.ndarray, legacy, filt=None, duration: float = 10.
     inner steps `ts` with the exact system step.
 
     Args:
-        x0: (n,) initial state. legacy: callable (x, t) -> u0. filt: a `RobustCBFFilter` or None.
+        x0: (n,) initial state. legacy: callable (t, x) -> u0 (`kcbf.legacy`). filt: a `RobustCBFFilter` or
+            None.
     """
     x0 = np.asarray(x0, dtype=np.float64)
     if x0.shape != (system.n,):
@@ -61,7 +62,7 @@ def run_episode(system, x0: np.ndarray, legacy, filt=None, duration: float = 10.
     x = x0
     for i in tqdm(range(n_steps), desc="closed loop", disable=not progress, unit="step"):
         t = i * dt
-        u0 = np.asarray(legacy(x, t), dtype=np.float64)
+        u0 = np.asarray(legacy(t, x), dtype=np.float64)
         if filt is not None:
             u, info = filt(x, u0)
             fb.append(info.fallback)

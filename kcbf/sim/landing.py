@@ -14,7 +14,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
 __all__ = ["LandingRollout", "hover_starts", "run_landing_episode", "landing_metrics"]
@@ -75,7 +74,7 @@ def run_landing_episode(
 
     Args:
         world: the world `Quadrotor` (ground effect as configured).
-        legacy: `LandingPD` (its batched `policy`).
+        legacy: a controller of all agents, legacy(t, X (N, n)) -> U0 (N, m) (`kcbf.legacy.LandingPD`).
         starts: (N, 16) initial states.
         filt: `LandingCBFFilter` or None (legacy alone).
         dt: control period (s); the input is held over it.
@@ -96,8 +95,7 @@ def run_landing_episode(
     bar = tqdm(total=n_steps, desc="landing", disable=not progress, leave=False)
     for step in range(n_steps):
         active = ~landed
-        with torch.no_grad():
-            U0 = legacy.policy(torch.from_numpy(X)).numpy()
+        U0 = legacy(step * dt, X)
         fb = np.zeros(N, dtype=bool)
         if filt is not None:
             t0 = time.perf_counter()

@@ -10,8 +10,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from kcbf.legacy.dubins import GoToGoalAndReturn
 from kcbf.sim.closed_loop import Rollout, control_grid
-from kcbf.sim.legacy import GoToGoalAndReturn
 
 __all__ = ["SwarmRollout", "swap_layout", "make_swap_legacies", "run_swarm_episode"]
 
@@ -81,9 +81,8 @@ def swap_layout(n_agents: int, radius: float, center=(0.0, 0.0), angle0: float =
 def make_swap_legacies(system, starts: np.ndarray, goals: np.ndarray, return_to_start: bool = True,
                        **kw) -> list[GoToGoalAndReturn]:
     """One `GoToGoalAndReturn` per robot."""
-    u_min, u_max = system.u_min.numpy(), system.u_max.numpy()
     try:
-        return [GoToGoalAndReturn(s, g, system.max_speed, u_min, u_max, return_to_start=return_to_start, **kw)
+        return [GoToGoalAndReturn(g, system, s, return_to_start=return_to_start, **kw)
                 for s, g in zip(starts, goals, strict=True)]
     except TypeError as exc:  # an unknown key in scenario.legacy
         raise ValueError(f"scenario.legacy: {exc}") from exc
@@ -97,6 +96,8 @@ def run_swarm_episode(system, X0: np.ndarray, legacies: list, filt=None, duratio
     (a `DecentralisedCBFFilter`, or None for the unfiltered legacy controllers) maps all of them to applied
     inputs in one call, and the world advances all agents in inner steps `ts` with the exact batched step.
 
+    The episode ends when every legacy controller is done (phase 2) and no robot moved in the last period.
+
     Deadlock: a robot makes progress when its distance to its current target drops `progress_tol` below the
     best so far in that phase. When every robot that is not done has made no progress for `deadlock_time`
     seconds, a deadlock is declared (`rollout.deadlock_at`) and the episode ends (None: never).
@@ -107,7 +108,7 @@ def run_swarm_episode(system, X0: np.ndarray, legacies: list, filt=None, duratio
     single-agent `run_episode` does). `rollout.u` holds the input at the sample in both cases.
 
     Args:
-        X0: (N, n) initial states. legacies: N callables (x (n,), t) -> u0 (m,) with `phase` and `target`.
+        X0: (N, n) initial states. legacies: N callables (t, x (n,)) -> u0 (m,) with `phase` and `target`.
     """
     X0 = np.asarray(X0, dtype=np.float64)
     if X0.ndim != 2 or X0.shape[1] != system.n:
@@ -132,7 +133,7 @@ def run_swarm_episode(system, X0: np.ndarray, legacies: list, filt=None, duratio
     stopped, deadlock_at, stalled = "duration", None, np.zeros(N, dtype=bool)
     for it in tqdm(range(n_steps), desc="swarm", disable=not progress, unit="step"):
         t = it * dt
-        U0 = np.stack([np.asarray(lg(X[i], t), dtype=np.float64) for i, lg in enumerate(legacies)])
+        U0 = np.stack([np.asarray(lg(t, X[i]), dtype=np.float64) for i, lg in enumerate(legacies)])
         phases.append([lg.phase for lg in legacies])
         if filt is not None:
             U, inf = filt(X, U0)
@@ -174,7 +175,8 @@ def run_swarm_episode(system, X0: np.ndarray, legacies: list, filt=None, duratio
         t_next = (it + 1) * dt
         ph = np.array([lg.phase for lg in legacies])
         done = ph == 2
-        if stop_when_done and done.all() and np.all(np.abs(X[:, 2]) < 1e-6):
+        at_rest = np.abs(X[:, pos] - xs[-2][:, pos]).max() < 1e-7  # no robot moved 0.1 um in the period
+        if stop_when_done and done.all() and at_rest:
             stopped = "done"
             break
         # progress bookkeeping for deadlock detection

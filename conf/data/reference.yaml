@@ -1,9 +1,0 @@
-# The authors' own Dubins data (200 trajectories from v = v_max, 16 samples each)
-path: ../shared/reference-data/koopman-cbf/dubin_train_data.mat
-n_trajectories: 200
-n_samples: 16
-Ts: 0.1
-ts: 0.02
-omega_lo: [-1.6, -1.0, 0.15, 0.0]
-omega_hi: [1.6, 1.0, 0.15, 6.283185307179586]
-val_fraction: 0.2

@@ -1,2 +1,0 @@
-# The paper's hand-crafted dictionary for the configured system (Dubins: 21 functions)
-name: handcrafted

@@ -1,7 +1,0 @@
-# Authors' simulation (V.A): straight to a point and back, obstacle in the way
-name: obstacle_sim
-start: [0.0, 0.0, 0.15, 0.0]
-goal: [1.0, 0.0]
-obstacles: [[0.5, 0.0, 0.05]]
-duration: 10.0
-return_to_start: true

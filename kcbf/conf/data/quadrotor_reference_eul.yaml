@@ -1,0 +1,14 @@
+# The authors' older quadrotor data without ground effect (training_data_eul.mat; their 47-function model
+# was fitted on it): 250 trajectories of 57..100 samples (Ts = 0.01 s), z0 in [1, 3], each cut once
+# ||(v, omega)|| < 0.05. No trajectory has more than 100 samples: use horizon <= 99 (e.g. horizon=50).
+for_system: quadrotor   # the system this box is written for (its name); a run with another refuses it
+path: ../shared/reference-data/koopman-cbf/training_data_eul.mat
+n_trajectories: 250
+n_samples: 100
+Ts: 0.01
+ts: 1.0e-3
+omega_lo: [-1.0, -1.0, 1.0, -0.5235987755982988, -0.5235987755982988, -0.2617993877991494, -1.0, -1.0, -1.0,
+           -0.2617993877991494, -0.2617993877991494, -0.2617993877991494, 450.0, 450.0, 450.0, 450.0]
+omega_hi: [1.0, 1.0, 3.0, 0.5235987755982988, 0.5235987755982988, 0.2617993877991494, 1.0, 1.0, 1.0,
+           0.2617993877991494, 0.2617993877991494, 0.2617993877991494, 550.0, 550.0, 550.0, 550.0]
+val_fraction: 0.2

@@ -1,0 +1,15 @@
+# Decentralised robust CBF-QPs of landing quadrotors: ground and pair barriers (paper V.C; kcbf/safety/landing.py)
+_target_: kcbf.safety.landing.LandingCBFFilter
+alpha: 1.0            # class-K gain of the ground rows
+pair_alpha: null      # class-K gain of the pair rows (null: alpha)
+certificate: sound    # sound (error bound) | statistical (conformal margins, if trained) | none
+buffer: 0.01          # m, extra radius in the QP rows only
+drift: end            # drift term of the CBF condition: at k = K only (end) | every k (flow) | shift | none (eq. 15)
+torque_weight: 1.0    # QP cost collective^2 + w (roll^2 + pitch^2 + yaw^2) in the backup's input patterns
+pair_margin: auto     # auto: max_speed Ts / 2
+ground_margin: auto   # auto: a_max Ts^2 / 8
+slack_cost: 1.0e6
+slack_tol: 1.0e-6
+backend: active_set
+deadline: null
+drop_redundant: true

@@ -1,0 +1,10 @@
+# Robust Koopman CBF-QP of one robot (eq. 15 over error balls; kcbf/safety/filter.py), for scenario=obstacles
+_target_: kcbf.safety.filter.RobustCBFFilter
+alpha: 1.0            # class-K gain of the obstacle and terminal rows
+robust: true          # false: the non-robust QP (comparison only)
+sample_margin: auto   # auto: max speed * Ts / 2 (Assumption 1)
+slack_cost: 1.0e6
+slack_tol: 1.0e-6     # relative row tolerance of the certificate (kcbf/safety/certify.py), in [0, 1e-3]
+ood: warn             # warn | refuse
+backend: active_set   # active_set (exact dual active set; Clarabel when it needs the slack) | clarabel | cvxpy
+deadline: null        # seconds: a QP slower than this is not used (backup applied); null = no limit

@@ -1,0 +1,147 @@
+"""The dictionaries a config can name (``dictionary._target_``), built for the system at hand.
+
+Every factory is called ``factory(ctx, **options)`` with a `LiftContext` (the system, its backup, the training
+data, the bound's symmetry) and reads what it needs from the system's declared contract
+(`kcbf.systems.base.ControlAffineSystem`): angle coordinates are the system's `periodic_coords`, the
+coordinates a flow is equivariant to are its `translation_coords` and the bound's symmetry. Nothing here
+asks which robot it serves; a system with a hand-crafted lift offers it through `handcrafted_dictionary`.
+
+A factory's ``fit`` attribute says how the pipeline fits the model on its lift (`kcbf.pipeline.fit`):
+"closed_form" (least squares), "gated" (one closed-form block per band) or "learned" (the trainer first).
+A user's factory without the attribute is fitted in closed form.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from kcbf.dictionaries.base import Dictionary
+from kcbf.dictionaries.eigenfunction import make_eigenfunction_dictionary
+from kcbf.dictionaries.gated import GatedDictionary
+from kcbf.dictionaries.neural import NeuralDictionary
+from kcbf.dictionaries.polytrig import monomial_dictionary
+
+
+@dataclass
+class LiftContext:
+    """What a dictionary factory may use: system and backup objects, the training data (None in a dry build
+    that only checks the options), the bound's symmetry (`Symmetry`), the sampling period Ts and inner step
+    ts of the data, and the run's seed."""
+
+    system: object
+    backup: object
+    data: object | None
+    symmetry: object
+    Ts: float
+    ts: float
+    seed: int = 0
+
+    def box(self) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
+        """The box of the training states (lo, hi) (n,) each, or (None, None) without data."""
+        if self.data is None:
+            return None, None
+        states = np.concatenate([self.data.x[i, :L] for i, L in enumerate(self.data.lengths)])
+        return states.min(0), states.max(0)
+
+
+def _angles(ctx: LiftContext, value, key: str, allowed: set[int] | None = None) -> list[int]:
+    """`dictionary.angle_coords`: "auto" (the system's periodic coordinates of period 2 pi) or a list, each of
+    which the system declares periodic (or `allowed` adds, e.g. an SE(2) heading)."""
+    periodic = {int(j): float(P) for j, P in dict(ctx.system.periodic_coords).items()}
+    ok = set(periodic) | (allowed or set())
+    if value == "auto":
+        out = sorted(ok)
+    else:
+        out = [int(j) for j in value]
+        bad = [j for j in out if j not in ok]
+        if bad:
+            raise ValueError(f"{key}: {bad} are not angle coordinates of system {ctx.system.name} (its "
+                             f"periodic_coords: {sorted(periodic) or 'none'}); declare them in the system or "
+                             f"leave {key}=auto")
+    off = [j for j in out if j in periodic and not math.isclose(periodic[j], 2 * math.pi, rel_tol=1e-12)]
+    if off:
+        raise ValueError(f"{key}: coordinates {off} have periods {[periodic[j] for j in off]}; this dictionary "
+                         f"lifts angles of period 2 pi (cos x, sin x) only")
+    return out
+
+
+def handcrafted(ctx: LiftContext, **options) -> Dictionary:
+    """The system's own hand-crafted lift (`system.handcrafted_dictionary(**options)`)."""
+    return ctx.system.handcrafted_dictionary(**options)
+
+
+def monomial(ctx: LiftContext, degree: int = 3, poly_coords="auto", angle_coords="auto",
+             trig_degree: int | None = None) -> Dictionary:
+    """[1, x, monomials up to `degree`, cos/sin of the angle coordinates times monomials up to `trig_degree`]
+    (`kcbf.dictionaries.polytrig.monomial_dictionary`). poly_coords "auto": the coordinates that are neither
+    angles nor translation coordinates of the system (positions of a translation-invariant flow enter
+    linearly); angle_coords "auto": the system's periodic coordinates."""
+    n = ctx.system.n
+    angles = _angles(ctx, angle_coords, "dictionary.angle_coords")
+    if poly_coords == "auto":
+        skip = set(angles) | {int(j) for j in ctx.system.translation_coords}
+        poly_coords = [j for j in range(n) if j not in skip]
+    return monomial_dictionary(n, degree=int(degree), angle_coords=angles, poly_coords=list(poly_coords),
+                               trig_degree=trig_degree)
+
+
+def neural(ctx: LiftContext, width: int = 32, depth: int = 2, features: int = 24, activation: str = "tanh",
+           input_coords="auto", angle_coords="auto") -> Dictionary:
+    """phi(x) = [1, x, N(s(x))] (`kcbf.dictionaries.neural.NeuralDictionary`), normalised on the data box.
+    input_coords "auto": the coordinates the backup flow is not invariant to under the bound's symmetry (plus
+    an SE(2) heading, which rotates the output); angle_coords "auto": those of them that are angles."""
+    sym = ctx.symmetry
+    heading = getattr(sym, "heading", None)
+    extra = {int(heading)} if heading is not None else set()
+    if input_coords == "auto":
+        input_coords = sorted(set(sym.distance_coords) | extra)
+    input_coords = [int(j) for j in input_coords]
+    if angle_coords == "auto":
+        angles = [j for j in _angles(ctx, "auto", "dictionary.angle_coords", extra) if j in input_coords]
+    else:
+        angles = _angles(ctx, angle_coords, "dictionary.angle_coords", extra)
+    for key, val in (("width", width), ("depth", depth), ("features", features)):
+        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
+            raise ValueError(f"dictionary.{key}: must be an integer >= 1, got {val!r}")
+    lo, hi = ctx.box()
+    return NeuralDictionary(ctx.system.n, width=width, depth=depth, features=features, activation=activation,
+                            lo=lo, hi=hi, input_coords=input_coords, angle_coords=angles, seed=ctx.seed)
+
+
+def eigenfunction(ctx: LiftContext, degree: int = 2, width: int = 32, depth: int = 2,
+                  activation: str = "tanh") -> Dictionary:
+    """Eigenfunctions of the linearised backup loop composed with a learned diffeomorphism
+    (`kcbf.dictionaries.eigenfunction`); refuses a backup loop without a hyperbolic equilibrium."""
+    for key, val in (("degree", degree), ("width", width), ("depth", depth)):
+        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
+            raise ValueError(f"dictionary.{key}: must be an integer >= 1, got {val!r}")
+    lo, hi = ctx.box()
+    return make_eigenfunction_dictionary(ctx.system, ctx.backup, Ts=ctx.Ts, ts=ctx.ts, degree=degree, width=width,
+                                         depth=depth, activation=activation, lo=lo, hi=hi, seed=ctx.seed)
+
+
+def gated(ctx: LiftContext, base: dict, coord: int, edges, width: float, fit_bands=None) -> Dictionary:
+    """One block of the closed-form dictionary `base` (a dictionary config with its own ``_target_``) per band
+    of coordinate `coord` (`kcbf.dictionaries.gated`), each fitted on the samples of `fit_bands` (one
+    [lo, hi] per block, null = unbounded)."""
+    from kcbf.pipeline.plugins import build, target_of
+
+    if getattr(target_of(base, "dictionary.base"), "fit", "closed_form") != "closed_form":
+        raise ValueError("dictionary.base: the blocks of a gated dictionary are fitted in closed form; name a "
+                         "closed-form dictionary (handcrafted, monomial)")
+    if fit_bands is None:
+        raise ValueError("dictionary.fit_bands: needs one [lo, hi] (null: unbounded) per block")
+    d = GatedDictionary(build(base, "dictionary.base", ctx), coord, edges, width)
+    bands = [tuple(b) for b in fit_bands]
+    if len(bands) != d.P:
+        raise ValueError(f"dictionary.fit_bands: need {d.P} bands (one [lo, hi] per block), got {len(bands)}")
+    d.fit_bands = bands
+    return d
+
+
+handcrafted.fit = monomial.fit = "closed_form"
+neural.fit = eigenfunction.fit = "learned"
+gated.fit = "gated"

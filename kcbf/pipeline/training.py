@@ -1,0 +1,107 @@
+"""The one training path, stages chosen by config:
+
+    system, backup (plug-ins) -> data (box / collector / recorded) -> fit (closed form / gated / learned)
+    -> prediction frame -> error bound (optional first-order term) -> optional statistical margins
+    -> controller.pt, dataset.npz, train_metrics.json
+
+The held-out check runs when ``data.val_fraction`` > 0; the configured scenario may add a check of its own
+(`Scenario.train_report`, e.g. the landing's final descent)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+
+from kcbf._io import write_json
+from kcbf.config_checks import flag
+from kcbf.pipeline.checks import check_config, check_split, check_trainer_config
+from kcbf.pipeline.common import config_text, data_inputs, prepare_run, scalars
+from kcbf.pipeline.data import check_data_config, get_data
+from kcbf.pipeline.fit import (
+    build_dictionary,
+    calibrate_margins,
+    fit_controller,
+    fit_kind,
+    learning_metrics,
+    validate_controller,
+)
+from kcbf.pipeline.world import make_world, world_specs
+
+log = logging.getLogger(__name__)
+
+
+def check_training(cfg: DictConfig):
+    """Every check a training run makes before any work (config, world, data box, dictionary options);
+    returns (system, backup)."""
+    check_config(cfg)
+    system, backup = make_world(cfg)
+    check_data_config(cfg, system)
+    learned = fit_kind(cfg) == "learned"
+    if learned:
+        check_trainer_config(cfg)
+    if cfg.data.path is None:
+        check_split(cfg, int(cfg.data.n_trajectories), learned)
+    if cfg.data.get("Ts") is not None:
+        build_dictionary(cfg, system, backup)  # a dry build: its options, and e.g. a backup loop without a
+        # hyperbolic equilibrium for eigenfunctions, fail now rather than after the data
+    return system, backup
+
+
+def _resumed_outputs(cfg: DictConfig) -> tuple[str, ...]:
+    """What a resumed training (trainer.resume=true, learned dictionaries) keeps of its folder."""
+    resume = fit_kind(cfg) == "learned" and flag(cfg, "trainer.resume")
+    return ("trainer", "tb") if resume else ()
+
+
+def train(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
+    """Collect or load data, fit the model, its bound and (with ``margin``) the conformal margins, write
+    `controller.pt`, then `dataset.npz` and `train_metrics.json` into `run_dir` (a failed run leaves no
+    dataset that claims to be the run's); return the metrics. The run folder must hold no outputs of an
+    earlier run (`overwrite=true` deletes them)."""
+    from kcbf.pipeline.scenarios import reporting_scenario
+
+    system, backup = check_training(cfg)
+    scenario = reporting_scenario(cfg)
+    if cfg.get("threads") is not None:
+        torch.set_num_threads(int(cfg.threads))
+    torch.manual_seed(int(cfg.seed))
+    run_dir = prepare_run(cfg, run_dir, data_inputs(cfg), keep=_resumed_outputs(cfg))
+    t0 = time.perf_counter()
+    data = get_data(cfg, system, backup)
+    if cfg.data.path is not None:
+        check_split(cfg, data.n_trajectories, fit_kind(cfg) == "learned", f"in data.path {cfg.data.path}")
+    vf = float(cfg.data.val_fraction)
+    train_data, val_data = data.split(1 - vf, seed=int(cfg.seed)) if vf > 0 else (data, None)
+    t_fit = time.perf_counter()
+    ctrl = fit_controller(cfg, system, backup, train_data, writer=writer, run_dir=run_dir,
+                          components=world_specs(cfg, system, backup))
+    metrics = {"train_trajectories": int(train_data.n_trajectories), "fit_time_s": time.perf_counter() - t0,
+               "anchors": int(ctrl.bound.anchors.shape[0])}
+    if cfg.get("margin") is not None:
+        t_m = time.perf_counter()
+        n_cal = max(2, round(float(cfg.margin.calibration_scale) * int(cfg.data.n_trajectories)))
+        cal = get_data(cfg, system, backup, seed=int(cfg.seed) + 7919, n_trajectories=n_cal)
+        ctrl.margin = calibrate_margins(cfg, ctrl, cal)
+        metrics.update({"calibration_trajectories": int(cal.n_trajectories),
+                        "time_margin_s": time.perf_counter() - t_m, "margin": ctrl.margin.summary()})
+    if val_data is not None:
+        metrics.update(validate_controller(ctrl, val_data))
+    metrics.update(learning_metrics(cfg, ctrl, train_data, t_fit))
+    metrics["gains_certified"] = ctrl.bound.gains_certified
+    ctrl.meta["train_metrics"] = dict(metrics)
+    ctrl.save(run_dir / "controller.pt")
+    report = scenario.train_report(ctrl, system, int(cfg.seed)) if scenario is not None else None
+    if report is not None:
+        metrics[scenario.report_name] = report
+    data.save(run_dir / "dataset.npz")
+    write_json(run_dir / "train_metrics.json", metrics)
+    if writer is not None:
+        writer.add_text("config", config_text(cfg))
+        for k, v in scalars(metrics).items():
+            writer.add_scalar(f"train/{k}", v)
+    log.info("controller written to %s", run_dir / "controller.pt")
+    return metrics
