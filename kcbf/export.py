@@ -1,13 +1,30 @@
 """The controller checkpoint: everything the online filter needs, self-describing and verifiable.
 
 File layout (`torch.save`, loaded with ``weights_only=True``, no pickled objects):
-    {"format": "kcbf-controller", "format_version": 1, "sha256": <hex of payload>, "payload": uint8 tensor}
-The payload is itself a `torch.save`d dict: config, system (name, version, config), backup, dictionary (spec
-and state_dict), A, C_x, C_x A^k, K, Ts, bound constants and the data-coverage index (the anchors); optionally
-calibrated conformal margins ("margin", a statistical alternative to the bound, named as such).
+    {"format": "kcbf-controller", "format_version": 2, "sha256": <hex of payload>, "payload": uint8 tensor}
+The payload is itself a `torch.save`d dict:
+    components  what was trained: {"system": S, "backup": B, "dictionary": {"class", "spec"}}
+    system      S = {"class", "name", "version", "config"}, rebuilt as ``cls(**config)``
+    backup      B = {"class", "name", "version", "config"}, rebuilt as ``cls(system, **config)``
+    dictionary  {"class", "spec", "state_dict"}, rebuilt as ``cls.from_spec(spec)``, then ``load_state_dict``
+    koopman     A, C_x, C_x A^k (k = 0..K), K, the prediction frame, spectral summaries
+    Ts, ts, bound (its constants and the data-coverage index: the anchors), margin (optional calibrated
+    conformal margins, a statistical alternative to the bound, named as such), cfg (the composed config the
+    controller was trained with), meta, kcbf_version.
+A class is recorded as its import path "package.module.QualName" (`kcbf._imports.class_path`, the form of
+Hydra's ``_target_``); the system and backup records are the ones under "components" (stored once).
+Version-1 files named their classes by registry name: they are read through `_V1_CLASSES`.
+
 `load_controller` checks the checksum (`read_checkpoint`), then what the payload means (`check_payload`),
 before it builds anything.
 Writes are atomic (temporary file + rename), so an interrupted save never destroys the previous file.
+
+Import safety: both layers are unpickled with ``weights_only=True`` (tensors and plain containers only): a
+file that holds pickled objects or code is refused, never run. Classes are stored as strings, and a load
+imports only kcbf's own modules unless the caller passes ``allow_imports=True``; then the modules the
+checkpoint names outside kcbf are imported (their code runs, and their classes' constructors and
+``from_spec``). Without it a system or backup from outside kcbf can be passed as an object instead, checked
+against the record; nothing else from the file is ever executed.
 """
 
 from __future__ import annotations
@@ -15,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import io
 import math
+import numbers
 import os
 import pickle
 import re
@@ -26,51 +44,41 @@ import numpy as np
 import torch
 
 from kcbf import __version__
+from kcbf._imports import class_path, import_class, is_class_path
 from kcbf._io import atomic_write
 from kcbf._validate import as_state_batch
-from kcbf.backup import BACKUPS, make_backup
+from kcbf.backup.base import BackupPolicy
 from kcbf.bounds.conformal import ConformalMargin
 from kcbf.bounds.error_bound import ErrorBound, as_tensors
 from kcbf.dictionaries.base import Dictionary
-from kcbf.dictionaries.eigenfunction import EigenfunctionDictionary
 from kcbf.dictionaries.gated import GatedDictionary
-from kcbf.dictionaries.neural import NeuralDictionary
-from kcbf.dictionaries.polytrig import PolyTrigDictionary
-from kcbf.dictionaries.quadrotor import QuadrotorDictionary
 from kcbf.koopman.frame import YawFrameModel
 from kcbf.koopman.model import KoopmanModel
-from kcbf.systems import SYSTEMS, make_system
+from kcbf.systems.base import ControlAffineSystem
 from kcbf.systems.symmetry import make_symmetry
 
 FORMAT = "kcbf-controller"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READS = (1, FORMAT_VERSION)  # format versions read_checkpoint accepts (1: registry names, upgraded on read)
 PERIODIC_RANGE = 1e5  # periods: the certified range |x_j| <= PERIODIC_RANGE P of a periodic coordinate
-DICTIONARY_TYPES = {"polytrig": PolyTrigDictionary.from_spec}
+_GATED = class_path(GatedDictionary)  # the one shipped dictionary that nests another (its "base")
+# format version 1: the registry names of systems, backups and dictionary types, and their classes
+_V1_CLASSES = {
+    "system": {"dubins": "kcbf.systems.dubins.DubinsCar", "linear": "kcbf.systems.linear.LinearSystem",
+               "slow_manifold": "kcbf.systems.linear.SlowManifold",
+               "quadrotor": "kcbf.systems.quadrotor.Quadrotor"},
+    "backup": {"brake_and_turn": "kcbf.backup.dubins.BrakeAndTurn",
+               "linear_feedback": "kcbf.backup.linear.LinearFeedback",
+               "hover_pd": "kcbf.backup.quadrotor.HoverPD"},
+    "dictionary": {"polytrig": "kcbf.dictionaries.polytrig.PolyTrigDictionary",
+                   "neural": "kcbf.dictionaries.neural.NeuralDictionary",
+                   "eigenfunction": "kcbf.dictionaries.eigenfunction.EigenfunctionDictionary",
+                   "quadrotor": "kcbf.dictionaries.quadrotor.QuadrotorDictionary", "gated": _GATED},
+}
 
 
 class CheckpointError(ValueError):
     """A controller checkpoint is missing, truncated, corrupted, or does not match what was asked for."""
-
-
-def register_dictionary_type(name: str, factory) -> None:
-    """Make `load_controller` able to rebuild dictionaries whose spec has ``type == name``."""
-    DICTIONARY_TYPES[name] = factory
-
-
-register_dictionary_type("neural", NeuralDictionary.from_spec)
-register_dictionary_type("eigenfunction", EigenfunctionDictionary.from_spec)
-register_dictionary_type(QuadrotorDictionary.TYPE, QuadrotorDictionary.from_spec)
-
-
-def _gated_from_spec(spec: dict) -> GatedDictionary:
-    base = spec["base"]
-    if base.get("type") not in DICTIONARY_TYPES:
-        raise CheckpointError(f"checkpoint: gated dictionary with unknown base type {base.get('type')!r}")
-    return GatedDictionary(DICTIONARY_TYPES[base["type"]](base), int(spec["coord"]), list(spec["edges"]),
-                           float(spec["width"]))
-
-
-register_dictionary_type(GatedDictionary.TYPE, _gated_from_spec)
 
 
 class Controller:
@@ -89,15 +97,39 @@ class Controller:
     Beyond it float64 cannot carry the state's own evolution (at |theta| = 1e13 rad one unit in the last
     place is 2e-3 rad, the size of a heading increment's rounding): the bound is +inf there, as outside
     the backup's certified region (`certified_region_np`), and a filter applies the backup.
+
+    Args:
+        system, backup: the task's system and backup policy (any `ControlAffineSystem` / `BackupPolicy`).
+        model: the Koopman model of the backup's closed loop; bound: its certified error bound.
+        Ts, ts: the sampling period of the model and the zero-order-hold inner step (s).
+        cfg: the composed config it was trained with (plain values), stored as it is.
+        meta: anything else worth recording (data provenance, fit summaries).
+        margin: optional calibrated conformal margins (statistical, not certified).
+        components: how the system and the backup were built, where the caller knows better than the objects
+            (the pipeline: the ``_target_`` and keyword arguments it instantiated them with):
+            ``{"system": {"class": "pkg.mod.MyRobot", "config": {...}}, "backup": {...}}``, every key
+            optional. "class" must name the object's own class (any import path of it; the class's own path
+            is stored); "config" replaces ``obj.config()`` as the constructor keyword arguments a checkpoint
+            rebuilds it with. Names and versions always come from the objects.
+
+    Attributes:
+        components: what a checkpoint records of the parts: {"system": {"class", "name", "version",
+            "config"}, "backup": {same}, "dictionary": {"class", "spec"}}, fixed at construction.
+
+    Raises:
+        ValueError: a component override that is not one, or a name, version or config a checkpoint cannot
+            store (configs hold plain Python values only: dict, list, tuple, str, int, float, bool, None).
     """
 
     def __init__(self, system, backup, model: KoopmanModel, bound: ErrorBound, Ts: float, ts: float,
-                 cfg: dict | None = None, meta: dict | None = None, margin: ConformalMargin | None = None):
+                 cfg: dict | None = None, meta: dict | None = None, margin: ConformalMargin | None = None,
+                 components: dict | None = None):
         self.system, self.backup, self.model, self.bound = system, backup, model, bound
         self.margin = margin  # optional calibrated (statistical, not certified) margins
         self.Ts, self.ts = float(Ts), float(ts)
         self.cfg = cfg or {}
         self.meta = meta or {}
+        self.components = _components(system, backup, model.dictionary, components or {})
         self._periodic = self._periodic_plan()
 
     @property
@@ -191,13 +223,14 @@ class Controller:
 
     # ---- persistence -----------------------------------------------------------------------------------
     def state(self) -> dict:
-        d = self.model.dictionary
+        """The checkpoint's payload (module docstring)."""
+        c = self.components
         return {
             "kcbf_version": __version__,
-            "system": {"name": self.system.name, "version": self.system.version,
-                       "config": self.system.config()},
-            "backup": {"name": self.backup.name, "config": self.backup.config()},
-            "dictionary": {"spec": d.spec(), "state_dict": d.state_dict()},
+            "components": c,
+            "system": c["system"],  # the same records: pickled once, read back as one object
+            "backup": c["backup"],
+            "dictionary": {**c["dictionary"], "state_dict": self.model.dictionary.state_dict()},
             "koopman": {"A": self.model.A, "C": self.model.C, "CA": self.model.CA, "K": self.model.K,
                         "spectral_radius": self.model.spectral_radius(),
                         "norm_A": float(torch.linalg.matrix_norm(self.model.A, ord=2)),
@@ -212,6 +245,62 @@ class Controller:
 
     def save(self, path: str | os.PathLike) -> Path:
         return save_checkpoint(self.state(), path)
+
+
+_COMPONENT_KEYS = ("class", "config")  # what `Controller(components=...)` may give for the system and backup
+_PLAIN = (str, int, float, bool, type(None))  # what a config may hold (besides dicts, lists and tuples)
+
+
+def _components(system, backup, dictionary: Dictionary, given: dict) -> dict:
+    """`Controller.components`: derived from the objects, with the class and config `given` in their place."""
+    if unknown := sorted(set(given) - {"system", "backup"}):
+        raise ValueError(f"Controller: components: unknown key(s) {unknown}; known: system, backup")
+    out = {}
+    for key, obj in (("system", system), ("backup", backup)):
+        spec = given.get(key) or {}
+        if unknown := sorted(set(spec) - set(_COMPONENT_KEYS)):
+            raise ValueError(f"Controller: components.{key}: unknown field(s) {unknown}; known: "
+                             f"{', '.join(_COMPONENT_KEYS)}")
+        path = class_path(type(obj))
+        if spec.get("class", path) != path:
+            try:
+                same = import_class(spec["class"]) is type(obj)
+            except ImportError as exc:
+                raise ValueError(f"Controller: components.{key}.class: {exc}") from exc
+            if not same:
+                raise ValueError(f"Controller: components.{key}.class: {spec['class']} is not the {key}'s "
+                                 f"class {path}")
+        record = {"class": path, "name": obj.name, "version": obj.version,
+                  "config": spec["config"] if "config" in spec else obj.config()}
+        for field in ("name", "version"):
+            if not isinstance(record[field], str):
+                raise ValueError(f"Controller: {key}.{field}: must be a string ({path}.{field}), got "
+                                 f"{record[field]!r}")
+        if not isinstance(record["config"], dict):
+            raise ValueError(f"Controller: {key}.config: must be a dict of constructor keyword arguments, "
+                             f"got {type(record['config']).__name__}")
+        _check_plain(record["config"], f"{key}.config")
+        out[key] = record
+    out["dictionary"] = {"class": class_path(type(dictionary)), "spec": dictionary.spec()}
+    return out
+
+
+def _check_plain(value, field: str) -> None:
+    """A config value a weights-only load can read back: plain Python values in dicts, lists and tuples."""
+    if isinstance(value, dict):
+        items = value.items()
+    elif isinstance(value, list | tuple):
+        items = enumerate(value)
+    elif type(value) in _PLAIN:
+        return
+    else:
+        raise ValueError(f"Controller: {field}: {class_path(type(value))} {value!r} is not a plain value "
+                         f"(dict, list, tuple, str, int, float, bool, None); a checkpoint loaded with "
+                         f"weights_only=True cannot hold it (numpy values: .tolist() or float())")
+    for k, v in items:
+        if type(k) not in _PLAIN:
+            raise ValueError(f"Controller: {field}: key {k!r} is not a plain value")
+        _check_plain(v, f"{field}[{k!r}]")
 
 
 def save_checkpoint(payload: dict, path: str | os.PathLike) -> Path:
@@ -246,10 +335,10 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
             raise CheckpointError(f"checkpoint {path}: missing key {key!r} (a {FORMAT} file has format, "
                                   "format_version, sha256 and payload)")
     ver = outer["format_version"]
-    if ver != FORMAT_VERSION:
+    if ver not in READS:
         raise CheckpointError(
             f"checkpoint {path}: format version {ver} is not supported by kcbf {__version__} "
-            f"(reads version {FORMAT_VERSION}); re-export it with a matching kcbf")
+            f"(reads versions {' and '.join(map(str, READS))}); re-export it with a matching kcbf")
     packed = outer["payload"]
     if not (isinstance(packed, torch.Tensor) and packed.dtype == torch.uint8 and packed.dim() == 1):
         raise CheckpointError(f"checkpoint {path}: payload: must be a 1-D uint8 tensor, got "
@@ -263,7 +352,40 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     payload = _safe_load(io.BytesIO(raw), path, "payload")
     if not isinstance(payload, dict):
         raise CheckpointError(f"checkpoint {path}: payload: must be a dict, got {type(payload).__name__}")
-    return payload
+    return _upgrade_v1(payload, path) if ver == 1 else payload
+
+
+def _upgrade_v1(p: dict, path: str | os.PathLike) -> dict:
+    """A version-1 payload in the version-2 layout: registry names mapped to classes (`_V1_CLASSES`), the
+    gated dictionary's base spec wrapped with its class, and the components table added. Version 1 did not
+    record a backup's version: every policy kcbf shipped then was at "0"."""
+    f = _Fields(path)
+    for key in ("system", "backup"):
+        entry = f.table(p, key, key)
+        name = f.entry(entry, "name", f"{key}.name")
+        if name not in _V1_CLASSES[key]:
+            f.fail(f"{key}.name", f"unknown {key} {name!r} in a version-1 checkpoint; known: "
+                                  f"{sorted(_V1_CLASSES[key])}")
+        entry["class"] = _V1_CLASSES[key][name]
+    p["backup"].setdefault("version", "0")
+    entry = f.table(p, "dictionary", "dictionary")
+    cls, spec = _v1_dictionary(f, f.table(entry, "spec", "dictionary.spec"), "dictionary.spec")
+    p["dictionary"] = {**entry, "class": cls, "spec": spec}
+    p["components"] = {"system": p["system"], "backup": p["backup"],
+                       "dictionary": {"class": cls, "spec": spec}}
+    return p
+
+
+def _v1_dictionary(f: _Fields, spec: dict, field: str) -> tuple[str, dict]:
+    """The class of a version-1 dictionary spec (its "type") and the spec, a gated one's base wrapped."""
+    kind = spec.get("type")
+    if kind not in _V1_CLASSES["dictionary"]:
+        f.fail(f"{field}.type", f"unknown dictionary type {kind!r} in a version-1 checkpoint; known: "
+                                f"{sorted(_V1_CLASSES['dictionary'])}")
+    if kind == "gated":
+        base_cls, base = _v1_dictionary(f, f.table(spec, "base", f"{field}.base"), f"{field}.base")
+        spec = {**spec, "base": {"class": base_cls, "spec": base}}
+    return _V1_CLASSES["dictionary"][kind], spec
 
 
 # torch names the first global it refused: "Unsupported global: GLOBAL mod.Name was not an allowed global"
@@ -333,6 +455,18 @@ class _Fields:
         v = self.entry(d, key, field)
         if not isinstance(v, dict):
             self.fail(field, f"must be a dict, got {type(v).__name__}")
+        return v
+
+    def string(self, d: dict, key: str, field: str) -> str:
+        v = self.entry(d, key, field)
+        if not isinstance(v, str):
+            self.fail(field, f"must be a string, got {v!r}")
+        return v
+
+    def class_path(self, d: dict, key: str, field: str) -> str:
+        v = self.entry(d, key, field)
+        if not is_class_path(v):
+            self.fail(field, f"must be a class path 'package.module.Class', got {v!r}")
         return v
 
     def integer(self, v, field: str, lo: int | None = None) -> int:
@@ -417,12 +551,14 @@ class _Fields:
 def check_payload(p: dict, path: str | os.PathLike) -> None:
     """Check what a verified payload means before anything is built from it.
 
-    The checksum only says that the file is what was written. This says that it can be used: every size
-    agrees (state n, features D, horizon K), indices lie in the state, times are positive and the sampling
-    period an integer multiple of the inner step, and the bound's constants are finite and non-negative (a
-    negative gain would make the certified bound negative). Infinities stay allowed where they are meaningful
-    (the conformal margins of a region without enough calibration data, unbounded sides of the margins'
-    regions and support box, an unlimited `ood_distance`).
+    The checksum only says that the file is what was written. This says that it can be used: the system,
+    backup and dictionary are recorded as class paths ("a.b.C"), with string names and versions and a dict
+    config (the dictionary: a dict spec, a gated one's base recorded likewise), the components table holds the
+    same records, every size agrees (state n, features D, horizon K), indices lie in the state, times are
+    positive and the sampling period an integer multiple of the inner step, and the bound's constants are
+    finite and non-negative (a negative gain would make the certified bound negative). Infinities stay
+    allowed where they are meaningful (the conformal margins of a region without enough calibration data,
+    unbounded sides of the margins' regions and support box, an unlimited `ood_distance`).
 
     Args:
         p: the payload, as `read_checkpoint` returns it.
@@ -432,7 +568,7 @@ def check_payload(p: dict, path: str | os.PathLike) -> None:
         CheckpointError: naming the file and the first field found wrong.
     """
     f = _Fields(path)
-    for key in ("system", "backup", "dictionary", "koopman", "bound"):
+    for key in ("components", "system", "backup", "dictionary", "koopman", "bound"):
         f.table(p, key, key)
     Ts, ts = f.real(f.entry(p, "Ts", "Ts"), "Ts"), f.real(f.entry(p, "ts", "ts"), "ts")
     for name, v in (("Ts", Ts), ("ts", ts)):
@@ -442,17 +578,13 @@ def check_payload(p: dict, path: str | os.PathLike) -> None:
     if not math.isfinite(ratio) or round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
         f.fail("Ts", f"must be an integer multiple of ts = {ts:g} s, got Ts = {Ts:g} s ({ratio:.12g} steps)")
 
-    sysinfo = p["system"]
-    name = f.entry(sysinfo, "name", "system.name")
-    if name not in SYSTEMS:
-        f.fail("system.name", f"unknown system {name!r}; known: {sorted(SYSTEMS)}")
-    f.entry(sysinfo, "version", "system.version")
-    f.table(sysinfo, "config", "system.config")
-    backup = p["backup"]
-    if f.entry(backup, "name", "backup.name") not in BACKUPS:
-        f.fail("backup.name", f"unknown backup policy {backup['name']!r}; known: {sorted(BACKUPS)}")
-    f.table(backup, "config", "backup.config")
+    for key in ("system", "backup"):
+        f.class_path(p[key], "class", f"{key}.class")
+        f.string(p[key], "name", f"{key}.name")
+        f.string(p[key], "version", f"{key}.version")
+        f.table(p[key], "config", f"{key}.config")
     _check_dictionary(f, p["dictionary"])
+    _check_components(f, p)
 
     kp, b = p["koopman"], p["bound"]
     A = f.array(f.entry(kp, "A", "koopman.A"), "koopman.A", 2)
@@ -519,16 +651,72 @@ def check_payload(p: dict, path: str | os.PathLike) -> None:
 
 
 def _check_dictionary(f: _Fields, entry: dict) -> None:
-    spec = f.table(entry, "spec", "dictionary.spec")
-    kind, field = spec.get("type"), "dictionary.spec.type"
-    while kind == GatedDictionary.TYPE:  # a gated dictionary wraps a base spec
-        spec, field = f.table(spec, "base", field[:-len("type")] + "base"), field[:-len("type")] + "base.type"
-        kind = spec.get("type")
-    if kind not in DICTIONARY_TYPES:
-        f.fail(field, f"unknown dictionary type {kind!r}; known: {sorted(DICTIONARY_TYPES)}")
+    _dictionary_chain(f, entry)
     for key, v in f.table(entry, "state_dict", "dictionary.state_dict").items():
         if isinstance(v, torch.Tensor) and v.is_floating_point():
             f.values(f.array(v, f"dictionary.state_dict.{key}", v.dim()), f"dictionary.state_dict.{key}")
+
+
+def _dictionary_chain(f: _Fields, entry: dict) -> list[tuple[str, str]]:
+    """(field, class path) of the dictionary and of the base each gated dictionary wraps, outermost first."""
+    chain, field = [], "dictionary"
+    while True:
+        cls = f.class_path(entry, "class", f"{field}.class")
+        spec = f.table(entry, "spec", f"{field}.spec")
+        chain.append((field, cls))
+        if cls != _GATED:
+            return chain
+        field = f"{field}.spec.base"
+        entry = f.table(spec, "base", field)
+
+
+def _check_components(f: _Fields, p: dict) -> None:
+    """The components table is the record of the system, backup and dictionary entries (the same values)."""
+    comps = p["components"]
+    records = {"system": p["system"], "backup": p["backup"],
+               "dictionary": {k: p["dictionary"][k] for k in ("class", "spec")}}
+    for key, record in records.items():
+        diff = _difference(record, f.table(comps, key, f"components.{key}"), key)
+        if diff is not None:
+            where, a, b = diff
+            f.fail(f"components.{key}", f"disagrees with {key}: {where} is {b!r} there, {a!r} in {key}")
+
+
+class _Missing:
+    def __repr__(self) -> str:
+        return "missing"
+
+
+_MISSING = _Missing()
+
+
+def _difference(a, b, where: str) -> tuple[str, object, object] | None:
+    """The first place where two plain values differ, as (where, a there, b there), or None when they are the
+    same: numbers by value with no tolerance (1 == 1.0, bools only equal bools), lists equal to tuples."""
+    if a is b:
+        return None
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in [*a, *(k for k in b if k not in a)]:
+            here = f"{where}[{k!r}]"
+            if k not in a or k not in b:
+                return here, a.get(k, _MISSING), b.get(k, _MISSING)
+            if (diff := _difference(a[k], b[k], here)) is not None:
+                return diff
+        return None
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        if len(a) != len(b):
+            return f"len({where})", len(a), len(b)
+        for i, (u, v) in enumerate(zip(a, b, strict=True)):
+            if (diff := _difference(u, v, f"{where}[{i}]")) is not None:
+                return diff
+        return None
+    if isinstance(a, bool) or isinstance(b, bool):
+        same = type(a) is type(b) and a == b
+    elif isinstance(a, numbers.Real) and isinstance(b, numbers.Real):
+        same = a == b
+    else:
+        same = type(a) is type(b) and (a == b) is True  # an array's == is not True: different
+    return None if same else (where, a, b)
 
 
 def _check_symmetry(f: _Fields, sym: dict, n: int, comps: list[int]):
@@ -673,60 +861,138 @@ def _check_local(f: _Fields, lc: dict, n: int, R: int) -> None:
         f.fail("margin.local.kind", f"must be ridge or knn, got {kind!r}")
 
 
-def _build_dictionary(entry: dict) -> Dictionary:
-    spec = entry["spec"]
-    kind = spec.get("type")
-    if kind not in DICTIONARY_TYPES:
-        raise CheckpointError(
-            f"checkpoint: unknown dictionary type {kind!r}; known: {sorted(DICTIONARY_TYPES)}")
-    d = DICTIONARY_TYPES[kind](spec)
-    d.load_state_dict(entry["state_dict"])
+_BASES = {"system": ControlAffineSystem, "backup": BackupPolicy, "dictionary": Dictionary}
+
+
+def _resolve(cls_path: str, field: str, path: str | os.PathLike, allow_imports: bool, base: type,
+             instead: str) -> type:
+    """The class a checkpoint names: imported when it is part of kcbf or imports are allowed.
+
+    Args:
+        cls_path: "package.module.QualName".
+        field: the payload field naming it, for the messages ("system", "dictionary.spec.base").
+        base: the class it must derive from.
+        instead: the other way to load it, for the message when it may not be imported.
+    """
+    if not (cls_path.startswith("kcbf.") or allow_imports):
+        raise CheckpointError(f"checkpoint {path}: {field} class {cls_path} is not part of kcbf; pass "
+                              f"allow_imports=True to import it{instead}")
+    try:
+        cls = import_class(cls_path)
+    except ImportError as exc:
+        raise CheckpointError(f"checkpoint {path}: {field}.class: cannot import {cls_path}: {exc}") from exc
+    if not (isinstance(cls, type) and issubclass(cls, base)):
+        raise CheckpointError(f"checkpoint {path}: {field}.class: {cls_path} is not a {base.__name__} class")
+    return cls
+
+
+def _component(p: dict, key: str, path: str | os.PathLike, passed, allow_imports: bool, *args):
+    """The checkpoint's system or backup ("system" | "backup"): `passed` when given (checked against the
+    record), else its class rebuilt as ``cls(*args, **config)`` with the name and version it records."""
+    entry = p[key]
+    if passed is not None:
+        _check_passed(passed, entry, key, path)
+        return passed
+    shown = "system, ..." if key == "backup" else "..."
+    instead = f", or {key}={entry['class'].rpartition('.')[2]}({shown}) (the same class, version and config)"
+    cls = _resolve(entry["class"], key, path, allow_imports, _BASES[key], instead)
+    try:
+        obj = cls(*args, **entry["config"])
+    except Exception as exc:  # the class's own validation, whatever it raises
+        raise CheckpointError(f"checkpoint {path}: {key}.config: cannot rebuild {entry['class']} "
+                              f"({type(exc).__name__}: {exc})") from exc
+    what = "dynamics" if key == "system" else "policy"
+    if obj.version != entry["version"]:
+        raise CheckpointError(f"checkpoint {path}: {key}.version: made for {entry['class']} {what} version "
+                              f"{entry['version']!r}, the class is at version {obj.version!r} now")
+    if obj.name != entry["name"]:
+        raise CheckpointError(f"checkpoint {path}: {key}.name: made for a {key} named {entry['name']!r}, "
+                              f"{entry['class']} names itself {obj.name!r} now")
+    return obj
+
+
+def _check_passed(obj, entry: dict, key: str, path: str | os.PathLike) -> None:
+    """An object passed to `load_controller` is the checkpoint's: the same class, name, version and config
+    (compared exactly, lists equal to tuples)."""
+    said = f"checkpoint {path}: {key}: the {key} passed"
+    if (got := class_path(type(obj))) != entry["class"]:
+        raise CheckpointError(f"{said} is a {got}, the checkpoint's is a {entry['class']}")
+    for attr in ("name", "version"):
+        if (v := getattr(obj, attr)) != entry[attr]:
+            raise CheckpointError(f"{said} has {attr} {v!r}, the checkpoint's has {attr} {entry[attr]!r}")
+    if (diff := _difference(entry["config"], obj.config(), "config")) is not None:
+        where, stored, given = diff
+        raise CheckpointError(f"{said} has a different config: {where} is {given!r}, the checkpoint's "
+                              f"{stored!r}")
+
+
+def _dictionary(entry: dict, path: str | os.PathLike, allow_imports: bool) -> Dictionary:
+    """The checkpoint's dictionary, ``cls.from_spec(spec)`` with its state_dict; every class it names (a
+    gated dictionary's base too) is resolved before any is built."""
+    instead = " (a dictionary cannot be passed instead: the checkpoint holds its trained tensors)"
+    classes = [_resolve(c, field, path, allow_imports, Dictionary, instead)
+               for field, c in _dictionary_chain(_Fields(path), entry)]
+    try:
+        d = classes[0].from_spec(entry["spec"])
+        d.load_state_dict(entry["state_dict"])
+    except Exception as exc:  # a spec the class refuses, a state_dict that does not fit (RuntimeError)
+        raise CheckpointError(f"checkpoint {path}: dictionary: cannot rebuild {entry['class']} "
+                              f"({type(exc).__name__}: {exc})") from exc
     return d.to(torch.float64)
 
 
-def load_controller(path: str | os.PathLike, system: str | None = None) -> Controller:
+def load_controller(path: str | os.PathLike, *, allow_imports: bool = False,
+                    system: ControlAffineSystem | str | None = None,
+                    backup: BackupPolicy | None = None) -> Controller:
     """Rebuild a `Controller` from a checkpoint.
 
     The file is verified (`read_checkpoint`) and its content checked (`check_payload`) before anything is
-    built from it; the objects it rebuilds (system, backup, dictionary) must then agree with the arrays.
+    built from it; the objects it rebuilds must then agree with the arrays.
+
+    Each component is recorded as its class ("package.module.QualName"), name, version and config
+    (module docstring). A class that is part of kcbf is imported and rebuilt. A class from outside kcbf (a
+    user's robot) is imported only with ``allow_imports=True`` (its module must be importable: the current
+    directory or PYTHONPATH), or not at all when the object is passed: ``system=MyRobot(...)``,
+    ``backup=MyBackup(system, ...)``. A passed object must be the checkpoint's: the same class, name,
+    version and config (``obj.config()`` equal to the stored one, numbers exactly), else `CheckpointError`
+    says what differs; with only a backup passed, its ``backup.system`` is the system passed. A dictionary
+    class from outside kcbf needs ``allow_imports=True``: a dictionary is rebuilt from its spec and the
+    checkpoint's trained tensors, never passed.
 
     Args:
         path: the checkpoint file.
-        system: if given, the system name the checkpoint must be for.
+        allow_imports: import the modules outside kcbf that the checkpoint names (their code runs; see the
+            module docstring on import safety).
+        system: the system object to use (checked against the record), or a system name the checkpoint must
+            be for (the older form; the system is then rebuilt).
+        backup: the backup policy object to use (checked against the record); it must drive the system
+            used (``backup.system``).
 
     Raises:
-        CheckpointError: naming the file and, for bad content, the field.
+        CheckpointError: naming the file and, for bad content, the field; for a class it may not import,
+            the class and both ways to load it.
     """
     p = read_checkpoint(path)
     check_payload(p, path)
-    sysinfo = p["system"]
-    if system is not None and sysinfo["name"] != system:
-        raise CheckpointError(f"checkpoint {path}: trained for system {sysinfo['name']!r}, not {system!r}")
     n, D = int(p["bound"]["symmetry"]["n"]), len(p["koopman"]["A"])  # sizes check_payload agreed on
-    try:
-        sys_obj = make_system(sysinfo["name"], **sysinfo["config"])
-    except (TypeError, ValueError) as exc:
-        raise CheckpointError(
-            f"checkpoint {path}: system.config: cannot rebuild {sysinfo['name']!r} ({exc})") from exc
-    if sys_obj.version != sysinfo["version"]:
-        raise CheckpointError(
-            f"checkpoint {path}: made for {sysinfo['name']} dynamics version {sysinfo['version']}, "
-            f"this kcbf has version {sys_obj.version}")
+    if isinstance(system, str):
+        if p["system"]["name"] != system:
+            raise CheckpointError(f"checkpoint {path}: trained for system {p['system']['name']!r}, not "
+                                  f"{system!r}")
+        system = None
+    if system is None and backup is not None:
+        system = getattr(backup, "system", None)
+    sys_obj = _component(p, "system", path, system, allow_imports)
     if sys_obj.n != n:
         raise CheckpointError(
-            f"checkpoint {path}: system.config: gives a {sys_obj.n}-state {sysinfo['name']}, the"
+            f"checkpoint {path}: system.config: gives a {sys_obj.n}-state {p['system']['class']}, the"
             f" checkpoint's arrays have n = {n}")
-    try:
-        backup = make_backup(p["backup"]["name"], sys_obj, **p["backup"]["config"])
-    except (TypeError, ValueError) as exc:
-        raise CheckpointError(
-            f"checkpoint {path}: backup.config: cannot rebuild {p['backup']['name']!r} ({exc})") from exc
-    try:
-        dictionary = _build_dictionary(p["dictionary"])
-    except CheckpointError:
-        raise
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # load_state_dict raises RuntimeError
-        raise CheckpointError(f"checkpoint {path}: dictionary: cannot rebuild it ({exc})") from exc
+    if backup is not None and getattr(backup, "system", None) is not sys_obj:
+        raise CheckpointError(f"checkpoint {path}: backup: the backup passed does not drive the system "
+                              f"passed (backup.system is another object); build it as "
+                              f"backup={type(backup).__name__}(system, ...)")
+    backup = _component(p, "backup", path, backup, allow_imports, sys_obj)
+    dictionary = _dictionary(p["dictionary"], path, allow_imports)
     if (dictionary.n, dictionary.D) != (n, D):
         raise CheckpointError(
             f"checkpoint {path}: dictionary.spec: lifts n = {dictionary.n} states to D = {dictionary.D} "
@@ -744,5 +1010,6 @@ def load_controller(path: str | os.PathLike, system: str | None = None) -> Contr
         margin = ConformalMargin.from_state(p["margin"]) if p.get("margin") is not None else None
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: incomplete or inconsistent content ({exc!r})") from exc
+    built = {key: {"class": p[key]["class"], "config": p[key]["config"]} for key in ("system", "backup")}
     return Controller(sys_obj, backup, model, bound, p["Ts"], p["ts"], p.get("cfg"), p.get("meta"),
-                      margin=margin)
+                      margin=margin, components=built)

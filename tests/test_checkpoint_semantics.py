@@ -313,13 +313,43 @@ def test_unknown_frame(payload, tmp_path):
 # ---- the system ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(("edit", "field", "detail"), [
     (_set("system", "config", "v_max", value=-1.0), r"system\.config",
-     r"cannot rebuild 'dubins' \(system\.v_max"),
-    (_set("system", "config", "wheels", value=3), r"system\.config", r"cannot rebuild 'dubins' \(.*wheels"),
-    (_set("system", "name", value="hovercraft"), r"system\.name", r"unknown system 'hovercraft'"),
+     r"cannot rebuild kcbf\.systems\.dubins\.DubinsCar \(ValueError: system\.v_max"),
+    (_set("system", "config", "wheels", value=3), r"system\.config",
+     r"cannot rebuild kcbf\.systems\.dubins\.DubinsCar \(TypeError: .*wheels"),
+    (_set("system", "class", value="kcbf.systems.hovercraft.Hovercraft"), r"system\.class",
+     r"cannot import kcbf\.systems\.hovercraft\.Hovercraft: no module named 'kcbf\.systems\.hovercraft'"),
+    (_set("system", "class", value="kcbf.backup.dubins.BrakeAndTurn"), r"system\.class",
+     r"kcbf\.backup\.dubins\.BrakeAndTurn is not a ControlAffineSystem class"),
+    (_set("system", "name", value="hovercraft"), r"system\.name",
+     r"made for a system named 'hovercraft', kcbf\.systems\.dubins\.DubinsCar names itself 'dubins' now"),
     (_set("backup", "config", "s0_speed", value="fast"), r"backup\.config",
-     r"cannot rebuild 'brake_and_turn'"),
-], ids=["constructor-ValueError", "constructor-TypeError", "unknown-system", "backup-config"])
+     r"cannot rebuild kcbf\.backup\.dubins\.BrakeAndTurn"),
+    (_set("backup", "version", value="7"), r"backup\.version",
+     r"made for kcbf\.backup\.dubins\.BrakeAndTurn policy version '7', the class is at version '0' now"),
+], ids=["constructor-ValueError", "constructor-TypeError", "unknown-class", "not-a-system", "other-name",
+        "backup-config", "backup-version"])
 def test_system_config_rebuilds(payload, tmp_path, edit, field, detail):
+    _refused(_save(payload, tmp_path, edit), field, detail)
+
+
+@pytest.mark.parametrize(("edit", "field", "detail"), [
+    (_set("system", "class", value="DubinsCar"), r"system\.class",
+     r"must be a class path 'package\.module\.Class', got 'DubinsCar'"),
+    (_set("backup", "class", value=None), r"backup\.class", r"must be a class path"),
+    (_set("dictionary", "class", value="kcbf.dictionaries.polytrig.Poly Trig"), r"dictionary\.class",
+     r"must be a class path"),
+    (_set("system", "version", value=1), r"system\.version", r"must be a string, got 1"),
+    (_set("backup", "config", value=[0.01]), r"backup\.config", r"must be a dict, got list"),
+    (lambda p: p.pop("components"), "components", r"missing \(incomplete checkpoint\)"),
+    (_set("components", "system", value=lambda s: {**s, "version": "2"}), r"components\.system",
+     r"disagrees with system: system\['version'\] is '2' there, '1' in system"),
+    (_set("components", "dictionary", "class", value="kcbf.dictionaries.neural.NeuralDictionary"),
+     r"components\.dictionary", r"disagrees with dictionary: dictionary\['class'\]"),
+], ids=["system-class-bare", "backup-class-none", "dictionary-class-space", "version-int", "config-list",
+        "no-components", "components-version", "components-dictionary"])
+def test_component_records(payload, tmp_path, edit, field, detail):
+    """Each component is recorded as a class path, name, version (strings) and config (a dict), once: the
+    components table holds the same records as the system, backup and dictionary entries."""
     _refused(_save(payload, tmp_path, edit), field, detail)
 
 

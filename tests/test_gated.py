@@ -377,7 +377,8 @@ def test_checkpoint_round_trip_reproduces_the_gated_predictions(gated, fitted_A,
     ctrl2 = load_controller(ctrl.save(tmp_path / "gated.pt"), system="quadrotor")
     d2 = ctrl2.model.dictionary
     assert isinstance(d2, GatedDictionary) and d2.spec() == gated.spec()
-    assert d2.spec()["base"]["type"] == "quadrotor" and d2.base.variant == 47
+    assert d2.spec()["base"]["class"] == "kcbf.dictionaries.quadrotor.QuadrotorDictionary"
+    assert d2.spec()["base"]["spec"]["type"] == "quadrotor" and d2.base.variant == 47
     np.testing.assert_array_equal(ctrl2.model.A.numpy(), model.A.numpy())
     x = _probe_states(seed=9, per_z=3)
     (xs, Q), (xs2, Q2) = model.predict_np(x), ctrl2.model.predict_np(x)

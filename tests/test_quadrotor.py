@@ -400,15 +400,14 @@ def test_lipschitz_bound_is_sound(dictionary):
         d.lipschitz_bound(BOX_HI, BOX_LO)
 
 
-def test_dictionary_spec_round_trip_and_registry(dictionary):
-    from kcbf.export import DICTIONARY_TYPES
+def test_dictionary_spec_round_trip_and_class_path(dictionary):
+    from kcbf._imports import class_path, import_class
 
     d = dictionary
     e = QuadrotorDictionary.from_spec(d.spec())
     x = _box(5, 12)
     torch.testing.assert_close(e(x), d(x), rtol=0, atol=0)
-    assert "quadrotor" in DICTIONARY_TYPES
-    e2 = DICTIONARY_TYPES["quadrotor"](d.spec())
+    e2 = import_class(class_path(QuadrotorDictionary)).from_spec(d.spec())  # what a checkpoint load does
     e2.load_state_dict(d.state_dict())
     assert e2.D == d.D
     m = make_dictionary("handcrafted", 16, system="quadrotor", variant=d.variant)
@@ -597,8 +596,7 @@ def test_bad_backup_input_names_the_key(quad, kwargs, key):
 
 # ------------------------------------------------------------------------------ (j) checkpoint round trip
 def test_checkpoint_rebuilds_the_quadrotor_dictionary_in_a_fresh_process(tmp_path, quad_ge):
-    """`kcbf.export` cannot import the quadrotor dictionary type at import time (circular); building the
-    system (which `load_controller` does first) registers it. Checked in a fresh interpreter."""
+    """The checkpoint names the quadrotor dictionary's class; a fresh interpreter imports and rebuilds it."""
     import subprocess
     import sys
 

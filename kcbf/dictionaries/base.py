@@ -16,6 +16,12 @@ class Dictionary(nn.Module, abc.ABC):
     state_index: (n,) long               phi(x)[:, state_index] == x, so C_x is a selector
     lipschitz_bound(lo, hi) -> float     a sound Lipschitz constant of phi on the box [lo, hi]
     spec() -> dict                       plain-type description, enough to rebuild it (checkpoints)
+    from_spec(spec) -> Dictionary        (classmethod) the dictionary `spec` describes; its trained tensors
+                                         come after, from `load_state_dict`
+
+    A checkpoint records the class ("package.module.QualName"), `spec()` and `state_dict()`;
+    `kcbf.load_controller` rebuilds it as ``cls.from_spec(spec)`` and loads the state_dict (a class outside
+    kcbf only with ``allow_imports=True``).
     """
 
     n: int
@@ -44,3 +50,8 @@ class Dictionary(nn.Module, abc.ABC):
 
     @abc.abstractmethod
     def spec(self) -> dict: ...
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> Dictionary:
+        """The dictionary `spec` (the output of `spec`) describes, before its state_dict is loaded."""
+        raise NotImplementedError(f"{cls.__name__} has no from_spec: checkpoints cannot rebuild it")

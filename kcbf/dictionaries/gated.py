@@ -28,6 +28,7 @@ import math
 import numpy as np
 import torch
 
+from kcbf._imports import class_path, import_class
 from kcbf.dictionaries.base import Dictionary
 
 
@@ -140,5 +141,17 @@ class GatedDictionary(Dictionary):
 
     # ---- persistence ---------------------------------------------------------------------------------------
     def spec(self) -> dict:
-        return {"type": self.TYPE, "base": self.base.spec(), "coord": self.coord, "edges": list(self.edges),
+        """The bands and the base, which is stored as its class and spec (any dictionary class can be one)."""
+        base = {"class": class_path(type(self.base)), "spec": self.base.spec()}
+        return {"type": self.TYPE, "base": base, "coord": self.coord, "edges": list(self.edges),
                 "width": self.width}
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> GatedDictionary:
+        """Imports the base's class (`kcbf.load_controller` has checked that it may) and rebuilds it from its
+        spec; the base's tensors are part of this dictionary's state_dict."""
+        base_cls = import_class(spec["base"]["class"])
+        if not (isinstance(base_cls, type) and issubclass(base_cls, Dictionary)):
+            raise ValueError(f"dictionary.spec.base.class: {spec['base']['class']} is not a Dictionary class")
+        return cls(base_cls.from_spec(spec["base"]["spec"]), int(spec["coord"]), list(spec["edges"]),
+                   float(spec["width"]))
