@@ -16,6 +16,10 @@ class BackupPolicy(abc.ABC):
     Subclasses implement `__call__`; they may override `snap` (the rule that keeps S0 invariant in discrete
     time), `terminal_barrier` (h^S, >= 0 on S0), `flow_gain` (a certified Lipschitz gain of the closed-loop
     flow, see `kcbf.bounds`), `certified_region` and `terminate` (early end of recorded trajectories).
+
+    Constructed as ``MyBackup(system, **kwargs)``. Checkpoints record the class ("package.module.QualName"),
+    `name`, `version` and `config()`; `kcbf.load_controller` rebuilds a policy as ``cls(system, **config)``,
+    or checks a passed one (``backup=MyBackup(system, ...)``) against the record.
     """
 
     version: str = "0"  # bump whenever the policy changes, so old checkpoints are recognised
@@ -78,6 +82,9 @@ class BackupPolicy(abc.ABC):
         return self.certified_region(torch.from_numpy(x)).numpy()
 
     def config(self) -> dict:
+        """Constructor keyword arguments after `system` (plain Python values: dict, list, tuple, str, int,
+        float, bool, None), stored in checkpoints; a policy whose constructor takes arguments must return
+        them."""
         return {}
 
 

@@ -29,6 +29,11 @@ class ControlAffineSystem(abc.ABC):
             (`symmetry`); declaring none is correct but makes the bound much larger (default ()).
         prediction_frames: {name: keyword arguments} of frames a model may predict in (e.g. the quadrotor's
             "yaw" frame, `kcbf.koopman.frame`); default {}.
+
+    Checkpoints record the class ("package.module.QualName"), `name`, `version` and `config()`;
+    `kcbf.load_controller` rebuilds a system as ``cls(**config)``. A class outside kcbf is imported only
+    with ``allow_imports=True``, else the object is passed (``system=MyRobot(...)``) and checked against the
+    record.
     """
 
     version: str = "0"
@@ -156,6 +161,8 @@ class ControlAffineSystem(abc.ABC):
                          f"dictionary=monomial or dictionary=neural")
 
     def config(self) -> dict:
-        """Constructor keyword arguments (plain types), stored in checkpoints so that `load_controller` can
-        rebuild the system; a system whose constructor takes arguments must return them."""
+        """Constructor keyword arguments, stored in checkpoints so that `load_controller` can rebuild the
+        system as ``cls(**config)`` and check a passed one (equal configs: the same values, exactly); a system
+        whose constructor takes arguments must return them. Plain Python values only (dict, list, tuple, str,
+        int, float, bool, None): a checkpoint is loaded with ``weights_only=True``."""
         return {}
