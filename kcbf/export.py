@@ -294,7 +294,7 @@ def _check_plain(value, field: str) -> None:
     elif type(value) in _PLAIN:
         return
     else:
-        raise ValueError(f"Controller: {field}: {class_path(type(value))} {value!r} is not a plain value "
+        raise ValueError(f"Controller: {field}: {value!r} ({class_path(type(value))}) is not a plain value "
                          f"(dict, list, tuple, str, int, float, bool, None); a checkpoint loaded with "
                          f"weights_only=True cannot hold it (numpy values: .tolist() or float())")
     for k, v in items:
