@@ -153,7 +153,7 @@ def quadrotor_model(checkpoint: str | None):
     system, backup = pipeline.make_world(cfg)
     data = pipeline.get_data(cfg, system, backup)
     model = pipeline.fit_model(cfg, system, data, backup)
-    desc = (f"EDMD fit (kcbf.pipeline.fit_model), {cfg.dictionary.name} {model.dictionary.D} functions, "
+    desc = (f"EDMD fit (kcbf.pipeline.fit_model), {type(model.dictionary).__name__} {model.dictionary.D} functions, "
             f"{data.n_trajectories} trajectories of conf/data/quadrotor_box.yaml, seed {cfg.seed}")
     return system, backup, model, int(cfg.horizon), float(cfg.data.Ts), float(cfg.data.ts), lo, hi, desc
 

@@ -42,3 +42,18 @@ def quad_starts(rng, B: int, z=(0.5, 1.5), psi: float | None = 0.05, tilt: float
     x[:, 9:12] = rng.uniform(-rates, rates, (B, 3))
     x[:, 12:16] = rng.uniform(*rotors, (B, 4))
     return x
+
+
+def lift(system, node: dict, backup=None, data=None, symmetry: str = "auto", Ts: float = 0.1, ts: float = 0.02,
+         seed: int = 0):
+    """The dictionary a config node ({"_target_": factory, **options}) builds for `system`, as the pipeline
+    builds it (`kcbf.dictionaries.factories`)."""
+    from kcbf.dictionaries.factories import LiftContext
+    from kcbf.pipeline.plugins import build
+
+    ctx = LiftContext(system=system, backup=backup, data=data, symmetry=system.symmetry(symmetry), Ts=Ts, ts=ts,
+                      seed=seed)
+    return build(node, "dictionary", ctx)
+
+
+F = "kcbf.dictionaries.factories."  # the factories' import path, for `lift` nodes

@@ -198,7 +198,7 @@ def test_shipped_round_trip_bit_identical_and_recorded(dubins_ckpt, tmp_path):
     assert p["dictionary"]["class"] == p["components"]["dictionary"]["class"]
     assert p["system"] == p["components"]["system"] and p["backup"] == p["components"]["backup"]
     assert b.components == a.components == p["components"]
-    assert b.cfg == a.cfg and b.cfg["system"]["name"] == "dubins"  # the composed config, as trained
+    assert b.cfg == a.cfg and b.cfg["system"]["_target_"] == "kcbf.systems.dubins.DubinsCar"  # as trained
 
 
 def test_shipped_system_name_and_object_forms(dubins_ckpt):

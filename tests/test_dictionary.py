@@ -9,8 +9,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from _helpers import F, lift
 
-from kcbf.dictionaries import PolyTrigDictionary, dubins_dictionary, make_dictionary, monomial_dictionary
+from kcbf.dictionaries import PolyTrigDictionary, dubins_dictionary, monomial_dictionary
 
 F64 = torch.float64
 # operating boxes: the Dubins data region (v of both signs) and a generic one with an angle in [-pi, pi]
@@ -219,13 +220,24 @@ def test_lipschitz_bound_rejects_bad_box(box):
         dubins_dictionary().lipschitz_bound(*box)
 
 
-def test_make_dictionary():
-    assert make_dictionary("handcrafted", 4, system="dubins").D == 21
-    assert make_dictionary("monomial", 4, degree=3, angle_coords=(3,)).D == 41
-    with pytest.raises(ValueError):
-        make_dictionary("handcrafted", 4, system="quadrotor")
-    with pytest.raises(ValueError):
-        make_dictionary("nonsense", 4)
+def test_factories_build_for_the_system_at_hand():
+    from kcbf.systems import DubinsCar, LinearSystem
+
+    car = DubinsCar()
+    assert lift(car, {"_target_": F + "handcrafted"}).D == 21
+    mono = lift(car, {"_target_": F + "monomial", "degree": 3, "trig_degree": 5})  # angles, polys: auto
+    ref = monomial_dictionary(4, 3, angle_coords=(3,), poly_coords=(2,), trig_degree=5)  # theta; v (X, Y: shifts)
+    torch.testing.assert_close(mono.E, ref.E, rtol=0, atol=0)
+    full = lift(car, {"_target_": F + "monomial", "degree": 3, "poly_coords": [0, 1, 2], "trig_degree": 2})
+    assert full.D == 41
+    with pytest.raises(ValueError, match="has no hand-crafted dictionary"):
+        lift(LinearSystem(), {"_target_": F + "handcrafted"})
+    with pytest.raises(ValueError, match=r"dictionary\.angle_coords: \[1\] are not angle coordinates"):
+        lift(LinearSystem(), {"_target_": F + "monomial", "angle_coords": [1]})  # the system declares none
+    with pytest.raises(ValueError, match=r"dictionary\.colour: not an option"):
+        lift(car, {"_target_": F + "monomial", "colour": "red"})
+    with pytest.raises(ValueError, match=r"dictionary\._target_: cannot import"):
+        lift(car, {"_target_": F + "wavelets"})
 
 
 def test_spec_round_trip(case):

@@ -14,18 +14,18 @@ import pytest
 import torch
 from _helpers import quad_starts
 
-from kcbf.backup import make_backup
+from kcbf.backup import HoverPD
 from kcbf.bounds.conformal import ConformalMargin
 from kcbf.bounds.error_bound import ErrorBound
 from kcbf.data.landing import rollout_np
-from kcbf.dictionaries import make_dictionary, quadrotor_dictionary
+from kcbf.dictionaries import GatedDictionary, quadrotor_dictionary
 from kcbf.export import Controller
 from kcbf.koopman import KoopmanModel, fit_edmd
 from kcbf.koopman.frame import YawFrameModel
 from kcbf.safety.filter import box_redundant, normalise_rows
 from kcbf.safety.landing import RADII, KoopmanPredictor, LandingCBFFilter
 from kcbf.sim.landing import hover_starts
-from kcbf.systems import make_system
+from kcbf.systems import Quadrotor
 
 TS, TS_INNER, K = 0.01, 1e-3, 10
 POS = [0, 1, 2]
@@ -33,8 +33,8 @@ POS = [0, 1, 2]
 
 @pytest.fixture(scope="module")
 def world():
-    system = make_system("quadrotor", ground_effect=False)
-    return system, make_backup("hover_pd", system, land_altitude=None)
+    system = Quadrotor(ground_effect=False)
+    return system, HoverPD(system, land_altitude=None)
 
 
 def _states(rng, B, z=(0.3, 1.2), psi=1.0):
@@ -56,8 +56,7 @@ def model47(world):
 @pytest.fixture(scope="module")
 def gated51():
     """A gated 51-function model (two blocks blended at z = 0.5) with a random near-identity A."""
-    g = make_dictionary("gated", 16, base={"name": "handcrafted", "variant": 51}, system="quadrotor", coord=2,
-                        edges=[0.5], width=0.05)
+    g = GatedDictionary(quadrotor_dictionary(51), 2, [0.5], 0.05)
     A = np.eye(g.D) + 0.003 * np.random.default_rng(1).normal(size=(g.D, g.D))
     return YawFrameModel(KoopmanModel(g, torch.from_numpy(A), K))
 
@@ -245,7 +244,7 @@ class _FullPrediction:
 def _landing_states(seed):
     """Three quadrotors near each other and the pad, moving and turned."""
     rng = np.random.default_rng(seed)
-    X = hover_starts(make_system("quadrotor"), [[0.0, 0.0, 0.35], [0.22, 0.05, 0.55], [-0.1, 0.25, 0.9]])
+    X = hover_starts(Quadrotor(), [[0.0, 0.0, 0.35], [0.22, 0.05, 0.55], [-0.1, 0.25, 0.9]])
     X[:, 3:5] = rng.uniform(-0.05, 0.05, (3, 2))
     X[:, 5] = rng.uniform(-0.6, 0.6, 3)
     X[:, 6:9] = rng.uniform(-0.3, 0.3, (3, 3))

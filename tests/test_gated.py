@@ -15,7 +15,7 @@ import pytest
 import torch
 from _helpers import quad_starts
 
-from kcbf.dictionaries import GatedDictionary, make_dictionary, quadrotor_dictionary
+from kcbf.dictionaries import GatedDictionary, quadrotor_dictionary
 from kcbf.koopman import KoopmanModel, fit_edmd
 from kcbf.koopman.edmd import fit_gated
 
@@ -26,8 +26,7 @@ BANDS = [(None, None), (0.5, None)]  # as conf/dictionary/quadrotor47_gated.yaml
 
 @pytest.fixture(scope="module")
 def gated():
-    return make_dictionary("gated", 16, base={"name": "handcrafted", "variant": 47}, system="quadrotor",
-                           coord=2, edges=[EDGE], width=WIDTH)
+    return GatedDictionary(quadrotor_dictionary(47), 2, [EDGE], WIDTH)
 
 
 def _states(rng, B, z=(0.1, 1.5)):
@@ -276,7 +275,7 @@ def test_pipeline_fits_the_configured_bands(pairs, fitted_A):
     assert (cfg.edmd.ridge, cfg.edmd.increment, cfg.edmd.fix_constant) == (1e-6, True, True)
     np.testing.assert_array_equal(model.A.numpy(), fitted_A.numpy())
     assert model.K == 4 and model.info["blocks"] == 2
-    for key, value, match in (("dictionary.fit_bands", None, "needs fit_bands"),
+    for key, value, match in (("dictionary.fit_bands", None, r"dictionary\.fit_bands: needs one"),
                               ("dictionary.fit_bands", [[None, None]], "need 2 bands"),
                               ("edmd.spectral_cap", 0.99, "spectral_cap is not supported")):
         bad = copy.deepcopy(cfg)
@@ -413,20 +412,23 @@ def test_bad_gated_arguments_name_the_key(kw, match):
 
 
 def test_bad_gated_configs_and_bands(gated, pairs):
-    """make_dictionary: a missing / learned / nested base, an unknown key; fit_gated: band count, a band with
-    fewer than 2 D_phi samples (named with its bounds)."""
+    """The gated factory: a missing / learned / nested base, an unknown key, fit_bands kept for the fit;
+    fit_gated: band count, a band with fewer than 2 D_phi samples (named with its bounds)."""
+    from _helpers import F, lift
+
+    from kcbf.systems.quadrotor import Quadrotor
+
+    q = Quadrotor()
+    node = {"_target_": F + "gated", "coord": 2, "edges": [0.5], "width": 0.05, "fit_bands": BANDS}
     with pytest.raises(ValueError, match="base"):
-        make_dictionary("gated", 16, system="quadrotor", coord=2, edges=[0.5], width=0.05)
-    for bad in ({"name": "neural"}, {"name": "gated"}):
+        lift(q, node)
+    for bad in ({"_target_": F + "neural"}, {"_target_": F + "gated"}):
         with pytest.raises(ValueError, match="closed-form"):
-            make_dictionary("gated", 16, base=bad, system="quadrotor", coord=2, edges=[0.5], width=0.05)
-    with pytest.raises(ValueError, match="dictionary=gated"):
-        make_dictionary("gated", 16, base={"name": "handcrafted"}, system="quadrotor", coord=2, edges=[0.5],
-                        width=0.05, colour="red")
-    # fit_bands is a fit option, accepted and ignored by the lift
-    g = make_dictionary("gated", 16, base={"name": "handcrafted"}, system="quadrotor", coord=2, edges=[0.5],
-                        width=0.05, fit_bands=BANDS)
-    assert g.spec() == gated.spec()
+            lift(q, {**node, "base": bad})
+    with pytest.raises(ValueError, match=r"dictionary\.colour: not an option"):
+        lift(q, {**node, "base": {"_target_": F + "handcrafted"}, "colour": "red"})
+    g = lift(q, {**node, "base": {"_target_": F + "handcrafted"}})
+    assert g.spec() == gated.spec() and g.fit_bands == BANDS
     X, Xp = pairs
     with pytest.raises(ValueError, match="need 2 bands"):
         fit_gated(gated, X, Xp, [(None, None)])

@@ -14,8 +14,8 @@ from _helpers import quad_starts
 from kcbf.backup.base import rollout
 from kcbf.backup.quadrotor import HoverPD
 from kcbf.bounds.conformal import ConformalMargin, calibrate_conformal, group_error
-from kcbf.legacy import LandingPD
 from kcbf.koopman.edmd import cap_spectrum
+from kcbf.legacy import LandingPD
 from kcbf.safety.landing import RADII, LandingCBFFilter, max_acceleration
 from kcbf.sim.landing import hover_starts, landing_metrics, run_landing_episode
 from kcbf.systems.quadrotor import Quadrotor

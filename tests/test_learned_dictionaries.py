@@ -13,7 +13,7 @@ from _helpers import small_cfg
 
 from kcbf import load_controller, pipeline
 from kcbf.bounds.lipschitz import empirical_lipschitz
-from kcbf.dictionaries import EigenfunctionDictionary, NeuralDictionary, make_dictionary
+from kcbf.dictionaries import EigenfunctionDictionary, NeuralDictionary, make_eigenfunction_dictionary
 from kcbf.export import read_checkpoint
 from kcbf.koopman.edmd import fit_edmd
 from kcbf.koopman.head import ridge_head, spectral_radius_estimate
@@ -189,7 +189,7 @@ def test_stability_penalty_brings_rho_below_target():
 def test_neural_training_recovers_the_eigenvalues_of_a_finite_lift():
     """Slow manifold under feedback: exact lift [x1, x2, x1^2], eigenvalues mu1, mu2, mu1^2 (sampled loop)."""
     cfg, system, backup, train, _ = _world_and_data(*NEURAL_SLOW)
-    lin = make_dictionary("eigenfunction", 2, system=system, backup=backup, Ts=0.1, ts=0.02, degree=1)
+    lin = make_eigenfunction_dictionary(system, backup, Ts=0.1, ts=0.02, degree=1)
     mu1, mu2 = sorted(lin.mu().real, reverse=True)
     true = np.array([mu1, mu2, mu1**2])
     model = pipeline.fit_model(cfg, system, train, backup=backup)
@@ -226,7 +226,7 @@ def test_eigenfunction_dictionary_fixes_A_and_learns_eigenfunctions(slow_eigen):
         Lam = np.stack([d.fixed_rows(ctrl.Ts)[r] for r in rows])
         return np.linalg.norm(Z1[:, rows] - Z0 @ Lam.T) / np.linalg.norm(Z1[:, rows])
 
-    untrained = make_dictionary("eigenfunction", 2, system=system, backup=backup, Ts=0.1, ts=0.02, degree=2)
+    untrained = make_eigenfunction_dictionary(system, backup, Ts=0.1, ts=0.02, degree=2)
     assert residual(d) < 0.2 * residual(untrained)
     assert slow_eigen[1]["val_err_K_max_m"] < 0.05 and slow_eigen[1]["bound_coverage"] == 1.0
 
@@ -378,7 +378,7 @@ def test_refuse_unstable_fit(tmp_path):
         ("dictionary=neural dictionary.width=0", "dictionary.width"),
         ("dictionary=neural dictionary.features=0", "dictionary.features"),
         ("horizon=0", "horizon"),
-        ("dictionary.name=wavelets", "dictionary.name"),
+        ("dictionary._target_=wavelets", "dictionary._target_"),
         ("dictionary=neural trainer.lr=0", "trainer.lr"),
         ("dictionary=neural trainer.epochs=0", "trainer.epochs"),
         ("dictionary=neural trainer.ridge=-1", "trainer.ridge"),

@@ -358,7 +358,8 @@ def test_deadlock_detection(ctrl):
 def test_short_five_robot_swap_has_no_collision(ckpt):
     cfg = small_cfg("experiment=dubins_swarm", f"checkpoint={ckpt}", "scenario.duration=14")
     ctrl = load_controller(ckpt)
-    roll, m, _, _ = pipeline.run_swarm(cfg, ctrl)
+    ep = pipeline.episode(cfg, ctrl)
+    roll, m = ep.rollout, ep.metrics
     assert roll.x.shape == (141, 5, 4) and roll.predictions.shape == (140, 5, ctrl.K + 1, 4)
     assert m["collisions"] == 0 and m["min_pairwise_distance_m"] >= 0.16
     assert m["neighbours_max"] >= 2  # they did meet in the centre
@@ -369,10 +370,12 @@ def test_short_five_robot_swap_has_no_collision(ckpt):
 def test_obstacle_swap_and_metrics(ckpt):
     cfg = small_cfg("experiment=dubins_swarm_obstacle", f"checkpoint={ckpt}", "scenario.duration=14")
     ctrl = load_controller(ckpt)
-    _, m, obstacles, _ = pipeline.run_swarm(cfg, ctrl)
-    assert obstacles == [CircleObstacle(-0.3, 0.1, 0.2)] and cfg.filter.alpha == 1.25
+    ep = pipeline.episode(cfg, ctrl)
+    m = ep.metrics
+    np.testing.assert_array_equal(ep.arrays["obstacles"], [[-0.3, 0.1, 0.2]])
+    assert cfg.filter.alpha == 1.25 and m["alpha"] == 1.25
     assert m["collisions"] == 0 and m["min_obstacle_distance_m"] > 0 and m["min_pairwise_distance_m"] >= 0.16
-    _, raw, _, _ = pipeline.run_swarm(cfg, ctrl, filtered=False)
+    raw = pipeline.episode(cfg, ctrl, filtered=False).metrics
     assert raw["collisions_robot_obstacle"] >= 1 and raw["collisions_robot_robot"] >= 1
 
 
@@ -397,8 +400,12 @@ def test_monte_carlo_small(ckpt, tmp_path):
     assert json.loads(lines[0])["min_pairwise_distance_m"] != json.loads(lines[1])["min_pairwise_distance_m"]
     for f in ("summary.json", "summary.md", "min_distance_hist.png", "worst_paths.png"):
         assert (tmp_path / f).exists(), f
-    with pytest.raises(ValueError, match="swarm"):
-        pipeline.monte_carlo(small_cfg("experiment=dubins_obstacle", f"checkpoint={ckpt}"), tmp_path, episodes=1)
+    # Monte Carlo over any scenario: the single robot's start perturbed too
+    one = pipeline.monte_carlo(small_cfg("experiment=dubins_obstacle", f"checkpoint={ckpt}"), tmp_path / "one",
+                               episodes=2)
+    assert one["episodes"] == 2 and one["collision_rate"] == 0.0 and "min_obstacle_distance_m" in one
+    rows = [json.loads(x) for x in (tmp_path / "one" / "episodes.jsonl").read_text().splitlines()]
+    assert rows[0]["min_obstacle_distance_m"] != rows[1]["min_obstacle_distance_m"]
 
 
 # ---- Monte Carlo: the safety report (slow) --------------------------------------------------------------
@@ -413,20 +420,21 @@ def test_monte_carlo_zero_collisions(ckpt, tmp_path, overrides):
 
 
 def test_legacy_keep_right_detour_only_when_blocked():
-    from kcbf.sim.legacy import GoToGoalAndReturn
+    from kcbf.legacy import GoToGoalAndReturn
+    from kcbf.systems import DubinsCar
 
-    u_min, u_max = np.array([-0.1, -np.pi]), np.array([0.1, np.pi])
+    car = DubinsCar()  # u in [-0.1, 0.1] x [-pi, pi], v_max 0.15
     x = np.array([0.0, 0.0, 0.0, 0.0])  # stopped, facing the goal: a filter holds it there
-    greedy = GoToGoalAndReturn(x, [1.0, 0.0], 0.15, u_min, u_max)
-    lg = GoToGoalAndReturn(x, [1.0, 0.0], 0.15, u_min, u_max, detour_after=1.0, detour_time=2.0, detour_angle=2.0)
+    greedy = GoToGoalAndReturn([1.0, 0.0], car, x)
+    lg = GoToGoalAndReturn([1.0, 0.0], car, x, detour_after=1.0, detour_time=2.0, detour_angle=2.0)
     for t in np.arange(0, 1.0, 0.1):
-        np.testing.assert_allclose(lg(x, t), greedy(x, t))
-    u = lg(x, 1.0)  # 1 s without progress, below blocked_speed: aim 2 rad to the right
+        np.testing.assert_allclose(lg(t, x), greedy(t, x))
+    u = lg(1.0, x)  # 1 s without progress, below blocked_speed: aim 2 rad to the right
     assert u[1] == pytest.approx(-np.pi) and lg.detours == 1
-    assert lg(x, 2.9)[1] == pytest.approx(-np.pi)
-    np.testing.assert_allclose(lg(x, 3.0), greedy(x, 3.0))  # detour over
-    moving = GoToGoalAndReturn(x, [1.0, 0.0], 0.15, u_min, u_max, detour_after=1.0)
+    assert lg(2.9, x)[1] == pytest.approx(-np.pi)
+    np.testing.assert_allclose(lg(3.0, x), greedy(3.0, x))  # detour over
+    moving = GoToGoalAndReturn([1.0, 0.0], car, x, detour_after=1.0)
     xm = np.array([0.0, 0.0, 0.1, np.pi / 2])  # not progressing but moving: no detour
     for t in np.arange(0, 3.0, 0.1):
-        moving(xm, t)
+        moving(t, xm)
     assert moving.detours == 0

@@ -52,7 +52,7 @@ def test_unfiltered_legacy_collides(trained):
     """The scenario is a real test: without the filter the legacy controller drives through the obstacle."""
     path, _ = trained
     cfg = small_cfg("experiment=dubins_obstacle", f"checkpoint={path}")
-    _, m, _, _ = pipeline.run_scenario(cfg, load_controller(path), filtered=False)
+    m = pipeline.episode(cfg, load_controller(path), filtered=False).metrics
     assert m["min_true_barrier"] < 0 and m["collisions"] >= 1
 
 

@@ -14,13 +14,13 @@ import scipy.io
 import torch
 from scipy.integrate import solve_ivp
 
-from kcbf.backup import HoverPD, make_backup
+from kcbf.backup import HoverPD
 from kcbf.backup.base import rollout
-from kcbf.legacy import LandingPD
 from kcbf.data import collect_backup_data, load_mat_trajectories
-from kcbf.dictionaries import QuadrotorDictionary, make_dictionary, quadrotor_dictionary
+from kcbf.dictionaries import QuadrotorDictionary, quadrotor_dictionary
 from kcbf.koopman import fit_edmd
-from kcbf.systems import Quadrotor, make_system
+from kcbf.legacy import LandingPD
+from kcbf.systems import Quadrotor
 from kcbf.systems.symmetry import TranslationSymmetry
 
 F64 = torch.float64
@@ -156,7 +156,7 @@ def test_constants_and_hover(quad):
     assert xd.abs().max() < 1e-10  # hover is an equilibrium of the nominal model
     assert quad.max_speed == 3.0
     cfg = quad.config()
-    assert make_system("quadrotor", **cfg).config() == cfg
+    assert Quadrotor(**cfg).config() == cfg
 
 
 def test_gamma_values(quad):
@@ -232,7 +232,7 @@ def test_backup_matches_independent_formula(quad):
     y = x[:4].clone()
     y[1, 4], y[2, 3], y[3, 4] = math.pi / 2, -math.pi / 2 - 0.1, 1.5
     np.testing.assert_array_equal(pol.certified_region(y).numpy(), [True, False, False, True])
-    assert make_backup("hover_pd", quad, **pol.config()).config() == pol.config()
+    assert HoverPD(quad, **pol.config()).config() == pol.config()
     with pytest.raises(ValueError, match="system=quadrotor"):
         from kcbf.systems import DubinsCar
 
@@ -410,9 +410,9 @@ def test_dictionary_spec_round_trip_and_class_path(dictionary):
     e2 = import_class(class_path(QuadrotorDictionary)).from_spec(d.spec())  # what a checkpoint load does
     e2.load_state_dict(d.state_dict())
     assert e2.D == d.D
-    m = make_dictionary("handcrafted", 16, system="quadrotor", variant=d.variant)
+    m = Quadrotor().handcrafted_dictionary(variant=d.variant)  # dictionary=handcrafted, variant=...
     assert isinstance(m, QuadrotorDictionary) and m.D == d.D
-    assert make_dictionary("handcrafted", 16, system=Quadrotor()).D == 47  # default variant
+    assert Quadrotor().handcrafted_dictionary().D == 47  # default variant
 
 
 @pytest.mark.parametrize(

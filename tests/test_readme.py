@@ -9,7 +9,8 @@ import pytest
 from _helpers import REPO, train_small
 
 from kcbf.config import load_config
-from kcbf.systems import SYSTEMS
+from kcbf.pipeline.plugins import target_of
+from kcbf.systems.base import ControlAffineSystem
 
 README = (REPO / "README.md").read_text()
 
@@ -53,7 +54,8 @@ def test_cli_commands_compose():
                              for v in a.split("=", 1)[1].split(",")]
         for ov in variants:
             cfg = load_config(ov)
-            assert cfg.system.name in SYSTEMS
+            assert isinstance(target_of(cfg.system, "system"), type)
+            assert issubclass(target_of(cfg.system, "system"), ControlAffineSystem)
 
 
 def test_make_targets_named_in_readme_exist():

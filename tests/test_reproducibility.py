@@ -19,9 +19,8 @@ def test_same_seed_bit_identical(tmp_path):
     assert np.array_equal(c1.bound.anchors, c2.bound.anchors)
     r = []
     for p in (p1, p2):
-        roll, _, _, _ = pipeline.run_scenario(small_cfg("experiment=dubins_obstacle", "scenario.duration=4"),
-                                              load_controller(p))
-        r.append(roll)
+        ep = pipeline.episode(small_cfg("experiment=dubins_obstacle", "scenario.duration=4"), load_controller(p))
+        r.append(ep.rollout)
     np.testing.assert_array_equal(r[0].x_fine, r[1].x_fine)
     np.testing.assert_array_equal(r[0].u, r[1].u)
 

@@ -17,12 +17,12 @@ import pytest
 import torch
 from _helpers import quad_starts
 
-from kcbf.backup import make_backup
+from kcbf.backup import HoverPD
 from kcbf.data.landing import rollout_np
 from kcbf.dictionaries import quadrotor_dictionary
 from kcbf.koopman import KoopmanModel, fit_edmd
 from kcbf.koopman.frame import YawFrameModel
-from kcbf.systems import make_system
+from kcbf.systems import Quadrotor
 
 TS, TS_INNER, K = 0.01, 1e-3, 30
 POS, VEL, YAW = [0, 1], [6, 7], 5
@@ -30,8 +30,8 @@ POS, VEL, YAW = [0, 1], [6, 7], 5
 
 @pytest.fixture(scope="module")
 def world():
-    system = make_system("quadrotor", ground_effect=False)
-    return system, make_backup("hover_pd", system, land_altitude=None)
+    system = Quadrotor(ground_effect=False)
+    return system, HoverPD(system, land_altitude=None)
 
 
 def _states(rng, B, psi=0.05):

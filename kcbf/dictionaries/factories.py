@@ -92,12 +92,15 @@ def neural(ctx: LiftContext, width: int = 32, depth: int = 2, features: int = 24
            input_coords="auto", angle_coords="auto") -> Dictionary:
     """phi(x) = [1, x, N(s(x))] (`kcbf.dictionaries.neural.NeuralDictionary`), normalised on the data box.
     input_coords "auto": the coordinates the backup flow is not invariant to under the bound's symmetry (plus
-    an SE(2) heading, which rotates the output); angle_coords "auto": those of them that are angles."""
+    an SE(2) heading, which rotates the output), None: all; angle_coords "auto": those of them that are
+    angles."""
     sym = ctx.symmetry
     heading = getattr(sym, "heading", None)
     extra = {int(heading)} if heading is not None else set()
     if input_coords == "auto":
         input_coords = sorted(set(sym.distance_coords) | extra)
+    elif input_coords is None:  # every coordinate
+        input_coords = range(ctx.system.n)
     input_coords = [int(j) for j in input_coords]
     if angle_coords == "auto":
         angles = [j for j in _angles(ctx, "auto", "dictionary.angle_coords", extra) if j in input_coords]

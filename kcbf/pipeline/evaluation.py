@@ -53,6 +53,21 @@ def controller_for(cfg: DictConfig, run_dir: Path) -> tuple[Controller, str]:
     return load_checked_controller(cfg, ckpt), ckpt
 
 
+def episode(cfg: DictConfig, ctrl: Controller, filtered: bool = True, variant=None,
+            rng: np.random.Generator | None = None, noise: dict | None = None, record: bool = True):
+    """One episode of the configured scenario with `ctrl` (no files written): the filter of `cfg.filter`, or
+    the legacy controller alone (`filtered=False`); `variant` defaults to the scenario's first. Returns the
+    `Episode` (flat metrics, rollout arrays, the simulator's rollout)."""
+    scenario = make_scenario(cfg)
+    world, _ = make_world(cfg)
+    scenario.check(world)
+    variant = scenario.variants()[0] if variant is None else variant
+    filt = scenario.build_filter(ctrl, world, cfg.filter, variant) if filtered else None
+    rng = np.random.default_rng(int(cfg.seed)) if rng is None else rng
+    return scenario.run(ctrl, world, filt, variant, rng=rng, noise=noise, record=record,
+                        progress=bool(cfg.get("progress", False)))
+
+
 def evaluate(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
     """Run the scenario of `cfg.scenario` with the filter of `cfg.filter` on the checkpoint: writes
     `metrics.json` (flat; one entry per variant under "variants" when the scenario runs several), its rollout

@@ -182,7 +182,8 @@ def fit_controller(cfg: DictConfig, system, backup, data: TrajectoryDataset, wri
                 cfg_plain[key] = {"_target_": components[key]["class"], **components[key]["config"]}
     meta = {"data": data.meta, "n_trajectories": int(data.n_trajectories), "trained_at": time.time(),
             "model": getattr(model, "info", {})}
-    return Controller(system, backup, model, bound, Ts=data.Ts, ts=ts, cfg=cfg_plain, meta=meta)
+    return Controller(system, backup, model, bound, Ts=data.Ts, ts=ts, cfg=cfg_plain, meta=meta,
+                      components=components)
 
 
 def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset):
