@@ -1,5 +1,5 @@
 """Fast numpy quadrotor (kcbf/systems/quadrotor_np.py), the hover backup's numpy law and Jacobian, and the
-exact flow sensitivities of kcbf/bounds/sensitivity.py: against the torch model and torch.func.jacfwd of
+exact flow sensitivities of kcbf/backup/quadrotor_flow.py: against the torch model and torch.func.jacfwd of
 `rollout_unchecked` (float64, explicit tolerances), against scipy's solve_ivp for the continuous closed loop,
 and the fast path of `estimate_flow_gain` against its autograd path. States: the data box of
 conf/data/quadrotor_box.yaml, a few near the ground (z in [0.045, 0.2], v_z < 0), and ones whose voltages
@@ -17,8 +17,8 @@ from scipy.integrate import solve_ivp
 
 from kcbf.backup import HoverPD
 from kcbf.backup.base import rollout_unchecked
+from kcbf.backup.quadrotor_flow import backup_flow_sensitivity, continuous_flow_sensitivity
 from kcbf.bounds.flow_gain import estimate_flow_gain
-from kcbf.bounds.sensitivity import backup_flow_sensitivity, continuous_flow_sensitivity
 from kcbf.systems import DubinsCar, Quadrotor
 from kcbf.systems.quadrotor_np import ground_effect_gain_np, rates_and_tangent_np, rates_np, world_step_np
 

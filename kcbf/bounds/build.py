@@ -118,7 +118,7 @@ def first_order_terms(policy: BackupPolicy, windows: np.ndarray, rel: np.ndarray
 
     Picks up to `anchors` windows (those whose start lies in the box `region` first, then at random), stores
     S = dPhi_k[components]/dx[distance coords] at their starts (float32; exact derivative of the recorded
-    zero-order-hold map, `kcbf.bounds.sensitivity.backup_flow_sensitivity`), and estimates the remainder
+    zero-order-hold map, `kcbf.backup.quadrotor_flow.backup_flow_sensitivity`), and estimates the remainder
     constant M_k = inflate * max over pairs of nearby picked anchors (a, b) of
     2 ||rel_b,k - rel_a,k - S_a,k delta|| / (sum_j w_j |delta_j|)^2 (an estimate, like estimated gains).
 
@@ -126,7 +126,7 @@ def first_order_terms(policy: BackupPolicy, windows: np.ndarray, rel: np.ndarray
     """
     from scipy.spatial import cKDTree
 
-    from kcbf.bounds.sensitivity import backup_flow_sensitivity
+    from kcbf.backup.quadrotor_flow import backup_flow_sensitivity
 
     if not hasattr(policy, "pi_and_jacobian_np"):
         raise ValueError("bound.first_order: needs a backup policy with an exact numpy sensitivity "

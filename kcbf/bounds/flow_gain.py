@@ -19,7 +19,7 @@ def estimate_flow_gain(policy: BackupPolicy, states: torch.Tensor, ts: float, Ts
     are sampled across all trajectories rather than by their first rows.
 
     Fast path: for a `Quadrotor` and a policy with `pi_and_jacobian_np` (e.g. `HoverPD`, identity `snap`)
-    the sensitivities come from `kcbf.bounds.sensitivity.backup_flow_sensitivity` with
+    the sensitivities come from `kcbf.backup.quadrotor_flow.backup_flow_sensitivity` with
     scheme="richardson": the same derivative of the same discrete zero-order-hold map as the autograd path
     (to rounding), ~1000x faster (256 states, K = 100: seconds instead of ~25 min). It differentiates the
     noise-free flow (thrust noise is not modelled there). Every other policy uses autograd (torch.func.jacfwd
@@ -31,7 +31,7 @@ def estimate_flow_gain(policy: BackupPolicy, states: torch.Tensor, ts: float, Ts
         xs = xs[pick.sort().values]
 
     if _has_fast_path(system, policy):
-        from kcbf.bounds.sensitivity import backup_flow_sensitivity
+        from kcbf.backup.quadrotor_flow import backup_flow_sensitivity
 
         x0 = xs.cpu().numpy().astype("float64", copy=False)
         _, S = backup_flow_sensitivity(system, policy, x0, ts, Ts, K, scheme="richardson")
@@ -48,7 +48,7 @@ def estimate_flow_gain(policy: BackupPolicy, states: torch.Tensor, ts: float, Ts
 
 def _has_fast_path(system, policy) -> bool:
     """A Quadrotor with a policy that offers `pi_and_jacobian_np` and no snap rule (see
-    `kcbf.bounds.sensitivity.backup_flow_sensitivity`)."""
+    `kcbf.backup.quadrotor_flow.backup_flow_sensitivity`)."""
     from kcbf.systems.quadrotor import Quadrotor
 
     snap = getattr(type(policy), "snap", None)

@@ -148,14 +148,14 @@ class KoopmanPredictor:
 
 class NominalFlowPredictor:
     """Model-based flow (scenario 2): the nominal model's continuous backup closed loop, integrated with
-    its sensitivity by RK4 (`kcbf.bounds.sensitivity.continuous_flow_sensitivity`; no ground effect,
+    its sensitivity by RK4 (`kcbf.backup.quadrotor_flow.continuous_flow_sensitivity`; no ground effect,
     whatever the world has). Radii are 0: the model is trusted, as in the paper's scenario 2."""
 
     kind = "nominal-model"
     certificate = "model"
 
     def __init__(self, system, backup, K: int, Ts: float, substeps: int = 1):
-        from kcbf.bounds.sensitivity import continuous_flow_sensitivity
+        from kcbf.backup.quadrotor_flow import continuous_flow_sensitivity
 
         self._flow = continuous_flow_sensitivity
         self.system, self.backup, self.K, self.Ts, self.substeps = (

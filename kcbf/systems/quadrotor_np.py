@@ -1,7 +1,7 @@
 """Fast float64 numpy versions of the quadrotor's vector field, its forward-mode tangents and the world step.
 
 `kcbf/systems/quadrotor.py` is the reference (torch, written for autograd and the simulator); this module
-computes the same quantities with numpy for the sensitivity computations of `kcbf/bounds/sensitivity.py`,
+computes the same quantities with numpy for the sensitivity computations of `kcbf/backup/quadrotor_flow.py`,
 where per-operation overhead dominates (a few states per call) or where torch's forward-mode autodiff is far
 too slow (hundreds of states, thousands of steps).
 
@@ -21,7 +21,7 @@ measured: 342 vs 107 us (B = 256, c = 16), 1008 vs 406 us (B = 1000, c = 16), 11
 113 vs 2 us (B = 3, c = 16); building the Jacobian costs 0.3 ms (B = 256) to 1 ms (B = 1000) either way.
 
 For a handful of states the cost is the number of numpy calls, not the arithmetic: `_PolyKernel` evaluates
-the field and its Jacobian (and, fused by kcbf/bounds/sensitivity.py, the hover backup's voltages and their
+the field and its Jacobian (and, fused by kcbf/backup/quadrotor_flow.py, the hover backup's voltages and their
 Jacobian) as polynomials in a few base quantities in about 15 numpy calls, ~4x fewer than the block code.
 
 Layout: states (B, 16) in the order of `Quadrotor.state_names`, inputs (B, 4), tangents (B, 16, c) /

@@ -10,7 +10,9 @@
 
 Both need a `Quadrotor` and a policy with `pi_and_jacobian_np(x) -> (u (B, 4), du/dx (B, 4, 16))` (e.g.
 `kcbf.backup.quadrotor.HoverPD`). Thrust noise (`Quadrotor.thrust_noise`) is not modelled: the sensitivities
-are those of the noise-free flow.
+are those of the noise-free flow. Task-side code: the method side reaches it through the backup's
+capabilities `flow_sensitivity_np` and `continuous_flow_sensitivity_np` (`kcbf.backup.base.BackupPolicy`),
+which `HoverPD` implements with these two functions.
 
 How: state and tangent are stacked, Z = [x | S] (B, 16, 17), so every RK combination is one array
 operation on preallocated buffers; at each stage the Jacobian is formed (block-written for many states, the
@@ -30,6 +32,7 @@ import math
 
 import numpy as np
 
+from kcbf.backup.base import BackupPolicy
 from kcbf.systems.quadrotor import Quadrotor
 from kcbf.systems.quadrotor_np import (
     _consts,
@@ -194,8 +197,6 @@ def backup_flow_sensitivity(system: Quadrotor, policy, x0: np.ndarray, ts: float
         chunk = 256
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"flow sensitivity: chunk must be a positive integer or None, got {chunk!r}")
-    from kcbf.backup.base import BackupPolicy
-
     snap = getattr(type(policy), "snap", None)
     if snap is not None and snap is not BackupPolicy.snap:
         raise ValueError(f"flow sensitivity: {type(policy).__name__} overrides snap (a post-step rule), "
