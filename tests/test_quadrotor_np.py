@@ -201,13 +201,14 @@ def test_rk4_scheme_close_to_richardson(world):
 
 
 def test_estimate_flow_gain_fast_path_matches_autograd():
-    """The numpy fast path of estimate_flow_gain (HoverPD) against its autograd path (a HoverPD without
-    pi_and_jacobian_np), K = 4; nominal model (the ground effect is covered by the jacfwd test above)."""
+    """The numpy fast path of estimate_flow_gain (HoverPD) against its autograd path (a HoverPD without the
+    capability flow_sensitivity_np), K = 4; nominal model (the ground effect is covered by the jacfwd test
+    above)."""
     system = Quadrotor()
     policy = HoverPD(system)
 
     class AutogradOnly(HoverPD):
-        pi_and_jacobian_np = None  # no numpy Jacobian: estimate_flow_gain falls back to autograd
+        flow_sensitivity_np = None  # capability not offered: estimate_flow_gain falls back to autograd
 
     slow = AutogradOnly(system)
     states = torch.from_numpy(np.concatenate([_box(2, 14), _near_ground(1, 15), _saturating()]))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -16,9 +17,30 @@ class BackupPolicy(abc.ABC):
     Subclasses implement `__call__`; they may override `snap` (the rule that keeps S0 invariant in discrete
     time), `terminal_barrier` (h^S, >= 0 on S0), `flow_gain` (a certified Lipschitz gain of the closed-loop
     flow, see `kcbf.bounds`), `certified_region` and `terminate` (early end of recorded trajectories).
+
+    Optional capabilities. The method side (`kcbf.bounds`, `kcbf.safety`) never asks which robot a policy
+    serves; it asks whether the policy offers one of these, with ``callable(getattr(policy, name, None))``.
+    Each is None here; a policy offers it by defining the method:
+
+        flow_sensitivity_np(x0, ts, Ts, K, scheme="richardson") -> (xs, S): the sampled zero-order-hold
+            backup flow on the policy's own system (the world as configured, what `rollout_unchecked`
+            simulates: pi recomputed and held every ts, recorded every Ts) from x0 (B, n) float64, and its
+            exact derivative: xs (B, K+1, n), S (B, K+1, n, n), S[:, k] = d x_k / d x0 (S[:, 0] = I).
+            scheme "richardson": the system's own `step` (S equals torch.func.jacfwd of `rollout_unchecked`
+            to rounding); "rk4": one plain RK4 step per ts (faster, off by the integrator's error). Used,
+            when the policy's `snap` is the base one, by `kcbf.bounds.estimate_flow_gain` (instead of
+            autograd) and by the first-order flow term (`bound.first_order`), which needs it.
+        continuous_flow_sensitivity_np(system, x0, Ts, K, substeps=1) -> (xs, Q): the continuous-time closed
+            loop x' = f(x) + g(x) pi(x) of the given (nominal) `system` (no hold, no unmodelled forces) from
+            x0 (B, n), `substeps` integration steps per Ts, and its sensitivity: xs (B, K+1, n),
+            Q (B, K+1, n, n). The model-based flow predictor of the landing filter needs it
+            (`kcbf.safety.landing.NominalFlowPredictor`).
     """
 
     version: str = "0"  # bump whenever the policy changes, so old checkpoints are recognised
+    # optional capabilities (class docstring): None = not offered
+    flow_sensitivity_np: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None
+    continuous_flow_sensitivity_np: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from kcbf.backup.base import BackupPolicy
+from kcbf.backup.quadrotor_flow import backup_flow_sensitivity, continuous_flow_sensitivity
 from kcbf.systems.quadrotor import Quadrotor
 
 
@@ -237,6 +238,38 @@ class HoverPD(BackupPolicy):
         de_v[:, 2, 8] = -self.k_velocity_z
         return attitude_pd_voltages_np(self.system, x, e_v, self.hover_voltage, self.k_attitude, self.k_rate,
                                        self.k_yaw_rate, de_v=de_v)
+
+    # ---- capabilities (`BackupPolicy`): exact flow sensitivities, kcbf/backup/quadrotor_flow.py ----------
+    def flow_sensitivity_np(self, x0: np.ndarray, ts: float, Ts: float, K: int,
+                            scheme: str = "richardson") -> tuple[np.ndarray, np.ndarray]:
+        """The sampled zero-order-hold backup flow on `self.system` (ground effect as configured, no thrust
+        noise) and its exact derivative (`kcbf.backup.quadrotor_flow.backup_flow_sensitivity`).
+
+        Args:
+            x0: (B, 16) float64 initial states.
+            ts: inner (hold) step (s); Ts: sample period (s), an integer multiple of ts.
+            K: number of predicted samples.
+            scheme: "richardson" (`Quadrotor.step` exactly) or "rk4" (one plain RK4 step per ts).
+
+        Returns:
+            xs (B, K+1, 16) and S (B, K+1, 16, 16), S[:, k] = d x_k / d x0.
+        """
+        return backup_flow_sensitivity(self.system, self, x0, ts, Ts, K, scheme=scheme)
+
+    def continuous_flow_sensitivity_np(self, system: Quadrotor, x0: np.ndarray, Ts: float, K: int,
+                                       substeps: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """The continuous-time closed loop of the nominal `system` (its ground effect ignored) under this
+        policy and its sensitivity, by RK4 (`kcbf.backup.quadrotor_flow.continuous_flow_sensitivity`).
+
+        Args:
+            system: a `Quadrotor` (e.g. the nominal model of the world this policy was built for).
+            x0: (B, 16) float64 initial states.
+            Ts: sample period (s); K: number of predicted samples; substeps: RK4 steps per Ts.
+
+        Returns:
+            xs (B, K+1, 16) and Q (B, K+1, 16, 16), Q[:, k] = d x_k / d x0.
+        """
+        return continuous_flow_sensitivity(system, self, x0, Ts, K, substeps=substeps)
 
     def terminal_barrier(self, x: torch.Tensor):
         """h^S = s0_radius^2 - ||v||^2 - phi^2 - theta^2 and its gradient, (B,) and (B, 16)."""

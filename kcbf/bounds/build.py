@@ -47,7 +47,7 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
             state in the checkpoint).
         first_order: None, or {"anchors": N1, "region": {coord: [lo, hi]}, "inflate": 1.5, "pairs": 4}: store
             the true flow sensitivity at N1 anchors (those in `region` first) for the first-order flow term
-            (`first_order_terms`); needs a system/policy with an exact numpy sensitivity (the quadrotor).
+            (`first_order_terms`); needs a policy with the capability `flow_sensitivity_np` (`BackupPolicy`).
         groups: {name: indices into the bounded components} bounded separately, e.g. {"xy": [0, 1], "z": [2]}.
     """
     K, comps = model.K, symmetry.components
@@ -64,8 +64,8 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
     estimate: dict = {}
 
     def estimated(coords) -> torch.Tensor:
-        # one sensitivity pass (autograd, or the exact numpy variational equation for the quadrotor) over all
-        # coordinates serves both the bound and the Prop. 2 diagnostic
+        # one sensitivity pass (autograd, or the policy's `flow_sensitivity_np`) over all coordinates serves
+        # both the bound and the Prop. 2 diagnostic
         if "full" not in estimate:
             estimate["full"] = estimate_flow_gain(policy, win[:, 0], ts, data.Ts, K, all_coords, comps)
         return estimate["full"][:, list(coords)]
@@ -117,20 +117,21 @@ def first_order_terms(policy: BackupPolicy, windows: np.ndarray, rel: np.ndarray
     """Constants of the first-order flow term of `ErrorBound` (its docstring).
 
     Picks up to `anchors` windows (those whose start lies in the box `region` first, then at random), stores
-    S = dPhi_k[components]/dx[distance coords] at their starts (float32; exact derivative of the recorded
-    zero-order-hold map, `kcbf.backup.quadrotor_flow.backup_flow_sensitivity`), and estimates the remainder
-    constant M_k = inflate * max over pairs of nearby picked anchors (a, b) of
+    S = dPhi_k[components]/dx[distance coords] at their starts (float32; the derivative of the sampled
+    zero-order-hold map by the policy's capability `flow_sensitivity_np`, scheme="rk4"), and estimates the
+    remainder constant M_k = inflate * max over pairs of nearby picked anchors (a, b) of
     2 ||rel_b,k - rel_a,k - S_a,k delta|| / (sum_j w_j |delta_j|)^2 (an estimate, like estimated gains).
 
     Returns {"index", "S", "M", "weights"} for `ErrorBound(first_order=...)`.
     """
     from scipy.spatial import cKDTree
 
-    from kcbf.backup.quadrotor_flow import backup_flow_sensitivity
-
-    if not hasattr(policy, "pi_and_jacobian_np"):
-        raise ValueError("bound.first_order: needs a backup policy with an exact numpy sensitivity "
-                         "(pi_and_jacobian_np, e.g. hover_pd)")
+    flow = getattr(policy, "flow_sensitivity_np", None)
+    if not callable(flow):
+        name = getattr(policy, "name", type(policy).__name__)
+        raise ValueError(f"bound.first_order: backup policy {name!r} offers no exact flow sensitivity (the "
+                         f"capability flow_sensitivity_np of kcbf.backup.base.BackupPolicy); set "
+                         f"bound.first_order=null or use a backup that offers it (e.g. hover_pd)")
     rng = np.random.default_rng(seed)
     starts = windows[:, 0]
     inside = np.ones(starts.shape[0], dtype=bool)
@@ -143,7 +144,7 @@ def first_order_terms(policy: BackupPolicy, windows: np.ndarray, rel: np.ndarray
     S = np.empty((index.size, K + 1, len(comps), len(dc)), dtype=np.float32)
     for s0 in range(0, index.size, chunk):
         sel = index[s0:s0 + chunk]
-        _, Sf = backup_flow_sensitivity(policy.system, policy, starts[sel], ts, Ts, K, scheme="rk4")
+        _, Sf = flow(starts[sel], ts, Ts, K, scheme="rk4")
         S[s0:s0 + sel.size] = Sf[:, :, comps][..., dc]
     w = np.where(weights > 0, weights, 1e-12)
     xa = starts[index][:, dc]

@@ -18,23 +18,21 @@ def estimate_flow_gain(policy: BackupPolicy, states: torch.Tensor, ts: float, Ts
     At most `max_states` states are used, drawn evenly at random (seeded) from `states`, so long data sets
     are sampled across all trajectories rather than by their first rows.
 
-    Fast path: for a `Quadrotor` and a policy with `pi_and_jacobian_np` (e.g. `HoverPD`, identity `snap`)
-    the sensitivities come from `kcbf.backup.quadrotor_flow.backup_flow_sensitivity` with
-    scheme="richardson": the same derivative of the same discrete zero-order-hold map as the autograd path
-    (to rounding), ~1000x faster (256 states, K = 100: seconds instead of ~25 min). It differentiates the
-    noise-free flow (thrust noise is not modelled there). Every other policy uses autograd (torch.func.jacfwd
-    through `rollout_unchecked`)."""
+    Fast path: a policy that offers the capability `flow_sensitivity_np` (`BackupPolicy`) and keeps the base
+    (identity) `snap` gives the sensitivities itself, with scheme="richardson": the same derivative of the
+    same discrete zero-order-hold map as the autograd path (to rounding); the quadrotor's `HoverPD` is
+    ~1000x faster so (256 states, K = 100: seconds instead of ~25 min) and differentiates the noise-free flow
+    (thrust noise is not modelled there). Every other policy uses autograd (torch.func.jacfwd through
+    `rollout_unchecked`)."""
     system = policy.system
     xs = states.detach()
     if xs.shape[0] > max_states:
         pick = torch.randperm(xs.shape[0], generator=torch.Generator().manual_seed(0))[:max_states]
         xs = xs[pick.sort().values]
 
-    if _has_fast_path(system, policy):
-        from kcbf.backup.quadrotor_flow import backup_flow_sensitivity
-
+    if _has_fast_path(policy):
         x0 = xs.cpu().numpy().astype("float64", copy=False)
-        _, S = backup_flow_sensitivity(system, policy, x0, ts, Ts, K, scheme="richardson")
+        _, S = policy.flow_sensitivity_np(x0, ts, Ts, K, scheme="richardson")
         cols = torch.from_numpy(S[:, :, list(components)][..., list(coords)]).to(xs.device)  # (S, K+1, p, c)
         return inflate * torch.linalg.vector_norm(cols, dim=2).amax(dim=0)
 
@@ -46,11 +44,9 @@ def estimate_flow_gain(policy: BackupPolicy, states: torch.Tensor, ts: float, Ts
     return inflate * torch.linalg.vector_norm(cols, dim=2).amax(dim=0)
 
 
-def _has_fast_path(system, policy) -> bool:
-    """A Quadrotor with a policy that offers `pi_and_jacobian_np` and no snap rule (see
-    `kcbf.backup.quadrotor_flow.backup_flow_sensitivity`)."""
-    from kcbf.systems.quadrotor import Quadrotor
-
+def _has_fast_path(policy) -> bool:
+    """The policy offers `flow_sensitivity_np` and has no snap rule (a post-step rule the capability's flow,
+    the plain zero-order hold, does not contain)."""
     snap = getattr(type(policy), "snap", None)
-    return (isinstance(system, Quadrotor) and callable(getattr(policy, "pi_and_jacobian_np", None))
+    return (callable(getattr(policy, "flow_sensitivity_np", None))
             and (snap is None or snap is BackupPolicy.snap))

@@ -148,16 +148,30 @@ class KoopmanPredictor:
 
 class NominalFlowPredictor:
     """Model-based flow (scenario 2): the nominal model's continuous backup closed loop, integrated with
-    its sensitivity by RK4 (`kcbf.backup.quadrotor_flow.continuous_flow_sensitivity`; no ground effect,
-    whatever the world has). Radii are 0: the model is trusted, as in the paper's scenario 2."""
+    its sensitivity by the backup's capability `continuous_flow_sensitivity_np` (`BackupPolicy`; for the
+    quadrotor's hover PD RK4 without ground effect, whatever the world has). Radii are 0: the model is
+    trusted, as in the paper's scenario 2.
+
+    Args:
+        system: the nominal model whose closed loop is integrated.
+        backup: a policy offering `continuous_flow_sensitivity_np(system, x0, Ts, K, substeps)`.
+        K: horizon (samples); Ts: sample period (s); substeps: integration steps per Ts.
+
+    Raises:
+        ValueError: the backup offers no `continuous_flow_sensitivity_np`.
+    """
 
     kind = "nominal-model"
     certificate = "model"
 
     def __init__(self, system, backup, K: int, Ts: float, substeps: int = 1):
-        from kcbf.backup.quadrotor_flow import continuous_flow_sensitivity
-
-        self._flow = continuous_flow_sensitivity
+        flow = getattr(backup, "continuous_flow_sensitivity_np", None)
+        if not callable(flow):
+            name = getattr(backup, "name", type(backup).__name__)
+            raise ValueError(f"scenario.variant=2 (nominal-model flow): backup policy {name!r} offers no "
+                             f"continuous_flow_sensitivity_np(system, x0, Ts, K, substeps) (a capability of "
+                             f"kcbf.backup.base.BackupPolicy)")
+        self._flow = flow
         self.system, self.backup, self.K, self.Ts, self.substeps = (
             system,
             backup,
@@ -167,7 +181,7 @@ class NominalFlowPredictor:
         )
 
     def __call__(self, X: np.ndarray):
-        xs, Q = self._flow(self.system, self.backup, X, self.Ts, self.K, substeps=self.substeps)
+        xs, Q = self._flow(self.system, X, self.Ts, self.K, substeps=self.substeps)
         ok = np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
         z = np.zeros(xs.shape[:2])
         return xs, Q, {g: z for g in RADII}, ok
