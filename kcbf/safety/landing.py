@@ -76,7 +76,6 @@ from kcbf.safety.filter import (
     qp_options,
 )
 from kcbf.safety.qp import CBFQP
-from kcbf.systems.quadrotor_np import rates_np
 
 __all__ = ["KoopmanPredictor", "NominalFlowPredictor", "LandingCBFFilter", "max_acceleration"]
 
@@ -536,7 +535,7 @@ class LandingCBFFilter:
         m = self.system.m
         right = self.system.g_np(X)  # (N, n, m), with f_pi(x) as a last column when the drift needs it
         if self.drift in ("flow", "end"):
-            right = np.concatenate((right, rates_np(self.system, X, U_b)[:, :, None]), axis=2)
+            right = np.concatenate((right, self.system.xdot_np(X, U_b)[:, :, None]), axis=2)
         if hasattr(self.pred, "rows"):
             P, S, radii, ok = self.pred.rows(X, self.pos, right)
             self._last = (X, None)  # the full prediction only when asked for (`last_prediction`)

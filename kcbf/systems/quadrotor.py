@@ -220,6 +220,13 @@ class Quadrotor(ControlAffineSystem):
         """Nominal vector field f(x) + g(x) u (no ground effect, no noise). (B, 16), (B, 4) -> (B, 16)."""
         return self._rates(x, u, None)
 
+    def xdot_np(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """`xdot` in numpy, `kcbf.systems.quadrotor_np.rates_np` (which checks shapes, dtypes and
+        finiteness): (B, 16), (B, 4) float64 -> (B, 16)."""
+        from kcbf.systems.quadrotor_np import rates_np  # that module imports this one
+
+        return rates_np(self, x, u)
+
     # ---- world ---------------------------------------------------------------------------------------------
     def ground_effect_gain(self, z: torch.Tensor) -> torch.Tensor:
         """gamma(z) of SPEC §3 (thrust amplification) at max(z, ground_effect_min_z). (B,) -> (B,)."""
