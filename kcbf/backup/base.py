@@ -35,12 +35,16 @@ class BackupPolicy(abc.ABC):
             x0 (B, n), `substeps` integration steps per Ts, and its sensitivity: xs (B, K+1, n),
             Q (B, K+1, n, n). The model-based flow predictor of the landing filter needs it
             (`kcbf.safety.landing.NominalFlowPredictor`).
+        input_patterns() -> (m, m) float64 with orthonormal columns, input directions u = P d: column 0 the
+            one a filter should prefer to move (a quadrotor's collective thrust), the others weighted
+            `filter.torque_weight` in the landing filter's cost (`kcbf.safety.landing.LandingCBFFilter`).
     """
 
     version: str = "0"  # bump whenever the policy changes, so old checkpoints are recognised
     # optional capabilities (class docstring): None = not offered
     flow_sensitivity_np: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None
     continuous_flow_sensitivity_np: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None
+    input_patterns: Callable[[], np.ndarray] | None = None
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)

@@ -239,7 +239,13 @@ class HoverPD(BackupPolicy):
         return attitude_pd_voltages_np(self.system, x, e_v, self.hover_voltage, self.k_attitude, self.k_rate,
                                        self.k_yaw_rate, de_v=de_v)
 
-    # ---- capabilities (`BackupPolicy`): exact flow sensitivities, kcbf/backup/quadrotor_flow.py ----------
+    # ---- capabilities (`BackupPolicy`) ---------------------------------------------------------------------
+    def input_patterns(self) -> np.ndarray:
+        """The PD mixer's columns / 2, (4, 4) orthonormal: voltage patterns of collective thrust, roll, pitch
+        and yaw torque (V = MOTOR_MIX @ (u_z, u_roll, u_pitch, u_yaw)), collective first."""
+        return 0.5 * MOTOR_MIX
+
+    # exact flow sensitivities, kcbf/backup/quadrotor_flow.py
     def flow_sensitivity_np(self, x0: np.ndarray, ts: float, Ts: float, K: int,
                             scheme: str = "richardson") -> tuple[np.ndarray, np.ndarray]:
         """The sampled zero-order-hold backup flow on `self.system` (ground effect as configured, no thrust

@@ -224,9 +224,11 @@ class LandingCBFFilter:
             along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned model
             (off by up to 2x, often in sign, in the same measurement); "none" drops it (eq. 15 as printed).
         slack_cost, slack_tol, backend, deadline: as in `RobustCBFFilter`.
-        torque_weight: >= 1; the QP's cost is collective^2 + torque_weight (roll^2 + pitch^2 + yaw^2) of the
-            change from the lander's voltages, in orthonormal voltage patterns (the PD mixers' columns), so
-            the filter moves the collective thrust rather than passing a lander's saturated torques through
+        torque_weight: >= 1; the QP's cost is d_0^2 + torque_weight (d_1^2 + ... + d_{m-1}^2) of the change
+            from the lander's input in the backup's orthonormal input patterns, u - u0 = P d (its capability
+            `input_patterns`, `BackupPolicy`; for the hover PD collective^2 + torque_weight (roll^2 + pitch^2
+            + yaw^2) in the mixer's voltage patterns), so the filter moves the collective thrust rather than
+            passing a lander's saturated torques through
             (measured in the landing: 817 fallbacks from 1 m at 1, none at 10). 1: the plain ||u - u0||^2.
         pair_alpha: class-K gain of the pairwise rows (None: alpha). The landing uses alpha = 150 on the
             ground (at 2 the quadrotor hovers at 0.11 m: the rows cap how far the voltage may drop below the
@@ -293,12 +295,9 @@ class LandingCBFFilter:
         self._M = None
         qp_rows, qp_lo, qp_hi = self.n_rows, self._u_min, self._u_max
         if self.torque_weight != 1.0:
-            if system.m != 4:
-                raise ValueError("filter.torque_weight: needs the quadrotor's 4 voltages")
-            from kcbf.backup.quadrotor import MOTOR_MIX
-
-            # orthonormal collective / roll / pitch / yaw voltage patterns (the PD mixer's columns / 2)
-            self._M = 0.5 * MOTOR_MIX * np.array([1.0] + [1.0 / math.sqrt(self.torque_weight)] * 3)[None]
+            # the backup's orthonormal input patterns, all but the first scaled by 1 / sqrt(torque_weight)
+            scale = np.array([1.0] + [1.0 / math.sqrt(self.torque_weight)] * (system.m - 1))
+            self._M = _input_patterns(backup, system.m) * scale[None]
             self._M_neg = -self._M
             qp_rows += 2 * system.m  # the voltage box becomes rows in the weighted coordinates
             qp_lo, qp_hi = np.full(system.m, -1e3), np.full(system.m, 1e3)
@@ -502,7 +501,7 @@ class LandingCBFFilter:
         np.compress(need, rows["b_qp"][a_i], out=bq[:k])
         if self._M is None:
             uq = u0
-        else:  # u = u0 + M d, min ||d||^2 = collective^2 + torque_weight (roll^2 + pitch^2 + yaw^2)
+        else:  # u = u0 + M d, min ||d||^2 = d_0^2 + torque_weight (d_1^2 + ...) in the input patterns
             # the voltage box in these coordinates
             Gq[k : k + m], Gq[k + m : k + 2 * m] = self._M, self._M_neg
             bq[k : k + m], bq[k + m : k + 2 * m] = self._u_min - u0, u0 - self._u_max
@@ -674,6 +673,27 @@ def _cbf_rows(grad, h, drift, Bm, u_b, alpha):
     a = np.einsum("...pk,...pmk->...mk", grad, Bm)
     b = np.einsum("...mk,...m->...k", a, u_b) - alpha * h
     return a, b if drift is None else b - drift
+
+
+def _input_patterns(backup, m: int) -> np.ndarray:
+    """The backup's capability `input_patterns()` (m, m), orthonormal columns, checked.
+
+    Raises:
+        ValueError: naming filter.torque_weight, when the backup offers none or they are not orthonormal.
+    """
+    patterns = getattr(backup, "input_patterns", None)
+    if not callable(patterns):
+        name = getattr(backup, "name", type(backup).__name__)
+        raise ValueError(f"filter.torque_weight: backup policy {name!r} offers no input_patterns() "
+                         f"(orthonormal input directions, a capability of kcbf.backup.base.BackupPolicy) to "
+                         f"weight; set filter.torque_weight=1")
+    P = np.asarray(patterns(), dtype=np.float64)
+    orthonormal = P.shape == (m, m) and np.isfinite(P).all() and np.allclose(P.T @ P, np.eye(m), rtol=0,
+                                                                            atol=1e-12)
+    if not orthonormal:
+        raise ValueError(f"filter.torque_weight: the backup's input_patterns() must be ({m}, {m}) with "
+                         f"orthonormal columns, got shape {P.shape}")
+    return P
 
 
 def _clip(u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
