@@ -38,6 +38,7 @@ from kcbf.pipeline import (
     prepare_run,
     user_path,
 )
+from kcbf.safety.barriers import GroundParaboloid
 from kcbf.safety.landing import KoopmanPredictor, LandingCBFFilter, NominalFlowPredictor
 from kcbf.sim.landing import hover_starts, landing_metrics, run_landing_episode
 from kcbf.systems import make_system
@@ -167,7 +168,8 @@ def train_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> di
     ctrl.save(run_dir / "controller.pt")
     t_cert = time.perf_counter()
     cert = descent_certification(
-        ctrl, system, n=int(mc.get("descent_states", 600)), seed=int(cfg.seed) + 12345
+        ctrl, system, n=int(mc.get("descent_states", 600)), seed=int(cfg.seed) + 12345,
+        ground=_container(cfg.scenario.ground)
     )
     log.info(
         "final descent (%d hidden states): sound bound coverage %.3f, certifies %.1f%% of the %d safe; "
@@ -220,16 +222,20 @@ def descent_certification(
     world,
     n: int = 600,
     seed: int = 12345,
-    ground: dict | None = None,
+    *,
+    ground: GroundParaboloid | dict,
     margin_m: float | None = None,
 ) -> dict:
     """On `final_descent_states`: does the sound bound cover the true backup (jointly over k), and which
     share of the truly safe states (true backup keeps z - z0 - c (x^2 + y^2) >= 0 for 1 s) do the sound
-    bound and the conformal margins certify (robust ground barrier >= 0 at every k)?"""
+    bound and the conformal margins certify (robust ground barrier >= 0 at every k)? `ground`: the
+    `GroundParaboloid` (or a mapping {z0, curvature}) of the scenario."""
     from kcbf.data.landing import rollout_np
     from kcbf.safety.landing import max_acceleration
 
-    g = {"z0": 0.04, "curvature": 5.0, **(ground or {})}
+    ground = GroundParaboloid.from_config(ground)
+    if ground is None:
+        raise ValueError("scenario.ground: the final-descent check needs the ground barrier, got null")
     m_g = max_acceleration(world) * ctrl.Ts**2 / 8 if margin_m is None else margin_m
     X = final_descent_states(n, seed, world.hover_speed)
     K = ctrl.K
@@ -242,7 +248,7 @@ def descent_certification(
     err = np.linalg.norm(xs[..., :3] - true[..., :3], axis=-1)
     err_z = np.abs(xs[..., 2] - true[..., 2])
     err_xy = np.linalg.norm(xs[..., :2] - true[..., :2], axis=-1)
-    hg = lambda z, r: z - g["z0"] - g["curvature"] * r**2  # noqa: E731
+    hg = ground.radial
     safe = (hg(true[..., 2], np.hypot(true[..., 0], true[..., 1])) >= 0).all(axis=1)
     r_hat = np.hypot(xs[..., 0], xs[..., 1])
 

@@ -321,7 +321,7 @@ def test_legacy_alone_hits_the_ground_fast_and_metrics_say_so(world):
     """Scenario 1 without any ground barrier: the legacy lander's 2 m/s is the impact speed (> 0.9 m/s)."""
     starts = hover_starts(world, [[0.1299, -0.075, 0.6], [0.0, 0.15, 0.9]])
     roll = run_landing_episode(world, LandingPD(world), starts, duration=2.0)
-    m = landing_metrics(roll)
+    m = landing_metrics(roll, {"z0": 0.04, "curvature": 5.0})
     assert m["all_landed"] and m["max_impact_speed_m_s"] > 0.9
     q = m["quadrotors"]
     assert all(r["landing_time_s"] < 2.0 for r in q)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -9,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from kcbf._io import atomic_write  # noqa: E402
-from kcbf.safety.barriers import CircleObstacle  # noqa: E402
+from kcbf.safety.barriers import CircleObstacle, GroundParaboloid  # noqa: E402
 from kcbf.sim.closed_loop import Rollout  # noqa: E402
 
 
@@ -166,12 +168,13 @@ def plot_min_distance_histogram(min_dist: np.ndarray, d_min: float, title: str =
     return fig
 
 
-def plot_landing(rolls: dict, ground: dict | None = None, land_altitude: float = 0.05):
+def plot_landing(rolls: dict, ground: GroundParaboloid | Mapping | None, land_altitude: float = 0.05):
     """Fig. 2 of the paper: per variant (columns) altitude and vertical speed vs time of every quadrotor
-    (until it lands), and its 3-D path with the ground paraboloid. rolls: {variant: LandingRollout}."""
+    (until it lands), and its 3-D path with the ground paraboloid (`ground`: a `GroundParaboloid` or a
+    mapping {z0, curvature}; None draws none). rolls: {variant: LandingRollout}."""
     from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3-D projection)
 
-    g = {"z0": 0.04, "curvature": 5.0, **(ground or {})}
+    ground = GroundParaboloid.from_config(ground)
     names = {1: "(1) collision CBF only", 2: "(2) + ground CBF, nominal model",
              3: "(3) + ground CBF, Koopman with ground effect"}
     cols = sorted(rolls)
@@ -201,9 +204,10 @@ def plot_landing(rolls: dict, ground: dict | None = None, land_altitude: float =
         axv.set_xlabel("time (s)")
         if c == 0:
             axz.legend(fontsize=8)
-        rr, th = np.meshgrid(np.linspace(0, 0.3, 8), np.linspace(0, 2 * np.pi, 24))
-        ax3.plot_surface(rr * np.cos(th), rr * np.sin(th), g["z0"] + g["curvature"] * rr**2, alpha=0.15,
-                         color="gray", lw=0)
+        if ground is not None:  # its zero set z = z0 + curvature r^2
+            rr, th = np.meshgrid(np.linspace(0, 0.3, 8), np.linspace(0, 2 * np.pi, 24))
+            ax3.plot_surface(rr * np.cos(th), rr * np.sin(th), ground.z0 + ground.curvature * rr**2,
+                             alpha=0.15, color="gray", lw=0)
         ax3.set_xlabel("x")
         ax3.set_ylabel("y")
         ax3.set_zlabel("z")

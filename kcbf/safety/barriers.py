@@ -6,15 +6,20 @@ barrier with the radius inflated by rho:
     min_{||p - p_hat|| <= rho} ||p - c||^2 - r^2 >= 0   <=>   ||p_hat - c||^2 - (r + rho)^2 >= 0,
 
 so the robust constraint uses h_rho(p) = ||p - c||^2 - (r + rho)^2 with gradient 2 (p - c).
+
+`GroundParaboloid` is the landing pad's ground barrier in 3-D, with its exact worst case over a z interval
+and a horizontal disc (its docstring).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from numbers import Real
 
 import numpy as np
+
+from kcbf.safety.certify import number
 
 
 @dataclass(frozen=True)
@@ -39,6 +44,111 @@ class CircleObstacle:
     def grad(self, p: np.ndarray) -> np.ndarray:
         """dh/dp: (..., 2) -> (..., 2)."""
         return 2.0 * (p - np.array([self.cx, self.cy]))
+
+
+@dataclass(frozen=True)
+class GroundParaboloid:
+    """Ground barrier h(p) = z - z0 - curvature (x^2 + y^2) >= 0 on positions p = (x, y, z): a paraboloid
+    pad, lowest (z0) at its centre (x, y) = 0.
+
+    Robust version: over the uncertainty set of a predicted position p_hat, the true z at most rz below
+    z_hat and the true (x, y) in the disc of radius rxy around (x_hat, y_hat). h increases with z and
+    decreases with r = ||(x, y)||, so its minimum over the set is at z_hat - rz and r_hat + rxy, exactly:
+
+        min h = (z_hat - rz) - z0 - curvature (||(x_hat, y_hat)|| + rxy)^2.
+
+    Args:
+        z0: height of the pad's centre (m), a finite number.
+        curvature: c >= 0 (1/m), finite.
+
+    Raises:
+        ValueError: naming scenario.ground.z0 or scenario.ground.curvature.
+    """
+
+    z0: float
+    curvature: float
+
+    def __post_init__(self):
+        for key in _GROUND_RULES:
+            object.__setattr__(self, key, _ground_number(key, getattr(self, key)))
+
+    @classmethod
+    def from_config(cls, ground) -> GroundParaboloid | None:
+        """None (no ground barrier), a `GroundParaboloid`, or a mapping {z0, curvature} (both required, as
+        scenario.ground in the configs) -> a `GroundParaboloid` or None.
+
+        Raises:
+            ValueError: naming scenario.ground (not a mapping, unknown keys) or the missing or bad key.
+        """
+        if ground is None or isinstance(ground, GroundParaboloid):
+            return ground
+        if not isinstance(ground, Mapping):
+            raise ValueError(f"scenario.ground: must be a mapping {{z0, curvature}} or null, got {ground!r}")
+        unknown = sorted(set(ground) - set(_GROUND_RULES))
+        if unknown:
+            raise ValueError(f"scenario.ground: unknown keys {unknown}; the ground barrier takes z0 and "
+                             f"curvature")
+        for key in _GROUND_RULES:  # in order, each checked before the next is asked for
+            if key not in ground:
+                raise ValueError(f"scenario.ground.{key}: required (the ground barrier z - z0 - curvature "
+                                 f"(x^2 + y^2)), got {dict(ground)!r}")
+            _ground_number(key, ground[key])
+        return cls(ground["z0"], ground["curvature"])
+
+    def radial(self, z: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """h from the altitude z and the horizontal distance r = ||(x, y)|| from the pad centre:
+        z - z0 - curvature r^2; z, r broadcast -> their broadcast shape."""
+        return z - self.z0 - self.curvature * r**2
+
+    def h(self, p: np.ndarray, axis: int = -1) -> np.ndarray:
+        """h(p) = z - z0 - curvature (x^2 + y^2): p (..., 3) (x, y, z along `axis`) -> (...)."""
+        x, y, z = _xyz(p, axis)
+        return z - self.z0 - self.curvature * (x**2 + y**2)
+
+    def robust_h(self, p: np.ndarray, rz: np.ndarray | float = 0.0, rxy: np.ndarray | float = 0.0,
+                 axis: int = -1) -> np.ndarray:
+        """The exact worst case of h over the uncertainty set (class docstring):
+        (z - rz) - z0 - curvature (||(x, y)|| + rxy)^2. p (..., 3) (x, y, z along `axis`), rz, rxy >= 0
+        broadcast with p's other axes -> (...)."""
+        x, y, z = _xyz(p, axis)
+        return z - rz - self.z0 - self.curvature * (np.sqrt(x * x + y * y) + rxy) ** 2
+
+    def grad(self, p: np.ndarray, rxy: np.ndarray | float = 0.0, axis: int = -1) -> np.ndarray:
+        """Gradient of `robust_h` in p (rz enters additively): (-2 c R x / r, -2 c R y / r, 1) with
+        r = ||(x, y)||, R = r + rxy (rxy = 0: the gradient of h, (-2 c x, -2 c y, 1)). At r = 0 with rxy > 0,
+        the cone point of the robust barrier, the horizontal part is taken as 0 (r is floored at 1e-12).
+        p (..., 3) (x, y, z along `axis`), rxy broadcast with p's other axes -> (..., 3), coordinates along
+        `axis`."""
+        x, y, _ = _xyz(p, axis)
+        r = np.sqrt(x * x + y * y)
+        g = -2 * self.curvature * (r + rxy)
+        rm = np.maximum(r, 1e-12)
+        ndim = np.ndim(p)
+        shape = list(np.shape(g))
+        at = len(shape) - (ndim - 1 - axis % ndim)  # as many axes after the coordinates as in p
+        shape.insert(at, 3)
+        out = np.empty(shape)
+        o = np.moveaxis(out, at, 0)
+        o[0] = g * (x / rm)
+        o[1] = g * (y / rm)
+        o[2] = 1.0
+        return out
+
+
+_GROUND_RULES = {"z0": {}, "curvature": {"low": 0.0}}  # `number` bounds of GroundParaboloid's parameters
+
+
+def _ground_number(key: str, value) -> float:
+    """A checked parameter of `GroundParaboloid` (ValueError naming scenario.ground.<key>)."""
+    return number(f"scenario.ground.{key}", value, **_GROUND_RULES[key])
+
+
+def _xyz(p: np.ndarray, axis: int) -> np.ndarray:
+    """The (x, y, z) of positions p (3 along `axis`), as a (3, ...) view."""
+    if np.shape(p)[axis] != 3:
+        raise ValueError(f"ground barrier: positions must have 3 coordinates (x, y, z) along axis {axis}, "
+                         f"got shape {np.shape(p)}")
+    return np.moveaxis(np.asarray(p), axis, 0)
 
 
 def obstacles_from_list(items, key: str = "scenario.obstacles") -> list[CircleObstacle]:

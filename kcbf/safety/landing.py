@@ -28,12 +28,14 @@ Every control step, for the active (not yet landed) agents:
    at k = K drifts below 0 with every step while every row is met (measured in the landing). For a pair,
    each agent takes half of the pair's drift, so the two rows add up to the pair's CBF condition with gain
    2 alpha. At interior k the time shift only re-indexes the same predicted trajectory, so the default
-   (`drift="end"`) adds the term at k = K only (see `LandingCBFFilter`). zb, za, rxy are the radii plus the inter-sample margin (m_g for the ground, m_p for pairs), 0 at
-   k = 0 (the present is measured). The ground barrier is the exact worst case over the uncertainty set (an xy disc and a z interval); the pair barrier is the worst
-   case over the ball of radius rho that contains it. (The exact worst case over the two boxes,
-   (||dxy|| - rxy_i - rxy_j)_+^2 + dist(0, dz interval)^2, is tighter but has no vertical gradient whenever
-   the vertical separation is within the uncertainty: tried, the quadrotors then could only separate
-   horizontally, through their slow attitude, and lost the certificate while the lander pulled them together.)
+   (`drift="end"`) adds the term at k = K only (see `LandingCBFFilter`). zb, za, rxy are the radii plus the
+   inter-sample margin (m_g for the ground, m_p for pairs), 0 at k = 0 (the present is measured). The ground
+   barrier (`kcbf.safety.barriers.GroundParaboloid`) is the exact worst case over the uncertainty set (an xy
+   disc and a z interval); the pair barrier is the worst case over the ball of radius rho that contains it.
+   (The exact worst case over the two boxes, (||dxy|| - rxy_i - rxy_j)_+^2 + dist(0, dz interval)^2, is
+   tighter but has no vertical gradient whenever the vertical separation is within the uncertainty: tried,
+   the quadrotors then could only separate horizontally, through their slow attitude, and lost the
+   certificate while the lander pulled them together.)
 
 Inter-sample margins (Assumption 1). h_g is concave in p, so on the chord between two samples it is at
 least the smaller end value; the true path leaves the chord by at most a_max Ts^2 / 8 (a_max a bound on the
@@ -58,6 +60,7 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
+from kcbf.safety.barriers import GroundParaboloid
 from kcbf.safety.certify import (
     barrier_violation,
     bounded_nominal,
@@ -107,7 +110,8 @@ class KoopmanPredictor:
         self.kind = f"koopman/{certificate}"
 
     def __call__(self, X: np.ndarray):
-        """X (N, n) -> xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1), ok (N,)."""
+        """X (N, n) -> xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1),
+        ok (N,)."""
         ctrl = self.ctrl
         if self.certificate == "sound":
             xs, Q, e, info = ctrl.step_quantities(X)
@@ -208,7 +212,9 @@ class LandingCBFFilter:
         n_agents: N.
         alpha: class-K gain.
         d_min: collision distance (m), barrier ||p_i - p_j||^2 - d_min^2.
-        ground: None (scenario 1) or {"z0": 0.04, "curvature": 5.0}: h_g = z - z0 - curvature (x^2 + y^2).
+        ground: None (scenario 1: no ground barrier) or a `GroundParaboloid`, h_g = z - z0 - curvature
+            (x^2 + y^2) (a mapping {z0, curvature}, both required, is converted:
+            `GroundParaboloid.from_config`).
         pair_margin: "auto" = max_speed Ts / 2. ground_margin: "auto" = a_max Ts^2 / 8.
         buffer: extra radius (m) at k = K, growing linearly from 0 at k = 0, in the QP's rows only, not in
             the certificate check: the QP keeps the prediction this much inside the certified set, so that
@@ -220,9 +226,10 @@ class LandingCBFFilter:
             term would make u = pi(x) violate rows wherever the backup still approaches a barrier (QPs
             infeasible while the backup is certified: measured in the landing). "flow" computes Q_k f_pi(x)
             with the nominal f, the exact rate of the model's own prediction (measured along a descent: it and
-            the input term give the one-step change of x_hat_k to ~1%); "shift" the predicted trajectory's rate
-            along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned model
-            (off by up to 2x, often in sign, in the same measurement); "none" drops it (eq. 15 as printed).
+            the input term give the one-step change of x_hat_k to ~1%); "shift" the predicted trajectory's
+            rate along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned
+            model (off by up to 2x, often in sign, in the same measurement); "none" drops it (eq. 15 as
+            printed).
         slack_cost, slack_tol, backend, deadline: as in `RobustCBFFilter`.
         torque_weight: >= 1; the QP's cost is d_0^2 + torque_weight (d_1^2 + ... + d_{m-1}^2) of the change
             from the lander's input in the backup's orthonormal input patterns, u - u0 = P d (its capability
@@ -250,7 +257,7 @@ class LandingCBFFilter:
         n_agents: int,
         alpha: float = 1.0,
         d_min: float = 0.15,
-        ground: dict | None = None,
+        ground: GroundParaboloid | Mapping | None = None,
         pair_margin: float | str = "auto",
         ground_margin: float | str = "auto",
         buffer: float = 0.01,
@@ -264,7 +271,8 @@ class LandingCBFFilter:
         drop_redundant: bool = True,
     ):
         self.alpha = check_filter_args(alpha, "warn")[0]
-        slack_cost, self.slack_tol, backend, self.deadline = qp_options(slack_cost, slack_tol, backend, deadline)
+        slack_cost, self.slack_tol, backend, self.deadline = qp_options(slack_cost, slack_tol, backend,
+                                                                        deadline)
         self.N = number("scenario.n_agents", n_agents, low=1, integer=True)
         self.d_min = number("scenario.d_min", d_min, low=0.0, low_open=True)
         if len(tuple(system.position_coords)) != 3:
@@ -274,12 +282,7 @@ class LandingCBFFilter:
         self.K, self.Ts = int(predictor.K), float(predictor.Ts)
         self.pair_alpha = self.alpha if pair_alpha is None else number("filter.pair_alpha", pair_alpha, low=0.0,
                                                                          low_open=True)
-        if ground is not None:
-            if not isinstance(ground, Mapping):
-                raise ValueError(f"scenario.ground: must be a mapping {{z0, curvature}}, got {ground!r}")
-            ground = {"z0": number("scenario.ground.z0", ground.get("z0", 0.04)),
-                      "curvature": number("scenario.ground.curvature", ground.get("curvature", 5.0), low=0.0)}
-        self.ground = ground
+        self.ground = ground = GroundParaboloid.from_config(ground)
         self.pair_margin = margin_value(pair_margin, system.max_speed * self.Ts / 2, "filter.pair_margin")
         self.ground_margin = margin_value(ground_margin, max_acceleration(system) * self.Ts**2 / 8,
                                           "filter.ground_margin")
@@ -319,12 +322,9 @@ class LandingCBFFilter:
         self.last_timing: dict = {}
 
     def ground_value(self, P: np.ndarray, rz: np.ndarray, rxy: np.ndarray) -> np.ndarray:
-        """Robust ground barrier (z - rz) - z0 - c (||(x, y)|| + rxy)^2: P (..., K+1, 3), rz, rxy (..., K+1)."""
-        return self._ground_h(_k_last(P), rz, rxy)
-
-    def _ground_h(self, P: np.ndarray, rz: np.ndarray, rxy: np.ndarray) -> np.ndarray:
-        """`ground_value` of positions P (..., 3, K+1) (k last, as all the filter's own arrays)."""
-        return P[..., 2, :] - rz - self.ground["z0"] - self.ground["curvature"] * (_xy_norm(P) + rxy) ** 2
+        """Robust ground barrier (z - rz) - z0 - c (||(x, y)|| + rxy)^2 (`GroundParaboloid.robust_h`):
+        P (..., K+1, 3), rz, rxy (..., K+1)."""
+        return self.ground.robust_h(P, rz, rxy)
 
     @staticmethod
     def ball_radii(pr: dict) -> np.ndarray:
@@ -346,8 +346,9 @@ class LandingCBFFilter:
         u_b: np.ndarray,
         D: np.ndarray | None = None,
     ):
-        """Robust ground rows, batched: P (..., K+1, 3), rz, rxy (..., K+1), Bm (..., K+1, 3, m), u_b (..., m),
-        D (..., K+1, 3) drift of the predicted positions (None: 0) -> a (..., K+1, m), b (..., K+1), h."""
+        """Robust ground rows, batched: P (..., K+1, 3), rz, rxy (..., K+1), Bm (..., K+1, 3, m),
+        u_b (..., m), D (..., K+1, 3) drift of the predicted positions (None: 0) -> a (..., K+1, m),
+        b (..., K+1), h."""
         grad, h, drift = self._ground_terms(_k_last(P), rz, rxy, None if D is None else _k_last(D))
         a, b = _cbf_rows(grad, h, drift, np.moveaxis(Bm, -3, -1), u_b, self.alpha)
         return _k_last(a), b, h
@@ -356,15 +357,8 @@ class LandingCBFFilter:
         """The ground barrier h (..., K+1) (`ground_value`), its gradient in the predicted position
         (..., 3, K+1) and its drift term grad h . D (..., K+1) (None without D): P (..., 3, K+1), rz, rxy
         (..., K+1), D (..., 3, K+1) or None -> grad, h, drift."""
-        r = _xy_norm(P)
-        R = r + rxy
-        h = self._ground_h(P, rz, rxy)
-        g = -2 * self.ground["curvature"] * R
-        rm = np.maximum(r, 1e-12)
-        grad = np.empty(P.shape)
-        grad[..., 0, :] = g * (P[..., 0, :] / rm)
-        grad[..., 1, :] = g * (P[..., 1, :] / rm)
-        grad[..., 2, :] = 1.0
+        h = self.ground.robust_h(P, rz, rxy, axis=-2)
+        grad = self.ground.grad(P, rxy, axis=-2)
         return grad, h, None if D is None else np.einsum("...pk,...pk->...k", grad, D)
 
     def pair_rows(
@@ -481,8 +475,7 @@ class LandingCBFFilter:
         for q in (p, P0):
             h = np.full(q.shape[0], np.inf)
             if self.ground is not None:
-                g = self.ground
-                h = np.minimum(h, q[:, 2] - g["z0"] - g["curvature"] * (q[:, 0] ** 2 + q[:, 1] ** 2))
+                h = np.minimum(h, self.ground.h(q))
             if q.shape[0] > 1:
                 d = q[:, None] - q[None]
                 hp = np.einsum("ijp,ijp->ij", d, d) - self.d_min**2
@@ -592,7 +585,8 @@ class LandingCBFFilter:
                 grad[:, 0], h[:, 0], alpha[0] = gg, gh, self.alpha
                 if D is not None:
                     drift[:, 0] = gd
-                out["min_ground"] = self._ground_h(P, inflate(zb, gm), inflate(xy, gm)).min(axis=1)
+                hg = self.ground.robust_h(P, inflate(zb, gm), inflate(xy, gm), axis=-2)
+                out["min_ground"] = hg.min(axis=1)
             if Na > 1:
                 pm = self.pair_margin
                 rho = np.sqrt(inflate(xy, pm + buf) ** 2 + inflate(z_ball, pm + buf) ** 2)
@@ -629,8 +623,8 @@ class LandingCBFFilter:
         rows["b_qp"] = rows["b_n"] - (rows["a_n"] @ U0[:, :, None])[..., 0]
 
     def _qp_for(self, rows: int) -> tuple[CBFQP, np.ndarray, np.ndarray]:
-        """The prebuilt QP with the fewest rows >= `rows` (sizes 8, 16, 32, ... and the full size; each is built
-        once, its data overwritten in full on every solve) and its (size, m) / (size,) data buffers."""
+        """The prebuilt QP with the fewest rows >= `rows` (sizes 8, 16, 32, ... and the full size; each is
+        built once, its data overwritten in full on every solve) and its (size, m) / (size,) data buffers."""
         full = self.n_rows + self._extra
         size = full if not self.drop_redundant else min(full, max(8, 1 << max(0, int(rows - 1).bit_length())))
         if size not in self._qps:
@@ -658,12 +652,6 @@ def _ordered_pairs(N: int) -> tuple[np.ndarray, np.ndarray]:
 def _k_last(a: np.ndarray) -> np.ndarray:
     """The last two axes swapped, a view: (..., K+1, 3) <-> (..., 3, K+1)."""
     return np.swapaxes(a, -1, -2)
-
-
-def _xy_norm(P: np.ndarray) -> np.ndarray:
-    """||(x, y)|| of positions P (..., 3, K+1) -> (..., K+1)."""
-    x, y = P[..., 0, :], P[..., 1, :]
-    return np.sqrt(x * x + y * y)
 
 
 def _cbf_rows(grad, h, drift, Bm, u_b, alpha):

@@ -3,19 +3,22 @@ optionally supervised by a `kcbf.safety.landing.LandingCBFFilter`, in the world 
 
 A quadrotor has landed when z <= land_altitude (0.05 m, as the authors' code). It is then switched off and
 taken off the pad: it no longer moves and is no longer anyone's neighbour. The pad cannot hold more than one
-quadrotor at a time under both barriers (the ground barrier z >= 0.04 + 5 (x^2 + y^2) lets a quadrotor reach
-z = 0.05 only within 4.5 cm of the pad centre, and two quadrotors must stay 0.15 m apart), so the quadrotors
-land one after the other.
+quadrotor at a time under both barriers (conf/scenario/landing.yaml's ground barrier z >= 0.04 + 5 (x^2 + y^2)
+lets a quadrotor reach z = 0.05 only within 4.5 cm of the pad centre, and two quadrotors must stay 0.15 m
+apart), so the quadrotors land one after the other.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
+
+from kcbf.safety.barriers import GroundParaboloid
 
 __all__ = ["LandingRollout", "hover_starts", "run_landing_episode", "landing_metrics"]
 
@@ -150,16 +153,18 @@ def run_landing_episode(
     )
 
 
-def landing_metrics(roll: LandingRollout, ground: dict | None = None, d_min: float = 0.15) -> dict:
+def landing_metrics(roll: LandingRollout, ground: GroundParaboloid | Mapping | None,
+                    d_min: float = 0.15) -> dict:
     """Per quadrotor: landed, landing time, impact speed (|v| and v_z), min TRUE ground barrier
-    z - z0 - c (x^2 + y^2) while airborne (z0 = 0.04, c = 5 unless `ground` says otherwise), min distance to
-    any other airborne quadrotor, share of steps the filter changed the input, fallback steps."""
-    g = {"z0": 0.04, "curvature": 5.0, **(ground or {})}
+    z - z0 - c (x^2 + y^2) while airborne (`ground`: a `GroundParaboloid` or a mapping {z0, curvature};
+    None: no ground barrier, the minimum is NaN), min distance to any other airborne quadrotor, share of steps
+    the filter changed the input, fallback steps. Positions are x[..., :3]."""
+    ground = GroundParaboloid.from_config(ground)
     X, act = roll.x[:-1], roll.active
     N = X.shape[1]
-    hg = X[..., 2] - g["z0"] - g["curvature"] * (X[..., 0] ** 2 + X[..., 1] ** 2)
-    # include the touchdown sample itself
-    hg_next = roll.x[1:, :, 2] - g["z0"] - g["curvature"] * (roll.x[1:, :, 0] ** 2 + roll.x[1:, :, 1] ** 2)
+    if ground is not None:
+        hg = ground.h(X[..., :3])
+        hg_next = ground.h(roll.x[1:, :, :3])  # include the touchdown sample itself
     P = roll.x[1:, :, :3]
     D = np.linalg.norm(P[:, :, None] - P[:, None], axis=-1)  # (T, N, N)
     both = act[:, :, None] & act[:, None, :] & ~np.eye(N, dtype=bool)
@@ -175,7 +180,7 @@ def landing_metrics(roll: LandingRollout, ground: dict | None = None, d_min: flo
                 "impact_vz_m_s": float(roll.impact_vz[i]),
                 "min_ground_barrier": float(
                     min(hg[a, i].min(initial=np.inf), hg_next[a, i].min(initial=np.inf))
-                ),
+                ) if ground is not None else float("nan"),
                 "min_pairwise_distance_m": dmin,
                 "intervention": float(roll.intervened[a, i].mean()) if a.any() else 0.0,
                 "fallback_steps": int(roll.fallback[a, i].sum()),
@@ -188,7 +193,8 @@ def landing_metrics(roll: LandingRollout, ground: dict | None = None, d_min: flo
     out["min_pairwise_distance_m"] = min(r["min_pairwise_distance_m"] for r in q)
     pair_min = np.where(both, D, np.inf).min(axis=0)  # (N, N)
     out["collisions"] = int(np.triu(pair_min < d_min, 1).sum())  # pairs that came closer than d_min
-    out["min_ground_barrier"] = min(r["min_ground_barrier"] for r in q)
+    out["min_ground_barrier"] = (min(r["min_ground_barrier"] for r in q) if ground is not None
+                                 else float("nan"))
     out["duration_s"] = float(roll.t[-1])
     out["final_positions"] = roll.x[-1, :, :3].tolist()
     cs = roll.control_step_time[np.isfinite(roll.control_step_time)]
