@@ -313,7 +313,7 @@ def make_landing_filter(cfg: DictConfig, ctrl: Controller, variant: int, n_agent
         ctrl.system,
         ctrl.backup,
         n_agents,
-        alpha=fc.alpha,
+        ground_alpha=fc.get("ground_alpha", fc.alpha),
         d_min=sc.d_min,
         ground=ground,
         buffer=fc.get("buffer", 0.01),

@@ -255,7 +255,7 @@ def _landing_states(seed):
 
 OPTIONS = [
     dict(),
-    dict(torque_weight=10.0, pair_alpha=2.0, alpha=150.0),
+    dict(torque_weight=10.0, pair_alpha=2.0, ground_alpha=150.0),
     dict(drop_redundant=False, drift="flow"),
     dict(ground=None, drift="shift", torque_weight=10.0),
     dict(drift="none", certificate="none"),
@@ -273,7 +273,7 @@ def test_filter_on_the_position_rows_is_the_filter_on_the_full_prediction(world,
     system, backup = world
     opts = dict(opts)
     cert = opts.pop("certificate", "statistical")
-    kw = dict(alpha=2.0, ground={"z0": 0.04, "curvature": 5.0})
+    kw = dict(ground_alpha=2.0, ground={"z0": 0.04, "curvature": 5.0})
     kw.update(opts)
     pred = KoopmanPredictor(ctrl, cert)
     fast = LandingCBFFilter(pred, system, backup, 3, **kw)
@@ -323,7 +323,7 @@ def test_batched_rows_are_the_per_agent_rows(world, ctrl):
     """_rows (every agent, ground and pairs at once, k innermost) == ground_rows and pair_rows per agent,
     normalised, with the same box-redundant rows and certificate minima (ground_value, pair_value)."""
     system, backup = world
-    f = LandingCBFFilter(KoopmanPredictor(ctrl), system, backup, 3, alpha=3.0, pair_alpha=2.0,
+    f = LandingCBFFilter(KoopmanPredictor(ctrl), system, backup, 3, ground_alpha=3.0, pair_alpha=2.0,
                          ground={"z0": 0.04, "curvature": 5.0}, drift="flow")
     X = _landing_states(5)
     U_b = backup.pi_np(X)

@@ -155,7 +155,7 @@ def _filter(world, pred, N, ground=True):
         Quadrotor(),
         HoverPD(Quadrotor()),
         N,
-        alpha=2.0,
+        ground_alpha=2.0,
         d_min=0.15,
         ground={"z0": 0.04, "curvature": 5.0} if ground else None,
     )
@@ -402,7 +402,7 @@ def test_clarabel_and_cvxpy_paths_give_the_same_input(world):
             Quadrotor(),
             HoverPD(Quadrotor()),
             3,
-            alpha=2.0,
+            ground_alpha=2.0,
             ground={"z0": 0.04, "curvature": 5.0},
             backend=backend,
             drift="none",
@@ -430,14 +430,14 @@ def test_torque_weighted_qp_moves_the_collective_and_keeps_every_row(world):
     u0 = np.array([[1.0, 6.0, 2.0, 5.0]])
 
     def run(w):
-        f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 1, alpha=2.0,
+        f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 1, ground_alpha=2.0,
                              ground={"z0": 0.04, "curvature": 5.0}, drift="none", torque_weight=w)
         U, info = f(x, u0)
         G, b = f._G[: K + 1].copy(), f._b[: K + 1].copy()  # normalised rows of the last solve
         return U[0], info[0], G, b
 
     u1, i1, G, b = run(1.0)
-    plain = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 1, alpha=2.0,
+    plain = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 1, ground_alpha=2.0,
                              ground={"z0": 0.04, "curvature": 5.0}, drift="none")
     np.testing.assert_allclose(u1, plain(x, u0)[0][0], atol=1e-6)
     u100, i100, G, b = run(100.0)
@@ -467,7 +467,7 @@ def test_dropping_box_redundant_rows_keeps_the_input(world):
     for w in (1.0, 10.0):
         out = {}
         for drop in (False, True):
-            f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 3, alpha=2.0,
+            f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 3, ground_alpha=2.0,
                                  ground={"z0": 0.04, "curvature": 5.0}, drift="none", torque_weight=w,
                                  drop_redundant=drop)
             out[drop] = f(x, np.full((3, 4), 3.0))
@@ -481,16 +481,16 @@ def test_dropping_box_redundant_rows_keeps_the_input(world):
 
 
 def test_pair_rows_use_their_own_class_k_gain(world):
-    """filter.pair_alpha: the pairwise rows' -alpha h term uses pair_alpha, the ground rows alpha."""
+    """filter.pair_alpha: the pairwise rows' -alpha h term uses pair_alpha, the ground rows ground_alpha."""
     K = 10
     x = hover_starts(world, [[0.0, 0.0, 0.5], [0.2, 0.0, 0.5]])
     xs = np.repeat(x[:, None], K + 1, axis=1)
     Q = np.zeros((2, K + 1, 16, 16))
     radii = {g: np.full((2, K + 1), 0.01) for g in RADII}
     kw = dict(ground={"z0": 0.04, "curvature": 5.0}, drift="none")
-    f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 2, alpha=150.0,
+    f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 2, ground_alpha=150.0,
                          pair_alpha=2.0, **kw)
-    g = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 2, alpha=150.0, **kw)
+    g = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 2, ground_alpha=150.0, **kw)
     P = xs[:, :, :3]
     Bm = np.zeros((2, K + 1, 3, 4))
     pr = {k: v.copy() for k, v in radii.items()}

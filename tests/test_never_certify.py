@@ -93,7 +93,8 @@ def test_swarm_and_landing_options_are_validated(ctrl):
                         ({"buffer": float("inf")}, "filter.buffer"), ({"drift": "sideways"}, "filter.drift"),
                         ({"torque_weight": 0.5}, "filter.torque_weight"),
                         ({"ground": {"z0": float("nan")}}, "scenario.ground.z0"),
-                        ({"alpha": "abc"}, "filter.alpha"), ({"deadline": 0.0}, "filter.deadline")):
+                        ({"ground_alpha": "abc"}, "filter.ground_alpha"),
+                        ({"deadline": 0.0}, "filter.deadline")):
         with pytest.raises(ValueError, match=key):
             LandingCBFFilter(_StubPredictor(), q, HoverPD(q), 2, **kwargs)
 
@@ -381,7 +382,7 @@ def _landing_case(quad, counts, alpha, slack_tol, backend, n, seed, radius, torq
     U0 = rng.uniform(-1, 1, (n, 4)) * u0 + 7.6
     ground = {"z0": 0.04, "curvature": 5.0}
     d_min = 0.15
-    filt = LandingCBFFilter(_StubPredictor(radius), system, backup, n, alpha=alpha, pair_alpha=alpha,
+    filt = LandingCBFFilter(_StubPredictor(radius), system, backup, n, ground_alpha=alpha, pair_alpha=alpha,
                             d_min=d_min, ground=ground, slack_tol=slack_tol, backend=backend,
                             torque_weight=torque,
                             drift="none")

@@ -28,7 +28,7 @@ bound:
     inflate: 1.5         # on the estimated remainder constant
     pairs: 4             # nearest picked anchors per anchor in the remainder estimate
 filter:
-  alpha: 150.0               # ground rows: at 2 the quadrotor hovers at 0.11 m (the rows cap how far the voltage may
+  ground_alpha: 150.0        # ground rows: at 2 the quadrotor hovers at 0.11 m (the rows cap how far the voltage may
                              # drop below the backup's, which climbs in the ground effect); 50: 0.051 m; 150 lands
   pair_alpha: 2.0            # pairwise rows: at 150 the agents close in fast, then jumps of the radii lose the pair
   torque_weight: 10.0        # QP cost collective^2 + 10 (roll^2 + pitch^2 + yaw^2) in voltage patterns: at 1 the QP

@@ -17,7 +17,8 @@ Every control step, for the active (not yet landed) agents:
    pairwise   h_ij = ||p_i,k - p_j,k||^2 - (d_min + rho_i,k + rho_j,k)^2 >= 0,
               rho = sqrt(rxy^2 + max(zb, za)^2)   (the other agent's prediction fixed)
 
-   each as a robust CBF row  grad h (x_hat_k) Q_k[pos] (f(x_i) + g(x_i) u) + alpha h + s >= 0, i.e.
+   each as a robust CBF row  grad h (x_hat_k) Q_k[pos] (f(x_i) + g(x_i) u) + alpha h + s >= 0 (alpha: the
+   class-K gain of the row's kind, filter.ground_alpha or filter.pair_alpha), i.e.
 
        grad h Q_k g (u - pi(x_i)) + grad h Q_k f_pi(x_i) + alpha h + s >= 0,
 
@@ -73,7 +74,6 @@ from kcbf.safety.certify import (
 from kcbf.safety.filter import (
     FilterInfo,
     box_redundant,
-    check_filter_args,
     margin_value,
     normalise_rows,
     qp_options,
@@ -210,7 +210,7 @@ class LandingCBFFilter:
         predictor: `KoopmanPredictor` or `NominalFlowPredictor`.
         system, backup: the nominal quadrotor model and the backup policy (pi(x), g(x)).
         n_agents: N.
-        alpha: class-K gain.
+        ground_alpha: class-K gain of the ground rows (filter.ground_alpha).
         d_min: collision distance (m), barrier ||p_i - p_j||^2 - d_min^2.
         ground: None (scenario 1: no ground barrier) or a `GroundParaboloid`, h_g = z - z0 - curvature
             (x^2 + y^2) (a mapping {z0, curvature}, both required, is converted:
@@ -235,9 +235,9 @@ class LandingCBFFilter:
             from the lander's input in the backup's orthonormal input patterns, u - u0 = P d (its capability
             `input_patterns`, `BackupPolicy`; for the hover PD collective^2 + torque_weight (roll^2 + pitch^2
             + yaw^2) in the mixer's voltage patterns), so the filter moves the collective thrust rather than
-            passing a lander's saturated torques through
-            (measured in the landing: 817 fallbacks from 1 m at 1, none at 10). 1: the plain ||u - u0||^2.
-        pair_alpha: class-K gain of the pairwise rows (None: alpha). The landing uses alpha = 150 on the
+            passing a lander's saturated torques through (measured in the landing: 817 fallbacks from 1 m at
+            1, none at 10). 1: the plain ||u - u0||^2. Other values need a backup offering input_patterns.
+        pair_alpha: class-K gain of the pairwise rows (None: ground_alpha). The landing uses 150 on the
             ground (at 2 the quadrotor hovers at 0.11 m: the rows cap how far the voltage may drop below the
             backup's, which climbs in the ground effect) and 2 on pairs (at 150 the agents close in fast and
             the next jump of the radii loses the pair).
@@ -255,7 +255,7 @@ class LandingCBFFilter:
         system,
         backup,
         n_agents: int,
-        alpha: float = 1.0,
+        ground_alpha: float = 1.0,
         d_min: float = 0.15,
         ground: GroundParaboloid | Mapping | None = None,
         pair_margin: float | str = "auto",
@@ -270,7 +270,7 @@ class LandingCBFFilter:
         pair_alpha: float | None = None,
         drop_redundant: bool = True,
     ):
-        self.alpha = check_filter_args(alpha, "warn")[0]
+        self.ground_alpha = number("filter.ground_alpha", ground_alpha, low=0.0, low_open=True)
         slack_cost, self.slack_tol, backend, self.deadline = qp_options(slack_cost, slack_tol, backend,
                                                                         deadline)
         self.N = number("scenario.n_agents", n_agents, low=1, integer=True)
@@ -280,8 +280,8 @@ class LandingCBFFilter:
                              f"{system.name!r} has {list(system.position_coords)}")
         self.pred, self.system, self.backup = predictor, system, backup
         self.K, self.Ts = int(predictor.K), float(predictor.Ts)
-        self.pair_alpha = self.alpha if pair_alpha is None else number("filter.pair_alpha", pair_alpha, low=0.0,
-                                                                         low_open=True)
+        self.pair_alpha = (self.ground_alpha if pair_alpha is None
+                           else number("filter.pair_alpha", pair_alpha, low=0.0, low_open=True))
         self.ground = ground = GroundParaboloid.from_config(ground)
         self.pair_margin = margin_value(pair_margin, system.max_speed * self.Ts / 2, "filter.pair_margin")
         self.ground_margin = margin_value(ground_margin, max_acceleration(system) * self.Ts**2 / 8,
@@ -350,7 +350,7 @@ class LandingCBFFilter:
         u_b (..., m), D (..., K+1, 3) drift of the predicted positions (None: 0) -> a (..., K+1, m),
         b (..., K+1), h."""
         grad, h, drift = self._ground_terms(_k_last(P), rz, rxy, None if D is None else _k_last(D))
-        a, b = _cbf_rows(grad, h, drift, np.moveaxis(Bm, -3, -1), u_b, self.alpha)
+        a, b = _cbf_rows(grad, h, drift, np.moveaxis(Bm, -3, -1), u_b, self.ground_alpha)
         return _k_last(a), b, h
 
     def _ground_terms(self, P, rz, rxy, D):
@@ -582,7 +582,7 @@ class LandingCBFFilter:
             if self.ground is not None:
                 gm = self.ground_margin
                 gg, gh, gd = self._ground_terms(P, inflate(zb, gm + buf), inflate(xy, gm + buf), D)
-                grad[:, 0], h[:, 0], alpha[0] = gg, gh, self.alpha
+                grad[:, 0], h[:, 0], alpha[0] = gg, gh, self.ground_alpha
                 if D is not None:
                     drift[:, 0] = gd
                 hg = self.ground.robust_h(P, inflate(zb, gm), inflate(xy, gm), axis=-2)
