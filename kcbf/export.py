@@ -37,7 +37,7 @@ from kcbf.dictionaries.gated import GatedDictionary
 from kcbf.dictionaries.neural import NeuralDictionary
 from kcbf.dictionaries.polytrig import PolyTrigDictionary
 from kcbf.dictionaries.quadrotor import QuadrotorDictionary
-from kcbf.koopman.frame import YawFrameModel
+from kcbf.koopman.frame import frame_model, model_from_frame_spec
 from kcbf.koopman.model import KoopmanModel
 from kcbf.systems import SYSTEMS, make_system
 from kcbf.systems.symmetry import make_symmetry
@@ -203,7 +203,9 @@ class Controller:
                         "norm_A": float(torch.linalg.matrix_norm(self.model.A, ord=2)),
                         "spectral_radius_dynamic": self.model.spectral_summary()["spectral_radius_dynamic"],
                         "norm_CA": torch.linalg.matrix_norm(self.model.CA, ord=2),  # ||C_x A^k||, k = 0..K
-                        "frame": getattr(self.model, "frame", "world")},  # "yaw": kcbf.koopman.frame
+                        "frame": getattr(self.model, "frame", "world"),  # "yaw": kcbf.koopman.frame
+                        **({"frame_spec": self.model.frame_spec()}  # the frame's indices
+                           if hasattr(self.model, "frame_spec") else {})},
             "Ts": self.Ts, "ts": self.ts,
             "bound": self.bound.state(),
             "margin": None if self.margin is None else self.margin.state(),
@@ -734,8 +736,9 @@ def load_controller(path: str | os.PathLike, system: str | None = None) -> Contr
     try:
         kp = p["koopman"]
         model = KoopmanModel(dictionary, kp["A"], int(kp["K"]))
-        if kp.get("frame", "world") == "yaw":
-            model = YawFrameModel(model)
+        if kp.get("frame", "world") == "yaw":  # its stored indices; older checkpoints: the system's yaw frame
+            spec = kp.get("frame_spec")
+            model = frame_model(model, sys_obj, "yaw") if spec is None else model_from_frame_spec(model, spec)
         b = p["bound"]
         bound = ErrorBound(b["components"], make_symmetry(b["symmetry"]), b["anchors"], b["rel_future"],
                            b["gains"], b["jump"], b["gains_certified"], backup.certified_region,

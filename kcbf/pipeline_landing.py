@@ -27,7 +27,7 @@ from kcbf.controllers.quadrotor import LandingPD
 from kcbf.data import TrajectoryDataset
 from kcbf.data.landing import collect_landing_data
 from kcbf.export import Controller
-from kcbf.koopman.frame import YawFrameModel
+from kcbf.koopman.frame import frame_model
 from kcbf.pipeline import (
     check_config,
     data_inputs,
@@ -106,11 +106,7 @@ def train_landing(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> di
     data = collect_data(cfg, system, backup)
     t_data = time.perf_counter()
     model = fit_model(cfg, system, data, backup=backup)
-    frame = str(cfg.get("predict_frame", "world"))
-    if frame == "yaw":  # predictions from the canonical state (kcbf/koopman/frame.py)
-        model = YawFrameModel(model)
-    elif frame != "world":
-        raise ValueError(f"predict_frame: must be world or yaw, got {frame!r}")
+    model = frame_model(model, system, str(cfg.get("predict_frame", "world")))  # kcbf/koopman/frame.py
     t_fit = time.perf_counter()
     bound = build_error_bound(
         model,

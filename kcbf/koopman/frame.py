@@ -18,6 +18,11 @@ Sensitivities follow by the chain rule: with x_hat_k = T(x, P~_k(c(x))),
 A filter needs only a few rows of this (the positions) times a few directions (g(x), f_pi(x)):
 `predict_rows_np` multiplies dc/dx and the directions into the dictionary's Jacobian first and takes only
 those rows of C_x A^k into the GEMM (the landing filter: 3 of 16 rows, 5 of 16 columns).
+
+Which coordinates are the position, velocity and yaw is the system's to say: a system declares the frames it
+may be predicted in (`ControlAffineSystem.prediction_frames`, e.g. the quadrotor's {"yaw": {"position":
+(0, 1), "velocity": (6, 7), "yaw": 5}}), `frame_model` wraps a model in one of them, and a checkpoint stores
+the wrapper's `frame_spec` so that `model_from_frame_spec` rebuilds it with the same indices.
 """
 
 from __future__ import annotations
@@ -47,14 +52,29 @@ class YawFrameModel:
 
     Args:
         model: the model, fitted in the world frame (it is evaluated at psi = 0, p_xy = 0 only).
-        position, velocity: the indices of (p_x, p_y) and (v_x, v_y); yaw: the index of psi.
+        position, velocity: the indices of (p_x, p_y) and (v_x, v_y); yaw: the index of psi (the defaults
+            are the quadrotor's; build it with `frame_model` from what the system declares).
+
+    Raises:
+        ValueError: indices that are not two + two + one distinct state indices of the model.
     """
 
     frame = "yaw"
 
     def __init__(self, model, position=(0, 1), velocity=(6, 7), yaw: int = 5):
         self.model = model
-        self.pos, self.vel, self.yaw = list(position), list(velocity), int(yaw)
+        self.pos, self.vel, self.yaw = _indices(position, 2), _indices(velocity, 2), _indices([yaw], 1)[0]
+        every = self.pos + self.vel + [self.yaw]
+        n = getattr(model, "n", None)
+        if len(set(every)) != 5 or (n is not None and max(every) >= n):
+            below = "" if n is None else f" below n = {n}"
+            raise ValueError(f"predict_frame=yaw: position {self.pos}, velocity {self.vel} and yaw "
+                             f"{self.yaw} must be distinct state indices{below}")
+
+    def frame_spec(self) -> dict:
+        """What rebuilds this frame (`model_from_frame_spec`; stored in checkpoints):
+        {"kind": "yaw", "position": [i, j], "velocity": [k, l], "yaw": m}."""
+        return {"kind": self.frame, "position": list(self.pos), "velocity": list(self.vel), "yaw": self.yaw}
 
     def __getattr__(self, name):
         if name == "model":  # not set yet (unpickling)
@@ -227,6 +247,50 @@ class YawFrameModel:
         xs, Q = self.predict_np(x.detach().cpu().numpy().astype(np.float64))
         xs = torch.from_numpy(xs).to(x)
         return (xs, torch.from_numpy(Q).to(x)) if with_sensitivity else (xs, None)
+
+
+FRAME_MODELS = {"yaw": YawFrameModel}  # frame kind -> the wrapper that predicts in it
+
+
+def frame_model(model, system, frame: str):
+    """`model` predicting in `frame`: "world" -> `model` itself; a frame the system declares
+    (`system.prediction_frames`, {name: keyword arguments}) -> its wrapper, e.g.
+    YawFrameModel(model, **system.prediction_frames["yaw"]).
+
+    Raises:
+        ValueError: naming predict_frame, for a frame the system does not declare (listing those it does).
+    """
+    if frame == "world":
+        return model
+    frames = dict(getattr(system, "prediction_frames", None) or {})
+    name = getattr(system, "name", type(system).__name__)
+    if frame not in frames or frame not in FRAME_MODELS:
+        known = ", ".join(["world", *(f for f in frames if f in FRAME_MODELS)])
+        raise ValueError(f"predict_frame: system {name} declares no prediction frame {frame!r}; its frames: "
+                         f"{known}")
+    return FRAME_MODELS[frame](model, **frames[frame])
+
+
+def model_from_frame_spec(model, spec: dict):
+    """The frame wrapper of `model` that a `frame_spec()` describes (e.g. a checkpoint's):
+    spec {"kind": "yaw", "position": [...], "velocity": [...], "yaw": i} -> YawFrameModel(model, ...).
+
+    Raises:
+        ValueError: not a mapping with a known "kind"; the wrapper's own errors for bad indices.
+    """
+    if not isinstance(spec, dict) or spec.get("kind") not in FRAME_MODELS:
+        raise ValueError(f"frame_spec: must be a mapping with kind one of {sorted(FRAME_MODELS)}, "
+                         f"got {spec!r}")
+    return FRAME_MODELS[spec["kind"]](model, **{k: v for k, v in spec.items() if k != "kind"})
+
+
+def _indices(vals, count: int) -> list[int]:
+    """`count` integer state indices >= 0 (ValueError naming predict_frame otherwise)."""
+    out = list(vals)
+    if len(out) != count or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0
+                                    for v in out):
+        raise ValueError(f"predict_frame: expected {count} state index(es) >= 0, got {list(vals)!r}")
+    return [int(v) for v in out]
 
 
 def _all_finite(xs: np.ndarray, Q: np.ndarray) -> np.ndarray:
