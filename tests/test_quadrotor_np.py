@@ -1,5 +1,5 @@
 """Fast numpy quadrotor (kcbf/systems/quadrotor_np.py), the hover backup's numpy law and Jacobian, and the
-exact flow sensitivities of kcbf/bounds/sensitivity.py: against the torch model and torch.func.jacfwd of
+exact flow sensitivities of kcbf/backup/quadrotor_flow.py: against the torch model and torch.func.jacfwd of
 `rollout_unchecked` (float64, explicit tolerances), against scipy's solve_ivp for the continuous closed loop,
 and the fast path of `estimate_flow_gain` against its autograd path. States: the data box of
 conf/data/quadrotor_box.yaml, a few near the ground (z in [0.045, 0.2], v_z < 0), and ones whose voltages
@@ -17,8 +17,8 @@ from scipy.integrate import solve_ivp
 
 from kcbf.backup import HoverPD
 from kcbf.backup.base import rollout_unchecked
+from kcbf.backup.quadrotor_flow import backup_flow_sensitivity, continuous_flow_sensitivity
 from kcbf.bounds.flow_gain import estimate_flow_gain
-from kcbf.bounds.sensitivity import backup_flow_sensitivity, continuous_flow_sensitivity
 from kcbf.systems import DubinsCar, Quadrotor
 from kcbf.systems.quadrotor_np import ground_effect_gain_np, rates_and_tangent_np, rates_np, world_step_np
 
@@ -201,13 +201,14 @@ def test_rk4_scheme_close_to_richardson(world):
 
 
 def test_estimate_flow_gain_fast_path_matches_autograd():
-    """The numpy fast path of estimate_flow_gain (HoverPD) against its autograd path (a HoverPD without
-    pi_and_jacobian_np), K = 4; nominal model (the ground effect is covered by the jacfwd test above)."""
+    """The numpy fast path of estimate_flow_gain (HoverPD) against its autograd path (a HoverPD without the
+    capability flow_sensitivity_np), K = 4; nominal model (the ground effect is covered by the jacfwd test
+    above)."""
     system = Quadrotor()
     policy = HoverPD(system)
 
     class AutogradOnly(HoverPD):
-        pi_and_jacobian_np = None  # no numpy Jacobian: estimate_flow_gain falls back to autograd
+        flow_sensitivity_np = None  # capability not offered: estimate_flow_gain falls back to autograd
 
     slow = AutogradOnly(system)
     states = torch.from_numpy(np.concatenate([_box(2, 14), _near_ground(1, 15), _saturating()]))

@@ -19,6 +19,7 @@ from kcbf.dictionaries.factories import LiftContext
 from kcbf.export import Controller
 from kcbf.koopman import KoopmanModel, fit_edmd
 from kcbf.koopman.edmd import cap_spectrum, fit_gated
+from kcbf.koopman.frame import frame_model
 from kcbf.koopman.trainer import fixed_rows_of, train_dictionary
 from kcbf.pipeline.plugins import build, target_of
 
@@ -141,19 +142,6 @@ def _check_stability(cfg: DictConfig, model: KoopmanModel) -> dict:
     return summ
 
 
-def _frame_model(model, system, frame: str):
-    """`model` predicting in `frame`: "world", or a frame the system declares (`prediction_frames`)."""
-    from kcbf.koopman.frame import YawFrameModel
-
-    if frame == "world":
-        return model
-    frames = dict(getattr(system, "prediction_frames", {}))
-    if frame not in frames:
-        raise ValueError(f"predict_frame: {frame!r} is not a frame system {system.name} declares "
-                         f"(prediction_frames: {sorted(frames) or 'none'}); use world")
-    return YawFrameModel(model, **frames[frame])
-
-
 def _container(node):
     return None if node is None else OmegaConf.to_container(node, resolve=True)
 
@@ -168,7 +156,7 @@ def fit_controller(cfg: DictConfig, system, backup, data: TrajectoryDataset, wri
     if cfg_Ts is None or abs(data.Ts - float(cfg_Ts)) > 1e-12:
         log.info("data sampled every %g s (data.Ts=%s): using the data's", data.Ts, cfg_Ts)
     model = fit_model(cfg, system, data, backup=backup, writer=writer, run_dir=run_dir)
-    model = _frame_model(model, system, str(cfg.get("predict_frame", "world")))
+    model = frame_model(model, system, str(cfg.get("predict_frame", "world")))
     b = cfg.bound
     bound = build_error_bound(model, data, backup, system.symmetry(str(b.symmetry)), ts=ts,
                               n_candidates=int(b.n_candidates), ood_margin=float(b.ood_margin),

@@ -17,7 +17,8 @@ Every control step, for the active (not yet landed) agents:
    pairwise   h_ij = ||p_i,k - p_j,k||^2 - (d_min + rho_i,k + rho_j,k)^2 >= 0,
               rho = sqrt(rxy^2 + max(zb, za)^2)   (the other agent's prediction fixed)
 
-   each as a robust CBF row  grad h (x_hat_k) Q_k[pos] (f(x_i) + g(x_i) u) + alpha h + s >= 0, i.e.
+   each as a robust CBF row  grad h (x_hat_k) Q_k[pos] (f(x_i) + g(x_i) u) + alpha h + s >= 0 (alpha: the
+   class-K gain of the row's kind, filter.ground_alpha or filter.pair_alpha), i.e.
 
        grad h Q_k g (u - pi(x_i)) + grad h Q_k f_pi(x_i) + alpha h + s >= 0,
 
@@ -28,12 +29,14 @@ Every control step, for the active (not yet landed) agents:
    at k = K drifts below 0 with every step while every row is met (measured in the landing). For a pair,
    each agent takes half of the pair's drift, so the two rows add up to the pair's CBF condition with gain
    2 alpha. At interior k the time shift only re-indexes the same predicted trajectory, so the default
-   (`drift="end"`) adds the term at k = K only (see `LandingCBFFilter`). zb, za, rxy are the radii plus the inter-sample margin (m_g for the ground, m_p for pairs), 0 at
-   k = 0 (the present is measured). The ground barrier is the exact worst case over the uncertainty set (an xy disc and a z interval); the pair barrier is the worst
-   case over the ball of radius rho that contains it. (The exact worst case over the two boxes,
-   (||dxy|| - rxy_i - rxy_j)_+^2 + dist(0, dz interval)^2, is tighter but has no vertical gradient whenever
-   the vertical separation is within the uncertainty: tried, the quadrotors then could only separate
-   horizontally, through their slow attitude, and lost the certificate while the lander pulled them together.)
+   (`drift="end"`) adds the term at k = K only (see `LandingCBFFilter`). zb, za, rxy are the radii plus the
+   inter-sample margin (m_g for the ground, m_p for pairs), 0 at k = 0 (the present is measured). The ground
+   barrier (`kcbf.safety.barriers.GroundParaboloid`) is the exact worst case over the uncertainty set (an xy
+   disc and a z interval); the pair barrier is the worst case over the ball of radius rho that contains it.
+   (The exact worst case over the two boxes, (||dxy|| - rxy_i - rxy_j)_+^2 + dist(0, dz interval)^2, is
+   tighter but has no vertical gradient whenever the vertical separation is within the uncertainty: tried,
+   the quadrotors then could only separate horizontally, through their slow attitude, and lost the
+   certificate while the lander pulled them together.)
 
 Inter-sample margins (Assumption 1). h_g is concave in p, so on the chord between two samples it is at
 least the smaller end value; the true path leaves the chord by at most a_max Ts^2 / 8 (a_max a bound on the
@@ -58,6 +61,7 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
+from kcbf.safety.barriers import GroundParaboloid
 from kcbf.safety.certify import (
     barrier_violation,
     bounded_nominal,
@@ -70,13 +74,11 @@ from kcbf.safety.certify import (
 from kcbf.safety.filter import (
     FilterInfo,
     box_redundant,
-    check_filter_args,
     margin_value,
     normalise_rows,
     qp_options,
 )
 from kcbf.safety.qp import CBFQP
-from kcbf.systems.quadrotor_np import rates_np
 
 __all__ = ["KoopmanPredictor", "NominalFlowPredictor", "LandingCBFFilter", "max_acceleration"]
 
@@ -108,7 +110,8 @@ class KoopmanPredictor:
         self.kind = f"koopman/{certificate}"
 
     def __call__(self, X: np.ndarray):
-        """X (N, n) -> xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1), ok (N,)."""
+        """X (N, n) -> xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1),
+        ok (N,)."""
         ctrl = self.ctrl
         if self.certificate == "sound":
             xs, Q, e, info = ctrl.step_quantities(X)
@@ -148,16 +151,30 @@ class KoopmanPredictor:
 
 class NominalFlowPredictor:
     """Model-based flow (scenario 2): the nominal model's continuous backup closed loop, integrated with
-    its sensitivity by RK4 (`kcbf.bounds.sensitivity.continuous_flow_sensitivity`; no ground effect,
-    whatever the world has). Radii are 0: the model is trusted, as in the paper's scenario 2."""
+    its sensitivity by the backup's capability `continuous_flow_sensitivity_np` (`BackupPolicy`; for the
+    quadrotor's hover PD RK4 without ground effect, whatever the world has). Radii are 0: the model is
+    trusted, as in the paper's scenario 2.
+
+    Args:
+        system: the nominal model whose closed loop is integrated.
+        backup: a policy offering `continuous_flow_sensitivity_np(system, x0, Ts, K, substeps)`.
+        K: horizon (samples); Ts: sample period (s); substeps: integration steps per Ts.
+
+    Raises:
+        ValueError: the backup offers no `continuous_flow_sensitivity_np`.
+    """
 
     kind = "nominal-model"
     certificate = "model"
 
     def __init__(self, system, backup, K: int, Ts: float, substeps: int = 1):
-        from kcbf.bounds.sensitivity import continuous_flow_sensitivity
-
-        self._flow = continuous_flow_sensitivity
+        flow = getattr(backup, "continuous_flow_sensitivity_np", None)
+        if not callable(flow):
+            name = getattr(backup, "name", type(backup).__name__)
+            raise ValueError(f"scenario.variant=2 (nominal-model flow): backup policy {name!r} offers no "
+                             f"continuous_flow_sensitivity_np(system, x0, Ts, K, substeps) (a capability of "
+                             f"kcbf.backup.base.BackupPolicy)")
+        self._flow = flow
         self.system, self.backup, self.K, self.Ts, self.substeps = (
             system,
             backup,
@@ -167,7 +184,7 @@ class NominalFlowPredictor:
         )
 
     def __call__(self, X: np.ndarray):
-        xs, Q = self._flow(self.system, self.backup, X, self.Ts, self.K, substeps=self.substeps)
+        xs, Q = self._flow(self.system, X, self.Ts, self.K, substeps=self.substeps)
         ok = np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
         z = np.zeros(xs.shape[:2])
         return xs, Q, {g: z for g in RADII}, ok
@@ -193,9 +210,11 @@ class LandingCBFFilter:
         predictor: `KoopmanPredictor` or `NominalFlowPredictor`.
         system, backup: the nominal quadrotor model and the backup policy (pi(x), g(x)).
         n_agents: N.
-        alpha: class-K gain.
+        ground_alpha: class-K gain of the ground rows (filter.ground_alpha).
         d_min: collision distance (m), barrier ||p_i - p_j||^2 - d_min^2.
-        ground: None (scenario 1) or {"z0": 0.04, "curvature": 5.0}: h_g = z - z0 - curvature (x^2 + y^2).
+        ground: None (scenario 1: no ground barrier) or a `GroundParaboloid`, h_g = z - z0 - curvature
+            (x^2 + y^2) (a mapping {z0, curvature}, both required, is converted:
+            `GroundParaboloid.from_config`).
         pair_margin: "auto" = max_speed Ts / 2. ground_margin: "auto" = a_max Ts^2 / 8.
         buffer: extra radius (m) at k = K, growing linearly from 0 at k = 0, in the QP's rows only, not in
             the certificate check: the QP keeps the prediction this much inside the certified set, so that
@@ -207,15 +226,18 @@ class LandingCBFFilter:
             term would make u = pi(x) violate rows wherever the backup still approaches a barrier (QPs
             infeasible while the backup is certified: measured in the landing). "flow" computes Q_k f_pi(x)
             with the nominal f, the exact rate of the model's own prediction (measured along a descent: it and
-            the input term give the one-step change of x_hat_k to ~1%); "shift" the predicted trajectory's rate
-            along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned model
-            (off by up to 2x, often in sign, in the same measurement); "none" drops it (eq. 15 as printed).
+            the input term give the one-step change of x_hat_k to ~1%); "shift" the predicted trajectory's
+            rate along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned
+            model (off by up to 2x, often in sign, in the same measurement); "none" drops it (eq. 15 as
+            printed).
         slack_cost, slack_tol, backend, deadline: as in `RobustCBFFilter`.
-        torque_weight: >= 1; the QP's cost is collective^2 + torque_weight (roll^2 + pitch^2 + yaw^2) of the
-            change from the lander's voltages, in orthonormal voltage patterns (the PD mixers' columns), so
-            the filter moves the collective thrust rather than passing a lander's saturated torques through
-            (measured in the landing: 817 fallbacks from 1 m at 1, none at 10). 1: the plain ||u - u0||^2.
-        pair_alpha: class-K gain of the pairwise rows (None: alpha). The landing uses alpha = 150 on the
+        torque_weight: >= 1; the QP's cost is d_0^2 + torque_weight (d_1^2 + ... + d_{m-1}^2) of the change
+            from the lander's input in the backup's orthonormal input patterns, u - u0 = P d (its capability
+            `input_patterns`, `BackupPolicy`; for the hover PD collective^2 + torque_weight (roll^2 + pitch^2
+            + yaw^2) in the mixer's voltage patterns), so the filter moves the collective thrust rather than
+            passing a lander's saturated torques through (measured in the landing: 817 fallbacks from 1 m at
+            1, none at 10). 1: the plain ||u - u0||^2. Other values need a backup offering input_patterns.
+        pair_alpha: class-K gain of the pairwise rows (None: ground_alpha). The landing uses 150 on the
             ground (at 2 the quadrotor hovers at 0.11 m: the rows cap how far the voltage may drop below the
             backup's, which climbs in the ground effect) and 2 on pairs (at 150 the agents close in fast and
             the next jump of the radii loses the pair).
@@ -235,9 +257,9 @@ class LandingCBFFilter:
         system,
         backup,
         n_agents: int,
-        alpha: float = 1.0,
+        ground_alpha: float = 1.0,
         d_min: float = 0.15,
-        ground: dict | None = None,
+        ground: GroundParaboloid | Mapping | None = None,
         pair_margin: float | str = "auto",
         ground_margin: float | str = "auto",
         buffer: float = 0.01,
@@ -250,8 +272,9 @@ class LandingCBFFilter:
         pair_alpha: float | None = None,
         drop_redundant: bool = True,
     ):
-        self.alpha = check_filter_args(alpha, "warn")[0]
-        slack_cost, self.slack_tol, backend, self.deadline = qp_options(slack_cost, slack_tol, backend, deadline)
+        self.ground_alpha = number("filter.ground_alpha", ground_alpha, low=0.0, low_open=True)
+        slack_cost, self.slack_tol, backend, self.deadline = qp_options(slack_cost, slack_tol, backend,
+                                                                        deadline)
         self.N = number("scenario.n_agents", n_agents, low=1, integer=True)
         self.d_min = number("scenario.d_min", d_min, low=0.0, low_open=True)
         if len(tuple(system.position_coords)) != 3:
@@ -259,14 +282,9 @@ class LandingCBFFilter:
                              f"{system.name!r} has {list(system.position_coords)}")
         self.pred, self.system, self.backup = predictor, system, backup
         self.K, self.Ts = int(predictor.K), float(predictor.Ts)
-        self.pair_alpha = self.alpha if pair_alpha is None else number("filter.pair_alpha", pair_alpha, low=0.0,
-                                                                         low_open=True)
-        if ground is not None:
-            if not isinstance(ground, Mapping):
-                raise ValueError(f"scenario.ground: must be a mapping {{z0, curvature}}, got {ground!r}")
-            ground = {"z0": number("scenario.ground.z0", ground.get("z0", 0.04)),
-                      "curvature": number("scenario.ground.curvature", ground.get("curvature", 5.0), low=0.0)}
-        self.ground = ground
+        self.pair_alpha = (self.ground_alpha if pair_alpha is None
+                           else number("filter.pair_alpha", pair_alpha, low=0.0, low_open=True))
+        self.ground = ground = GroundParaboloid.from_config(ground)
         self.pair_margin = margin_value(pair_margin, system.max_speed * self.Ts / 2, "filter.pair_margin")
         self.ground_margin = margin_value(ground_margin, max_acceleration(system) * self.Ts**2 / 8,
                                           "filter.ground_margin")
@@ -282,12 +300,9 @@ class LandingCBFFilter:
         self._M = None
         qp_rows, qp_lo, qp_hi = self.n_rows, self._u_min, self._u_max
         if self.torque_weight != 1.0:
-            if system.m != 4:
-                raise ValueError("filter.torque_weight: needs the quadrotor's 4 voltages")
-            from kcbf.backup.quadrotor import MOTOR_MIX
-
-            # orthonormal collective / roll / pitch / yaw voltage patterns (the PD mixer's columns / 2)
-            self._M = 0.5 * MOTOR_MIX * np.array([1.0] + [1.0 / math.sqrt(self.torque_weight)] * 3)[None]
+            # the backup's orthonormal input patterns, all but the first scaled by 1 / sqrt(torque_weight)
+            scale = np.array([1.0] + [1.0 / math.sqrt(self.torque_weight)] * (system.m - 1))
+            self._M = _input_patterns(backup, system.m) * scale[None]
             self._M_neg = -self._M
             qp_rows += 2 * system.m  # the voltage box becomes rows in the weighted coordinates
             qp_lo, qp_hi = np.full(system.m, -1e3), np.full(system.m, 1e3)
@@ -309,12 +324,9 @@ class LandingCBFFilter:
         self.last_timing: dict = {}
 
     def ground_value(self, P: np.ndarray, rz: np.ndarray, rxy: np.ndarray) -> np.ndarray:
-        """Robust ground barrier (z - rz) - z0 - c (||(x, y)|| + rxy)^2: P (..., K+1, 3), rz, rxy (..., K+1)."""
-        return self._ground_h(_k_last(P), rz, rxy)
-
-    def _ground_h(self, P: np.ndarray, rz: np.ndarray, rxy: np.ndarray) -> np.ndarray:
-        """`ground_value` of positions P (..., 3, K+1) (k last, as all the filter's own arrays)."""
-        return P[..., 2, :] - rz - self.ground["z0"] - self.ground["curvature"] * (_xy_norm(P) + rxy) ** 2
+        """Robust ground barrier (z - rz) - z0 - c (||(x, y)|| + rxy)^2 (`GroundParaboloid.robust_h`):
+        P (..., K+1, 3), rz, rxy (..., K+1)."""
+        return self.ground.robust_h(P, rz, rxy)
 
     @staticmethod
     def ball_radii(pr: dict) -> np.ndarray:
@@ -336,25 +348,19 @@ class LandingCBFFilter:
         u_b: np.ndarray,
         D: np.ndarray | None = None,
     ):
-        """Robust ground rows, batched: P (..., K+1, 3), rz, rxy (..., K+1), Bm (..., K+1, 3, m), u_b (..., m),
-        D (..., K+1, 3) drift of the predicted positions (None: 0) -> a (..., K+1, m), b (..., K+1), h."""
+        """Robust ground rows, batched: P (..., K+1, 3), rz, rxy (..., K+1), Bm (..., K+1, 3, m),
+        u_b (..., m), D (..., K+1, 3) drift of the predicted positions (None: 0) -> a (..., K+1, m),
+        b (..., K+1), h."""
         grad, h, drift = self._ground_terms(_k_last(P), rz, rxy, None if D is None else _k_last(D))
-        a, b = _cbf_rows(grad, h, drift, np.moveaxis(Bm, -3, -1), u_b, self.alpha)
+        a, b = _cbf_rows(grad, h, drift, np.moveaxis(Bm, -3, -1), u_b, self.ground_alpha)
         return _k_last(a), b, h
 
     def _ground_terms(self, P, rz, rxy, D):
         """The ground barrier h (..., K+1) (`ground_value`), its gradient in the predicted position
         (..., 3, K+1) and its drift term grad h . D (..., K+1) (None without D): P (..., 3, K+1), rz, rxy
         (..., K+1), D (..., 3, K+1) or None -> grad, h, drift."""
-        r = _xy_norm(P)
-        R = r + rxy
-        h = self._ground_h(P, rz, rxy)
-        g = -2 * self.ground["curvature"] * R
-        rm = np.maximum(r, 1e-12)
-        grad = np.empty(P.shape)
-        grad[..., 0, :] = g * (P[..., 0, :] / rm)
-        grad[..., 1, :] = g * (P[..., 1, :] / rm)
-        grad[..., 2, :] = 1.0
+        h = self.ground.robust_h(P, rz, rxy, axis=-2)
+        grad = self.ground.grad(P, rxy, axis=-2)
         return grad, h, None if D is None else np.einsum("...pk,...pk->...k", grad, D)
 
     def pair_rows(
@@ -471,8 +477,7 @@ class LandingCBFFilter:
         for q in (p, P0):
             h = np.full(q.shape[0], np.inf)
             if self.ground is not None:
-                g = self.ground
-                h = np.minimum(h, q[:, 2] - g["z0"] - g["curvature"] * (q[:, 0] ** 2 + q[:, 1] ** 2))
+                h = np.minimum(h, self.ground.h(q))
             if q.shape[0] > 1:
                 d = q[:, None] - q[None]
                 hp = np.einsum("ijp,ijp->ij", d, d) - self.d_min**2
@@ -491,7 +496,7 @@ class LandingCBFFilter:
         np.compress(need, rows["b_qp"][a_i], out=bq[:k])
         if self._M is None:
             uq = u0
-        else:  # u = u0 + M d, min ||d||^2 = collective^2 + torque_weight (roll^2 + pitch^2 + yaw^2)
+        else:  # u = u0 + M d, min ||d||^2 = d_0^2 + torque_weight (d_1^2 + ...) in the input patterns
             # the voltage box in these coordinates
             Gq[k : k + m], Gq[k + m : k + 2 * m] = self._M, self._M_neg
             bq[k : k + m], bq[k + m : k + 2 * m] = self._u_min - u0, u0 - self._u_max
@@ -524,7 +529,7 @@ class LandingCBFFilter:
         m = self.system.m
         right = self.system.g_np(X)  # (N, n, m), with f_pi(x) as a last column when the drift needs it
         if self.drift in ("flow", "end"):
-            right = np.concatenate((right, rates_np(self.system, X, U_b)[:, :, None]), axis=2)
+            right = np.concatenate((right, self.system.xdot_np(X, U_b)[:, :, None]), axis=2)
         if hasattr(self.pred, "rows"):
             P, S, radii, ok = self.pred.rows(X, self.pos, right)
             self._last = (X, None)  # the full prediction only when asked for (`last_prediction`)
@@ -579,10 +584,11 @@ class LandingCBFFilter:
             if self.ground is not None:
                 gm = self.ground_margin
                 gg, gh, gd = self._ground_terms(P, inflate(zb, gm + buf), inflate(xy, gm + buf), D)
-                grad[:, 0], h[:, 0], alpha[0] = gg, gh, self.alpha
+                grad[:, 0], h[:, 0], alpha[0] = gg, gh, self.ground_alpha
                 if D is not None:
                     drift[:, 0] = gd
-                out["min_ground"] = self._ground_h(P, inflate(zb, gm), inflate(xy, gm)).min(axis=1)
+                hg = self.ground.robust_h(P, inflate(zb, gm), inflate(xy, gm), axis=-2)
+                out["min_ground"] = hg.min(axis=1)
             if Na > 1:
                 pm = self.pair_margin
                 rho = np.sqrt(inflate(xy, pm + buf) ** 2 + inflate(z_ball, pm + buf) ** 2)
@@ -619,8 +625,8 @@ class LandingCBFFilter:
         rows["b_qp"] = rows["b_n"] - (rows["a_n"] @ U0[:, :, None])[..., 0]
 
     def _qp_for(self, rows: int) -> tuple[CBFQP, np.ndarray, np.ndarray]:
-        """The prebuilt QP with the fewest rows >= `rows` (sizes 8, 16, 32, ... and the full size; each is built
-        once, its data overwritten in full on every solve) and its (size, m) / (size,) data buffers."""
+        """The prebuilt QP with the fewest rows >= `rows` (sizes 8, 16, 32, ... and the full size; each is
+        built once, its data overwritten in full on every solve) and its (size, m) / (size,) data buffers."""
         full = self.n_rows + self._extra
         size = full if not self.drop_redundant else min(full, max(8, 1 << max(0, int(rows - 1).bit_length())))
         if size not in self._qps:
@@ -650,12 +656,6 @@ def _k_last(a: np.ndarray) -> np.ndarray:
     return np.swapaxes(a, -1, -2)
 
 
-def _xy_norm(P: np.ndarray) -> np.ndarray:
-    """||(x, y)|| of positions P (..., 3, K+1) -> (..., K+1)."""
-    x, y = P[..., 0, :], P[..., 1, :]
-    return np.sqrt(x * x + y * y)
-
-
 def _cbf_rows(grad, h, drift, Bm, u_b, alpha):
     """Robust CBF rows grad h Q_k g (u - pi(x)) + drift + alpha h >= 0 as a u >= b, broadcast over leading
     dimensions: grad (..., 3, K+1), h (..., K+1), drift (..., K+1) or None, Bm (..., 3, m, K+1), u_b (..., m)
@@ -663,6 +663,27 @@ def _cbf_rows(grad, h, drift, Bm, u_b, alpha):
     a = np.einsum("...pk,...pmk->...mk", grad, Bm)
     b = np.einsum("...mk,...m->...k", a, u_b) - alpha * h
     return a, b if drift is None else b - drift
+
+
+def _input_patterns(backup, m: int) -> np.ndarray:
+    """The backup's capability `input_patterns()` (m, m), orthonormal columns, checked.
+
+    Raises:
+        ValueError: naming filter.torque_weight, when the backup offers none or they are not orthonormal.
+    """
+    patterns = getattr(backup, "input_patterns", None)
+    if not callable(patterns):
+        name = getattr(backup, "name", type(backup).__name__)
+        raise ValueError(f"filter.torque_weight: backup policy {name!r} offers no input_patterns() "
+                         f"(orthonormal input directions, a capability of kcbf.backup.base.BackupPolicy) to "
+                         f"weight; set filter.torque_weight=1")
+    P = np.asarray(patterns(), dtype=np.float64)
+    orthonormal = P.shape == (m, m) and np.isfinite(P).all() and np.allclose(P.T @ P, np.eye(m), rtol=0,
+                                                                            atol=1e-12)
+    if not orthonormal:
+        raise ValueError(f"filter.torque_weight: the backup's input_patterns() must be ({m}, {m}) with "
+                         f"orthonormal columns, got shape {P.shape}")
+    return P
 
 
 def _clip(u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

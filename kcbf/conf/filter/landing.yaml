@@ -1,7 +1,7 @@
 # Decentralised robust CBF-QPs of landing quadrotors: ground and pair barriers (paper V.C; kcbf/safety/landing.py)
 _target_: kcbf.safety.landing.LandingCBFFilter
-alpha: 1.0            # class-K gain of the ground rows
-pair_alpha: null      # class-K gain of the pair rows (null: alpha)
+ground_alpha: 1.0     # class-K gain of the ground rows
+pair_alpha: null      # class-K gain of the pair rows (null: ground_alpha)
 certificate: sound    # sound (error bound) | statistical (conformal margins, if trained) | none
 buffer: 0.01          # m, extra radius in the QP rows only
 drift: end            # drift term of the CBF condition: at k = K only (end) | every k (flow) | shift | none (eq. 15)

@@ -199,8 +199,10 @@ def descent_certification(ctrl, world, n: int = 600, seed: int = 12345, ground: 
     from kcbf.data.landing import rollout_np
     from kcbf.safety.landing import max_acceleration
 
-    require(ground is not None, "scenario.ground", "the final-descent check needs the ground barrier")
-    g = dict(ground)
+    from kcbf.safety.barriers import GroundParaboloid
+
+    ground = GroundParaboloid.from_config(ground)
+    require(ground is not None, "scenario.ground", "the final-descent check needs the ground barrier, got null")
     m_g = max_acceleration(world) * ctrl.Ts**2 / 8 if margin_m is None else margin_m
     X = final_descent_states(n, seed, world.hover_speed)
     K = ctrl.K
@@ -214,9 +216,7 @@ def descent_certification(ctrl, world, n: int = 600, seed: int = 12345, ground: 
     err_z = np.abs(xs[..., 2] - true[..., 2])
     err_xy = np.linalg.norm(xs[..., :2] - true[..., :2], axis=-1)
 
-    def hg(z, r):
-        return z - g["z0"] - g["curvature"] * r**2
-
+    hg = ground.radial
     safe = (hg(true[..., 2], np.hypot(true[..., 0], true[..., 1])) >= 0).all(axis=1)
     r_hat = np.hypot(xs[..., 0], xs[..., 1])
 
