@@ -33,7 +33,7 @@ def scenario_states(ctrl) -> tuple[np.ndarray, np.ndarray]:
     from kcbf.config import load_config
 
     cfg = load_config(["progress=false", "logger=none", "experiment=dubins_obstacle"])
-    roll, _, _, _ = pipeline.run_scenario(cfg, ctrl)
+    roll = pipeline.episode(cfg, ctrl).rollout
     return roll.x[:-1, 0], roll.u_nominal[:, 0]
 
 

@@ -14,10 +14,9 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import torch
 from common import machine, peak_rss_mb, stats, write
 
-from kcbf import pipeline, pipeline_landing
+from kcbf import pipeline
 from kcbf.config import load_config
 from kcbf.legacy import LandingPD
 from kcbf.export import load_controller
@@ -37,20 +36,21 @@ def main():
     cfg = load_config(["progress=false", "logger=none", "experiment=quadrotor_landing"])
     if args.checkpoint is None:
         tmp = Path(tempfile.mkdtemp())
-        pipeline_landing.train_landing(cfg, tmp)
+        pipeline.train(cfg, tmp)
         args.checkpoint = str(tmp / "controller.pt")
     ctrl = load_controller(args.checkpoint, system="quadrotor")
     world, _ = pipeline.make_world(cfg)
     legacy = LandingPD(world)
+    scenario = pipeline.make_scenario(cfg)
     filters = {}
     for backend in BACKENDS:
         cfg.filter.backend = backend
-        filters[backend] = pipeline_landing.make_landing_filter(cfg, ctrl, 3, 3)
+        filters[backend] = scenario.build_filter(ctrl, world, cfg.filter, 3)
     # the landing's states, under the default (active-set) filter
     X = hover_starts(world, [[0.1299, -0.075, 1.0], [0.0, 0.15, 1.5], [-0.1299, -0.075, 2.0]])
     Xs, U0s = [], []
     for _ in range(args.steps):
-        U0 = legacy.policy(torch.from_numpy(X)).numpy()
+        U0 = legacy(0.0, X)
         Xs.append(X.copy())
         U0s.append(U0)
         U, _ = filters["active_set"](X, U0)

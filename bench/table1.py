@@ -140,7 +140,7 @@ def run_dubins(args, checkpoint: str | None):
 def quadrotor_model(checkpoint: str | None):
     """The Koopman model to time and its world: (system, backup, model, K, Ts, ts, data box lo, hi (16,),
     description). Without a checkpoint: EDMD (kcbf.pipeline.fit_model, the paper's 47 functions) on 250
-    fresh backup trajectories from conf/data/quadrotor_box.yaml (seed 0, ~3 s; refit every run, so no cache
+    fresh backup trajectories from kcbf/conf/data/quadrotor_box.yaml (seed 0, ~3 s; refit every run, so no cache
     can go stale)."""
     from kcbf import load_controller, pipeline
     from kcbf.config import load_config
@@ -153,8 +153,8 @@ def quadrotor_model(checkpoint: str | None):
     system, backup = pipeline.make_world(cfg)
     data = pipeline.get_data(cfg, system, backup)
     model = pipeline.fit_model(cfg, system, data, backup)
-    desc = (f"EDMD fit (kcbf.pipeline.fit_model), {type(model.dictionary).__name__} {model.dictionary.D} functions, "
-            f"{data.n_trajectories} trajectories of conf/data/quadrotor_box.yaml, seed {cfg.seed}")
+    desc = (f"EDMD fit (kcbf.pipeline.fit_model), {type(model.dictionary).__name__} {model.dictionary.D} "
+            f"functions, {data.n_trajectories} trajectories of kcbf/conf/data/quadrotor_box.yaml, seed {cfg.seed}")
     return system, backup, model, int(cfg.horizon), float(cfg.data.Ts), float(cfg.data.ts), lo, hi, desc
 
 

@@ -82,6 +82,8 @@ def target_of(node, key: str):
     none or it cannot be imported)."""
     from hydra.utils import get_object
 
+    if isinstance(node, DictConfig) and OmegaConf.is_missing(node, TARGET):
+        raise ValueError(f"{key}._target_: must be set: the class or function to build (<module>.<Name>)")
     path = node.get(TARGET) if isinstance(node, (DictConfig, dict)) else None
     if not isinstance(path, str) or not path:
         raise ValueError(f"{key}: needs {TARGET}: <module>.<Class> (the class or function to build), got "
@@ -133,8 +135,14 @@ def build(node, key: str, *args, context: dict | None = None, **kwargs):
     """Call the target of `node` with `*args`, its keyword arguments and `kwargs`; the entries of `context`
     are passed only to a target that takes them (e.g. `system` for a legacy controller). Unknown options and
     a failing constructor raise ValueError naming `key`."""
+    from omegaconf.errors import MissingMandatoryValue
+
     fn = target_of(node, key)
-    options = kwargs_of(node)
+    try:
+        options = kwargs_of(node)
+    except MissingMandatoryValue as exc:
+        missing = getattr(exc, "full_key", None) or key
+        raise ValueError(f"{missing}: must be set (the config leaves it ???)") from None
     extra = {k: v for k, v in (context or {}).items() if accepts(fn, k)}
     check_kwargs(fn, options, key, provided=[*kwargs, *extra, *_positional_names(fn, len(args))])
     try:
@@ -144,10 +152,13 @@ def build(node, key: str, *args, context: dict | None = None, **kwargs):
 
 
 def spec(obj, node=None) -> dict:
-    """What a checkpoint records of a built component: its class path and constructor keyword arguments
-    (those of its config `node` when it was built from one, else ``obj.config()``)."""
+    """What a checkpoint records of a built component: its class path and constructor keyword arguments:
+    those of its config `node` (when it was built from one), completed by ``obj.config()`` (which names the
+    defaults the node left out)."""
     cls = type(obj)
-    config = kwargs_of(node) if node is not None else (obj.config() if hasattr(obj, "config") else {})
+    config = kwargs_of(node) if node is not None else {}
+    if hasattr(obj, "config"):
+        config.update(obj.config())
     return {"class": f"{cls.__module__}.{cls.__qualname__}", "config": config}
 
 

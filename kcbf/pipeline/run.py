@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import sys
 from pathlib import Path
 
 from omegaconf import DictConfig
@@ -54,6 +56,8 @@ def run(task: str, cfg: DictConfig) -> float:
     from kcbf.pipeline.training import train
 
     run_dir, overrides = _hydra_run()
+    if os.getcwd() not in sys.path:  # a user's module in the folder the run started from (cwd) is importable
+        sys.path.insert(0, os.getcwd())
     apply_overrides(cfg, overrides)
     writer = LazyWriter(run_dir / "tb") if cfg.logger.enabled else None
     try:

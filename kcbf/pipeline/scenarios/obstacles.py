@@ -61,6 +61,15 @@ class ObstacleCourse(Scenario):
                 f"expected {system.n} numbers {list(system.state_names)}, got {self.start.tolist()}")
         require(len(system.position_coords) >= 2, "scenario", f"{self.name} needs two position coordinates; "
                 f"{system.name} has {list(system.position_coords)}")
+        self._legacy(system, self.start)  # a controller written for another system refuses it now
+
+    def _legacy(self, world, start: np.ndarray):
+        """The legacy controller, built for `world` from `start` (`kcbf.legacy` protocol)."""
+        if isinstance(self.legacy, dict) and self.legacy.get("_target_") in (None, "???"):
+            raise ValueError("scenario.legacy._target_: must be set: the legacy controller to filter "
+                             "(<module>.<Class>, built as Class(goal=[gx, gy], **options))")
+        return build(self.legacy, "scenario.legacy", goal=self.goal.tolist(),
+                     context={"system": world, "start": start, "return_to_start": self.return_to_start})
 
     def build_filter(self, ctrl, world, filter_cfg, variant=None):
         return self.make_filter(filter_cfg, controller=ctrl, obstacles=self.obstacles)
@@ -74,8 +83,7 @@ class ObstacleCourse(Scenario):
                                    sorted(dict(world.periodic_coords)), f"system {world.name}")[0]
         else:
             start = self.start
-        legacy = build(self.legacy, "scenario.legacy", goal=self.goal.tolist(),
-                       context={"system": world, "start": start, "return_to_start": self.return_to_start})
+        legacy = self._legacy(world, start)
         roll = run_episode(world, start, legacy, filt, duration=self.duration, dt=float(ctrl.Ts),
                            ts=float(ctrl.ts), progress=progress)
         pos = tuple(world.position_coords)[:2]

@@ -72,6 +72,14 @@ class SwarmSwap(Scenario):
                            position_noise=float(noise.get("position", 0.0)),
                            heading_noise=float(noise.get("heading", 0.0)), goal_offset=self.goal_offset, rng=rng)
 
+    def check(self, system) -> None:
+        super().check(system)
+        starts, goals = self.layout(np.random.default_rng(0))
+        require(starts.shape[1] == system.n, "scenario", f"{self.name} lays out [X, Y, v, theta] starts; system "
+                f"{system.name} has {system.n} states")
+        build(self.legacy, "scenario.legacy", goal=goals[0].tolist(),  # refuses another system now
+              context={"system": system, "start": starts[0], "return_to_start": True})
+
     def build_filter(self, ctrl, world, filter_cfg, variant=None):
         return self.make_filter(filter_cfg, controller=ctrl, n_agents=self.n_agents, obstacles=self.obstacles,
                                 d_min=self.d_min)

@@ -1,0 +1,50 @@
+"""Console scripts (installed with the package): kcbf-train, kcbf-eval, kcbf-montecarlo, kcbf-sweep.
+
+Each is the Hydra application of the top-level script of the same name (train.py, eval.py, montecarlo.py)
+over the configs packaged in kcbf/conf; a user's config folder joins them with ``--config-dir DIR`` (or
+``hydra.searchpath=[file://DIR]``), e.g.
+
+    kcbf-train --config-dir my_robot/conf experiment=my_robot hydra.run.dir=runs/train
+"""
+
+from __future__ import annotations
+
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+
+def _main(task: str) -> None:
+    from kcbf.pipeline import run
+
+    if not any(a.startswith("hydra.job.name=") for a in sys.argv[1:]):
+        sys.argv.append(f"hydra.job.name={task}")  # the run folder outputs/<task>/... as the scripts name it
+
+    @hydra.main(config_path="conf", config_name="config", version_base="1.3")
+    def app(cfg: DictConfig) -> float:
+        return run(task, cfg)
+
+    app()
+
+
+def train() -> None:
+    """kcbf-train: fit the Koopman backup model, its certified bound (and margins); writes controller.pt."""
+    _main("train")
+
+
+def evaluate() -> None:
+    """kcbf-eval: run the configured scenario with the safety filter; writes metrics.json, rollouts, figures."""
+    _main("eval")
+
+
+def montecarlo() -> None:
+    """kcbf-montecarlo: seeded perturbed episodes of the configured scenario; writes a safety report."""
+    _main("montecarlo")
+
+
+def sweep() -> None:
+    """kcbf-sweep: the tables of a multirun folder (`kcbf.sweep`)."""
+    from kcbf.sweep import main
+
+    main()
