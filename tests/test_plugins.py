@@ -164,3 +164,20 @@ def test_worked_example_end_to_end_by_the_stock_cli(tmp_path):
     assert r["module"] == "point_mass" and r["shape"] == [2, 17, 4]
     assert 0 < r["bound"] < 0.05 and r["rest"] < 1e-3  # a robot at rest (nearly) stays there in the model,
     assert r["covered"]  # and the bound covers what it does not
+
+
+def test_the_python_route_records_what_was_trained():
+    """fit_controller with objects built in Python: ctrl.cfg names their classes and options, not the default
+    config's Dubins car."""
+    from point_mass import Brake, PointMass
+
+    from kcbf.data import collect_backup_data
+
+    system = PointMass(a_max=0.8)
+    backup = Brake(system)
+    data = collect_backup_data(system, backup, [-1, -1, -0.4, -0.4], [1, 1, 0.4, 0.4], 40, 17, 0.1, 0.02,
+                               seed=0, progress=False)
+    ctrl = pipeline.fit_controller(small_cfg("dictionary=monomial"), system, backup, data)
+    assert ctrl.cfg["system"] == {"_target_": "point_mass.PointMass", "a_max": 0.8, "v_max": 0.5}
+    assert ctrl.cfg["backup"] == {"_target_": "point_mass.Brake", "v_scale": 0.1}
+    assert ctrl.components["system"]["class"] == "point_mass.PointMass"

@@ -8,8 +8,8 @@ import shlex
 import pytest
 from _helpers import REPO, train_small
 
+from kcbf import pipeline
 from kcbf.config import load_config
-from kcbf.pipeline.plugins import target_of
 from kcbf.systems.base import ControlAffineSystem
 
 README = (REPO / "README.md").read_text()
@@ -35,17 +35,29 @@ def test_python_snippets_run(ckpt):
     assert env["u"].shape == (2,)
 
 
-def test_cli_commands_compose():
+# the README's "Bring your own robot" placeholders, filled with the worked example (examples/point_mass)
+PLACEHOLDERS = {"mymod.MyRobot": "point_mass.PointMass", "mymod.MyBackup": "point_mass.Brake",
+                "mymod.MyLegacy": "point_mass.GoToGoal", "data.omega_lo=[...]": "data.omega_lo=[-1.5,-1,-0.5,-0.5]",
+                "data.omega_hi=[...]": "data.omega_hi=[1.5,1,0.5,0.5]", "[[x,y,r],...]": "[[0.0,0.03,0.15]]",
+                "scenario.start=[...]": "scenario.start=[-1,0,0,0]", "[gx,gy]": "[1.0,0.0]",
+                "scenario.duration=T": "scenario.duration=12", "checkpoint=D/controller.pt": "checkpoint=c.pt"}
+
+
+def test_cli_commands_compose(monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "examples" / "point_mass"))
     cmds = []
     for block in _blocks("bash"):
         text = block.replace("\\\n", " ")
-        cmds += [ln.split("#")[0].strip() for ln in text.splitlines() if re.match(r"\s*python (train|eval|montecarlo)\.py", ln)]
-    assert len(cmds) >= 4
+        for a, b in PLACEHOLDERS.items():
+            text = text.replace(a, b)
+        cmds += [ln.split("#")[0].strip() for ln in text.splitlines()
+                 if re.match(r"\s*python (train|eval|montecarlo)\.py", ln)]
+    assert len(cmds) >= 6 and not [c for c in cmds if "mymod" in c or "..." in c]
     for cmd in cmds:
         args = [a for a in shlex.split(cmd)[2:] if a not in ("-m", "--multirun")]
         overrides = [a for a in args if not a.startswith("hydra.")]
-        # a sweep (-m key=a,b,c) composes once per value of each swept key
-        def swept(a: str) -> bool:
+
+        def swept(a: str) -> bool:  # a sweep (-m key=a,b,c) composes once per value of each swept key
             return "=" in a and "," in a and "[" not in a
 
         base = [a.split(",")[0] if swept(a) else a for a in overrides]
@@ -54,8 +66,10 @@ def test_cli_commands_compose():
                              for v in a.split("=", 1)[1].split(",")]
         for ov in variants:
             cfg = load_config(ov)
-            assert isinstance(target_of(cfg.system, "system"), type)
-            assert issubclass(target_of(cfg.system, "system"), ControlAffineSystem)
+            system, _ = pipeline.make_world(cfg)
+            assert isinstance(system, ControlAffineSystem)
+            if "eval.py" in cmd:
+                pipeline.make_scenario(cfg).check(system)
 
 
 def test_make_targets_named_in_readme_exist():

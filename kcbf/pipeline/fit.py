@@ -21,7 +21,7 @@ from kcbf.koopman import KoopmanModel, fit_edmd
 from kcbf.koopman.edmd import cap_spectrum, fit_gated
 from kcbf.koopman.frame import frame_model
 from kcbf.koopman.trainer import fixed_rows_of, train_dictionary
-from kcbf.pipeline.plugins import build, target_of
+from kcbf.pipeline.plugins import build, spec, target_of
 
 log = logging.getLogger(__name__)
 
@@ -150,7 +150,8 @@ def fit_controller(cfg: DictConfig, system, backup, data: TrajectoryDataset, wri
                    run_dir: str | Path | None = None, components: dict | None = None) -> Controller:
     """Model (`fit_model`), its prediction frame (``predict_frame``, a frame the system declares), and the
     error bound of `cfg.bound` on `data` -> a `Controller` (no margins: `calibrate_margins`).
-    `components`: the class paths and options of the system and backup (`kcbf.pipeline.world.world_specs`)."""
+    `components`: the class paths and options of the system and backup (`kcbf.pipeline.world.world_specs`;
+    None: from the objects, their class and ``config()``), recorded in the checkpoint and its ``cfg``."""
     ts = float(cfg.data.ts)
     cfg_Ts = cfg.data.get("Ts")
     if cfg_Ts is None or abs(data.Ts - float(cfg_Ts)) > 1e-12:
@@ -164,10 +165,11 @@ def fit_controller(cfg: DictConfig, system, backup, data: TrajectoryDataset, wri
                               prop2=bool(b.get("prop2", True)), first_order=_container(b.get("first_order")),
                               groups=_container(b.get("groups")))
     cfg_plain = OmegaConf.to_container(cfg, resolve=True)
-    if components:  # what was trained: the classes and options of the objects, not the config's defaults
-        for key in ("system", "backup"):
-            if key in components:
-                cfg_plain[key] = {"_target_": components[key]["class"], **components[key]["config"]}
+    if components is None:  # the Python route: the objects say what they are
+        components = {"system": spec(system), "backup": spec(backup)}
+    for key in ("system", "backup"):  # what was trained: the classes and options, not the config's defaults
+        if key in components:
+            cfg_plain[key] = {"_target_": components[key]["class"], **components[key]["config"]}
     meta = {"data": data.meta, "n_trajectories": int(data.n_trajectories), "trained_at": time.time(),
             "model": getattr(model, "info", {})}
     return Controller(system, backup, model, bound, Ts=data.Ts, ts=ts, cfg=cfg_plain, meta=meta,
