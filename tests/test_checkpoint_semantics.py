@@ -94,7 +94,7 @@ def _save(payload: dict, tmp_path: Path, *edits: Callable[[dict], None]) -> Path
     return save_checkpoint(p, tmp_path / "controller.pt")
 
 
-def _refused(path: Path, field: str, detail: str = "") -> None:
+def _check_refused(path: Path, field: str, detail: str = "") -> None:
     """load_controller(path) raises CheckpointError naming the file and the field (regex `field`)."""
     with pytest.raises(CheckpointError, match=rf"^checkpoint {re.escape(str(path))}: {field}: {detail}"):
         load_controller(path)
@@ -160,7 +160,7 @@ def test_optional_sections_and_legitimate_infinities_load(payload, tmp_path, loc
 def test_negative_gain_refused_where_it_made_a_negative_bound(payload, tmp_path):
     """Flow gains of -0.8 used to load, and gave negative (unsafe) error bounds (-1.1 mm at a state)."""
     path = _save(payload, tmp_path, _set("bound", "gains", value=lambda g: g.clone().fill_(-0.8)))
-    _refused(path, r"bound\.gains", r"must be finite and >= 0 \(min -0\.8\)")
+    _check_refused(path, r"bound\.gains", r"must be finite and >= 0 \(min -0\.8\)")
 
 
 @pytest.mark.parametrize(("keys", "at", "to", "field", "detail"), [
@@ -172,7 +172,7 @@ def test_negative_gain_refused_where_it_made_a_negative_bound(payload, tmp_path)
     (("bound", "anchors"), (7, 2), -math.inf, r"bound\.anchors", r"must be finite"),
 ], ids=["gains-nan", "gains-inf", "jump-negative", "jump-nan", "rel_future-nan", "anchors-inf"])
 def test_bound_constants_finite_and_nonnegative(payload, tmp_path, keys, at, to, field, detail):
-    _refused(_save(payload, tmp_path, _entry(*keys, at=at, to=to)), field, detail)
+    _check_refused(_save(payload, tmp_path, _entry(*keys, at=at, to=to)), field, detail)
 
 
 @pytest.mark.parametrize(("key", "at", "to", "field", "detail"), [
@@ -185,13 +185,13 @@ def test_bound_constants_finite_and_nonnegative(payload, tmp_path, keys, at, to,
 ], ids=["M-negative", "M-inf", "weights-zero", "S-nan", "index-past-anchors", "index-negative"])
 def test_first_order_constants(payload, tmp_path, key, at, to, field, detail):
     path = _save(payload, tmp_path, _with_first_order, _entry("bound", "first_order", key, at=at, to=to))
-    _refused(path, field, detail)
+    _check_refused(path, field, detail)
 
 
 def test_first_order_sensitivity_shape(payload, tmp_path):
     path = _save(payload, tmp_path, _with_first_order,
                  _set("bound", "first_order", "S", value=lambda S: S[:, :, :1].clone()))
-    _refused(path, r"bound\.first_order\.S", r"expected shape \(10, 17, 2, 1\)")
+    _check_refused(path, r"bound\.first_order\.S", r"expected shape \(10, 17, 2, 1\)")
 
 
 # ---- 2. times --------------------------------------------------------------------------------------------
@@ -207,7 +207,7 @@ def test_first_order_sensitivity_shape(payload, tmp_path):
 ], ids=["Ts-negative", "Ts-nan", "Ts-inf", "ts-zero", "ts-negative", "not-a-multiple", "Ts-below-ts",
         "multiple-off-by-1e-6"])
 def test_times_positive_and_commensurate(payload, tmp_path, Ts, ts, field, detail):
-    _refused(_save(payload, tmp_path, _set("Ts", value=Ts), _set("ts", value=ts)), field, detail)
+    _check_refused(_save(payload, tmp_path, _set("Ts", value=Ts), _set("ts", value=ts)), field, detail)
 
 
 def test_rounded_multiple_accepted(payload, tmp_path):
@@ -221,7 +221,7 @@ def test_rounded_multiple_accepted(payload, tmp_path):
 def test_horizon_disagreeing_with_the_arrays(payload, tmp_path):
     """K = 1000 loaded (the model recomputed C A^k up to 1000) and crashed later in numpy broadcasting."""
     path = _save(payload, tmp_path, _set("koopman", "K", value=1000))
-    _refused(path, r"koopman\.K", r"K = 1000, but koopman\.CA, bound\.rel_future, bound\.gains, bound\.jump "
+    _check_refused(path, r"koopman\.K", r"K = 1000, but koopman\.CA, bound\.rel_future, bound\.gains, bound\.jump "
                                   r"have K = 16")
 
 
@@ -243,13 +243,13 @@ def test_array_shapes_agree(payload, tmp_path, keys, cut, field, detail):
     if keys == ("bound", "rel_future") and cut == (slice(0, 100),):
         assert payload["bound"]["anchors"].shape[0] == 5280  # the size the expected message names
     path = _save(payload, tmp_path, _set(*keys, value=lambda a: a[cut].clone()))
-    _refused(path, field, detail)
+    _check_refused(path, field, detail)
 
 
 def test_gains_for_the_distance_coordinates(payload, tmp_path):
     """SE(2) leaves one distance coordinate (the speed): gains (K+1, 1), not one column per state."""
     path = _save(payload, tmp_path, _set("bound", "gains", value=lambda g: g.repeat(1, 4)))
-    _refused(path, r"bound\.gains", r"expected shape \(17, 1\)")
+    _check_refused(path, r"bound\.gains", r"expected shape \(17, 1\)")
 
 
 def test_dictionary_size_disagreeing_with_A(payload, tmp_path):
@@ -261,7 +261,7 @@ def test_dictionary_size_disagreeing_with_A(payload, tmp_path):
         kp["C"] = torch.nn.functional.pad(kp["C"], (0, 1))
         kp["CA"] = torch.nn.functional.pad(kp["CA"], (0, 1))
 
-    _refused(_save(payload, tmp_path, grow), r"dictionary\.spec", r"lifts n = 4 states to D = 21 features")
+    _check_refused(_save(payload, tmp_path, grow), r"dictionary\.spec", r"lifts n = 4 states to D = 21 features")
 
 
 # ---- 4. indices ------------------------------------------------------------------------------------------
@@ -288,7 +288,7 @@ def test_dictionary_size_disagreeing_with_A(payload, tmp_path):
         "symmetry-component-past-n", "heading-past-n", "heading-a-component", "period-past-n", "period-nan",
         "group-past-components", "group-twice"])
 def test_indices_within_the_state(payload, tmp_path, edit, field, detail):
-    _refused(_save(payload, tmp_path, edit), field, detail)
+    _check_refused(_save(payload, tmp_path, edit), field, detail)
 
 
 # ---- 5. the model ----------------------------------------------------------------------------------------
@@ -296,17 +296,17 @@ def test_indices_within_the_state(payload, tmp_path, edit, field, detail):
     ("A", (3, 4), math.nan), ("A", (0, 0), math.inf), ("C", (1, 2), math.nan), ("CA", (16, 0, 5), -math.inf),
 ], ids=["A-nan", "A-inf", "C-nan", "CA-inf"])
 def test_model_finite(payload, tmp_path, key, at, to):
-    _refused(_save(payload, tmp_path, _entry("koopman", key, at=at, to=to)), rf"koopman\.{key}",
+    _check_refused(_save(payload, tmp_path, _entry("koopman", key, at=at, to=to)), rf"koopman\.{key}",
              r"must be finite")
 
 
 def test_dictionary_buffers_finite(payload, tmp_path):
     path = _save(payload, tmp_path, _entry("dictionary", "state_dict", "E", at=(3, 0), to=math.nan))
-    _refused(path, r"dictionary\.state_dict\.E", r"must be finite")
+    _check_refused(path, r"dictionary\.state_dict\.E", r"must be finite")
 
 
 def test_unknown_frame(payload, tmp_path):
-    _refused(_save(payload, tmp_path, _set("koopman", "frame", value="body")), r"koopman\.frame",
+    _check_refused(_save(payload, tmp_path, _set("koopman", "frame", value="body")), r"koopman\.frame",
              r"unknown prediction frame 'body'")
 
 
@@ -329,7 +329,7 @@ def test_unknown_frame(payload, tmp_path):
 ], ids=["constructor-ValueError", "constructor-TypeError", "unknown-class", "not-a-system", "other-name",
         "backup-config", "backup-version"])
 def test_system_config_rebuilds(payload, tmp_path, edit, field, detail):
-    _refused(_save(payload, tmp_path, edit), field, detail)
+    _check_refused(_save(payload, tmp_path, edit), field, detail)
 
 
 @pytest.mark.parametrize(("edit", "field", "detail"), [
@@ -350,12 +350,12 @@ def test_system_config_rebuilds(payload, tmp_path, edit, field, detail):
 def test_component_records(payload, tmp_path, edit, field, detail):
     """Each component is recorded as a class path, name, version (strings) and config (a dict), once: the
     components table holds the same records as the system, backup and dictionary entries."""
-    _refused(_save(payload, tmp_path, edit), field, detail)
+    _check_refused(_save(payload, tmp_path, edit), field, detail)
 
 
 def test_missing_section_names_it(payload, tmp_path):
     path = _save(payload, tmp_path, lambda p: p["bound"].pop("jump"))
-    _refused(path, r"bound\.jump", r"missing \(incomplete checkpoint\)")
+    _check_refused(path, r"bound\.jump", r"missing \(incomplete checkpoint\)")
 
 
 # ---- conformal margins -----------------------------------------------------------------------------------
@@ -384,7 +384,7 @@ def test_missing_section_names_it(payload, tmp_path):
         "level-nan", "group-past-n", "box-past-n", "box-nan", "sigma-K", "ridge-scale-zero", "ridge-coords",
         "kind"])
 def test_margin_content(payload, tmp_path, edit, field, detail):
-    _refused(_save(payload, tmp_path, _with_margin, edit), field, detail)
+    _check_refused(_save(payload, tmp_path, _with_margin, edit), field, detail)
 
 
 @pytest.mark.parametrize(("edit", "field", "detail"), [
@@ -399,7 +399,7 @@ def test_margin_content(payload, tmp_path, edit, field, detail):
      r"expected shape \(5,\)"),
 ], ids=["k-zero", "scores-negative", "states-nan", "states-per-region", "scores-per-window"])
 def test_knn_margin_content(payload, tmp_path, edit, field, detail):
-    _refused(_save(payload, tmp_path, _margin("knn"), edit), field, detail)
+    _check_refused(_save(payload, tmp_path, _margin("knn"), edit), field, detail)
 
 
 # ---- 6. the outer layer ----------------------------------------------------------------------------------
@@ -418,7 +418,7 @@ def test_payload_not_a_dict(tmp_path):
     torch.save([1, 2, 3], raw)
     data = raw.getvalue()
     path = _outer(data, tmp_path / "controller.pt")
-    _refused(path, "payload", "must be a dict, got list")
+    _check_refused(path, "payload", "must be a dict, got list")
 
 
 # ---- 7. pickled code -------------------------------------------------------------------------------------

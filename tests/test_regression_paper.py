@@ -65,7 +65,7 @@ def _cfg(*overrides: str):
     return load_config(["progress=false", "logger=none", *overrides])
 
 
-def _close(got, want, tol: float, what: str) -> None:
+def _check_close(got, want, tol: float, what: str) -> None:
     if want is None:
         assert got is None or (isinstance(got, float) and math.isnan(got)), f"{what}: {got} != None"
     elif isinstance(want, bool) or (isinstance(want, int) and tol == 0):
@@ -84,7 +84,7 @@ def demo_ckpt(tmp_path_factory):
 def test_demo_training_is_reproduced(demo_ckpt):
     _, m = demo_ckpt
     for key, want in TRAIN.items():
-        _close(m[key], want, 1e-9 if key != "bound_coverage" else 0.0, key)
+        _check_close(m[key], want, 1e-9 if key != "bound_coverage" else 0.0, key)
 
 
 @pytest.mark.parametrize("experiment", sorted(SCENARIOS))
@@ -93,7 +93,7 @@ def test_demo_scenarios_are_reproduced(demo_ckpt, tmp_path, experiment):
     m = pipeline.evaluate(_cfg(f"experiment={experiment}", f"checkpoint={ckpt}"), tmp_path)
     for key, want in SCENARIOS[experiment].items():
         tol = STEP if key.startswith("time_") else DIST if isinstance(want, float) else 0
-        _close(m[key], want, tol, f"{experiment}.{key}")
+        _check_close(m[key], want, tol, f"{experiment}.{key}")
     assert m["collisions"] == 0 and m["goal_reached"]
 
 
@@ -105,7 +105,7 @@ def test_swarm_swaps_are_reproduced(demo_ckpt, tmp_path, experiment):
     for key, want in SWARMS[experiment].items():
         tol = STEP if key.startswith("time_") else DIST if isinstance(want, float) else 0
         tol = 2 if key == "fallback_steps" else tol
-        _close(m[key], want, tol, f"{experiment}.{key}")
+        _check_close(m[key], want, tol, f"{experiment}.{key}")
 
 
 @pytest.mark.parametrize("name", sorted(MC))
@@ -116,11 +116,11 @@ def test_monte_carlo_episodes_are_reproduced(demo_ckpt, tmp_path, name):
     rows = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert len(rows) == len(episodes) and s["collision_rate"] == 0.0
     for e, (row, (d_pair, d_obs, done, t_done, fallbacks)) in enumerate(zip(rows, episodes, strict=True)):
-        _close(row["min_pairwise_distance_m"], d_pair, DIST, f"{name}[{e}].min_pairwise_distance_m")
+        _check_close(row["min_pairwise_distance_m"], d_pair, DIST, f"{name}[{e}].min_pairwise_distance_m")
         if d_obs is not None:
-            _close(row["min_obstacle_distance_m"], d_obs, DIST, f"{name}[{e}].min_obstacle_distance_m")
+            _check_close(row["min_obstacle_distance_m"], d_obs, DIST, f"{name}[{e}].min_obstacle_distance_m")
         assert row["all_completed"] is done and row["collisions"] == 0
-        _close(row["time_to_complete_s"], t_done, STEP, f"{name}[{e}].time_to_complete_s")
+        _check_close(row["time_to_complete_s"], t_done, STEP, f"{name}[{e}].time_to_complete_s")
         assert abs(row["fallback_steps"] - fallbacks) <= 2, f"{name}[{e}].fallback_steps"
 
 
@@ -132,7 +132,7 @@ def test_landing_scenario_3_is_reproduced(tmp_path):
                                 f"checkpoint={tmp_path / 'train' / 'controller.pt'}"), tmp_path / "eval")
     assert v3["variant"] == 3 and v3["all_landed"] and v3["collisions"] == 0
     for q, (t, v) in enumerate(zip(LANDING_V3["times"], LANDING_V3["impacts"], strict=True)):
-        _close(v3[f"q{q}_landing_time_s"], t, 0.005 + 1e-9, "landing_time_s")
-        _close(v3[f"q{q}_impact_speed_m_s"], v, 1e-4, "impact_speed_m_s")
-    _close(v3["min_pairwise_distance_m"], LANDING_V3["min_pairwise_distance_m"], DIST, "min_pair_distance")
-    _close(v3["min_ground_barrier"], LANDING_V3["min_ground_barrier"], DIST, "min_ground_barrier")
+        _check_close(v3[f"q{q}_landing_time_s"], t, 0.005 + 1e-9, "landing_time_s")
+        _check_close(v3[f"q{q}_impact_speed_m_s"], v, 1e-4, "impact_speed_m_s")
+    _check_close(v3["min_pairwise_distance_m"], LANDING_V3["min_pairwise_distance_m"], DIST, "min_pair_distance")
+    _check_close(v3["min_ground_barrier"], LANDING_V3["min_ground_barrier"], DIST, "min_ground_barrier")
