@@ -57,7 +57,7 @@ def agreement(filters: dict, X: np.ndarray, U0: np.ndarray) -> dict:
     """Largest input difference of each path to Clarabel's where both certify; active and fallback shares."""
     diff = {b: 0.0 for b in filters if b != "clarabel"}
     active = fallback = 0
-    for x, u0 in zip(X, U0):
+    for x, u0 in zip(X, U0, strict=True):
         ref, iref = filters["clarabel"](x, u0)
         active += iref.n_active > 0
         fallback += iref.fallback
@@ -85,7 +85,7 @@ def main():
                       rng.uniform(-0.5, 0.5, 500)], np.tile([0.05, 0.0], (500, 1))),
     }
     for f in filters.values():  # warm up: imports, first solves
-        for x, u0 in zip(*[a[:20] for a in sets["scenario"]]):
+        for x, u0 in zip(*[a[:20] for a in sets["scenario"]], strict=True):
             f(x, u0)
     res = {"machine": machine(), "K": ctrl.K, "calls": args.calls, "block": args.block, "sets": {}}
     for name, (X, U0) in sets.items():

@@ -18,11 +18,10 @@ from common import machine, peak_rss_mb, stats, write
 
 from kcbf import pipeline
 from kcbf.config import load_config
-from kcbf.legacy import LandingPD
 from kcbf.export import load_controller
+from kcbf.legacy import LandingPD
 from kcbf.sim.landing import hover_starts
 from kcbf.systems.quadrotor_np import world_step_np
-
 
 BACKENDS = ("active_set", "clarabel", "cvxpy")
 

@@ -45,25 +45,49 @@ class _Recorder:
 
 def bench(ctrl, N: int, max_steps: int, alpha: float = 1.1, seed: int = 0) -> dict:
     radius = max(0.8, 0.5 * N / (2 * np.pi))
-    starts, goals = swap_layout(N, radius, position_noise=0.03, heading_noise=0.12, rng=np.random.default_rng(seed))
-    legacies = make_swap_legacies(ctrl.system, starts, goals, detour_after=2.0, detour_time=2.0, detour_angle=2.0)
+    starts, goals = swap_layout(
+        N, radius, position_noise=0.03, heading_noise=0.12, rng=np.random.default_rng(seed)
+    )
+    legacies = make_swap_legacies(
+        ctrl.system, starts, goals, detour_after=2.0, detour_time=2.0, detour_angle=2.0
+    )
     filt = _Recorder(DecentralisedCBFFilter(ctrl, N, [], alpha=alpha))
     duration = min(max_steps * ctrl.Ts, 2 * (2 * radius) / ctrl.system.max_speed + 40.0)
     t0 = time.perf_counter()
-    roll = run_swarm_episode(ctrl.system, starts, legacies, filt, duration=duration, dt=ctrl.Ts, ts=ctrl.ts,
-                             record_predictions=False)
+    roll = run_swarm_episode(
+        ctrl.system,
+        starts,
+        legacies,
+        filt,
+        duration=duration,
+        dt=ctrl.Ts,
+        ts=ctrl.ts,
+        record_predictions=False,
+    )
     wall = time.perf_counter() - t0
     m = swarm_metrics(roll, [], legacies)
     ms = {k: np.array(v) * 1e3 for k, v in filt.timing.items()}
-    return {"N": N, "radius_m": radius, "steps": int(roll.u.shape[0]), "wall_s": wall,
-            "step_ms_median": float(np.median(ms["total"])), "step_ms_mean": float(ms["total"].mean()),
-            "step_ms_p99": float(np.percentile(ms["total"], 99)), "step_ms_max": float(ms["total"].max()),
-            "per_agent_ms_median": float(np.median(ms["total"]) / N),
-            "predict_ms_median": float(np.median(ms["predict"])), "assemble_ms_median": float(np.median(ms["assemble"])),
-            "qp_ms_median": float(np.median(ms["qp"])), "qp_per_agent_ms_median": float(np.median(ms["qp"]) / N),
-            "neighbours_mean": m.get("neighbours_mean", 0.0), "neighbours_max": m.get("neighbours_max", 0),
-            "collisions": m["collisions"], "min_pairwise_distance_m": m.get("min_pairwise_distance_m", np.inf),
-            "completion_rate": m["completion_rate"], "stopped": m["stopped"]}
+    return {
+        "N": N,
+        "radius_m": radius,
+        "steps": int(roll.u.shape[0]),
+        "wall_s": wall,
+        "step_ms_median": float(np.median(ms["total"])),
+        "step_ms_mean": float(ms["total"].mean()),
+        "step_ms_p99": float(np.percentile(ms["total"], 99)),
+        "step_ms_max": float(ms["total"].max()),
+        "per_agent_ms_median": float(np.median(ms["total"]) / N),
+        "predict_ms_median": float(np.median(ms["predict"])),
+        "assemble_ms_median": float(np.median(ms["assemble"])),
+        "qp_ms_median": float(np.median(ms["qp"])),
+        "qp_per_agent_ms_median": float(np.median(ms["qp"]) / N),
+        "neighbours_mean": m.get("neighbours_mean", 0.0),
+        "neighbours_max": m.get("neighbours_max", 0),
+        "collisions": m["collisions"],
+        "min_pairwise_distance_m": m.get("min_pairwise_distance_m", np.inf),
+        "completion_rate": m["completion_rate"],
+        "stopped": m["stopped"],
+    }
 
 
 def main():
@@ -76,15 +100,23 @@ def main():
     ctrl = controller(args.checkpoint)
     machine = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
     rows = [bench(ctrl, N, args.max_steps) for N in args.agents]
-    print(f"kcbf swarm benchmark ({machine}, {time.strftime('%Y-%m-%d')}), Dubins, K = {ctrl.K}, whole swap episodes")
-    print("| robots | circle radius m | control steps | step ms median (all agents) | p99 | max | per agent ms "
-          "| batched predict ms | row assembly ms | N QPs ms | neighbours mean / max | collisions | completed |")
+    print(
+        f"kcbf swarm benchmark ({machine}, {time.strftime('%Y-%m-%d')}), Dubins, K = {ctrl.K}, "
+        "whole swap episodes"
+    )
+    print(
+        "| robots | circle radius m | control steps | step ms median (all agents) | p99 | max | per agent ms "
+        "| batched predict ms | row assembly ms | N QPs ms | neighbours mean / max | collisions | completed |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['N']} | {r['radius_m']:.2f} | {r['steps']} | {r['step_ms_median']:.2f} | {r['step_ms_p99']:.2f} | "
-              f"{r['step_ms_max']:.1f} | {r['per_agent_ms_median']:.3f} | {r['predict_ms_median']:.2f} | "
-              f"{r['assemble_ms_median']:.2f} | {r['qp_ms_median']:.2f} | {r['neighbours_mean']:.1f} / "
-              f"{r['neighbours_max']} | {r['collisions']} | {r['completion_rate']:.0%} |")
+        print(
+            f"| {r['N']} | {r['radius_m']:.2f} | {r['steps']} | {r['step_ms_median']:.2f} | "
+            f"{r['step_ms_p99']:.2f} | "
+            f"{r['step_ms_max']:.1f} | {r['per_agent_ms_median']:.3f} | {r['predict_ms_median']:.2f} | "
+            f"{r['assemble_ms_median']:.2f} | {r['qp_ms_median']:.2f} | {r['neighbours_mean']:.1f} / "
+            f"{r['neighbours_max']} | {r['collisions']} | {r['completion_rate']:.0%} |"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine, "K": ctrl.K, "rows": rows}, indent=2))
 

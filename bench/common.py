@@ -35,13 +35,23 @@ def timed(fn) -> float:
 
 def stats(samples) -> dict:
     a = np.asarray(samples, dtype=np.float64) * 1e3
-    return {"median_ms": float(np.median(a)), "mean_ms": float(a.mean()), "std_ms": float(a.std()),
-            "p99_ms": float(np.percentile(a, 99)), "n": int(a.size)}
+    return {
+        "median_ms": float(np.median(a)),
+        "mean_ms": float(a.mean()),
+        "std_ms": float(a.std()),
+        "p99_ms": float(np.percentile(a, 99)),
+        "n": int(a.size),
+    }
 
 
 def machine() -> dict:
-    return {"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
-            "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "date": time.strftime("%Y-%m-%d")}
+    return {
+        "cpu": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
 
 
 def peak_rss_mb() -> float:

@@ -49,7 +49,9 @@ def rk45_dubins(system, x0: np.ndarray, K: int, Ts: float, rtol: float = 1e-3, a
         return y[2]
 
     stop.terminal = True
-    sol = solve_ivp(rhs, (0.0, t_eval[-1]), s0, method="RK45", t_eval=t_eval, rtol=rtol, atol=atol, events=stop)
+    sol = solve_ivp(
+        rhs, (0.0, t_eval[-1]), s0, method="RK45", t_eval=t_eval, rtol=rtol, atol=atol, events=stop
+    )
     m = sol.y.shape[1]
     out[:m] = sol.y.T
     if m <= K:
@@ -135,13 +137,15 @@ def quadrotor_closed_loop_casadi(system, policy):
     eta_dot = ca.vertcat(w1 + sth * sec * a, cph * w2 - sph * w3, a * sec)
     thrust = (W[0] + W[1] + W[2] + W[3]) * (s.k_f / s.mass)
     sc = sth * cph
-    v_dot = ca.vertcat(thrust * (cps * sc + sps * sph), thrust * (sps * sc - cps * sph),
-                       thrust * (cth * cph) - s.gravity)
+    v_dot = ca.vertcat(
+        thrust * (cps * sc + sps * sph), thrust * (sps * sc - cps * sph), thrust * (cth * cph) - s.gravity
+    )
     T = s._torque_map.numpy()  # (4, 3): J^-1 tau = W @ T
     gy = s._gyro.numpy()
     gyro_terms = (w2 * w3, w1 * w3, w1 * w2)
-    w_dot = ca.vertcat(*[sum(W[i] * float(T[i, j]) for i in range(4)) - float(gy[j]) * gyro_terms[j]
-                         for j in range(3)])
+    w_dot = ca.vertcat(
+        *[sum(W[i] * float(T[i, j]) for i in range(4)) - float(gy[j]) * gyro_terms[j] for j in range(3)]
+    )
     Om_dot = -s._motor_lin * Om - s._motor_quad * W + s.input_gain * V
     f = ca.vertcat(x[6:9], eta_dot, v_dot, w_dot, Om_dot)
     J = ca.jacobian(f, x)
@@ -184,8 +188,17 @@ def quadrotor_rhs(system, policy) -> _AugmentedRHS:
     return _RHS_CACHE[key][0]
 
 
-def rk45_quadrotor(system, policy, x0: np.ndarray, K: int, Ts: float, rtol: float = 1e-3, atol: float = 1e-6,
-                   method: str = "RK45", info: dict | None = None):
+def rk45_quadrotor(
+    system,
+    policy,
+    x0: np.ndarray,
+    K: int,
+    Ts: float,
+    rtol: float = 1e-3,
+    atol: float = 1e-6,
+    method: str = "RK45",
+    info: dict | None = None,
+):
     """scipy solve_ivp on the augmented continuous nominal closed loop [x; vec(Q)] (272 states), Q(0) = I,
     with MATLAB ode45's default tolerances (RelTol 1e-3, AbsTol 1e-6, which are also scipy's) unless given,
     sampled at t_k = k Ts, k = 0..K (dense output between steps, like ode45 with a time vector).
@@ -212,14 +225,29 @@ def rk45_quadrotor(system, policy, x0: np.ndarray, K: int, Ts: float, rtol: floa
     return Y[:, :16].copy(), Y[:, 16:].reshape(K + 1, 16, 16).transpose(0, 2, 1).copy()
 
 
-def quadrotor_flow(system, policy, x0: np.ndarray, K: int, Ts: float, rtol: float = 1e-10,
-                   atol: float = 1e-12, method: str = "DOP853") -> np.ndarray:
+def quadrotor_flow(
+    system,
+    policy,
+    x0: np.ndarray,
+    K: int,
+    Ts: float,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    method: str = "DOP853",
+) -> np.ndarray:
     """Tight-tolerance reference of the continuous nominal closed-loop flow (state only, no sensitivity):
     x0 (16,) -> xs (K+1, 16) at t_k = k Ts."""
     F = quadrotor_rhs(system, policy).F
     t_eval = np.arange(K + 1) * Ts
-    sol = solve_ivp(lambda t, x: np.asarray(F(x)).ravel(), (0.0, t_eval[-1]),
-                    np.asarray(x0, dtype=np.float64), method=method, t_eval=t_eval, rtol=rtol, atol=atol)
+    sol = solve_ivp(
+        lambda t, x: np.asarray(F(x)).ravel(),
+        (0.0, t_eval[-1]),
+        np.asarray(x0, dtype=np.float64),
+        method=method,
+        t_eval=t_eval,
+        rtol=rtol,
+        atol=atol,
+    )
     if not sol.success:
         raise RuntimeError(f"quadrotor_flow: solve_ivp failed: {sol.message}")
     return sol.y.T.copy()
@@ -243,8 +271,9 @@ class CasadiFlow:
         return np.vstack([np.asarray(x0, dtype=np.float64)[None], X]), np.concatenate([np.eye(16)[None], Q])
 
 
-def casadi_quadrotor(system, policy, K: int, Ts: float, method: str = "rk", steps: int | None = None,
-                     opts: dict | None = None) -> CasadiFlow:
+def casadi_quadrotor(
+    system, policy, K: int, Ts: float, method: str = "rk", steps: int | None = None, opts: dict | None = None
+) -> CasadiFlow:
     """CasADi integrator of the continuous nominal quadrotor closed loop with its sensitivity (`CasadiFlow`).
 
     method "rk": CasADi's fixed-step RK4 ('rk'). `steps` = RK4 steps over the whole horizon K Ts, exactly

@@ -17,11 +17,11 @@ import tracemalloc
 import numpy as np
 import torch
 from common import controller
+from kcbf.sim.legacy import GoToGoalAndReturn
 from tqdm.auto import tqdm
 
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.safety.filter import RobustCBFFilter
-from kcbf.sim.legacy import GoToGoalAndReturn
 
 
 def rss_mb() -> float:
@@ -54,8 +54,9 @@ def main():
     objs0 = None
     for i in tqdm(range(args.steps), desc="soak", unit="step", mininterval=2.0):
         if legacy.phase == 2:
-            legacy = GoToGoalAndReturn(x[:2], b if np.linalg.norm(x[:2] - a) < 0.2 else a, s.v_max,
-                                       s.u_min.numpy(), s.u_max.numpy())
+            legacy = GoToGoalAndReturn(
+                x[:2], b if np.linalg.norm(x[:2] - a) < 0.2 else a, s.v_max, s.u_min.numpy(), s.u_max.numpy()
+            )
         u0 = legacy(x, i * ctrl.Ts)
         u, info = filt(x, u0)
         step_t[i] = info.step_time
@@ -80,7 +81,10 @@ def main():
     first, last = np.median(step_t[:tenth]) * 1e3, np.median(step_t[-tenth:]) * 1e3
     print(f"soak: {args.steps} control steps ({args.steps * ctrl.Ts / 3600:.2f} h of robot time)")
     print(f"  min true barrier {min_h:.4g} (>= 0 is safe), fallback steps {fallbacks}")
-    print(f"  step time median first 10% {first:.3f} ms, last 10% {last:.3f} ms, drift {100 * (last / first - 1):+.1f}%")
+    print(
+        f"  step time median first 10% {first:.3f} ms, last 10% {last:.3f} ms, "
+        f"drift {100 * (last / first - 1):+.1f}%"
+    )
     print(f"  RSS every 10k steps (MB): {', '.join(f'{r:.0f}' for r in rss)}")
     print(f"  live Python objects after warm-up: {objs0} -> {objs1} ({objs1 - objs0:+d})")
     if args.tracemalloc:

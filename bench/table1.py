@@ -50,9 +50,16 @@ from kcbf.backup.base import rollout  # noqa: E402
 PAPER_MS = {"rk45": 21.5, "casadi_rk": 1.1, "koopman": 0.2}
 # the paper's quadrotor row, mean and std (ms)
 PAPER_QUAD_MS = {"rk45": (28.0, 1.5), "casadi_rk": (4.5, 0.2), "koopman": (0.2, 0.1)}
-QUAD_OVERRIDES = ["progress=false", "logger=none", "system=quadrotor", "backup=hover_pd",
-                  "data=quadrotor_box", "dictionary=quadrotor47", "horizon=100",
-                  "bound.symmetry=translation_xy"]
+QUAD_OVERRIDES = [
+    "progress=false",
+    "logger=none",
+    "system=quadrotor",
+    "backup=hover_pd",
+    "data=quadrotor_box",
+    "dictionary=quadrotor47",
+    "horizon=100",
+    "bound.symmetry=translation_xy",
+]
 
 
 def interleaved(methods: dict, states: np.ndarray, calls: int, turn: int) -> tuple[dict, dict]:
@@ -78,8 +85,12 @@ def run_dubins(args, checkpoint: str | None):
     ctrl = controller(checkpoint)
     s, K, Ts = ctrl.system, ctrl.K, ctrl.Ts
     rng = np.random.default_rng(0)
-    states = np.c_[rng.uniform(-1, 1, 100), rng.uniform(-1, 1, 100), rng.uniform(0.0, 0.15, 100),
-                   rng.uniform(0, 2 * np.pi, 100)]
+    states = np.c_[
+        rng.uniform(-1, 1, 100),
+        rng.uniform(-1, 1, 100),
+        rng.uniform(0.0, 0.15, 100),
+        rng.uniform(0, 2 * np.pi, 100),
+    ]
     truth = rollout(s, ctrl.backup, torch.from_numpy(states), ctrl.ts, Ts, K + 1).numpy()[..., :2]
 
     methods = {"rk45": lambda x0: rk45_dubins(s, x0, K, Ts)[0]}
@@ -112,26 +123,35 @@ def run_dubins(args, checkpoint: str | None):
     for B in (1, 10, 100, 1000):
         xb = torch.from_numpy(np.resize(states, (B, 4)).copy())
         xn = xb.numpy()
-        t_t = [timed(lambda: ctrl.predict(xb)) for _ in range(30)]
-        t_n = [timed(lambda: ctrl.model.predict_np(xn)) for _ in range(30)]
-        batched[B] = {"torch_us_per_state": float(np.median(t_t) / B * 1e6),
-                      "numpy_us_per_state": float(np.median(t_n) / B * 1e6)}
+        t_t = [timed(lambda xb=xb: ctrl.predict(xb)) for _ in range(30)]
+        t_n = [timed(lambda xn=xn: ctrl.model.predict_np(xn)) for _ in range(30)]
+        batched[B] = {
+            "torch_us_per_state": float(np.median(t_t) / B * 1e6),
+            "numpy_us_per_state": float(np.median(t_n) / B * 1e6),
+        }
     res["batched"] = batched
     res["peak_rss_mb"] = peak_rss_mb()
 
-    md = [f"Table I, Dubins car (K = {K} steps of {Ts} s), {res['machine']['date']}, {res['machine']['cpu']}, "
-          f"torch {res['machine']['torch']} ({res['machine']['torch_threads']} threads)", "",
-          f"| method | median ms, call by call | mean ± std ms | ratio to Koopman | median ms, turns of "
-          f"{args.turn} | ratio | max position error vs true flow | paper (ms) |",
-          "|---|---|---|---|---|---|---|---|"]
+    md = [
+        f"Table I, Dubins car (K = {K} steps of {Ts} s), {res['machine']['date']}, {res['machine']['cpu']}, "
+        f"torch {res['machine']['torch']} ({res['machine']['torch_threads']} threads)",
+        "",
+        f"| method | median ms, call by call | mean ± std ms | ratio to Koopman | median ms, turns of "
+        f"{args.turn} | ratio | max position error vs true flow | paper (ms) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for m, r in res["methods"].items():
         paper = PAPER_MS.get(m, "")
         w = r["in_turns"]
-        md.append(f"| {m} | {r['median_ms']:.3f} | {r['mean_ms']:.3f} ± {r['std_ms']:.3f} | "
-                  f"{r['ratio_to_koopman']:.1f}x | {w['median_ms']:.3f} | {w['ratio_to_koopman']:.1f}x | "
-                  f"{r['max_position_error_m']:.2e} m | {paper} |")
+        md.append(
+            f"| {m} | {r['median_ms']:.3f} | {r['mean_ms']:.3f} ± {r['std_ms']:.3f} | "
+            f"{r['ratio_to_koopman']:.1f}x | {w['median_ms']:.3f} | {w['ratio_to_koopman']:.1f}x | "
+            f"{r['max_position_error_m']:.2e} m | {paper} |"
+        )
     md += ["", "| batch | torch us/state | numpy us/state |", "|---|---|---|"]
-    md += [f"| {B} | {v['torch_us_per_state']:.2f} | {v['numpy_us_per_state']:.2f} |" for B, v in batched.items()]
+    md += [
+        f"| {B} | {v['torch_us_per_state']:.2f} | {v['numpy_us_per_state']:.2f} |" for B, v in batched.items()
+    ]
     md += ["", f"peak RSS {res['peak_rss_mb']:.0f} MB"]
     write("table1_dubins", res, "\n".join(md))
 
@@ -140,7 +160,8 @@ def run_dubins(args, checkpoint: str | None):
 def quadrotor_model(checkpoint: str | None):
     """The Koopman model to time and its world: (system, backup, model, K, Ts, ts, data box lo, hi (16,),
     description). Without a checkpoint: EDMD (kcbf.pipeline.fit_model, the paper's 47 functions) on 250
-    fresh backup trajectories from kcbf/conf/data/quadrotor_box.yaml (seed 0, ~3 s; refit every run, so no cache
+    fresh backup trajectories from kcbf/conf/data/quadrotor_box.yaml (seed 0, ~3 s; refit every run, so no
+    cache
     can go stale)."""
     from kcbf import load_controller, pipeline
     from kcbf.config import load_config
@@ -153,8 +174,10 @@ def quadrotor_model(checkpoint: str | None):
     system, backup = pipeline.make_world(cfg)
     data = pipeline.get_data(cfg, system, backup)
     model = pipeline.fit_model(cfg, system, data, backup)
-    desc = (f"EDMD fit (kcbf.pipeline.fit_model), {type(model.dictionary).__name__} {model.dictionary.D} "
-            f"functions, {data.n_trajectories} trajectories of kcbf/conf/data/quadrotor_box.yaml, seed {cfg.seed}")
+    desc = (
+        f"EDMD fit (kcbf.pipeline.fit_model), {type(model.dictionary).__name__} {model.dictionary.D} "
+        f"functions, {data.n_trajectories} trajectories of kcbf/conf/data/quadrotor_box.yaml, seed {cfg.seed}"
+    )
     return system, backup, model, int(cfg.horizon), float(cfg.data.Ts), float(cfg.data.ts), lo, hi, desc
 
 
@@ -166,8 +189,10 @@ def _pos_err(xs: np.ndarray, ref: np.ndarray) -> float:
 def _sens_err(Q: np.ndarray, ref: np.ndarray) -> float:
     """Relative sensitivity error of the position rows: max_k ||Q_k[:3] - R_k[:3]||_F / max_k ||R_k[:3]||_F.
     Q, ref (N, 16, 16)."""
-    return float(np.linalg.norm(Q[:, :3] - ref[:, :3], axis=(1, 2)).max()
-                 / np.linalg.norm(ref[:, :3], axis=(1, 2)).max())
+    return float(
+        np.linalg.norm(Q[:, :3] - ref[:, :3], axis=(1, 2)).max()
+        / np.linalg.norm(ref[:, :3], axis=(1, 2)).max()
+    )
 
 
 def _zoh_sensitivity(system, backup, x0: np.ndarray, ts: float, Ts: float, K: int) -> np.ndarray:
@@ -211,8 +236,11 @@ def run_quadrotor(args, checkpoint: str | None):
 
     # name -> (x0 (16,) -> (xs (N+1, 16), Q (N+1, 16, 16)), sample indices of the outputs, description)
     methods = {
-        "rk45": (lambda x0: rk45_quadrotor(system, backup, x0, K, Ts), full,
-                 "scipy RK45, rtol 1e-3 atol 1e-6, CasADi-generated [f; grad f Q]"),
+        "rk45": (
+            lambda x0: rk45_quadrotor(system, backup, x0, K, Ts),
+            full,
+            "scipy RK45, rtol 1e-3 atol 1e-6, CasADi-generated [f; grad f Q]",
+        ),
         "casadi_rk": (rk20, rk20.ks, f"CasADi 'rk', {rk20.steps} RK4 steps / horizon (authors')"),
         f"casadi_rk{K}": (rkK, rkK.ks, f"CasADi 'rk', {rkK.steps} RK4 steps (1 per Ts)"),
         "casadi_cvodes": (cv, cv.ks, "CasADi 'cvodes' BDF + forward sens., reltol 1e-6 abstol 1e-8"),
@@ -223,8 +251,12 @@ def run_quadrotor(args, checkpoint: str | None):
     # accuracy over all 100 states; sensitivities on the first n_sens of them
     n_sens = 10
     t0 = time.perf_counter()
-    Qref = np.stack([rk45_quadrotor(system, backup, x, K, Ts, rtol=1e-10, atol=1e-12, method="DOP853")[1]
-                     for x in states[:n_sens]])
+    Qref = np.stack(
+        [
+            rk45_quadrotor(system, backup, x, K, Ts, rtol=1e-10, atol=1e-12, method="DOP853")[1]
+            for x in states[:n_sens]
+        ]
+    )
     Qzoh = _zoh_sensitivity(system, backup, states[:n_sens], ts, Ts, K)
     t_sref = time.perf_counter() - t0
     acc = {m: {"cont": [], "zoh": [], "sens_cont": [], "sens_zoh": []} for m in methods}
@@ -244,8 +276,10 @@ def run_quadrotor(args, checkpoint: str | None):
     s0 = np.concatenate([states[0], np.eye(16).ravel()])
     rhs_us = float(np.median([timed(lambda: rhs(0.0, s0)) for _ in range(500)]) * 1e6)
     xs_b, _ = model.predict_np(states)  # the batched path predicts the same numbers (checked below)
-    batch_err = {"cont": [_pos_err(xs_b[i], truth[i]) for i in range(100)],
-                 "zoh": [_pos_err(xs_b[i], zoh[i]) for i in range(100)]}
+    batch_err = {
+        "cont": [_pos_err(xs_b[i], truth[i]) for i in range(100)],
+        "zoh": [_pos_err(xs_b[i], zoh[i]) for i in range(100)],
+    }
     same = float(np.abs(xs_b - np.stack([koop_np(x)[0] for x in states])).max())
 
     fns = {m: fn for m, (fn, _, _) in methods.items()}
@@ -260,33 +294,51 @@ def run_quadrotor(args, checkpoint: str | None):
             t_t = [timed(lambda xt=xt: model.predict(xt)) / B for _ in range(reps)]
         batched[B] = {"numpy": stats(t_n), "torch": stats(t_t)}
 
-    res = {"machine": machine(), "system": "quadrotor", "K": K, "Ts": Ts, "ts": ts, "model": desc,
-           "states": "100 uniform in conf/data/quadrotor_box.yaml's box, numpy default_rng(0)",
-           "truth": "DOP853 rtol 1e-10 atol 1e-12 on the continuous nominal closed loop (CasADi f_pi)",
-           "zoh_vs_truth_max_position_m": float(max(_pos_err(zoh[i], truth[i]) for i in range(100))),
-           "rk45_nfev_median": float(np.median(nfev)), "rk45_nfev_range": [min(nfev), max(nfev)],
-           "rk45_rhs_us_per_call": rhs_us, "sensitivity_states": n_sens,
-           "batched_equals_single_max_abs": same, "calls": args.quad_calls,
-           "setup_s": {"fit": t_fit, "truth_and_zoh": t_truth, "sensitivity_refs": t_sref}, "methods": {}}
+    res = {
+        "machine": machine(),
+        "system": "quadrotor",
+        "K": K,
+        "Ts": Ts,
+        "ts": ts,
+        "model": desc,
+        "states": "100 uniform in conf/data/quadrotor_box.yaml's box, numpy default_rng(0)",
+        "truth": "DOP853 rtol 1e-10 atol 1e-12 on the continuous nominal closed loop (CasADi f_pi)",
+        "zoh_vs_truth_max_position_m": float(max(_pos_err(zoh[i], truth[i]) for i in range(100))),
+        "rk45_nfev_median": float(np.median(nfev)),
+        "rk45_nfev_range": [min(nfev), max(nfev)],
+        "rk45_rhs_us_per_call": rhs_us,
+        "sensitivity_states": n_sens,
+        "batched_equals_single_max_abs": same,
+        "calls": args.quad_calls,
+        "setup_s": {"fit": t_fit, "truth_and_zoh": t_truth, "sensitivity_refs": t_sref},
+        "methods": {},
+    }
     for m, (_, ks, d) in methods.items():
         a = acc[m]
-        res["methods"][m] = {**stats(times[m]), "in_turns": stats(warm[m]), "description": d,
-                             "outputs": len(ks),
-                             "max_position_error_continuous_m": max(a["cont"]),
-                             "median_position_error_continuous_m": float(np.median(a["cont"])),
-                             "max_position_error_zoh_m": max(a["zoh"]),
-                             "median_position_error_zoh_m": float(np.median(a["zoh"])),
-                             "sensitivity_rel_error_continuous": max(a["sens_cont"]),
-                             "sensitivity_rel_error_zoh": max(a["sens_zoh"])}
+        res["methods"][m] = {
+            **stats(times[m]),
+            "in_turns": stats(warm[m]),
+            "description": d,
+            "outputs": len(ks),
+            "max_position_error_continuous_m": max(a["cont"]),
+            "median_position_error_continuous_m": float(np.median(a["cont"])),
+            "max_position_error_zoh_m": max(a["zoh"]),
+            "median_position_error_zoh_m": float(np.median(a["zoh"])),
+            "sensitivity_rel_error_continuous": max(a["sens_cont"]),
+            "sensitivity_rel_error_zoh": max(a["sens_zoh"]),
+        }
     for B, v in batched.items():
         res["methods"][f"koopman_batch{B}"] = {
-            **v["numpy"], "description": f"kcbf predict_np, batch of {B} (time per state)", "outputs": K + 1,
+            **v["numpy"],
+            "description": f"kcbf predict_np, batch of {B} (time per state)",
+            "outputs": K + 1,
             "max_position_error_continuous_m": max(batch_err["cont"]),
             "median_position_error_continuous_m": float(np.median(batch_err["cont"])),
             "max_position_error_zoh_m": max(batch_err["zoh"]),
             "median_position_error_zoh_m": float(np.median(batch_err["zoh"])),
             "sensitivity_rel_error_continuous": res["methods"]["koopman"]["sensitivity_rel_error_continuous"],
-            "sensitivity_rel_error_zoh": res["methods"]["koopman"]["sensitivity_rel_error_zoh"]}
+            "sensitivity_rel_error_zoh": res["methods"]["koopman"]["sensitivity_rel_error_zoh"],
+        }
     res["batched_torch"] = {B: v["torch"] for B, v in batched.items()}
     kmed = res["methods"]["koopman"]["median_ms"]
     kwarm = res["methods"]["koopman"]["in_turns"]["median_ms"]
@@ -297,58 +349,76 @@ def run_quadrotor(args, checkpoint: str | None):
     res["peak_rss_mb"] = peak_rss_mb()
 
     mc = res["machine"]
-    md = [f"Table I, quadrotor (16 states, HoverPD backup, K = {K} steps of {Ts} s), {mc['date']}, "
-          f"{mc['cpu']}, torch {mc['torch']} ({mc['torch_threads']} threads); Koopman model: {desc}", "",
-          "| method | paper mean ± std ms | median ms, call by call | mean ± std ms | "
-          "ratio to kcbf 1 state | "
-          f"median ms, turns of {args.turn} | ratio | outputs | "
-          "max pos. err vs continuous truth | vs ZOH flow | sens. rel. err vs continuous / ZOH |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"]
+    md = [
+        f"Table I, quadrotor (16 states, HoverPD backup, K = {K} steps of {Ts} s), {mc['date']}, "
+        f"{mc['cpu']}, torch {mc['torch']} ({mc['torch_threads']} threads); Koopman model: {desc}",
+        "",
+        "| method | paper mean ± std ms | median ms, call by call | mean ± std ms | "
+        "ratio to kcbf 1 state | "
+        f"median ms, turns of {args.turn} | ratio | outputs | "
+        "max pos. err vs continuous truth | vs ZOH flow | sens. rel. err vs continuous / ZOH |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for m, r in res["methods"].items():
         paper = PAPER_QUAD_MS.get(m)
         paper = f"{paper[0]} ± {paper[1]}" if paper else ""
         w = r.get("in_turns")
         wcol = f"{w['median_ms']:.3f} | {w['ratio_to_koopman']:.2f}x" if w else " | "
-        md.append(f"| {m} | {paper} | {r['median_ms']:.3f} | {r['mean_ms']:.3f} ± {r['std_ms']:.3f} | "
-                  f"{r['ratio_to_koopman']:.2f}x | {wcol} | {r['outputs']} | "
-                  f"{r['max_position_error_continuous_m']:.2e} m | "
-                  f"{r['max_position_error_zoh_m']:.2e} m | {r['sensitivity_rel_error_continuous']:.1e} / "
-                  f"{r['sensitivity_rel_error_zoh']:.1e} |")
+        md.append(
+            f"| {m} | {paper} | {r['median_ms']:.3f} | {r['mean_ms']:.3f} ± {r['std_ms']:.3f} | "
+            f"{r['ratio_to_koopman']:.2f}x | {wcol} | {r['outputs']} | "
+            f"{r['max_position_error_continuous_m']:.2e} m | "
+            f"{r['max_position_error_zoh_m']:.2e} m | {r['sensitivity_rel_error_continuous']:.1e} / "
+            f"{r['sensitivity_rel_error_zoh']:.1e} |"
+        )
     md += ["", "| batch | numpy us/state | torch us/state |", "|---|---|---|"]
-    md += [f"| {B} | {v['numpy']['median_ms'] * 1e3:.2f} | {v['torch']['median_ms'] * 1e3:.2f} |"
-           for B, v in batched.items()]
-    md += ["",
-           "- Methods: " + "; ".join(f"{m}: {d}" for m, (_, _, d) in methods.items()) + ".",
-           f"- Timing: {args.quad_calls} calls per method, interleaved over the 100 states, call by call and "
-           f"in turns of {args.turn} consecutive calls per method (koopman_batchB: "
-           f"30/10 repeats of the batch for B < 1000 / B = 1000, per-state time). rk45: median "
-           f"{res['rk45_nfev_median']:.0f} (range {min(nfev)}-{max(nfev)}) right-hand-side evaluations per "
-           f"call, "
-           f"{rhs_us:.0f} us each (one CasADi SX call from Python).",
-           f"- Accuracy: max over 100 states of max_k ||p_k - p_ref_k|| at each method's output samples "
-           f"(casadi_rk: every {K // rk20.steps}th sample, its 20 steps give no others). Continuous truth: "
-           f"{res['truth']}. ZOH flow: kcbf.backup.base.rollout (pi held over ts = {ts} s, the data the "
-           f"Koopman model was fitted to); the two references differ by up to "
-           f"{res['zoh_vs_truth_max_position_m']:.2e} m.",
-           f"- Sensitivity: max over the first {n_sens} states of max_k ||Q_k[:3] - R_k[:3]||_F / "
-           f"max_k ||R_k[:3]||_F (position rows), R from DOP853 at 1e-10/1e-12 on [x; vec(Q)] (continuous) "
-           f"or central differences of the batched ZOH rollout.",
-           f"- Batched and single-state predict_np agree to {same:.1e}.",
-           f"- Setup: model {t_fit:.1f} s, references {t_truth + t_sref:.1f} s.", "",
-           f"peak RSS {res['peak_rss_mb']:.0f} MB"]
+    md += [
+        f"| {B} | {v['numpy']['median_ms'] * 1e3:.2f} | {v['torch']['median_ms'] * 1e3:.2f} |"
+        for B, v in batched.items()
+    ]
+    md += [
+        "",
+        "- Methods: " + "; ".join(f"{m}: {d}" for m, (_, _, d) in methods.items()) + ".",
+        f"- Timing: {args.quad_calls} calls per method, interleaved over the 100 states, call by call and "
+        f"in turns of {args.turn} consecutive calls per method (koopman_batchB: "
+        f"30/10 repeats of the batch for B < 1000 / B = 1000, per-state time). rk45: median "
+        f"{res['rk45_nfev_median']:.0f} (range {min(nfev)}-{max(nfev)}) right-hand-side evaluations per "
+        f"call, "
+        f"{rhs_us:.0f} us each (one CasADi SX call from Python).",
+        f"- Accuracy: max over 100 states of max_k ||p_k - p_ref_k|| at each method's output samples "
+        f"(casadi_rk: every {K // rk20.steps}th sample, its 20 steps give no others). Continuous truth: "
+        f"{res['truth']}. ZOH flow: kcbf.backup.base.rollout (pi held over ts = {ts} s, the data the "
+        f"Koopman model was fitted to); the two references differ by up to "
+        f"{res['zoh_vs_truth_max_position_m']:.2e} m.",
+        f"- Sensitivity: max over the first {n_sens} states of max_k ||Q_k[:3] - R_k[:3]||_F / "
+        f"max_k ||R_k[:3]||_F (position rows), R from DOP853 at 1e-10/1e-12 on [x; vec(Q)] (continuous) "
+        f"or central differences of the batched ZOH rollout.",
+        f"- Batched and single-state predict_np agree to {same:.1e}.",
+        f"- Setup: model {t_fit:.1f} s, references {t_truth + t_sref:.1f} s.",
+        "",
+        f"peak RSS {res['peak_rss_mb']:.0f} MB",
+    ]
     write("table1_quadrotor", res, "\n".join(md))
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--system", choices=("dubins", "quadrotor", "all"), default="all")
-    ap.add_argument("--checkpoint", action="append", default=[],
-                    help="kcbf controller checkpoint to time instead of training/fitting one; used for the "
-                         "row of the system it was trained for (repeat for both)")
+    ap.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        help="kcbf controller checkpoint to time instead of training/fitting one; used for the "
+        "row of the system it was trained for (repeat for both)",
+    )
     ap.add_argument("--calls", type=int, default=200, help="Dubins: timed calls per method")
     ap.add_argument("--quad-calls", type=int, default=100, help="quadrotor: timed calls per method")
-    ap.add_argument("--turn", type=int, default=10,
-                    help="second timing: methods take turns of this many consecutive calls")
+    ap.add_argument(
+        "--turn",
+        type=int,
+        default=10,
+        help="second timing: methods take turns of this many consecutive calls",
+    )
     args = ap.parse_args()
     from kcbf import load_controller
 

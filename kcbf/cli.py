@@ -34,7 +34,8 @@ def train() -> None:
 
 
 def evaluate() -> None:
-    """kcbf-eval: run the configured scenario with the safety filter; writes metrics.json, rollouts, figures."""
+    """kcbf-eval: run the configured scenario with the safety filter; writes metrics.json, rollouts and
+    figures."""
     _main("eval")
 
 

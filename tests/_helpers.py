@@ -23,8 +23,15 @@ def train_small(run_dir: Path, *overrides: str):
     return run_dir / "controller.pt", metrics
 
 
-def quad_starts(rng, B: int, z=(0.5, 1.5), psi: float | None = 0.05, tilt: float = 0.15, rates: float = 0.3,
-                rotors=(477.0, 517.0)):
+def quad_starts(
+    rng,
+    B: int,
+    z=(0.5, 1.5),
+    psi: float | None = 0.05,
+    tilt: float = 0.15,
+    rates: float = 0.3,
+    rotors=(477.0, 517.0),
+):
     """(B, 16) quadrotor backup starts: x, y in +-0.5 m, altitude uniform in z, roll and pitch in +-tilt,
     yaw in +-psi (psi None: yaw drawn with roll and pitch, in +-tilt), velocities +-0.5 m/s, rates +-rates
     rad/s, rotor speeds uniform in `rotors` rad/s (hover ~496)."""
@@ -44,15 +51,24 @@ def quad_starts(rng, B: int, z=(0.5, 1.5), psi: float | None = 0.05, tilt: float
     return x
 
 
-def lift(system, node: dict, backup=None, data=None, symmetry: str = "auto", Ts: float = 0.1, ts: float = 0.02,
-         seed: int = 0):
+def lift(
+    system,
+    node: dict,
+    backup=None,
+    data=None,
+    symmetry: str = "auto",
+    Ts: float = 0.1,
+    ts: float = 0.02,
+    seed: int = 0,
+):
     """The dictionary a config node ({"_target_": factory, **options}) builds for `system`, as the pipeline
     builds it (`kcbf.dictionaries.factories`)."""
     from kcbf.dictionaries.factories import LiftContext
     from kcbf.pipeline.plugins import build
 
-    ctx = LiftContext(system=system, backup=backup, data=data, symmetry=system.symmetry(symmetry), Ts=Ts, ts=ts,
-                      seed=seed)
+    ctx = LiftContext(
+        system=system, backup=backup, data=data, symmetry=system.symmetry(symmetry), Ts=Ts, ts=ts, seed=seed
+    )
     return build(node, "dictionary", ctx)
 
 

@@ -49,7 +49,9 @@ def test_far_states_get_large_or_infinite_bounds(ctrl):
     _, _, e, info = ctrl.predict_with_bound(torch.tensor([[0.0, 0.0, 0.4, 0.0]], dtype=torch.float64))
     assert torch.isinf(e[0, 1:]).all() and not bool(info["in_region"][0])
     # far in X, Y, theta: the flow is SE(2)-equivariant, so the bound stays valid and small (that is sound)
-    _, _, e_far, info_far = ctrl.predict_with_bound(torch.tensor([[40.0, -30.0, 0.1, 17.0]], dtype=torch.float64))
+    _, _, e_far, info_far = ctrl.predict_with_bound(
+        torch.tensor([[40.0, -30.0, 0.1, 17.0]], dtype=torch.float64)
+    )
     assert torch.isfinite(e_far).all() and bool(info_far["in_region"][0])
     assert float(e_far[0, -1]) < 10 * float(near[2][0, -1]) + 1e-3
 

@@ -22,7 +22,18 @@ def _options(group: str) -> list[str]:
 
 
 def test_groups_present():
-    for g in ("system", "backup", "data", "dictionary", "edmd", "bound", "filter", "scenario", "logger", "experiment"):
+    for g in (
+        "system",
+        "backup",
+        "data",
+        "dictionary",
+        "edmd",
+        "bound",
+        "filter",
+        "scenario",
+        "logger",
+        "experiment",
+    ):
         assert g in GROUPS and _options(g), g
 
 
@@ -36,36 +47,57 @@ def test_plugin_options_carry_a_target(group):
 
 
 # options that belong to another system than the default Dubins car are composed with their experiment
-PAIRED = {("system", "linear"): ["experiment=linear_oscillator"],
-          ("system", "slow_manifold"): ["experiment=slow_manifold"]}
-_QUAD = {"system": "quadrotor", "backup": "hover_pd", "data": "quadrotor_box", "dictionary": "quadrotor47",
-         "bound.symmetry": "translation_xy", "horizon": "100", "scenario": "landing", "filter": "landing"}
+PAIRED = {
+    ("system", "linear"): ["experiment=linear_oscillator"],
+    ("system", "slow_manifold"): ["experiment=slow_manifold"],
+}
+_QUAD = {
+    "system": "quadrotor",
+    "backup": "hover_pd",
+    "data": "quadrotor_box",
+    "dictionary": "quadrotor47",
+    "bound.symmetry": "translation_xy",
+    "horizon": "100",
+    "scenario": "landing",
+    "filter": "landing",
+}
 
 
 def _quad(group: str, **extra: str) -> list[str]:
     return [f"{k}={v}" for k, v in {**_QUAD, **extra}.items() if k != group]
 
 
-PAIRED.update({("system", "quadrotor"): _quad("system"), ("backup", "hover_pd"): _quad("backup"),
-               ("system", "quadrotor_ground_effect"): _quad("system", dictionary="quadrotor51"),
-               ("dictionary", "quadrotor47"): _quad("dictionary"),
-               ("dictionary", "quadrotor51"): _quad("dictionary", system="quadrotor_ground_effect"),
-               ("dictionary", "quadrotor47_gated"): _quad("dictionary"),
-               ("filter", "landing"): ["experiment=quadrotor_landing"],
-               ("filter", "swarm"): ["experiment=dubins_swarm"],
-               ("scenario", "landing"): ["experiment=quadrotor_landing"],
-               ("scenario", "quadrotor_swap"): ["experiment=quadrotor_landing"],
-               ("scenario", "swarm"): ["experiment=dubins_swarm"],
-               ("scenario", "obstacles"): ["scenario.start=[0,0,0.1,0]", "scenario.goal=[1,0]",
-                                           "scenario.duration=5", "scenario.legacy._target_="
-                                           "kcbf.legacy.GoToGoalAndReturn"]})
+PAIRED.update(
+    {
+        ("system", "quadrotor"): _quad("system"),
+        ("backup", "hover_pd"): _quad("backup"),
+        ("system", "quadrotor_ground_effect"): _quad("system", dictionary="quadrotor51"),
+        ("dictionary", "quadrotor47"): _quad("dictionary"),
+        ("dictionary", "quadrotor51"): _quad("dictionary", system="quadrotor_ground_effect"),
+        ("dictionary", "quadrotor47_gated"): _quad("dictionary"),
+        ("filter", "landing"): ["experiment=quadrotor_landing"],
+        ("filter", "swarm"): ["experiment=dubins_swarm"],
+        ("scenario", "landing"): ["experiment=quadrotor_landing"],
+        ("scenario", "quadrotor_swap"): ["experiment=quadrotor_landing"],
+        ("scenario", "swarm"): ["experiment=dubins_swarm"],
+        ("scenario", "obstacles"): [
+            "scenario.start=[0,0,0.1,0]",
+            "scenario.goal=[1,0]",
+            "scenario.duration=5",
+            "scenario.legacy._target_=kcbf.legacy.GoToGoalAndReturn",
+        ],
+    }
+)
 for _o in _options("data"):
     _d = OmegaConf.load(CONF_DIR / "data" / f"{_o}.yaml")
     if _d.get("for_system") == "quadrotor":  # recorded logs hold at most 100 samples: a shorter horizon
         PAIRED[("data", _o)] = _quad("data", **({"horizon": "50"} if _d.path else {}))
     elif _d.get("for_system") in ("linear", "slow_manifold"):
-        PAIRED[("data", _o)] = [{"linear": "experiment=linear_oscillator",
-                                 "slow_manifold": "experiment=slow_manifold"}[_d.for_system]]
+        PAIRED[("data", _o)] = [
+            {"linear": "experiment=linear_oscillator", "slow_manifold": "experiment=slow_manifold"}[
+                _d.for_system
+            ]
+        ]
 
 
 @pytest.mark.parametrize("group,option", [(g, o) for g in GROUPS for o in _options(g)])
@@ -93,7 +125,11 @@ def test_every_option_composes_and_builds(group, option):
 
 def test_experiments_set_the_paper_parameters():
     c = small_cfg("experiment=dubins_obstacle")
-    assert list(c.scenario.obstacles) == [[0.5, 0.0, 0.05]] and c.filter.alpha == 2.0 and c.scenario.duration == 10
+    assert (
+        list(c.scenario.obstacles) == [[0.5, 0.0, 0.05]]
+        and c.filter.alpha == 2.0
+        and c.scenario.duration == 10
+    )
     c = small_cfg("experiment=dubins_robotarium")
     assert list(c.scenario.obstacles) == [[0.0, 0.0, 0.2]] and c.filter.alpha == 1.1
     assert Path(small_cfg("experiment=dubins_reference").data.path).name == "dubin_train_data.mat"

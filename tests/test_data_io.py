@@ -13,8 +13,9 @@ from kcbf.systems import DubinsCar
 
 def _small(seed=0):
     s = DubinsCar()
-    return collect_backup_data(s, BrakeAndTurn(s), [-1, -1, 0, 0], [1, 1, 0.15, 6.28], 12, 20, 0.1, 0.02,
-                               seed=seed, progress=False)
+    return collect_backup_data(
+        s, BrakeAndTurn(s), [-1, -1, 0, 0], [1, 1, 0.15, 6.28], 12, 20, 0.1, 0.02, seed=seed, progress=False
+    )
 
 
 def test_npz_round_trip_and_metadata(tmp_path):
@@ -22,7 +23,12 @@ def test_npz_round_trip_and_metadata(tmp_path):
     ds.save(tmp_path / "d.npz")
     back = load_dataset(tmp_path / "d.npz")
     np.testing.assert_array_equal(back.x, ds.x)
-    assert back.Ts == 0.1 and back.meta["ts"] == 0.02 and back.meta["seed"] == 0 and back.meta["system"] == "dubins"
+    assert (
+        back.Ts == 0.1
+        and back.meta["ts"] == 0.02
+        and back.meta["seed"] == 0
+        and back.meta["system"] == "dubins"
+    )
     assert back.meta["omega_hi"][2] == 0.15
 
 

@@ -38,8 +38,10 @@ def _box_samples(box, n: int, seed: int) -> torch.Tensor:
 
 def _with_special_points(x: torch.Tensor) -> torch.Tensor:
     """Add states with exact zeros (0**0 and d/dx x^1 at 0 are the classic traps)."""
-    special = torch.tensor([[0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 2.0], [0.0, -1.0, 0.1, 0.0],
-                            [0.5, 0.5, -0.15, -math.pi / 2]], dtype=F64)
+    special = torch.tensor(
+        [[0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 2.0], [0.0, -1.0, 0.1, 0.0], [0.5, 0.5, -0.15, -math.pi / 2]],
+        dtype=F64,
+    )
     return torch.cat([special, x])
 
 
@@ -88,8 +90,12 @@ def test_selector_recovers_state_exactly(case):
     assert C.shape == (4, d.D) and C.dtype == F64
     assert set(C.unique().tolist()) == {0.0, 1.0} and bool((C.sum(1) == 1).all())
     torch.testing.assert_close(d(x) @ C.T, x, rtol=0, atol=0)
-    torch.testing.assert_close(torch.einsum("nd,bdm->bnm", C, d.jacobian(x)),
-                               torch.eye(4, dtype=F64).expand(100, 4, 4), rtol=0, atol=0)
+    torch.testing.assert_close(
+        torch.einsum("nd,bdm->bnm", C, d.jacobian(x)),
+        torch.eye(4, dtype=F64).expand(100, 4, 4),
+        rtol=0,
+        atol=0,
+    )
 
 
 # ------------------------------------------------------------------------------------ SPEC §2 order
@@ -191,24 +197,33 @@ def test_lipschitz_bound_grows_with_the_box():
 
 
 # ------------------------------------------------------------------------------------ bad input
-@pytest.mark.parametrize("args", [
-    ([[0, 0], [1, 0], [0, -1]], ["none"] * 3, [0] * 3),  # negative exponent
-    ([[0, 0], [1, 0], [0, 1.5]], ["none"] * 3, [0] * 3),  # non-integer exponent
-    ([0, 1], ["none"] * 2, [0] * 2),  # not a (D, n) array
-    ([[0, 0], [1, 0], [0, 1]], ["none"] * 2, [0] * 3),  # trig list too short
-    ([[0, 0], [1, 0], [0, 1]], ["none"] * 3, [0] * 2),  # trig_coord list too short
-    ([[0, 0], [1, 0], [0, 1]], ["none", "none", "tan"], [0] * 3),  # unknown trig kind
-    ([[0, 0], [1, 0], [0, 2]], ["none"] * 3, [0] * 3),  # x1 itself missing: C_x not exact
-    ([[0, 0], [1, 0], [0, 1]], ["none", "none", "cos"], [0] * 3),  # x1 only inside cos: not the state
-])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ([[0, 0], [1, 0], [0, -1]], ["none"] * 3, [0] * 3),  # negative exponent
+        ([[0, 0], [1, 0], [0, 1.5]], ["none"] * 3, [0] * 3),  # non-integer exponent
+        ([0, 1], ["none"] * 2, [0] * 2),  # not a (D, n) array
+        ([[0, 0], [1, 0], [0, 1]], ["none"] * 2, [0] * 3),  # trig list too short
+        ([[0, 0], [1, 0], [0, 1]], ["none"] * 3, [0] * 2),  # trig_coord list too short
+        ([[0, 0], [1, 0], [0, 1]], ["none", "none", "tan"], [0] * 3),  # unknown trig kind
+        ([[0, 0], [1, 0], [0, 2]], ["none"] * 3, [0] * 3),  # x1 itself missing: C_x not exact
+        ([[0, 0], [1, 0], [0, 1]], ["none", "none", "cos"], [0] * 3),  # x1 only inside cos: not the state
+    ],
+)
 def test_polytrig_constructor_rejects_bad_input(args):
     with pytest.raises(ValueError):
         PolyTrigDictionary(*args)
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"n": 0}, {"n": 4, "degree": 0}, {"n": 4, "angle_coords": (4,)}, {"n": 4, "angle_coords": (-1,)},
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"n": 0},
+        {"n": 4, "degree": 0},
+        {"n": 4, "angle_coords": (4,)},
+        {"n": 4, "angle_coords": (-1,)},
+    ],
+)
 def test_monomial_constructor_rejects_bad_input(kwargs):
     with pytest.raises(ValueError):
         monomial_dictionary(**kwargs)
@@ -226,7 +241,9 @@ def test_factories_build_for_the_system_at_hand():
     car = DubinsCar()
     assert lift(car, {"_target_": F + "handcrafted"}).D == 21
     mono = lift(car, {"_target_": F + "monomial", "degree": 3, "trig_degree": 5})  # angles, polys: auto
-    ref = monomial_dictionary(4, 3, angle_coords=(3,), poly_coords=(2,), trig_degree=5)  # theta; v (X, Y: shifts)
+    ref = monomial_dictionary(
+        4, 3, angle_coords=(3,), poly_coords=(2,), trig_degree=5
+    )  # theta; v (X, Y: shifts)
     torch.testing.assert_close(mono.E, ref.E, rtol=0, atol=0)
     full = lift(car, {"_target_": F + "monomial", "degree": 3, "poly_coords": [0, 1, 2], "trig_degree": 2})
     assert full.D == 41

@@ -24,8 +24,12 @@ OBS = [CircleObstacle(0.5, 0.0, 0.05)]
 
 def _random_states(n, seed):
     rng = np.random.default_rng(seed)
-    return np.c_[rng.uniform(0.0, 0.4, n), rng.uniform(-0.15, 0.15, n), rng.uniform(0.0, 0.15, n),
-                 rng.uniform(-np.pi, np.pi, n)]
+    return np.c_[
+        rng.uniform(0.0, 0.4, n),
+        rng.uniform(-0.15, 0.15, n),
+        rng.uniform(0.0, 0.15, n),
+        rng.uniform(-np.pi, np.pi, n),
+    ]
 
 
 def test_constraint_rows_match_hand_computation(ctrl):
@@ -194,8 +198,12 @@ def test_wound_up_heading_predicts_as_its_wrapped_twin(ctrl):
     bound and filter input, close to those of the heading inside the data (to the lift's own
     non-periodicity), where the unwrapped lift drifts by millimetres."""
     rng = np.random.default_rng(4)
-    x = np.c_[rng.uniform(-0.6, 0.3, 20), rng.uniform(-0.2, 0.2, 20), rng.uniform(0, 0.15, 20),
-              rng.uniform(0, 2 * np.pi, 20)]
+    x = np.c_[
+        rng.uniform(-0.6, 0.3, 20),
+        rng.uniform(-0.2, 0.2, 20),
+        rng.uniform(0, 0.15, 20),
+        rng.uniform(0, 2 * np.pi, 20),
+    ]
     t1 = rng.integers(300, 500, 20) * rng.choice([-1, 1], 20)
     t2 = t1 + rng.integers(3, 50, 20)
     w1, w2 = x.copy(), x.copy()
@@ -204,8 +212,9 @@ def test_wound_up_heading_predicts_as_its_wrapped_twin(ctrl):
     x1, Q1, e1, _ = ctrl.step_quantities(w1)
     x2, Q2, e2, _ = ctrl.step_quantities(w2)
     np.testing.assert_allclose(x2[..., :3], x1[..., :3], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(x2[..., 3] - x1[..., 3], np.broadcast_to(2 * np.pi * (t2 - t1)[:, None], (20, 17)),
-                               rtol=0, atol=1e-8)
+    np.testing.assert_allclose(
+        x2[..., 3] - x1[..., 3], np.broadcast_to(2 * np.pi * (t2 - t1)[:, None], (20, 17)), rtol=0, atol=1e-8
+    )
     np.testing.assert_allclose(Q2, Q1, rtol=0, atol=1e-9)
     np.testing.assert_allclose(e2, e1, rtol=0, atol=1e-9)
     xt, _ = ctrl.predict(torch.from_numpy(w1))  # the torch path wraps the same way
@@ -216,7 +225,7 @@ def test_wound_up_heading_predicts_as_its_wrapped_twin(ctrl):
     assert np.abs(raw[..., :2] - xs[..., :2]).max() > 1e-3
     assert np.abs(e1 - e).max() < 1e-4
     f = RobustCBFFilter(ctrl, OBS, alpha=2.0)
-    for a, b in zip(w1, w2):
+    for a, b in zip(w1, w2, strict=True):
         ua, ia = f(a, np.array([0.05, 0.0]))
         ub, ib = f(b, np.array([0.05, 0.0]))
         assert ia.fallback == ib.fallback

@@ -430,15 +430,30 @@ def test_torque_weighted_qp_moves_the_collective_and_keeps_every_row(world):
     u0 = np.array([[1.0, 6.0, 2.0, 5.0]])
 
     def run(w):
-        f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 1, ground_alpha=2.0,
-                             ground={"z0": 0.04, "curvature": 5.0}, drift="none", torque_weight=w)
+        f = LandingCBFFilter(
+            _FixedPredictor(xs, Q, radii, K),
+            world,
+            HoverPD(world),
+            1,
+            ground_alpha=2.0,
+            ground={"z0": 0.04, "curvature": 5.0},
+            drift="none",
+            torque_weight=w,
+        )
         U, info = f(x, u0)
         G, b = f._G[: K + 1].copy(), f._b[: K + 1].copy()  # normalised rows of the last solve
         return U[0], info[0], G, b
 
     u1, i1, G, b = run(1.0)
-    plain = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 1, ground_alpha=2.0,
-                             ground={"z0": 0.04, "curvature": 5.0}, drift="none")
+    plain = LandingCBFFilter(
+        _FixedPredictor(xs, Q, radii, K),
+        world,
+        HoverPD(world),
+        1,
+        ground_alpha=2.0,
+        ground={"z0": 0.04, "curvature": 5.0},
+        drift="none",
+    )
     np.testing.assert_allclose(u1, plain(x, u0)[0][0], atol=1e-6)
     u100, i100, G, b = run(100.0)
     assert not i1.fallback and not i100.fallback and i100.n_active > 0
@@ -448,8 +463,14 @@ def test_torque_weighted_qp_moves_the_collective_and_keeps_every_row(world):
     d1, d100 = mix.T @ (u1 - u0[0]), mix.T @ (u100 - u0[0])  # change in (collective, roll, pitch, yaw)
     assert np.abs(d100[1:]).max() < 0.05 * abs(d100[0]) and np.abs(d1[1:]).max() > 0.1 * abs(d1[0])
     with pytest.raises(ValueError, match="torque_weight"):
-        LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 1, torque_weight=0.5,
-                         ground={"z0": 0.04, "curvature": 5.0})
+        LandingCBFFilter(
+            _FixedPredictor(xs, Q, radii, K),
+            world,
+            HoverPD(world),
+            1,
+            torque_weight=0.5,
+            ground={"z0": 0.04, "curvature": 5.0},
+        )
 
 
 def test_dropping_box_redundant_rows_keeps_the_input(world):
@@ -467,9 +488,17 @@ def test_dropping_box_redundant_rows_keeps_the_input(world):
     for w in (1.0, 10.0):
         out = {}
         for drop in (False, True):
-            f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 3, ground_alpha=2.0,
-                                 ground={"z0": 0.04, "curvature": 5.0}, drift="none", torque_weight=w,
-                                 drop_redundant=drop)
+            f = LandingCBFFilter(
+                _FixedPredictor(xs, Q, radii, K),
+                world,
+                HoverPD(world),
+                3,
+                ground_alpha=2.0,
+                ground={"z0": 0.04, "curvature": 5.0},
+                drift="none",
+                torque_weight=w,
+                drop_redundant=drop,
+            )
             out[drop] = f(x, np.full((3, 4), 3.0))
         (Ua, ia), (Ub, ib) = out[False], out[True]
         assert [i.fallback for i in ia] == [i.fallback for i in ib]
@@ -488,8 +517,9 @@ def test_pair_rows_use_their_own_class_k_gain(world):
     Q = np.zeros((2, K + 1, 16, 16))
     radii = {g: np.full((2, K + 1), 0.01) for g in RADII}
     kw = dict(ground={"z0": 0.04, "curvature": 5.0}, drift="none")
-    f = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 2, ground_alpha=150.0,
-                         pair_alpha=2.0, **kw)
+    f = LandingCBFFilter(
+        _FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 2, ground_alpha=150.0, pair_alpha=2.0, **kw
+    )
     g = LandingCBFFilter(_FixedPredictor(xs, Q, radii, K), world, HoverPD(world), 2, ground_alpha=150.0, **kw)
     P = xs[:, :, :3]
     Bm = np.zeros((2, K + 1, 3, 4))
@@ -620,8 +650,17 @@ def test_ridge_difficulty_is_smooth_covers_and_follows_the_errors():
 
     x0, truth = make(4000)
     regions = [{"name": "all", "box": {}}]
-    m = calibrate_conformal(_predict, truth, np.arange(4000), GROUPS, regions, level=0.9, local_model="ridge",
-                            local_coords=[1, 2], local_floor=0.01)
+    m = calibrate_conformal(
+        _predict,
+        truth,
+        np.arange(4000),
+        GROUPS,
+        regions,
+        level=0.9,
+        local_model="ridge",
+        local_coords=[1, 2],
+        local_floor=0.01,
+    )
     m2 = ConformalMargin.from_state(m.state())
     x1, t1 = make(4000)
     marg = m2.evaluate_np(x1)
@@ -648,8 +687,9 @@ def test_ridge_difficulty_is_smooth_covers_and_follows_the_errors():
     with pytest.raises(ValueError, match="local_model"):
         calibrate_conformal(_predict, truth, np.arange(4000), GROUPS, regions, local_model="gp")
     with pytest.raises(ValueError, match="local_coords"):
-        calibrate_conformal(_predict, truth, np.arange(4000), GROUPS, regions, local_model="ridge",
-                            local_coords=[7])
+        calibrate_conformal(
+            _predict, truth, np.arange(4000), GROUPS, regions, local_model="ridge", local_coords=[7]
+        )
 
 
 def test_margins_are_infinite_outside_the_calibrated_support():
@@ -666,8 +706,9 @@ def test_margins_are_infinite_outside_the_calibrated_support():
     np.testing.assert_allclose(m2.support[0], x0.min(axis=0))
     np.testing.assert_allclose(m2.support[1], x0.max(axis=0))
     fold = lambda x: np.abs(x)  # noqa: E731
-    ma = calibrate_conformal(_predict, truth, np.arange(1000), GROUPS, regions, level=0.9, support_pad=0.0,
-                             at=fold)
+    ma = calibrate_conformal(
+        _predict, truth, np.arange(1000), GROUPS, regions, level=0.9, support_pad=0.0, at=fold
+    )
     assert np.isfinite(ma.evaluate_np(fold(-inside))).all() and np.isinf(ma.evaluate_np(-inside)).all()
     no_support = calibrate_conformal(_predict, truth, np.arange(1000), GROUPS, regions, level=0.9)
     assert no_support.support is None and np.isfinite(no_support.evaluate_np(outside)).all()
@@ -753,7 +794,13 @@ def test_landing_pipeline_end_to_end_small(tmp_path):
     for v in ("1", "2", "3"):
         m = out["variants"][v]
         for q in range(3):
-            keys = ("landed", "impact_speed_m_s", "min_ground_barrier", "min_pairwise_distance_m", "intervention")
+            keys = (
+                "landed",
+                "impact_speed_m_s",
+                "min_ground_barrier",
+                "min_pairwise_distance_m",
+                "intervention",
+            )
             assert all(f"q{q}_{k}" in m for k in keys)
         assert "q3_landed" not in m
         assert (tmp_path / "eval" / f"rollout_{v}.npz").exists()
@@ -806,8 +853,15 @@ def test_seeded_landing_bound_and_scenario_3(tmp_path):
     assert fd["sound_coverage_joint"] == 1.0 and fd["sound_certified_unsafe"] == 0
     assert fd["sound_certified_share_of_safe"] > 0.05
     assert fd["margin_certified_unsafe"] == 0
-    cfg = load_config(["progress=false", "logger=none", "experiment=quadrotor_landing", "scenario.variant=3",
-                       f"checkpoint={tmp_path / 'train' / 'controller.pt'}"])
+    cfg = load_config(
+        [
+            "progress=false",
+            "logger=none",
+            "experiment=quadrotor_landing",
+            "scenario.variant=3",
+            f"checkpoint={tmp_path / 'train' / 'controller.pt'}",
+        ]
+    )
     pipeline.evaluate(cfg, tmp_path / "eval")
     v3 = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     print("scenario 3:", [(v3[f"q{q}_landing_time_s"], v3[f"q{q}_impact_speed_m_s"]) for q in range(3)])

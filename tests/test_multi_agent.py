@@ -32,7 +32,9 @@ def ctrl(ckpt):
 
 def _states(n, seed, spread=0.6):
     rng = np.random.default_rng(seed)
-    return np.c_[rng.uniform(-spread, spread, (n, 2)), rng.uniform(0.0, 0.15, n), rng.uniform(-np.pi, np.pi, n)]
+    return np.c_[
+        rng.uniform(-spread, spread, (n, 2)), rng.uniform(0.0, 0.15, n), rng.uniform(-np.pi, np.pi, n)
+    ]
 
 
 def _min_distance(roll) -> float:
@@ -64,12 +66,12 @@ def test_batched_prediction_equals_single_predictions(ctrl):
     X = _states(7, 0)
     xs, Q, e, info = ctrl.step_quantities(X)
     for i in range(len(X)):
-        xs1, Q1, e1, info1 = ctrl.step_quantities(X[i:i + 1].copy())
+        xs1, Q1, e1, info1 = ctrl.step_quantities(X[i : i + 1].copy())
         np.testing.assert_allclose(xs[i], xs1[0], rtol=0, atol=1e-12)
         np.testing.assert_allclose(Q[i], Q1[0], rtol=0, atol=1e-12)
         np.testing.assert_allclose(e[i], e1[0], rtol=0, atol=1e-12)
         assert info["mu"][i] == pytest.approx(info1["mu"][0], abs=1e-12)
-        xt, Qt = ctrl.predict(torch.from_numpy(X[i:i + 1].copy()))  # the torch path agrees too
+        xt, Qt = ctrl.predict(torch.from_numpy(X[i : i + 1].copy()))  # the torch path agrees too
         np.testing.assert_allclose(xs[i], xt[0].numpy(), atol=1e-12)
         np.testing.assert_allclose(Q[i], Qt[0].numpy(), atol=1e-12)
     filt = DecentralisedCBFFilter(ctrl, 7, [], alpha=1.1, prune=False)
@@ -92,8 +94,9 @@ def test_batched_prediction_equals_single_predictions(ctrl):
 
 def test_distance_rows_closed_form():
     """Hand-built: d = (0.3, 0.4), R = 0.2, B = [[1, 0], [0, 2]], pi = (1, 1), alpha = 0.5."""
-    a, b, h = distance_barrier_rows(np.array([0.3, 0.4]), np.array([[1.0, 0.0], [0.0, 2.0]]), np.array(0.2),
-                                    np.array([1.0, 1.0]), 0.5)
+    a, b, h = distance_barrier_rows(
+        np.array([0.3, 0.4]), np.array([[1.0, 0.0], [0.0, 2.0]]), np.array(0.2), np.array([1.0, 1.0]), 0.5
+    )
     assert h == pytest.approx(0.25 - 0.04)
     np.testing.assert_allclose(a, [0.6, 1.6])
     assert b == pytest.approx(0.6 + 1.6 - 0.5 * 0.21)
@@ -110,7 +113,7 @@ def test_pairwise_rows_match_hand_computation(ctrl):
     margin = ctrl.system.max_speed * ctrl.Ts / 2
     K = ctrl.K
     lo, hi = ctrl.system.u_min.numpy(), ctrl.system.u_max.numpy()
-    single = [ctrl.step_quantities(X[i:i + 1].copy()) for i in range(3)]
+    single = [ctrl.step_quantities(X[i : i + 1].copy()) for i in range(3)]
     rhos = []
     for i in range(3):
         r = single[i][2][0] + margin
@@ -119,7 +122,7 @@ def test_pairwise_rows_match_hand_computation(ctrl):
     n_dropped = 0
     for i in range(3):
         xs_i, Q_i = single[i][0][0], single[i][1][0]
-        xt = torch.from_numpy(X[i:i + 1].copy())
+        xt = torch.from_numpy(X[i : i + 1].copy())
         gmat = ctrl.system.g(xt)[0].numpy()
         ub = ctrl.backup(xt)[0].numpy()
         rows, hmin = {}, {}
@@ -144,9 +147,11 @@ def test_pairwise_rows_match_hand_computation(ctrl):
         expect = [r for j in nbs for r in rows[j]]
         n = infos[i].extra["rows"]
         assert n == len(expect)
-        G = filt._G[i, filt.n_fixed:]
-        b = filt._b[i, filt.n_fixed:]
-        np.testing.assert_allclose(G[:n], np.array([r[0] for r in expect]).reshape(-1, 2), rtol=1e-9, atol=1e-12)
+        G = filt._G[i, filt.n_fixed :]
+        b = filt._b[i, filt.n_fixed :]
+        np.testing.assert_allclose(
+            G[:n], np.array([r[0] for r in expect]).reshape(-1, 2), rtol=1e-9, atol=1e-12
+        )
         np.testing.assert_allclose(b[:n], [r[1] for r in expect], rtol=1e-9, atol=1e-12)
         assert np.all(G[n:] == 0) and np.all(b[n:] == -1)  # inactive rows
     assert n_dropped >= 6  # at least the k = 0 row of every pair
@@ -281,7 +286,11 @@ def test_max_neighbours_overflow_falls_back(ctrl):
         (np.zeros((4, 4)), np.zeros((3, 2)), "X"),
         (np.zeros((3, 3)), np.zeros((3, 2)), "X"),
         (np.zeros((3, 4), dtype=np.float32), np.zeros((3, 2)), "X"),
-        (np.array([[0, 0, 0.1, 0], [1, 1, np.nan, 0], [2, 2, 0, 0]], dtype=np.float64), np.zeros((3, 2)), "X"),
+        (
+            np.array([[0, 0, 0.1, 0], [1, 1, np.nan, 0], [2, 2, 0, 0]], dtype=np.float64),
+            np.zeros((3, 2)),
+            "X",
+        ),
         (np.zeros(4), np.zeros((3, 2)), "X"),
         (np.c_[np.arange(3.0), np.zeros((3, 3))], np.zeros((3, 3)), "U0"),
         (np.c_[np.arange(3.0), np.zeros((3, 3))], np.zeros(2), "U0"),
@@ -295,9 +304,14 @@ def test_bad_input_names_the_argument(ctrl, X, U0, match):
 
 
 def test_bad_construction(ctrl):
-    for kw, key in (({"n_agents": 0}, "n_agents"), ({"alpha": -1.0}, "alpha"), ({"d_min": 0.0}, "d_min"),
-                    ({"max_neighbours": -1}, "max_neighbours"), ({"travel_bound": -1.0}, "travel_bound"),
-                    ({"ood": "ignore"}, "ood")):
+    for kw, key in (
+        ({"n_agents": 0}, "n_agents"),
+        ({"alpha": -1.0}, "alpha"),
+        ({"d_min": 0.0}, "d_min"),
+        ({"max_neighbours": -1}, "max_neighbours"),
+        ({"travel_bound": -1.0}, "travel_bound"),
+        ({"ood": "ignore"}, "ood"),
+    ):
         args = {"n_agents": 3, **kw}
         with pytest.raises(ValueError, match=key):
             DecentralisedCBFFilter(ctrl, **args)
@@ -348,8 +362,14 @@ class _Stuck:
 
 
 def test_deadlock_detection(ctrl):
-    roll = run_swarm_episode(ctrl.system, np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]]),
-                             [_Stuck(), _Stuck()], None, duration=30.0, deadlock_time=5.0)
+    roll = run_swarm_episode(
+        ctrl.system,
+        np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]]),
+        [_Stuck(), _Stuck()],
+        None,
+        duration=30.0,
+        deadlock_time=5.0,
+    )
     assert roll.stopped == "deadlock" and roll.deadlock_at == pytest.approx(5.0) and roll.stalled.all()
     m = swarm_metrics(roll, [], [_Stuck(), _Stuck()])
     assert m["deadlock"] and m["deadlocked_robots"] == [0, 1] and m["completion_rate"] == 0.0
@@ -364,7 +384,8 @@ def test_short_five_robot_swap_has_no_collision(ckpt):
     assert m["collisions"] == 0 and m["min_pairwise_distance_m"] >= 0.16
     assert m["neighbours_max"] >= 2  # they did meet in the centre
     assert m["control_step_ms_median"] > 0 and m["per_agent_ms_median"] == pytest.approx(
-        m["control_step_ms_median"] / 5)
+        m["control_step_ms_median"] / 5
+    )
 
 
 def test_obstacle_swap_and_metrics(ckpt):
@@ -401,8 +422,9 @@ def test_monte_carlo_small(ckpt, tmp_path):
     for f in ("summary.json", "summary.md", "min_distance_hist.png", "worst_paths.png"):
         assert (tmp_path / f).exists(), f
     # Monte Carlo over any scenario: the single robot's start perturbed too
-    one = pipeline.monte_carlo(small_cfg("experiment=dubins_obstacle", f"checkpoint={ckpt}"), tmp_path / "one",
-                               episodes=2)
+    one = pipeline.monte_carlo(
+        small_cfg("experiment=dubins_obstacle", f"checkpoint={ckpt}"), tmp_path / "one", episodes=2
+    )
     assert one["episodes"] == 2 and one["collision_rate"] == 0.0 and "min_obstacle_distance_m" in one
     rows = [json.loads(x) for x in (tmp_path / "one" / "episodes.jsonl").read_text().splitlines()]
     assert rows[0]["min_obstacle_distance_m"] != rows[1]["min_obstacle_distance_m"]
@@ -410,8 +432,14 @@ def test_monte_carlo_small(ckpt, tmp_path):
 
 # ---- Monte Carlo: the safety report (slow) --------------------------------------------------------------
 @pytest.mark.slow
-@pytest.mark.parametrize("overrides", [["experiment=dubins_swarm"], ["experiment=dubins_swarm_obstacle"],
-                                       ["experiment=dubins_swarm", "scenario.n_agents=10"]])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["experiment=dubins_swarm"],
+        ["experiment=dubins_swarm_obstacle"],
+        ["experiment=dubins_swarm", "scenario.n_agents=10"],
+    ],
+)
 def test_monte_carlo_zero_collisions(ckpt, tmp_path, overrides):
     s = pipeline.monte_carlo(small_cfg(*overrides, f"checkpoint={ckpt}"), tmp_path, episodes=50)
     assert s["collision_episodes"] == 0 and s["min_pairwise_distance_m"]["min"] >= 0.16

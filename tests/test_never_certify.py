@@ -65,14 +65,23 @@ def test_slack_tol_is_validated_by_every_filter(ctrl, bad):
         LandingCBFFilter(_StubPredictor(), Quadrotor(), HoverPD(Quadrotor()), 2, slack_tol=bad)
 
 
-@pytest.mark.parametrize(("key", "kwargs"), [
-    ("filter.alpha", {"alpha": "abc"}), ("filter.alpha", {"alpha": float("nan")}),
-    ("filter.alpha", {"alpha": 0.0}), ("filter.alpha", {"alpha": -1.0}), ("filter.ood", {"ood": "maybe"}),
-    ("filter.backend", {"backend": "osqp"}),
-    ("filter.robust", {"robust": "false"}), ("filter.deadline", {"deadline": -1.0}),
-    ("filter.deadline", {"deadline": float("nan")}), ("filter.slack_cost", {"slack_cost": 0.0}),
-    ("filter.sample_margin", {"sample_margin": -0.1}), ("filter.terminal", {"terminal": 1}),
-])
+@pytest.mark.parametrize(
+    ("key", "kwargs"),
+    [
+        ("filter.alpha", {"alpha": "abc"}),
+        ("filter.alpha", {"alpha": float("nan")}),
+        ("filter.alpha", {"alpha": 0.0}),
+        ("filter.alpha", {"alpha": -1.0}),
+        ("filter.ood", {"ood": "maybe"}),
+        ("filter.backend", {"backend": "osqp"}),
+        ("filter.robust", {"robust": "false"}),
+        ("filter.deadline", {"deadline": -1.0}),
+        ("filter.deadline", {"deadline": float("nan")}),
+        ("filter.slack_cost", {"slack_cost": 0.0}),
+        ("filter.sample_margin", {"sample_margin": -0.1}),
+        ("filter.terminal", {"terminal": 1}),
+    ],
+)
 def test_filter_options_are_validated_naming_the_key(ctrl, key, kwargs):
     with pytest.raises(ValueError, match=key.replace(".", r"\.")):
         RobustCBFFilter(ctrl, [CircleObstacle(0.5, 0, 0.05)], **{"alpha": 2.0, **kwargs})
@@ -81,20 +90,26 @@ def test_filter_options_are_validated_naming_the_key(ctrl, key, kwargs):
 
 
 def test_swarm_and_landing_options_are_validated(ctrl):
-    for kwargs, key in (({"d_min": float("nan")}, "scenario.d_min"),
-                        ({"max_neighbours": 1.5}, "max_neighbours"),
-                        ({"prune": "no"}, "filter.prune"), ({"travel_bound": -1}, "filter.travel_bound"),
-                        ({"n_agents": 0}, "scenario.n_agents")):
+    for kwargs, key in (
+        ({"d_min": float("nan")}, "scenario.d_min"),
+        ({"max_neighbours": 1.5}, "max_neighbours"),
+        ({"prune": "no"}, "filter.prune"),
+        ({"travel_bound": -1}, "filter.travel_bound"),
+        ({"n_agents": 0}, "scenario.n_agents"),
+    ):
         args = {"n_agents": 2, "alpha": 1.0, **kwargs}
         with pytest.raises(ValueError, match=key):
             DecentralisedCBFFilter(ctrl, args.pop("n_agents"), [], **args)
     q = Quadrotor()
-    for kwargs, key in (({"pair_alpha": 0.0}, "filter.pair_alpha"),
-                        ({"buffer": float("inf")}, "filter.buffer"), ({"drift": "sideways"}, "filter.drift"),
-                        ({"torque_weight": 0.5}, "filter.torque_weight"),
-                        ({"ground": {"z0": float("nan")}}, "scenario.ground.z0"),
-                        ({"ground_alpha": "abc"}, "filter.ground_alpha"),
-                        ({"deadline": 0.0}, "filter.deadline")):
+    for kwargs, key in (
+        ({"pair_alpha": 0.0}, "filter.pair_alpha"),
+        ({"buffer": float("inf")}, "filter.buffer"),
+        ({"drift": "sideways"}, "filter.drift"),
+        ({"torque_weight": 0.5}, "filter.torque_weight"),
+        ({"ground": {"z0": float("nan")}}, "scenario.ground.z0"),
+        ({"ground_alpha": "abc"}, "filter.ground_alpha"),
+        ({"deadline": 0.0}, "filter.deadline"),
+    ):
         with pytest.raises(ValueError, match=key):
             LandingCBFFilter(_StubPredictor(), q, HoverPD(q), 2, **kwargs)
 
@@ -215,14 +230,20 @@ def test_heading_beyond_its_range_is_not_certified(ctrl):
 
 # ---- the hypothesis suite ------------------------------------------------------------------------------
 def _settings(n: int):
-    return settings(max_examples=n, deadline=None, derandomize=True, database=None,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+    return settings(
+        max_examples=n,
+        deadline=None,
+        derandomize=True,
+        database=None,
+        suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+    )
 
 
 alphas = st.floats(-12.0, 3.0).map(lambda e: 10.0**e)
 slack_tols = st.sampled_from([0.0, 1e-12, 1e-9, 1e-6, 1e-4, 1e-3])
-inputs = st.one_of(st.floats(-1.0, 1.0), st.floats(-1e3, 1e3),
-                   st.sampled_from([1e8, -1e8, 1e20, -1e20, 1e300]))
+inputs = st.one_of(
+    st.floats(-1.0, 1.0), st.floats(-1e3, 1e3), st.sampled_from([1e8, -1e8, 1e20, -1e20, 1e300])
+)
 radii = st.floats(-4.0, -0.5).map(lambda e: 10.0**e)  # 0.1 mm .. 0.3 m
 near = st.floats(-2.0, 2.0)  # offsets in obstacle radii: states inside and outside
 
@@ -232,8 +253,16 @@ def _rows_hold(a: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
     return bool((a @ u - b >= -(tol + ROW_TOL) * (np.abs(a) @ np.abs(u) + np.abs(b))).all())
 
 
-def _obstacle_rows(ctrl, x: np.ndarray, obstacles, alpha: float, margin: float, P_other=None, rho_other=None,
-                   d_min: float = 0.0):
+def _obstacle_rows(
+    ctrl,
+    x: np.ndarray,
+    obstacles,
+    alpha: float,
+    margin: float,
+    P_other=None,
+    rho_other=None,
+    d_min: float = 0.0,
+):
     """The robust CBF rows of one Dubins agent, rebuilt from the controller: obstacles, the terminal row and
     (P_other (J, K+1, 2), rho_other (J, K+1)) other agents' predicted backups -> a (r, m), b (r,), and the
     smallest robust barrier over the horizon."""
@@ -279,10 +308,16 @@ def _check_output(system, u):
     assert np.isfinite(u).all() and (u >= lo).all() and (u <= hi).all()
 
 
-@given(alpha=alphas, slack_tol=slack_tols, backend=CASE_BACKENDS,
-       obst=st.lists(st.tuples(st.floats(-0.8, 0.8), st.floats(-0.5, 0.5), radii), min_size=1, max_size=3),
-       offset=st.tuples(near, near), v=st.floats(-0.15, 0.15), theta=st.floats(-4.0, 10.0),
-       u0=st.tuples(inputs, inputs))
+@given(
+    alpha=alphas,
+    slack_tol=slack_tols,
+    backend=CASE_BACKENDS,
+    obst=st.lists(st.tuples(st.floats(-0.8, 0.8), st.floats(-0.5, 0.5), radii), min_size=1, max_size=3),
+    offset=st.tuples(near, near),
+    v=st.floats(-0.15, 0.15),
+    theta=st.floats(-4.0, 10.0),
+    u0=st.tuples(inputs, inputs),
+)
 def _single_case(ctrl, counts, alpha, slack_tol, backend, obst, offset, v, theta, u0):
     obstacles = [CircleObstacle(cx, cy, r) for cx, cy, r in obst]
     o = obstacles[0]
@@ -309,34 +344,44 @@ def test_single_agent_filter_invariant(ctrl):
     _check_coverage(counts)
 
 
-@given(alpha=alphas, slack_tol=slack_tols, backend=CASE_BACKENDS, n=st.integers(2, 3),
-       spread=st.floats(-2.0, 0.0).map(lambda e: 10.0**e), seed=st.integers(0, 2**31 - 1),
-       obst=st.lists(st.tuples(st.floats(-0.5, 0.5), st.floats(-0.5, 0.5), radii), max_size=2),
-       u0=st.tuples(inputs, inputs))
+@given(
+    alpha=alphas,
+    slack_tol=slack_tols,
+    backend=CASE_BACKENDS,
+    n=st.integers(2, 3),
+    spread=st.floats(-2.0, 0.0).map(lambda e: 10.0**e),
+    seed=st.integers(0, 2**31 - 1),
+    obst=st.lists(st.tuples(st.floats(-0.5, 0.5), st.floats(-0.5, 0.5), radii), max_size=2),
+    u0=st.tuples(inputs, inputs),
+)
 def _multi_case(ctrl, counts, alpha, slack_tol, backend, n, spread, seed, obst, u0):
     rng = np.random.default_rng(seed)
     X = np.c_[rng.uniform(-spread, spread, (n, 2)), rng.uniform(-0.15, 0.15, n), rng.uniform(-4, 10, n)]
     U0 = np.tile(np.array(u0), (n, 1)) * rng.uniform(-1, 1, (n, 1))
     obstacles = [CircleObstacle(cx, cy, r) for cx, cy, r in obst]
     d_min = 0.16
-    filt = DecentralisedCBFFilter(ctrl, n, obstacles, alpha=alpha, slack_tol=slack_tol, backend=backend,
-                                  d_min=d_min)
+    filt = DecentralisedCBFFilter(
+        ctrl, n, obstacles, alpha=alpha, slack_tol=slack_tol, backend=backend, d_min=d_min
+    )
     U, infos = filt(X, U0)
     xs, _, e, _ = ctrl.step_quantities(X)
     rho = e + filt.sample_margin
     rho[:, 0] = 0.0
     for i in range(n):
         _check_output(ctrl.system, U[i])
-        h_now = min([np.sum((X[i, :2] - X[j, :2]) ** 2) - d_min**2 for j in range(n) if j != i]
-                    + [(X[i, 0] - b.cx) ** 2 + (X[i, 1] - b.cy) ** 2 - b.r**2 for b in obstacles])
+        h_now = min(
+            [np.sum((X[i, :2] - X[j, :2]) ** 2) - d_min**2 for j in range(n) if j != i]
+            + [(X[i, 0] - b.cx) ** 2 + (X[i, 1] - b.cy) ** 2 - b.r**2 for b in obstacles]
+        )
         _tally(counts, h_now < 0, infos[i].fallback)
         if h_now < 0:
             assert infos[i].fallback and infos[i].reason
             np.testing.assert_array_equal(U[i], _backup_input(ctrl, X[i]))
         if not infos[i].fallback:
             nb = filt.last_neighbours[i]
-            a, b, h_min = _obstacle_rows(ctrl, X[i], obstacles, alpha, filt.sample_margin, xs[nb][:, :, :2],
-                                         rho[nb], d_min)
+            a, b, h_min = _obstacle_rows(
+                ctrl, X[i], obstacles, alpha, filt.sample_margin, xs[nb][:, :, :2], rho[nb], d_min
+            )
             assert h_min >= -1e-12, f"agent {i}: certified although its predicted backup is not"
             assert _rows_hold(a, b, U[i], slack_tol), f"agent {i}: a certified input misses a robust row"
 
@@ -368,9 +413,16 @@ class _StubPredictor:
         return xs, Q, radii, np.ones(N, dtype=bool)
 
 
-@given(alpha=alphas, slack_tol=slack_tols, backend=CASE_BACKENDS, n=st.integers(1, 3),
-       seed=st.integers(0, 2**31 - 1), radius=st.floats(0.0, 0.05), torque=st.sampled_from([1.0, 10.0]),
-       u0=st.sampled_from([1.0, 1e3, 1e20]))
+@given(
+    alpha=alphas,
+    slack_tol=slack_tols,
+    backend=CASE_BACKENDS,
+    n=st.integers(1, 3),
+    seed=st.integers(0, 2**31 - 1),
+    radius=st.floats(0.0, 0.05),
+    torque=st.sampled_from([1.0, 10.0]),
+    u0=st.sampled_from([1.0, 1e3, 1e20]),
+)
 def _landing_case(quad, counts, alpha, slack_tol, backend, n, seed, radius, torque, u0):
     system, backup = quad
     rng = np.random.default_rng(seed)
@@ -382,18 +434,30 @@ def _landing_case(quad, counts, alpha, slack_tol, backend, n, seed, radius, torq
     U0 = rng.uniform(-1, 1, (n, 4)) * u0 + 7.6
     ground = {"z0": 0.04, "curvature": 5.0}
     d_min = 0.15
-    filt = LandingCBFFilter(_StubPredictor(radius), system, backup, n, ground_alpha=alpha, pair_alpha=alpha,
-                            d_min=d_min, ground=ground, slack_tol=slack_tol, backend=backend,
-                            torque_weight=torque,
-                            drift="none")
+    filt = LandingCBFFilter(
+        _StubPredictor(radius),
+        system,
+        backup,
+        n,
+        ground_alpha=alpha,
+        pair_alpha=alpha,
+        d_min=d_min,
+        ground=ground,
+        slack_tol=slack_tol,
+        backend=backend,
+        torque_weight=torque,
+        drift="none",
+    )
     U, infos = filt(X, U0)
     lo, hi = _box(system)
     xs, _, radii, _ = filt.pred(X)
     for i in range(n):
         _check_output(system, U[i])
         p = X[:, 0:3]
-        h_now = min([p[i, 2] - 0.04 - 5.0 * (p[i, 0] ** 2 + p[i, 1] ** 2)]
-                    + [np.sum((p[i] - p[j]) ** 2) - d_min**2 for j in range(n) if j != i])
+        h_now = min(
+            [p[i, 2] - 0.04 - 5.0 * (p[i, 0] ** 2 + p[i, 1] ** 2)]
+            + [np.sum((p[i] - p[j]) ** 2) - d_min**2 for j in range(n) if j != i]
+        )
         _tally(counts, h_now < 0, infos[i].fallback)
         if h_now < 0:
             assert infos[i].fallback and infos[i].reason

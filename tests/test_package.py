@@ -24,20 +24,43 @@ from _helpers import REPO
 def fresh(tmp_path_factory):
     root = tmp_path_factory.mktemp("package")
     wheels = root / "dist"
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                            "-w", str(wheels), str(REPO)], capture_output=True, text=True, timeout=600)
+    build = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(wheels),
+            str(REPO),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert build.returncode == 0, build.stderr[-3000:]
     (wheel,) = wheels.glob("kcbf-*.whl")
     env_dir = root / "venv"
     venv.EnvBuilder(with_pip=False).create(env_dir)
     py = env_dir / "bin" / "python"
-    purelib = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                             capture_output=True, text=True, check=True).stdout.strip()
+    purelib = subprocess.run(
+        [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     deps = [p for p in site.getsitepackages() if "site-packages" in p]
     with open(os.path.join(purelib, "_kcbf_test_deps.pth"), "w") as fh:
         fh.write("\n".join(deps) + "\n")
-    inst = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", purelib,
-                           str(wheel)], capture_output=True, text=True, timeout=600)
+    inst = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", purelib, str(wheel)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert inst.returncode == 0, inst.stderr[-3000:]
     bin_dir = env_dir / "bin"
     for script in ("kcbf-train", "kcbf-eval", "kcbf-montecarlo", "kcbf-sweep"):  # --target leaves them aside
@@ -59,8 +82,14 @@ def _run(cmd: list, cwd, env_dir) -> subprocess.CompletedProcess:
 def test_the_wheel_carries_the_configs_and_the_console_scripts(fresh):
     _, wheel, _ = fresh
     names = zipfile.ZipFile(wheel).namelist()
-    for f in ("kcbf/conf/config.yaml", "kcbf/conf/experiment/dubins_obstacle.yaml", "kcbf/conf/system/dubins.yaml",
-              "kcbf/conf/hydra/launcher/local.yaml", "kcbf/cli.py", "kcbf/pipeline/scenarios/obstacles.py"):
+    for f in (
+        "kcbf/conf/config.yaml",
+        "kcbf/conf/experiment/dubins_obstacle.yaml",
+        "kcbf/conf/system/dubins.yaml",
+        "kcbf/conf/hydra/launcher/local.yaml",
+        "kcbf/cli.py",
+        "kcbf/pipeline/scenarios/obstacles.py",
+    ):
         assert f in names, f
     entry = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry).decode()
@@ -77,18 +106,44 @@ def test_a_wheel_install_trains_and_evaluates_outside_the_checkout(fresh):
     small = ["progress=false", "logger=none", "data.n_trajectories=80"]
     t = _run(["kcbf-train", "experiment=dubins_obstacle", *small, "hydra.run.dir=runs/train"], work, env_dir)
     assert t.returncode == 0, t.stderr[-3000:]
-    e = _run(["kcbf-eval", "experiment=dubins_obstacle", "checkpoint=runs/train/controller.pt", "scenario.duration=3",
-              "progress=false", "logger=none", "hydra.run.dir=runs/eval"], work, env_dir)
+    e = _run(
+        [
+            "kcbf-eval",
+            "experiment=dubins_obstacle",
+            "checkpoint=runs/train/controller.pt",
+            "scenario.duration=3",
+            "progress=false",
+            "logger=none",
+            "hydra.run.dir=runs/eval",
+        ],
+        work,
+        env_dir,
+    )
     assert e.returncode == 0, e.stderr[-3000:]
     m = json.loads((work / "runs" / "eval" / "metrics.json").read_text())
     assert m["collisions"] == 0 and (work / "runs" / "eval" / "path.png").exists()
     # a user's robot and config folder next to the installed package
     pm = work / "point_mass"
-    t = _run(["kcbf-train", "--config-dir", "conf", "experiment=point_mass", *small, "hydra.run.dir=runs/train"],
-             pm, env_dir)
+    t = _run(
+        ["kcbf-train", "--config-dir", "conf", "experiment=point_mass", *small, "hydra.run.dir=runs/train"],
+        pm,
+        env_dir,
+    )
     assert t.returncode == 0, t.stderr[-3000:]
-    e = _run(["kcbf-eval", "--config-dir", "conf", "experiment=point_mass", "checkpoint=runs/train/controller.pt",
-              "progress=false", "logger=none", "hydra.run.dir=runs/eval"], pm, env_dir)
+    e = _run(
+        [
+            "kcbf-eval",
+            "--config-dir",
+            "conf",
+            "experiment=point_mass",
+            "checkpoint=runs/train/controller.pt",
+            "progress=false",
+            "logger=none",
+            "hydra.run.dir=runs/eval",
+        ],
+        pm,
+        env_dir,
+    )
     assert e.returncode == 0, e.stderr[-3000:]
     m = json.loads((pm / "runs" / "eval" / "metrics.json").read_text())
     assert m["collisions"] == 0 and m["goal_reached"]

@@ -41,7 +41,9 @@ def test_scenarios_safe_and_reach_goal(trained, tmp_path, experiment):
         assert m["returned"]
     r = np.load(tmp_path / "rollout.npz")
     T = r["t"].shape[0]
-    assert r["x"].shape == (T, 1, 4) and r["u"].shape == (T - 1, 1, 2) and r["u_nominal"].shape == (T - 1, 1, 2)
+    assert (
+        r["x"].shape == (T, 1, 4) and r["u"].shape == (T - 1, 1, 2) and r["u_nominal"].shape == (T - 1, 1, 2)
+    )
     assert r["obstacles"].shape == (1, 3)
     assert (tmp_path / "path.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "metrics.json").read_text())
@@ -58,9 +60,16 @@ def test_unfiltered_legacy_collides(trained):
 
 def test_overrides_move_the_obstacle(trained, tmp_path):
     path, _ = trained
-    cfg = small_cfg("experiment=dubins_obstacle", f"checkpoint={path}", "scenario.obstacles=[[0.4,0.02,0.08]]",
-                    "scenario.start=[0.0,0.0,0.0,0.0]", "scenario.goal=[0.8,0.0]", "scenario.duration=12",
-                    "filter.alpha=1.5", "seed=3")
+    cfg = small_cfg(
+        "experiment=dubins_obstacle",
+        f"checkpoint={path}",
+        "scenario.obstacles=[[0.4,0.02,0.08]]",
+        "scenario.start=[0.0,0.0,0.0,0.0]",
+        "scenario.goal=[0.8,0.0]",
+        "scenario.duration=12",
+        "filter.alpha=1.5",
+        "seed=3",
+    )
     m = pipeline.evaluate(cfg, tmp_path)
     r = np.load(tmp_path / "rollout.npz")
     np.testing.assert_allclose(r["obstacles"], [[0.4, 0.02, 0.08]])
@@ -75,16 +84,23 @@ def test_train_from_recorded_npz_and_reference_mat(trained, tmp_path):
     assert m["bound_coverage"] == 1.0
     if not REFERENCE.exists():
         pytest.skip("reference data not present")
-    m = pipeline.train(small_cfg("experiment=dubins_reference",
-                                 f"data.path={REFERENCE / 'dubin_train_data.mat'}"), tmp_path / "mat")
+    m = pipeline.train(
+        small_cfg("experiment=dubins_reference", f"data.path={REFERENCE / 'dubin_train_data.mat'}"),
+        tmp_path / "mat",
+    )
     assert m["train_trajectories"] == 160 and m["bound_coverage"] == 1.0
 
 
 @pytest.mark.parametrize(
     "override,key",
-    [("edmd.ridge=-1", "edmd.ridge"), ("horizon=0", "horizon"), ("data.n_samples=5", "data.n_samples"),
-     ("dictionary=monomial dictionary.degree=0", "dictionary.degree"), ("bound.symmetry=affine", "bound.symmetry"),
-     ("data.val_fraction=1.5", "data.val_fraction")],
+    [
+        ("edmd.ridge=-1", "edmd.ridge"),
+        ("horizon=0", "horizon"),
+        ("data.n_samples=5", "data.n_samples"),
+        ("dictionary=monomial dictionary.degree=0", "dictionary.degree"),
+        ("bound.symmetry=affine", "bound.symmetry"),
+        ("data.val_fraction=1.5", "data.val_fraction"),
+    ],
 )
 def test_impossible_config_fails_naming_the_key(tmp_path, override, key):
     with pytest.raises(ValueError, match=key.replace(".", r"\.")):

@@ -14,8 +14,11 @@ from kcbf import load_controller
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.safety.filter import RobustCBFFilter
 
-SETTINGS = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                                                             HealthCheck.too_slow])
+SETTINGS = settings(
+    max_examples=400,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +33,12 @@ def filt(ctrl):
 
 
 special = st.sampled_from([np.nan, np.inf, -np.inf, 1e308, -1e308, 1e-320, 0.0])
-value = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64), special,
-                  st.floats(-1e6, 1e6), st.floats(-0.2, 0.2))
+value = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    special,
+    st.floats(-1e6, 1e6),
+    st.floats(-0.2, 0.2),
+)
 state = st.lists(value, min_size=4, max_size=4)
 shapes = st.sampled_from([(4,), (1, 3), (1, 5), (2, 2, 4), (0, 4), (3, 4), (1, 4)])
 

@@ -36,11 +36,18 @@ def test_python_snippets_run(ckpt):
 
 
 # the README's "Bring your own robot" placeholders, filled with the worked example (examples/point_mass)
-PLACEHOLDERS = {"mymod.MyRobot": "point_mass.PointMass", "mymod.MyBackup": "point_mass.Brake",
-                "mymod.MyLegacy": "point_mass.GoToGoal", "data.omega_lo=[...]": "data.omega_lo=[-1.5,-1,-0.5,-0.5]",
-                "data.omega_hi=[...]": "data.omega_hi=[1.5,1,0.5,0.5]", "[[x,y,r],...]": "[[0.0,0.03,0.15]]",
-                "scenario.start=[...]": "scenario.start=[-1,0,0,0]", "[gx,gy]": "[1.0,0.0]",
-                "scenario.duration=T": "scenario.duration=12", "checkpoint=D/controller.pt": "checkpoint=c.pt"}
+PLACEHOLDERS = {
+    "mymod.MyRobot": "point_mass.PointMass",
+    "mymod.MyBackup": "point_mass.Brake",
+    "mymod.MyLegacy": "point_mass.GoToGoal",
+    "data.omega_lo=[...]": "data.omega_lo=[-1.5,-1,-0.5,-0.5]",
+    "data.omega_hi=[...]": "data.omega_hi=[1.5,1,0.5,0.5]",
+    "[[x,y,r],...]": "[[0.0,0.03,0.15]]",
+    "scenario.start=[...]": "scenario.start=[-1,0,0,0]",
+    "[gx,gy]": "[1.0,0.0]",
+    "scenario.duration=T": "scenario.duration=12",
+    "checkpoint=D/controller.pt": "checkpoint=c.pt",
+}
 
 
 def test_cli_commands_compose(monkeypatch):
@@ -50,8 +57,11 @@ def test_cli_commands_compose(monkeypatch):
         text = block.replace("\\\n", " ")
         for a, b in PLACEHOLDERS.items():
             text = text.replace(a, b)
-        cmds += [ln.split("#")[0].strip() for ln in text.splitlines()
-                 if re.match(r"\s*python (train|eval|montecarlo)\.py", ln)]
+        cmds += [
+            ln.split("#")[0].strip()
+            for ln in text.splitlines()
+            if re.match(r"\s*python (train|eval|montecarlo)\.py", ln)
+        ]
     assert len(cmds) >= 6 and not [c for c in cmds if "mymod" in c or "..." in c]
     for cmd in cmds:
         args = [a for a in shlex.split(cmd)[2:] if a not in ("-m", "--multirun")]
@@ -61,9 +71,12 @@ def test_cli_commands_compose(monkeypatch):
             return "=" in a and "," in a and "[" not in a
 
         base = [a.split(",")[0] if swept(a) else a for a in overrides]
-        variants = [base] + [base[:i] + [f"{a.split('=', 1)[0]}={v}"] + base[i + 1:]
-                             for i, a in enumerate(overrides) if swept(a)
-                             for v in a.split("=", 1)[1].split(",")]
+        variants = [base] + [
+            base[:i] + [f"{a.split('=', 1)[0]}={v}"] + base[i + 1 :]
+            for i, a in enumerate(overrides)
+            if swept(a)
+            for v in a.split("=", 1)[1].split(",")
+        ]
         for ov in variants:
             cfg = load_config(ov)
             system, _ = pipeline.make_world(cfg)

@@ -19,44 +19,88 @@ from kcbf import pipeline
 DIST = 1e-5  # m
 STEP = 0.1 + 1e-9  # s, one control step of the Dubins experiments
 
-TRAIN = {"val_err_K_mean_m": 5.991134652985808e-05, "val_err_K_max_m": 0.00046360469136227017,
-         "bound_coverage": 1.0, "bound_K_median_m": 0.00019793506824019702,
-         "bound_K_max_m": 0.0017455340779753267}
+TRAIN = {
+    "val_err_K_mean_m": 5.991134652985808e-05,
+    "val_err_K_max_m": 0.00046360469136227017,
+    "bound_coverage": 1.0,
+    "bound_K_median_m": 0.00019793506824019702,
+    "bound_K_max_m": 0.0017455340779753267,
+}
 SCENARIOS = {
-    "dubins_obstacle": {"min_obstacle_distance_m": 0.034074995805910197,
-                        "min_true_barrier": 0.004568604919763816, "time_to_goal_s": 6.7, "returned": False,
-                        "fallback_steps": 0, "violation_samples": 0, "bound_K_max_m": 0.002205902261825713},
-    "dubins_robotarium": {"min_obstacle_distance_m": 0.060767192654719526,
-                          "min_true_barrier": 0.027999528765023624, "time_to_goal_s": 12.3, "returned": True,
-                          "time_to_return_s": 24.5, "fallback_steps": 0, "violation_samples": 0,
-                          "bound_K_max_m": 0.0032095812946917966},
+    "dubins_obstacle": {
+        "min_obstacle_distance_m": 0.034074995805910197,
+        "min_true_barrier": 0.004568604919763816,
+        "time_to_goal_s": 6.7,
+        "returned": False,
+        "fallback_steps": 0,
+        "violation_samples": 0,
+        "bound_K_max_m": 0.002205902261825713,
+    },
+    "dubins_robotarium": {
+        "min_obstacle_distance_m": 0.060767192654719526,
+        "min_true_barrier": 0.027999528765023624,
+        "time_to_goal_s": 12.3,
+        "returned": True,
+        "time_to_return_s": 24.5,
+        "fallback_steps": 0,
+        "violation_samples": 0,
+        "bound_K_max_m": 0.0032095812946917966,
+    },
 }
 SWARMS = {
-    "dubins_swarm": {"min_pairwise_distance_m": 0.2122152755429863, "time_to_complete_s": 25.8,
-                     "fallback_steps": 0, "collisions": 0, "all_completed": True, "detours": 0},
-    "dubins_swarm_obstacle": {"min_pairwise_distance_m": 0.18658479783985565,
-                              "min_obstacle_distance_m": 0.009886613066087263, "time_to_complete_s": 36.6,
-                              "fallback_steps": 6, "collisions": 0, "all_completed": True, "detours": 2},
+    "dubins_swarm": {
+        "min_pairwise_distance_m": 0.2122152755429863,
+        "time_to_complete_s": 25.8,
+        "fallback_steps": 0,
+        "collisions": 0,
+        "all_completed": True,
+        "detours": 0,
+    },
+    "dubins_swarm_obstacle": {
+        "min_pairwise_distance_m": 0.18658479783985565,
+        "min_obstacle_distance_m": 0.009886613066087263,
+        "time_to_complete_s": 36.6,
+        "fallback_steps": 6,
+        "collisions": 0,
+        "all_completed": True,
+        "detours": 2,
+    },
 }
 # Monte Carlo episodes e = 0, 1, ... (start noise drawn with seed (0, e)): (min pairwise distance, min
 # obstacle distance or None, all completed, time to complete or None, fallback steps). Two episodes were
 # re-recorded after issue 13 made a negative robust barrier anywhere on the horizon a fallback in every filter
 # (kcbf/safety/certify.py, condition 2): there a perturbed start met a certified-looking QP with h < 0.
 MC = {
-    "swarm5": (["experiment=dubins_swarm"], [
-        (0.20255731771573096, None, True, 26.2, 0), (0.20684593580242455, None, True, 25.8, 0),
-        (0.20637834295166152, None, True, 26.1, 0)]),
-    "swarm5_obstacle": (["experiment=dubins_swarm_obstacle"], [
-        (0.18713273499241104, 0.009891783266216175, True, 36.4, 5),
-        (0.18932837639866917, 0.009960748320195001, True, 36.0, 6),  # before issue 13: 9.23 mm, 35.7 s, 4
-        (0.1884222782548777, 0.009569100308450568, True, 37.8, 7)]),
-    "swarm10": (["experiment=dubins_swarm", "scenario.n_agents=10"], [
-        (0.17707709783803963, None, True, 36.4, 22),  # before issue 13: 36.0 s, 20 fallbacks
-        (0.19278030969123136, None, True, 31.8, 0)]),
+    "swarm5": (
+        ["experiment=dubins_swarm"],
+        [
+            (0.20255731771573096, None, True, 26.2, 0),
+            (0.20684593580242455, None, True, 25.8, 0),
+            (0.20637834295166152, None, True, 26.1, 0),
+        ],
+    ),
+    "swarm5_obstacle": (
+        ["experiment=dubins_swarm_obstacle"],
+        [
+            (0.18713273499241104, 0.009891783266216175, True, 36.4, 5),
+            (0.18932837639866917, 0.009960748320195001, True, 36.0, 6),  # before issue 13: 9.23 mm, 35.7 s, 4
+            (0.1884222782548777, 0.009569100308450568, True, 37.8, 7),
+        ],
+    ),
+    "swarm10": (
+        ["experiment=dubins_swarm", "scenario.n_agents=10"],
+        [
+            (0.17707709783803963, None, True, 36.4, 22),  # before issue 13: 36.0 s, 20 fallbacks
+            (0.19278030969123136, None, True, 31.8, 0),
+        ],
+    ),
 }
-LANDING_V3 = {"times": (1.465, 2.715, 3.925), "impacts": (0.0318933156399518, 0.01886926001239072,
-                                                          0.01935647469054685),
-              "min_pairwise_distance_m": 0.5616642923828961, "min_ground_barrier": 0.009869625827233908}
+LANDING_V3 = {
+    "times": (1.465, 2.715, 3.925),
+    "impacts": (0.0318933156399518, 0.01886926001239072, 0.01935647469054685),
+    "min_pairwise_distance_m": 0.5616642923828961,
+    "min_ground_barrier": 0.009869625827233908,
+}
 
 
 def _cfg(*overrides: str):
@@ -128,11 +172,19 @@ def test_monte_carlo_episodes_are_reproduced(demo_ckpt, tmp_path, name):
 def test_landing_scenario_3_is_reproduced(tmp_path):
     """~4 min: the landing controller's training and scenario 3 (paper V.C, Fig. 2)."""
     pipeline.train(_cfg("experiment=quadrotor_landing"), tmp_path / "train")
-    v3 = pipeline.evaluate(_cfg("experiment=quadrotor_landing", "scenario.variant=3",
-                                f"checkpoint={tmp_path / 'train' / 'controller.pt'}"), tmp_path / "eval")
+    v3 = pipeline.evaluate(
+        _cfg(
+            "experiment=quadrotor_landing",
+            "scenario.variant=3",
+            f"checkpoint={tmp_path / 'train' / 'controller.pt'}",
+        ),
+        tmp_path / "eval",
+    )
     assert v3["variant"] == 3 and v3["all_landed"] and v3["collisions"] == 0
     for q, (t, v) in enumerate(zip(LANDING_V3["times"], LANDING_V3["impacts"], strict=True)):
         _check_close(v3[f"q{q}_landing_time_s"], t, 0.005 + 1e-9, "landing_time_s")
         _check_close(v3[f"q{q}_impact_speed_m_s"], v, 1e-4, "impact_speed_m_s")
-    _check_close(v3["min_pairwise_distance_m"], LANDING_V3["min_pairwise_distance_m"], DIST, "min_pair_distance")
+    _check_close(
+        v3["min_pairwise_distance_m"], LANDING_V3["min_pairwise_distance_m"], DIST, "min_pair_distance"
+    )
     _check_close(v3["min_ground_barrier"], LANDING_V3["min_ground_barrier"], DIST, "min_ground_barrier")

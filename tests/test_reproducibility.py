@@ -19,7 +19,9 @@ def test_same_seed_bit_identical(tmp_path):
     assert np.array_equal(c1.bound.anchors, c2.bound.anchors)
     r = []
     for p in (p1, p2):
-        ep = pipeline.episode(small_cfg("experiment=dubins_obstacle", "scenario.duration=4"), load_controller(p))
+        ep = pipeline.episode(
+            small_cfg("experiment=dubins_obstacle", "scenario.duration=4"), load_controller(p)
+        )
         r.append(ep.rollout)
     np.testing.assert_array_equal(r[0].x_fine, r[1].x_fine)
     np.testing.assert_array_equal(r[0].u, r[1].u)
@@ -28,7 +30,9 @@ def test_same_seed_bit_identical(tmp_path):
 def test_different_seed_differs(tmp_path):
     train_small(tmp_path / "a", "seed=4")
     train_small(tmp_path / "b", "seed=5")
-    assert not np.array_equal(np.load(tmp_path / "a" / "dataset.npz")["x"], np.load(tmp_path / "b" / "dataset.npz")["x"])
+    assert not np.array_equal(
+        np.load(tmp_path / "a" / "dataset.npz")["x"], np.load(tmp_path / "b" / "dataset.npz")["x"]
+    )
 
 
 def test_interrupted_collection_writes_nothing(tmp_path, monkeypatch):

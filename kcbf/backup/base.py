@@ -74,8 +74,13 @@ class BackupPolicy(abc.ABC):
         """h^S and its gradient, (B,) and (B, n), or None when S0 needs no terminal constraint."""
         return None
 
-    def flow_gain(self, times: torch.Tensor, coords: tuple[int, ...], components: tuple[int, ...],
-                  ts: float | None = None):
+    def flow_gain(
+        self,
+        times: torch.Tensor,
+        coords: tuple[int, ...],
+        components: tuple[int, ...],
+        ts: float | None = None,
+    ):
         """Certified gains G (K+1, len(coords)) with
         ||Phi_t(x)[components] - Phi_t(y)[components]|| <= sum_j G[k, j] |x_j - y_j| + jump[k]
         for x, y in `certified_region` differing only in `coords`, and the jump term (K+1,); `ts` is the
@@ -114,8 +119,9 @@ class BackupPolicy(abc.ABC):
         return {}
 
 
-def rollout(system: ControlAffineSystem, policy: BackupPolicy, x0: torch.Tensor, ts: float, Ts: float,
-            n_samples: int) -> torch.Tensor:
+def rollout(
+    system: ControlAffineSystem, policy: BackupPolicy, x0: torch.Tensor, ts: float, Ts: float, n_samples: int
+) -> torch.Tensor:
     """Simulate the backup closed loop with zero-order hold.
 
     The input pi(x) is recomputed and held every inner step `ts`; the state is recorded every `Ts`
@@ -134,8 +140,9 @@ def rollout(system: ControlAffineSystem, policy: BackupPolicy, x0: torch.Tensor,
     return rollout_unchecked(system, policy, x0, ts, Ts, n_samples)
 
 
-def rollout_unchecked(system: ControlAffineSystem, policy: BackupPolicy, x0: torch.Tensor, ts: float, Ts: float,
-                      n_samples: int) -> torch.Tensor:
+def rollout_unchecked(
+    system: ControlAffineSystem, policy: BackupPolicy, x0: torch.Tensor, ts: float, Ts: float, n_samples: int
+) -> torch.Tensor:
     """`rollout` without the data-dependent input checks, so it can run under torch.func transforms
     (vmap/jacfwd), e.g. to compute true flow sensitivities."""
     if not (ts > 0 and Ts > 0):

@@ -27,11 +27,21 @@ def absorbing_states(policy: BackupPolicy, ts: float):
     return fn
 
 
-def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: BackupPolicy, symmetry: Symmetry,
-                      ts: float, n_candidates: int = 8, ood_margin: float = 0.05,
-                      lipschitz_box: tuple | None = None, max_anchors: int | None = None,
-                      seed: int = 0, prop2: bool = True, first_order: dict | None = None,
-                      groups: dict | None = None) -> ErrorBound:
+def build_error_bound(
+    model: KoopmanModel,
+    data: TrajectoryDataset,
+    policy: BackupPolicy,
+    symmetry: Symmetry,
+    ts: float,
+    n_candidates: int = 8,
+    ood_margin: float = 0.05,
+    lipschitz_box: tuple | None = None,
+    max_anchors: int | None = None,
+    seed: int = 0,
+    prop2: bool = True,
+    first_order: dict | None = None,
+    groups: dict | None = None,
+) -> ErrorBound:
     """Compute every offline constant of the bound.
 
     Args:
@@ -59,7 +69,11 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
     rel = symmetry.relative(windows)
     times = torch.arange(K + 1, dtype=torch.float64) * data.Ts
     dcoords = symmetry.distance_coords
-    res = policy.flow_gain(times, dcoords, comps, ts=ts) if dcoords else (torch.zeros(K + 1, 0), torch.zeros(K + 1))
+    res = (
+        policy.flow_gain(times, dcoords, comps, ts=ts)
+        if dcoords
+        else (torch.zeros(K + 1, 0), torch.zeros(K + 1))
+    )
     all_coords = tuple(range(model.n))
     estimate: dict = {}
 
@@ -79,12 +93,24 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
 
     fo = None
     if first_order is not None:
-        fo = first_order_terms(policy, windows, rel, symmetry, gains[-1].numpy(), ts, data.Ts, K,
-                               seed=seed, **first_order)
+        fo = first_order_terms(
+            policy, windows, rel, symmetry, gains[-1].numpy(), ts, data.Ts, K, seed=seed, **first_order
+        )
     if not prop2:
-        return ErrorBound(comps, symmetry, windows[:, 0], rel, gains, jump, certified, policy.certified_region,
-                          n_candidates=n_candidates, ood_distance=float(ood_margin), first_order=fo,
-                          groups=groups)
+        return ErrorBound(
+            comps,
+            symmetry,
+            windows[:, 0],
+            rel,
+            gains,
+            jump,
+            certified,
+            policy.certified_region,
+            n_candidates=n_candidates,
+            ood_distance=float(ood_margin),
+            first_order=fo,
+            groups=groups,
+        )
     # Proposition 2 constants (diagnostic)
     X, Xp = data.pairs()
     d = model.dictionary
@@ -101,19 +127,49 @@ def build_error_bound(model: KoopmanModel, data: TrajectoryDataset, policy: Back
         jump_full = torch.zeros(K + 1, dtype=torch.float64)
     else:
         gains_full, jump_full = full
-    p2 = {"norms": model.norms(comps).numpy(), "L": L, "eps_max": eps_max, "data": all_states,
-             "gains_full": gains_full.numpy(), "jump": jump_full.numpy()}
+    p2 = {
+        "norms": model.norms(comps).numpy(),
+        "L": L,
+        "eps_max": eps_max,
+        "data": all_states,
+        "gains_full": gains_full.numpy(),
+        "jump": jump_full.numpy(),
+    }
 
     # mu is weighted by the k = K gains, so the out-of-distribution threshold is in metres of bound
-    return ErrorBound(comps, symmetry, windows[:, 0], rel, gains, jump, certified, policy.certified_region,
-                      n_candidates=n_candidates, ood_distance=float(ood_margin), prop2=p2, first_order=fo,
-                      groups=groups)
+    return ErrorBound(
+        comps,
+        symmetry,
+        windows[:, 0],
+        rel,
+        gains,
+        jump,
+        certified,
+        policy.certified_region,
+        n_candidates=n_candidates,
+        ood_distance=float(ood_margin),
+        prop2=p2,
+        first_order=fo,
+        groups=groups,
+    )
 
 
-def first_order_terms(policy: BackupPolicy, windows: np.ndarray, rel: np.ndarray, symmetry: Symmetry,
-                      weights: np.ndarray, ts: float, Ts: float, K: int, anchors: int = 2000,
-                      region: dict | None = None, inflate: float = 1.5, pairs: int = 4, seed: int = 0,
-                      chunk: int = 200) -> dict:
+def first_order_terms(
+    policy: BackupPolicy,
+    windows: np.ndarray,
+    rel: np.ndarray,
+    symmetry: Symmetry,
+    weights: np.ndarray,
+    ts: float,
+    Ts: float,
+    K: int,
+    anchors: int = 2000,
+    region: dict | None = None,
+    inflate: float = 1.5,
+    pairs: int = 4,
+    seed: int = 0,
+    chunk: int = 200,
+) -> dict:
     """Constants of the first-order flow term of `ErrorBound` (its docstring).
 
     Picks up to `anchors` windows (those whose start lies in the box `region` first, then at random), stores
@@ -129,9 +185,11 @@ def first_order_terms(policy: BackupPolicy, windows: np.ndarray, rel: np.ndarray
     flow = getattr(policy, "flow_sensitivity_np", None)
     if not callable(flow):
         name = getattr(policy, "name", type(policy).__name__)
-        raise ValueError(f"bound.first_order: backup policy {name!r} offers no exact flow sensitivity (the "
-                         f"capability flow_sensitivity_np of kcbf.backup.base.BackupPolicy); set "
-                         f"bound.first_order=null or use a backup that offers it (e.g. hover_pd)")
+        raise ValueError(
+            f"bound.first_order: backup policy {name!r} offers no exact flow sensitivity (the "
+            f"capability flow_sensitivity_np of kcbf.backup.base.BackupPolicy); set "
+            f"bound.first_order=null or use a backup that offers it (e.g. hover_pd)"
+        )
     rng = np.random.default_rng(seed)
     starts = windows[:, 0]
     inside = np.ones(starts.shape[0], dtype=bool)
@@ -143,9 +201,9 @@ def first_order_terms(policy: BackupPolicy, windows: np.ndarray, rel: np.ndarray
     comps, dc = list(symmetry.components), list(symmetry.distance_coords)
     S = np.empty((index.size, K + 1, len(comps), len(dc)), dtype=np.float32)
     for s0 in range(0, index.size, chunk):
-        sel = index[s0:s0 + chunk]
+        sel = index[s0 : s0 + chunk]
         _, Sf = flow(starts[sel], ts, Ts, K, scheme="rk4")
-        S[s0:s0 + sel.size] = Sf[:, :, comps][..., dc]
+        S[s0 : s0 + sel.size] = Sf[:, :, comps][..., dc]
     w = np.where(weights > 0, weights, 1e-12)
     xa = starts[index][:, dc]
     tree = cKDTree(xa * w)

@@ -69,9 +69,22 @@ class ErrorBound:
         groups: optional {name: indices into components} bounded separately (info["parts"]).
     """
 
-    def __init__(self, components, symmetry, anchors, rel_future, gains, jump, gains_certified: bool,
-                 region_fn, n_candidates: int = 8, ood_distance: float = math.inf, prop2: dict | None = None,
-                 first_order: dict | None = None, groups: dict | None = None):
+    def __init__(
+        self,
+        components,
+        symmetry,
+        anchors,
+        rel_future,
+        gains,
+        jump,
+        gains_certified: bool,
+        region_fn,
+        n_candidates: int = 8,
+        ood_distance: float = math.inf,
+        prop2: dict | None = None,
+        first_order: dict | None = None,
+        groups: dict | None = None,
+    ):
         self.components = tuple(int(c) for c in components)
         self.symmetry = symmetry
         self.anchors = _np(anchors)
@@ -85,8 +98,11 @@ class ErrorBound:
         if self.n_candidates < 1:
             raise ValueError("bound.n_candidates: must be >= 1")
         self.ood_distance = float(ood_distance)
-        self.prop2_data = None if prop2 is None else {k: (_np(v) if isinstance(v, torch.Tensor) else v)
-                                                      for k, v in prop2.items()}
+        self.prop2_data = (
+            None
+            if prop2 is None
+            else {k: (_np(v) if isinstance(v, torch.Tensor) else v) for k, v in prop2.items()}
+        )
         self.dcoords = list(symmetry.distance_coords)
         self.periods = np.asarray(symmetry.periods, dtype=np.float64)
         self._periodic = self.periods > 0
@@ -106,13 +122,21 @@ class ErrorBound:
         self.groups = {str(g): [int(i) for i in v] for g, v in (groups or {}).items()}
         self.first_order = None
         if first_order is not None:
-            fo = {k: (_np(v) if k != "S" else np.asarray(v.numpy() if isinstance(v, torch.Tensor) else v,
-                                                           dtype=np.float32)) for k, v in first_order.items()}
+            fo = {
+                k: (
+                    _np(v)
+                    if k != "S"
+                    else np.asarray(v.numpy() if isinstance(v, torch.Tensor) else v, dtype=np.float32)
+                )
+                for k, v in first_order.items()
+            }
             fo["index"] = fo["index"].astype(np.int64)
             if fo["S"].shape != (fo["index"].size, self.K + 1, len(self.components), len(self.dcoords)):
-                raise ValueError(f"bound.first_order: sensitivities of shape {fo['S'].shape} do not match "
-                                 f"{fo['index'].size} anchors x {self.K + 1} steps x {len(self.components)} x "
-                                 f"{len(self.dcoords)}")
+                raise ValueError(
+                    f"bound.first_order: sensitivities of shape {fo['S'].shape} do not match "
+                    f"{fo['index'].size} anchors x {self.K + 1} steps x {len(self.components)} x "
+                    f"{len(self.dcoords)}"
+                )
             self.first_order = fo
             self._fo_tree = cKDTree(self._embed(self.anchors[fo["index"]]))
 
@@ -180,8 +204,12 @@ class ErrorBound:
         total, flow0, dist = self._totals(diff, x, idx)  # (B, C, K+1) each, dist (B, C, c)
         e = np.minimum.reduce(total, axis=1)
         mu = np.minimum.reduce(dist @ self.weights, axis=1) if self.dcoords else np.zeros(x.shape[0])
-        info = {"mu": mu, "nearest": idx[:, 0], "in_region": in_region,
-                "far_from_data": mu > self.ood_distance}
+        info = {
+            "mu": mu,
+            "nearest": idx[:, 0],
+            "in_region": in_region,
+            "far_from_data": mu > self.ood_distance,
+        }
         fo = self._first_order_terms(x, xs) if self.first_order is not None else None
         if fo is not None:
             e = np.minimum(e, fo["total"])
@@ -220,8 +248,7 @@ class ErrorBound:
             e[ok], mu[ok], nearest[ok] = e_ok, info_ok["mu"], info_ok["nearest"]
             for g in parts:
                 parts[g][ok] = info_ok["parts"][g]
-        info = {"mu": mu, "nearest": nearest, "in_region": in_region,
-                "far_from_data": mu > self.ood_distance}
+        info = {"mu": mu, "nearest": nearest, "in_region": in_region, "far_from_data": mu > self.ood_distance}
         if self.groups:
             info["parts"] = parts
         return e, info
@@ -267,10 +294,17 @@ class ErrorBound:
         def t(a: np.ndarray) -> torch.Tensor:  # a copy: torch.save of a view would store its whole base array
             return torch.from_numpy(np.array(a, copy=True))
 
-        out = {"components": list(self.components), "symmetry": self.symmetry.config(),
-               "anchors": t(self.anchors), "rel_future": t(self.rel_future), "gains": t(self.gains),
-               "jump": t(self.jump), "gains_certified": self.gains_certified, "n_candidates": self.n_candidates,
-               "ood_distance": self.ood_distance}
+        out = {
+            "components": list(self.components),
+            "symmetry": self.symmetry.config(),
+            "anchors": t(self.anchors),
+            "rel_future": t(self.rel_future),
+            "gains": t(self.gains),
+            "jump": t(self.jump),
+            "gains_certified": self.gains_certified,
+            "n_candidates": self.n_candidates,
+            "ood_distance": self.ood_distance,
+        }
         if self.prop2_data is not None:
             out["prop2"] = {k: (t(v) if isinstance(v, np.ndarray) else v) for k, v in self.prop2_data.items()}
         if self.groups:
@@ -282,7 +316,9 @@ class ErrorBound:
 
 def as_tensors(info: dict) -> dict:
     """The bound's info dict with its numpy arrays (nested dicts too, e.g. "parts") as tensors."""
-    return {k: as_tensors(v) if isinstance(v, dict) else torch.from_numpy(np.asarray(v)) for k, v in info.items()}
+    return {
+        k: as_tensors(v) if isinstance(v, dict) else torch.from_numpy(np.asarray(v)) for k, v in info.items()
+    }
 
 
 def _norm(d: np.ndarray) -> np.ndarray:
@@ -313,13 +349,15 @@ class _LineIndex:
             return None
         i = int(self._sorted.searchsorted(q))
         lo = max(0, i - k - 1)  # the k + 1 nearest lie in [i - k - 1, i + k + 1)
-        d2 = [(a - q) * (a - q) for a in self._sorted[lo:i + k + 1].tolist()]  # squared, as the tree compares
+        d2 = [
+            (a - q) * (a - q) for a in self._sorted[lo : i + k + 1].tolist()
+        ]  # squared, as the tree compares
         rank = sorted(range(len(d2)), key=d2.__getitem__)
         if len(rank) > k and d2[rank[k - 1]] == d2[rank[k]]:
             return None
         if k > 1 and d2[rank[0]] == d2[rank[1]]:
             return None
-        return self._order[lo:lo + len(d2)].take(rank[:k])[None]
+        return self._order[lo : lo + len(d2)].take(rank[:k])[None]
 
 
 def _np(a) -> np.ndarray:

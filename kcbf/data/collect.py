@@ -18,15 +18,27 @@ def sample_box(lo, hi, count: int, generator: torch.Generator) -> torch.Tensor:
     if not (bool(torch.isfinite(lo).all()) and bool(torch.isfinite(hi).all())):
         raise ValueError("data.omega: bounds must be finite")
     if lo.shape != hi.shape or lo.ndim != 1:
-        raise ValueError(f"data.omega: lo and hi must be equal-length vectors, got {tuple(lo.shape)} and {tuple(hi.shape)}")
+        raise ValueError(
+            f"data.omega: lo and hi must be equal-length vectors, got {tuple(lo.shape)} and {tuple(hi.shape)}"
+        )
     if bool((hi < lo).any()):
         raise ValueError(f"data.omega: hi < lo in coordinates {(hi < lo).nonzero().ravel().tolist()}")
     return lo + (hi - lo) * torch.rand(count, lo.numel(), generator=generator, dtype=torch.float64)
 
 
-def collect_backup_data(system: ControlAffineSystem, policy: BackupPolicy, omega_lo, omega_hi,
-                        n_trajectories: int, n_samples: int, Ts: float, ts: float, seed: int = 0,
-                        batch_size: int = 256, progress: bool = True) -> TrajectoryDataset:
+def collect_backup_data(
+    system: ControlAffineSystem,
+    policy: BackupPolicy,
+    omega_lo,
+    omega_hi,
+    n_trajectories: int,
+    n_samples: int,
+    Ts: float,
+    ts: float,
+    seed: int = 0,
+    batch_size: int = 256,
+    progress: bool = True,
+) -> TrajectoryDataset:
     """Simulate `n_trajectories` backup trajectories of `n_samples` samples (every Ts, inner step ts).
 
     Returns a dataset whose metadata records system, Ts, ts, Omega and seed. When the policy's `terminate`
@@ -39,19 +51,33 @@ def collect_backup_data(system: ControlAffineSystem, policy: BackupPolicy, omega
     if n_samples < 2:
         raise ValueError(f"data.n_samples: must be >= 2, got {n_samples}")
     if len(omega_lo) != system.n:
-        raise ValueError(f"data.omega: expected {system.n} bounds for system {system.name}, got {len(omega_lo)}")
+        raise ValueError(
+            f"data.omega: expected {system.n} bounds for system {system.name}, got {len(omega_lo)}"
+        )
     gen = torch.Generator().manual_seed(int(seed))
     x0 = sample_box(omega_lo, omega_hi, n_trajectories, gen)
     chunks = []
     with torch.no_grad():
-        for start in tqdm(range(0, n_trajectories, batch_size), desc="collect backup data",
-                          disable=not progress, unit="batch"):
+        for start in tqdm(
+            range(0, n_trajectories, batch_size),
+            desc="collect backup data",
+            disable=not progress,
+            unit="batch",
+        ):
             chunks.append(rollout(system, policy, x0[start : start + batch_size], ts, Ts, n_samples))
     x = torch.cat(chunks)
     lengths = np.full(n_trajectories, n_samples)
-    meta = {"system": system.name, "system_config": system.config(), "backup": policy.name, "Ts": Ts, "ts": ts,
-            "omega_lo": [float(v) for v in omega_lo], "omega_hi": [float(v) for v in omega_hi],
-            "seed": int(seed), "source": "simulated"}
+    meta = {
+        "system": system.name,
+        "system_config": system.config(),
+        "backup": policy.name,
+        "Ts": Ts,
+        "ts": ts,
+        "omega_lo": [float(v) for v in omega_lo],
+        "omega_hi": [float(v) for v in omega_hi],
+        "seed": int(seed),
+        "source": "simulated",
+    }
     stop = policy.terminate(x.reshape(-1, system.n))
     if stop is not None:  # early end (e.g. ground contact): keep samples up to and including the first stop
         stop = stop.reshape(n_trajectories, n_samples).clone()

@@ -89,7 +89,8 @@ class TrajectoryDataset:
         if not wins:
             raise ValueError(
                 f"data: no trajectory has {K + 1} samples (K = {K}); record longer trajectories "
-                f"(data.n_samples >= {K + 1}) so every anchor's true future is known")
+                f"(data.n_samples >= {K + 1}) so every anchor's true future is known"
+            )
         return np.stack(wins), np.asarray(idx, dtype=np.int64)
 
     def split(self, fraction: float, seed: int = 0) -> tuple[TrajectoryDataset, TrajectoryDataset]:
@@ -108,8 +109,15 @@ class TrajectoryDataset:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write `.npz` atomically (temporary file + rename): an interrupted save leaves no partial file."""
+
         def write(fh):
-            np.savez(fh, x=self.x, lengths=self.lengths, Ts=np.float64(self.Ts), meta=np.array(json.dumps(self.meta)))
+            np.savez(
+                fh,
+                x=self.x,
+                lengths=self.lengths,
+                Ts=np.float64(self.Ts),
+                meta=np.array(json.dumps(self.meta)),
+            )
 
         return atomic_write(path, write)
 
@@ -156,10 +164,20 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
             raise zipfile.BadZipFile("not a zip archive")
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, EOFError, zlib.error, OSError, ValueError, KeyError, NotImplementedError,
-            RuntimeError) as exc:  # what zipfile, zlib and numpy raise for damaged archives
-        raise ValueError(f"data.path: cannot read {path}: the .npz file is truncated or corrupted "
-                         f"({type(exc).__name__}: {exc}); record or copy it again") from exc
+    except (
+        zipfile.BadZipFile,
+        EOFError,
+        zlib.error,
+        OSError,
+        ValueError,
+        KeyError,
+        NotImplementedError,
+        RuntimeError,
+    ) as exc:  # what zipfile, zlib and numpy raise for damaged archives
+        raise ValueError(
+            f"data.path: cannot read {path}: the .npz file is truncated or corrupted "
+            f"({type(exc).__name__}: {exc}); record or copy it again"
+        ) from exc
 
 
 def check_sampling_period(path: str | os.PathLike, file_Ts: float, Ts: float | None) -> None:
@@ -167,4 +185,5 @@ def check_sampling_period(path: str | os.PathLike, file_Ts: float, Ts: float | N
     if Ts is not None and not math.isclose(float(Ts), file_Ts, rel_tol=1e-9, abs_tol=0.0):
         raise ValueError(
             f"data.Ts: {path} was recorded every {file_Ts:g} s but the config says data.Ts={float(Ts):g}; "
-            f"set data.Ts={file_Ts:g}, or data.Ts=null to take the file's")
+            f"set data.Ts={file_Ts:g}, or data.Ts=null to take the file's"
+        )

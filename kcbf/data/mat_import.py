@@ -12,8 +12,9 @@ import scipy.io
 from kcbf.data.dataset import TrajectoryDataset, check_sampling_period
 
 
-def load_mat_trajectories(path: str | os.PathLike, Ts: float | None = None, n: int | None = None,
-                          key: str = "X_train") -> TrajectoryDataset:
+def load_mat_trajectories(
+    path: str | os.PathLike, Ts: float | None = None, n: int | None = None, key: str = "X_train"
+) -> TrajectoryDataset:
     """Read `key` (cell (1, M) of (L_i, n)) into a `TrajectoryDataset`.
 
     Args:
@@ -28,10 +29,14 @@ def load_mat_trajectories(path: str | os.PathLike, Ts: float | None = None, n: i
     try:
         raw = scipy.io.loadmat(path)
     except Exception as exc:  # scipy raises several types for corrupt files
-        raise ValueError(f"data.path: cannot read MATLAB file {path}: it is truncated or corrupted "
-                         f"({type(exc).__name__}: {exc}); record or copy it again") from exc
+        raise ValueError(
+            f"data.path: cannot read MATLAB file {path}: it is truncated or corrupted "
+            f"({type(exc).__name__}: {exc}); record or copy it again"
+        ) from exc
     if key not in raw:
-        raise ValueError(f"data.path: {path} has no variable {key!r} (found {sorted(k for k in raw if k[0] != '_')})")
+        raise ValueError(
+            f"data.path: {path} has no variable {key!r} (found {sorted(k for k in raw if k[0] != '_')})"
+        )
     cells = np.asarray(raw[key]).ravel()
     trajs = []
     for i, c in enumerate(cells):

@@ -8,6 +8,15 @@ from kcbf.dictionaries.neural import NeuralDictionary
 from kcbf.dictionaries.polytrig import PolyTrigDictionary, dubins_dictionary, monomial_dictionary
 from kcbf.dictionaries.quadrotor import QuadrotorDictionary, quadrotor_dictionary
 
-__all__ = ["Dictionary", "EigenfunctionDictionary", "GatedDictionary", "NeuralDictionary", "PolyTrigDictionary",
-           "QuadrotorDictionary", "dubins_dictionary", "make_eigenfunction_dictionary", "monomial_dictionary",
-           "quadrotor_dictionary"]
+__all__ = [
+    "Dictionary",
+    "EigenfunctionDictionary",
+    "GatedDictionary",
+    "NeuralDictionary",
+    "PolyTrigDictionary",
+    "QuadrotorDictionary",
+    "dubins_dictionary",
+    "make_eigenfunction_dictionary",
+    "monomial_dictionary",
+    "quadrotor_dictionary",
+]

@@ -58,13 +58,17 @@ def _angles(ctx: LiftContext, value, key: str, allowed: set[int] | None = None) 
         out = [int(j) for j in value]
         bad = [j for j in out if j not in ok]
         if bad:
-            raise ValueError(f"{key}: {bad} are not angle coordinates of system {ctx.system.name} (its "
-                             f"periodic_coords: {sorted(periodic) or 'none'}); declare them in the system or "
-                             f"leave {key}=auto")
+            raise ValueError(
+                f"{key}: {bad} are not angle coordinates of system {ctx.system.name} (its "
+                f"periodic_coords: {sorted(periodic) or 'none'}); declare them in the system or "
+                f"leave {key}=auto"
+            )
     off = [j for j in out if j in periodic and not math.isclose(periodic[j], 2 * math.pi, rel_tol=1e-12)]
     if off:
-        raise ValueError(f"{key}: coordinates {off} have periods {[periodic[j] for j in off]}; this dictionary "
-                         f"lifts angles of period 2 pi (cos x, sin x) only")
+        raise ValueError(
+            f"{key}: coordinates {off} have periods {[periodic[j] for j in off]}; this dictionary "
+            f"lifts angles of period 2 pi (cos x, sin x) only"
+        )
     return out
 
 
@@ -73,8 +77,9 @@ def handcrafted(ctx: LiftContext, **options) -> Dictionary:
     return ctx.system.handcrafted_dictionary(**options)
 
 
-def monomial(ctx: LiftContext, degree: int = 3, poly_coords="auto", angle_coords="auto",
-             trig_degree: int | None = None) -> Dictionary:
+def monomial(
+    ctx: LiftContext, degree: int = 3, poly_coords="auto", angle_coords="auto", trig_degree: int | None = None
+) -> Dictionary:
     """[1, x, monomials up to `degree`, cos/sin of the angle coordinates times monomials up to `trig_degree`]
     (`kcbf.dictionaries.polytrig.monomial_dictionary`). poly_coords "auto": the coordinates that are neither
     angles nor translation coordinates of the system (positions of a translation-invariant flow enter
@@ -84,12 +89,20 @@ def monomial(ctx: LiftContext, degree: int = 3, poly_coords="auto", angle_coords
     if poly_coords == "auto":
         skip = set(angles) | {int(j) for j in ctx.system.translation_coords}
         poly_coords = [j for j in range(n) if j not in skip]
-    return monomial_dictionary(n, degree=int(degree), angle_coords=angles, poly_coords=list(poly_coords),
-                               trig_degree=trig_degree)
+    return monomial_dictionary(
+        n, degree=int(degree), angle_coords=angles, poly_coords=list(poly_coords), trig_degree=trig_degree
+    )
 
 
-def neural(ctx: LiftContext, width: int = 32, depth: int = 2, features: int = 24, activation: str = "tanh",
-           input_coords="auto", angle_coords="auto") -> Dictionary:
+def neural(
+    ctx: LiftContext,
+    width: int = 32,
+    depth: int = 2,
+    features: int = 24,
+    activation: str = "tanh",
+    input_coords="auto",
+    angle_coords="auto",
+) -> Dictionary:
     """phi(x) = [1, x, N(s(x))] (`kcbf.dictionaries.neural.NeuralDictionary`), normalised on the data box.
     input_coords "auto": the coordinates the backup flow is not invariant to under the bound's symmetry (plus
     an SE(2) heading, which rotates the output), None: all; angle_coords "auto": those of them that are
@@ -110,20 +123,42 @@ def neural(ctx: LiftContext, width: int = 32, depth: int = 2, features: int = 24
         if isinstance(val, bool) or not isinstance(val, int) or val < 1:
             raise ValueError(f"dictionary.{key}: must be an integer >= 1, got {val!r}")
     lo, hi = ctx.box()
-    return NeuralDictionary(ctx.system.n, width=width, depth=depth, features=features, activation=activation,
-                            lo=lo, hi=hi, input_coords=input_coords, angle_coords=angles, seed=ctx.seed)
+    return NeuralDictionary(
+        ctx.system.n,
+        width=width,
+        depth=depth,
+        features=features,
+        activation=activation,
+        lo=lo,
+        hi=hi,
+        input_coords=input_coords,
+        angle_coords=angles,
+        seed=ctx.seed,
+    )
 
 
-def eigenfunction(ctx: LiftContext, degree: int = 2, width: int = 32, depth: int = 2,
-                  activation: str = "tanh") -> Dictionary:
+def eigenfunction(
+    ctx: LiftContext, degree: int = 2, width: int = 32, depth: int = 2, activation: str = "tanh"
+) -> Dictionary:
     """Eigenfunctions of the linearised backup loop composed with a learned diffeomorphism
     (`kcbf.dictionaries.eigenfunction`); refuses a backup loop without a hyperbolic equilibrium."""
     for key, val in (("degree", degree), ("width", width), ("depth", depth)):
         if isinstance(val, bool) or not isinstance(val, int) or val < 1:
             raise ValueError(f"dictionary.{key}: must be an integer >= 1, got {val!r}")
     lo, hi = ctx.box()
-    return make_eigenfunction_dictionary(ctx.system, ctx.backup, Ts=ctx.Ts, ts=ctx.ts, degree=degree, width=width,
-                                         depth=depth, activation=activation, lo=lo, hi=hi, seed=ctx.seed)
+    return make_eigenfunction_dictionary(
+        ctx.system,
+        ctx.backup,
+        Ts=ctx.Ts,
+        ts=ctx.ts,
+        degree=degree,
+        width=width,
+        depth=depth,
+        activation=activation,
+        lo=lo,
+        hi=hi,
+        seed=ctx.seed,
+    )
 
 
 def gated(ctx: LiftContext, base: dict, coord: int, edges, width: float, fit_bands=None) -> Dictionary:
@@ -133,8 +168,10 @@ def gated(ctx: LiftContext, base: dict, coord: int, edges, width: float, fit_ban
     from kcbf.pipeline.plugins import build, target_of
 
     if getattr(target_of(base, "dictionary.base"), "fit", "closed_form") != "closed_form":
-        raise ValueError("dictionary.base: the blocks of a gated dictionary are fitted in closed form; name a "
-                         "closed-form dictionary (handcrafted, monomial)")
+        raise ValueError(
+            "dictionary.base: the blocks of a gated dictionary are fitted in closed form; name a "
+            "closed-form dictionary (handcrafted, monomial)"
+        )
     if fit_bands is None:
         raise ValueError("dictionary.fit_bands: needs one [lo, hi] (null: unbounded) per block")
     d = GatedDictionary(build(base, "dictionary.base", ctx), coord, edges, width)

@@ -23,10 +23,10 @@ _TRIG = {"none": 0, "cos": 1, "sin": 2}
 
 class PolyTrigDictionary(Dictionary):
     """Args:
-        exponents: (D, n) non-negative integer exponents.
-        trig: length-D list of "none" | "cos" | "sin".
-        trig_coord: length-D list of the coordinate inside the trig factor (ignored for "none").
-        names: optional feature names.
+    exponents: (D, n) non-negative integer exponents.
+    trig: length-D list of "none" | "cos" | "sin".
+    trig_coord: length-D list of the coordinate inside the trig factor (ignored for "none").
+    names: optional feature names.
     """
 
     def __init__(self, exponents, trig, trig_coord, names=None):
@@ -52,7 +52,9 @@ class PolyTrigDictionary(Dictionary):
             target = eye[j]
             hits = [i for i in range(self.D) if bool((E[i] == target).all()) and trig[i] == "none"]
             if not hits:
-                raise ValueError(f"dictionary: the state coordinate x{j} itself must be a feature (C_x exact)")
+                raise ValueError(
+                    f"dictionary: the state coordinate x{j} itself must be a feature (C_x exact)"
+                )
             idx.append(hits[0])
         self.register_buffer("_state_index", torch.tensor(idx, dtype=torch.long))
 
@@ -140,8 +142,13 @@ class PolyTrigDictionary(Dictionary):
 
     def spec(self) -> dict:
         inv = {v: k for k, v in _TRIG.items()}
-        return {"type": "polytrig", "exponents": self.E.to(torch.int64).tolist(),
-                "trig": [inv[int(k)] for k in self.kind], "trig_coord": self.tcoord.tolist(), "names": self.names}
+        return {
+            "type": "polytrig",
+            "exponents": self.E.to(torch.int64).tolist(),
+            "trig": [inv[int(k)] for k in self.kind],
+            "trig_coord": self.tcoord.tolist(),
+            "names": self.names,
+        }
 
     @classmethod
     def from_spec(cls, spec: dict) -> PolyTrigDictionary:
@@ -198,8 +205,15 @@ class _StackPlan:
         entries = []  # (D, n + 2) lists of rows: value, part1 for j = 0..n-1, part2
         for i in range(D):
             mono = [power(l, E[i, l]) for l in range(n) if E[i, l] > 0]
-            part1 = [[dpower(l, E[i, l]) if l == j else power(l, E[i, l]) for l in range(n)
-                      if E[i, l] > 0 or l == j] + [trig(i, False)] for j in range(n)]
+            part1 = [
+                [
+                    dpower(l, E[i, l]) if l == j else power(l, E[i, l])
+                    for l in range(n)
+                    if E[i, l] > 0 or l == j
+                ]
+                + [trig(i, False)]
+                for j in range(n)
+            ]
             entries.append([mono + [trig(i, False)], *part1, mono + [trig(i, True)]])
         self.idx = _padded(entries)  # (S, D, n + 2)
         self.idx_value = _padded([[e[0]] for e in entries])[:, :, 0].copy()  # (S0, D)
@@ -213,24 +227,24 @@ class _StackPlan:
         """(B, n) -> (rows, B) factor table."""
         xT = x.T
         tab = np.empty((self.rows, x.shape[0]))
-        tab[:self.X0] = self._consts
-        tab[self.X0:self.p0] = xT
+        tab[: self.X0] = self._consts
+        tab[self.X0 : self.p0] = xT
         if self.pow_coord.size:
-            np.power(xT.take(self.pow_coord, 0), self.pow_exp, out=tab[self.p0:self.d0])
-            np.multiply(tab.take(self.dpow_src, 0), self.pow_exp, out=tab[self.d0:self.c0])  # p x^(p-1)
+            np.power(xT.take(self.pow_coord, 0), self.pow_exp, out=tab[self.p0 : self.d0])
+            np.multiply(tab.take(self.dpow_src, 0), self.pow_exp, out=tab[self.d0 : self.c0])  # p x^(p-1)
         if self.trig_coord.size:
             a = xT.take(self.trig_coord, 0)
-            np.cos(a, out=tab[self.c0:self.s0])
-            np.sin(a, out=tab[self.s0:self.m0])
-            np.negative(tab[self.s0:self.m0], out=tab[self.m0:])
+            np.cos(a, out=tab[self.c0 : self.s0])
+            np.sin(a, out=tab[self.s0 : self.m0])
+            np.negative(tab[self.s0 : self.m0], out=tab[self.m0 :])
         return tab
 
     def stack(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> (D, 1 + n, B): values and Jacobian columns (see `PolyTrigDictionary.stack_np`)."""
         n = self.n
         P = _product(self.table(x).take(self.idx, 0))  # (D, n + 2, B)
-        P[:, 1:n + 1] += P[:, n + 1:] * self.onehot
-        return P[:, :n + 1]
+        P[:, 1 : n + 1] += P[:, n + 1 :] * self.onehot
+        return P[:, : n + 1]
 
     def values(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> phi (D, B)."""
@@ -251,7 +265,7 @@ def _padded(entries: list) -> np.ndarray:
     out = np.full((S, len(entries), len(entries[0])), _StackPlan.ONE, dtype=np.int64)
     for i, e in enumerate(entries):
         for c, r in enumerate(e):
-            out[:len(r), i, c] = r
+            out[: len(r), i, c] = r
     return out
 
 
@@ -280,8 +294,9 @@ def dubins_dictionary() -> PolyTrigDictionary:
     return PolyTrigDictionary(rows, trig, [3] * len(rows), names)
 
 
-def monomial_dictionary(n: int, degree: int = 3, angle_coords=(), poly_coords=None,
-                        trig_degree: int | None = None) -> PolyTrigDictionary:
+def monomial_dictionary(
+    n: int, degree: int = 3, angle_coords=(), poly_coords=None, trig_degree: int | None = None
+) -> PolyTrigDictionary:
     """Generic dictionary: [1, x, monomials of degree 2..degree in `poly_coords`, cos/sin of each angle
     coordinate, and cos/sin times monomials of degree 1..trig_degree in `poly_coords`]."""
     if n < 1:

@@ -15,8 +15,15 @@ from kcbf.safety.barriers import CircleObstacle
 from kcbf.sim.closed_loop import Rollout
 
 
-def episode_metrics(roll: Rollout, obstacles: list[CircleObstacle], goal=None, start=None, tol: float = 0.05,
-                    return_to_start: bool = False, position=(0, 1)) -> dict:
+def episode_metrics(
+    roll: Rollout,
+    obstacles: list[CircleObstacle],
+    goal=None,
+    start=None,
+    tol: float = 0.05,
+    return_to_start: bool = False,
+    position=(0, 1),
+) -> dict:
     """Flat dict of scalars for one single-agent episode, from the true states. With a `goal` (2,): whether
     and when the position came closer than `tol` to it at a control instant (``time_to_goal_s`` is NaN when
     it never did: null in metrics.json); with `return_to_start` and the `start` position, likewise for the
@@ -36,7 +43,7 @@ def episode_metrics(roll: Rollout, obstacles: list[CircleObstacle], goal=None, s
         out["goal_reached"] = reached is not None
         out["time_to_goal_s"] = float(roll.t[reached]) if reached is not None else float("nan")
         if return_to_start and start is not None:
-            back = None if reached is None else _first_within(pc[reached + 1:], start, tol)
+            back = None if reached is None else _first_within(pc[reached + 1 :], start, tol)
             back = None if back is None else reached + 1 + back
             out["returned"] = back is not None
             out["time_to_return_s"] = float(roll.t[back]) if back is not None else float("nan")
@@ -83,8 +90,9 @@ def pairwise_distances(p: np.ndarray) -> np.ndarray:
     return D
 
 
-def swarm_metrics(roll, obstacles: list[CircleObstacle], legacies=None, d_min: float = 0.16,
-                  position=(0, 1)) -> dict:
+def swarm_metrics(
+    roll, obstacles: list[CircleObstacle], legacies=None, d_min: float = 0.16, position=(0, 1)
+) -> dict:
     """Flat dict of scalars for one multi-agent episode (a `kcbf.sim.multi_agent.SwarmRollout`), from the TRUE
     states at every inner step.
 
@@ -99,8 +107,12 @@ def swarm_metrics(roll, obstacles: list[CircleObstacle], legacies=None, d_min: f
     """
     p = roll.x_fine[:, :, list(position)]  # (T_fine, N, 2)
     N = p.shape[1]
-    out: dict = {"n_agents": int(N), "n_steps": int(roll.u.shape[0]), "duration_s": float(roll.t[-1]),
-                 "stopped": getattr(roll, "stopped", "")}
+    out: dict = {
+        "n_agents": int(N),
+        "n_steps": int(roll.u.shape[0]),
+        "duration_s": float(roll.t[-1]),
+        "stopped": getattr(roll, "stopped", ""),
+    }
     collisions = 0
     if N > 1:
         D = pairwise_distances(p)
@@ -128,7 +140,9 @@ def swarm_metrics(roll, obstacles: list[CircleObstacle], legacies=None, d_min: f
         out["tasks_completed"] = int(done.sum())
         out["completion_rate"] = float(done.mean())
         out["all_completed"] = bool(done.all())
-        out["time_to_complete_s"] = float(max(lg.returned_at for lg in legacies)) if done.all() else float("nan")
+        out["time_to_complete_s"] = (
+            float(max(lg.returned_at for lg in legacies)) if done.all() else float("nan")
+        )
         goal_t = [lg.reached_goal_at for lg in legacies if lg.reached_goal_at is not None]
         out["mean_time_to_goal_s"] = float(np.mean(goal_t)) if goal_t else float("nan")
         out["detours"] = int(sum(getattr(lg, "detours", 0) for lg in legacies))
@@ -142,7 +156,9 @@ def swarm_metrics(roll, obstacles: list[CircleObstacle], legacies=None, d_min: f
     out["max_intervention"] = float(du.max()) if du.size else 0.0
     out["fallback_steps"] = int(roll.fallback.sum())
     # grouped by kind: "no certified input (slack 0.3 > 1e-06)" -> "no certified input"
-    reasons = Counter(i.reason.split(" (")[0] for step in roll.infos for i in step if i is not None and i.fallback)
+    reasons = Counter(
+        i.reason.split(" (")[0] for step in roll.infos for i in step if i is not None and i.fallback
+    )
     out["fallback_reasons"] = dict(reasons)
     ct = getattr(roll, "control_step_time", None)
     if ct is not None and np.isfinite(ct).any():

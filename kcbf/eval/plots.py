@@ -15,8 +15,15 @@ from kcbf.safety.barriers import CircleObstacle, GroundParaboloid  # noqa: E402
 from kcbf.sim.closed_loop import Rollout  # noqa: E402
 
 
-def plot_path(roll: Rollout, obstacles: list[CircleObstacle], start=None, goal=None, every: int = 5,
-              title: str = "", position=(0, 1)):
+def plot_path(
+    roll: Rollout,
+    obstacles: list[CircleObstacle],
+    start=None,
+    goal=None,
+    every: int = 5,
+    title: str = "",
+    position=(0, 1),
+):
     """Path of the true state, obstacles, and every `every`-th predicted backup trajectory with its
     error-bound tube end. Returns the matplotlib Figure."""
     fig, ax = plt.subplots(figsize=(7, 5))
@@ -34,12 +41,20 @@ def plot_path(roll: Rollout, obstacles: list[CircleObstacle], start=None, goal=N
     ax.plot(roll.x_fine[:, 0, px], roll.x_fine[:, 0, py], color="tab:blue", lw=2, label="true path")
     fb = roll.fallback[:, 0]
     if fb.any():
-        ax.scatter(roll.x[:-1][fb, 0, px], roll.x[:-1][fb, 0, py], s=12, color="tab:orange", zorder=5,
-                   label="backup applied")
+        ax.scatter(
+            roll.x[:-1][fb, 0, px],
+            roll.x[:-1][fb, 0, py],
+            s=12,
+            color="tab:orange",
+            zorder=5,
+            label="backup applied",
+        )
     if start is not None:
         ax.scatter([start[0]], [start[1]], marker="o", color="k", zorder=6, label="start")
     if goal is not None:
-        ax.scatter([goal[0]], [goal[1]], marker="*", s=150, color="gold", edgecolor="k", zorder=6, label="goal")
+        ax.scatter(
+            [goal[0]], [goal[1]], marker="*", s=150, color="gold", edgecolor="k", zorder=6, label="goal"
+        )
     ax.plot([], [], color="tab:gray", lw=0.7, label="predicted backup (Koopman)")
     ax.set_aspect("equal")
     ax.set_xlabel("X [m]")
@@ -67,8 +82,9 @@ def _swarm_axes(ax, roll, obstacles, position=(0, 1), pad: float = 0.15):
     ax.grid(alpha=0.3)
 
 
-def plot_swarm(roll, obstacles: list[CircleObstacle], d_min: float = 0.16, title: str = "", position=(0, 1),
-               ax=None):
+def plot_swarm(
+    roll, obstacles: list[CircleObstacle], d_min: float = 0.16, title: str = "", position=(0, 1), ax=None
+):
     """Paths of all robots (true states), start (circle) and goal (star) markers, obstacles, and the robots'
     footprints (radius d_min / 2) at the moment of the closest approach between two of them. Draws into `ax`
     when given. Returns the Figure."""
@@ -86,11 +102,27 @@ def plot_swarm(roll, obstacles: list[CircleObstacle], d_min: float = 0.16, title
         if fb.any():
             ax.scatter(roll.x[:-1][fb, i, px], roll.x[:-1][fb, i, py], s=8, color="k", zorder=5)
     if roll.starts is not None:
-        ax.scatter(roll.starts[:, px], roll.starts[:, py], marker="o", s=50, c=colors, edgecolor="k", zorder=6,
-                   label="start / return")
+        ax.scatter(
+            roll.starts[:, px],
+            roll.starts[:, py],
+            marker="o",
+            s=50,
+            c=colors,
+            edgecolor="k",
+            zorder=6,
+            label="start / return",
+        )
     if roll.goals is not None:
-        ax.scatter(roll.goals[:, 0], roll.goals[:, 1], marker="*", s=160, c=colors, edgecolor="k", zorder=6,
-                   label="goal")
+        ax.scatter(
+            roll.goals[:, 0],
+            roll.goals[:, 1],
+            marker="*",
+            s=160,
+            c=colors,
+            edgecolor="k",
+            zorder=6,
+            label="goal",
+        )
     if N > 1:
         p = roll.x[:, :, [px, py]]
         D = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)
@@ -98,7 +130,14 @@ def plot_swarm(roll, obstacles: list[CircleObstacle], d_min: float = 0.16, title
         k = int(np.argmin(D.min(axis=(1, 2))))
         for i in range(N):
             ax.add_patch(plt.Circle(tuple(p[k, i]), d_min / 2, color=colors[i], fill=False, lw=0.8, ls="--"))
-        ax.plot([], [], color="k", lw=0.8, ls="--", label=f"footprints at closest approach (t = {roll.t[k]:.1f} s)")
+        ax.plot(
+            [],
+            [],
+            color="k",
+            lw=0.8,
+            ls="--",
+            label=f"footprints at closest approach (t = {roll.t[k]:.1f} s)",
+        )
     if roll.fallback.any():
         ax.scatter([], [], s=8, color="k", label="backup applied")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2, fontsize=7, frameon=False)
@@ -107,8 +146,18 @@ def plot_swarm(roll, obstacles: list[CircleObstacle], d_min: float = 0.16, title
     return fig
 
 
-def animate_swarm(roll, obstacles: list[CircleObstacle], path, d_min: float = 0.16, every: int = 3, fps: int = 10,
-                  trail: int = 60, title: str = "", position=(0, 1), dpi: int = 70) -> None:
+def animate_swarm(
+    roll,
+    obstacles: list[CircleObstacle],
+    path,
+    d_min: float = 0.16,
+    every: int = 3,
+    fps: int = 10,
+    trail: int = 60,
+    title: str = "",
+    position=(0, 1),
+    dpi: int = 70,
+) -> None:
     """GIF of the episode: robots as discs of radius d_min / 2, their recent trails, and the Koopman-predicted
     backup trajectories each robot's filter used at that step (orange where it applied the backup; needs
     `roll.predictions`). The static background is drawn once and the moving artists blitted onto it; the
@@ -124,12 +173,18 @@ def animate_swarm(roll, obstacles: list[CircleObstacle], path, d_min: float = 0.
         ax.scatter(roll.goals[:, 0], roll.goals[:, 1], marker="*", s=80, c=colors, edgecolor="k", zorder=3)
     ax.set_title(" ", fontsize=9)
     fig.tight_layout()
-    discs = [ax.add_patch(plt.Circle((0, 0), d_min / 2, color=colors[i], alpha=0.6, zorder=4, animated=True))
-             for i in range(N)]
+    discs = [
+        ax.add_patch(plt.Circle((0, 0), d_min / 2, color=colors[i], alpha=0.6, zorder=4, animated=True))
+        for i in range(N)
+    ]
     trails = [ax.plot([], [], color=colors[i], lw=1.0, animated=True)[0] for i in range(N)]
-    preds = [ax.plot([], [], color="k", lw=1.3, marker="o", markevery=[-1], ms=2.5, animated=True)[0]
-             for _ in range(N)]
-    label = ax.text(0.5, 1.01, "", transform=ax.transAxes, ha="center", va="bottom", fontsize=9, animated=True)
+    preds = [
+        ax.plot([], [], color="k", lw=1.3, marker="o", markevery=[-1], ms=2.5, animated=True)[0]
+        for _ in range(N)
+    ]
+    label = ax.text(
+        0.5, 1.01, "", transform=ax.transAxes, ha="center", va="bottom", fontsize=9, animated=True
+    )
     has_pred = roll.predictions is not None and roll.predictions.shape[0] == roll.u.shape[0]
     canvas = fig.canvas
     canvas.draw()
@@ -140,7 +195,7 @@ def animate_swarm(roll, obstacles: list[CircleObstacle], path, d_min: float = 0.
         for i in range(N):
             discs[i].center = (roll.x[k, i, px], roll.x[k, i, py])
             lo = max(0, k - trail)
-            trails[i].set_data(roll.x[lo:k + 1, i, px], roll.x[lo:k + 1, i, py])
+            trails[i].set_data(roll.x[lo : k + 1, i, px], roll.x[lo : k + 1, i, py])
             if has_pred and k < roll.predictions.shape[0]:
                 tr = roll.predictions[k, i]
                 preds[i].set_data(tr[:, px], tr[:, py])
@@ -151,8 +206,18 @@ def animate_swarm(roll, obstacles: list[CircleObstacle], path, d_min: float = 0.
         rgb = np.asarray(canvas.buffer_rgba())[..., :3]
         images.append(Image.fromarray(rgb.copy()).quantize(colors=64, method=Image.Quantize.MEDIANCUT))
     plt.close(fig)
-    atomic_write(path, lambda fh: images[0].save(fh, format="GIF", save_all=True, append_images=images[1:],
-                                                 duration=int(1000 / fps), loop=0, optimize=False))
+    atomic_write(
+        path,
+        lambda fh: images[0].save(
+            fh,
+            format="GIF",
+            save_all=True,
+            append_images=images[1:],
+            duration=int(1000 / fps),
+            loop=0,
+            optimize=False,
+        ),
+    )
 
 
 def plot_min_distance_histogram(min_dist: np.ndarray, d_min: float, title: str = ""):
@@ -175,8 +240,11 @@ def plot_landing(rolls: dict, ground: GroundParaboloid | Mapping | None, land_al
     from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3-D projection)
 
     ground = GroundParaboloid.from_config(ground)
-    names = {1: "(1) collision CBF only", 2: "(2) + ground CBF, nominal model",
-             3: "(3) + ground CBF, Koopman with ground effect"}
+    names = {
+        1: "(1) collision CBF only",
+        2: "(2) + ground CBF, nominal model",
+        3: "(3) + ground CBF, Koopman with ground effect",
+    }
     cols = sorted(rolls)
     fig = plt.figure(figsize=(4.6 * len(cols), 10))
     colors = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple"]
@@ -206,8 +274,14 @@ def plot_landing(rolls: dict, ground: GroundParaboloid | Mapping | None, land_al
             axz.legend(fontsize=8)
         if ground is not None:  # its zero set z = z0 + curvature r^2
             rr, th = np.meshgrid(np.linspace(0, 0.3, 8), np.linspace(0, 2 * np.pi, 24))
-            ax3.plot_surface(rr * np.cos(th), rr * np.sin(th), ground.z0 + ground.curvature * rr**2,
-                             alpha=0.15, color="gray", lw=0)
+            ax3.plot_surface(
+                rr * np.cos(th),
+                rr * np.sin(th),
+                ground.z0 + ground.curvature * rr**2,
+                alpha=0.15,
+                color="gray",
+                lw=0,
+            )
         ax3.set_xlabel("x")
         ax3.set_ylabel("y")
         ax3.set_zlabel("z")

@@ -23,15 +23,30 @@ class GoToGoalAndReturn:
     safety filter still decides what is applied. `detours` counts them.
     """
 
-    def __init__(self, goal, system, start, return_to_start: bool = True, k_v: float = 2.0, k_theta: float = 3.0,
-                 k_d: float = 1.0, tol: float = 0.05, detour_after: float | None = None, detour_time: float = 3.0,
-                 detour_angle: float = math.pi / 2, progress_tol: float = 0.02, blocked_speed: float = 0.02):
+    def __init__(
+        self,
+        goal,
+        system,
+        start,
+        return_to_start: bool = True,
+        k_v: float = 2.0,
+        k_theta: float = 3.0,
+        k_d: float = 1.0,
+        tol: float = 0.05,
+        detour_after: float | None = None,
+        detour_time: float = 3.0,
+        detour_angle: float = math.pi / 2,
+        progress_tol: float = 0.02,
+        blocked_speed: float = 0.02,
+    ):
         from kcbf.systems.dubins import DubinsCar
 
         if not isinstance(system, DubinsCar):
-            raise ValueError(f"scenario.legacy: {type(self).__name__} drives a Dubins car (x = [X, Y, v, theta]); "
-                             f"the system is {system.name} ({type(system).__module__}.{type(system).__name__}): "
-                             f"set scenario.legacy._target_ to a controller for it")
+            raise ValueError(
+                f"scenario.legacy: {type(self).__name__} drives a Dubins car (x = [X, Y, v, theta]); "
+                f"the system is {system.name} ({type(system).__module__}.{type(system).__name__}): "
+                f"set scenario.legacy._target_ to a controller for it"
+            )
         self.start = np.asarray(start, dtype=np.float64)[:2]
         self.goal = np.asarray(goal, dtype=np.float64)[:2]
         if self.start.shape != (2,) or self.goal.shape != (2,):
@@ -43,7 +58,9 @@ class GoToGoalAndReturn:
         self.reached_goal_at: float | None = None
         self.returned_at: float | None = None
         if detour_after is not None and not (detour_after > 0 and detour_time > 0):
-            raise ValueError("scenario.legacy: detour_after and detour_time must be > 0 (or detour_after null)")
+            raise ValueError(
+                "scenario.legacy: detour_after and detour_time must be > 0 (or detour_after null)"
+            )
         self.detour_after, self.detour_time, self.detour_angle = detour_after, detour_time, detour_angle
         self.progress_tol, self.blocked_speed = progress_tol, blocked_speed
         self.detours = 0
@@ -84,7 +101,11 @@ class GoToGoalAndReturn:
             self._phase_seen, self._best = self.phase, math.inf
         if dist < self._best - self.progress_tol:
             self._best, self._last_progress = dist, t
-        if t >= self._detour_until and t - self._last_progress >= self.detour_after and speed < self.blocked_speed:
+        if (
+            t >= self._detour_until
+            and t - self._last_progress >= self.detour_after
+            and speed < self.blocked_speed
+        ):
             self._detour_until = t + self.detour_time
             self._last_progress = self._detour_until  # measure progress again after the detour
             self._best = math.inf

@@ -36,7 +36,8 @@ def _vec3(key: str, val) -> torch.Tensor:
 class LandingPD:
     """Legacy landing controller for one or many quadrotors.
 
-    `policy(x)` is the batched torch law (B, 16) -> (B, 4); `legacy(t, x)` the numpy one (the legacy protocol of
+    `policy(x)` is the batched torch law (B, 16) -> (B, 4); `legacy(t, x)` the numpy one (the legacy protocol
+    of
     `kcbf.legacy`): x (16,) -> (4,) or (N, 16) -> (N, 4).
 
     Args:
@@ -62,8 +63,10 @@ class LandingPD:
         k_yaw_rate: float = 2.0,
     ):
         if not isinstance(system, Quadrotor):
-            raise ValueError(f"scenario.legacy: LandingPD flies a kcbf Quadrotor; the system is {system.name}: set "
-                             f"scenario.legacy._target_ to a controller for it")
+            raise ValueError(
+                f"scenario.legacy: LandingPD flies a kcbf Quadrotor; the system is {system.name}: set "
+                f"scenario.legacy._target_ to a controller for it"
+            )
         self.system = system
         tp = np.asarray(target_position, dtype=object)
         if tp.ndim == 2:  # one target per agent (e.g. the two-quadrotor swap)
@@ -101,7 +104,9 @@ class LandingPD:
         """(B, 16) -> (B, 4) voltages inside [voltage_min, voltage_max]."""
         tp = self.target_position.to(x)
         if tp.ndim == 2 and tp.shape[0] != x.shape[0]:
-            raise ValueError(f"scenario.legacy.target_position: {tp.shape[0]} per-agent targets for {x.shape[0]} agents")
+            raise ValueError(
+                f"scenario.legacy.target_position: {tp.shape[0]} per-agent targets for {x.shape[0]} agents"
+            )
         e_p = yaw_frame(x, tp - x[:, 0:3])
         e_v = yaw_frame(x, self.target_velocity.to(x) - x[:, 6:9])
         e = self._kp.to(x) * e_p + self._kv.to(x) * e_v
@@ -110,7 +115,8 @@ class LandingPD:
         )
 
     def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Closed-loop interface: time t (unused) and the state(s) x (16,) or (N, 16) -> input (4,) or (N, 4)."""
+        """Closed-loop interface: time t (unused) and the state(s) x (16,) or (N, 16) -> input (4,) or
+        (N, 4)."""
         x = np.asarray(x, dtype=np.float64)
         if x.shape[-1:] != (16,) or x.ndim > 2:
             raise ValueError(f"x: expected a quadrotor state (16,) or states (N, 16), got shape {x.shape}")

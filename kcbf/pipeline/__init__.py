@@ -20,6 +20,21 @@ from kcbf.pipeline.scenarios import make_scenario
 from kcbf.pipeline.training import train
 from kcbf.pipeline.world import load_checked_controller, make_world
 
-__all__ = ["build_dictionary", "check_config", "episode", "evaluate", "fit_controller", "fit_model", "format_table",
-           "get_data", "load_checked_controller", "make_scenario", "make_world", "monte_carlo", "run", "train",
-           "user_path", "validate_controller"]
+__all__ = [
+    "build_dictionary",
+    "check_config",
+    "episode",
+    "evaluate",
+    "fit_controller",
+    "fit_model",
+    "format_table",
+    "get_data",
+    "load_checked_controller",
+    "make_scenario",
+    "make_world",
+    "monte_carlo",
+    "run",
+    "train",
+    "user_path",
+    "validate_controller",
+]

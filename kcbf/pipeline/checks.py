@@ -28,16 +28,25 @@ def check_config(cfg: DictConfig) -> None:
     require(Ts is None or Ts > 0, "data.Ts", f"must be > 0, got {Ts}")
     if cfg.data.path is None:
         require(number(cfg, "data.n_trajectories", integer=True) >= 2, "data.n_trajectories", "must be >= 2")
-        require(number(cfg, "data.n_samples", integer=True) >= horizon + 1, "data.n_samples",
-                f"must be >= horizon + 1 = {horizon + 1} so every anchor has a recorded K-step future")
+        require(
+            number(cfg, "data.n_samples", integer=True) >= horizon + 1,
+            "data.n_samples",
+            f"must be >= horizon + 1 = {horizon + 1} so every anchor has a recorded K-step future",
+        )
     mr = number(cfg, "edmd.max_spectral_radius", allow_none=True)
     require(mr is None or mr > 0, "edmd.max_spectral_radius", f"must be > 0 or null, got {mr}")
     sc = cfg.edmd.get("spectral_cap")
-    require(sc is None or (isinstance(sc, (int, float)) and not isinstance(sc, bool) and 0 < float(sc) <= 1.5),
-            "edmd.spectral_cap", f"must be a number in (0, 1.5] or null, got {sc!r}")
+    require(
+        sc is None or (isinstance(sc, (int, float)) and not isinstance(sc, bool) and 0 < float(sc) <= 1.5),
+        "edmd.spectral_cap",
+        f"must be a number in (0, 1.5] or null, got {sc!r}",
+    )
     th = cfg.get("threads")
-    require(th is None or (isinstance(th, int) and th >= 1), "threads",
-            f"must be an integer >= 1 or null, got {th!r}")
+    require(
+        th is None or (isinstance(th, int) and th >= 1),
+        "threads",
+        f"must be an integer >= 1 or null, got {th!r}",
+    )
     frame = cfg.get("predict_frame", "world")
     require(isinstance(frame, str), "predict_frame", f"must be a frame name, got {frame!r}")
     resolve_device(str(cfg.get("device", "cpu")))
@@ -55,22 +64,37 @@ def check_trainer_config(cfg: DictConfig) -> None:
     integer("patience", 1)
     integer("batch_size", 0)
     integer("stability.log2_power", 0)
-    for key, least in (("lr", None), ("weight_decay", 0), ("ridge", 0), ("min_delta", 0), ("eigen_weight", 0),
-                       ("stability.weight", 0), ("stability.target", None), ("lipschitz.weight", 0),
-                       ("lipschitz.target", 0)):
+    for key, least in (
+        ("lr", None),
+        ("weight_decay", 0),
+        ("ridge", 0),
+        ("min_delta", 0),
+        ("eigen_weight", 0),
+        ("stability.weight", 0),
+        ("stability.target", None),
+        ("lipschitz.weight", 0),
+        ("lipschitz.target", 0),
+    ):
         val = number(cfg, f"trainer.{key}")
         if least is None:
             require(val > 0, f"trainer.{key}", f"must be > 0, got {val}")
         else:
             require(val >= least, f"trainer.{key}", f"must be >= {least}, got {val}")
-    require(0 < number(cfg, "trainer.val_fraction") < 1, "trainer.val_fraction",
-            f"must be in (0, 1), got {t.val_fraction}")
-    require(str(t.stability.kind) in ("radius", "norm"), "trainer.stability.kind",
-            f"unknown {t.stability.kind!r}; known: radius, norm")
+    require(
+        0 < number(cfg, "trainer.val_fraction") < 1,
+        "trainer.val_fraction",
+        f"must be in (0, 1), got {t.val_fraction}",
+    )
+    require(
+        str(t.stability.kind) in ("radius", "norm"),
+        "trainer.stability.kind",
+        f"unknown {t.stability.kind!r}; known: radius, norm",
+    )
 
 
-def check_split(cfg: DictConfig, n_trajectories: int, learned: bool,
-                source: str = "data.n_trajectories") -> None:
+def check_split(
+    cfg: DictConfig, n_trajectories: int, learned: bool, source: str = "data.n_trajectories"
+) -> None:
     """The training / validation split of `data.val_fraction` (and, for a learned dictionary, the trainer's
     own early-stopping split of the training part) must leave trajectories on each side.
 
@@ -83,11 +107,17 @@ def check_split(cfg: DictConfig, n_trajectories: int, learned: bool,
     vf, key = float(cfg.data.val_fraction), "data.n_trajectories / data.val_fraction"
     n_train = TrajectoryDataset.split_size(n_trajectories, 1 - vf) if vf > 0 else n_trajectories
     n_val = n_trajectories - n_train
-    require(n_train >= 1 and (n_val >= 1 or vf == 0), key,
-            f"{n_trajectories} trajectories ({source}) split with data.val_fraction={vf:g} leave {n_train} "
-            f"for training and {n_val} for validation; need >= 1 on each side (record more trajectories or "
-            f"change data.val_fraction)")
+    require(
+        n_train >= 1 and (n_val >= 1 or vf == 0),
+        key,
+        f"{n_trajectories} trajectories ({source}) split with data.val_fraction={vf:g} leave {n_train} "
+        f"for training and {n_val} for validation; need >= 1 on each side (record more trajectories or "
+        f"change data.val_fraction)",
+    )
     if learned:
-        require(n_train >= 2, key,
-                f"{n_trajectories} trajectories ({source}) leave {n_train} for training; a learned "
-                f"dictionary needs >= 2 to hold some out for early stopping (trainer.val_fraction)")
+        require(
+            n_train >= 2,
+            key,
+            f"{n_trajectories} trajectories ({source}) leave {n_train} for training; a learned "
+            f"dictionary needs >= 2 to hold some out for early stopping (trainer.val_fraction)",
+        )

@@ -22,8 +22,9 @@ def user_path(path) -> str:
         return str(path)
 
 
-def prepare_run(cfg: DictConfig, run_dir: str | Path, inputs: dict | None = None,
-                keep: tuple[str, ...] = ()) -> Path:
+def prepare_run(
+    cfg: DictConfig, run_dir: str | Path, inputs: dict | None = None, keep: tuple[str, ...] = ()
+) -> Path:
     """`kcbf.rundir.prepare_run_dir` with the config's `overwrite`: refuse a run folder holding outputs of an
     earlier run, or (overwrite=true) delete them. `inputs`: {key: path} the run reads (never deleted)."""
     return prepare_run_dir(run_dir, flag(cfg, "overwrite"), inputs or {}, keep)
@@ -36,8 +37,11 @@ def data_inputs(cfg: DictConfig) -> dict:
 
 def scalars(metrics: dict) -> dict:
     """The finite int / float entries of a metrics dict (what TensorBoard's scalars take)."""
-    return {k: v for k, v in metrics.items()
-            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
+    return {
+        k: v
+        for k, v in metrics.items()
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    }
 
 
 def config_text(cfg: DictConfig) -> str:

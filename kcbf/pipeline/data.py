@@ -25,29 +25,57 @@ def check_data_config(cfg: DictConfig, system) -> None:
         return
     written_for = d.get("for_system")
     if written_for is not None and written_for != system.name:
-        raise ValueError(f"data.omega_lo / data.omega_hi: this data box is written for system {written_for!r}, "
-                         f"not {system.name!r}; give the box of starts of yours, data.omega_lo=[...] "
-                         f"data.omega_hi=[...] ({system.n} values each: {', '.join(system.state_names)})")
+        raise ValueError(
+            f"data.omega_lo / data.omega_hi: this data box is written for system {written_for!r}, "
+            f"not {system.name!r}; give the box of starts of yours, data.omega_lo=[...] "
+            f"data.omega_hi=[...] ({system.n} values each: {', '.join(system.state_names)})"
+        )
     lo, hi = vector(cfg, "data.omega_lo", system.n), vector(cfg, "data.omega_hi", system.n)
-    require(all(a <= b for a, b in zip(lo, hi, strict=True)), "data.omega_lo",
-            f"must be <= data.omega_hi entry by entry, got {lo} and {hi}")
+    require(
+        all(a <= b for a, b in zip(lo, hi, strict=True)),
+        "data.omega_lo",
+        f"must be <= data.omega_hi entry by entry, got {lo} and {hi}",
+    )
 
 
-def get_data(cfg: DictConfig, system, backup, seed: int | None = None,
-             n_trajectories: int | None = None) -> TrajectoryDataset:
+def get_data(
+    cfg: DictConfig, system, backup, seed: int | None = None, n_trajectories: int | None = None
+) -> TrajectoryDataset:
     """Simulate backup trajectories, or load recorded ones when `data.path` is set. `seed` and
     `n_trajectories` override cfg.seed and data.n_trajectories (e.g. for a calibration set)."""
     d = cfg.data
     if d.path is not None:
         ds = load_dataset(user_path(d.path), Ts=d.get("Ts"))
         if ds.n != system.n:
-            raise ValueError(f"data.path: trajectories have {ds.n} states, system {system.name} has {system.n}")
+            raise ValueError(
+                f"data.path: trajectories have {ds.n} states, system {system.name} has {system.n}"
+            )
         return ds
     n = int(d.n_trajectories) if n_trajectories is None else int(n_trajectories)
     seed = int(cfg.seed) if seed is None else int(seed)
     progress = bool(cfg.get("progress", True))
     if d.get("collector") is not None:
-        return build(d.collector, "data.collector", system, backup, n, int(d.n_samples), float(d.Ts),
-                     float(d.ts), seed=seed, progress=progress)
-    return collect_backup_data(system, backup, list(d.omega_lo), list(d.omega_hi), n, int(d.n_samples),
-                               float(d.Ts), float(d.ts), seed=seed, progress=progress)
+        return build(
+            d.collector,
+            "data.collector",
+            system,
+            backup,
+            n,
+            int(d.n_samples),
+            float(d.Ts),
+            float(d.ts),
+            seed=seed,
+            progress=progress,
+        )
+    return collect_backup_data(
+        system,
+        backup,
+        list(d.omega_lo),
+        list(d.omega_hi),
+        n,
+        int(d.n_samples),
+        float(d.Ts),
+        float(d.ts),
+        seed=seed,
+        progress=progress,
+    )

@@ -53,8 +53,15 @@ def controller_for(cfg: DictConfig, run_dir: Path) -> tuple[Controller, str]:
     return load_checked_controller(cfg, ckpt), ckpt
 
 
-def episode(cfg: DictConfig, ctrl: Controller, filtered: bool = True, variant=None,
-            rng: np.random.Generator | None = None, noise: dict | None = None, record: bool = True):
+def episode(
+    cfg: DictConfig,
+    ctrl: Controller,
+    filtered: bool = True,
+    variant=None,
+    rng: np.random.Generator | None = None,
+    noise: dict | None = None,
+    record: bool = True,
+):
     """One episode of the configured scenario with `ctrl` (no files written): the filter of `cfg.filter`, or
     the legacy controller alone (`filtered=False`); `variant` defaults to the scenario's first. Returns the
     `Episode` (flat metrics, rollout arrays, the simulator's rollout)."""
@@ -64,8 +71,16 @@ def episode(cfg: DictConfig, ctrl: Controller, filtered: bool = True, variant=No
     variant = scenario.variants()[0] if variant is None else variant
     filt = scenario.build_filter(ctrl, world, cfg.filter, variant) if filtered else None
     rng = np.random.default_rng(int(cfg.seed)) if rng is None else rng
-    return scenario.run(ctrl, world, filt, variant, rng=rng, noise=noise, record=record,
-                        progress=bool(cfg.get("progress", False)))
+    return scenario.run(
+        ctrl,
+        world,
+        filt,
+        variant,
+        rng=rng,
+        noise=noise,
+        record=record,
+        progress=bool(cfg.get("progress", False)),
+    )
 
 
 def evaluate(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
@@ -78,15 +93,19 @@ def evaluate(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
     episodes = {}
     for v in scenario.variants():
         filt = scenario.build_filter(ctrl, world, cfg.filter, v)
-        episodes[v] = scenario.run(ctrl, world, filt, v, rng=np.random.default_rng(int(cfg.seed)),
-                                   progress=progress)
+        episodes[v] = scenario.run(
+            ctrl, world, filt, v, rng=np.random.default_rng(int(cfg.seed)), progress=progress
+        )
         if v is not None:
             log.info("%s variant %s: %s", scenario.name, v, _brief(episodes[v].metrics))
     if len(episodes) == 1:
         metrics = {"scenario": scenario.name, "checkpoint": ckpt, **next(iter(episodes.values())).metrics}
     else:
-        metrics = {"scenario": scenario.name, "checkpoint": ckpt,
-                   "variants": {str(v): ep.metrics for v, ep in episodes.items()}}
+        metrics = {
+            "scenario": scenario.name,
+            "checkpoint": ckpt,
+            "variants": {str(v): ep.metrics for v, ep in episodes.items()},
+        }
     write_json(run_dir / "metrics.json", metrics)
     scenario.write(run_dir, episodes, writer)
     if writer is not None:
@@ -104,8 +123,16 @@ def objective(cfg: DictConfig, metrics: dict) -> float:
 
 
 def _brief(m: dict) -> str:
-    keys = ("collisions", "all_landed", "goal_reached", "max_impact_speed_m_s", "min_pairwise_distance_m",
-            "min_obstacle_distance_m", "min_ground_barrier", "fallback_steps")
+    keys = (
+        "collisions",
+        "all_landed",
+        "goal_reached",
+        "max_impact_speed_m_s",
+        "min_pairwise_distance_m",
+        "min_obstacle_distance_m",
+        "min_ground_barrier",
+        "fallback_steps",
+    )
     return ", ".join(f"{k} {m[k]:.4g}" if isinstance(m[k], float) else f"{k} {m[k]}" for k in keys if k in m)
 
 
@@ -129,22 +156,42 @@ def monte_carlo(cfg: DictConfig, run_dir: str | Path = ".", episodes: int | None
     t0 = time.perf_counter()
     for e in tqdm(range(E), desc="monte carlo", disable=not bool(cfg.get("progress", True)), unit="episode"):
         filt = scenario.build_filter(ctrl, world, cfg.filter, variant)
-        ep = scenario.run(ctrl, world, filt, variant, rng=np.random.default_rng([int(cfg.seed), e]), noise=noise,
-                          record=False)
+        ep = scenario.run(
+            ctrl,
+            world,
+            filt,
+            variant,
+            rng=np.random.default_rng([int(cfg.seed), e]),
+            noise=noise,
+            record=False,
+        )
         m = {"episode": e, "seed": [int(cfg.seed), e], **ep.metrics}
         rows.append(m)
         if worst is None or scenario.mc_key(m) < scenario.mc_key(worst[1].metrics):
             worst = (e, ep)
         if writer is not None:
-            for k in ("min_pairwise_distance_m", "min_obstacle_distance_m", "collisions", "completion_rate",
-                      "control_step_ms_median", "fallback_steps"):
+            for k in (
+                "min_pairwise_distance_m",
+                "min_obstacle_distance_m",
+                "collisions",
+                "completion_rate",
+                "control_step_ms_median",
+                "fallback_steps",
+            ):
                 val = m.get(k)
                 if isinstance(val, (int, float)) and np.isfinite(float(val)):
                     writer.add_scalar(f"mc/{k}", float(val), e)
     write_jsonl(run_dir / "episodes.jsonl", rows)  # all episodes or none: no half-written file
-    summary = {"scenario": scenario.name, "checkpoint": ckpt, "episodes": E, "start_noise": noise,
-               "seed": int(cfg.seed), "alpha": rows[0].get("alpha"), **scenario.summarize(rows),
-               "wall_time_s": time.perf_counter() - t0}
+    summary = {
+        "scenario": scenario.name,
+        "checkpoint": ckpt,
+        "episodes": E,
+        "start_noise": noise,
+        "seed": int(cfg.seed),
+        "alpha": rows[0].get("alpha"),
+        **scenario.summarize(rows),
+        "wall_time_s": time.perf_counter() - t0,
+    }
     write_json(run_dir / "summary.json", summary)
     write_text(run_dir / "summary.md", scenario.summary_table(summary) + "\n")
     scenario.write_monte_carlo(run_dir, rows, worst)

@@ -36,23 +36,40 @@ def dictionary_label(cfg: DictConfig) -> str:
     return str(cfg.dictionary._target_).rsplit(".", 1)[-1]
 
 
-def build_dictionary(cfg: DictConfig, system, backup=None, data: TrajectoryDataset | None = None) -> Dictionary:
+def build_dictionary(
+    cfg: DictConfig, system, backup=None, data: TrajectoryDataset | None = None
+) -> Dictionary:
     """The configured dictionary for `system` (`kcbf.dictionaries.factories`); learned ones are normalised on
     the box of `data` when given (without data: a dry build that checks the options)."""
     Ts = data.Ts if data is not None else cfg.data.get("Ts")
-    ctx = LiftContext(system=system, backup=backup, data=data, symmetry=system.symmetry(str(cfg.bound.symmetry)),
-                      Ts=None if Ts is None else float(Ts), ts=float(cfg.data.ts), seed=int(cfg.seed))
+    ctx = LiftContext(
+        system=system,
+        backup=backup,
+        data=data,
+        symmetry=system.symmetry(str(cfg.bound.symmetry)),
+        Ts=None if Ts is None else float(Ts),
+        ts=float(cfg.data.ts),
+        seed=int(cfg.seed),
+    )
     d = build(cfg.dictionary, "dictionary", ctx)
     if not isinstance(d, Dictionary):
-        raise ValueError(f"dictionary: {cfg.dictionary._target_} built a {type(d).__name__}, not a "
-                         f"kcbf.dictionaries.base.Dictionary")
+        raise ValueError(
+            f"dictionary: {cfg.dictionary._target_} built a {type(d).__name__}, not a "
+            f"kcbf.dictionaries.base.Dictionary"
+        )
     if d.n != system.n:
         raise ValueError(f"dictionary: lifts {d.n} states, system {system.name} has {system.n}")
     return d
 
 
-def fit_model(cfg: DictConfig, system, data: TrajectoryDataset, backup=None, writer=None,
-              run_dir: str | Path | None = None) -> KoopmanModel:
+def fit_model(
+    cfg: DictConfig,
+    system,
+    data: TrajectoryDataset,
+    backup=None,
+    writer=None,
+    run_dir: str | Path | None = None,
+) -> KoopmanModel:
     """EDMD on the configured dictionary: closed form; one closed-form block per band for a gated one; for a
     learned one the trainer first, then A refit in closed form on all of `data`. `model.info` holds the
     training record and rho(A), rho(A'), ||A||, ||C_x A^k||; `edmd.max_spectral_radius` refuses an unstable
@@ -80,11 +97,18 @@ def fit_model(cfg: DictConfig, system, data: TrajectoryDataset, backup=None, wri
         A, moved = cap_spectrum(A, float(cap))
         for r, row in fixed.items():
             A[r] = row
-        capped = {"spectral_cap": float(cap), "eigenvalues_capped": moved,
-                  "spectral_radius_least_squares": rho_fit}
+        capped = {
+            "spectral_cap": float(cap),
+            "eigenvalues_capped": moved,
+            "spectral_radius_least_squares": rho_fit,
+        }
         if moved:
-            log.warning("edmd.spectral_cap: least squares gave rho(A) = %.4g; %d eigenvalues shrunk to "
-                        "|lambda| = %g", rho_fit, moved, float(cap))
+            log.warning(
+                "edmd.spectral_cap: least squares gave rho(A) = %.4g; %d eigenvalues shrunk to |lambda| = %g",
+                rho_fit,
+                moved,
+                float(cap),
+            )
     model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
     model.info = {**_check_stability(cfg, model), **capped}
     return model
@@ -93,9 +117,18 @@ def fit_model(cfg: DictConfig, system, data: TrajectoryDataset, backup=None, wri
 def _fit_gated(cfg: DictConfig, dictionary, X: np.ndarray, Xp: np.ndarray) -> KoopmanModel:
     """One closed-form EDMD block per band (`dictionary.fit_bands`, kcbf/koopman/edmd.py `fit_gated`)."""
     if cfg.edmd.get("spectral_cap") is not None:
-        raise ValueError("edmd.spectral_cap is not supported with a gated dictionary (it would mix the blocks)")
-    A = fit_gated(dictionary, X, Xp, dictionary.fit_bands, ridge=float(cfg.edmd.ridge),
-                  increment=bool(cfg.edmd.increment), fix_constant=bool(cfg.edmd.fix_constant))
+        raise ValueError(
+            "edmd.spectral_cap is not supported with a gated dictionary (it would mix the blocks)"
+        )
+    A = fit_gated(
+        dictionary,
+        X,
+        Xp,
+        dictionary.fit_bands,
+        ridge=float(cfg.edmd.ridge),
+        increment=bool(cfg.edmd.increment),
+        fix_constant=bool(cfg.edmd.fix_constant),
+    )
     model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
     model.info = {**_check_stability(cfg, model), "blocks": dictionary.P}
     return model
@@ -110,22 +143,29 @@ def _fit_learned(cfg: DictConfig, system, data: TrajectoryDataset, backup, write
     k = min(M - 1, max(1, round((1 - float(t.val_fraction)) * M)))
     fit_part, stop_part = data.split(k / M, seed=int(cfg.seed))
     t0 = time.perf_counter()
-    dictionary, _, hist = train_dictionary(dictionary, fit_part, stop_part, cfg, writer=writer,
-                                           run_dir=run_dir, resume=bool(t.resume))
+    dictionary, _, hist = train_dictionary(
+        dictionary, fit_part, stop_part, cfg, writer=writer, run_dir=run_dir, resume=bool(t.resume)
+    )
     # refit A on all training trajectories, closed form, with the head's per-pair ridge
     X, Xp = data.pairs()
     with torch.no_grad():
         Z = dictionary(torch.from_numpy(X)).numpy()
         Zp = dictionary(torch.from_numpy(Xp)).numpy()
     fixed = fixed_rows_of(dictionary, data.Ts, bool(cfg.edmd.fix_constant))
-    A = fit_edmd(Z, Zp, ridge=float(t.ridge) * Z.shape[0], increment=bool(cfg.edmd.increment),
-                 fixed_rows=fixed)
+    A = fit_edmd(
+        Z, Zp, ridge=float(t.ridge) * Z.shape[0], increment=bool(cfg.edmd.increment), fixed_rows=fixed
+    )
     model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
-    info = {"train_time_s": time.perf_counter() - t0, "epochs_run": len(hist["epoch"]),
-            "best_epoch": int(hist["best_epoch"][0]), "best_val_err": float(hist["best_val"][0])}
+    info = {
+        "train_time_s": time.perf_counter() - t0,
+        "epochs_run": len(hist["epoch"]),
+        "best_epoch": int(hist["best_epoch"][0]),
+        "best_val_err": float(hist["best_val"][0]),
+    }
     if hasattr(dictionary, "continuous_eigenvalues"):
-        info["eigenvalues_continuous"] = [[float(v.real), float(v.imag)]
-                                          for v in dictionary.continuous_eigenvalues()]
+        info["eigenvalues_continuous"] = [
+            [float(v.real), float(v.imag)] for v in dictionary.continuous_eigenvalues()
+        ]
     model.info = {**info, **_check_stability(cfg, model)}
     return model
 
@@ -137,8 +177,9 @@ def _check_stability(cfg: DictConfig, model: KoopmanModel) -> dict:
         raise ValueError(
             f"edmd.max_spectral_radius: the fitted A has rho(A') = {summ['spectral_radius_dynamic']:.6g} > "
             f"{float(mr):g} (A' = A without the constant's eigenvalue 1); refusing to export an unstable "
-            f"model. Raise trainer.stability.weight or lower trainer.stability.target (learned dictionaries), "
-            f"raise edmd.ridge, or set edmd.spectral_cap")
+            "model. Raise trainer.stability.weight or lower trainer.stability.target (learned dictionaries),"
+            " raise edmd.ridge, or set edmd.spectral_cap"
+        )
     return summ
 
 
@@ -146,8 +187,15 @@ def _container(node):
     return None if node is None else OmegaConf.to_container(node, resolve=True)
 
 
-def fit_controller(cfg: DictConfig, system, backup, data: TrajectoryDataset, writer=None,
-                   run_dir: str | Path | None = None, components: dict | None = None) -> Controller:
+def fit_controller(
+    cfg: DictConfig,
+    system,
+    backup,
+    data: TrajectoryDataset,
+    writer=None,
+    run_dir: str | Path | None = None,
+    components: dict | None = None,
+) -> Controller:
     """Model (`fit_model`), its prediction frame (``predict_frame``, a frame the system declares), and the
     error bound of `cfg.bound` on `data` -> a `Controller` (no margins: `calibrate_margins`).
     `components`: the class paths and options of the system and backup (`kcbf.pipeline.world.world_specs`;
@@ -159,21 +207,35 @@ def fit_controller(cfg: DictConfig, system, backup, data: TrajectoryDataset, wri
     model = fit_model(cfg, system, data, backup=backup, writer=writer, run_dir=run_dir)
     model = frame_model(model, system, str(cfg.get("predict_frame", "world")))
     b = cfg.bound
-    bound = build_error_bound(model, data, backup, system.symmetry(str(b.symmetry)), ts=ts,
-                              n_candidates=int(b.n_candidates), ood_margin=float(b.ood_margin),
-                              max_anchors=b.get("max_anchors"), seed=int(cfg.seed),
-                              prop2=bool(b.get("prop2", True)), first_order=_container(b.get("first_order")),
-                              groups=_container(b.get("groups")))
+    bound = build_error_bound(
+        model,
+        data,
+        backup,
+        system.symmetry(str(b.symmetry)),
+        ts=ts,
+        n_candidates=int(b.n_candidates),
+        ood_margin=float(b.ood_margin),
+        max_anchors=b.get("max_anchors"),
+        seed=int(cfg.seed),
+        prop2=bool(b.get("prop2", True)),
+        first_order=_container(b.get("first_order")),
+        groups=_container(b.get("groups")),
+    )
     cfg_plain = OmegaConf.to_container(cfg, resolve=True)
     if components is None:  # the Python route: the objects say what they are
         components = {"system": spec(system), "backup": spec(backup)}
     for key in ("system", "backup"):  # what was trained: the classes and options, not the config's defaults
         if key in components:
             cfg_plain[key] = {"_target_": components[key]["class"], **components[key]["config"]}
-    meta = {"data": data.meta, "n_trajectories": int(data.n_trajectories), "trained_at": time.time(),
-            "model": getattr(model, "info", {})}
-    return Controller(system, backup, model, bound, Ts=data.Ts, ts=ts, cfg=cfg_plain, meta=meta,
-                      components=components)
+    meta = {
+        "data": data.meta,
+        "n_trajectories": int(data.n_trajectories),
+        "trained_at": time.time(),
+        "model": getattr(model, "info", {}),
+    }
+    return Controller(
+        system, backup, model, bound, Ts=data.Ts, ts=ts, cfg=cfg_plain, meta=meta, components=components
+    )
 
 
 def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset):
@@ -185,12 +247,22 @@ def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset)
     model = ctrl.model
     windows, idx = cal.windows(ctrl.K, absorbing=absorbing_states(ctrl.backup, ctrl.ts))
     return calibrate_conformal(
-        lambda x: model.predict_np(x)[0], windows, idx[:, 0], _container(mc.groups), _container(mc.regions),
-        level=float(mc.level), norm_quantile=float(mc.norm_quantile), seed=int(cfg.seed),
-        local_k=mc.get("local_k"), local_floor=float(mc.get("local_floor", 0.05)),
-        local_model=str(mc.get("local_model", "knn")), local_ridge=float(mc.get("local_ridge", 0.01)),
-        local_coords=_container(mc.get("local_coords")), at=getattr(model, "canonical_np", None),
-        support_pad=mc.get("support_pad"))
+        lambda x: model.predict_np(x)[0],
+        windows,
+        idx[:, 0],
+        _container(mc.groups),
+        _container(mc.regions),
+        level=float(mc.level),
+        norm_quantile=float(mc.norm_quantile),
+        seed=int(cfg.seed),
+        local_k=mc.get("local_k"),
+        local_floor=float(mc.get("local_floor", 0.05)),
+        local_model=str(mc.get("local_model", "knn")),
+        local_ridge=float(mc.get("local_ridge", 0.01)),
+        local_coords=_container(mc.get("local_coords")),
+        at=getattr(model, "canonical_np", None),
+        support_pad=mc.get("support_pad"),
+    )
 
 
 def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
@@ -217,13 +289,21 @@ def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
     }
     if ctrl.bound.prop2_data is not None:
         p2 = ctrl.bound.prop2(x0).numpy()
-        out.update({"prop2_K_median_m": float(np.median(p2[:, -1])),
-                    "prop2_coverage": float((p2 >= err - 1e-12).all(axis=1).mean()),
-                    "eps_max_lifted": float(ctrl.bound.prop2_data["eps_max"]),
-                    "lipschitz_L": float(ctrl.bound.prop2_data["L"])})
-    out.update({"spectral_radius_A": ctrl.model.spectral_radius(),
-                "norm_ChA_K": float(ctrl.model.norms(ctrl.bound_components)[-1]),
-                "gains_certified": ctrl.bound.gains_certified})
+        out.update(
+            {
+                "prop2_K_median_m": float(np.median(p2[:, -1])),
+                "prop2_coverage": float((p2 >= err - 1e-12).all(axis=1).mean()),
+                "eps_max_lifted": float(ctrl.bound.prop2_data["eps_max"]),
+                "lipschitz_L": float(ctrl.bound.prop2_data["L"]),
+            }
+        )
+    out.update(
+        {
+            "spectral_radius_A": ctrl.model.spectral_radius(),
+            "norm_ChA_K": float(ctrl.model.norms(ctrl.bound_components)[-1]),
+            "gains_certified": ctrl.bound.gains_certified,
+        }
+    )
     return out
 
 
@@ -231,16 +311,25 @@ def learning_metrics(cfg: DictConfig, ctrl: Controller, data: TrajectoryDataset,
     """Training time, rho(A'), ||A|| and, for learned dictionaries, the empirical Lipschitz constant (10,000
     random states of the data box + gradient ascent) beside the certified one (`lipschitz_L`)."""
     info = ctrl.model.info if hasattr(ctrl.model, "info") else {}
-    out = {"dictionary": dictionary_label(cfg), "dictionary_size": int(ctrl.model.dictionary.D),
-           "train_time_s": float(info.get("train_time_s", time.perf_counter() - t_fit)),
-           "spectral_radius_dynamic": float(info.get("spectral_radius_dynamic", math.nan)),
-           "norm_A": float(info.get("norm_A", math.nan))}
+    out = {
+        "dictionary": dictionary_label(cfg),
+        "dictionary_size": int(ctrl.model.dictionary.D),
+        "train_time_s": float(info.get("train_time_s", time.perf_counter() - t_fit)),
+        "spectral_radius_dynamic": float(info.get("spectral_radius_dynamic", math.nan)),
+        "norm_A": float(info.get("norm_A", math.nan)),
+    }
     if fit_kind(cfg) == "learned":
         from kcbf.bounds.lipschitz import empirical_lipschitz
 
         states = np.concatenate([data.x[i, :L] for i, L in enumerate(data.lengths)])
-        emp = empirical_lipschitz(ctrl.model.dictionary, states.min(0), states.max(0), n_samples=10_000,
-                                  ascent_steps=50, seed=int(cfg.seed))
+        emp = empirical_lipschitz(
+            ctrl.model.dictionary,
+            states.min(0),
+            states.max(0),
+            n_samples=10_000,
+            ascent_steps=50,
+            seed=int(cfg.seed),
+        )
         out["lipschitz_L_empirical"] = float(emp["max"])
         out["epochs_run"] = int(info["epochs_run"])
         out["best_epoch"] = int(info["best_epoch"])

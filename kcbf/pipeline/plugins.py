@@ -52,8 +52,12 @@ def apply_overrides(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
         sub = OmegaConf.select(cfg, node, default=None)
         owned = any(g <= set_here for g in groups)
         if isinstance(sub, DictConfig) and sub.get("for_system") is not None and owned:
-            log.info("%s: given on the command line (%s), so not the %s one its config was written for",
-                     node, ", ".join(sorted(set_here)), sub.for_system)
+            log.info(
+                "%s: given on the command line (%s), so not the %s one its config was written for",
+                node,
+                ", ".join(sorted(set_here)),
+                sub.for_system,
+            )
             with open_dict(sub):
                 sub.for_system = None
     return cfg
@@ -67,11 +71,18 @@ def _replace_targets(cfg: DictConfig, keys: list[str]) -> None:
         node = OmegaConf.select(cfg, path, default=None)
         if not isinstance(node, DictConfig):
             continue
-        explicit = {k[len(path) + 1:].split(".", 1)[0] for k in keys if k.startswith(path + ".")}
+        explicit = {k[len(path) + 1 :].split(".", 1)[0] for k in keys if k.startswith(path + ".")}
         dropped = sorted(k for k in node.keys() if k not in explicit and k != TARGET)
         if dropped:
-            log.info("%s._target_=%s replaces the configured %s: not passing its keys %s (set %s.<key>=... "
-                     "to pass one)", path, node[TARGET], path, ", ".join(dropped), path)
+            log.info(
+                "%s._target_=%s replaces the configured %s: not passing its keys %s (set %s.<key>=... "
+                "to pass one)",
+                path,
+                node[TARGET],
+                path,
+                ", ".join(dropped),
+                path,
+            )
         with open_dict(node):
             for k in dropped:
                 del node[k]
@@ -86,13 +97,17 @@ def target_of(node, key: str):
         raise ValueError(f"{key}._target_: must be set: the class or function to build (<module>.<Name>)")
     path = node.get(TARGET) if isinstance(node, (DictConfig, dict)) else None
     if not isinstance(path, str) or not path:
-        raise ValueError(f"{key}: needs {TARGET}: <module>.<Class> (the class or function to build), got "
-                         f"{OmegaConf.to_container(node) if isinstance(node, DictConfig) else node!r}")
+        raise ValueError(
+            f"{key}: needs {TARGET}: <module>.<Class> (the class or function to build), got "
+            f"{OmegaConf.to_container(node) if isinstance(node, DictConfig) else node!r}"
+        )
     try:
         return get_object(path)
     except Exception as exc:  # ImportError, AttributeError, ... : say where it was looked for
-        raise ValueError(f"{key}._target_: cannot import {path!r} ({type(exc).__name__}: {exc}); the module "
-                         f"must be importable (run from its folder, or put it on PYTHONPATH)") from None
+        raise ValueError(
+            f"{key}._target_: cannot import {path!r} ({type(exc).__name__}: {exc}); the module "
+            f"must be importable (run from its folder, or put it on PYTHONPATH)"
+        ) from None
 
 
 def kwargs_of(node) -> dict:
@@ -123,12 +138,14 @@ def check_kwargs(fn, kwargs: dict, key: str, provided: Sequence[str] = ()) -> No
         return
     if any(p.kind is p.VAR_KEYWORD for p in params.values()):
         return
-    options = [n for n, p in params.items()
-               if n not in provided and n != "self" and p.kind is not p.VAR_POSITIONAL]
+    options = [
+        n for n, p in params.items() if n not in provided and n != "self" and p.kind is not p.VAR_POSITIONAL
+    ]
     for k in kwargs:
         if k not in params or k in provided:
-            raise ValueError(f"{key}.{k}: not an option of {_name(fn)}; its options: "
-                             f"{', '.join(options) or 'none'}")
+            raise ValueError(
+                f"{key}.{k}: not an option of {_name(fn)}; its options: {', '.join(options) or 'none'}"
+            )
 
 
 def build(node, key: str, *args, context: dict | None = None, **kwargs):

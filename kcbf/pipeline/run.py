@@ -78,6 +78,8 @@ def run(task: str, cfg: DictConfig) -> float:
             writer.close()
     rows = metrics.get("variants", {"": metrics})
     for name, m in rows.items():
-        print(f"\n{task} results{' variant ' + name if name else ''} ({run_dir}):\n"
-              + format_table({k: v for k, v in m.items() if not isinstance(v, (dict, list))}))
+        print(
+            f"\n{task} results{' variant ' + name if name else ''} ({run_dir}):\n"
+            + format_table({k: v for k, v in m.items() if not isinstance(v, (dict, list))})
+        )
     return float(value)

@@ -77,17 +77,32 @@ def train(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
     vf = float(cfg.data.val_fraction)
     train_data, val_data = data.split(1 - vf, seed=int(cfg.seed)) if vf > 0 else (data, None)
     t_fit = time.perf_counter()
-    ctrl = fit_controller(cfg, system, backup, train_data, writer=writer, run_dir=run_dir,
-                          components=world_specs(cfg, system, backup))
-    metrics = {"train_trajectories": int(train_data.n_trajectories), "fit_time_s": time.perf_counter() - t0,
-               "anchors": int(ctrl.bound.anchors.shape[0])}
+    ctrl = fit_controller(
+        cfg,
+        system,
+        backup,
+        train_data,
+        writer=writer,
+        run_dir=run_dir,
+        components=world_specs(cfg, system, backup),
+    )
+    metrics = {
+        "train_trajectories": int(train_data.n_trajectories),
+        "fit_time_s": time.perf_counter() - t0,
+        "anchors": int(ctrl.bound.anchors.shape[0]),
+    }
     if cfg.get("margin") is not None:
         t_m = time.perf_counter()
         n_cal = max(2, round(float(cfg.margin.calibration_scale) * int(cfg.data.n_trajectories)))
         cal = get_data(cfg, system, backup, seed=int(cfg.seed) + 7919, n_trajectories=n_cal)
         ctrl.margin = calibrate_margins(cfg, ctrl, cal)
-        metrics.update({"calibration_trajectories": int(cal.n_trajectories),
-                        "time_margin_s": time.perf_counter() - t_m, "margin": ctrl.margin.summary()})
+        metrics.update(
+            {
+                "calibration_trajectories": int(cal.n_trajectories),
+                "time_margin_s": time.perf_counter() - t_m,
+                "margin": ctrl.margin.summary(),
+            }
+        )
     if val_data is not None:
         metrics.update(validate_controller(ctrl, val_data))
     metrics.update(learning_metrics(cfg, ctrl, train_data, t_fit))

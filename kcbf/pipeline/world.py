@@ -19,8 +19,10 @@ def make_world(cfg: DictConfig):
     system = build(cfg.system, "system")
     for attr in ("n", "m"):
         if not isinstance(getattr(system, attr, None), int):
-            raise ValueError(f"system: {type(system).__name__} must declare its integer dimension `{attr}` "
-                             f"(kcbf.systems.base.ControlAffineSystem)")
+            raise ValueError(
+                f"system: {type(system).__name__} must declare its integer dimension `{attr}` "
+                f"(kcbf.systems.base.ControlAffineSystem)"
+            )
     backup = build(cfg.backup, "backup", system)
     return system, backup
 
@@ -43,11 +45,18 @@ def load_checked_controller(cfg: DictConfig, path: str) -> Controller:
                 f"checkpoint {path}: trained for {key} {type(obj).__module__}.{type(obj).__qualname__} "
                 f"({getattr(obj, 'name', '?')}), the config names {cls.__module__}.{cls.__qualname__} "
                 f"({key}._target_); pass the {key} it was trained with (e.g. experiment=..., or "
-                f"{key}._target_=...)")
+                f"{key}._target_=...)"
+            )
     system, _ = make_world(cfg)
     if hasattr(system, "config") and system.config() != ctrl.system.config():
-        diff = sorted(k for k in set(system.config()) | set(ctrl.system.config())
-                      if system.config().get(k) != ctrl.system.config().get(k))
-        log.warning("the configured system differs from the checkpoint's in %s: the world simulates another "
-                    "system than the model was trained for", ", ".join(diff))
+        diff = sorted(
+            k
+            for k in set(system.config()) | set(ctrl.system.config())
+            if system.config().get(k) != ctrl.system.config().get(k)
+        )
+        log.warning(
+            "the configured system differs from the checkpoint's in %s: the world simulates another "
+            "system than the model was trained for",
+            ", ".join(diff),
+        )
     return ctrl

@@ -50,9 +50,9 @@ def _project_off(E: list[list[float]], a: list[float]):
     z = list(a)
     for _ in range(2):
         for i, e in enumerate(E):
-            d = sum(ei * zi for ei, zi in zip(e, z))
+            d = sum(ei * zi for ei, zi in zip(e, z, strict=False))
             q[i] += d
-            z = [zi - d * ei for zi, ei in zip(z, e)]
+            z = [zi - d * ei for zi, ei in zip(z, e, strict=False)]
     return z, q
 
 
@@ -121,10 +121,12 @@ def nearest_point(A: np.ndarray, c: np.ndarray, tol: float = 1e-11, max_iter: in
                 t1 = math.inf
                 t = t2
             else:
-                t1 = (cp - sum(a * b for a, b in zip(ap, v))) / zz  # full step: row p met with equality
+                t1 = (
+                    cp - sum(a * b for a, b in zip(ap, v, strict=False))
+                ) / zz  # full step: row p met with equality
                 t = min(t1, t2)
-                v = [vi + t * zi for vi, zi in zip(v, z)]
-            lam = [lj - t * rj for lj, rj in zip(lam, rr)]
+                v = [vi + t * zi for vi, zi in zip(v, z, strict=False)]
+            lam = [lj - t * rj for lj, rj in zip(lam, rr, strict=False)]
             lam_p += t
             if t1 <= t2:
                 act.append(p)

@@ -43,12 +43,21 @@ import numpy as np
 NOMINAL_REACH = 100.0
 # The largest relative row tolerance a filter accepts: beyond it a "solution" would not be one.
 MAX_SLACK_TOL = 1e-3
-OUTSIDE_REGION = ("state outside the certified region of the error bound (the backup's region, or a periodic "
-                  "coordinate beyond kcbf.export.PERIODIC_RANGE periods)")
+OUTSIDE_REGION = (
+    "state outside the certified region of the error bound (the backup's region, or a periodic "
+    "coordinate beyond kcbf.export.PERIODIC_RANGE periods)"
+)
 
 
-def number(key: str, value, *, low: float | None = None, low_open: bool = False, high: float | None = None,
-           integer: bool = False) -> float:
+def number(
+    key: str,
+    value,
+    *,
+    low: float | None = None,
+    low_open: bool = False,
+    high: float | None = None,
+    integer: bool = False,
+) -> float:
     """A numeric option: a real number (not a bool or a string), finite, within [low, high] (low excluded
     when `low_open`), an integer when `integer`. Returns it as float (int when `integer`).
 
@@ -111,8 +120,10 @@ def barrier_violation(h_now: float, h_k0: float, h_min: float = math.inf) -> str
     """Conditions 1-2: "" when the true barriers now (h_now), the robust barriers of the present (h_k0) and
     of the whole predicted horizon (h_min) are all >= 0, else the reason for the fallback (NaN fails)."""
     if not (h_now >= 0 and h_k0 >= 0):
-        return (f"the measured state violates a barrier (true h = {h_now:.3g}, robust h at k = 0 = "
-                f"{h_k0:.3g}): it is already unsafe, nothing can be certified")
+        return (
+            f"the measured state violates a barrier (true h = {h_now:.3g}, robust h at k = 0 = "
+            f"{h_k0:.3g}): it is already unsafe, nothing can be certified"
+        )
     if not h_min >= 0:
         return f"backup trajectory not certified (robust barrier {h_min:.3g} < 0 within the horizon)"
     return ""

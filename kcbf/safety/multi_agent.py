@@ -13,7 +13,8 @@ Every agent knows every agent's backup policy and measures every agent's state. 
 
    with the robust pairwise barrier, the other agent's predicted backup trajectory held fixed,
 
-       h_ij,k = ||p_i,k - p_j,k||^2 - (d_min + rho_i,k + rho_j,k)^2,   a_ij,k = 2 (p_i,k - p_j,k)^T Q_i,k[pos] g(x_i)
+       h_ij,k = ||p_i,k - p_j,k||^2 - (d_min + rho_i,k + rho_j,k)^2,
+       a_ij,k = 2 (p_i,k - p_j,k)^T Q_i,k[pos] g(x_i)
 
    (gradient w.r.t. agent i's OWN predicted position only), rho_k = e_k + inter-sample margin for k >= 1 and
    rho_0 = 0 (the present is measured). The worst case over both error balls is the barrier with the radius
@@ -28,7 +29,7 @@ its `FilterInfo`, as the single-agent filter does.
 
 Pruning (`prune=True`). Neighbour j is left out of agent i's QP when
 
-    ||p_i,0 - p_j,0|| > d_min + 2 L + 2 (rho_i,max + rho_j,max),   L = max_speed * (K + 1) * Ts (`travel_bound`)
+    ||p_i,0 - p_j,0|| > d_min + 2 L + 2 (rho_i,max + rho_j,max),   L = max_speed (K + 1) Ts (`travel_bound`)
 
 with rho_max the largest rho over the horizon. Then (a) the robust pair barrier is positive at every k now
 (each true backup stays within max_speed K Ts of its start, each prediction within e_k of the truth); (b)
@@ -90,7 +91,8 @@ __all__ = ["DecentralisedCBFFilter", "slot_sizes"]
 
 
 def slot_sizes(max_neighbours: int) -> list[int]:
-    """Neighbour-slot counts of the prebuilt QPs: 0, 1, 2, 4, 8, ... capped at (and ending with) max_neighbours."""
+    """Neighbour-slot counts of the prebuilt QPs: 0, 1, 2, 4, 8, ... capped at (and ending with)
+    max_neighbours."""
     sizes, s = [0], 1
     while s < max_neighbours:
         sizes.append(s)
@@ -126,16 +128,34 @@ class DecentralisedCBFFilter:
 
     kind = "swarm"
 
-    def __init__(self, controller, n_agents: int, obstacles: list[CircleObstacle] = (), alpha: float = 1.0,
-                 pair_alpha: float | None = None, d_min: float = 0.16, max_neighbours: int | None = None, prune: bool = True,
-                 travel_bound: float | str = "auto", sample_margin: float | str = "auto",
-                 slack_cost: float = 1e6, slack_tol: float = 1e-6, robust: bool = True, ood: str = "warn",
-                 backend: str = "active_set", terminal: bool = True, deadline: float | None = None,
-                 drop_redundant: bool = True):
+    def __init__(
+        self,
+        controller,
+        n_agents: int,
+        obstacles: list[CircleObstacle] = (),
+        alpha: float = 1.0,
+        pair_alpha: float | None = None,
+        d_min: float = 0.16,
+        max_neighbours: int | None = None,
+        prune: bool = True,
+        travel_bound: float | str = "auto",
+        sample_margin: float | str = "auto",
+        slack_cost: float = 1e6,
+        slack_tol: float = 1e-6,
+        robust: bool = True,
+        ood: str = "warn",
+        backend: str = "active_set",
+        terminal: bool = True,
+        deadline: float | None = None,
+        drop_redundant: bool = True,
+    ):
         N = number("scenario.n_agents", n_agents, low=1, integer=True)
         self.alpha, self.ood = check_filter_args(alpha, ood)
-        self.pair_alpha = self.alpha if pair_alpha is None else number("filter.pair_alpha", pair_alpha, low=0.0,
-                                                                         low_open=True)
+        self.pair_alpha = (
+            self.alpha
+            if pair_alpha is None
+            else number("filter.pair_alpha", pair_alpha, low=0.0, low_open=True)
+        )
         slack_cost, self.slack_tol, backend, deadline = qp_options(slack_cost, slack_tol, backend, deadline)
         self.d_min = number("scenario.d_min", d_min, low=0.0, low_open=True)
         check_planar_controller(controller, "filter=swarm")
@@ -154,8 +174,9 @@ class DecentralisedCBFFilter:
         if travel_bound == "auto":
             travel_bound = self.system.max_speed * (K + 1) * Ts
         self.travel_bound = number("filter.travel_bound", travel_bound, low=0.0)
-        self.sample_margin = margin_value(sample_margin, self.system.max_speed * Ts / 2,
-                                          "filter.sample_margin")
+        self.sample_margin = margin_value(
+            sample_margin, self.system.max_speed * Ts / 2, "filter.sample_margin"
+        )
         self.robust = flag("filter.robust", robust)
         self.deadline = deadline
         self.terminal = flag("filter.terminal", terminal) and has_terminal_barrier(self.backup, self.system.n)
@@ -167,9 +188,19 @@ class DecentralisedCBFFilter:
             raise ValueError("filter: nothing to enforce (one agent, no obstacles, no terminal barrier)")
         u_min, u_max = self.system.u_min.numpy(), self.system.u_max.numpy()
         self._u_min, self._u_max = u_min, u_max
-        self.qps = {S: CBFQP(self.system.m, self.n_fixed + S * (K + 1), u_min, u_max, slack_cost=slack_cost,
-                             backend=backend, time_limit=deadline)
-                    for S in self.slots if self.n_fixed + S * (K + 1) > 0}
+        self.qps = {
+            S: CBFQP(
+                self.system.m,
+                self.n_fixed + S * (K + 1),
+                u_min,
+                u_max,
+                slack_cost=slack_cost,
+                backend=backend,
+                time_limit=deadline,
+            )
+            for S in self.slots
+            if self.n_fixed + S * (K + 1) > 0
+        }
         self.n_rows = self.n_fixed + self.max_neighbours * (K + 1)
         self._centers = np.array([[o.cx, o.cy] for o in self.obstacles]).reshape(-1, 2)
         self._radii = np.array([o.r for o in self.obstacles])
@@ -187,11 +218,15 @@ class DecentralisedCBFFilter:
     def row_layout(self) -> dict:
         """Row offsets of agent i's constraints: obstacles, terminal, neighbour slots."""
         M = len(self.obstacles) * (self.K + 1)
-        return {"obstacles": slice(0, M), "terminal": slice(M, self.n_fixed),
-                "neighbours": slice(self.n_fixed, self.n_rows)}
+        return {
+            "obstacles": slice(0, M),
+            "terminal": slice(M, self.n_fixed),
+            "neighbours": slice(self.n_fixed, self.n_rows),
+        }
 
     def prune_distance(self, rho_max: np.ndarray) -> np.ndarray:
-        """(N,) largest rho per agent -> (N, N) distance beyond which a pair is left out (module docstring)."""
+        """(N,) largest rho per agent -> (N, N) distance beyond which a pair is left out (module
+        docstring)."""
         return self.d_min + 2 * self.travel_bound + 2 * (rho_max[:, None] + rho_max[None, :])
 
     # ---- the step ---------------------------------------------------------------------------------------
@@ -223,11 +258,18 @@ class DecentralisedCBFFilter:
         e = e_b if self.robust else np.zeros_like(e_b)
         in_region = np.asarray(binfo["in_region"], dtype=bool)
         far = np.asarray(binfo["far_from_data"], dtype=bool)
-        ok = in_region & np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3)) \
+        ok = (
+            in_region
+            & np.isfinite(xs).all(axis=(1, 2))
+            & np.isfinite(Q).all(axis=(1, 2, 3))
             & np.isfinite(e).all(axis=1)
+        )
         if far.any() and not self._warned_ood:
-            log.warning("agents %s are far from the training data (mu up to %.3g m of bound inflation)",
-                        np.flatnonzero(far).tolist(), float(np.max(binfo["mu"][far])))
+            log.warning(
+                "agents %s are far from the training data (mu up to %.3g m of bound inflation)",
+                np.flatnonzero(far).tolist(),
+                float(np.max(binfo["mu"][far])),
+            )
             self._warned_ood = True
         # 2. rows of all agents with tensor operations
         rho = e + self.sample_margin  # (N, K+1)
@@ -240,10 +282,11 @@ class DecentralisedCBFFilter:
         M = len(self.obstacles)
         if M:
             d = P[:, None] - self._centers[None, :, None]  # (N, M, K+1, p)
-            a, bb, h = distance_barrier_rows(d, Bm[:, None], self._radii[None, :, None] + rho[:, None],
-                                             U_b[:, None, None], self.alpha)
-            G[:, :M * (K + 1)] = a.reshape(N, M * (K + 1), -1)
-            b[:, :M * (K + 1)] = bb.reshape(N, M * (K + 1))
+            a, bb, h = distance_barrier_rows(
+                d, Bm[:, None], self._radii[None, :, None] + rho[:, None], U_b[:, None, None], self.alpha
+            )
+            G[:, : M * (K + 1)] = a.reshape(N, M * (K + 1), -1)
+            b[:, : M * (K + 1)] = bb.reshape(N, M * (K + 1))
             min_h = np.minimum(min_h, h.reshape(N, -1).min(axis=1))
         if self.terminal:
             a, bb = terminal_barrier_rows(self.backup, xs[:, -1], Q[:, -1], gmat, U_b, self.alpha)
@@ -283,9 +326,10 @@ class DecentralisedCBFFilter:
             n_pair = need.sum(axis=1)
             take = min(cap, c * (K + 1))
             idx = np.argsort(~need, axis=1, kind="stable")[:, :take]  # the needed rows first, in order
-            G[:, self.n_fixed:self.n_fixed + take] = np.take_along_axis(a.reshape(N, -1, a.shape[-1]),
-                                                                         idx[:, :, None], axis=1)
-            b[:, self.n_fixed:self.n_fixed + take] = np.take_along_axis(bb.reshape(N, -1), idx, axis=1)
+            G[:, self.n_fixed : self.n_fixed + take] = np.take_along_axis(
+                a.reshape(N, -1, a.shape[-1]), idx[:, :, None], axis=1
+            )
+            b[:, self.n_fixed : self.n_fixed + take] = np.take_along_axis(bb.reshape(N, -1), idx, axis=1)
             hs = np.take_along_axis(hmin, order, axis=1)
             min_h = np.minimum(min_h, np.where(nb_valid, hs, np.inf).min(axis=1))
         used = self.n_fixed + (min(cap, c * (K + 1)) if c > 0 else 0)  # rows written this step
@@ -294,7 +338,7 @@ class DecentralisedCBFFilter:
             G[:, used:] = 0.0
             b[:, used:] = -1.0
             inactive = np.arange(used - self.n_fixed)[None, :] >= n_pair[:, None]
-            Gs, bs = G[:, self.n_fixed:used], b[:, self.n_fixed:used]
+            Gs, bs = G[:, self.n_fixed : used], b[:, self.n_fixed : used]
             Gs[inactive] = 0.0
             bs[inactive] = -1.0
         t_asm = time.perf_counter()
@@ -306,19 +350,33 @@ class DecentralisedCBFFilter:
         for i in range(N):
             ti = time.perf_counter()
             self.last_neighbours.append(order[i][nb_valid[i]])
-            info = FilterInfo(status="", fallback=False, mu=float(binfo["mu"][i]), in_region=bool(in_region[i]),
-                              far_from_data=bool(far[i]), bound_K=float(e[i, -1]), min_robust_h=float(min_h[i]),
-                              extra={"neighbours": int(n_keep[i]), "pruned": int(N - 1 - n_keep[i]),
-                                     "rows": int(n_pair[i]), "slots": 0})
-            reason = self._reason(i, ok, in_region, far, keep, n_pair[i], cap) \
-                or barrier_violation(h_now[i], h_k0[i], min_h[i])
+            info = FilterInfo(
+                status="",
+                fallback=False,
+                mu=float(binfo["mu"][i]),
+                in_region=bool(in_region[i]),
+                far_from_data=bool(far[i]),
+                bound_K=float(e[i, -1]),
+                min_robust_h=float(min_h[i]),
+                extra={
+                    "neighbours": int(n_keep[i]),
+                    "pruned": int(N - 1 - n_keep[i]),
+                    "rows": int(n_pair[i]),
+                    "slots": 0,
+                },
+            )
+            reason = self._reason(i, ok, in_region, far, keep, n_pair[i], cap) or barrier_violation(
+                h_now[i], h_k0[i], min_h[i]
+            )
             if reason:
                 U[i] = self._fallback(U_b[i], info, reason)
             else:
                 S = next(s for s in self.slots if s * (K + 1) >= n_pair[i])
                 info.extra["slots"] = S
                 n_c = self.n_fixed + S * (K + 1)
-                if n_c == 0:  # nothing to enforce for this agent now (no obstacles, no terminal, no neighbour)
+                if (
+                    n_c == 0
+                ):  # nothing to enforce for this agent now (no obstacles, no terminal, no neighbour)
                     info.status = "unconstrained"
                     U[i] = np.clip(U0[i], self._u_min, self._u_max)
                 else:
@@ -329,8 +387,12 @@ class DecentralisedCBFFilter:
         shared = (t_asm - t0) / N  # each agent's share of the batched prediction and assembly
         for info in infos:
             info.step_time = shared + info.step_time
-        self.last_timing = {"predict": t_pred - t0, "assemble": t_asm - t_pred, "qp": qp_time,
-                            "total": t_end - t0}
+        self.last_timing = {
+            "predict": t_pred - t0,
+            "assemble": t_asm - t_pred,
+            "qp": qp_time,
+            "total": t_end - t0,
+        }
         return U, infos
 
     def _present_barriers(self, p0: np.ndarray, D: np.ndarray, P0: np.ndarray):
@@ -363,12 +425,15 @@ class DecentralisedCBFFilter:
         if bad.size:
             return f"neighbour {int(bad[0])}: backup prediction not certified (outside the bound's region)"
         if n_pair > cap:
-            return (f"{int(n_pair)} constraining neighbour rows > the {cap} that filter.max_neighbours = "
-                    f"{self.max_neighbours} holds")
+            return (
+                f"{int(n_pair)} constraining neighbour rows > the {cap} that filter.max_neighbours = "
+                f"{self.max_neighbours} holds"
+            )
         return ""
 
-    def _solve(self, qp: CBFQP, G: np.ndarray, b: np.ndarray, u0: np.ndarray, u_b: np.ndarray,
-               info: FilterInfo) -> np.ndarray:
+    def _solve(
+        self, qp: CBFQP, G: np.ndarray, b: np.ndarray, u0: np.ndarray, u_b: np.ndarray, info: FilterInfo
+    ) -> np.ndarray:
         t0 = time.perf_counter()
         res = qp.solve(G, b, u0)
         info.solve_time, info.status = res.solve_time, res.status
@@ -385,8 +450,10 @@ class DecentralisedCBFFilter:
             info.n_active = int(res.active.sum())
             u = np.clip(res.u, self._u_min, self._u_max)
             if not rows_met(G, b, u, self.slack_tol):
-                reason = (f"no certified input (a row is missed beyond the relative tolerance "
-                          f"{self.slack_tol:g}; QP slack {res.slack:.3g})")
+                reason = (
+                    f"no certified input (a row is missed beyond the relative tolerance "
+                    f"{self.slack_tol:g}; QP slack {res.slack:.3g})"
+                )
         if reason:
             u = self._fallback(u_b, info, reason)
         info.step_time = time.perf_counter() - t0

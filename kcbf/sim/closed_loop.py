@@ -41,8 +41,17 @@ def control_grid(duration: float, dt: float, ts: float) -> tuple[int, int]:
     return n_steps, n_inner
 
 
-def run_episode(system, x0: np.ndarray, legacy, filt=None, duration: float = 10.0, dt: float = 0.1,
-                ts: float = 0.02, progress: bool = False, stop_when_done: bool = False) -> Rollout:
+def run_episode(
+    system,
+    x0: np.ndarray,
+    legacy,
+    filt=None,
+    duration: float = 10.0,
+    dt: float = 0.1,
+    ts: float = 0.02,
+    progress: bool = False,
+    stop_when_done: bool = False,
+) -> Rollout:
     """Simulate one agent: every `dt` the legacy input is filtered and held (ZOH), the world advances in
     inner steps `ts` with the exact system step.
 
@@ -52,7 +61,9 @@ def run_episode(system, x0: np.ndarray, legacy, filt=None, duration: float = 10.
     """
     x0 = np.asarray(x0, dtype=np.float64)
     if x0.shape != (system.n,):
-        raise ValueError(f"scenario.start: expected {system.n} numbers {list(system.state_names)}, got {x0.shape}")
+        raise ValueError(
+            f"scenario.start: expected {system.n} numbers {list(system.state_names)}, got {x0.shape}"
+        )
     if not np.all(np.isfinite(x0)):
         raise ValueError(f"scenario.start: contains NaN or inf: {x0.tolist()}")
     n_steps, n_inner = control_grid(duration, dt, ts)
@@ -97,7 +108,15 @@ def run_episode(system, x0: np.ndarray, legacy, filt=None, duration: float = 10.
     n = system.n
     pred_arr = np.stack(preds)[:, None] if preds else np.zeros((T - 1, 1, K + 1, n))
     return Rollout(
-        t=np.arange(T) * dt, x=np.stack(xs)[:, None], u=np.stack(us)[:, None], u_nominal=np.stack(u0s)[:, None],
-        x_fine=np.stack(fine)[:, None], fallback=np.array(fb)[:, None], solve_time=np.array(solve)[:, None],
-        step_time=np.array(step)[:, None], predictions=pred_arr,
-        bounds=np.stack(bounds)[:, None] if bounds else np.zeros((T - 1, 1, K + 1)), infos=infos)
+        t=np.arange(T) * dt,
+        x=np.stack(xs)[:, None],
+        u=np.stack(us)[:, None],
+        u_nominal=np.stack(u0s)[:, None],
+        x_fine=np.stack(fine)[:, None],
+        fallback=np.array(fb)[:, None],
+        solve_time=np.array(solve)[:, None],
+        step_time=np.array(step)[:, None],
+        predictions=pred_arr,
+        bounds=np.stack(bounds)[:, None] if bounds else np.zeros((T - 1, 1, K + 1)),
+        infos=infos,
+    )

@@ -24,7 +24,8 @@ class SwarmRollout(Rollout):
     control_step_time: (T-1,) filter wall time per control step, all agents together (NaN without filter);
     predict_time: (T-1,) of it, the batched prediction; neighbours: (T-1, N) neighbours in each QP;
     starts (N, n), goals (N, 2); stopped: why the episode ended ("done", "deadlock", "duration");
-    deadlock_at: time the deadlock was declared (None if none); stalled: (N,) bool, robots without progress then.
+    deadlock_at: time the deadlock was declared (None if none); stalled: (N,) bool, robots without progress
+    then.
     """
 
     phase: np.ndarray | None = None
@@ -38,9 +39,17 @@ class SwarmRollout(Rollout):
     stalled: np.ndarray | None = None
 
 
-def swap_layout(n_agents: int, radius: float, center=(0.0, 0.0), angle0: float = 0.0, speed: float = 0.0,
-                position_noise: float = 0.0, heading_noise: float = 0.0, goal_offset: float | str = "auto",
-                rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+def swap_layout(
+    n_agents: int,
+    radius: float,
+    center=(0.0, 0.0),
+    angle0: float = 0.0,
+    speed: float = 0.0,
+    position_noise: float = 0.0,
+    heading_noise: float = 0.0,
+    goal_offset: float | str = "auto",
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """The paper's swap: robots equally spaced on a circle (angles angle0 + 2 pi i / N), heading to the
     centre; each robot's goal is its (perturbed) start rotated about the centre by pi + `goal_offset`.
 
@@ -78,20 +87,34 @@ def swap_layout(n_agents: int, radius: float, center=(0.0, 0.0), angle0: float =
     return starts, goals
 
 
-def make_swap_legacies(system, starts: np.ndarray, goals: np.ndarray, return_to_start: bool = True,
-                       **kw) -> list[GoToGoalAndReturn]:
+def make_swap_legacies(
+    system, starts: np.ndarray, goals: np.ndarray, return_to_start: bool = True, **kw
+) -> list[GoToGoalAndReturn]:
     """One `GoToGoalAndReturn` per robot."""
     try:
-        return [GoToGoalAndReturn(g, system, s, return_to_start=return_to_start, **kw)
-                for s, g in zip(starts, goals, strict=True)]
+        return [
+            GoToGoalAndReturn(g, system, s, return_to_start=return_to_start, **kw)
+            for s, g in zip(starts, goals, strict=True)
+        ]
     except TypeError as exc:  # an unknown key in scenario.legacy
         raise ValueError(f"scenario.legacy: {exc}") from exc
 
 
-def run_swarm_episode(system, X0: np.ndarray, legacies: list, filt=None, duration: float = 60.0, dt: float = 0.1,
-                      ts: float = 0.02, progress: bool = False, stop_when_done: bool = True,
-                      deadlock_time: float | None = 10.0, progress_tol: float = 0.02,
-                      record_predictions: bool = True, backup_rate: str = "inner") -> SwarmRollout:
+def run_swarm_episode(
+    system,
+    X0: np.ndarray,
+    legacies: list,
+    filt=None,
+    duration: float = 60.0,
+    dt: float = 0.1,
+    ts: float = 0.02,
+    progress: bool = False,
+    stop_when_done: bool = True,
+    deadlock_time: float | None = 10.0,
+    progress_tol: float = 0.02,
+    record_predictions: bool = True,
+    backup_rate: str = "inner",
+) -> SwarmRollout:
     """Simulate N agents: every `dt` each legacy input is computed from the agent's own state, the filter
     (a `DecentralisedCBFFilter`, or None for the unfiltered legacy controllers) maps all of them to applied
     inputs in one call, and the world advances all agents in inner steps `ts` with the exact batched step.
@@ -197,11 +220,24 @@ def run_swarm_episode(system, X0: np.ndarray, legacies: list, filt=None, duratio
     n = system.n
     Na = np.asarray
     return SwarmRollout(
-        t=np.arange(T) * dt, x=np.stack(xs), u=np.stack(us), u_nominal=np.stack(u0s), x_fine=np.stack(fine),
-        fallback=Na(fb, dtype=bool), solve_time=Na(solve, dtype=float), step_time=Na(step, dtype=float),
+        t=np.arange(T) * dt,
+        x=np.stack(xs),
+        u=np.stack(us),
+        u_nominal=np.stack(u0s),
+        x_fine=np.stack(fine),
+        fallback=Na(fb, dtype=bool),
+        solve_time=Na(solve, dtype=float),
+        step_time=Na(step, dtype=float),
         predictions=np.stack(preds) if preds else np.zeros((0, N, K + 1, n)),
-        bounds=np.stack(bounds) if bounds else np.zeros((0, N, K + 1)), infos=infos,
-        phase=Na(phases, dtype=np.int64), control_step_time=Na(ctime, dtype=float),
-        predict_time=Na(ptime, dtype=float), neighbours=Na(nbs, dtype=np.int64),
-        starts=X0.copy(), goals=np.stack([np.asarray(lg.goal, dtype=np.float64) for lg in legacies]),
-        stopped=stopped, deadlock_at=deadlock_at, stalled=stalled)
+        bounds=np.stack(bounds) if bounds else np.zeros((0, N, K + 1)),
+        infos=infos,
+        phase=Na(phases, dtype=np.int64),
+        control_step_time=Na(ctime, dtype=float),
+        predict_time=Na(ptime, dtype=float),
+        neighbours=Na(nbs, dtype=np.int64),
+        starts=X0.copy(),
+        goals=np.stack([np.asarray(lg.goal, dtype=np.float64) for lg in legacies]),
+        stopped=stopped,
+        deadlock_at=deadlock_at,
+        stalled=stalled,
+    )

@@ -139,26 +139,34 @@ class ControlAffineSystem(abc.ABC):
         if kind == "auto":
             kind = "translation" if tr else "none"
         if not pos:
-            raise ValueError(f"bound.symmetry: system {self.name} declares no position_coords, the bound's "
-                             f"output; declare them in the system class")
+            raise ValueError(
+                f"bound.symmetry: system {self.name} declares no position_coords, the bound's "
+                f"output; declare them in the system class"
+            )
         periods = dict(self.periodic_coords)
         if kind == "none":
             return Symmetry(self.n, pos, periods)
         if kind == "translation":
             if not tr or not set(tr) <= set(pos):
-                raise ValueError(f"bound.symmetry=translation: system {self.name} declares "
-                                 f"translation_coords {list(tr)}; they must be non-empty position coordinates "
-                                 f"{list(pos)}")
+                raise ValueError(
+                    f"bound.symmetry=translation: system {self.name} declares "
+                    f"translation_coords {list(tr)}; they must be non-empty position coordinates "
+                    f"{list(pos)}"
+                )
             if set(tr) == set(pos):
                 return TranslationSymmetry(self.n, pos, periods)
             return PartialTranslationSymmetry(self.n, pos, tr, periods)
-        raise ValueError(f"bound.symmetry: unknown symmetry {kind!r} for {self.name}; known: "
-                         f"{', '.join(self.symmetry_kinds)}")
+        raise ValueError(
+            f"bound.symmetry: unknown symmetry {kind!r} for {self.name}; known: "
+            f"{', '.join(self.symmetry_kinds)}"
+        )
 
     def handcrafted_dictionary(self, **kwargs):
         """The hand-crafted lift of this system (`dictionary=handcrafted`), if it has one."""
-        raise ValueError(f"dictionary=handcrafted: system {self.name} has no hand-crafted dictionary; use "
-                         f"dictionary=monomial or dictionary=neural")
+        raise ValueError(
+            f"dictionary=handcrafted: system {self.name} has no hand-crafted dictionary; use "
+            f"dictionary=monomial or dictionary=neural"
+        )
 
     def config(self) -> dict:
         """Constructor keyword arguments, stored in checkpoints so that `load_controller` can rebuild the

@@ -41,8 +41,12 @@ class Symmetry:
         return rel
 
     def config(self) -> dict:
-        return {"kind": self.kind, "n": self.n, "components": list(self.components),
-                "periods": {str(k): v for k, v in self._periods.items()}}
+        return {
+            "kind": self.kind,
+            "n": self.n,
+            "components": list(self.components),
+            "periods": {str(k): v for k, v in self._periods.items()},
+        }
 
 
 NoSymmetry = Symmetry
@@ -73,8 +77,13 @@ class PartialTranslationSymmetry(Symmetry):
 
     kind = "partial_translation"
 
-    def __init__(self, n: int, components: tuple[int, ...], translated: tuple[int, ...],
-                 periods: dict[int, float] | None = None):
+    def __init__(
+        self,
+        n: int,
+        components: tuple[int, ...],
+        translated: tuple[int, ...],
+        periods: dict[int, float] | None = None,
+    ):
         super().__init__(n, components, periods)
         self.translated = tuple(int(c) for c in translated)
         if not set(self.translated) <= set(self.components):
@@ -102,7 +111,9 @@ class SE2Symmetry(Symmetry):
 
     kind = "se2"
 
-    def __init__(self, n: int, components: tuple[int, ...], heading: int, periods: dict[int, float] | None = None):
+    def __init__(
+        self, n: int, components: tuple[int, ...], heading: int, periods: dict[int, float] | None = None
+    ):
         super().__init__(n, components, periods)
         if len(self.components) != 2:
             raise ValueError("SE2Symmetry: components must be the two planar position coordinates")
@@ -144,4 +155,6 @@ def make_symmetry(cfg: dict) -> Symmetry:
         return PartialTranslationSymmetry(cfg["n"], comps, tuple(cfg["translated"]), periods)
     if kind == "se2":
         return SE2Symmetry(cfg["n"], comps, cfg["heading"], periods)
-    raise ValueError(f"bound.symmetry: unknown kind {kind!r}; known: none, translation, partial_translation, se2")
+    raise ValueError(
+        f"bound.symmetry: unknown kind {kind!r}; known: none, translation, partial_translation, se2"
+    )

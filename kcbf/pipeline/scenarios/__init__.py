@@ -10,15 +10,25 @@ from kcbf.pipeline.scenarios.landing import Landing
 from kcbf.pipeline.scenarios.obstacles import ObstacleCourse
 from kcbf.pipeline.scenarios.swarm import SwarmSwap
 
-__all__ = ["Episode", "Landing", "ObstacleCourse", "Scenario", "SwarmSwap", "make_scenario", "reporting_scenario"]
+__all__ = [
+    "Episode",
+    "Landing",
+    "ObstacleCourse",
+    "Scenario",
+    "SwarmSwap",
+    "make_scenario",
+    "reporting_scenario",
+]
 
 
 def make_scenario(cfg: DictConfig) -> Scenario:
     """The scenario of `cfg.scenario` (``_target_``: a `Scenario` class), built with its options."""
     scenario = build(cfg.scenario, "scenario")
     if not isinstance(scenario, Scenario):
-        raise ValueError(f"scenario: {cfg.scenario._target_} built a {type(scenario).__name__}, not a "
-                         f"kcbf.pipeline.scenarios.Scenario")
+        raise ValueError(
+            f"scenario: {cfg.scenario._target_} built a {type(scenario).__name__}, not a "
+            f"kcbf.pipeline.scenarios.Scenario"
+        )
     return scenario
 
 

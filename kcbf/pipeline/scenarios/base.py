@@ -4,7 +4,7 @@ A scenario knows where the robots start, what their legacy controllers want, wha
 success is measured; the pipeline (`kcbf.pipeline.evaluate`, `kcbf.pipeline.monte_carlo`) only calls:
 
     check(system)                         refuse a system the scenario is not written for (naming the key)
-    variants()                            the episodes one evaluation runs (the landing's 1, 2, 3; default [None])
+    variants()                            the episodes one evaluation runs (landing: 1, 2, 3; default [None])
     build_filter(ctrl, world, filter_cfg, variant)    the safety filter of `filter_cfg` for this scenario
     run(ctrl, world, filt, variant, rng, noise, record, progress) -> Episode (flat metrics + rollout arrays)
     write(run_dir, episodes, writer)      rollout files and figures
@@ -61,13 +61,17 @@ class Scenario(abc.ABC):
     def check(self, system) -> None:
         """Refuse a system this scenario is not written for (ValueError naming ``scenario``)."""
         if self.for_system is not None and system.name != self.for_system:
-            raise ValueError(f"scenario: {self.name} is written for system {self.for_system!r} (its start, goal and "
-                             f"legacy controller are in that system's coordinates), not {system.name!r}; use a "
-                             f"scenario for it (e.g. scenario=obstacles with scenario.start, scenario.goal and "
-                             f"scenario.legacy._target_), or set scenario.for_system=null if it fits")
+            raise ValueError(
+                f"scenario: {self.name} is written for system {self.for_system!r} (its start, goal and "
+                f"legacy controller are in that system's coordinates), not {system.name!r}; use a "
+                f"scenario for it (e.g. scenario=obstacles with scenario.start, scenario.goal and "
+                f"scenario.legacy._target_), or set scenario.for_system=null if it fits"
+            )
         if not tuple(system.position_coords):
-            raise ValueError(f"scenario: {self.name} needs a system with position coordinates; {system.name} "
-                             f"declares none (position_coords)")
+            raise ValueError(
+                f"scenario: {self.name} needs a system with position coordinates; {system.name} "
+                f"declares none (position_coords)"
+            )
 
     def variants(self) -> list:
         """The episodes one evaluation runs (their keys in metrics.json when there are several)."""
@@ -78,13 +82,16 @@ class Scenario(abc.ABC):
         cls = target_of(filter_cfg, "filter")
         kind = getattr(cls, "kind", None)
         if kind not in self.filter_kinds:
-            raise ValueError(f"filter: {cls.__module__}.{cls.__qualname__} is a filter of kind {kind!r}; scenario "
-                             f"{self.name} runs {' or '.join(self.filter_kinds)} (filter="
-                             f"{self.filter_kinds[0]})")
+            raise ValueError(
+                f"filter: {cls.__module__}.{cls.__qualname__} is a filter of kind {kind!r}; scenario "
+                f"{self.name} runs {' or '.join(self.filter_kinds)} (filter="
+                f"{self.filter_kinds[0]})"
+            )
         return cls
 
     def make_filter(self, filter_cfg, **provided):
-        """The filter of `filter_cfg` built with the scenario's own arguments `provided` (controller, obstacles,
+        """The filter of `filter_cfg` built with the scenario's own arguments `provided` (controller,
+        obstacles,
         agents...) and the config's options; an option the class does not take is refused naming its key."""
         cls = self.filter_class(filter_cfg)
         options = {k: v for k, v in kwargs_of(filter_cfg).items() if k not in self.filter_consumes}
@@ -93,11 +100,21 @@ class Scenario(abc.ABC):
 
     @abc.abstractmethod
     def build_filter(self, ctrl, world, filter_cfg, variant=None):
-        """The safety filter for one episode (None: the legacy controller alone, where the variant says so)."""
+        """The safety filter for one episode (None: the legacy controller alone, where the variant says
+        so)."""
 
     @abc.abstractmethod
-    def run(self, ctrl, world, filt, variant=None, rng: np.random.Generator | None = None, noise: dict | None = None,
-            record: bool = True, progress: bool = False) -> Episode:
+    def run(
+        self,
+        ctrl,
+        world,
+        filt,
+        variant=None,
+        rng: np.random.Generator | None = None,
+        noise: dict | None = None,
+        record: bool = True,
+        progress: bool = False,
+    ) -> Episode:
         """One episode in the `world` simulator under `filt` (None: unfiltered). `rng` and `noise` perturb the
         starts (Monte Carlo); `record` keeps the predictions for the rollout file."""
 
@@ -114,9 +131,12 @@ class Scenario(abc.ABC):
         distribution of every distance metric."""
         coll = [int(r.get("collisions", 0)) for r in rows]
         done = [bool(r.get("all_completed", r.get("goal_reached", False))) for r in rows]
-        out = {"collision_episodes": int(sum(c > 0 for c in coll)),
-               "collision_rate": float(np.mean([c > 0 for c in coll])), "completion_rate": float(np.mean(done)),
-               "fallback_steps_total": int(sum(int(r.get("fallback_steps", 0)) for r in rows))}
+        out = {
+            "collision_episodes": int(sum(c > 0 for c in coll)),
+            "collision_rate": float(np.mean([c > 0 for c in coll])),
+            "completion_rate": float(np.mean(done)),
+            "fallback_steps_total": int(sum(int(r.get("fallback_steps", 0)) for r in rows)),
+        }
         for key in sorted({k for r in rows for k in r if k.endswith("_distance_m")}):
             out[key] = distribution(r.get(key) for r in rows)
         return out
@@ -133,6 +153,7 @@ class Scenario(abc.ABC):
 
     def write_monte_carlo(self, run_dir: Path, rows: list[dict], worst) -> None:
         """Figures of a Monte Carlo run (`worst`: (episode index, Episode) with the smallest `mc_key`)."""
+        return None
 
     def train_report(self, ctrl, system, seed: int) -> dict | None:
         """A check of the trained controller the training run reports under this scenario's name (None)."""
@@ -144,12 +165,22 @@ def distribution(values) -> dict:
     a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
     if not a.size:
         return {}
-    return {"min": float(a.min()), "p5": float(np.percentile(a, 5)), "median": float(np.median(a)),
-            "max": float(a.max())}
+    return {
+        "min": float(a.min()),
+        "p5": float(np.percentile(a, 5)),
+        "median": float(np.median(a)),
+        "max": float(a.max()),
+    }
 
 
-def perturb_starts(starts: np.ndarray, rng: np.random.Generator, noise: dict, position=(0, 1), periodic=(),
-                   name: str = "the system") -> np.ndarray:
+def perturb_starts(
+    starts: np.ndarray,
+    rng: np.random.Generator,
+    noise: dict,
+    position=(0, 1),
+    periodic=(),
+    name: str = "the system",
+) -> np.ndarray:
     """Starts (N, n) with `noise` drawn from `rng` (``mc.start_noise``): ``position`` the radius of a uniform
     disc added to the coordinates `position` (two), ``heading`` the half-width of a uniform perturbation of
     the `periodic` coordinates (refused, naming the key, when there are none)."""
@@ -160,8 +191,10 @@ def perturb_starts(starts: np.ndarray, rng: np.random.Generator, noise: dict, po
     pos, per = list(position)[:2], list(periodic)
     r, h = float(noise.get("position", 0.0)), float(noise.get("heading", 0.0))
     if h and not per:
-        raise ValueError(f"mc.start_noise.heading: {name} has no periodic (heading) coordinate; set "
-                         f"mc.start_noise.heading=0")
+        raise ValueError(
+            f"mc.start_noise.heading: {name} has no periodic (heading) coordinate; set "
+            f"mc.start_noise.heading=0"
+        )
     for i in range(out.shape[0]):
         if r:
             rad, ang = r * math.sqrt(rng.uniform()), rng.uniform(0.0, 2 * math.pi)

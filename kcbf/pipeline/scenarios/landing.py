@@ -28,14 +28,14 @@ VARIANTS = {
 
 class Landing(Scenario):
     """Args:
-        starts: [[x, y, z], ...] hover positions of the quadrotors.
-        variant: 1, 2, 3, a list of them, or "all".
-        dt, duration: control period (input held) and the longest episode (s).
-        land_altitude: a quadrotor has landed at z <= this (m).
-        d_min: collision distance (m). ground: {z0, curvature}: the ground barrier z - z0 - c (x^2 + y^2).
-        nominal_substeps: RK4 steps per Ts of the nominal-model flow (variant 2).
-        legacy: the lander's config node (``_target_`` and options), built with the world system.
-        descent_states: hidden final-descent states of the training run's check (`train_report`).
+    starts: [[x, y, z], ...] hover positions of the quadrotors.
+    variant: 1, 2, 3, a list of them, or "all".
+    dt, duration: control period (input held) and the longest episode (s).
+    land_altitude: a quadrotor has landed at z <= this (m).
+    d_min: collision distance (m). ground: {z0, curvature}: the ground barrier z - z0 - c (x^2 + y^2).
+    nominal_substeps: RK4 steps per Ts of the nominal-model flow (variant 2).
+    legacy: the lander's config node (``_target_`` and options), built with the world system.
+    descent_states: hidden final-descent states of the training run's check (`train_report`).
     """
 
     filter_kinds = ("landing",)
@@ -43,21 +43,41 @@ class Landing(Scenario):
     report_name = "final_descent"
     trains_without_checkpoint = True
 
-    def __init__(self, starts, legacy: dict, variant="all", dt: float = 0.005, duration: float = 12.0,
-                 land_altitude: float = 0.05, d_min: float = 0.15, ground: dict | None = None,
-                 nominal_substeps: int = 1, descent_states: int = 600, name: str = "landing",
-                 for_system: str | None = "quadrotor"):
+    def __init__(
+        self,
+        starts,
+        legacy: dict,
+        variant="all",
+        dt: float = 0.005,
+        duration: float = 12.0,
+        land_altitude: float = 0.05,
+        d_min: float = 0.15,
+        ground: dict | None = None,
+        nominal_substeps: int = 1,
+        descent_states: int = 600,
+        name: str = "landing",
+        for_system: str | None = "quadrotor",
+    ):
         self.name, self.for_system = str(name), for_system
         self.starts = as_points(starts, "scenario.starts", 3)
         self.variant = variant
         self._variants()  # checked now
-        for key, val in (("dt", dt), ("duration", duration), ("land_altitude", land_altitude), ("d_min", d_min)):
+        for key, val in (
+            ("dt", dt),
+            ("duration", duration),
+            ("land_altitude", land_altitude),
+            ("d_min", d_min),
+        ):
             v = as_number(val, f"scenario.{key}")
             require(v > 0, f"scenario.{key}", f"must be > 0, got {val}")
             setattr(self, key, v)
         for i, p in enumerate(self.starts):
-            require(p[2] > self.land_altitude, f"scenario.starts[{i}]", f"z = {p[2]:g} m is at or below "
-                    f"scenario.land_altitude {self.land_altitude:g} m: it has landed already")
+            require(
+                p[2] > self.land_altitude,
+                f"scenario.starts[{i}]",
+                f"z = {p[2]:g} m is at or below "
+                f"scenario.land_altitude {self.land_altitude:g} m: it has landed already",
+            )
         self.ground = ground
         self.nominal_substeps, self.descent_states = int(nominal_substeps), int(descent_states)
         self.legacy = legacy
@@ -83,10 +103,19 @@ class Landing(Scenario):
             pred = NominalFlowPredictor(nominal, ctrl.backup, ctrl.K, ctrl.Ts, substeps=self.nominal_substeps)
         else:
             pred = KoopmanPredictor(ctrl, str(filter_cfg.get("certificate", "sound")))
-        return self.make_filter(filter_cfg, predictor=pred, system=ctrl.system, backup=ctrl.backup,
-                                n_agents=len(self.starts), d_min=self.d_min, ground=ground)
+        return self.make_filter(
+            filter_cfg,
+            predictor=pred,
+            system=ctrl.system,
+            backup=ctrl.backup,
+            n_agents=len(self.starts),
+            d_min=self.d_min,
+            ground=ground,
+        )
 
-    def run(self, ctrl, world, filt, variant=None, rng=None, noise=None, record=True, progress=False) -> Episode:
+    def run(
+        self, ctrl, world, filt, variant=None, rng=None, noise=None, record=True, progress=False
+    ) -> Episode:
         from kcbf.sim.landing import hover_starts, landing_metrics, run_landing_episode
 
         starts = np.array(self.starts, dtype=np.float64)
@@ -94,23 +123,50 @@ class Landing(Scenario):
             starts = _perturb_positions(starts, rng, noise)
         legacy = build(self.legacy, "scenario.legacy", context={"system": world})
         t0 = time.perf_counter()
-        roll = run_landing_episode(world, legacy, hover_starts(world, starts), filt=filt, duration=self.duration,
-                                   dt=self.dt, land_altitude=self.land_altitude, progress=progress)
+        roll = run_landing_episode(
+            world,
+            legacy,
+            hover_starts(world, starts),
+            filt=filt,
+            duration=self.duration,
+            dt=self.dt,
+            land_altitude=self.land_altitude,
+            progress=progress,
+        )
         wall = time.perf_counter() - t0
         m = landing_metrics(roll, self.ground, self.d_min)
         quads = m.pop("quadrotors")
         flat = {f"q{i}_{k}": v for i, q in enumerate(quads) for k, v in q.items()}
         m.pop("final_positions", None)
         cert = getattr(filt.pred, "certificate", "none") if filt is not None else "none"
-        m.update({"scenario": self.name, "variant": variant, "description": VARIANTS.get(variant, ""),
-                  "predictor": getattr(getattr(filt, "pred", None), "kind", "none"), "certificate": cert,
-                  "certificate_meaning": _meaning(cert, ctrl), "wall_time_s": wall,
-                  "control_steps": int(roll.u.shape[0]),
-                  "ground_margin_m": getattr(filt, "ground_margin", float("nan")),
-                  "pair_margin_m": getattr(filt, "pair_margin", float("nan")), **flat})
-        arrays = {"t": roll.t, "x": roll.x, "u": roll.u, "u_nominal": roll.u_nominal, "fallback": roll.fallback,
-                  "intervened": roll.intervened, "active": roll.active, "landed": roll.landed,
-                  "t_land": roll.t_land, "impact": roll.impact, "control_step_time": roll.control_step_time}
+        m.update(
+            {
+                "scenario": self.name,
+                "variant": variant,
+                "description": VARIANTS.get(variant, ""),
+                "predictor": getattr(getattr(filt, "pred", None), "kind", "none"),
+                "certificate": cert,
+                "certificate_meaning": _meaning(cert, ctrl),
+                "wall_time_s": wall,
+                "control_steps": int(roll.u.shape[0]),
+                "ground_margin_m": getattr(filt, "ground_margin", float("nan")),
+                "pair_margin_m": getattr(filt, "pair_margin", float("nan")),
+                **flat,
+            }
+        )
+        arrays = {
+            "t": roll.t,
+            "x": roll.x,
+            "u": roll.u,
+            "u_nominal": roll.u_nominal,
+            "fallback": roll.fallback,
+            "intervened": roll.intervened,
+            "active": roll.active,
+            "landed": roll.landed,
+            "t_land": roll.t_land,
+            "impact": roll.impact,
+            "control_step_time": roll.control_step_time,
+        }
         return Episode(m, arrays, roll)
 
     def objective(self, metrics: dict) -> float:
@@ -124,13 +180,20 @@ class Landing(Scenario):
         for v, ep in episodes.items():
             save_npz(run_dir / f"rollout_{v}.npz", compressed=True, **ep.arrays)
             if writer is not None:
-                for key in ("max_impact_speed_m_s", "min_pairwise_distance_m", "min_ground_barrier",
-                            "control_step_ms_median"):
+                for key in (
+                    "max_impact_speed_m_s",
+                    "min_pairwise_distance_m",
+                    "min_ground_barrier",
+                    "control_step_ms_median",
+                ):
                     val = float(ep.metrics[key])
                     if np.isfinite(val):  # a missing value (no landing, no filter) is not a number to chart
                         writer.add_scalar(f"landing/variant{v}/{key}", val, 0)
-        fig = plot_landing({v: ep.rollout for v, ep in episodes.items()}, ground=self.ground,
-                           land_altitude=self.land_altitude)
+        fig = plot_landing(
+            {v: ep.rollout for v, ep in episodes.items()},
+            ground=self.ground,
+            land_altitude=self.land_altitude,
+        )
         save_figure(fig, run_dir / "landing.png", dpi=120)
         if writer is not None:
             writer.add_figure("landing/fig2", fig)
@@ -141,7 +204,9 @@ class Landing(Scenario):
 
     def train_report(self, ctrl, system, seed: int) -> dict:
         """The final-descent check (`descent_certification`) of the trained controller."""
-        return descent_certification(ctrl, system, n=self.descent_states, seed=seed + 12345, ground=self.ground)
+        return descent_certification(
+            ctrl, system, n=self.descent_states, seed=seed + 12345, ground=self.ground
+        )
 
 
 def _perturb_positions(starts: np.ndarray, rng, noise: dict) -> np.ndarray:
@@ -153,11 +218,16 @@ def _perturb_positions(starts: np.ndarray, rng, noise: dict) -> np.ndarray:
 
 def _meaning(certificate: str, ctrl) -> str:
     if certificate == "sound":
-        return ("worst-case error bound (nearest anchor + flow gains; gains "
-                + ("certified" if ctrl.bound.gains_certified else "estimated from true sensitivities") + ")")
+        return (
+            "worst-case error bound (nearest anchor + flow gains; gains "
+            + ("certified" if ctrl.bound.gains_certified else "estimated from true sensitivities")
+            + ")"
+        )
     if certificate == "statistical":
-        return (f"split-conformal margins, joint coverage over k and groups >= {ctrl.margin.level:g} on the "
-                "calibration distribution (a statistical guarantee, not a certificate)")
+        return (
+            f"split-conformal margins, joint coverage over k and groups >= {ctrl.margin.level:g} on the "
+            "calibration distribution (a statistical guarantee, not a certificate)"
+        )
     if certificate == "model":
         return "nominal model taken as exact (no error radius)"
     return "no error radius (non-robust)"
@@ -166,13 +236,17 @@ def _meaning(certificate: str, ctrl) -> str:
 def landing_table(metrics: dict) -> str:
     """Markdown summary of a landing evaluation (one row per variant)."""
     variants = metrics.get("variants", {str(metrics.get("variant")): metrics})
-    lines = ["| variant | landed | max impact (m/s) | min ground barrier | min distance (m) | certificate |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| variant | landed | max impact (m/s) | min ground barrier | min distance (m) | certificate |",
+        "|---|---|---|---|---|---|",
+    ]
     for v, m in variants.items():
         n = sum(1 for k in m if k.endswith("_landed") and k.startswith("q"))
         landed = sum(bool(m[k]) for k in m if k.endswith("_landed") and k.startswith("q"))
-        lines.append(f"| {v} | {landed}/{n} | {m['max_impact_speed_m_s']:.3f} | {m['min_ground_barrier']:.4f} | "
-                     f"{m['min_pairwise_distance_m']:.3f} | {m['certificate']} |")
+        lines.append(
+            f"| {v} | {landed}/{n} | {m['max_impact_speed_m_s']:.3f} | {m['min_ground_barrier']:.4f} | "
+            f"{m['min_pairwise_distance_m']:.3f} | {m['certificate']} |"
+        )
     return "\n".join(lines)
 
 
@@ -191,18 +265,20 @@ def final_descent_states(n: int, seed: int = 0, hover_speed: float = 497.61) -> 
     return X
 
 
-def descent_certification(ctrl, world, n: int = 600, seed: int = 12345, ground: dict | None = None,
-                          margin_m: float | None = None) -> dict:
+def descent_certification(
+    ctrl, world, n: int = 600, seed: int = 12345, ground: dict | None = None, margin_m: float | None = None
+) -> dict:
     """On `final_descent_states`: does the sound bound cover the true backup (jointly over k), and which
     share of the truly safe states (true backup keeps z - z0 - c (x^2 + y^2) >= 0 for 1 s) do the sound
     bound and the conformal margins certify (robust ground barrier >= 0 at every k)?"""
     from kcbf.data.landing import rollout_np
+    from kcbf.safety.barriers import GroundParaboloid
     from kcbf.safety.landing import max_acceleration
 
-    from kcbf.safety.barriers import GroundParaboloid
-
     ground = GroundParaboloid.from_config(ground)
-    require(ground is not None, "scenario.ground", "the final-descent check needs the ground barrier, got null")
+    require(
+        ground is not None, "scenario.ground", "the final-descent check needs the ground barrier, got null"
+    )
     m_g = max_acceleration(world) * ctrl.Ts**2 / 8 if margin_m is None else margin_m
     X = final_descent_states(n, seed, world.hover_speed)
     K = ctrl.K
@@ -230,10 +306,13 @@ def descent_certification(ctrl, world, n: int = 600, seed: int = 12345, ground: 
         "n_states": n,
         "truly_safe": int(safe.sum()),
         "sound_coverage_joint": float(
-            ((err <= e + 1e-12) & (err_z <= ez + 1e-12) & (err_xy <= exy + 1e-12)).all(axis=1).mean()),
+            ((err <= e + 1e-12) & (err_z <= ez + 1e-12) & (err_xy <= exy + 1e-12)).all(axis=1).mean()
+        ),
         "sound_bound_median_m": {f"k{k}": float(np.median(e[:, k])) for k in ks},
         "sound_bound_z_median_m": {f"k{k}": float(np.median(ez[:, k])) for k in ks},
-        "sound_certified_share_of_safe": float(certified(ez, exy)[safe].mean()) if safe.any() else float("nan"),
+        "sound_certified_share_of_safe": float(certified(ez, exy)[safe].mean())
+        if safe.any()
+        else float("nan"),
         "sound_certified_unsafe": int((certified(ez, exy) & ~safe).sum()),
     }
     if ctrl.margin is not None:
@@ -243,7 +322,11 @@ def descent_certification(ctrl, world, n: int = 600, seed: int = 12345, ground: 
         rxy_err = np.linalg.norm(xs[..., :2] - true[..., :2], axis=-1)
         covered = ((np.maximum(dz, 0) <= zb) & (np.maximum(-dz, 0) <= za) & (rxy_err <= rxy)).all(axis=1)
         cert = certified(zb, rxy)
-        out.update({"margin_coverage_joint": float(covered.mean()),
-                    "margin_certified_share_of_safe": float(cert[safe].mean()) if safe.any() else float("nan"),
-                    "margin_certified_unsafe": int((cert & ~safe).sum())})
+        out.update(
+            {
+                "margin_coverage_joint": float(covered.mean()),
+                "margin_certified_share_of_safe": float(cert[safe].mean()) if safe.any() else float("nan"),
+                "margin_certified_unsafe": int((cert & ~safe).sum()),
+            }
+        )
     return out

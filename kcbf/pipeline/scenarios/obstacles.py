@@ -27,21 +27,31 @@ def _vector(key: str, values, length: int | None = None) -> np.ndarray:
 
 class ObstacleCourse(Scenario):
     """Args:
-        start: the start state (n,) in the system's coordinates.
-        goal: the goal position (2,) in its first two position coordinates.
-        obstacles: [[cx, cy, r], ...] discs (may be empty).
-        duration: seconds simulated (the control period is the checkpoint's Ts).
-        legacy: the legacy controller's config node (``_target_`` and options; `kcbf.legacy` protocol); it
-            is built with goal=..., and with system, start and return_to_start when it takes them.
-        goal_tolerance: m; the goal (and, with return_to_start, the start) counts as reached closer than this.
-        return_to_start: the task is to come back too (metrics report the return).
-        name, for_system: see `Scenario`.
+    start: the start state (n,) in the system's coordinates.
+    goal: the goal position (2,) in its first two position coordinates.
+    obstacles: [[cx, cy, r], ...] discs (may be empty).
+    duration: seconds simulated (the control period is the checkpoint's Ts).
+    legacy: the legacy controller's config node (``_target_`` and options; `kcbf.legacy` protocol); it
+        is built with goal=..., and with system, start and return_to_start when it takes them.
+    goal_tolerance: m; the goal (and, with return_to_start, the start) counts as reached closer than this.
+    return_to_start: the task is to come back too (metrics report the return).
+    name, for_system: see `Scenario`.
     """
 
     filter_kinds = ("robust",)
 
-    def __init__(self, start, goal, duration, legacy: dict, obstacles=(), goal_tolerance: float = 0.05,
-                 return_to_start: bool = False, name: str = "obstacles", for_system: str | None = None):
+    def __init__(
+        self,
+        start,
+        goal,
+        duration,
+        legacy: dict,
+        obstacles=(),
+        goal_tolerance: float = 0.05,
+        return_to_start: bool = False,
+        name: str = "obstacles",
+        for_system: str | None = None,
+    ):
         self.name, self.for_system = str(name), for_system
         self.start = _vector("scenario.start", start)
         self.goal = _vector("scenario.goal", goal, 2)
@@ -49,50 +59,98 @@ class ObstacleCourse(Scenario):
         require(self.duration > 0, "scenario.duration", f"must be > 0, got {duration}")
         self.goal_tolerance = as_number(goal_tolerance, "scenario.goal_tolerance")
         require(self.goal_tolerance > 0, "scenario.goal_tolerance", f"must be > 0, got {goal_tolerance}")
-        require(isinstance(return_to_start, bool), "scenario.return_to_start",
-                f"must be true or false, got {return_to_start!r}")
+        require(
+            isinstance(return_to_start, bool),
+            "scenario.return_to_start",
+            f"must be true or false, got {return_to_start!r}",
+        )
         self.return_to_start = return_to_start
         self.obstacles = obstacles_from_list(obstacles)
         self.legacy = legacy
 
     def check(self, system) -> None:
         super().check(system)
-        require(self.start.shape == (system.n,), "scenario.start",
-                f"expected {system.n} numbers {list(system.state_names)}, got {self.start.tolist()}")
-        require(len(system.position_coords) >= 2, "scenario", f"{self.name} needs two position coordinates; "
-                f"{system.name} has {list(system.position_coords)}")
+        require(
+            self.start.shape == (system.n,),
+            "scenario.start",
+            f"expected {system.n} numbers {list(system.state_names)}, got {self.start.tolist()}",
+        )
+        require(
+            len(system.position_coords) >= 2,
+            "scenario",
+            f"{self.name} needs two position coordinates; {system.name} has {list(system.position_coords)}",
+        )
         self._legacy(system, self.start)  # a controller written for another system refuses it now
 
     def _legacy(self, world, start: np.ndarray):
         """The legacy controller, built for `world` from `start` (`kcbf.legacy` protocol)."""
         if isinstance(self.legacy, dict) and self.legacy.get("_target_") in (None, "???"):
-            raise ValueError("scenario.legacy._target_: must be set: the legacy controller to filter "
-                             "(<module>.<Class>, built as Class(goal=[gx, gy], **options))")
-        return build(self.legacy, "scenario.legacy", goal=self.goal.tolist(),
-                     context={"system": world, "start": start, "return_to_start": self.return_to_start})
+            raise ValueError(
+                "scenario.legacy._target_: must be set: the legacy controller to filter "
+                "(<module>.<Class>, built as Class(goal=[gx, gy], **options))"
+            )
+        return build(
+            self.legacy,
+            "scenario.legacy",
+            goal=self.goal.tolist(),
+            context={"system": world, "start": start, "return_to_start": self.return_to_start},
+        )
 
     def build_filter(self, ctrl, world, filter_cfg, variant=None):
         return self.make_filter(filter_cfg, controller=ctrl, obstacles=self.obstacles)
 
-    def run(self, ctrl, world, filt, variant=None, rng=None, noise=None, record=True, progress=False) -> Episode:
+    def run(
+        self, ctrl, world, filt, variant=None, rng=None, noise=None, record=True, progress=False
+    ) -> Episode:
         from kcbf.eval.metrics import episode_metrics
         from kcbf.sim.closed_loop import run_episode
 
         if noise:
-            start = perturb_starts(self.start[None], rng, noise, world.position_coords,
-                                   sorted(dict(world.periodic_coords)), f"system {world.name}")[0]
+            start = perturb_starts(
+                self.start[None],
+                rng,
+                noise,
+                world.position_coords,
+                sorted(dict(world.periodic_coords)),
+                f"system {world.name}",
+            )[0]
         else:
             start = self.start
         legacy = self._legacy(world, start)
-        roll = run_episode(world, start, legacy, filt, duration=self.duration, dt=float(ctrl.Ts),
-                           ts=float(ctrl.ts), progress=progress)
+        roll = run_episode(
+            world,
+            start,
+            legacy,
+            filt,
+            duration=self.duration,
+            dt=float(ctrl.Ts),
+            ts=float(ctrl.ts),
+            progress=progress,
+        )
         pos = tuple(world.position_coords)[:2]
-        metrics = {"scenario": self.name, **episode_metrics(
-            roll, self.obstacles, goal=self.goal, start=start[list(pos)], tol=self.goal_tolerance,
-            return_to_start=self.return_to_start, position=pos)}
-        arrays = {"t": roll.t, "x": roll.x, "u": roll.u, "u_nominal": roll.u_nominal, "x_fine": roll.x_fine,
-                  "fallback": roll.fallback, "predictions": roll.predictions, "bounds": roll.bounds,
-                  "obstacles": _obstacle_array(self.obstacles)}
+        metrics = {
+            "scenario": self.name,
+            **episode_metrics(
+                roll,
+                self.obstacles,
+                goal=self.goal,
+                start=start[list(pos)],
+                tol=self.goal_tolerance,
+                return_to_start=self.return_to_start,
+                position=pos,
+            ),
+        }
+        arrays = {
+            "t": roll.t,
+            "x": roll.x,
+            "u": roll.u,
+            "u_nominal": roll.u_nominal,
+            "x_fine": roll.x_fine,
+            "fallback": roll.fallback,
+            "predictions": roll.predictions,
+            "bounds": roll.bounds,
+            "obstacles": _obstacle_array(self.obstacles),
+        }
         roll.position, roll.start = pos, start
         return Episode(metrics, arrays, roll)
 
@@ -104,8 +162,14 @@ class ObstacleCourse(Scenario):
         (ep,) = episodes.values()
         roll = ep.rollout
         save_npz(run_dir / "rollout.npz", **ep.arrays)
-        fig = plot_path(roll, self.obstacles, start=roll.start[list(roll.position)], goal=self.goal,
-                        title=f"{self.name}: robust Koopman CBF filter", position=roll.position)
+        fig = plot_path(
+            roll,
+            self.obstacles,
+            start=roll.start[list(roll.position)],
+            goal=self.goal,
+            title=f"{self.name}: robust Koopman CBF filter",
+            position=roll.position,
+        )
         save_figure(fig, run_dir / "path.png", dpi=130)
         if writer is not None:
             writer.add_figure("charts/path", fig)

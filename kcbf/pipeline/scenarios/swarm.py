@@ -25,38 +25,59 @@ def _positive(key: str, value, allow_none: bool = False):
 
 class SwarmSwap(Scenario):
     """Args:
-        n_agents, radius, center, angle0, goal_offset: the swap layout (`kcbf.sim.multi_agent.swap_layout`).
-        start_noise: {position, heading} perturbation of the starts in eval.py (Monte Carlo: mc.start_noise).
-        obstacles: [[cx, cy, r], ...] for every robot. d_min: robot-robot distance to keep (centre to centre).
-        duration, deadlock_time, progress_tol: episode length, deadlock rule (`run_swarm_episode`).
-        legacy: the legacy controller of each robot (config node, `kcbf.legacy` protocol; built with its
-            goal, and its start, the system and return_to_start=True when it takes them).
-        animation: eval.py also writes swap.gif.
+    n_agents, radius, center, angle0, goal_offset: the swap layout (`kcbf.sim.multi_agent.swap_layout`).
+    start_noise: {position, heading} perturbation of the starts in eval.py (Monte Carlo: mc.start_noise).
+    obstacles: [[cx, cy, r], ...] for every robot. d_min: robot-robot distance to keep (centre to centre).
+    duration, deadlock_time, progress_tol: episode length, deadlock rule (`run_swarm_episode`).
+    legacy: the legacy controller of each robot (config node, `kcbf.legacy` protocol; built with its
+        goal, and its start, the system and return_to_start=True when it takes them).
+    animation: eval.py also writes swap.gif.
     """
 
     filter_kinds = ("swarm",)
     trains_without_checkpoint = True
 
-    def __init__(self, n_agents, radius, legacy: dict, center=(0.0, 0.0), angle0: float = 0.0,
-                 goal_offset="auto", start_noise=None, obstacles=(), d_min: float = 0.16, duration: float = 90.0,
-                 deadlock_time: float | None = 10.0, progress_tol: float = 0.02, animation: bool = False,
-                 name: str = "swarm", for_system: str | None = None):
+    def __init__(
+        self,
+        n_agents,
+        radius,
+        legacy: dict,
+        center=(0.0, 0.0),
+        angle0: float = 0.0,
+        goal_offset="auto",
+        start_noise=None,
+        obstacles=(),
+        d_min: float = 0.16,
+        duration: float = 90.0,
+        deadlock_time: float | None = 10.0,
+        progress_tol: float = 0.02,
+        animation: bool = False,
+        name: str = "swarm",
+        for_system: str | None = None,
+    ):
         self.name, self.for_system = str(name), for_system
         self.n_agents = int(_positive("scenario.n_agents", n_agents))
-        require(self.n_agents == as_number(n_agents, "scenario.n_agents"), "scenario.n_agents",
-                f"must be an integer, got {n_agents}")
+        require(
+            self.n_agents == as_number(n_agents, "scenario.n_agents"),
+            "scenario.n_agents",
+            f"must be an integer, got {n_agents}",
+        )
         self.radius = _positive("scenario.radius", radius)
         self.d_min = _positive("scenario.d_min", d_min)
         self.duration = _positive("scenario.duration", duration)
         self.deadlock_time = _positive("scenario.deadlock_time", deadlock_time, allow_none=True)
         self.progress_tol = as_number(progress_tol, "scenario.progress_tol")
         require(self.progress_tol >= 0, "scenario.progress_tol", f"must be >= 0, got {progress_tol}")
-        require(isinstance(center, (list, tuple)) and len(center) == 2, "scenario.center",
-                f"must be [X, Y], got {center!r}")
+        require(
+            isinstance(center, (list, tuple)) and len(center) == 2,
+            "scenario.center",
+            f"must be [X, Y], got {center!r}",
+        )
         self.center = [as_number(c, f"scenario.center[{i}]") for i, c in enumerate(center)]
         self.angle0 = as_number(angle0, "scenario.angle0")
-        self.goal_offset = goal_offset if str(goal_offset) == "auto" else as_number(goal_offset,
-                                                                                     "scenario.goal_offset")
+        self.goal_offset = (
+            goal_offset if str(goal_offset) == "auto" else as_number(goal_offset, "scenario.goal_offset")
+        )
         self.start_noise = dict(start_noise or {"position": 0.0, "heading": 0.0})
         self.obstacles = obstacles_from_list(obstacles)
         self.legacy, self.animation = legacy, bool(animation)
@@ -67,40 +88,90 @@ class SwarmSwap(Scenario):
 
         noise = self.start_noise if noise is None else noise
         unknown = sorted(set(noise) - {"position", "heading"})
-        require(not unknown, f"mc.start_noise.{unknown[0]}" if unknown else "", "unknown; known: position, heading")
-        return swap_layout(self.n_agents, self.radius, center=self.center, angle0=self.angle0,
-                           position_noise=float(noise.get("position", 0.0)),
-                           heading_noise=float(noise.get("heading", 0.0)), goal_offset=self.goal_offset, rng=rng)
+        require(
+            not unknown,
+            f"mc.start_noise.{unknown[0]}" if unknown else "",
+            "unknown; known: position, heading",
+        )
+        return swap_layout(
+            self.n_agents,
+            self.radius,
+            center=self.center,
+            angle0=self.angle0,
+            position_noise=float(noise.get("position", 0.0)),
+            heading_noise=float(noise.get("heading", 0.0)),
+            goal_offset=self.goal_offset,
+            rng=rng,
+        )
 
     def check(self, system) -> None:
         super().check(system)
         starts, goals = self.layout(np.random.default_rng(0))
-        require(starts.shape[1] == system.n, "scenario", f"{self.name} lays out [X, Y, v, theta] starts; system "
-                f"{system.name} has {system.n} states")
-        build(self.legacy, "scenario.legacy", goal=goals[0].tolist(),  # refuses another system now
-              context={"system": system, "start": starts[0], "return_to_start": True})
+        require(
+            starts.shape[1] == system.n,
+            "scenario",
+            f"{self.name} lays out [X, Y, v, theta] starts; system {system.name} has {system.n} states",
+        )
+        build(
+            self.legacy,
+            "scenario.legacy",
+            goal=goals[0].tolist(),  # refuses another system now
+            context={"system": system, "start": starts[0], "return_to_start": True},
+        )
 
     def build_filter(self, ctrl, world, filter_cfg, variant=None):
-        return self.make_filter(filter_cfg, controller=ctrl, n_agents=self.n_agents, obstacles=self.obstacles,
-                                d_min=self.d_min)
+        return self.make_filter(
+            filter_cfg, controller=ctrl, n_agents=self.n_agents, obstacles=self.obstacles, d_min=self.d_min
+        )
 
-    def run(self, ctrl, world, filt, variant=None, rng=None, noise=None, record=True, progress=False) -> Episode:
+    def run(
+        self, ctrl, world, filt, variant=None, rng=None, noise=None, record=True, progress=False
+    ) -> Episode:
         from kcbf.eval.metrics import swarm_metrics
         from kcbf.sim.multi_agent import run_swarm_episode
 
         starts, goals = self.layout(rng, noise)
-        legacies = [build(self.legacy, "scenario.legacy", goal=g.tolist(),
-                          context={"system": world, "start": s, "return_to_start": True})
-                    for s, g in zip(starts, goals, strict=True)]
-        roll = run_swarm_episode(world, starts, legacies, filt, duration=self.duration, dt=float(ctrl.Ts),
-                                 ts=float(ctrl.ts), deadlock_time=self.deadlock_time, progress_tol=self.progress_tol,
-                                 record_predictions=record, progress=progress)
-        metrics = {"scenario": self.name, "alpha": getattr(filt, "alpha", float("nan")),
-                   **swarm_metrics(roll, self.obstacles, legacies, d_min=self.d_min)}
-        arrays = {"t": roll.t, "x": roll.x, "u": roll.u, "u_nominal": roll.u_nominal, "fallback": roll.fallback,
-                  "predictions": roll.predictions, "bounds": roll.bounds, "phase": roll.phase,
-                  "starts": roll.starts, "goals": roll.goals, "control_step_time": roll.control_step_time,
-                  "obstacles": np.array([[o.cx, o.cy, o.r] for o in self.obstacles]).reshape(-1, 3)}
+        legacies = [
+            build(
+                self.legacy,
+                "scenario.legacy",
+                goal=g.tolist(),
+                context={"system": world, "start": s, "return_to_start": True},
+            )
+            for s, g in zip(starts, goals, strict=True)
+        ]
+        roll = run_swarm_episode(
+            world,
+            starts,
+            legacies,
+            filt,
+            duration=self.duration,
+            dt=float(ctrl.Ts),
+            ts=float(ctrl.ts),
+            deadlock_time=self.deadlock_time,
+            progress_tol=self.progress_tol,
+            record_predictions=record,
+            progress=progress,
+        )
+        metrics = {
+            "scenario": self.name,
+            "alpha": getattr(filt, "alpha", float("nan")),
+            **swarm_metrics(roll, self.obstacles, legacies, d_min=self.d_min),
+        }
+        arrays = {
+            "t": roll.t,
+            "x": roll.x,
+            "u": roll.u,
+            "u_nominal": roll.u_nominal,
+            "fallback": roll.fallback,
+            "predictions": roll.predictions,
+            "bounds": roll.bounds,
+            "phase": roll.phase,
+            "starts": roll.starts,
+            "goals": roll.goals,
+            "control_step_time": roll.control_step_time,
+            "obstacles": np.array([[o.cx, o.cy, o.r] for o in self.obstacles]).reshape(-1, 3),
+        }
         return Episode(metrics, arrays, roll)
 
     def objective(self, metrics: dict) -> float:
@@ -115,8 +186,10 @@ class SwarmSwap(Scenario):
         (ep,) = episodes.values()
         roll, m = ep.rollout, ep.metrics
         save_npz(run_dir / "rollout.npz", **ep.arrays)
-        title = (f"{self.name}: {roll.x.shape[1]} robots, min distance "
-                 f"{m.get('min_pairwise_distance_m', float('nan')):.3f} m, collisions {m['collisions']}")
+        title = (
+            f"{self.name}: {roll.x.shape[1]} robots, min distance "
+            f"{m.get('min_pairwise_distance_m', float('nan')):.3f} m, collisions {m['collisions']}"
+        )
         fig = plot_swarm(roll, self.obstacles, d_min=self.d_min, title=title)
         save_figure(fig, run_dir / "paths.png", dpi=110)
         if self.animation:
@@ -138,7 +211,8 @@ class SwarmSwap(Scenario):
     def summarize(self, rows: list[dict]) -> dict:
         coll = [r["collisions"] for r in rows]
         return {
-            "n_agents": self.n_agents, "radius_m": self.radius,
+            "n_agents": self.n_agents,
+            "radius_m": self.radius,
             "obstacles": [[o.cx, o.cy, o.r] for o in self.obstacles],
             "collision_episodes": int(sum(c > 0 for c in coll)),
             "collision_rate": float(np.mean([c > 0 for c in coll])),
@@ -152,7 +226,9 @@ class SwarmSwap(Scenario):
             "time_to_complete_s": distribution(r["time_to_complete_s"] for r in rows),
             "fallback_steps_total": int(sum(r["fallback_steps"] for r in rows)),
             "mean_intervention": float(np.mean([r["mean_intervention"] for r in rows])),
-            "control_step_ms_median": float(np.median([r.get("control_step_ms_median", np.nan) for r in rows])),
+            "control_step_ms_median": float(
+                np.median([r.get("control_step_ms_median", np.nan) for r in rows])
+            ),
             "per_agent_ms_median": float(np.median([r.get("per_agent_ms_median", np.nan) for r in rows])),
         }
 
@@ -161,12 +237,15 @@ class SwarmSwap(Scenario):
         d, o = s["min_pairwise_distance_m"], s["min_obstacle_distance_m"]
         obs = f"{o['min']:.3f} / {o['median']:.3f}" if o else "—"
         dist = f"{d['min']:.3f} / {d['p5']:.3f} / {d['median']:.3f}" if d else "—"
-        return ("| scenario | robots | episodes | collisions (robot-robot / obstacle) | completion | deadlocks | "
-                "min distance m (min / p5 / median) | min obstacle clearance m (min / median) | control step ms "
-                "(all agents, median) |\n|---|---|---|---|---|---|---|---|---|\n"
-                f"| {s['scenario']} | {s['n_agents']} | {s['episodes']} | {s['collision_episodes']} episodes "
-                f"({s['collisions_robot_robot']} / {s['collisions_robot_obstacle']}) | {s['completion_rate']:.0%} | "
-                f"{len(s['deadlock_episodes'])} | {dist} | {obs} | {s['control_step_ms_median']:.1f} |")
+        return (
+            "| scenario | robots | episodes | collisions (robot-robot / obstacle) | completion | deadlocks | "
+            "min distance m (min / p5 / median) | min obstacle clearance m (min / median) | control step ms "
+            "(all agents, median) |\n|---|---|---|---|---|---|---|---|---|\n"
+            f"| {s['scenario']} | {s['n_agents']} | {s['episodes']} | {s['collision_episodes']} episodes "
+            f"({s['collisions_robot_robot']} / {s['collisions_robot_obstacle']}) | "
+            f"{s['completion_rate']:.0%} | "
+            f"{len(s['deadlock_episodes'])} | {dist} | {obs} | {s['control_step_ms_median']:.1f} |"
+        )
 
     def write_monte_carlo(self, run_dir: Path, rows: list[dict], worst) -> None:
         """The distance histogram and the paths of the closest episode (`worst`: (episode, Episode))."""
@@ -176,12 +255,15 @@ class SwarmSwap(Scenario):
 
         mins = [r["min_pairwise_distance_m"] for r in rows if r.get("min_pairwise_distance_m") is not None]
         if mins:
-            fig = plot_min_distance_histogram(np.array(mins), self.d_min,
-                                              title=f"{self.name}, {self.n_agents} robots, {len(rows)} episodes")
+            fig = plot_min_distance_histogram(
+                np.array(mins), self.d_min, title=f"{self.name}, {self.n_agents} robots, {len(rows)} episodes"
+            )
             save_figure(fig, run_dir / "min_distance_hist.png", dpi=110)
             plt.close(fig)
         e_w, ep = worst
-        fig = plot_swarm(ep.rollout, self.obstacles, d_min=self.d_min, title=f"{self.name}: closest episode ({e_w})")
+        fig = plot_swarm(
+            ep.rollout, self.obstacles, d_min=self.d_min, title=f"{self.name}: closest episode ({e_w})"
+        )
         save_figure(fig, run_dir / "worst_paths.png", dpi=110)
         plt.close(fig)
 
