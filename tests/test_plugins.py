@@ -248,3 +248,23 @@ def test_the_python_route_records_what_was_trained():
     assert ctrl.cfg["system"] == {"_target_": "point_mass.PointMass", "a_max": 0.8, "v_max": 0.5}
     assert ctrl.cfg["backup"] == {"_target_": "point_mass.Brake", "v_scale": 0.1}
     assert ctrl.components["system"]["class"] == "point_mass.PointMass"
+
+
+def test_the_command_line_imports_only_the_classes_its_config_names(pm_ckpt, tmp_path):
+    """A checkpoint that names a class the config does not (a tampered or foreign file) is refused before
+    anything is imported: its module would run at import."""
+    from kcbf.export import read_checkpoint, save_checkpoint
+
+    payload = read_checkpoint(pm_ckpt[0])
+    payload["components"]["backup"]["class"] = "evilmod.Backdoor"
+    bad = tmp_path / "bad.pt"
+    save_checkpoint(payload, bad)
+    marker = tmp_path / "ran"
+    (tmp_path / "evilmod.py").write_text(f"open({str(marker)!r}, 'w').write('x')\nclass Backdoor: pass\n")
+    sys.path.insert(0, str(tmp_path))
+    try:
+        with pytest.raises(ValueError, match=r"trained for backup evilmod\.Backdoor"):
+            pipeline.load_checked_controller(small_cfg(*PM), str(bad))
+    finally:
+        sys.path.remove(str(tmp_path))
+    assert not marker.exists()

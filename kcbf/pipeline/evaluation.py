@@ -39,7 +39,7 @@ def _setup(cfg: DictConfig, run_dir: str | Path):
     return scenario, world, run_dir
 
 
-def controller_for(cfg: DictConfig, run_dir: Path) -> tuple[Controller, str]:
+def controller_for(cfg: DictConfig, run_dir: Path, world=None) -> tuple[Controller, str]:
     """The checkpoint of `cfg.checkpoint`, checked against the configured world; when it is null, one trained
     with this same config into `run_dir/train` (the scenarios that allow it)."""
     from kcbf.pipeline.training import train
@@ -50,7 +50,7 @@ def controller_for(cfg: DictConfig, run_dir: Path) -> tuple[Controller, str]:
         ckpt = str(run_dir / "train" / "controller.pt")
     else:
         ckpt = user_path(cfg.checkpoint)
-    return load_checked_controller(cfg, ckpt), ckpt
+    return load_checked_controller(cfg, ckpt, world), ckpt
 
 
 def episode(
@@ -88,7 +88,7 @@ def evaluate(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
     `metrics.json` (flat; one entry per variant under "variants" when the scenario runs several), its rollout
     file(s) and figures into `run_dir`; returns the metrics."""
     scenario, world, run_dir = _setup(cfg, run_dir)
-    ctrl, ckpt = controller_for(cfg, run_dir)
+    ctrl, ckpt = controller_for(cfg, run_dir, world)
     progress = bool(cfg.get("progress", True))
     episodes = {}
     for v in scenario.variants():
@@ -150,7 +150,7 @@ def monte_carlo(cfg: DictConfig, run_dir: str | Path = ".", episodes: int | None
     (variant, *more) = scenario.variants()
     if more:
         raise ValueError(f"scenario.variant: a Monte Carlo run takes one variant, got {scenario.variants()}")
-    ctrl, ckpt = controller_for(cfg, run_dir)
+    ctrl, ckpt = controller_for(cfg, run_dir, world)
     noise = OmegaConf.to_container(cfg.mc.start_noise, resolve=True)
     rows, worst = [], None
     t0 = time.perf_counter()

@@ -7,7 +7,8 @@ import logging
 
 from omegaconf import DictConfig
 
-from kcbf.export import CheckpointError, Controller, load_controller
+from kcbf._imports import class_path
+from kcbf.export import CheckpointError, Controller, load_controller, read_checkpoint
 from kcbf.pipeline.plugins import build, spec, target_of
 
 log = logging.getLogger(__name__)
@@ -32,31 +33,44 @@ def world_specs(cfg: DictConfig, system, backup) -> dict:
     return {"system": spec(system, cfg.system), "backup": spec(backup, cfg.backup)}
 
 
-def load_checked_controller(cfg: DictConfig, path: str) -> Controller:
-    """Load the checkpoint at `path` for the world of `cfg`: its system and backup must be the classes that
-    `cfg.system._target_` and `cfg.backup._target_` name (a user's classes are imported because the config
-    names them). When the checkpoint's system options differ from the config's, the run says so: the world
-    then simulates another system than the model was trained for (on purpose, or not)."""
-    sys_cls, bk_cls = target_of(cfg.system, "system"), target_of(cfg.backup, "backup")
-    ctrl = load_controller(path, allow_imports=True)
-    for key, cls, obj in (("system", sys_cls, ctrl.system), ("backup", bk_cls, ctrl.backup)):
-        if not isinstance(obj, cls) or type(obj) is not cls:
+def load_checked_controller(cfg: DictConfig, path: str, world=None) -> Controller:
+    """Load the checkpoint at `path` for the world of `cfg`.
+
+    Its system and backup must be the classes that ``system._target_`` and ``backup._target_`` name; they are
+    compared with the checkpoint's record BEFORE anything is imported, so a checkpoint can make kcbf import
+    only what the config names (a user's classes), kcbf's own, and nothing else (a dictionary class from
+    outside kcbf: load it in Python with ``kcbf.load_controller(path, allow_imports=True)``). When the
+    checkpoint's system options differ from the world's (`world`, default: built from `cfg`), the run says
+    so: the world then simulates another system than the model was trained for (on purpose, or not)."""
+    wanted = {
+        "system": class_path(target_of(cfg.system, "system")),
+        "backup": class_path(target_of(cfg.backup, "backup")),
+    }
+    record = read_checkpoint(path).get("components", {})
+    for key, cls in wanted.items():
+        got = (record.get(key) or {}).get("class")
+        if got != cls:
+            name = (record.get(key) or {}).get("name", "?")
             raise CheckpointError(
-                f"checkpoint {path}: trained for {key} {type(obj).__module__}.{type(obj).__qualname__} "
-                f"({getattr(obj, 'name', '?')}), the config names {cls.__module__}.{cls.__qualname__} "
+                f"checkpoint {path}: trained for {key} {got} ({name}), the config names {cls} "
                 f"({key}._target_); pass the {key} it was trained with (e.g. experiment=..., or "
                 f"{key}._target_=...)"
             )
-    system, _ = make_world(cfg)
-    if hasattr(system, "config") and system.config() != ctrl.system.config():
-        diff = sorted(
-            k
-            for k in set(system.config()) | set(ctrl.system.config())
-            if system.config().get(k) != ctrl.system.config().get(k)
+    dictionary = (record.get("dictionary") or {}).get("class", "")
+    if not str(dictionary).startswith("kcbf."):
+        raise CheckpointError(
+            f"checkpoint {path}: its dictionary class {dictionary} is not part of kcbf; the command line "
+            f"imports only the classes its config names: load it in Python with "
+            f"kcbf.load_controller(path, allow_imports=True)"
         )
+    ctrl = load_controller(path, allow_imports=True)  # imports only the classes checked above
+    system = world if world is not None else make_world(cfg)[0]
+    if system.config() != ctrl.system.config():
+        mine, theirs = system.config(), ctrl.system.config()
+        diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
         log.warning(
-            "the configured system differs from the checkpoint's in %s: the world simulates another "
-            "system than the model was trained for",
+            "the configured system differs from the checkpoint's in %s: the world simulates another system "
+            "than the model was trained for",
             ", ".join(diff),
         )
     return ctrl
