@@ -16,7 +16,7 @@ from kcbf.backup.quadrotor import HoverPD
 from kcbf.bounds.conformal import ConformalMargin, calibrate_conformal, group_error
 from kcbf.koopman.edmd import cap_spectrum
 from kcbf.legacy import LandingPD
-from kcbf.safety.landing import RADII, LandingCBFFilter, max_acceleration
+from kcbf.safety.landing import RADII, LandingCBFFilter
 from kcbf.sim.landing import hover_starts, landing_metrics, run_landing_episode
 from kcbf.systems.quadrotor import Quadrotor
 
@@ -287,7 +287,7 @@ def test_filter_falls_back_when_the_backup_is_not_certified(world):
 def test_max_acceleration_bounds_the_world(world):
     """The ground barrier's inter-sample margin needs |dv/dt| <= a_max: full and zero voltage near the
     ground, from the fastest rotor speeds of the data boxes."""
-    a_max = max_acceleration(world)
+    a_max = world.max_acceleration
     x = hover_starts(world, [[0.0, 0.0, 0.041], [0.0, 0.0, 0.5]])
     x[:, 12:16] = 650.0
     for V in (14.8, 0.5):

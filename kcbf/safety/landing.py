@@ -59,7 +59,6 @@ import time
 from collections.abc import Mapping
 
 import numpy as np
-import torch
 
 from kcbf.safety.barriers import GroundParaboloid
 from kcbf.safety.certify import (
@@ -80,7 +79,7 @@ from kcbf.safety.filter import (
 )
 from kcbf.safety.qp import CBFQP
 
-__all__ = ["KoopmanPredictor", "NominalFlowPredictor", "LandingCBFFilter", "max_acceleration"]
+__all__ = ["KoopmanPredictor", "NominalFlowPredictor", "LandingCBFFilter"]
 
 CERTIFICATES = ("sound", "statistical", "none")
 RADII = ("xy", "z_below", "z_above")  # horizontal error ball; how far the true z can lie below / above x_hat
@@ -190,19 +189,13 @@ class NominalFlowPredictor:
         return xs, Q, {g: z for g in RADII}, ok
 
 
-def max_acceleration(system) -> float:
-    """A bound on ||dv/dt|| of the quadrotor world: rotor speeds below the motor's equilibrium at full
-    voltage (from any start below it), thrust amplified by at most gamma(ground_effect_min_z), plus g."""
-    a, b = system.k_t, 1.0 / (system.K_v**2 * system.motor_resistance)
-    c = -system.voltage_max / (system.K_v * system.motor_resistance)
-    om = (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)  # k_t W + Omega / (K_v^2 R) = V / (K_v R)
-    om = max(om, 600.0)
-    gamma = 1.0
-    if getattr(system, "ground_effect", False):
-        gamma = float(
-            system.ground_effect_gain(torch.tensor([system.ground_effect_min_z], dtype=torch.float64))
-        )
-    return 4 * system.k_f * om**2 * gamma / system.mass + system.gravity
+def _max_acceleration(system) -> float:
+    """The system's declared bound on ||d velocity / dt|| (`ControlAffineSystem.max_acceleration`), which the
+    ground margin "auto" needs."""
+    try:
+        return float(system.max_acceleration)
+    except NotImplementedError as exc:
+        raise ValueError(f"filter.ground_margin=auto: {exc}; set filter.ground_margin in metres") from exc
 
 
 class LandingCBFFilter:
@@ -286,7 +279,7 @@ class LandingCBFFilter:
                            else number("filter.pair_alpha", pair_alpha, low=0.0, low_open=True))
         self.ground = ground = GroundParaboloid.from_config(ground)
         self.pair_margin = margin_value(pair_margin, system.max_speed * self.Ts / 2, "filter.pair_margin")
-        self.ground_margin = margin_value(ground_margin, max_acceleration(system) * self.Ts**2 / 8,
+        self.ground_margin = margin_value(ground_margin, _max_acceleration(system) * self.Ts**2 / 8,
                                           "filter.ground_margin")
         self.buffer = number("filter.buffer", buffer, low=0.0)
         self.drift = choice("filter.drift", drift, ("end", "flow", "shift", "none"))

@@ -71,6 +71,12 @@ class ControlAffineSystem(abc.ABC):
         raise NotImplementedError(f"{type(self).__name__} does not state a maximum speed")
 
     @property
+    def max_acceleration(self) -> float:
+        """Upper bound on ||d velocity / dt|| of the world (for the landing filter's inter-sample ground
+        margin)."""
+        raise NotImplementedError(f"{type(self).__name__} does not state a maximum acceleration")
+
+    @property
     def u_min(self) -> torch.Tensor:
         """Lower input bounds (m,); symmetric bounds (-u_max) unless a system overrides it."""
         return -self.u_max

@@ -160,6 +160,20 @@ class Quadrotor(ControlAffineSystem):
         return self._max_speed
 
     @property
+    def max_acceleration(self) -> float:
+        """A bound on ||dv/dt|| of the quadrotor world: rotor speeds below the motor's equilibrium at full
+        voltage (from any start below it), thrust amplified by at most gamma(ground_effect_min_z), plus g."""
+        a, b = self.k_t, 1.0 / (self.K_v**2 * self.motor_resistance)
+        c = -self.voltage_max / (self.K_v * self.motor_resistance)
+        om = (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)  # k_t W + Omega / (K_v^2 R) = V / (K_v R)
+        om = max(om, 600.0)
+        gamma = 1.0
+        if self.ground_effect:
+            z = torch.tensor([self.ground_effect_min_z], dtype=torch.float64)
+            gamma = float(self.ground_effect_gain(z))
+        return 4 * self.k_f * om**2 * gamma / self.mass + self.gravity
+
+    @property
     def u_min(self) -> torch.Tensor:
         return self._u_min
 

@@ -273,13 +273,12 @@ def descent_certification(
     bound and the conformal margins certify (robust ground barrier >= 0 at every k)?"""
     from kcbf.data.landing import rollout_np
     from kcbf.safety.barriers import GroundParaboloid
-    from kcbf.safety.landing import max_acceleration
 
     ground = GroundParaboloid.from_config(ground)
     require(
         ground is not None, "scenario.ground", "the final-descent check needs the ground barrier, got null"
     )
-    m_g = max_acceleration(world) * ctrl.Ts**2 / 8 if margin_m is None else margin_m
+    m_g = world.max_acceleration * ctrl.Ts**2 / 8 if margin_m is None else margin_m
     X = final_descent_states(n, seed, world.hover_speed)
     K = ctrl.K
     true = rollout_np(world, ctrl.backup, X, ctrl.ts, ctrl.Ts, K + 1)
