@@ -99,9 +99,12 @@ class Controller:
     the backup's certified region (`certified_region_np`), and a filter applies the backup.
 
     Args:
-        system, backup: the task's system and backup policy (any `ControlAffineSystem` / `BackupPolicy`).
-        model: the Koopman model of the backup's closed loop; bound: its certified error bound.
-        Ts, ts: the sampling period of the model and the zero-order-hold inner step (s).
+        system (ControlAffineSystem): the task's system.
+        backup (BackupPolicy): its backup policy.
+        model: the Koopman model of the backup's closed loop.
+        bound: its certified error bound.
+        Ts: the sampling period of the model (s).
+        ts: the zero-order-hold inner step (s).
         cfg: the composed config it was trained with (plain values), stored as it is.
         meta: anything else worth recording (data provenance, fit summaries).
         margin: optional calibrated conformal margins (statistical, not certified).
@@ -134,14 +137,17 @@ class Controller:
 
     @property
     def n(self) -> int:
+        """State dimension."""
         return self.system.n
 
     @property
     def K(self) -> int:
+        """Backup horizon: predictions have K + 1 samples, the present first."""
         return self.model.K
 
     @property
     def bound_components(self) -> tuple[int, ...]:
+        """The state coordinates the error bound bounds (e.g. the position)."""
         return self.bound.components
 
     def certified_region_np(self, x: np.ndarray) -> np.ndarray:
@@ -185,11 +191,30 @@ class Controller:
         return xs + s[:, None, :], Q
 
     def predict(self, x) -> tuple[torch.Tensor, torch.Tensor]:
+        """The predicted backup trajectory and its sensitivity.
+
+        Args:
+            x (torch.Tensor | numpy.ndarray): (B, n) or (n,) float64 states, finite.
+
+        Returns:
+            xs (B, K+1, n) and Q (B, K+1, n, n) = d xs / dx; index 0 is the present.
+
+        Raises:
+            ValueError: a state of the wrong shape or dtype, or not finite.
+        """
         x = as_state_batch(x, self.n)
         with torch.no_grad():
             return self._predict_torch(x)
 
     def error_bound(self, x) -> torch.Tensor:
+        """The certified bound on the prediction error.
+
+        Args:
+            x (torch.Tensor | numpy.ndarray): (B, n) or (n,) float64 states.
+
+        Returns:
+            (B, K+1) bound on ||x_k - xs[:, k]|| over `bound_components` (+inf where nothing is certified).
+        """
         return self.predict_with_bound(x)[2]
 
     def predict_with_bound(self, x):
@@ -246,6 +271,7 @@ class Controller:
         }
 
     def save(self, path: str | os.PathLike) -> Path:
+        """Write the checkpoint atomically (`save_checkpoint`) and return its path."""
         return save_checkpoint(self.state(), path)
 
 
@@ -306,6 +332,16 @@ def _check_plain(value, field: str) -> None:
 
 
 def save_checkpoint(payload: dict, path: str | os.PathLike) -> Path:
+    """Write a payload (`Controller.state`) as a checkpoint, atomically: the payload pickled (tensors and
+    plain values only) with its SHA-256 in a versioned outer record.
+
+    Args:
+        payload: the checkpoint's content.
+        path: the file to write (its folder is created).
+
+    Returns:
+        The path written.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
@@ -969,6 +1005,9 @@ def load_controller(path: str | os.PathLike, *, allow_imports: bool = False,
             be for (the older form; the system is then rebuilt).
         backup: the backup policy object to use (checked against the record); it must drive the system
             used (``backup.system``).
+
+    Returns:
+        The controller.
 
     Raises:
         CheckpointError: naming the file and, for bad content, the field; for a class it may not import,

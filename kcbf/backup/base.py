@@ -42,6 +42,9 @@ class BackupPolicy(abc.ABC):
         input_patterns() -> (m, m) float64 with orthonormal columns, input directions u = P d: column 0 the
             one a filter should prefer to move (a quadrotor's collective thrust), the others weighted
             `filter.torque_weight` in the landing filter's cost (`kcbf.safety.landing.LandingCBFFilter`).
+
+    Args:
+        system: the system whose closed loop this policy closes.
     """
 
     version: str = "0"  # bump whenever the policy changes, so old checkpoints are recognised
@@ -60,10 +63,25 @@ class BackupPolicy(abc.ABC):
 
     @abc.abstractmethod
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        """pi(x): (B, n) -> (B, m), inside the input bounds."""
+        """The backup input pi(x).
+
+        Args:
+            x: (B, n) states.
+
+        Returns:
+            (B, m) inputs inside the input bounds [u_min, u_max].
+        """
 
     def snap(self, x: torch.Tensor, ts: float) -> torch.Tensor:
-        """Post-step rule applied by the backup rollout (identity by default). (B, n) -> (B, n)."""
+        """Post-step rule applied by the backup rollout (identity by default).
+
+        Args:
+            x: (B, n) states after one inner step.
+            ts: the inner step's length (s).
+
+        Returns:
+            (B, n) states, e.g. a speed below a threshold snapped to 0 so that S0 stays invariant.
+        """
         return x
 
     def closed_loop(self, x: torch.Tensor) -> torch.Tensor:
@@ -71,7 +89,14 @@ class BackupPolicy(abc.ABC):
         return self.system.xdot(x, self(x))
 
     def terminal_barrier(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """h^S and its gradient, (B,) and (B, n), or None when S0 needs no terminal constraint."""
+        """The terminal barrier h^S (>= 0 on S0) and its gradient.
+
+        Args:
+            x: (B, n) states.
+
+        Returns:
+            h (B,) and dh/dx (B, n), or None when S0 needs no terminal constraint (the default).
+        """
         return None
 
     def flow_gain(
@@ -80,21 +105,46 @@ class BackupPolicy(abc.ABC):
         coords: tuple[int, ...],
         components: tuple[int, ...],
         ts: float | None = None,
-    ):
-        """Certified gains G (K+1, len(coords)) with
-        ||Phi_t(x)[components] - Phi_t(y)[components]|| <= sum_j G[k, j] |x_j - y_j| + jump[k]
-        for x, y in `certified_region` differing only in `coords`, and the jump term (K+1,); `ts` is the
-        zero-order-hold inner step of the sampled flow.
-        Return None when no certificate is known (the bound then estimates gains from data)."""
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Certified gains of the closed-loop flow Phi_t w.r.t. the distance coordinates.
+
+        For x, y in `certified_region` differing only in `coords`,
+        ||Phi_t(x)[components] - Phi_t(y)[components]|| <= sum_j G[k, j] |x_j - y_j| + jump[k].
+
+        Args:
+            times: (K+1,) the sample times t_k (s).
+            coords: the distance coordinates j.
+            components: the bounded output coordinates.
+            ts: the zero-order-hold inner step of the sampled flow (s); None: the continuous flow.
+
+        Returns:
+            (G (K+1, len(coords)), jump (K+1,)), or None when no certificate is known (the default: the
+            bound then estimates gains from data, `kcbf.bounds.estimate_flow_gain`).
+        """
         return None
 
     def certified_region(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, n) -> (B,) bool: states where `flow_gain` holds."""
+        """The states where `flow_gain` holds (every state by default).
+
+        Args:
+            x: (B, n) states.
+
+        Returns:
+            (B,) bool.
+        """
         return torch.ones(x.shape[0], dtype=torch.bool)
 
     def terminate(self, x: torch.Tensor) -> torch.Tensor | None:
-        """(B, n) -> (B,) bool: states at which a recorded backup trajectory ends (e.g. ground contact), or
-        None (the default) when trajectories never end early. Applied by `kcbf.data.collect_backup_data`."""
+        """The states at which a recorded backup trajectory ends (e.g. ground contact).
+
+        Applied by `kcbf.data.collect_backup_data`.
+
+        Args:
+            x: (B, n) states.
+
+        Returns:
+            (B,) bool, or None (the default) when trajectories never end early.
+        """
         return None
 
     # ---- numpy versions for the per-control-step path (defaults wrap the torch methods) -------------------
@@ -124,15 +174,22 @@ def rollout(
 ) -> torch.Tensor:
     """Simulate the backup closed loop with zero-order hold.
 
-    The input pi(x) is recomputed and held every inner step `ts`; the state is recorded every `Ts`
-    (which must be an integer multiple of `ts`).
+    The input pi(x) is recomputed and held every inner step `ts` (then `policy.snap`); the state is
+    recorded every `Ts`.
 
     Args:
+        system: the (world) system, stepped by its `step`.
+        policy: the backup policy.
         x0: (B, n) initial states.
+        ts: inner (hold) step (s).
+        Ts: sample period (s), an integer multiple of ts.
         n_samples: number of recorded samples, including x0.
 
     Returns:
         (B, n_samples, n) trajectories.
+
+    Raises:
+        ValueError: bad x0 (shape, dtype, non-finite), ts or Ts not positive, Ts not a multiple of ts.
     """
     from kcbf._validate import as_state_batch
 

@@ -31,6 +31,18 @@ from kcbf.systems.dubins import DubinsCar
 
 
 class BrakeAndTurn(BackupPolicy):
+    """Full braking while turning at a rate proportional to the speed, into S0 = {v = 0} (module docstring).
+
+    Args:
+        system: a `DubinsCar`.
+        stop_tolerance: a speed at or below this after an inner step is set to 0 (`snap`); None:
+            ts a_max / 2, as in the authors' code.
+        s0_speed: radius of the speed ball the terminal barrier h^S = s0_speed^2 - v^2 admits (m/s).
+
+    Raises:
+        ValueError: a system that is not a `DubinsCar`.
+    """
+
     name = "brake_and_turn"
 
     def __init__(self, system: DubinsCar, stop_tolerance: float | None = None, s0_speed: float = 0.01):
@@ -84,7 +96,19 @@ class BrakeAndTurn(BackupPolicy):
         return np.abs(x[:, 2]) <= self.system.v_max * (1 + 1e-12)
 
     def flow_gain(self, times: torch.Tensor, coords: tuple[int, ...], components: tuple[int, ...],
-                  ts: float = 0.02, cells: int = 4000):
+                  ts: float = 0.02, cells: int = 4000) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The certified gains of the module docstring (`BackupPolicy.flow_gain`).
+
+        Args:
+            times: (K+1,) the sample times t_k (s).
+            coords: the distance coordinates; gains exist for X, Y (0, 1), v (2) and theta (3).
+            components: the bounded output, (0, 1) = (X, Y) only.
+            ts: the zero-order-hold inner step (s).
+            cells: cells of the upper Riemann sum of the speed gain.
+
+        Returns:
+            (G (K+1, len(coords)), jump (K+1,)), or None for another output or coordinate.
+        """
         s = self.system
         if tuple(components) != (0, 1):
             return None

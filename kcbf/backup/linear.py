@@ -10,20 +10,29 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from kcbf.backup.base import BackupPolicy
+from kcbf.systems.base import ControlAffineSystem
 
 
 class LinearFeedback(BackupPolicy):
-    """Args:
-    system: a system with n states and m inputs.
-    gain: (m, n) K; None gives zero feedback (the drift alone must then be stable).
-    x_ref: (n,) the equilibrium the feedback regulates to (default 0).
+    """pi(x) = clip(-K (x - x_ref)) to the input box.
+
+    Args:
+        system: a system with n states and m inputs.
+        gain: (m, n) K; None gives zero feedback (the drift alone must then be stable).
+        x_ref: (n,) the equilibrium the feedback regulates to (default 0).
+
+    Raises:
+        ValueError: gain not (m, n) or x_ref not (n,).
     """
 
     name = "linear_feedback"
 
-    def __init__(self, system, gain=None, x_ref=None):
+    def __init__(
+        self, system: ControlAffineSystem, gain: ArrayLike | None = None, x_ref: ArrayLike | None = None
+    ):
         super().__init__(system)
         n, m = system.n, system.m
         K = np.zeros((m, n)) if gain is None else np.asarray(gain, dtype=np.float64)

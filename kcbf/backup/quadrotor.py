@@ -150,10 +150,16 @@ class HoverPD(BackupPolicy):
     Args:
         system: a `Quadrotor`.
         hover_voltage: feed-forward voltage (V) divided by c_phi c_theta (7.58648: the motor model's hover).
-        k_velocity_xy, k_velocity_z: e_v = (-k_xy vb_x, -k_xy vb_y, -k_z v_z).
-        k_attitude, k_rate, k_yaw_rate: attitude P gain, body-rate D gain, yaw-rate damping.
+        k_velocity_xy: k_xy of the velocity error e_v = (-k_xy vb_x, -k_xy vb_y, -k_z v_z).
+        k_velocity_z: k_z of e_v.
+        k_attitude: attitude P gain.
+        k_rate: body-rate D gain.
+        k_yaw_rate: yaw-rate damping.
         s0_radius: radius of S0 in (v, phi, theta) (m/s and rad mixed, as the paper's "small ball"), 0.1.
-        land_altitude: `terminate` fires at z <= land_altitude (m); null disables it.
+        land_altitude: `terminate` fires at z <= land_altitude (m); None disables it.
+
+    Raises:
+        ValueError: a system that is not a `Quadrotor`, a gain that is not positive and finite.
     """
 
     name = "hover_pd"
@@ -253,7 +259,8 @@ class HoverPD(BackupPolicy):
 
         Args:
             x0: (B, 16) float64 initial states.
-            ts: inner (hold) step (s); Ts: sample period (s), an integer multiple of ts.
+            ts: inner (hold) step (s).
+            Ts: sample period (s), an integer multiple of ts.
             K: number of predicted samples.
             scheme: "richardson" (`Quadrotor.step` exactly) or "rk4" (one plain RK4 step per ts).
 
@@ -270,7 +277,9 @@ class HoverPD(BackupPolicy):
         Args:
             system: a `Quadrotor` (e.g. the nominal model of the world this policy was built for).
             x0: (B, 16) float64 initial states.
-            Ts: sample period (s); K: number of predicted samples; substeps: RK4 steps per Ts.
+            Ts: sample period (s).
+            K: number of predicted samples.
+            substeps: RK4 steps per Ts.
 
         Returns:
             xs (B, K+1, 16) and Q (B, K+1, 16, 16), Q[:, k] = d x_k / d x0.

@@ -4,7 +4,7 @@
   simulates (input pi(x_j) recomputed and held every inner step ts, world model: ground effect as
   configured) and its exact derivative d x_k / d x0, the variational equation discretised by the same
   integrator (every RK stage carries its tangent). With scheme="richardson" it is what torch.func.jacfwd of
-  `rollout_unchecked` computes, about 1000x faster.
+  `rollout_unchecked` computes, in a small fraction of the time (docs/benchmarks.md).
 - `continuous_flow_sensitivity`: the continuous-time closed loop x' = f(x) + g(x) pi(x) of the NOMINAL model
   (no hold, no ground effect) and its sensitivity, by plain RK4 (the "model-based flow" predictor).
 
@@ -17,13 +17,8 @@ which `HoverPD` implements with these two functions.
 How: state and tangent are stacked, Z = [x | S] (B, 16, 17), so every RK combination is one array
 operation on preallocated buffers; at each stage the Jacobian is formed (block-written for many states, the
 polynomial kernel of `kcbf.systems.quadrotor_np` for a few, with HoverPD's voltages fused in) and the
-tangent is one batched matmul (row-by-row propagation was measured slower, see `kcbf.systems.quadrotor_np`).
-
-Measured (one core of a shared 2-core machine, numpy 2.4, float64, ts = 1e-3, Ts = 0.01, K = 100):
-`backup_flow_sensitivity` 1000 states rk4 9.2 s (13.3 s with ground effect), richardson 26.8 s; 256 states
-richardson 6.6 s (torch.func.jacfwd of `rollout_unchecked`: ~8 s per predicted step, ~25 min);
-`continuous_flow_sensitivity` 3 states, substeps = 1: 10.6 ms per call with `HoverPD` (fused), ~40 ms
-through a generic `pi_and_jacobian_np`.
+tangent is one batched matmul (faster than row-by-row propagation, see `kcbf.systems.quadrotor_np`).
+Timings: docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -158,20 +153,18 @@ def backup_flow_sensitivity(system: Quadrotor, policy, x0: np.ndarray, ts: float
     Schemes:
         "richardson": `Quadrotor.step` exactly (Richardson-extrapolated RK4 substeps no longer than
             `system.integration_step`, 11 field evaluations each): X equals `rollout_unchecked` and S equals
-            torch.func.jacfwd of it to rounding (measured: S 4e-16 relative, X 1e-13).
-        "rk4": one plain RK4 step per ts (4 evaluations, ~2.9x faster). The state is then off by ~4e-6
+            torch.func.jacfwd of it to rounding.
+        "rk4": one plain RK4 step per ts (4 evaluations instead of 11). The state is then off by ~4e-6
             (rotor speeds, 1 s; see `Quadrotor.step`) and S by ~1.5e-8 relative (0.1 s and 1 s), while z stays
             above `ground_effect_min_z` (with ground effect): across the kink of gamma(max(z, zmin)) both
             schemes are only first order and differ by up to ~1e-2.
-
-    Timing (one core, numpy 2.4, K = 100, ts = 1e-3, Ts = 0.01): 1000 states rk4 9.2 s (13.3 s with ground
-    effect), richardson 26.8 s; 256 states richardson 6.6 s.
 
     Args:
         system: a `Quadrotor`.
         policy: a backup policy with `pi_and_jacobian_np` (e.g. `HoverPD`) and the identity `snap`.
         x0: (B, 16) float64 initial states.
-        ts: inner (hold) step (s); Ts: sample period (s), an integer multiple of ts.
+        ts: inner (hold) step (s).
+        Ts: sample period (s), an integer multiple of ts.
         K: number of predicted samples (the output has K + 1, x0 first).
         scheme: "richardson" or "rk4".
         chunk: states processed together (work arrays ~25 KiB per state of a chunk, beside the outputs'
@@ -384,10 +377,9 @@ def continuous_flow_sensitivity(system: Quadrotor, policy, x0: np.ndarray, Ts: f
     variational equation S' = (df/dx + g dpi/dx) S by the same RK4).
 
     Accuracy: RK4 converges at fourth order here; with substeps = 1 (h = 10 ms) the body rates are off by
-    ~2e-4 relative after 0.1 s (6e-7 with 4 substeps, 2e-9 with 16), against DOP853 at rtol 1e-12.
-
-    Timing (one core, numpy 2.4): 3 states, K = 100, substeps = 1: 10.6 ms per call for `HoverPD` (its
-    voltages fused into the field's polynomial kernel), ~40 ms for other policies.
+    ~2e-4 relative after 0.1 s (6e-7 with 4 substeps, 2e-9 with 16), against DOP853 at rtol 1e-12. `HoverPD`'s
+    voltages are fused into the field's polynomial kernel, which makes its calls cheaper than those of other
+    policies (docs/benchmarks.md).
 
     Args:
         system: a `Quadrotor` (its ground effect is ignored).

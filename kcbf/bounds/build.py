@@ -47,18 +47,25 @@ def build_error_bound(
     Args:
         model: fitted Koopman model (horizon K, sampling period = data.Ts).
         data: the training trajectories; anchors are all windows with a recorded K-step future.
+        policy: the backup policy (its certified `flow_gain`, else estimated gains).
+        symmetry: the flow symmetry (`ControlAffineSystem.symmetry`); its components are the bounded output.
         ts: inner zero-order-hold step of the data (needed by the flow gains).
+        n_candidates: nearest anchors tried per query (the bound is the minimum over them).
         ood_margin: a state is flagged far from data when its flow term at k = K exceeds this (metres).
         lipschitz_box: (lo, hi) box for the dictionary's Lipschitz constant (default: the data's range).
         max_anchors: keep at most this many windows as anchors (drawn at random, seeded; every anchor gives a
             valid bound, so fewer anchors only loosen it). None keeps all: a K = 100 quadrotor data set has
             ~10^5 windows, 100 steps each.
+        seed: seed of the anchor draw.
         prop2: also store the constants of the paper's Proposition 2 (a diagnostic; it keeps every data
             state in the checkpoint).
         first_order: None, or {"anchors": N1, "region": {coord: [lo, hi]}, "inflate": 1.5, "pairs": 4}: store
             the true flow sensitivity at N1 anchors (those in `region` first) for the first-order flow term
             (`first_order_terms`); needs a policy with the capability `flow_sensitivity_np` (`BackupPolicy`).
         groups: {name: indices into the bounded components} bounded separately, e.g. {"xy": [0, 1], "z": [2]}.
+
+    Returns:
+        The bound, ready to evaluate and to store (`ErrorBound.state`).
     """
     K, comps = model.K, symmetry.components
     windows, _ = data.windows(K, absorbing=absorbing_states(policy, ts))

@@ -17,16 +17,18 @@ Construction (split conformal, Mondrian over regions, coverage jointly over k an
 4. The margin of a state in that region is q sigma[g, k].
 
 For a new window drawn like the calibration windows of its region, P(err[g, k] <= margin[g, k] for every g
-and every k = 0..K) >= level (the split-conformal guarantee; per-k margins would only cover each k on its own,
-SPEC §1.4 measured 94-98% joint coverage from per-k 99% margins). States outside every region get +inf.
+and every k = 0..K) >= level (the split-conformal guarantee; per-k margins would only cover each k on its
+own, which falls short jointly: docs/landing.md). States outside every region get +inf.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 
 class ConformalMargin:
@@ -38,14 +40,30 @@ class ConformalMargin:
             ||x_k - x_hat_k|| over the components; "below" (one component) bounds how far the truth can lie
             below the prediction, max(x_hat_k - x_k, 0); "above" the other way.
         regions: list of {"name": str, "box": {coord: [lo, hi]}} (an empty box matches every state).
-        sigma: (R, G, K+1) normalisers; q: (R,) conformal quantiles; n_cal: (R,) calibration windows used.
+        sigma: (R, G, K+1) normalisers.
+        q: (R,) conformal quantiles.
+        n_cal: (R,) calibration windows used.
         level: target joint coverage.
+        local: None, or the local difficulty model of `calibrate_conformal` (kind "knn" or "ridge").
+        support: None, or (2, n) [lo; hi]: margins are +inf outside this box.
+
+    Raises:
+        ValueError: a group side other than both, below or above (or one-sided over several components).
     """
 
     kind = "split-conformal"
 
-    def __init__(self, groups: dict, regions: list, sigma, q, n_cal, level: float, local: dict | None = None,
-                 support=None):
+    def __init__(
+        self,
+        groups: dict,
+        regions: list,
+        sigma: ArrayLike,
+        q: ArrayLike,
+        n_cal: ArrayLike,
+        level: float,
+        local: dict | None = None,
+        support: ArrayLike | None = None,
+    ):
         self.groups, self.sides = {}, {}
         for k, v in groups.items():
             spec = dict(v) if isinstance(v, dict) else {"components": v, "side": "both"}
@@ -130,17 +148,34 @@ class ConformalMargin:
         return cache
 
     def log_difficulty_and_grad(self, x: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ridge difficulty: (B, n), region indices (B,) -> log d(x) (B,) and its gradient (B, n) (how fast
-        the margins change along a motion: d margin / dx = margin * grad log d); `_ridge_log_difficulty`."""
+        """The ridge difficulty's logarithm and its gradient (how fast the margins change along a motion:
+        d margin / dx = margin * grad log d).
+
+        Args:
+            x: (B, n) states.
+            r: (B,) their region indices (`region_of`).
+
+        Returns:
+            log d(x) (B,) and its gradient (B, n).
+        """
         lc = self.local
         return _ridge_log_difficulty(x, lc["weights"][r], lc["log_range"][r], lc["coords"], lc["mean"],
                                      lc["scale"])
 
     def difficulty(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """(B, n), region indices (B,) -> d(x) (B,): 1 without local normalisation; "knn": mean fit-half
-        score of the k nearest calibration starts of the region (scaled coordinates), at least `floor`
-        (piecewise constant in x); "ridge": exp of a ridge fit of the log fit-half scores on [1, s, s^2]
-        (smooth in x, `log_difficulty_and_grad`)."""
+        """The local difficulty d(x) that scales the margins.
+
+        1 without local normalisation; "knn": mean fit-half score of the k nearest calibration starts of the
+        region (scaled coordinates), at least `floor` (piecewise constant in x); "ridge": exp of a ridge fit
+        of the log fit-half scores on [1, s, s^2] (smooth in x, `log_difficulty_and_grad`).
+
+        Args:
+            x: (B, n) states.
+            r: (B,) their region indices (`region_of`).
+
+        Returns:
+            (B,) difficulties.
+        """
         d = np.ones(x.shape[0])
         if self.local is None:
             return d
@@ -175,11 +210,13 @@ class ConformalMargin:
         return out
 
     def group(self, name: str) -> int:
+        """The index of output group `name` in the margins' last axis (KeyError for an unknown one)."""
         if name not in self.groups:
             raise KeyError(f"margin: no output group {name!r}; has {self.group_names}")
         return self.group_names.index(name)
 
     def summary(self) -> dict:
+        """Level and, per region, calibration windows, q and the margins at k = 1, min(10, K), K (metrics)."""
         return {
             "kind": self.kind,
             "level": self.level,
@@ -198,6 +235,7 @@ class ConformalMargin:
         }
 
     def state(self) -> dict:
+        """Plain values and tensors that `from_state` rebuilds the margins from (a checkpoint's entry)."""
         out_local = None
         if self.local is not None and self.local["kind"] == "ridge":
             out_local = {k: v if k == "kind" else torch.from_numpy(v) for k, v in self.local.items()}
@@ -228,6 +266,7 @@ class ConformalMargin:
 
     @classmethod
     def from_state(cls, s: dict) -> ConformalMargin:
+        """Rebuild the margins from `state`'s output (ValueError for another kind)."""
         if s.get("kind") != cls.kind:
             raise ValueError(f"margin: unknown kind {s.get('kind')!r}")
         return cls(
@@ -243,7 +282,7 @@ class ConformalMargin:
 
 
 def calibrate_conformal(
-    predict,
+    predict: Callable[[np.ndarray], np.ndarray],
     windows: np.ndarray,
     traj_index: np.ndarray,
     groups: dict,
@@ -256,8 +295,8 @@ def calibrate_conformal(
     local_floor: float = 0.05,
     local_model: str = "knn",
     local_ridge: float = 0.01,
-    local_coords=None,
-    at=None,
+    local_coords: Sequence[int] | None = None,
+    at: Callable[[np.ndarray], np.ndarray] | None = None,
     support_pad: float | None = None,
 ) -> ConformalMargin:
     """Calibrate `ConformalMargin` on held-out windows.
@@ -266,21 +305,25 @@ def calibrate_conformal(
         predict: callable x0 (B, n) -> predictions (B, K+1, n) (the model the margins are for).
         windows: (M, K+1, n) true backup trajectories (held out from the fit) starting at windows[:, 0].
         traj_index: (M,) the trajectory each window comes from (one window per trajectory and region is kept).
-        groups, regions: see `ConformalMargin`.
+        groups: the output groups, as in `ConformalMargin`.
+        regions: the regions, as in `ConformalMargin`.
         level: target joint coverage in (0, 1).
         norm_quantile: quantile of the errors used as normaliser.
         floor: smallest normaliser (m). One-sided errors are often exactly 0; a tiny floor would let one
             window's 0.1 mm decide q for every group.
+        seed: seed of the window draw and the split.
         local_k: None, or k for locally normalised margins: the score of a second-half window is divided by
             d(x) = the mean first-half score of its k nearest first-half starts (coordinates scaled by their
             spread), and the margin at x is q d(x) sigma. Still split conformal (d uses the first half only),
             with margins that shrink where the model is accurate (a hovering quadrotor) and grow where it is
-            not. local_floor: smallest d.
+            not.
+        local_floor: smallest d.
         local_model: "knn" (above; d is piecewise constant in x: it jumps when the nearest starts change) or
             "ridge": log d(x) = a ridge regression (penalty `local_ridge`, standardised coordinates s) of the
             log first-half scores (floored at `local_floor`) on [1, s, s^2], clipped to the range of its
             fitted values. Smooth in x (`ConformalMargin.log_difficulty_and_grad` gives its gradient); still
             split conformal (fitted on the first half only). local_k is ignored for "ridge".
+        local_ridge: the ridge penalty of "ridge".
         local_coords: the state coordinates the ridge difficulty uses (None: all). The landing uses the
             altitude and the velocity: they change slowly (no direct input), so the margins do too.
         at: None, or a map x (B, n) -> (B, n) of the state the margins are read at (regions, difficulty): the
@@ -290,6 +333,12 @@ def calibrate_conformal(
             `at` says), widened by this share of each coordinate's range: a closed loop that leaves the data
             (a lander's saturated voltages tilting the quadrotor beyond anything calibrated) is then not
             certified, and the filter falls back to the backup while it can still recover.
+
+    Returns:
+        The calibrated margins.
+
+    Raises:
+        ValueError: a level outside (0, 1), an unknown local model, a negative ridge penalty.
     """
     if not 0 < level < 1:
         raise ValueError(f"margin.level: must be in (0, 1), got {level}")

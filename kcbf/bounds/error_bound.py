@@ -41,12 +41,18 @@ data box and eps_max the largest *lifted* one-step residual on the data.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 from scipy.spatial import cKDTree
 
 from kcbf._arrays import as_index
+
+if TYPE_CHECKING:
+    from kcbf.systems.symmetry import Symmetry
 
 
 class ErrorBound:
@@ -57,7 +63,8 @@ class ErrorBound:
         symmetry: a `kcbf.systems.symmetry.Symmetry`.
         anchors: (N, n) data states with a recorded K-step future.
         rel_future: (N, K+1, p) that future in each anchor's own frame (`symmetry.relative`).
-        gains: (K+1, c) flow gains for `symmetry.distance_coords`; jump: (K+1,).
+        gains: (K+1, c) flow gains for `symmetry.distance_coords`.
+        jump: (K+1,) the discontinuity term of the flow (e.g. a stop rule's).
         gains_certified: whether gains are certificates (policy) or estimates.
         region_fn: callable torch (B, n) -> (B,) bool, states where the gains hold.
         n_candidates: anchors tried per query.
@@ -67,18 +74,21 @@ class ErrorBound:
         first_order: optional dict with index (N1,) anchors that have sensitivities, S (N1, K+1, p, c)
             (float32), M (K+1,) remainder constants, weights (c,) of the remainder's distance.
         groups: optional {name: indices into components} bounded separately (info["parts"]).
+
+    Raises:
+        ValueError: n_candidates < 1, inconsistent first-order constants.
     """
 
     def __init__(
         self,
-        components,
-        symmetry,
-        anchors,
-        rel_future,
-        gains,
-        jump,
+        components: Sequence[int],
+        symmetry: Symmetry,
+        anchors: ArrayLike | torch.Tensor,
+        rel_future: ArrayLike | torch.Tensor,
+        gains: ArrayLike | torch.Tensor,
+        jump: ArrayLike | torch.Tensor,
         gains_certified: bool,
-        region_fn,
+        region_fn: Callable[[torch.Tensor], torch.Tensor],
         n_candidates: int = 8,
         ood_distance: float = math.inf,
         prop2: dict | None = None,
@@ -182,19 +192,35 @@ class ErrorBound:
 
     # ---- the bound -------------------------------------------------------------------------------------
     def evaluate(self, x: torch.Tensor, xs: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        """x: (B, n), xs: (B, K+1, n) model predictions (torch) -> bound (B, K+1) and info (torch).
+        """The bound on ||x_k - xs[:, k]|| over the components, for every k.
 
-        info: mu (B,) weighted distance to the nearest anchor (metres of bound at k = K), nearest (B,)
-        its index, in_region (B,), far_from_data (B,) mu > ood_distance.
+        Args:
+            x: (B, n) states.
+            xs: (B, K+1, n) the model's predictions from them.
+
+        Returns:
+            The bound (B, K+1) (+inf outside the certified region or for a non-finite prediction) and an info
+            dict of tensors: mu (B,) weighted distance to the nearest anchor (metres of bound at k = K),
+            nearest (B,) its index, in_region (B,), far_from_data (B,) mu > ood_distance, and parts {group:
+            (B, K+1)} with groups.
         """
         e, info = self.evaluate_np(x.detach().numpy(), xs.detach().numpy(), self.region_fn(x).numpy())
         return torch.from_numpy(e), as_tensors(info)
 
     def evaluate_np(self, x: np.ndarray, xs: np.ndarray, in_region: np.ndarray) -> tuple[np.ndarray, dict]:
-        """numpy version of `evaluate` (the filter's per-step path); in_region (B,) bool.
+        """The numpy version of `evaluate` (the filter's per-step path).
 
         States outside the certified region, or whose prediction is not finite, get +inf (never NaN)
-        without touching the anchor index."""
+        without touching the anchor index.
+
+        Args:
+            x: (B, n) float64 states.
+            xs: (B, K+1, n) the model's predictions.
+            in_region: (B,) bool, the backup's certified region at x.
+
+        Returns:
+            The bound (B, K+1) and the info dict of `evaluate`, numpy arrays.
+        """
         xs_c = xs[:, :, self._comp]  # (B, K+1, p)
         if not (in_region.all() and np.isfinite(xs_c).all() and np.isfinite(x).all()):
             return self._evaluate_partly(x, xs, in_region)
@@ -275,7 +301,17 @@ class ErrorBound:
         return out
 
     def prop2(self, x: torch.Tensor) -> torch.Tensor:
-        """The paper's Proposition 2 (corrected sum) at x: (B, n) -> (B, K+1)."""
+        """The paper's Proposition 2 (corrected sum), for comparison.
+
+        Args:
+            x: (B, n) states.
+
+        Returns:
+            (B, K+1) the Proposition-2 bound.
+
+        Raises:
+            ValueError: the bound stores no Proposition-2 constants (`bound.prop2: false`).
+        """
         p = self.prop2_data
         if p is None:
             raise ValueError("bound: this checkpoint stores no Proposition-2 constants")
@@ -291,6 +327,8 @@ class ErrorBound:
 
     # ---- storage ---------------------------------------------------------------------------------------
     def state(self) -> dict:
+        """The constants as plain values and tensors (a checkpoint's `bound` entry)."""
+
         def t(a: np.ndarray) -> torch.Tensor:  # a copy: torch.save of a view would store its whole base array
             return torch.from_numpy(np.array(a, copy=True))
 

@@ -13,17 +13,31 @@ from kcbf.backup.base import BackupPolicy, rollout_unchecked
 def estimate_flow_gain(policy: BackupPolicy, states: torch.Tensor, ts: float, Ts: float, K: int,
                        coords: tuple[int, ...], components: tuple[int, ...], inflate: float = 1.5,
                        max_states: int = 256) -> torch.Tensor:
-    """max over `states` of ||dPhi_k[components]/dx_j||, times `inflate`. Returns (K+1, len(coords)).
+    """Estimated flow gains: the largest true sensitivity ||dPhi_k[components] / dx_j|| over sample states.
 
     At most `max_states` states are used, drawn evenly at random (seeded) from `states`, so long data sets
     are sampled across all trajectories rather than by their first rows.
 
     Fast path: a policy that offers the capability `flow_sensitivity_np` (`BackupPolicy`) and keeps the base
     (identity) `snap` gives the sensitivities itself, with scheme="richardson": the same derivative of the
-    same discrete zero-order-hold map as the autograd path (to rounding); the quadrotor's `HoverPD` is
-    ~1000x faster so (256 states, K = 100: seconds instead of ~25 min) and differentiates the noise-free flow
-    (thrust noise is not modelled there). Every other policy uses autograd (torch.func.jacfwd through
-    `rollout_unchecked`)."""
+    same discrete zero-order-hold map as the autograd path (to rounding), much faster (the quadrotor's
+    `HoverPD`: docs/benchmarks.md), for the noise-free flow (thrust noise is not modelled there). Every other
+    policy uses autograd (torch.func.jacfwd through `rollout_unchecked`).
+
+    Args:
+        policy: the backup policy (its `system` is simulated).
+        states: (S, n) sample states (e.g. the data's anchors).
+        ts: inner (hold) step (s).
+        Ts: sample period (s).
+        K: horizon.
+        coords: the distance coordinates j.
+        components: the bounded output coordinates.
+        inflate: factor on the maximum (> 1: an estimate, not a certificate).
+        max_states: most states used.
+
+    Returns:
+        (K+1, len(coords)) gains.
+    """
     system = policy.system
     xs = states.detach()
     if xs.shape[0] > max_states:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 from tqdm.auto import tqdm
 
 from kcbf.backup.base import BackupPolicy, rollout
@@ -11,8 +12,21 @@ from kcbf.data.dataset import TrajectoryDataset
 from kcbf.systems.base import ControlAffineSystem
 
 
-def sample_box(lo, hi, count: int, generator: torch.Generator) -> torch.Tensor:
-    """Uniform samples in the box [lo, hi]: (count, n) float64."""
+def sample_box(lo: ArrayLike, hi: ArrayLike, count: int, generator: torch.Generator) -> torch.Tensor:
+    """Uniform samples in the box [lo, hi].
+
+    Args:
+        lo: (n,) lower corner.
+        hi: (n,) upper corner, >= lo.
+        count: number of samples.
+        generator: the torch generator drawn from (seeded by the caller).
+
+    Returns:
+        (count, n) float64 samples.
+
+    Raises:
+        ValueError: non-finite bounds, lo and hi of different lengths, hi < lo (naming `data.omega`).
+    """
     lo = torch.as_tensor(lo, dtype=torch.float64)
     hi = torch.as_tensor(hi, dtype=torch.float64)
     if not (bool(torch.isfinite(lo).all()) and bool(torch.isfinite(hi).all())):
@@ -29,8 +43,8 @@ def sample_box(lo, hi, count: int, generator: torch.Generator) -> torch.Tensor:
 def collect_backup_data(
     system: ControlAffineSystem,
     policy: BackupPolicy,
-    omega_lo,
-    omega_hi,
+    omega_lo: ArrayLike,
+    omega_hi: ArrayLike,
     n_trajectories: int,
     n_samples: int,
     Ts: float,
@@ -39,12 +53,30 @@ def collect_backup_data(
     batch_size: int = 256,
     progress: bool = True,
 ) -> TrajectoryDataset:
-    """Simulate `n_trajectories` backup trajectories of `n_samples` samples (every Ts, inner step ts).
+    """Simulate backup trajectories from initial states drawn uniformly in the box Omega = [lo, hi].
 
-    Returns a dataset whose metadata records system, Ts, ts, Omega and seed. When the policy's `terminate`
-    fires at a sample (after the first), the trajectory ends there (that sample included; NaN padding after
-    it, `lengths` and meta["terminated"] record it). Nothing is written to disk: save with
-    `TrajectoryDataset.save`, which is atomic.
+    When the policy's `terminate` fires at a sample (after the first), the trajectory ends there (that
+    sample included; NaN padding after it, `lengths` and meta["terminated"] record it). Nothing is written
+    to disk: save with `TrajectoryDataset.save`, which is atomic.
+
+    Args:
+        system: the (world) system.
+        policy: the backup policy whose closed loop is recorded (`kcbf.backup.base.rollout`).
+        omega_lo: (n,) lower corner of Omega.
+        omega_hi: (n,) upper corner of Omega.
+        n_trajectories: number of trajectories M.
+        n_samples: samples per trajectory, the initial state included (>= 2).
+        Ts: sample period (s).
+        ts: inner (hold) step (s); Ts must be a multiple of it.
+        seed: seed of the initial states.
+        batch_size: trajectories simulated together.
+        progress: show a tqdm progress bar.
+
+    Returns:
+        The dataset, (M, n_samples, n), its metadata recording system, backup, Ts, ts, Omega, seed.
+
+    Raises:
+        ValueError: n_trajectories < 1, n_samples < 2, Omega of the wrong length or invalid.
     """
     if n_trajectories < 1:
         raise ValueError(f"data.n_trajectories: must be >= 1, got {n_trajectories}")

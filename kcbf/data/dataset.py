@@ -7,6 +7,7 @@ import math
 import os
 import zipfile
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,8 +23,12 @@ class TrajectoryDataset:
     Attributes:
         x: (M, L, n) float64 states; rows past a trajectory's length are NaN.
         lengths: (M,) int number of valid samples per trajectory.
-        Ts: sampling period of the recorded states.
+        Ts: sampling period of the recorded states (s).
         meta: free-form metadata (system, ts, omega_lo/hi, seed, source), JSON-serialisable.
+
+    Raises:
+        ValueError: x not (M, L, n) with M >= 1, lengths not (M,) in 2..L, non-finite valid samples, Ts not
+            positive.
     """
 
     x: np.ndarray
@@ -52,10 +57,12 @@ class TrajectoryDataset:
 
     @property
     def n(self) -> int:
+        """State dimension."""
         return self.x.shape[2]
 
     @property
     def n_trajectories(self) -> int:
+        """Number of trajectories M."""
         return self.x.shape[0]
 
     def pairs(self) -> tuple[np.ndarray, np.ndarray]:
@@ -66,7 +73,9 @@ class TrajectoryDataset:
             Xp.append(self.x[i, 1:L])
         return np.concatenate(X), np.concatenate(Xp)
 
-    def windows(self, K: int, absorbing=None) -> tuple[np.ndarray, np.ndarray]:
+    def windows(
+        self, K: int, absorbing: Callable[[np.ndarray], np.ndarray] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """All windows of K+1 consecutive samples: anchors with their true K-step future.
 
         Args:
@@ -77,6 +86,9 @@ class TrajectoryDataset:
 
         Returns:
             (N, K+1, n) windows and (N, 2) int (trajectory, start index).
+
+        Raises:
+            ValueError: no trajectory has K + 1 samples.
         """
         wins, idx = [], []
         for i, L in enumerate(self.lengths):
@@ -94,7 +106,15 @@ class TrajectoryDataset:
         return np.stack(wins), np.asarray(idx, dtype=np.int64)
 
     def split(self, fraction: float, seed: int = 0) -> tuple[TrajectoryDataset, TrajectoryDataset]:
-        """Split by trajectory into (first, second) with `fraction` of the trajectories in the first."""
+        """Split by trajectory (no trajectory in both parts).
+
+        Args:
+            fraction: share of the trajectories in the first part (`split_size` rounds it).
+            seed: seed of the permutation.
+
+        Returns:
+            (first, second) datasets, each keeping the recorded order of its trajectories.
+        """
         rng = np.random.default_rng(seed)
         perm = rng.permutation(self.n_trajectories)
         k = self.split_size(self.n_trajectories, fraction)
@@ -104,11 +124,26 @@ class TrajectoryDataset:
 
     @staticmethod
     def split_size(n_trajectories: int, fraction: float) -> int:
-        """Trajectories `split(fraction)` puts in its first part, out of `n_trajectories`."""
+        """The number of trajectories `split(fraction)` puts in its first part.
+
+        Args:
+            n_trajectories: trajectories in the dataset.
+            fraction: share of them in the first part.
+
+        Returns:
+            round(fraction * n_trajectories).
+        """
         return int(round(fraction * n_trajectories))
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write `.npz` atomically (temporary file + rename): an interrupted save leaves no partial file."""
+        """Write a `.npz` atomically (temporary file + rename): an interrupted save leaves no partial file.
+
+        Args:
+            path: the file to write.
+
+        Returns:
+            The path written.
+        """
 
         def write(fh):
             np.savez(
@@ -129,6 +164,9 @@ def load_dataset(path: str | os.PathLike, Ts: float | None = None) -> Trajectory
         path: the file (`data.path`).
         Ts: the configured sampling period (`data.Ts`); None takes the file's. A file that records another
             period is refused.
+
+    Returns:
+        The dataset.
 
     Raises:
         FileNotFoundError: no such file.
@@ -181,7 +219,16 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
 
 
 def check_sampling_period(path: str | os.PathLike, file_Ts: float, Ts: float | None) -> None:
-    """Refuse a configured `data.Ts` that contradicts the period `file_Ts` recorded in `path`."""
+    """Refuse a configured `data.Ts` that contradicts the period recorded in a file.
+
+    Args:
+        path: the file (for the message).
+        file_Ts: the period the file records (s).
+        Ts: the configured period (s), or None (nothing to check).
+
+    Raises:
+        ValueError: the periods differ (relative tolerance 1e-9), naming `data.Ts`.
+    """
     if Ts is not None and not math.isclose(float(Ts), file_Ts, rel_tol=1e-9, abs_tol=0.0):
         raise ValueError(
             f"data.Ts: {path} was recorded every {file_Ts:g} s but the config says data.Ts={float(Ts):g}; "

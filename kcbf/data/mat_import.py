@@ -15,11 +15,16 @@ from kcbf.data.dataset import TrajectoryDataset, check_sampling_period
 def load_mat_trajectories(
     path: str | os.PathLike, Ts: float | None = None, n: int | None = None, key: str = "X_train"
 ) -> TrajectoryDataset:
-    """Read `key` (cell (1, M) of (L_i, n)) into a `TrajectoryDataset`.
+    """Read a cell array of trajectories from a MATLAB file into a `TrajectoryDataset`.
 
     Args:
+        path: the `.mat` file.
         Ts: sampling period; inferred from `T_train` when omitted, checked against it when both are there.
         n: expected state dimension (checked when given).
+        key: the variable holding the trajectories, a cell (1, M) of (L_i, n) matrices.
+
+    Returns:
+        The dataset, NaN-padded to the longest trajectory.
 
     Raises:
         ValueError: naming the index of a ragged-width, non-finite or too short trajectory; `data.path` for a

@@ -45,12 +45,18 @@ from __future__ import annotations
 
 import itertools
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from kcbf.dictionaries.base import Dictionary
 from kcbf.dictionaries.neural import _ROUNDING, MLP, InputNormaliser
+
+if TYPE_CHECKING:
+    from kcbf.backup.base import BackupPolicy
+    from kcbf.systems.base import ControlAffineSystem
 
 
 class EigenfunctionDictionary(Dictionary):
@@ -64,7 +70,16 @@ class EigenfunctionDictionary(Dictionary):
         W: (n, n) complex left eigenvectors as rows (w_i^T M = mu_i w_i^T).
         Ts: the Koopman step the eigenvalues belong to.
         degree: largest |alpha|.
-        width, depth, activation, lo, hi, seed: the diffeomorphism's MLP and its input normaliser.
+        width: hidden units per layer of the diffeomorphism's MLP.
+        depth: its hidden layers.
+        activation: its activation.
+        lo: (n,) lower corner of the box its input normaliser maps (None: no normalisation).
+        hi: (n,) upper corner.
+        seed: seed of its initial weights.
+
+    Raises:
+        ValueError: degree, width or depth not an integer >= 1, eigenvalues or eigenvectors of the wrong
+            shape.
     """
 
     constant_index = 0
@@ -72,16 +87,16 @@ class EigenfunctionDictionary(Dictionary):
     def __init__(
         self,
         n: int,
-        x_eq,
-        mu,
-        W,
+        x_eq: ArrayLike,
+        mu: ArrayLike,
+        W: ArrayLike,
         Ts: float,
         degree: int = 1,
         width: int = 32,
         depth: int = 2,
         activation: str = "tanh",
-        lo=None,
-        hi=None,
+        lo: ArrayLike | None = None,
+        hi: ArrayLike | None = None,
         seed: int = 0,
     ):
         super().__init__()
@@ -376,19 +391,36 @@ def check_smooth(closed_loop, x_e: torch.Tensor, F: torch.Tensor, names, step: f
 
 
 def make_eigenfunction_dictionary(
-    system,
-    backup,
+    system: ControlAffineSystem,
+    backup: BackupPolicy,
     Ts: float,
     ts: float,
     degree: int = 1,
     width: int = 32,
     depth: int = 2,
     activation: str = "tanh",
-    lo=None,
-    hi=None,
+    lo: ArrayLike | None = None,
+    hi: ArrayLike | None = None,
     seed: int = 0,
 ) -> EigenfunctionDictionary:
     """Linearise the backup loop of `system` at its equilibrium and build the dictionary (module docstring).
+
+    Args:
+        system: the system.
+        backup: its backup policy; the closed loop f + g pi must be C^1 at a hyperbolic equilibrium (the
+            policy's or the system's `equilibrium` attribute is the starting guess).
+        Ts: the Koopman step (s): the eigenvalues are those of the sampled linearisation over Ts.
+        ts: inner (hold) step of the sampled flow (s).
+        degree: largest |alpha| of the eigenfunction products.
+        width: hidden units per layer of the diffeomorphism's MLP.
+        depth: its hidden layers.
+        activation: its activation.
+        lo: (n,) lower corner of the data box (the MLP's input normaliser), or None.
+        hi: (n,) upper corner, or None.
+        seed: seed of the MLP's initial weights.
+
+    Returns:
+        The dictionary, its eigenvalues fixed, its diffeomorphism untrained.
 
     Raises:
         ValueError: the closed loop is not C^1 at the equilibrium, the equilibrium is not hyperbolic, or the

@@ -14,7 +14,9 @@ A user's factory without the attribute is fitted in closed form.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,23 +26,41 @@ from kcbf.dictionaries.gated import GatedDictionary
 from kcbf.dictionaries.neural import NeuralDictionary
 from kcbf.dictionaries.polytrig import monomial_dictionary
 
+if TYPE_CHECKING:
+    from kcbf.backup.base import BackupPolicy
+    from kcbf.data.dataset import TrajectoryDataset
+    from kcbf.systems.base import ControlAffineSystem
+    from kcbf.systems.symmetry import Symmetry
+
 
 @dataclass
 class LiftContext:
-    """What a dictionary factory may use: system and backup objects, the training data (None in a dry build
-    that only checks the options), the bound's symmetry (`Symmetry`), the sampling period Ts and inner step
-    ts of the data, and the run's seed."""
+    """What a dictionary factory may use.
 
-    system: object
-    backup: object
-    data: object | None
-    symmetry: object
+    Attributes:
+        system: the system (`ControlAffineSystem`).
+        backup: its backup policy (`BackupPolicy`).
+        data: the training data (`TrajectoryDataset`), None in a dry build that only checks the options.
+        symmetry: the bound's symmetry (`kcbf.systems.symmetry.Symmetry`).
+        Ts: sampling period of the data (s).
+        ts: inner (hold) step of the data (s).
+        seed: the run's seed.
+    """
+
+    system: ControlAffineSystem
+    backup: BackupPolicy
+    data: TrajectoryDataset | None
+    symmetry: Symmetry
     Ts: float
     ts: float
     seed: int = 0
 
     def box(self) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
-        """The box of the training states (lo, hi) (n,) each, or (None, None) without data."""
+        """The box of the training states.
+
+        Returns:
+            (lo, hi), (n,) each, or (None, None) without data.
+        """
         if self.data is None:
             return None, None
         states = np.concatenate([self.data.x[i, :L] for i, L in enumerate(self.data.lengths)])
@@ -72,18 +92,44 @@ def _angles(ctx: LiftContext, value, key: str, allowed: set[int] | None = None) 
     return out
 
 
-def handcrafted(ctx: LiftContext, **options) -> Dictionary:
-    """The system's own hand-crafted lift (`system.handcrafted_dictionary(**options)`)."""
+def handcrafted(ctx: LiftContext, **options: Any) -> Dictionary:
+    """The system's own hand-crafted lift.
+
+    Args:
+        ctx: the build context.
+        **options: passed to `system.handcrafted_dictionary`.
+
+    Returns:
+        The system's dictionary.
+    """
     return ctx.system.handcrafted_dictionary(**options)
 
 
 def monomial(
-    ctx: LiftContext, degree: int = 3, poly_coords="auto", angle_coords="auto", trig_degree: int | None = None
+    ctx: LiftContext,
+    degree: int = 3,
+    poly_coords: Sequence[int] | str = "auto",
+    angle_coords: Sequence[int] | str = "auto",
+    trig_degree: int | None = None,
 ) -> Dictionary:
-    """[1, x, monomials up to `degree`, cos/sin of the angle coordinates times monomials up to `trig_degree`]
-    (`kcbf.dictionaries.polytrig.monomial_dictionary`). poly_coords "auto": the coordinates that are neither
-    angles nor translation coordinates of the system (positions of a translation-invariant flow enter
-    linearly); angle_coords "auto": the system's periodic coordinates."""
+    """[1, x, monomials up to `degree`, cos/sin of the angle coordinates times monomials up to `trig_degree`].
+
+    See `kcbf.dictionaries.polytrig.monomial_dictionary`.
+
+    Args:
+        ctx: the build context.
+        degree: highest total degree of the monomials.
+        poly_coords: the coordinates in the monomials; "auto": those that are neither angles nor
+            translation coordinates of the system (positions of a translation-invariant flow enter linearly).
+        angle_coords: the angles lifted as cos/sin; "auto": the system's periodic coordinates (period 2 pi).
+        trig_degree: highest degree of the monomials multiplying cos/sin (None: degree - 1).
+
+    Returns:
+        The dictionary.
+
+    Raises:
+        ValueError: angle coordinates the system does not declare periodic, or of another period than 2 pi.
+    """
     n = ctx.system.n
     angles = _angles(ctx, angle_coords, "dictionary.angle_coords")
     if poly_coords == "auto":
@@ -100,13 +146,27 @@ def neural(
     depth: int = 2,
     features: int = 24,
     activation: str = "tanh",
-    input_coords="auto",
-    angle_coords="auto",
+    input_coords: Sequence[int] | str | None = "auto",
+    angle_coords: Sequence[int] | str = "auto",
 ) -> Dictionary:
     """phi(x) = [1, x, N(s(x))] (`kcbf.dictionaries.neural.NeuralDictionary`), normalised on the data box.
-    input_coords "auto": the coordinates the backup flow is not invariant to under the bound's symmetry (plus
-    an SE(2) heading, which rotates the output), None: all; angle_coords "auto": those of them that are
-    angles."""
+
+    Args:
+        ctx: the build context (its data give the normalisation box, its seed the initial weights).
+        width: hidden units per layer of the MLP N.
+        depth: hidden layers.
+        features: outputs of N (learned features).
+        activation: "tanh" (the Lipschitz certificate assumes a 1-Lipschitz activation).
+        input_coords: the coordinates N sees; "auto": those the backup flow is not invariant to under the
+            bound's symmetry (plus an SE(2) heading, which rotates the output); None: all.
+        angle_coords: which of them are angles (fed as cos/sin); "auto": those the system declares periodic.
+
+    Returns:
+        The (untrained) dictionary.
+
+    Raises:
+        ValueError: width, depth or features not an integer >= 1, bad angle coordinates.
+    """
     sym = ctx.symmetry
     heading = getattr(sym, "heading", None)
     extra = {int(heading)} if heading is not None else set()
@@ -140,8 +200,23 @@ def neural(
 def eigenfunction(
     ctx: LiftContext, degree: int = 2, width: int = 32, depth: int = 2, activation: str = "tanh"
 ) -> Dictionary:
-    """Eigenfunctions of the linearised backup loop composed with a learned diffeomorphism
-    (`kcbf.dictionaries.eigenfunction`); refuses a backup loop without a hyperbolic equilibrium."""
+    """Eigenfunctions of the linearised backup loop composed with a learned diffeomorphism.
+
+    See `kcbf.dictionaries.eigenfunction.make_eigenfunction_dictionary`.
+
+    Args:
+        ctx: the build context (system, backup, Ts, ts, data box, seed).
+        degree: highest degree of the eigenfunction products.
+        width: hidden units per layer of the diffeomorphism's network.
+        depth: its hidden layers.
+        activation: its activation.
+
+    Returns:
+        The (untrained) dictionary.
+
+    Raises:
+        ValueError: a bad option, or a backup loop without a hyperbolic equilibrium (or not C^1).
+    """
     for key, val in (("degree", degree), ("width", width), ("depth", depth)):
         if isinstance(val, bool) or not isinstance(val, int) or val < 1:
             raise ValueError(f"dictionary.{key}: must be an integer >= 1, got {val!r}")
@@ -161,10 +236,30 @@ def eigenfunction(
     )
 
 
-def gated(ctx: LiftContext, base: dict, coord: int, edges, width: float, fit_bands=None) -> Dictionary:
-    """One block of the closed-form dictionary `base` (a dictionary config with its own ``_target_``) per band
-    of coordinate `coord` (`kcbf.dictionaries.gated`), each fitted on the samples of `fit_bands` (one
-    [lo, hi] per block, null = unbounded)."""
+def gated(
+    ctx: LiftContext,
+    base: dict,
+    coord: int,
+    edges: Sequence[float],
+    width: float,
+    fit_bands: Sequence[Sequence[float | None]] | None = None,
+) -> Dictionary:
+    """One block of a closed-form dictionary per band of one coordinate (`kcbf.dictionaries.gated`).
+
+    Args:
+        ctx: the build context.
+        base: the blocks' dictionary config, with its own ``_target_`` (a closed-form one).
+        coord: the coordinate whose bands select the blocks.
+        edges: the P - 1 band edges, sorted.
+        width: half-width of the smooth step at each edge.
+        fit_bands: one [lo, hi] per block (None = unbounded): the samples each block is fitted on.
+
+    Returns:
+        The gated dictionary, its `fit_bands` set.
+
+    Raises:
+        ValueError: a base that is not fitted in closed form, fit_bands missing or not one per block.
+    """
     from kcbf.pipeline.plugins import build, target_of
 
     if getattr(target_of(base, "dictionary.base"), "fit", "closed_form") != "closed_form":

@@ -10,20 +10,20 @@ Q_k = C_x A^k dpsi/dx, bounds and checkpoints work unchanged.
 
 Why (the quadrotor landing): the ground effect is a strongly nonlinear function of the altitude z that the
 47 functions cannot represent; least squares then uses z itself as a stand-in, and the fitted altitude
-dynamics of a hovering quadrotor drift by about 9 cm per metre of altitude over the 1 s horizon (measured:
-1 / 5 / 10 cm at z = 1 / 1.5 / 2 m). A second block fitted on z > 0.5 m only cuts the k <= 100 altitude error
-of held-out backups starting above 1 m from 3.4 cm to 0.45 cm (median) while the near-ground block is kept.
+dynamics of a hovering quadrotor drift with the altitude. A second block fitted on z > 0.5 m only removes
+most of that drift while the near-ground block is kept (docs/landing.md has the figures).
 
 The weights are smooth steps in coordinate `coord`: with s_p = S((x_c - e_p) / (2 width) + 1/2) for the sorted
 edges e_1 < ... < e_{P-1}, S(t) = 3 t^2 - 2 t^3 on [0, 1] (0 below, 1 above: C^1),
 w_1 = 1 - s_1,  w_p = s_{p-1} - s_p,  w_P = s_{P-1}. Outside e_p -+ width a block has weight exactly 0 or 1: a
 block is never evaluated (with a small weight) far outside the band it was fitted on, where its predictions
-are meaningless (a logistic gate's tails let such a block into the sensitivities, measured near the pad).
+are meaningless (a logistic gate's tails let such a block into the sensitivities near the pad).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -33,16 +33,21 @@ from kcbf.dictionaries.base import Dictionary
 
 
 class GatedDictionary(Dictionary):
-    """Args:
-    base: the dictionary phi of every block (D_phi functions); psi has P D_phi.
-    coord: the state coordinate the bands are on (the quadrotor's altitude: 2).
-    edges: the P - 1 band edges, increasing.
-    width: half the width of each blend (same unit as the coordinate), > 0.
+    """P blocks of one base dictionary, blended by smooth steps in one coordinate (module docstring).
+
+    Args:
+        base: the dictionary phi of every block (D_phi functions); psi has P D_phi.
+        coord: the state coordinate the bands are on (the quadrotor's altitude: 2).
+        edges: the P - 1 band edges, increasing (one number: two blocks).
+        width: half the width of each blend (same unit as the coordinate), > 0.
+
+    Raises:
+        ValueError: edges not finite and increasing, coord not a state index, width not positive.
     """
 
     TYPE = "gated"
 
-    def __init__(self, base: Dictionary, coord: int, edges, width: float):
+    def __init__(self, base: Dictionary, coord: int, edges: Sequence[float] | float, width: float):
         super().__init__()
         edges = [float(e) for e in (edges if isinstance(edges, (list, tuple)) else [edges])]
         increasing = all(b > a for a, b in zip(edges, edges[1:], strict=False))

@@ -30,9 +30,11 @@ gives the empirical counterpart (largest Jacobian norm found by sampling and gra
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 from torch import nn
 
 from kcbf.dictionaries.base import Dictionary
@@ -228,13 +230,19 @@ class NeuralDictionary(Dictionary):
 
     Args:
         n: state dimension.
-        width, depth, features: MLP hidden width, number of hidden layers, number of learned features.
+        width: MLP hidden width.
+        depth: number of hidden layers.
+        features: number of learned features.
         activation: "tanh" or "softplus" (both 1-Lipschitz, smooth).
-        lo, hi: (n,) box fixing the normaliser (the training data's range); default [-1, 1]^n.
+        lo: (n,) lower corner of the box fixing the normaliser (the training data's range); default -1.
+        hi: (n,) upper corner; default 1.
         input_coords: coordinates the MLP sees (default all); e.g. Dubins [2, 3] (v, theta): the flow is
             invariant to translations, so X and Y enter only through the state block.
         angle_coords: input coordinates fed as (cos, sin).
         seed: initialisation seed.
+
+    Raises:
+        ValueError: width, depth or features not an integer >= 1, n < 1, bad coordinates or activation.
     """
 
     constant_index = 0
@@ -246,10 +254,10 @@ class NeuralDictionary(Dictionary):
         depth: int = 2,
         features: int = 16,
         activation: str = "tanh",
-        lo=None,
-        hi=None,
-        input_coords=None,
-        angle_coords=(),
+        lo: ArrayLike | None = None,
+        hi: ArrayLike | None = None,
+        input_coords: Sequence[int] | None = None,
+        angle_coords: Sequence[int] = (),
         seed: int = 0,
     ):
         super().__init__()

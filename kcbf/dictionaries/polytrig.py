@@ -12,9 +12,11 @@ L = ||M||_2 is a certified Lipschitz constant of phi on B (w.r.t. the Euclidean 
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from kcbf.dictionaries.base import Dictionary
 
@@ -22,14 +24,26 @@ _TRIG = {"none": 0, "cos": 1, "sin": 2}
 
 
 class PolyTrigDictionary(Dictionary):
-    """Args:
-    exponents: (D, n) non-negative integer exponents.
-    trig: length-D list of "none" | "cos" | "sin".
-    trig_coord: length-D list of the coordinate inside the trig factor (ignored for "none").
-    names: optional feature names.
+    """Features phi_i(x) = prod_j x_j^E_ij times one optional cos or sin of a coordinate.
+
+    Args:
+        exponents: (D, n) non-negative integer exponents E.
+        trig: length-D list of "none" | "cos" | "sin".
+        trig_coord: length-D list of the coordinate inside the trig factor (ignored for "none").
+        names: optional feature names.
+
+    Raises:
+        ValueError: exponents not a (D, n) array of non-negative integers, no feature that is each state
+            coordinate itself, bad trig kinds or coordinates.
     """
 
-    def __init__(self, exponents, trig, trig_coord, names=None):
+    def __init__(
+        self,
+        exponents: ArrayLike,
+        trig: Sequence[str],
+        trig_coord: Sequence[int],
+        names: Sequence[str] | None = None,
+    ):
         super().__init__()
         E = torch.as_tensor(np.asarray(exponents), dtype=torch.float64)
         if E.ndim != 2 or bool((E < 0).any()) or bool((E != E.round()).any()):
@@ -125,8 +139,19 @@ class PolyTrigDictionary(Dictionary):
         """(B, n) float64 numpy -> (B, D, n)."""
         return self.features_and_jacobian_np(x)[1]
 
-    def entry_bounds(self, lo, hi) -> torch.Tensor:
-        """M (D, n) with |d phi_i/d x_j| <= M_ij on the box [lo, hi]."""
+    def entry_bounds(self, lo: ArrayLike, hi: ArrayLike) -> torch.Tensor:
+        """Interval bounds on every Jacobian entry over a box.
+
+        Args:
+            lo: (n,) lower corner of the box.
+            hi: (n,) upper corner.
+
+        Returns:
+            M (D, n) with |d phi_i / d x_j| <= M_ij on [lo, hi].
+
+        Raises:
+            ValueError: not a box lo <= hi of length n.
+        """
         lo = torch.as_tensor(lo, dtype=torch.float64)
         hi = torch.as_tensor(hi, dtype=torch.float64)
         if lo.shape != (self.n,) or hi.shape != (self.n,) or bool((hi < lo).any()):
@@ -137,7 +162,8 @@ class PolyTrigDictionary(Dictionary):
         onehot = torch.nn.functional.one_hot(self.tcoord, self.n).to(torch.float64) * (self.kind > 0)[:, None]
         return dmono_max + mono_max[:, None] * onehot
 
-    def lipschitz_bound(self, lo, hi) -> float:
+    def lipschitz_bound(self, lo: ArrayLike, hi: ArrayLike) -> float:
+        """||M||_2 of `entry_bounds` (an upper bound on every Jacobian's spectral norm on the box)."""
         return float(torch.linalg.matrix_norm(self.entry_bounds(lo, hi), ord=2))
 
     def spec(self) -> dict:
@@ -295,10 +321,28 @@ def dubins_dictionary() -> PolyTrigDictionary:
 
 
 def monomial_dictionary(
-    n: int, degree: int = 3, angle_coords=(), poly_coords=None, trig_degree: int | None = None
+    n: int,
+    degree: int = 3,
+    angle_coords: Sequence[int] = (),
+    poly_coords: Sequence[int] | None = None,
+    trig_degree: int | None = None,
 ) -> PolyTrigDictionary:
     """Generic dictionary: [1, x, monomials of degree 2..degree in `poly_coords`, cos/sin of each angle
-    coordinate, and cos/sin times monomials of degree 1..trig_degree in `poly_coords`]."""
+    coordinate, and cos/sin times monomials of degree 1..trig_degree in `poly_coords`].
+
+    Args:
+        n: state dimension.
+        degree: highest total degree of the monomials (>= 1).
+        angle_coords: the coordinates lifted as cos/sin.
+        poly_coords: the coordinates in the monomials (None: every coordinate that is not an angle).
+        trig_degree: highest degree of the monomials multiplying cos/sin (None: degree - 1).
+
+    Returns:
+        The dictionary.
+
+    Raises:
+        ValueError: n or degree < 1, angle coordinates out of range.
+    """
     if n < 1:
         raise ValueError(f"dictionary: state dimension must be >= 1, got {n}")
     if degree < 1:

@@ -98,8 +98,15 @@ def _derivative(kind: int) -> tuple[float, list[int]]:
 
 
 class QuadrotorDictionary(Dictionary):
-    """The authors' quadrotor lift (module docstring). Args: variant 47 or 51; rotor_radius r (m) of the
-    ground-effect terms."""
+    """The authors' quadrotor lift (module docstring).
+
+    Args:
+        variant: 47 (the paper's functions) or 51 (with the ground-effect terms).
+        rotor_radius: r (m) of the ground-effect terms.
+
+    Raises:
+        ValueError: another variant, a radius that is not positive and finite.
+    """
 
     TYPE = "quadrotor"
     constant_index = 0
@@ -342,5 +349,13 @@ class QuadrotorDictionary(Dictionary):
 
 
 def quadrotor_dictionary(variant: int = 47, rotor_radius: float = 0.1) -> QuadrotorDictionary:
-    """The paper's 47-function dictionary, or the 51-function ground-effect one (`variant=51`)."""
+    """The paper's 47-function dictionary, or the 51-function ground-effect one.
+
+    Args:
+        variant: 47 or 51.
+        rotor_radius: r (m) of the ground-effect terms.
+
+    Returns:
+        The dictionary.
+    """
     return QuadrotorDictionary(variant, rotor_radius)

@@ -8,26 +8,44 @@ every non-finite number as null): null means "did not happen / not measured", ne
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.sim.closed_loop import Rollout
+
+if TYPE_CHECKING:
+    from kcbf.sim.multi_agent import SwarmRollout
 
 
 def episode_metrics(
     roll: Rollout,
     obstacles: list[CircleObstacle],
-    goal=None,
-    start=None,
+    goal: ArrayLike | None = None,
+    start: ArrayLike | None = None,
     tol: float = 0.05,
     return_to_start: bool = False,
-    position=(0, 1),
+    position: Sequence[int] = (0, 1),
 ) -> dict:
-    """Flat dict of scalars for one single-agent episode, from the true states. With a `goal` (2,): whether
-    and when the position came closer than `tol` to it at a control instant (``time_to_goal_s`` is NaN when
-    it never did: null in metrics.json); with `return_to_start` and the `start` position, likewise for the
-    way back after the goal."""
+    """Flat metrics of one single-agent episode, from the true states at every inner step.
+
+    Args:
+        roll: the episode (`kcbf.sim.closed_loop.run_episode`).
+        obstacles: the obstacles: minimum true barrier, minimum distance, violation samples.
+        goal: (2,) goal position, or None: whether and when the position came closer than `tol` to it at a
+            control instant (``time_to_goal_s`` is NaN when it never did: null in metrics.json).
+        start: (2,) start position, for the way back.
+        tol: the reach tolerance (m).
+        return_to_start: also report the return to `start` after the goal.
+        position: the position coordinates of the state.
+
+    Returns:
+        {name: scalar}: steps, duration, barrier and distance minima, violations, goal and return times,
+        fallbacks, filter timings.
+    """
     p = roll.x_fine[:, 0, list(position)]
     out: dict = {"n_steps": int(roll.u.shape[0]), "duration_s": float(roll.t[-1])}
     if obstacles:
@@ -83,7 +101,14 @@ def _count_entries(mask: np.ndarray) -> int:
 
 
 def pairwise_distances(p: np.ndarray) -> np.ndarray:
-    """(T, N, 2) positions -> (T, N, N) centre-to-centre distances, +inf on the diagonal."""
+    """Centre-to-centre distances of all pairs.
+
+    Args:
+        p: (T, N, 2) positions.
+
+    Returns:
+        (T, N, N) distances, +inf on the diagonal.
+    """
     D = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)
     idx = np.arange(p.shape[1])
     D[:, idx, idx] = np.inf
@@ -91,10 +116,13 @@ def pairwise_distances(p: np.ndarray) -> np.ndarray:
 
 
 def swarm_metrics(
-    roll, obstacles: list[CircleObstacle], legacies=None, d_min: float = 0.16, position=(0, 1)
+    roll: SwarmRollout,
+    obstacles: list[CircleObstacle],
+    legacies: Sequence | None = None,
+    d_min: float = 0.16,
+    position: Sequence[int] = (0, 1),
 ) -> dict:
-    """Flat dict of scalars for one multi-agent episode (a `kcbf.sim.multi_agent.SwarmRollout`), from the TRUE
-    states at every inner step.
+    """Flat metrics of one multi-agent episode, from the TRUE states at every inner step.
 
     Collisions: robot-robot when ||p_i - p_j|| < d_min, robot-obstacle when the obstacle barrier is < 0;
     counted as entries into the unsafe set, per pair. Tasks: a robot completed its task when it reached its
@@ -104,6 +132,17 @@ def swarm_metrics(
     Missing times are NaN (null in metrics.json and episodes.jsonl): `time_to_complete_s` unless every robot
     completed its task, `mean_time_to_goal_s` when no robot reached its goal, `deadlock_at_s` without a
     deadlock.
+
+    Args:
+        roll: the episode (`kcbf.sim.multi_agent.run_swarm_episode`).
+        obstacles: the obstacles every robot avoids.
+        legacies: the robots' legacy controllers (their goal and return times), or None.
+        d_min: robot-robot distance to keep (centre to centre, m).
+        position: the position coordinates of the state.
+
+    Returns:
+        {name: scalar}: collisions, distance minima, tasks completed, times, deadlock, intervention,
+        fallbacks, control-step timings.
     """
     p = roll.x_fine[:, :, list(position)]  # (T_fine, N, 2)
     N = p.shape[1]

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import os
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -14,18 +16,38 @@ from kcbf._io import atomic_write  # noqa: E402
 from kcbf.safety.barriers import CircleObstacle, GroundParaboloid  # noqa: E402
 from kcbf.sim.closed_loop import Rollout  # noqa: E402
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+    from numpy.typing import ArrayLike
+
+    from kcbf.sim.multi_agent import SwarmRollout
+
 
 def plot_path(
     roll: Rollout,
     obstacles: list[CircleObstacle],
-    start=None,
-    goal=None,
+    start: ArrayLike | None = None,
+    goal: ArrayLike | None = None,
     every: int = 5,
     title: str = "",
-    position=(0, 1),
-):
-    """Path of the true state, obstacles, and every `every`-th predicted backup trajectory with its
-    error-bound tube end. Returns the matplotlib Figure."""
+    position: Sequence[int] = (0, 1),
+) -> Figure:
+    """The path of the true state, the obstacles, and every `every`-th predicted backup trajectory with the
+    error bound at its end.
+
+    Args:
+        roll: a single-agent episode.
+        obstacles: the obstacles.
+        start: the start position, marked (or None).
+        goal: the goal position, marked (or None).
+        every: draw every this many steps' prediction.
+        title: the axes' title.
+        position: the position coordinates of the state.
+
+    Returns:
+        The matplotlib figure.
+    """
     fig, ax = plt.subplots(figsize=(7, 5))
     px, py = position
     for o in obstacles:
@@ -83,11 +105,28 @@ def _swarm_axes(ax, roll, obstacles, position=(0, 1), pad: float = 0.15):
 
 
 def plot_swarm(
-    roll, obstacles: list[CircleObstacle], d_min: float = 0.16, title: str = "", position=(0, 1), ax=None
-):
-    """Paths of all robots (true states), start (circle) and goal (star) markers, obstacles, and the robots'
-    footprints (radius d_min / 2) at the moment of the closest approach between two of them. Draws into `ax`
-    when given. Returns the Figure."""
+    roll: SwarmRollout,
+    obstacles: list[CircleObstacle],
+    d_min: float = 0.16,
+    title: str = "",
+    position: Sequence[int] = (0, 1),
+    ax: Axes | None = None,
+) -> Figure:
+    """The paths of all robots (true states), start (circle) and goal (star) markers, obstacles, and the
+    robots' footprints (radius d_min / 2) at the moment of the closest approach between two of them; black
+    dots where a robot applied its backup.
+
+    Args:
+        roll: a swarm episode.
+        obstacles: the obstacles.
+        d_min: the robot-robot distance to keep (footprints of radius d_min / 2).
+        title: the axes' title.
+        position: the position coordinates of the state.
+        ax: draw into these axes (None: a new figure).
+
+    Returns:
+        The figure.
+    """
     if ax is None:
         fig, ax = plt.subplots(figsize=(6, 6.6))
     else:
@@ -147,21 +186,34 @@ def plot_swarm(
 
 
 def animate_swarm(
-    roll,
+    roll: SwarmRollout,
     obstacles: list[CircleObstacle],
-    path,
+    path: str | os.PathLike,
     d_min: float = 0.16,
     every: int = 3,
     fps: int = 10,
     trail: int = 60,
     title: str = "",
-    position=(0, 1),
+    position: Sequence[int] = (0, 1),
     dpi: int = 70,
 ) -> None:
     """GIF of the episode: robots as discs of radius d_min / 2, their recent trails, and the Koopman-predicted
     backup trajectories each robot's filter used at that step (orange where it applied the backup; needs
     `roll.predictions`). The static background is drawn once and the moving artists blitted onto it; the
-    frames are written with Pillow (which comes with matplotlib)."""
+    frames are written with Pillow (which comes with matplotlib).
+
+    Args:
+        roll: a swarm episode with its predictions (`record_predictions=True`).
+        obstacles: the obstacles.
+        path: the GIF to write.
+        d_min: the robot-robot distance to keep (discs of radius d_min / 2).
+        every: one frame every this many control steps.
+        fps: frames per second.
+        trail: control steps of trail behind each robot.
+        title: the figure's title.
+        position: the position coordinates of the state.
+        dpi: the frames' resolution.
+    """
     from PIL import Image
 
     px, py = position
@@ -220,8 +272,17 @@ def animate_swarm(
     )
 
 
-def plot_min_distance_histogram(min_dist: np.ndarray, d_min: float, title: str = ""):
-    """Monte Carlo: histogram of the per-episode minimum pairwise distance, with d_min marked."""
+def plot_min_distance_histogram(min_dist: np.ndarray, d_min: float, title: str = "") -> Figure:
+    """Monte Carlo: the histogram of the per-episode minimum pairwise distance, with d_min marked.
+
+    Args:
+        min_dist: (E,) per-episode minimum distances (m).
+        d_min: the distance to keep (m).
+        title: the axes' title.
+
+    Returns:
+        The figure.
+    """
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ax.hist(np.asarray(min_dist), bins=20, color="tab:blue", alpha=0.8)
     ax.axvline(d_min, color="tab:red", lw=1.5, label=f"d_min = {d_min:g} m (collision below)")
@@ -233,10 +294,20 @@ def plot_min_distance_histogram(min_dist: np.ndarray, d_min: float, title: str =
     return fig
 
 
-def plot_landing(rolls: dict, ground: GroundParaboloid | Mapping | None, land_altitude: float = 0.05):
+def plot_landing(
+    rolls: dict, ground: GroundParaboloid | Mapping | None, land_altitude: float = 0.05
+) -> Figure:
     """Fig. 2 of the paper: per variant (columns) altitude and vertical speed vs time of every quadrotor
-    (until it lands), and its 3-D path with the ground paraboloid (`ground`: a `GroundParaboloid` or a
-    mapping {z0, curvature}; None draws none). rolls: {variant: LandingRollout}."""
+    (until it lands), and its 3-D path with the ground paraboloid.
+
+    Args:
+        rolls: {variant: LandingRollout}.
+        ground: a `GroundParaboloid` or a mapping {z0, curvature}; None draws none.
+        land_altitude: the landing altitude, marked (m).
+
+    Returns:
+        The figure.
+    """
     from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3-D projection)
 
     ground = GroundParaboloid.from_config(ground)

@@ -20,13 +20,17 @@ def fit_edmd(Z: np.ndarray, Zp: np.ndarray, ridge: float = 0.0, increment: bool 
     """Fit A with z_{k+1} ~= A z_k.
 
     Args:
-        Z, Zp: (N, D) lifted snapshots phi(x_k), phi(x_{k+1}).
+        Z: (N, D) lifted snapshots phi(x_k).
+        Zp: (N, D) their successors phi(x_{k+1}).
         ridge: Tikhonov weight (>= 0) on A (or on A - I in increment form), in the scaled coordinates.
         increment: fit the increment Z' - Z.
         fixed_rows: {row: (D,) values} rows of A set exactly.
 
     Returns:
         (D, D) float64 A.
+
+    Raises:
+        ValueError: Z and Zp not equal (N, D) arrays, non-finite lifted data, a negative ridge.
     """
     Z = np.asarray(Z, dtype=np.float64)
     Zp = np.asarray(Zp, dtype=np.float64)
@@ -116,5 +120,14 @@ def cap_spectrum(A: np.ndarray, cap: float, keep: float = 1e-9) -> tuple[np.ndar
 
 
 def lifted_residuals(A: np.ndarray, Z: np.ndarray, Zp: np.ndarray) -> np.ndarray:
-    """One-step lifted residual norms ||A phi(x_k) - phi(x_{k+1})||, (N,)."""
+    """One-step lifted residual norms ||A phi(x_k) - phi(x_{k+1})||.
+
+    Args:
+        A: (D, D) the fitted matrix.
+        Z: (N, D) lifted snapshots phi(x_k).
+        Zp: (N, D) their successors phi(x_{k+1}).
+
+    Returns:
+        (N,) residual norms.
+    """
     return np.linalg.norm(Z @ A.T - Zp, axis=1)

@@ -9,8 +9,7 @@ adds a to the yaw. So a prediction need only be made from the canonical state
 
 and carried back: p_xy,k = p_xy + Rz(psi) p~_xy,k, v_xy,k = Rz(psi) v~_xy,k, psi_k = psi + psi~_k, the rest as
 predicted. The Koopman model then only has to be right at psi = 0 and p_xy = 0, where its data are (the
-landing data hold |psi| < 0.05 rad; a filtered quadrotor was measured at 0.27 rad, where the model in the
-world frame predicted a hovering quadrotor 1.1 m lower than it flew).
+landing data hold |psi| < 0.05 rad, and a filtered quadrotor yaws well beyond that: docs/landing.md).
 
 Sensitivities follow by the chain rule: with x_hat_k = T(x, P~_k(c(x))),
     Q_k = dT/dx + dT/dP~ Q~_k dc/dx.
@@ -27,10 +26,17 @@ the wrapper's `frame_spec` so that `model_from_frame_spec` rebuilds it with the 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 
 from kcbf._arrays import as_index
+
+if TYPE_CHECKING:
+    from kcbf.koopman.model import KoopmanModel
+    from kcbf.systems.base import ControlAffineSystem
 
 
 def _rot(psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -52,8 +58,10 @@ class YawFrameModel:
 
     Args:
         model: the model, fitted in the world frame (it is evaluated at psi = 0, p_xy = 0 only).
-        position, velocity: the indices of (p_x, p_y) and (v_x, v_y); yaw: the index of psi (the defaults
-            are the quadrotor's; build it with `frame_model` from what the system declares).
+        position: the indices of (p_x, p_y) (the defaults are the quadrotor's; build the wrapper with
+            `frame_model` from what the system declares).
+        velocity: the indices of (v_x, v_y).
+        yaw: the index of psi.
 
     Raises:
         ValueError: indices that are not two + two + one distinct state indices of the model.
@@ -61,7 +69,13 @@ class YawFrameModel:
 
     frame = "yaw"
 
-    def __init__(self, model, position=(0, 1), velocity=(6, 7), yaw: int = 5):
+    def __init__(
+        self,
+        model: KoopmanModel,
+        position: Sequence[int] = (0, 1),
+        velocity: Sequence[int] = (6, 7),
+        yaw: int = 5,
+    ):
         self.model = model
         self.pos, self.vel, self.yaw = _indices(position, 2), _indices(velocity, 2), _indices([yaw], 1)[0]
         every = self.pos + self.vel + [self.yaw]
@@ -81,7 +95,7 @@ class YawFrameModel:
             raise AttributeError(name)
         return getattr(self.model, name)
 
-    def to(self, device) -> YawFrameModel:
+    def to(self, device: torch.device | str) -> YawFrameModel:
         """The wrapped model on `device`, still predicting in the yaw frame (numpy path only)."""
         return YawFrameModel(self.model.to(device), self.pos, self.vel, self.yaw)
 
@@ -130,7 +144,14 @@ class YawFrameModel:
         return xs
 
     def predict_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(B, n) -> xs (B, K+1, n), Q (B, K+1, n, n), in the world frame."""
+        """Prediction and sensitivity in the world frame, made in the canonical frame (module docstring).
+
+        Args:
+            x: (B, n) float64 states.
+
+        Returns:
+            xs (B, K+1, n) and Q (B, K+1, n, n).
+        """
         x = np.asarray(x, dtype=np.float64)
         psi, R, dR, c, dc = self._frame(x)
         p, v, y = self.pos, self.vel, self.yaw
@@ -148,12 +169,23 @@ class YawFrameModel:
         Q[:, :, y, y] += 1.0
         return xs, Q
 
-    def predict_rows_np(self, x: np.ndarray, rows, right: np.ndarray):
-        """What a filter needs of `predict_np`, for less: x (B, n), rows (r,) state indices, right
-        (B, n, c) -> xs[:, :, rows] (B, K+1, r), Q[:, :, rows] @ right (B, K+1, r, c) (views, k innermost in
-        memory), and finite (B,): whether all of predict_np's xs and Q are finite. dc/dx and `right` are
-        multiplied into the dictionary's Jacobian first, and the one GEMM takes only the rows of C_x A^k that
-        these rows need (with their partners under the rotation)."""
+    def predict_rows_np(
+        self, x: np.ndarray, rows: Sequence[int], right: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What a filter needs of `predict_np`, for less.
+
+        dc/dx and `right` are multiplied into the dictionary's Jacobian first, and the one GEMM takes only
+        the rows of C_x A^k that these rows need (with their partners under the rotation).
+
+        Args:
+            x: (B, n) float64 states.
+            rows: (r,) state indices of the predicted rows wanted (e.g. the position).
+            right: (B, n, c) directions the sensitivity is multiplied by (e.g. [g(x), f_pi(x)]).
+
+        Returns:
+            xs[:, :, rows] (B, K+1, r), Q[:, :, rows] @ right (B, K+1, r, c) (views, k innermost in memory),
+            and finite (B,) bool: whether all of `predict_np`'s xs and Q are finite.
+        """
         x = np.asarray(x, dtype=np.float64)
         rows = [int(r) for r in rows]
         m, d = self.model, self.model.dictionary
@@ -242,8 +274,18 @@ class YawFrameModel:
             G = (m._CA_flat @ J.transpose(1, 0, 2).reshape(D, B * n)).reshape(K1, n, B, n)
         return xt, np.ascontiguousarray(G.transpose(2, 0, 1, 3))
 
-    def predict(self, x: torch.Tensor, with_sensitivity: bool = True):
-        """torch in and out (through the numpy path; no autograd)."""
+    def predict(
+        self, x: torch.Tensor, with_sensitivity: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """`KoopmanModel.predict`'s interface, through the numpy path (no autograd).
+
+        Args:
+            x: (B, n) states.
+            with_sensitivity: also return Q.
+
+        Returns:
+            xs (B, K+1, n) and Q (B, K+1, n, n) (None when not asked), like x's dtype and device.
+        """
         xs, Q = self.predict_np(x.detach().cpu().numpy().astype(np.float64))
         xs = torch.from_numpy(xs).to(x)
         return (xs, torch.from_numpy(Q).to(x)) if with_sensitivity else (xs, None)
@@ -252,10 +294,20 @@ class YawFrameModel:
 FRAME_MODELS = {"yaw": YawFrameModel}  # frame kind -> the wrapper that predicts in it
 
 
-def frame_model(model, system, frame: str):
-    """`model` predicting in `frame`: "world" -> `model` itself; a frame the system declares
-    (`system.prediction_frames`, {name: keyword arguments}) -> its wrapper, e.g.
-    YawFrameModel(model, **system.prediction_frames["yaw"]).
+def frame_model(
+    model: KoopmanModel, system: ControlAffineSystem, frame: str
+) -> KoopmanModel | YawFrameModel:
+    """The model predicting in a frame.
+
+    Args:
+        model: the model.
+        system: the system, which declares its frames (`system.prediction_frames`, {name: keyword
+            arguments}).
+        frame: "world" or a frame the system declares (`predict_frame`).
+
+    Returns:
+        `model` itself for "world", else its wrapper, e.g. YawFrameModel(model,
+        **system.prediction_frames["yaw"]).
 
     Raises:
         ValueError: naming predict_frame, for a frame the system does not declare (listing those it does).
@@ -271,9 +323,15 @@ def frame_model(model, system, frame: str):
     return FRAME_MODELS[frame](model, **frames[frame])
 
 
-def model_from_frame_spec(model, spec: dict):
-    """The frame wrapper of `model` that a `frame_spec()` describes (e.g. a checkpoint's):
-    spec {"kind": "yaw", "position": [...], "velocity": [...], "yaw": i} -> YawFrameModel(model, ...).
+def model_from_frame_spec(model: KoopmanModel, spec: dict) -> YawFrameModel:
+    """The frame wrapper of a model that a `frame_spec()` describes (e.g. a checkpoint's).
+
+    Args:
+        model: the model.
+        spec: {"kind": "yaw", "position": [...], "velocity": [...], "yaw": i}.
+
+    Returns:
+        The wrapper, e.g. YawFrameModel(model, ...).
 
     Raises:
         ValueError: not a mapping with a known "kind"; the wrapper's own errors for bad indices.

@@ -14,7 +14,10 @@ class KoopmanModel:
     Args:
         dictionary: the lift phi (D features).
         A: (D, D) float64.
-        K: horizon; C_x A^k is stored for k = 0..K as `CA` (K+1, n, D).
+        K: horizon (>= 1); C_x A^k is stored for k = 0..K as `CA` (K+1, n, D).
+
+    Raises:
+        ValueError: K < 1, or A not (D, D).
     """
 
     def __init__(self, dictionary: Dictionary, A: torch.Tensor, K: int):
@@ -36,13 +39,26 @@ class KoopmanModel:
 
     @property
     def n(self) -> int:
+        """State dimension."""
         return self.C.shape[0]
 
     def lift(self, x: torch.Tensor) -> torch.Tensor:
+        """z = phi(x): (B, n) -> (B, D)."""
         return self.dictionary(x)
 
-    def predict(self, x: torch.Tensor, with_sensitivity: bool = True):
-        """x: (B, n) -> xs (B, K+1, n) and, if asked, Q (B, K+1, n, n)."""
+    def predict(
+        self, x: torch.Tensor, with_sensitivity: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Predicted backup trajectory and its sensitivity (eq. 11).
+
+        Args:
+            x: (B, n) initial states.
+            with_sensitivity: also compute Q.
+
+        Returns:
+            xs (B, K+1, n) with xs[:, k] = C_x A^k phi(x), and Q (B, K+1, n, n) = C_x A^k dphi/dx(x), or None
+            when not asked.
+        """
         z = self.dictionary(x)
         xs = torch.einsum("knd,bd->bkn", self.CA, z)
         if not with_sensitivity:
@@ -52,9 +68,17 @@ class KoopmanModel:
         return xs, Q
 
     def predict_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """numpy fast path of `predict` for small batches: (B, n) -> xs (B, K+1, n), Q (B, K+1, n, n).
+        """The numpy fast path of `predict` for small batches.
+
         Uses the dictionary's `stack_np` (values and Jacobians in one array) or `features_and_jacobian_np`
-        when it has one, else its torch path. Q is a transposed view."""
+        when it has one, else its torch path. Non-finite results (extreme states) are returned as they are.
+
+        Args:
+            x: (B, n) float64 states.
+
+        Returns:
+            xs (B, K+1, n) and Q (B, K+1, n, n) (Q a transposed view).
+        """
         d = self.dictionary
         # extreme states may overflow to inf/NaN here; callers (the bound, the filter) treat non-finite
         # predictions as "cannot certify", so the floating-point warnings are silenced, not the results
@@ -80,7 +104,8 @@ class KoopmanModel:
 
         The same two products as the `features_and_jacobian_np` path (z C_x A^k, and C_x A^k times the
         Jacobians of all states side by side), so the results are the same to the last bit; one GEMM over
-        [z | J] would save ~2 us for one state but rounds differently (another BLAS kernel for one row)."""
+        [z | J] would be slightly faster for one state but rounds differently (another BLAS kernel for one
+        row)."""
         D, c, B = s.shape
         K1, n = self.K + 1, self.n
         xs = (s[:, 0, :].T @ self._CA_flat.T).reshape(B, K1, n)
@@ -89,6 +114,7 @@ class KoopmanModel:
         return xs, Q
 
     def spectral_radius(self) -> float:
+        """rho(A), the largest eigenvalue modulus."""
         return float(torch.linalg.eigvals(self.A.cpu()).abs().max())
 
     def constant_index(self) -> int | None:
@@ -112,9 +138,15 @@ class KoopmanModel:
         out["norm_CA"] = torch.linalg.matrix_norm(self.CA.cpu(), ord=2).tolist()
         return out
 
-    def to(self, device) -> KoopmanModel:
-        """A copy whose dictionary, A and C_x A^k live on `device`; its `predict` takes (B, n) tensors there
-        (`predict_np` stays on the CPU)."""
+    def to(self, device: torch.device | str) -> KoopmanModel:
+        """A copy whose dictionary, A and C_x A^k live on `device`.
+
+        Args:
+            device: e.g. "cuda".
+
+        Returns:
+            The copy; its `predict` takes (B, n) tensors on `device` (`predict_np` stays on the CPU).
+        """
         import copy
 
         m = copy.copy(self)
@@ -123,6 +155,13 @@ class KoopmanModel:
         return m
 
     def norms(self, components: tuple[int, ...] | None = None) -> torch.Tensor:
-        """||C_h A^k||_2 for k = 0..K, with C_h the rows `components` of C_x. (K+1,)."""
+        """Spectral norms ||C_h A^k||_2 for k = 0..K.
+
+        Args:
+            components: the rows of C_x that make C_h (None: all).
+
+        Returns:
+            (K+1,) norms.
+        """
         CA = self.CA if components is None else self.CA[:, list(components)]
         return torch.linalg.matrix_norm(CA, ord=2)

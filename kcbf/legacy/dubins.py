@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+if TYPE_CHECKING:
+    from kcbf.systems.dubins import DubinsCar
 
 
 class GoToGoalAndReturn:
-    """Drive straight to `goal`, then back to `start` (paper V.A), for one Dubins car `system` (its speed
-    and input bounds).
+    """Drive straight to `goal`, then back to `start` (paper V.A), for one Dubins car.
 
     u0 = [k_v (v_ref - v), k_theta wrap(theta_ref - theta)], clipped to the input bounds, with
     theta_ref the bearing to the current target and v_ref = min(v_max, k_d dist) * max(0, cos(heading error)).
@@ -18,16 +22,33 @@ class GoToGoalAndReturn:
     Optional keep-right detour (`detour_after` seconds, default None = off, the paper's greedy controller):
     when the distance to the current target has not dropped by `progress_tol` for `detour_after` s and the
     speed is below `blocked_speed` (the robot is blocked, e.g. stopped by a safety filter in front of an
-    obstacle or another robot), theta_ref
-    is turned `detour_angle` rad to the right for `detour_time` s. It only changes the nominal input; the
-    safety filter still decides what is applied. `detours` counts them.
+    obstacle or another robot), theta_ref is turned `detour_angle` rad to the right for `detour_time` s. It
+    only changes the nominal input; the safety filter still decides what is applied. `detours` counts them.
+
+    Args:
+        goal: [gx, gy] (m), or a longer state whose first two entries are the goal.
+        system: the `DubinsCar` (its speed and input bounds).
+        start: the start state; its [X, Y] is where the car returns to.
+        return_to_start: drive back to the start after the goal (else stop at the goal).
+        k_v: speed gain (1/s).
+        k_theta: heading gain (1/s).
+        k_d: v_ref per metre of distance to the target (1/s).
+        tol: a target within this distance is reached (m).
+        detour_after: seconds without progress before a detour; None: never (the paper's controller).
+        detour_time: length of a detour (s).
+        detour_angle: how far theta_ref turns to the right during a detour (rad).
+        progress_tol: the distance drop that counts as progress (m).
+        blocked_speed: below this speed a robot without progress is blocked (m/s).
+
+    Raises:
+        ValueError: a system that is not a Dubins car, a start or goal without [X, Y], detour times <= 0.
     """
 
     def __init__(
         self,
-        goal,
-        system,
-        start,
+        goal: ArrayLike,
+        system: DubinsCar,
+        start: ArrayLike,
         return_to_start: bool = True,
         k_v: float = 2.0,
         k_theta: float = 3.0,
@@ -68,10 +89,19 @@ class GoToGoalAndReturn:
 
     @property
     def target(self) -> np.ndarray:
+        """The current target [X, Y]: the goal, then the start."""
         return self.goal if self.phase == 0 else self.start
 
     def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
-        """u0 (2,) at time t (s) and state x = [X, Y, v, theta] (4,)."""
+        """The nominal input (the legacy protocol, `kcbf.legacy`).
+
+        Args:
+            t: time (s).
+            x: (4,) state [X, Y, v, theta].
+
+        Returns:
+            (2,) input u0 = [a, r] inside the input bounds.
+        """
         X, Y, v, th = x
         d = self.target - np.array([X, Y])
         dist = float(np.hypot(*d))

@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from kcbf.backup.quadrotor import attitude_pd_voltages, yaw_frame
 from kcbf.systems.quadrotor import Quadrotor
@@ -36,23 +37,32 @@ def _vec3(key: str, val) -> torch.Tensor:
 class LandingPD:
     """Legacy landing controller for one or many quadrotors.
 
-    `policy(x)` is the batched torch law (B, 16) -> (B, 4); `legacy(t, x)` the numpy one (the legacy protocol
-    of
-    `kcbf.legacy`): x (16,) -> (4,) or (N, 16) -> (N, 4).
+    `policy(x)` is the batched torch law (B, 16) -> (B, 4); `legacy(t, x)` the numpy one (the legacy
+    protocol of `kcbf.legacy`): x (16,) -> (4,) or (N, 16) -> (N, 4).
 
     Args:
         system: a `Quadrotor` (input bounds).
-        target_position, target_velocity: r_d (m) and v_d (m/s), world frame; target_position may be one
-            [x, y, z] per agent (N, 3).
-        k_position_xy, k_position_z, k_velocity_xy, k_velocity_z: Kpxy, Kpz, KpVxy, KpVz.
-        hover_voltage, k_attitude, k_rate, k_yaw_rate: as in `HoverPD`.
+        target_position: r_d (m), world frame: one [x, y, z], or one per agent (N, 3).
+        target_velocity: v_d (m/s), world frame.
+        k_position_xy: Kpxy.
+        k_position_z: Kpz.
+        k_velocity_xy: KpVxy.
+        k_velocity_z: KpVz.
+        hover_voltage: as in `HoverPD`.
+        k_attitude: as in `HoverPD`.
+        k_rate: as in `HoverPD`.
+        k_yaw_rate: as in `HoverPD`.
+
+    Raises:
+        ValueError: a system that is not a `Quadrotor`, targets that are not three finite numbers, a gain
+            that is not a finite number >= 0.
     """
 
     def __init__(
         self,
         system: Quadrotor,
-        target_position=(0.0, 0.0, 0.0),
-        target_velocity=(0.0, 0.0, -2.0),
+        target_position: ArrayLike = (0.0, 0.0, 0.0),
+        target_velocity: ArrayLike = (0.0, 0.0, -2.0),
         k_position_xy: float = 1.0,
         k_position_z: float = 0.7,
         k_velocity_xy: float = 0.5,
@@ -101,7 +111,14 @@ class LandingPD:
         )
 
     def policy(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, 16) -> (B, 4) voltages inside [voltage_min, voltage_max]."""
+        """The batched torch law.
+
+        Args:
+            x: (B, 16) states (B = N with per-agent targets).
+
+        Returns:
+            (B, 4) voltages inside [voltage_min, voltage_max].
+        """
         tp = self.target_position.to(x)
         if tp.ndim == 2 and tp.shape[0] != x.shape[0]:
             raise ValueError(
@@ -115,8 +132,15 @@ class LandingPD:
         )
 
     def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Closed-loop interface: time t (unused) and the state(s) x (16,) or (N, 16) -> input (4,) or
-        (N, 4)."""
+        """The legacy protocol (`kcbf.legacy`).
+
+        Args:
+            t: time (s; unused).
+            x: (16,) state or (N, 16) states.
+
+        Returns:
+            (4,) or (N, 4) voltages.
+        """
         x = np.asarray(x, dtype=np.float64)
         if x.shape[-1:] != (16,) or x.ndim > 2:
             raise ValueError(f"x: expected a quadrotor state (16,) or states (N, 16), got shape {x.shape}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
@@ -11,9 +12,16 @@ from kcbf.config_checks import flag
 from kcbf.rundir import prepare_run_dir
 
 
-def user_path(path) -> str:
-    """A path from the command line, relative to where the user started the run (Hydra's original working
-    directory; the current one when Hydra is not running, e.g. in tests)."""
+def user_path(path: str | os.PathLike) -> str:
+    """A path from the command line, made absolute.
+
+    Args:
+        path: relative to where the user started the run (Hydra's original working directory; the current one
+            when Hydra is not running, e.g. in tests), or absolute.
+
+    Returns:
+        The absolute path.
+    """
     try:
         from hydra.utils import to_absolute_path
 
@@ -50,7 +58,14 @@ def config_text(cfg: DictConfig) -> str:
 
 
 def format_table(metrics: dict) -> str:
-    """Markdown table of scalar metrics."""
+    """A markdown table of metrics.
+
+    Args:
+        metrics: {name: value}; floats are written with 4 significant digits.
+
+    Returns:
+        The table, one row per metric.
+    """
     rows = ["| metric | value |", "|---|---|"]
     for k, v in metrics.items():
         if isinstance(v, float):

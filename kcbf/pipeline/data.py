@@ -9,6 +9,8 @@ then clears ``data.for_system``.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from omegaconf import DictConfig
 
 from kcbf.config_checks import require, vector
@@ -16,10 +18,22 @@ from kcbf.data import TrajectoryDataset, collect_backup_data, load_dataset
 from kcbf.pipeline.common import user_path
 from kcbf.pipeline.plugins import build
 
+if TYPE_CHECKING:
+    from kcbf.backup.base import BackupPolicy
+    from kcbf.systems.base import ControlAffineSystem
 
-def check_data_config(cfg: DictConfig, system) -> None:
-    """The data box fits `system`: written for it (``data.for_system``: its name, or null) and n values per
-    corner. A collector or recorded data need no box. ValueError naming the key otherwise."""
+
+def check_data_config(cfg: DictConfig, system: ControlAffineSystem) -> None:
+    """Check that the data box fits the system: written for it (``data.for_system``: its name, or null) and n
+    values per corner, lo <= hi. A collector or recorded data need no box.
+
+    Args:
+        cfg: the composed config.
+        system: the run's system.
+
+    Raises:
+        ValueError: naming the key that does not fit.
+    """
     d = cfg.data
     if d.path is not None or d.get("collector") is not None:
         return
@@ -39,10 +53,28 @@ def check_data_config(cfg: DictConfig, system) -> None:
 
 
 def get_data(
-    cfg: DictConfig, system, backup, seed: int | None = None, n_trajectories: int | None = None
+    cfg: DictConfig,
+    system: ControlAffineSystem,
+    backup: BackupPolicy,
+    seed: int | None = None,
+    n_trajectories: int | None = None,
 ) -> TrajectoryDataset:
-    """Simulate backup trajectories, or load recorded ones when `data.path` is set. `seed` and
-    `n_trajectories` override cfg.seed and data.n_trajectories (e.g. for a calibration set)."""
+    """Simulate backup trajectories (from the box, or the collector plug-in), or load recorded ones when
+    `data.path` is set.
+
+    Args:
+        cfg: the composed config (its `data` node).
+        system: the run's system.
+        backup: its backup policy.
+        seed: overrides cfg.seed (e.g. for a calibration set).
+        n_trajectories: overrides data.n_trajectories.
+
+    Returns:
+        The trajectories.
+
+    Raises:
+        ValueError: recorded data of another state dimension, or what the loader or collector refuses.
+    """
     d = cfg.data
     if d.path is not None:
         ds = load_dataset(user_path(d.path), Ts=d.get("Ts"))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
@@ -14,8 +15,11 @@ from kcbf._io import write_json, write_jsonl, write_text
 from kcbf.config_checks import number
 from kcbf.export import Controller
 from kcbf.pipeline.common import config_text, data_inputs, prepare_run, user_path
-from kcbf.pipeline.scenarios import Scenario, make_scenario
+from kcbf.pipeline.scenarios import Episode, Scenario, make_scenario
 from kcbf.pipeline.world import load_checked_controller, make_world
+
+if TYPE_CHECKING:
+    from torch.utils.tensorboard import SummaryWriter
 
 log = logging.getLogger(__name__)
 
@@ -57,14 +61,25 @@ def episode(
     cfg: DictConfig,
     ctrl: Controller,
     filtered: bool = True,
-    variant=None,
+    variant: Any = None,
     rng: np.random.Generator | None = None,
     noise: dict | None = None,
     record: bool = True,
-):
-    """One episode of the configured scenario with `ctrl` (no files written): the filter of `cfg.filter`, or
-    the legacy controller alone (`filtered=False`); `variant` defaults to the scenario's first. Returns the
-    `Episode` (flat metrics, rollout arrays, the simulator's rollout)."""
+) -> Episode:
+    """One episode of the configured scenario with a controller, nothing written (notebooks, tests).
+
+    Args:
+        cfg: the composed config (`cfg.scenario`, `cfg.filter`, the world).
+        ctrl: the controller (`kcbf.load_controller`).
+        filtered: run the filter of `cfg.filter`; False: the legacy controller alone.
+        variant: one of the scenario's `variants()` (None: the first).
+        rng: the generator of the scenario's random draws (None: seeded with `cfg.seed`).
+        noise: start perturbations (`mc.start_noise`), or None.
+        record: keep the rollout arrays (False: metrics only, as in Monte Carlo runs).
+
+    Returns:
+        The `Episode`: flat metrics, rollout arrays, the simulator's rollout.
+    """
     scenario = make_scenario(cfg)
     world, _ = make_world(cfg)
     scenario.check(world)
@@ -83,10 +98,24 @@ def episode(
     )
 
 
-def evaluate(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
-    """Run the scenario of `cfg.scenario` with the filter of `cfg.filter` on the checkpoint: writes
-    `metrics.json` (flat; one entry per variant under "variants" when the scenario runs several), its rollout
-    file(s) and figures into `run_dir`; returns the metrics."""
+def evaluate(cfg: DictConfig, run_dir: str | Path = ".", writer: SummaryWriter | None = None) -> dict:
+    """Run the scenario of `cfg.scenario` with the filter of `cfg.filter` on the checkpoint (`eval.py`).
+
+    Writes `metrics.json` (flat; one entry per variant under "variants" when the scenario runs several), its
+    rollout file(s) and figures into `run_dir`. Without `cfg.checkpoint` a scenario that allows it trains a
+    controller with the same config into `run_dir/train` first.
+
+    Args:
+        cfg: the composed config.
+        run_dir: the run folder; it must hold no outputs of an earlier run (`overwrite=true` deletes them).
+        writer: a TensorBoard `SummaryWriter` (or None): the scenario's figures and the config.
+
+    Returns:
+        The metrics, as written to `metrics.json`.
+
+    Raises:
+        ValueError: a config, checkpoint or run folder that does not fit (naming the key), before any work.
+    """
     scenario, world, run_dir = _setup(cfg, run_dir)
     ctrl, ckpt = controller_for(cfg, run_dir)
     progress = bool(cfg.get("progress", True))
@@ -114,8 +143,15 @@ def evaluate(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
 
 
 def objective(cfg: DictConfig, metrics: dict) -> float:
-    """The number a sweeper optimises for an evaluation's metrics (the scenario's objective; the worst over
-    variants)."""
+    """The number a sweeper optimises for an evaluation's metrics.
+
+    Args:
+        cfg: the composed config (its scenario).
+        metrics: what `evaluate` returned.
+
+    Returns:
+        The scenario's objective (the worst over variants).
+    """
     scenario = make_scenario(cfg)
     if "variants" in metrics:
         return min(scenario.objective(m) for m in metrics["variants"].values())
@@ -136,11 +172,30 @@ def _brief(m: dict) -> str:
     return ", ".join(f"{k} {m[k]:.4g}" if isinstance(m[k], float) else f"{k} {m[k]}" for k in keys if k in m)
 
 
-def monte_carlo(cfg: DictConfig, run_dir: str | Path = ".", episodes: int | None = None, writer=None) -> dict:
-    """E seeded episodes of the scenario (episode e: start perturbation ``mc.start_noise`` drawn with seed
-    (cfg.seed, e)), the filter on. Writes `episodes.jsonl` (one metrics dict per episode), `summary.json`,
-    `summary.md` and the scenario's figures into `run_dir`; returns the summary (collision rate, completion
-    rate, distance distributions)."""
+def monte_carlo(
+    cfg: DictConfig,
+    run_dir: str | Path = ".",
+    episodes: int | None = None,
+    writer: SummaryWriter | None = None,
+) -> dict:
+    """E seeded episodes of the scenario with the filter on (`montecarlo.py`).
+
+    Episode e draws its start perturbation (``mc.start_noise``) with seed (cfg.seed, e). Writes
+    `episodes.jsonl` (one metrics dict per episode), `summary.json`, `summary.md` and the scenario's figures
+    into `run_dir`.
+
+    Args:
+        cfg: the composed config.
+        run_dir: the run folder (as in `evaluate`).
+        episodes: E (None: `mc.episodes`).
+        writer: a TensorBoard `SummaryWriter` (or None): per-episode scalars, the summary table, the config.
+
+    Returns:
+        The summary (collision rate, completion rate, distance distributions, wall time).
+
+    Raises:
+        ValueError: E < 1, a scenario with several variants, or what `evaluate` refuses.
+    """
     from tqdm.auto import tqdm
 
     E = int(episodes) if episodes is not None else number(cfg, "mc.episodes", integer=True)
@@ -202,6 +257,6 @@ def monte_carlo(cfg: DictConfig, run_dir: str | Path = ".", episodes: int | None
 
 
 def summary_table(cfg: DictConfig, summary: dict) -> str:
-    """The scenario's markdown rendering of a Monte Carlo summary."""
+    """The scenario's markdown rendering of a Monte Carlo summary (`Scenario.summary_table`)."""
     scenario: Scenario = make_scenario(cfg)
     return scenario.summary_table(summary)

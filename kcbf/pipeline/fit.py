@@ -7,6 +7,7 @@ import logging
 import math
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -23,6 +24,12 @@ from kcbf.koopman.frame import frame_model
 from kcbf.koopman.trainer import fixed_rows_of, train_dictionary
 from kcbf.pipeline.plugins import build, spec, target_of
 
+if TYPE_CHECKING:
+    from torch.utils.tensorboard import SummaryWriter
+
+    from kcbf.backup.base import BackupPolicy
+    from kcbf.systems.base import ControlAffineSystem
+
 log = logging.getLogger(__name__)
 
 
@@ -37,10 +44,26 @@ def dictionary_label(cfg: DictConfig) -> str:
 
 
 def build_dictionary(
-    cfg: DictConfig, system, backup=None, data: TrajectoryDataset | None = None
+    cfg: DictConfig,
+    system: ControlAffineSystem,
+    backup: BackupPolicy | None = None,
+    data: TrajectoryDataset | None = None,
 ) -> Dictionary:
-    """The configured dictionary for `system` (`kcbf.dictionaries.factories`); learned ones are normalised on
-    the box of `data` when given (without data: a dry build that checks the options)."""
+    """The configured dictionary for a system (its factory, `kcbf.dictionaries.factories`).
+
+    Args:
+        cfg: the composed config (`dictionary`, `bound.symmetry`, `data.Ts`, `data.ts`, `seed`).
+        system: the run's system.
+        backup: its backup policy (the eigenfunction dictionary linearises its closed loop).
+        data: the training data: learned dictionaries are normalised on its box; None: a dry build that only
+            checks the options.
+
+    Returns:
+        The (untrained) dictionary.
+
+    Raises:
+        ValueError: options the factory refuses, naming `dictionary.<key>`.
+    """
     Ts = data.Ts if data is not None else cfg.data.get("Ts")
     ctx = LiftContext(
         system=system,
@@ -64,16 +87,31 @@ def build_dictionary(
 
 def fit_model(
     cfg: DictConfig,
-    system,
+    system: ControlAffineSystem,
     data: TrajectoryDataset,
-    backup=None,
-    writer=None,
+    backup: BackupPolicy | None = None,
+    writer: SummaryWriter | None = None,
     run_dir: str | Path | None = None,
 ) -> KoopmanModel:
-    """EDMD on the configured dictionary: closed form; one closed-form block per band for a gated one; for a
-    learned one the trainer first, then A refit in closed form on all of `data`. `model.info` holds the
-    training record and rho(A), rho(A'), ||A||, ||C_x A^k||; `edmd.max_spectral_radius` refuses an unstable
-    fit."""
+    """EDMD on the configured dictionary.
+
+    Closed form; one closed-form block per band for a gated dictionary; for a learned one the trainer first,
+    then A refit in closed form on all of `data`.
+
+    Args:
+        cfg: the composed config.
+        system: the run's system.
+        data: the training trajectories.
+        backup: its backup policy.
+        writer: a TensorBoard `SummaryWriter` for the trainer's curves, or None.
+        run_dir: where the trainer keeps its checkpoints (`trainer/`), or None.
+
+    Returns:
+        The model; `model.info` holds the training record and rho(A), rho(A'), ||A||, ||C_x A^k||.
+
+    Raises:
+        ValueError: an unstable fit beyond `edmd.max_spectral_radius`, or a dictionary that cannot be built.
+    """
     kind = fit_kind(cfg)
     if kind == "learned":
         return _fit_learned(cfg, system, data, backup, writer, run_dir)
@@ -189,17 +227,29 @@ def _container(node):
 
 def fit_controller(
     cfg: DictConfig,
-    system,
-    backup,
+    system: ControlAffineSystem,
+    backup: BackupPolicy,
     data: TrajectoryDataset,
-    writer=None,
+    writer: SummaryWriter | None = None,
     run_dir: str | Path | None = None,
     components: dict | None = None,
 ) -> Controller:
-    """Model (`fit_model`), its prediction frame (``predict_frame``, a frame the system declares), and the
-    error bound of `cfg.bound` on `data` -> a `Controller` (no margins: `calibrate_margins`).
-    `components`: the class paths and options of the system and backup (`kcbf.pipeline.world.world_specs`;
-    None: from the objects, their class and ``config()``), recorded in the checkpoint and its ``cfg``."""
+    """The model (`fit_model`), its prediction frame (``predict_frame``, a frame the system declares) and the
+    error bound of `cfg.bound` on the data, as a controller (without margins: `calibrate_margins`).
+
+    Args:
+        cfg: the composed config.
+        system: the run's system.
+        backup: its backup policy.
+        data: the training trajectories (the bound's anchors).
+        writer: a TensorBoard `SummaryWriter`, or None.
+        run_dir: the run folder (the trainer's checkpoints), or None.
+        components: the class paths and options of the system and backup (`kcbf.pipeline.world.world_specs`;
+            None: from the objects, their class and ``config()``), recorded in the checkpoint.
+
+    Returns:
+        The controller, ready to save.
+    """
     ts = float(cfg.data.ts)
     cfg_Ts = cfg.data.get("Ts")
     if cfg_Ts is None or abs(data.Ts - float(cfg_Ts)) > 1e-12:
@@ -266,8 +316,16 @@ def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset)
 
 
 def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
-    """Held-out check: k-step position error of the model, and coverage/size of the bound (jointly over k),
-    beside the paper's Proposition 2 when the checkpoint stores its constants."""
+    """The held-out check: k-step error of the model and coverage and size of the bound (jointly over k),
+    beside the paper's Proposition 2 when the controller stores its constants.
+
+    Args:
+        ctrl: the controller.
+        data: held-out trajectories (every window with a recorded K-step future is checked).
+
+    Returns:
+        Flat metrics (val_err_mean_m, bound coverage, median bound at k = K, ...).
+    """
     win, _ = data.windows(ctrl.K, absorbing=absorbing_states(ctrl.backup, ctrl.ts))
     x0 = torch.from_numpy(win[:, 0].copy())
     xs, _, e, _ = ctrl.predict_with_bound(x0)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from omegaconf import DictConfig
@@ -31,12 +32,27 @@ from kcbf.pipeline.fit import (
 )
 from kcbf.pipeline.world import make_world, world_specs
 
+if TYPE_CHECKING:
+    from torch.utils.tensorboard import SummaryWriter
+
+    from kcbf.backup.base import BackupPolicy
+    from kcbf.systems.base import ControlAffineSystem
+
 log = logging.getLogger(__name__)
 
 
-def check_training(cfg: DictConfig):
-    """Every check a training run makes before any work (config, world, data box, dictionary options);
-    returns (system, backup)."""
+def check_training(cfg: DictConfig) -> tuple[ControlAffineSystem, BackupPolicy]:
+    """Every check a training run makes before any work (config, world, data box, dictionary options).
+
+    Args:
+        cfg: the composed config.
+
+    Returns:
+        (system, backup), built from the config.
+
+    Raises:
+        ValueError: naming the config key that is wrong.
+    """
     check_config(cfg)
     system, backup = make_world(cfg)
     check_data_config(cfg, system)
@@ -57,11 +73,25 @@ def _resumed_outputs(cfg: DictConfig) -> tuple[str, ...]:
     return ("trainer", "tb") if resume else ()
 
 
-def train(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
-    """Collect or load data, fit the model, its bound and (with ``margin``) the conformal margins, write
-    `controller.pt`, then `dataset.npz` and `train_metrics.json` into `run_dir` (a failed run leaves no
-    dataset that claims to be the run's); return the metrics. The run folder must hold no outputs of an
-    earlier run (`overwrite=true` deletes them)."""
+def train(cfg: DictConfig, run_dir: str | Path = ".", writer: SummaryWriter | None = None) -> dict:
+    """Collect or load data, fit the model, its bound and (with ``margin``) the conformal margins.
+
+    What `train.py` runs.
+    Writes `controller.pt`, then `dataset.npz` and `train_metrics.json` into `run_dir` (a failed run leaves
+    no dataset that claims to be the run's).
+
+    Args:
+        cfg: the composed config.
+        run_dir: the run folder; it must hold no outputs of an earlier run (`overwrite=true` deletes them).
+        writer: a TensorBoard `SummaryWriter` (or None): training curves, final metrics, the config.
+
+    Returns:
+        The metrics, as written to `train_metrics.json` (held-out k-step error, bound coverage and size,
+        rho(A), timings, ...).
+
+    Raises:
+        ValueError: a config or run folder that does not fit (naming the key), before any work.
+    """
     from kcbf.pipeline.scenarios import reporting_scenario
 
     system, backup = check_training(cfg)

@@ -15,8 +15,8 @@ cannot all be met (a violated row whose normal lies in the span of active rows w
 way: a Farkas certificate).
 
 For the filter the common case is a nominal input that already meets every row: one matrix-vector product.
-With a few rows active it takes a few iterations of m x m algebra, tens of microseconds in numpy, where an
-interior-point solve through Clarabel costs ~0.1-2 ms. `kcbf.safety.qp.CBFQP(backend="active_set")` uses this
+With a few rows active it takes a few iterations of m x m algebra, far cheaper than an interior-point solve
+through Clarabel (docs/benchmarks.md). `kcbf.safety.qp.CBFQP(backend="active_set")` uses this
 solver and hands infeasible problems (which need the slack) and any numerical trouble to Clarabel.
 """
 

@@ -24,7 +24,16 @@ from kcbf.safety.certify import number
 
 @dataclass(frozen=True)
 class CircleObstacle:
-    """Disc obstacle centred at (cx, cy) with radius r."""
+    """Disc obstacle: the barrier h(p) = ||p - c||^2 - r^2 >= 0 outside it.
+
+    Attributes:
+        cx: centre, first position coordinate (m).
+        cy: centre, second position coordinate (m).
+        r: radius (m), > 0.
+
+    Raises:
+        ValueError: a value that is not a finite number, or r <= 0 (naming ``scenario.obstacles``).
+    """
 
     cx: float
     cy: float
@@ -37,7 +46,15 @@ class CircleObstacle:
             raise ValueError(f"scenario.obstacles: need finite [cx, cy, r] with r > 0, got {vals}")
 
     def h(self, p: np.ndarray, rho: np.ndarray | float = 0.0) -> np.ndarray:
-        """Robust barrier value. p: (..., 2), rho broadcastable to p[..., 0] -> (...)."""
+        """The robust barrier ||p - c||^2 - (r + rho)^2.
+
+        Args:
+            p: (..., 2) positions.
+            rho: error radii, broadcastable to p[..., 0].
+
+        Returns:
+            (...) barrier values.
+        """
         d = p - np.array([self.cx, self.cy])
         return np.einsum("...i,...i->...", d, d) - (self.r + rho) ** 2
 
@@ -73,9 +90,15 @@ class GroundParaboloid:
             object.__setattr__(self, key, _ground_number(key, getattr(self, key)))
 
     @classmethod
-    def from_config(cls, ground) -> GroundParaboloid | None:
-        """None (no ground barrier), a `GroundParaboloid`, or a mapping {z0, curvature} (both required, as
-        scenario.ground in the configs) -> a `GroundParaboloid` or None.
+    def from_config(cls, ground: GroundParaboloid | Mapping | None) -> GroundParaboloid | None:
+        """The ground barrier a config gives.
+
+        Args:
+            ground: None (no ground barrier), a `GroundParaboloid`, or a mapping {z0, curvature} (both
+                required, as scenario.ground in the configs).
+
+        Returns:
+            A `GroundParaboloid`, or None.
 
         Raises:
             ValueError: naming scenario.ground (not a mapping, unknown keys) or the missing or bad key.
@@ -96,20 +119,44 @@ class GroundParaboloid:
         return cls(ground["z0"], ground["curvature"])
 
     def radial(self, z: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """h from the altitude z and the horizontal distance r = ||(x, y)|| from the pad centre:
-        z - z0 - curvature r^2; z, r broadcast -> their broadcast shape."""
+        """h from the altitude and the horizontal distance from the pad centre: z - z0 - curvature r^2.
+
+        Args:
+            z: altitudes (m).
+            r: distances ||(x, y)|| (m), broadcast with z.
+
+        Returns:
+            h, of their broadcast shape.
+        """
         return z - self.z0 - self.curvature * r**2
 
     def h(self, p: np.ndarray, axis: int = -1) -> np.ndarray:
-        """h(p) = z - z0 - curvature (x^2 + y^2): p (..., 3) (x, y, z along `axis`) -> (...)."""
+        """h(p) = z - z0 - curvature (x^2 + y^2).
+
+        Args:
+            p: positions, (x, y, z) along `axis`.
+            axis: the coordinate axis of p.
+
+        Returns:
+            h, of p's shape without `axis`.
+        """
         x, y, z = _xyz(p, axis)
         return z - self.z0 - self.curvature * (x**2 + y**2)
 
     def robust_h(self, p: np.ndarray, rz: np.ndarray | float = 0.0, rxy: np.ndarray | float = 0.0,
                  axis: int = -1) -> np.ndarray:
         """The exact worst case of h over the uncertainty set (class docstring):
-        (z - rz) - z0 - curvature (||(x, y)|| + rxy)^2. p (..., 3) (x, y, z along `axis`), rz, rxy >= 0
-        broadcast with p's other axes -> (...)."""
+        (z - rz) - z0 - curvature (||(x, y)|| + rxy)^2.
+
+        Args:
+            p: predicted positions, (x, y, z) along `axis`.
+            rz: how far the true z may lie below the prediction (>= 0), broadcast with p's other axes.
+            rxy: radius of the horizontal error disc (>= 0), likewise.
+            axis: the coordinate axis of p.
+
+        Returns:
+            The robust barrier, of p's shape without `axis`.
+        """
         x, y, z = _xyz(p, axis)
         return z - rz - self.z0 - self.curvature * (np.sqrt(x * x + y * y) + rxy) ** 2
 
@@ -117,8 +164,15 @@ class GroundParaboloid:
         """Gradient of `robust_h` in p (rz enters additively): (-2 c R x / r, -2 c R y / r, 1) with
         r = ||(x, y)||, R = r + rxy (rxy = 0: the gradient of h, (-2 c x, -2 c y, 1)). At r = 0 with rxy > 0,
         the cone point of the robust barrier, the horizontal part is taken as 0 (r is floored at 1e-12).
-        p (..., 3) (x, y, z along `axis`), rxy broadcast with p's other axes -> (..., 3), coordinates along
-        `axis`."""
+
+        Args:
+            p: positions, (x, y, z) along `axis`.
+            rxy: radius of the horizontal error disc, broadcast with p's other axes.
+            axis: the coordinate axis of p.
+
+        Returns:
+            The gradient, of p's shape, its coordinates along `axis`.
+        """
         x, y, _ = _xyz(p, axis)
         r = np.sqrt(x * x + y * y)
         g = -2 * self.curvature * (r + rxy)
@@ -151,9 +205,22 @@ def _xyz(p: np.ndarray, axis: int) -> np.ndarray:
     return np.moveaxis(np.asarray(p), axis, 0)
 
 
-def obstacles_from_list(items, key: str = "scenario.obstacles") -> list[CircleObstacle]:
-    """[[cx, cy, r], ...] -> obstacles (empty list allowed); ValueError naming `key` for anything else, e.g.
-    a flat list [cx, cy, r] (one obstacle is [[cx, cy, r]])."""
+def obstacles_from_list(
+    items: Sequence[Sequence[float] | CircleObstacle] | None, key: str = "scenario.obstacles"
+) -> list[CircleObstacle]:
+    """Obstacles from a config's list.
+
+    Args:
+        items: [[cx, cy, r], ...] (empty or None: no obstacle); `CircleObstacle`s pass through.
+        key: the config key for messages.
+
+    Returns:
+        The obstacles.
+
+    Raises:
+        ValueError: naming `key` for anything else, e.g. a flat list [cx, cy, r] (one obstacle is
+            [[cx, cy, r]]).
+    """
     if items is None:
         return []
     if isinstance(items, (str, bytes)) or not isinstance(items, Sequence):
@@ -173,7 +240,19 @@ def obstacles_from_list(items, key: str = "scenario.obstacles") -> list[CircleOb
     return out
 
 
-def pairwise_distance_barrier(p_i: np.ndarray, p_j: np.ndarray, d_min: float, rho=0.0) -> np.ndarray:
-    """h = ||p_i - p_j||^2 - (d_min + rho)^2. (..., 2), (..., 2) -> (...)."""
+def pairwise_distance_barrier(
+    p_i: np.ndarray, p_j: np.ndarray, d_min: float, rho: np.ndarray | float = 0.0
+) -> np.ndarray:
+    """The robust pair barrier h = ||p_i - p_j||^2 - (d_min + rho)^2.
+
+    Args:
+        p_i: (..., 2) positions of one robot.
+        p_j: (..., 2) positions of the other.
+        d_min: the distance to keep (m).
+        rho: the two error radii together, broadcastable to (...).
+
+    Returns:
+        (...) barrier values.
+    """
     d = p_i - p_j
     return np.einsum("...i,...i->...", d, d) - (d_min + rho) ** 2

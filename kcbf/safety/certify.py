@@ -106,8 +106,18 @@ def deadline_option(value) -> float | None:
 
 
 def rows_met(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
-    """Condition 4: every row of G u >= b (G (r, m), b (r,), u (m,)) holds up to tol times its own scale,
-    G_i u - b_i >= -tol (|G_i| . |u| + |b_i|). A NaN anywhere fails."""
+    """Condition 4: every row of G u >= b holds up to tol times its own scale,
+    G_i u - b_i >= -tol (|G_i| . |u| + |b_i|).
+
+    Args:
+        G: (r, m) constraint rows.
+        b: (r,) right-hand sides.
+        u: (m,) the input that is applied.
+        tol: the relative tolerance (`filter.slack_tol`).
+
+    Returns:
+        Whether every row holds (a NaN anywhere fails).
+    """
     lhs = G @ u
     scale = np.abs(G) @ np.abs(u)
     scale += np.abs(b)
@@ -117,8 +127,16 @@ def rows_met(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
 
 
 def barrier_violation(h_now: float, h_k0: float, h_min: float = math.inf) -> str:
-    """Conditions 1-2: "" when the true barriers now (h_now), the robust barriers of the present (h_k0) and
-    of the whole predicted horizon (h_min) are all >= 0, else the reason for the fallback (NaN fails)."""
+    """Conditions 1-2.
+
+    Args:
+        h_now: the smallest true barrier at the measured state.
+        h_k0: the smallest robust barrier of the present (k = 0).
+        h_min: the smallest robust barrier over the predicted horizon.
+
+    Returns:
+        "" when all are >= 0, else the reason for the fallback (NaN fails).
+    """
     if not (h_now >= 0 and h_k0 >= 0):
         return (
             f"the measured state violates a barrier (true h = {h_now:.3g}, robust h at k = 0 = "
@@ -130,9 +148,20 @@ def barrier_violation(h_now: float, h_k0: float, h_min: float = math.inf) -> str
 
 
 def bounded_nominal(u0: np.ndarray, lo: np.ndarray, hi: np.ndarray, reach: float) -> np.ndarray:
-    """u0 (..., m) with every point farther than `reach` (max-norm) outside the box [lo, hi] moved along its
-    own direction from the box, u0 = p + d with p = clip(u0), to p + d reach / max|d|. Points within reach
-    are returned as they are (the same array when none moves)."""
+    """Nominal inputs far outside the input box moved towards it (module docstring).
+
+    A point farther than `reach` (max-norm) outside the box, u0 = p + d with p = clip(u0), moves along its
+    own direction to p + d reach / max|d|.
+
+    Args:
+        u0: (..., m) nominal inputs.
+        lo: (m,) lower input bounds.
+        hi: (m,) upper input bounds.
+        reach: the distance kept (`nominal_reach`).
+
+    Returns:
+        (..., m) inputs; points within reach as they are (the same array when none moves).
+    """
     p = np.minimum(np.maximum(u0, lo), hi)
     d = u0 - p
     s = np.abs(d).max(axis=-1, keepdims=True)
@@ -143,5 +172,14 @@ def bounded_nominal(u0: np.ndarray, lo: np.ndarray, hi: np.ndarray, reach: float
 
 
 def nominal_reach(lo: np.ndarray, hi: np.ndarray) -> float:
-    """NOMINAL_REACH times the box's largest width (at least NOMINAL_REACH for a degenerate box)."""
+    """The reach of `bounded_nominal`: NOMINAL_REACH times the box's largest width (at least NOMINAL_REACH
+    for a degenerate box).
+
+    Args:
+        lo: (m,) lower input bounds.
+        hi: (m,) upper input bounds.
+
+    Returns:
+        The reach.
+    """
     return NOMINAL_REACH * max(1.0, float(np.max(hi - lo)))

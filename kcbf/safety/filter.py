@@ -47,7 +47,24 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class FilterInfo:
-    """What the filter did at one step."""
+    """What the filter did at one step.
+
+    Attributes:
+        status: the QP's status, or why no QP was solved.
+        fallback: the backup input was applied (nothing certified the QP's answer).
+        reason: why it fell back ("" otherwise).
+        slack: the QP's slack.
+        n_active: constraint rows active at the answer.
+        active: (n_rows,) bool mask of the active rows, or None.
+        solve_time: the QP's solve time (s).
+        step_time: the whole step's time (s).
+        mu: weighted distance to the bound's nearest anchor (`ErrorBound.evaluate`).
+        in_region: the state is in the backup's certified region.
+        far_from_data: mu beyond the bound's ood_distance.
+        min_robust_h: the smallest robust barrier over the predicted backup.
+        bound_K: the error bound at k = K.
+        extra: filter-specific details (the multi-agent filter's neighbours, rows, slots).
+    """
 
     status: str
     fallback: bool
@@ -170,8 +187,13 @@ def as_obstacles(obstacles) -> list[CircleObstacle]:
 
 
 class RobustCBFFilter:
-    """Args:
-        controller: a `kcbf.Controller` (model, bound, system, backup).
+    """The robust Koopman CBF-QP filter of one robot with circular obstacles (paper eq. 15).
+
+    Call: ``u, info = filt(x, u0)`` with x (n,) the measured state and u0 (m,) the legacy input; returns the
+    applied input (m,) and a `FilterInfo`.
+
+    Args:
+        controller (Controller): a `kcbf.Controller` (model, bound, system, backup).
         obstacles: list of `CircleObstacle` or [cx, cy, r] (may be empty: then only the terminal constraint
             remains).
         alpha: class-K gain (linear, alpha(h) = alpha h), > 0.
@@ -183,6 +205,7 @@ class RobustCBFFilter:
         ood: "warn" (flag states far from data) or "refuse" (apply the backup there).
         backend: "active_set" (exact dual active set, default; Clarabel for problems that need the slack),
             "clarabel" (direct, data updated in place) or "cvxpy" (DPP Parameters).
+        terminal: enforce the backup's terminal barrier h^S at k = K (when it has one).
         deadline: seconds; passed to the solver as its time limit, and a solve that still took longer
             (e.g. a stalled process) is not used: the backup is applied instead.
     """

@@ -56,10 +56,12 @@ from __future__ import annotations
 import functools
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from kcbf.safety.barriers import GroundParaboloid
 from kcbf.safety.certify import (
@@ -80,6 +82,11 @@ from kcbf.safety.filter import (
 )
 from kcbf.safety.qp import CBFQP
 
+if TYPE_CHECKING:
+    from kcbf.backup.base import BackupPolicy
+    from kcbf.export import Controller
+    from kcbf.systems.base import ControlAffineSystem
+
 __all__ = ["KoopmanPredictor", "NominalFlowPredictor", "LandingCBFFilter", "max_acceleration"]
 
 CERTIFICATES = ("sound", "statistical", "none")
@@ -95,9 +102,16 @@ class KoopmanPredictor:
 
     The filter asks for `rows`: the position rows of the prediction and of its sensitivity times [g, f_pi]
     only, which a `YawFrameModel` computes for a fraction of the full prediction's cost.
+
+    Args:
+        ctrl: the controller.
+        certificate: "sound", "statistical" or "none" (above).
+
+    Raises:
+        ValueError: an unknown certificate, or "statistical" for a controller without margins.
     """
 
-    def __init__(self, ctrl, certificate: str = "sound"):
+    def __init__(self, ctrl: Controller, certificate: str = "sound"):
         if certificate not in CERTIFICATES:
             raise ValueError(f"filter.certificate: must be one of {CERTIFICATES}, got {certificate!r}")
         if certificate == "statistical" and getattr(ctrl, "margin", None) is None:
@@ -109,9 +123,16 @@ class KoopmanPredictor:
         self.K, self.Ts = ctrl.K, ctrl.Ts
         self.kind = f"koopman/{certificate}"
 
-    def __call__(self, X: np.ndarray):
-        """X (N, n) -> xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1),
-        ok (N,)."""
+    def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        """Predictions with their error radii.
+
+        Args:
+            X: (N, n) float64 states.
+
+        Returns:
+            xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1) each, and ok (N,)
+            bool: the prediction is finite and inside the certified region.
+        """
         ctrl = self.ctrl
         if self.certificate == "sound":
             xs, Q, e, info = ctrl.step_quantities(X)
@@ -128,10 +149,21 @@ class KoopmanPredictor:
             radii = self._radii(X, xs.shape[:2])
         return xs, Q, radii, ok
 
-    def rows(self, X: np.ndarray, rows, right: np.ndarray):
-        """What the filter needs, for less: X (N, n), rows (r,) state indices, right (N, n, c) ->
-        xs[:, :, rows] (N, K+1, r), Q[:, :, rows] @ right (N, K+1, r, c), radii, ok (N,) as `__call__`. Only
-        the model's `predict_rows_np` (a `YawFrameModel`) makes it cheaper; else it is `__call__` sliced."""
+    def rows(
+        self, X: np.ndarray, rows: Sequence[int], right: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        """What the filter needs, for less. Only the model's `predict_rows_np` (a `YawFrameModel`) makes it
+        cheaper; else it is `__call__` sliced.
+
+        Args:
+            X: (N, n) float64 states.
+            rows: (r,) state indices.
+            right: (N, n, c) directions the sensitivity is multiplied by.
+
+        Returns:
+            xs[:, :, rows] (N, K+1, r), Q[:, :, rows] @ right (N, K+1, r, c), radii and ok (N,) as
+            `__call__`.
+        """
         model = self.ctrl.model
         if self.certificate == "sound" or not hasattr(model, "predict_rows_np"):
             xs, Q, radii, ok = self(X)
@@ -158,7 +190,9 @@ class NominalFlowPredictor:
     Args:
         system: the nominal model whose closed loop is integrated.
         backup: a policy offering `continuous_flow_sensitivity_np(system, x0, Ts, K, substeps)`.
-        K: horizon (samples); Ts: sample period (s); substeps: integration steps per Ts.
+        K: horizon (samples).
+        Ts: sample period (s).
+        substeps: integration steps per Ts.
 
     Raises:
         ValueError: the backup offers no `continuous_flow_sensitivity_np`.
@@ -167,7 +201,9 @@ class NominalFlowPredictor:
     kind = "nominal-model"
     certificate = "model"
 
-    def __init__(self, system, backup, K: int, Ts: float, substeps: int = 1):
+    def __init__(
+        self, system: ControlAffineSystem, backup: BackupPolicy, K: int, Ts: float, substeps: int = 1
+    ):
         flow = getattr(backup, "continuous_flow_sensitivity_np", None)
         if not callable(flow):
             name = getattr(backup, "name", type(backup).__name__)
@@ -183,7 +219,8 @@ class NominalFlowPredictor:
             int(substeps),
         )
 
-    def __call__(self, X: np.ndarray):
+    def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        """As `KoopmanPredictor.__call__`, with radii 0."""
         xs, Q = self._flow(self.system, X, self.Ts, self.K, substeps=self.substeps)
         ok = np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
         z = np.zeros(xs.shape[:2])
@@ -206,16 +243,21 @@ def max_acceleration(system) -> float:
 
 
 class LandingCBFFilter:
-    """Args:
+    """Robust CBF filter of N quadrotors over their voltages: ground and pairwise rows on every agent's
+    predicted backup (module docstring).
+
+    Args:
         predictor: `KoopmanPredictor` or `NominalFlowPredictor`.
-        system, backup: the nominal quadrotor model and the backup policy (pi(x), g(x)).
+        system: the nominal quadrotor model (g(x), the input box).
+        backup: the backup policy (pi(x)).
         n_agents: N.
         ground_alpha: class-K gain of the ground rows (filter.ground_alpha).
         d_min: collision distance (m), barrier ||p_i - p_j||^2 - d_min^2.
         ground: None (scenario 1: no ground barrier) or a `GroundParaboloid`, h_g = z - z0 - curvature
             (x^2 + y^2) (a mapping {z0, curvature}, both required, is converted:
             `GroundParaboloid.from_config`).
-        pair_margin: "auto" = max_speed Ts / 2. ground_margin: "auto" = a_max Ts^2 / 8.
+        pair_margin: inter-sample margin of the pair rows (m); "auto" = max_speed Ts / 2.
+        ground_margin: inter-sample margin of the ground rows (m); "auto" = a_max Ts^2 / 8.
         buffer: extra radius (m) at k = K, growing linearly from 0 at k = 0, in the QP's rows only, not in
             the certificate check: the QP keeps the prediction this much inside the certified set, so that
             the small jumps of the radii from one control step to the next (region changes, a new nearest
@@ -224,19 +266,20 @@ class LandingCBFFilter:
             k = K only, where the horizon's end brings new, unchecked trajectory into view; at interior k the
             time shift only re-indexes the same trajectory (its minimum over k does not move), and there the
             term would make u = pi(x) violate rows wherever the backup still approaches a barrier (QPs
-            infeasible while the backup is certified: measured in the landing). "flow" computes Q_k f_pi(x)
-            with the nominal f, the exact rate of the model's own prediction (measured along a descent: it and
-            the input term give the one-step change of x_hat_k to ~1%); "shift" the predicted trajectory's
-            rate along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned
-            model (off by up to 2x, often in sign, in the same measurement); "none" drops it (eq. 15 as
-            printed).
-        slack_cost, slack_tol, backend, deadline: as in `RobustCBFFilter`.
+            infeasible while the backup is certified). "flow" computes Q_k f_pi(x) with the nominal f, the
+            exact rate of the model's own prediction; "shift" the predicted trajectory's rate along k,
+            (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned model;
+            "none" drops it (eq. 15 as printed).
+        slack_cost: as in `RobustCBFFilter`.
+        slack_tol: as in `RobustCBFFilter`.
+        backend: as in `RobustCBFFilter`.
+        deadline: as in `RobustCBFFilter`.
         torque_weight: >= 1; the QP's cost is d_0^2 + torque_weight (d_1^2 + ... + d_{m-1}^2) of the change
             from the lander's input in the backup's orthonormal input patterns, u - u0 = P d (its capability
             `input_patterns`, `BackupPolicy`; for the hover PD collective^2 + torque_weight (roll^2 + pitch^2
             + yaw^2) in the mixer's voltage patterns), so the filter moves the collective thrust rather than
-            passing a lander's saturated torques through (measured in the landing: 817 fallbacks from 1 m at
-            1, none at 10). 1: the plain ||u - u0||^2. Other values need a backup offering input_patterns.
+            passing a lander's saturated torques through (docs/landing.md). 1: the plain ||u - u0||^2. Other
+            values need a backup offering input_patterns.
         pair_alpha: class-K gain of the pairwise rows (None: ground_alpha). The landing uses 150 on the
             ground (at 2 the quadrotor hovers at 0.11 m: the rows cap how far the voltage may drop below the
             backup's, which climbs in the ground effect) and 2 on pairs (at 150 the agents close in fast and
@@ -247,15 +290,19 @@ class LandingCBFFilter:
     Call: ``U, infos = filt(X, U0, active)`` with X (N, n), U0 (N, m) and active (N,) bool; inactive agents
     get U0 back untouched and are not neighbours of anyone. After a call: `last_prediction`, `last_radii`,
     `last_timing` (predict, qp, total seconds).
+
+    Raises:
+        ValueError: an option out of range (naming `filter.<key>`), a system without three position
+            coordinates, nothing to enforce (one agent and no ground barrier).
     """
 
     kind = "landing"  # what a scenario asks for (filter=...)
 
     def __init__(
         self,
-        predictor,
-        system,
-        backup,
+        predictor: KoopmanPredictor | NominalFlowPredictor,
+        system: ControlAffineSystem,
+        backup: BackupPolicy,
         n_agents: int,
         ground_alpha: float = 1.0,
         d_min: float = 0.15,
@@ -402,7 +449,23 @@ class LandingCBFFilter:
             self._last = (X, xs)
         return xs
 
-    def __call__(self, X, U0, active=None) -> tuple[np.ndarray, list[FilterInfo]]:
+    def __call__(
+        self, X: ArrayLike, U0: ArrayLike, active: ArrayLike | None = None
+    ) -> tuple[np.ndarray, list[FilterInfo]]:
+        """Filter the legacy inputs of all agents for one control step.
+
+        Args:
+            X: (N, n) states.
+            U0: (N, m) legacy inputs.
+            active: (N,) bool, the agents still flying (None: all); the others get U0 back and are nobody's
+                neighbour.
+
+        Returns:
+            The applied inputs (N, m) and one `FilterInfo` per agent.
+
+        Raises:
+            ValueError: X or U0 of the wrong shape, or not finite.
+        """
         t0 = time.perf_counter()
         X = np.ascontiguousarray(np.asarray(X, dtype=np.float64))
         U0 = np.asarray(U0, dtype=np.float64)

@@ -106,7 +106,7 @@ class DecentralisedCBFFilter:
     """Robust Koopman CBF filter for N agents that share one backup model.
 
     Args:
-        controller: a `kcbf.Controller` (model, bound, system, backup), shared by all agents.
+        controller (Controller): a `kcbf.Controller` (model, bound, system, backup), shared by all agents.
         n_agents: N (>= 1), fixed at construction.
         obstacles: list of `CircleObstacle` for every agent (may be empty).
         alpha: class-K gain (linear) of the obstacle and terminal rows.
@@ -116,8 +116,14 @@ class DecentralisedCBFFilter:
         prune: leave out neighbours that provably cannot matter (module docstring); False keeps all.
         drop_redundant: leave out pair rows that every input in U satisfies (exact; module docstring).
         travel_bound: "auto" (max_speed (K+1) Ts) or metres; see the module docstring.
-        sample_margin, slack_cost, slack_tol, robust, ood, backend, terminal, deadline: as in
-            `RobustCBFFilter`.
+        sample_margin: as in `RobustCBFFilter`.
+        slack_cost: as in `RobustCBFFilter`.
+        slack_tol: as in `RobustCBFFilter`.
+        robust: as in `RobustCBFFilter`.
+        ood: as in `RobustCBFFilter`.
+        backend: as in `RobustCBFFilter`.
+        terminal: as in `RobustCBFFilter`.
+        deadline: as in `RobustCBFFilter`.
 
     Call: ``U, infos = filt(X, U0)`` with X (N, n) float64 states and U0 (N, m) legacy inputs; returns the
     applied inputs (N, m) and one `FilterInfo` per agent (``info.extra``: neighbours kept, pruned, rows = pair

@@ -144,8 +144,8 @@ class CBFQP:
     Args:
         m: Number of inputs (>= 1).
         n_constraints: Number of CBF constraint rows ``n_c`` (>= 1), fixed.
-        u_min: ``(m,)`` finite lower input bounds.
-        u_max: ``(m,)`` finite upper input bounds, ``u_min <= u_max``.
+        u_min (numpy.ndarray): ``(m,)`` finite lower input bounds.
+        u_max (numpy.ndarray): ``(m,)`` finite upper input bounds, ``u_min <= u_max``.
         slack_cost: Linear cost on the shared slack (> 0). Large values make
             the slack an exact penalty: it is zero whenever the constraints are
             feasible within the box (for slack_cost above the optimal

@@ -2,21 +2,35 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
+
+if TYPE_CHECKING:
+    from kcbf.safety.filter import RobustCBFFilter
+    from kcbf.systems.base import ControlAffineSystem
 
 
 @dataclass
 class Rollout:
     """Result of one episode.
 
-    t: (T,) control instants; x: (T, N, n) true states at those instants; u, u_nominal: (T-1, N, m);
-    x_fine: (T_fine, N, n) true states at every inner step (for barrier checks between samples);
-    fallback: (T-1, N) bool; solve_time, step_time: (T-1, N) seconds; predictions: (T-1, N, K+1, n);
-    bounds: (T-1, N, K+1); infos: per step, per agent FilterInfo (or None without filter).
+    Attributes:
+        t: (T,) control instants (s).
+        x: (T, N, n) true states at those instants.
+        u: (T-1, N, m) applied inputs.
+        u_nominal: (T-1, N, m) legacy inputs.
+        x_fine: (T_fine, N, n) true states at every inner step (for barrier checks between samples).
+        fallback: (T-1, N) bool, the filter applied the backup.
+        solve_time: (T-1, N) QP solve times (s).
+        step_time: (T-1, N) filter step times (s).
+        predictions: (T-1, N, K+1, n) the predicted backups the filter used.
+        bounds: (T-1, N, K+1) their error bounds.
+        infos: per step, the `FilterInfo` (empty without filter).
     """
 
     t: np.ndarray
@@ -33,7 +47,19 @@ class Rollout:
 
 
 def control_grid(duration: float, dt: float, ts: float) -> tuple[int, int]:
-    """Number of control periods in `duration` and inner world steps per period; checks the grid."""
+    """The control grid of an episode.
+
+    Args:
+        duration: episode length (s).
+        dt: control period (s).
+        ts: inner world step (s).
+
+    Returns:
+        (control periods in `duration`, inner world steps per period).
+
+    Raises:
+        ValueError: duration and dt not positive multiples of ts.
+    """
     n_steps = int(round(duration / dt))
     n_inner = int(round(dt / ts))
     if n_steps < 1 or n_inner < 1 or abs(n_inner * ts - dt) > 1e-9:
@@ -42,10 +68,10 @@ def control_grid(duration: float, dt: float, ts: float) -> tuple[int, int]:
 
 
 def run_episode(
-    system,
+    system: ControlAffineSystem,
     x0: np.ndarray,
-    legacy,
-    filt=None,
+    legacy: Callable[[float, np.ndarray], np.ndarray],
+    filt: RobustCBFFilter | None = None,
     duration: float = 10.0,
     dt: float = 0.1,
     ts: float = 0.02,
@@ -56,8 +82,21 @@ def run_episode(
     inner steps `ts` with the exact system step.
 
     Args:
-        x0: (n,) initial state. legacy: callable (t, x) -> u0 (`kcbf.legacy`). filt: a `RobustCBFFilter` or
-            None.
+        system: the world system.
+        x0: (n,) initial state.
+        legacy: the legacy controller, (t, x) -> u0 (`kcbf.legacy`).
+        filt: a `RobustCBFFilter`, or None (the legacy controller alone).
+        duration: episode length (s).
+        dt: control period (s).
+        ts: inner world step (s); a fallback runs the backup recomputed at every inner step.
+        progress: show a tqdm progress bar.
+        stop_when_done: end once the legacy controller is done (phase 2) and the robot stopped.
+
+    Returns:
+        The rollout (N = 1).
+
+    Raises:
+        ValueError: x0 not n finite numbers, or a bad control grid.
     """
     x0 = np.asarray(x0, dtype=np.float64)
     if x0.shape != (system.n,):

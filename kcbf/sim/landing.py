@@ -11,23 +11,42 @@ apart), so the quadrotors land one after the other.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 from tqdm.auto import tqdm
 
 from kcbf.safety.barriers import GroundParaboloid
+
+if TYPE_CHECKING:
+    from kcbf.safety.landing import LandingCBFFilter
+    from kcbf.systems.quadrotor import Quadrotor
 
 __all__ = ["LandingRollout", "hover_starts", "run_landing_episode", "landing_metrics"]
 
 
 @dataclass
 class LandingRollout:
-    """t (T+1,), x (T+1, N, n) states at control instants, u and u_nominal (T, N, m), fallback and
-    intervened (T, N) bool, active (T, N) bool (airborne at the step), landed (N,) bool, t_land (N,) and
-    impact (N,) touchdown time and speed |v| (NaN if never), impact_vz (N,) vertical speed there,
-    control_step_time (T,) seconds (filter, all agents), reasons: first fallback reason per agent."""
+    """A landing episode.
+
+    Attributes:
+        t: (T+1,) control instants (s).
+        x: (T+1, N, n) states at them.
+        u: (T, N, m) applied inputs.
+        u_nominal: (T, N, m) legacy inputs.
+        fallback: (T, N) bool, the filter applied the backup.
+        intervened: (T, N) bool, the filter changed the input.
+        active: (T, N) bool, airborne at the step.
+        landed: (N,) bool.
+        t_land: (N,) touchdown time (s; NaN if never).
+        impact: (N,) touchdown speed |v| (m/s; NaN if never).
+        impact_vz: (N,) vertical speed at touchdown (m/s).
+        control_step_time: (T,) the filter's time per step, all agents together (s).
+        reasons: the first fallback reason per agent.
+    """
 
     t: np.ndarray
     x: np.ndarray
@@ -44,8 +63,19 @@ class LandingRollout:
     reasons: list = field(default_factory=list)
 
 
-def hover_starts(system, positions) -> np.ndarray:
-    """Hovering states at the given positions (N, 3) -> (N, 16): level, at rest, rotors at hover speed."""
+def hover_starts(system: Quadrotor, positions: ArrayLike) -> np.ndarray:
+    """Hovering states: level, at rest, rotors at hover speed.
+
+    Args:
+        system: the quadrotor (its hover speed).
+        positions: (N, 3) positions (m).
+
+    Returns:
+        (N, 16) states.
+
+    Raises:
+        ValueError: positions that are not finite [x, y, z] triples (naming `scenario.starts`).
+    """
     P = np.asarray(positions, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3 or not np.isfinite(P).all():
         raise ValueError(
@@ -64,10 +94,10 @@ def _world_step(system, X: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:
 
 
 def run_landing_episode(
-    world,
-    legacy,
+    world: Quadrotor,
+    legacy: Callable[[float, np.ndarray], np.ndarray],
     starts: np.ndarray,
-    filt=None,
+    filt: LandingCBFFilter | None = None,
     duration: float = 8.0,
     dt: float = 5e-3,
     land_altitude: float = 0.05,
@@ -80,7 +110,16 @@ def run_landing_episode(
         legacy: a controller of all agents, legacy(t, X (N, n)) -> U0 (N, m) (`kcbf.legacy.LandingPD`).
         starts: (N, 16) initial states.
         filt: `LandingCBFFilter` or None (legacy alone).
+        duration: longest episode (s).
         dt: control period (s); the input is held over it.
+        land_altitude: a quadrotor at or below this altitude has landed (m).
+        progress: show a tqdm progress bar.
+
+    Returns:
+        The rollout.
+
+    Raises:
+        ValueError: duration or dt not positive.
     """
     X = np.array(starts, dtype=np.float64)
     N = X.shape[0]
@@ -153,10 +192,21 @@ def run_landing_episode(
 
 def landing_metrics(roll: LandingRollout, ground: GroundParaboloid | Mapping | None,
                     d_min: float = 0.15) -> dict:
-    """Per quadrotor: landed, landing time, impact speed (|v| and v_z), min TRUE ground barrier
-    z - z0 - c (x^2 + y^2) while airborne (`ground`: a `GroundParaboloid` or a mapping {z0, curvature};
-    None: no ground barrier, the minimum is NaN), min distance to any other airborne quadrotor, share of steps
-    the filter changed the input, fallback steps. Positions are x[..., :3]."""
+    """Landing metrics from the true states (positions x[..., :3]).
+
+    Args:
+        roll: the episode.
+        ground: the ground barrier the minimum TRUE barrier z - z0 - c (x^2 + y^2) while airborne is taken
+            of: a `GroundParaboloid`, a mapping {z0, curvature}, or None (no ground barrier: NaN).
+        d_min: pairs closer than this (m) count as collisions.
+
+    Returns:
+        {"quadrotors": one dict per quadrotor (landed, landing time, impact speed |v| and v_z, min ground
+        barrier, min distance to any other airborne quadrotor, share of steps the filter changed the input,
+        fallback steps, first fallback reason)} and the summary over them (all_landed, max impact speed,
+        min pairwise distance, collisions, min ground barrier, duration, final positions, median control
+        step in ms).
+    """
     ground = GroundParaboloid.from_config(ground)
     X, act = roll.x[:-1], roll.active
     N = X.shape[1]

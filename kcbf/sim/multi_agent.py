@@ -4,7 +4,9 @@ decentralised filter; the world steps all agents at once with the exact batched 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -13,19 +15,29 @@ from tqdm.auto import tqdm
 from kcbf.legacy.dubins import GoToGoalAndReturn
 from kcbf.sim.closed_loop import Rollout, control_grid
 
+if TYPE_CHECKING:
+    from kcbf.safety.multi_agent import DecentralisedCBFFilter
+    from kcbf.systems.base import ControlAffineSystem
+    from kcbf.systems.dubins import DubinsCar
+
 __all__ = ["SwarmRollout", "swap_layout", "make_swap_legacies", "run_swarm_episode"]
 
 
 @dataclass
 class SwarmRollout(Rollout):
-    """`Rollout` of N agents (the shapes of `Rollout` with N > 1) plus:
+    """`Rollout` of N agents (the shapes of `Rollout` with N > 1), and more.
 
-    phase: (T-1, N) legacy phase at each control step (0 to goal, 1 back, 2 done);
-    control_step_time: (T-1,) filter wall time per control step, all agents together (NaN without filter);
-    predict_time: (T-1,) of it, the batched prediction; neighbours: (T-1, N) neighbours in each QP;
-    starts (N, n), goals (N, 2); stopped: why the episode ended ("done", "deadlock", "duration");
-    deadlock_at: time the deadlock was declared (None if none); stalled: (N,) bool, robots without progress
-    then.
+    Attributes:
+        phase: (T-1, N) legacy phase at each control step (0 to goal, 1 back, 2 done).
+        control_step_time: (T-1,) filter wall time per control step, all agents together (NaN without
+            filter).
+        predict_time: (T-1,) of it, the batched prediction.
+        neighbours: (T-1, N) neighbours in each QP.
+        starts: (N, n) initial states.
+        goals: (N, 2) goals.
+        stopped: why the episode ended ("done", "deadlock", "duration").
+        deadlock_at: time the deadlock was declared (None if none).
+        stalled: (N,) bool, the robots without progress then.
     """
 
     phase: np.ndarray | None = None
@@ -42,7 +54,7 @@ class SwarmRollout(Rollout):
 def swap_layout(
     n_agents: int,
     radius: float,
-    center=(0.0, 0.0),
+    center: Sequence[float] = (0.0, 0.0),
     angle0: float = 0.0,
     speed: float = 0.0,
     position_noise: float = 0.0,
@@ -56,8 +68,24 @@ def swap_layout(
     goal_offset "auto": 0 (the antipodal point) for odd N, where antipodal points lie halfway between two
     starts; pi / N for even N, where the antipodal point IS another robot's start: a robot that is home
     first would park on its partner's goal (0.05 m tolerance < 0.16 m separation) and the task could never
-    complete. Perturbations: start positions uniform in a disc of radius `position_noise`, headings
-    uniform in +-`heading_noise` (rad). Returns starts (N, 4) [X, Y, v, theta] and goals (N, 2).
+    complete.
+
+    Args:
+        n_agents: N (>= 1).
+        radius: the circle's radius (m).
+        center: the circle's centre [X, Y].
+        angle0: the first robot's angle (rad).
+        speed: the robots' initial speed.
+        position_noise: start positions are perturbed uniformly in a disc of this radius (m).
+        heading_noise: headings are perturbed uniformly in +- this (rad).
+        goal_offset: the goals' extra rotation (rad), or "auto" (above).
+        rng: the generator of the perturbations (None: a fresh unseeded one).
+
+    Returns:
+        starts (N, 4) [X, Y, v, theta] and goals (N, 2).
+
+    Raises:
+        ValueError: N not an integer >= 1, a radius that is not positive, negative noise, a bad centre.
     """
     if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
         raise ValueError(f"scenario.n_agents: must be an integer >= 1, got {n_agents!r}")
@@ -88,9 +116,23 @@ def swap_layout(
 
 
 def make_swap_legacies(
-    system, starts: np.ndarray, goals: np.ndarray, return_to_start: bool = True, **kw
+    system: DubinsCar, starts: np.ndarray, goals: np.ndarray, return_to_start: bool = True, **kw: Any
 ) -> list[GoToGoalAndReturn]:
-    """One `GoToGoalAndReturn` per robot."""
+    """One `GoToGoalAndReturn` per robot.
+
+    Args:
+        system: the Dubins car.
+        starts: (N, 4) starts.
+        goals: (N, 2) goals.
+        return_to_start: each robot drives back after its goal.
+        **kw: the controllers' other options (``scenario.legacy``).
+
+    Returns:
+        The N controllers.
+
+    Raises:
+        ValueError: an option the controller does not take (naming ``scenario.legacy``).
+    """
     try:
         return [
             GoToGoalAndReturn(g, system, s, return_to_start=return_to_start, **kw)
@@ -101,10 +143,10 @@ def make_swap_legacies(
 
 
 def run_swarm_episode(
-    system,
+    system: ControlAffineSystem,
     X0: np.ndarray,
     legacies: list,
-    filt=None,
+    filt: DecentralisedCBFFilter | None = None,
     duration: float = 60.0,
     dt: float = 0.1,
     ts: float = 0.02,
@@ -127,11 +169,30 @@ def run_swarm_episode(
 
     An agent whose filter falls back runs its backup closed loop for the period: with `backup_rate="inner"`
     (default) pi is recomputed every inner step `ts` with the backup's stop rule, which is the flow the
-    Koopman model learned and the filter certified; "outer" holds pi(x) over the whole period (as the
-    single-agent `run_episode` does). `rollout.u` holds the input at the sample in both cases.
+    Koopman model learned and the filter certified; "outer" holds pi(x) over the whole period.
+    `rollout.u` holds the input at the sample in both cases.
 
     Args:
-        X0: (N, n) initial states. legacies: N callables (t, x (n,)) -> u0 (m,) with `phase` and `target`.
+        system: the world system.
+        X0: (N, n) initial states.
+        legacies: N callables (t, x (n,)) -> u0 (m,) with `phase` and `target`.
+        filt: a `DecentralisedCBFFilter`, or None (the legacy controllers alone).
+        duration: longest episode (s).
+        dt: control period (s).
+        ts: inner world step (s).
+        progress: show a tqdm progress bar.
+        stop_when_done: end when every robot is done and stopped.
+        deadlock_time: seconds without progress that end the episode as a deadlock (None: never).
+        progress_tol: the distance drop that counts as progress (m).
+        record_predictions: keep every step's predictions and bounds (memory: T N (K+1) n).
+        backup_rate: "inner" or "outer" (above).
+
+    Returns:
+        The rollout.
+
+    Raises:
+        ValueError: X0 not (N, n), not one legacy controller (or filter agent) per robot, a bad control grid
+            or backup_rate.
     """
     X0 = np.asarray(X0, dtype=np.float64)
     if X0.ndim != 2 or X0.shape[1] != system.n:

@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import abc
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from kcbf.dictionaries.base import Dictionary
+    from kcbf.systems.symmetry import Symmetry
 
 
 class ControlAffineSystem(abc.ABC):
@@ -15,9 +20,12 @@ class ControlAffineSystem(abc.ABC):
     Attributes:
         name: a label stored in checkpoints and printed in messages (default: the class name).
         version: bump whenever the dynamics change, so old checkpoints are recognised (default "0").
-        n, m: state and input dimensions (required).
-        state_names, input_names: labels for plots and metrics (default x0.., u0..).
-        u_min, u_max: (m,) float64 input bounds (the set U of the paper); u_max is required.
+        n: state dimension (required).
+        m: input dimension (required).
+        state_names: labels of the state coordinates for plots and metrics (default x0, x1, ...).
+        input_names: labels of the inputs (default u0, u1, ...).
+        u_min: (m,) float64 lower input bounds (default -u_max).
+        u_max: (m,) float64 upper input bounds (required): [u_min, u_max] is the input set U of the paper.
         position_coords: indices of the Cartesian position in x: what barriers constrain and what the error
             bound bounds (default (): a system without one has no obstacle scenario).
         periodic_coords: {index: period} of coordinates the flow is periodic in (Phi(x + P e_j) =
@@ -81,11 +89,25 @@ class ControlAffineSystem(abc.ABC):
 
     @abc.abstractmethod
     def f(self, x: torch.Tensor) -> torch.Tensor:
-        """Drift. x: (B, n) -> (B, n)."""
+        """Drift f(x) of x_dot = f(x) + g(x) u.
+
+        Args:
+            x: (B, n) states.
+
+        Returns:
+            (B, n) drift vectors.
+        """
 
     @abc.abstractmethod
     def g(self, x: torch.Tensor) -> torch.Tensor:
-        """Input matrix. x: (B, n) -> (B, n, m)."""
+        """Input matrix g(x) of x_dot = f(x) + g(x) u.
+
+        Args:
+            x: (B, n) states.
+
+        Returns:
+            (B, n, m) input matrices.
+        """
 
     def g_np(self, x: np.ndarray) -> np.ndarray:
         """`g` in numpy for the per-control-step path: (B, n) float64 -> (B, n, m)."""
@@ -93,14 +115,29 @@ class ControlAffineSystem(abc.ABC):
             return self.g(torch.from_numpy(x)).numpy()
 
     def xdot(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Vector field. x: (B, n), u: (B, m) -> (B, n)."""
+        """Vector field f(x) + g(x) u.
+
+        Args:
+            x: (B, n) states.
+            u: (B, m) inputs.
+
+        Returns:
+            (B, n) state derivatives.
+        """
         return self.f(x) + torch.einsum("bnm,bm->bn", self.g(x), u)
 
     def step(self, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
         """Advance the true (world) system by dt with u held constant (zero-order hold).
 
-        The default is one classical RK4 step; systems with a closed form override it.
-        x: (B, n), u: (B, m) -> (B, n).
+        The default is one classical RK4 step followed by `project`; systems with a closed form override it.
+
+        Args:
+            x: (B, n) states.
+            u: (B, m) inputs, held over the step.
+            dt: step length (s).
+
+        Returns:
+            (B, n) states after dt.
         """
         k1 = self.xdot(x, u)
         k2 = self.xdot(x + 0.5 * dt * k1, u)
@@ -124,14 +161,26 @@ class ControlAffineSystem(abc.ABC):
     # ---- what the method side asks of a system ---------------------------------------------------------
     symmetry_kinds: tuple[str, ...] = ("auto", "translation", "none")
 
-    def symmetry(self, kind: str = "auto"):
-        """The flow symmetry the error bound uses (`bound.symmetry`), on the position coordinates:
+    def symmetry(self, kind: str = "auto") -> Symmetry:
+        """The flow symmetry the error bound uses (`bound.symmetry`), on the position coordinates.
 
-        - "translation": shifts of `translation_coords` (they must be position coordinates); the other
-          position coordinates are bounded as they are;
-        - "none": no symmetry, distances measured in every coordinate (sound, larger);
-        - "auto" (the default): "translation" when the system declares translation coordinates, else "none".
         Systems with more symmetry (the Dubins car's SE(2)) override this and extend `symmetry_kinds`.
+
+        Args:
+            kind: one of `symmetry_kinds`:
+
+                - "translation": shifts of `translation_coords` (they must be position coordinates); the
+                  other position coordinates are bounded as they are;
+                - "none": no symmetry, distances measured in every coordinate (sound, larger);
+                - "auto" (the default): "translation" when the system declares translation coordinates,
+                  else "none".
+
+        Returns:
+            The symmetry object (`kcbf.systems.symmetry`) for the bound's output `position_coords`.
+
+        Raises:
+            ValueError: an unknown kind, no `position_coords`, or translation coordinates that are not
+                position coordinates.
         """
         from kcbf.systems.symmetry import PartialTranslationSymmetry, Symmetry, TranslationSymmetry
 
@@ -161,8 +210,18 @@ class ControlAffineSystem(abc.ABC):
             f"{', '.join(self.symmetry_kinds)}"
         )
 
-    def handcrafted_dictionary(self, **kwargs):
-        """The hand-crafted lift of this system (`dictionary=handcrafted`), if it has one."""
+    def handcrafted_dictionary(self, **kwargs: Any) -> Dictionary:
+        """The hand-crafted lift of this system (`dictionary=handcrafted`), if it has one.
+
+        Args:
+            **kwargs: options of the system's dictionary (the `dictionary` config node's keys).
+
+        Returns:
+            The dictionary.
+
+        Raises:
+            ValueError: the system has none (the default).
+        """
         raise ValueError(
             f"dictionary=handcrafted: system {self.name} has no hand-crafted dictionary; use "
             f"dictionary=monomial or dictionary=neural"

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from kcbf.systems.base import ControlAffineSystem
+from kcbf.systems.symmetry import Symmetry
 
 _SMALL = 2e-2  # below this |r h| the closed forms cancel badly; the 4-term series is exact to ~1e-20 there
 
@@ -39,7 +40,16 @@ def _trig_integrals(w: torch.Tensor):
 
 
 class DubinsCar(ControlAffineSystem):
-    """Dubins car with acceleration and yaw-rate inputs and speed saturation (SPEC §2)."""
+    """Dubins car with acceleration and yaw-rate inputs and speed saturation (SPEC §2).
+
+    Args:
+        v_max: speed bound (m/s): `project` saturates |v| <= v_max after every step.
+        a_max: acceleration bound (m/s^2): u_max[0].
+        r_max: yaw-rate bound (rad/s): u_max[1].
+
+    Raises:
+        ValueError: a bound that is not a positive finite number (naming `system.<key>`).
+    """
 
     name = "dubins"
     version = "1"
@@ -105,10 +115,16 @@ class DubinsCar(ControlAffineSystem):
 
     symmetry_kinds = ("auto", "se2", "translation", "none")
 
-    def symmetry(self, kind: str = "auto"):
-        """Symmetries of the Dubins flow under any policy that ignores X, Y and theta (as the backup does):
-        'se2' (translations and rotations; what 'auto' gives), 'translation' (X, Y only; theta periodic),
-        'none'."""
+    def symmetry(self, kind: str = "auto") -> Symmetry:
+        """Symmetries of the Dubins flow under any policy that ignores X, Y and theta (as the backup does).
+
+        Args:
+            kind: "se2" (translations and rotations; what "auto" gives), "translation" (X, Y only; theta
+                periodic) or "none".
+
+        Returns:
+            The symmetry object for the bound's output (X, Y).
+        """
         from kcbf.systems.symmetry import SE2Symmetry
 
         if kind in ("auto", "se2"):

@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from kcbf.systems.base import ControlAffineSystem
 
@@ -54,15 +55,24 @@ class LinearSystem(_SmoothTestSystem):
     """x_dot = F x + G u (n >= 2 states; the first two are the bounded 'position').
 
     Args:
-        F: (n, n) drift matrix; G: (n, m) input matrix.
-        u_max: symmetric input bound; max_speed: bound on the speed of (x0, x1) over the operating box.
+        F: (n, n) drift matrix.
+        G: (n, m) input matrix.
+        u_max: symmetric input bound: every input in [-u_max, u_max].
+        max_speed: bound on the speed of (x0, x1) over the operating box (`max_speed`).
+
+    Raises:
+        ValueError: F not square with n >= 2, G not (n, m), a bound not positive and finite.
     """
 
     name = "linear"
     version = "1"
 
     def __init__(
-        self, F=((0.0, 1.0), (-1.0, -0.5)), G=((0.0,), (1.0,)), u_max: float = 100.0, max_speed: float = 5.0
+        self,
+        F: ArrayLike = ((0.0, 1.0), (-1.0, -0.5)),
+        G: ArrayLike = ((0.0,), (1.0,)),
+        u_max: float = 100.0,
+        max_speed: float = 5.0,
     ):
         F = np.asarray(F, dtype=np.float64)
         G = np.asarray(G, dtype=np.float64)
@@ -95,7 +105,13 @@ class SlowManifold(_SmoothTestSystem):
     """x1_dot = m x1 + u1, x2_dot = l (x2 - x1^2) + u2 (module docstring).
 
     Args:
-        mu: m, the x1 rate (open loop; > 0 is unstable); lam: l, the rate towards the slow manifold.
+        mu: m, the x1 rate (open loop; > 0 is unstable).
+        lam: l, the rate towards the slow manifold.
+        u_max: symmetric input bound.
+        max_speed: bound on the speed of (x1, x2) over the operating box (`max_speed`).
+
+    Raises:
+        ValueError: a non-finite rate or a bound not positive and finite.
     """
 
     name = "slow_manifold"

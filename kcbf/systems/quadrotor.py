@@ -25,8 +25,8 @@ stateful: call `reset_noise` to restart the process).
 Integration: `step(x, u, dt)` holds u and integrates with Richardson-extrapolated RK4 substeps no longer
 than `integration_step` (default 1e-3 s, the authors' inner step). Their recorded data are the exact
 zero-order-hold flow (to ~1e-12, checked against DOP853 at tolerance 1e-13); re-simulating them from their
-first rows matches to ~5e-9 (rotor speeds, |Omega| ~ 500 rad/s; ~1e-11 elsewhere). Plain RK4 would need
-ten substeps per 1e-3 s for that (3.3x the evaluations); one plain RK4 step is off by 4e-6.
+first rows matches to ~5e-9 (rotor speeds, |Omega| ~ 500 rad/s; ~1e-11 elsewhere; docs/landing.md compares
+it with plain RK4).
 
 Symmetries (`symmetry`): the backup (kcbf/backup/quadrotor.py) sees only v through Rz(-psi) v, eta, omega and
 Omega, the ground effect and the noise scale only z. So the closed loop commutes with translations in x, y
@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from kcbf.systems.base import ControlAffineSystem
+from kcbf.systems.symmetry import Symmetry
 
 
 def _real(key: str, val, minimum: float | None = 0.0, strict: bool = True) -> float:
@@ -61,15 +62,21 @@ class Quadrotor(ControlAffineSystem):
     """16-state quadrotor of SPEC §3. Every constant is a constructor argument (SI units).
 
     Args:
-        mass, gravity: m (kg), g (m/s^2).
+        mass: m (kg).
+        gravity: g (m/s^2).
         inertia: (Jx, Jy, Jz) body inertia diagonal (kg m^2).
         prop_diagonal: D, prop-to-prop diagonal (m); arm offset l = D / (2 sqrt 2).
-        k_f, k_t: thrust N/(rad/s)^2 and drag-torque N m/(rad/s)^2 coefficients.
-        K_v, motor_resistance, J_rot, J_prop: motor constant (rad/s)/V, winding resistance (Ohm), rotor and
-            propeller inertia (kg m^2).
-        voltage_min, voltage_max: input bounds (V).
+        k_f: thrust coefficient (N/(rad/s)^2).
+        k_t: drag-torque coefficient (N m/(rad/s)^2).
+        K_v: motor constant ((rad/s)/V).
+        motor_resistance: winding resistance R_m (Ohm).
+        J_rot: rotor inertia (kg m^2).
+        J_prop: propeller inertia (kg m^2).
+        voltage_min: lower input bound (V).
+        voltage_max: upper input bound (V).
         ground_effect: add the ground-effect force in `step` (world simulator only).
-        rotor_radius, ground_effect_side: r and dd of gamma(z) (m); gamma also uses D = prop_diagonal.
+        rotor_radius: r of gamma(z) (m).
+        ground_effect_side: dd of gamma(z) (m); gamma also uses D = prop_diagonal.
         ground_effect_min_z: gamma is evaluated at max(z, this) (m). gamma has a pole at z = r/4 = 0.025 m;
             the authors stop at z <= 0.05 m and the ground barrier of the landing scenario sits at 0.04 m, so
             the default 0.04 keeps the model exact down to the barrier and finite (gamma <= 1.69) below it.
@@ -84,6 +91,9 @@ class Quadrotor(ControlAffineSystem):
             margin (max_speed * Ts / 2). Not enforced by the dynamics: the data box has ||v|| <= sqrt 3 and
             the legacy landing controller targets 2 m/s descent, so 3 m/s is the default.
         integration_step: longest (extrapolated) RK4 substep of `step` (s).
+
+    Raises:
+        ValueError: a constant that is not a finite number in its range (naming `system.<key>`).
     """
 
     name = "quadrotor"
@@ -260,9 +270,18 @@ class Quadrotor(ControlAffineSystem):
         return self._rates(x, u, self._extra_thrust(x, None))
 
     def draw_noise(self, x: torch.Tensor, dt: float) -> torch.Tensor | None:
-        """Noise force along b3 (N, (B,)) for the next step of length dt: m thrust_noise max(0, 1 - z) xi,
-        with xi ~ N(0, 1) per state, redrawn every `noise_hold` seconds of simulated time (and whenever the
-        batch size changes), held in between."""
+        """Noise force along b3 for the next step: m thrust_noise max(0, 1 - z) xi.
+
+        xi ~ N(0, 1) per state is redrawn every `noise_hold` seconds of simulated time (and whenever the batch
+        size changes) and held in between.
+
+        Args:
+            x: (B, 16) states.
+            dt: length of the coming step (s).
+
+        Returns:
+            (B,) forces (N), or None without noise (`thrust_noise` = 0).
+        """
         if self.thrust_noise <= 0:
             return None
         B = x.shape[0]
@@ -280,15 +299,20 @@ class Quadrotor(ControlAffineSystem):
         self._noise_xi, self._noise_age = None, 0.0
 
     def step(self, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
-        """World step of length dt with u held, ground effect and noise as configured (the noise draw is held
-        over the step, and redrawn every `noise_hold`). (B, 16), (B, 4) -> (B, 16).
+        """World step of length dt with u held, ground effect and noise as configured.
 
         Substeps of length h <= `integration_step`, each a classical RK4 step of h extrapolated with two RK4
         steps of h/2 (local Richardson extrapolation, y = y2 + (y2 - y1) / 15: fifth order, 11 evaluations,
-        the first stage being shared).
-        Measured against the authors' recorded (exact) zero-order-hold flow with h = 1e-3 s: max error
-        ~5e-9 (rotor speeds) over 1 s, versus 4e-6 for plain RK4 at h = 1e-3 and 5e-10 for RK4 at h = 1e-4
-        (40 evaluations)."""
+        the first stage being shared). The noise draw is held over the step and redrawn every `noise_hold`.
+
+        Args:
+            x: (B, 16) states.
+            u: (B, 4) voltages, held over the step.
+            dt: step length (s).
+
+        Returns:
+            (B, 16) states after dt.
+        """
         n_sub = max(1, math.ceil(dt / self.integration_step - 1e-9))
         h = dt / n_sub
         noise = self.draw_noise(x, dt)
@@ -313,8 +337,8 @@ class Quadrotor(ControlAffineSystem):
 
         return quadrotor_dictionary(**kwargs)
 
-    def symmetry(self, kind: str = "auto"):
-        """Symmetries of the backup flow usable by the error bound (kcbf/systems/symmetry.py classes):
+    def symmetry(self, kind: str = "auto") -> Symmetry:
+        """Symmetries of the backup flow usable by the error bound (kcbf/systems/symmetry.py classes).
 
         - 'translation_xy': TranslationSymmetry over (x, y); the bounded output is (x, y) and distances are
           measured in the other 14 coordinates. Correct with and without ground effect.
@@ -329,6 +353,15 @@ class Quadrotor(ControlAffineSystem):
         - 'none': output p = (x, y, z), distances in all 16 coordinates.
 
         The yaw symmetry is not offered: it rotates the velocity, which raw-coordinate distances can't follow.
+
+        Args:
+            kind: "auto" or one of the kinds above.
+
+        Returns:
+            The symmetry object for the bound's output.
+
+        Raises:
+            ValueError: an unknown kind, or "translation" with ground effect.
         """
         from kcbf.systems.symmetry import PartialTranslationSymmetry, Symmetry, TranslationSymmetry
 

@@ -13,12 +13,10 @@ too slow (hundreds of states, thousands of steps).
 - `world_step_np`: `Quadrotor.step` with the noise off (or a given held noise force): Richardson-extrapolated
   RK4 substeps no longer than `integration_step`.
 
-How the tangents are formed (measured on one core, numpy 2.4): the state Jacobian has 60 non-zero entries
-(57 without ground effect), written block by block into a (B, 16, 16) buffer whose constant entries are set
-once, and the tangents are one batched matmul. Propagating the tangent columns row by row instead (one
-broadcast multiply-add per non-zero entry, in the favourable (16, c, B) layout) was slower in every case
-measured: 342 vs 107 us (B = 256, c = 16), 1008 vs 406 us (B = 1000, c = 16), 110 vs 24 us (B = 256, c = 1),
-113 vs 2 us (B = 3, c = 16); building the Jacobian costs 0.3 ms (B = 256) to 1 ms (B = 1000) either way.
+How the tangents are formed: the state Jacobian has 60 non-zero entries (57 without ground effect), written
+block by block into a (B, 16, 16) buffer whose constant entries are set once, and the tangents are one
+batched matmul. Propagating the tangent columns row by row instead (one broadcast multiply-add per non-zero
+entry) was slower for every batch size tried (docs/benchmarks.md has the timings).
 
 For a handful of states the cost is the number of numpy calls, not the arithmetic: `_PolyKernel` evaluates
 the field and its Jacobian (and, fused by kcbf/backup/quadrotor_flow.py, the hover backup's voltages and their

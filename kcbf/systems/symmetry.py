@@ -2,9 +2,8 @@
 
 If the closed loop commutes with a group action g (Phi(g x) = g Phi(x)), the true future of a data point x_d
 can be carried to any state x that lies in the same orbit coordinate-wise: only the coordinates the flow is
-*not* equivariant in need to be close (Remark 3 of the paper). Each symmetry offers:
-
-All arrays are float64 numpy arrays (the online path of the filter runs in numpy).
+*not* equivariant in need to be close (Remark 3 of the paper). Each symmetry offers (all arrays float64
+numpy: the online path of the filter runs in numpy):
 
     relative(traj)       (N, K+1, n) -> (N, K+1, p): the bounded output components of a trajectory
                          expressed in the frame of its own initial state;
@@ -20,7 +19,13 @@ import numpy as np
 
 
 class Symmetry:
-    """Base: no symmetry, absolute outputs, distance over every coordinate."""
+    """Base: no symmetry, absolute outputs, distance over every coordinate.
+
+    Args:
+        n: state dimension.
+        components: the bounded output coordinates (p of them, e.g. the position).
+        periods: {coordinate: period} of periodic coordinates (angles); distances along them wrap.
+    """
 
     kind = "none"
 
@@ -32,15 +37,34 @@ class Symmetry:
 
     @property
     def periods(self) -> tuple[float, ...]:
+        """The period of each of `distance_coords` (0.0: not periodic)."""
         return tuple(float(self._periods.get(j, 0.0)) for j in self.distance_coords)
 
     def relative(self, traj: np.ndarray) -> np.ndarray:
+        """The bounded output of recorded trajectories in the frame of each one's initial state.
+
+        Args:
+            traj: (N, K+1, n) trajectories, traj[:, 0] the initial states.
+
+        Returns:
+            (N, K+1, p) outputs (`components`), relative to the initial state's frame.
+        """
         return traj[..., list(self.components)]
 
     def apply(self, x: np.ndarray, rel: np.ndarray) -> np.ndarray:
+        """Carry relative outputs (from `relative`) to the frames of the states x.
+
+        Args:
+            x: (B, n) states.
+            rel: (B, C, K+1, p) relative outputs, C candidates per state.
+
+        Returns:
+            (B, C, K+1, p) the outputs as futures of x.
+        """
         return rel
 
     def config(self) -> dict:
+        """Plain values that `make_symmetry` rebuilds this symmetry from (stored in checkpoints)."""
         return {
             "kind": self.kind,
             "n": self.n,
@@ -53,8 +77,14 @@ NoSymmetry = Symmetry
 
 
 class TranslationSymmetry(Symmetry):
-    """The flow commutes with translations of the coordinates in `translate` (which must contain the
-    bounded components, e.g. X and Y)."""
+    """The flow commutes with translations of the bounded components (e.g. X and Y); distances are measured
+    in the other coordinates.
+
+    Args:
+        n: state dimension.
+        components: the bounded, translated coordinates.
+        periods: {coordinate: period} of periodic coordinates.
+    """
 
     kind = "translation"
 
@@ -73,7 +103,17 @@ class TranslationSymmetry(Symmetry):
 class PartialTranslationSymmetry(Symmetry):
     """The flow commutes with translations of the coordinates in `translated`, a subset of the bounded
     `components`; the other components are invariant under those translations (e.g. the quadrotor's
-    altitude under horizontal shifts). Output: all components, the translated ones relative to the start."""
+    altitude under horizontal shifts). Output: all components, the translated ones relative to the start.
+
+    Args:
+        n: state dimension.
+        components: the bounded output coordinates.
+        translated: the translated coordinates, a subset of `components`.
+        periods: {coordinate: period} of periodic coordinates.
+
+    Raises:
+        ValueError: translated coordinates that are not bounded components.
+    """
 
     kind = "partial_translation"
 
@@ -107,7 +147,17 @@ class PartialTranslationSymmetry(Symmetry):
 
 class SE2Symmetry(Symmetry):
     """Planar rigid motions: translations of (X, Y) and rotations of the heading theta, with positions
-    rotated about the initial point. Components are (X, Y)."""
+    rotated about the initial point. Distances are measured in the coordinates other than X, Y and theta.
+
+    Args:
+        n: state dimension.
+        components: the two planar position coordinates (X, Y).
+        heading: the heading coordinate theta.
+        periods: {coordinate: period} of periodic coordinates.
+
+    Raises:
+        ValueError: components that are not two coordinates.
+    """
 
     kind = "se2"
 
@@ -143,7 +193,17 @@ class SE2Symmetry(Symmetry):
 
 
 def make_symmetry(cfg: dict) -> Symmetry:
-    """Rebuild a symmetry from its `config()`."""
+    """Rebuild a symmetry from its `config()`.
+
+    Args:
+        cfg: the dict `Symmetry.config` returned.
+
+    Returns:
+        The symmetry of that kind.
+
+    Raises:
+        ValueError: an unknown kind.
+    """
     kind = cfg["kind"]
     periods = {int(k): float(v) for k, v in cfg.get("periods", {}).items()}
     comps = tuple(cfg["components"])

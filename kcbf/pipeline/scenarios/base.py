@@ -21,22 +21,34 @@ from __future__ import annotations
 
 import abc
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from omegaconf import DictConfig
 
 from kcbf.pipeline.plugins import check_kwargs, kwargs_of, target_of
+
+if TYPE_CHECKING:
+    from kcbf.export import Controller
+    from kcbf.systems.base import ControlAffineSystem
 
 
 @dataclass
 class Episode:
-    """One closed-loop run: `metrics` a flat dict (numbers, flags, short strings; a missing time is NaN, null
-    in JSON), `arrays` what its rollout file holds, `rollout` the simulator's record (for figures)."""
+    """One closed-loop run.
+
+    Attributes:
+        metrics: a flat dict (numbers, flags, short strings; a missing time is NaN, null in JSON).
+        arrays: what its rollout file holds ({name: array}).
+        rollout: the simulator's record (for figures), or None.
+    """
 
     metrics: dict
     arrays: dict = field(default_factory=dict)
-    rollout: object = None
+    rollout: Any = None
 
 
 class Scenario(abc.ABC):
@@ -58,8 +70,16 @@ class Scenario(abc.ABC):
     filter_consumes: tuple[str, ...] = ()
     trains_without_checkpoint: bool = False
 
-    def check(self, system) -> None:
-        """Refuse a system this scenario is not written for (ValueError naming ``scenario``)."""
+    def check(self, system: ControlAffineSystem) -> None:
+        """Refuse a system this scenario is not written for.
+
+        Args:
+            system: the run's (world) system.
+
+        Raises:
+            ValueError: naming ``scenario``: another system than `for_system`, or one without position
+                coordinates.
+        """
         if self.for_system is not None and system.name != self.for_system:
             raise ValueError(
                 f"scenario: {self.name} is written for system {self.for_system!r} (its start, goal and "
@@ -74,11 +94,22 @@ class Scenario(abc.ABC):
             )
 
     def variants(self) -> list:
-        """The episodes one evaluation runs (their keys in metrics.json when there are several)."""
+        """The episodes one evaluation runs (their keys in metrics.json when there are several; default
+        [None])."""
         return [None]
 
-    def filter_class(self, filter_cfg):
-        """The filter class `filter_cfg` names, checked to be of a kind this scenario runs."""
+    def filter_class(self, filter_cfg: DictConfig) -> type:
+        """The filter class a config node names, checked to be of a kind this scenario runs.
+
+        Args:
+            filter_cfg: the `filter` config node (its ``_target_``).
+
+        Returns:
+            The class.
+
+        Raises:
+            ValueError: a filter of a kind not in `filter_kinds`.
+        """
         cls = target_of(filter_cfg, "filter")
         kind = getattr(cls, "kind", None)
         if kind not in self.filter_kinds:
@@ -89,46 +120,91 @@ class Scenario(abc.ABC):
             )
         return cls
 
-    def make_filter(self, filter_cfg, **provided):
-        """The filter of `filter_cfg` built with the scenario's own arguments `provided` (controller,
-        obstacles,
-        agents...) and the config's options; an option the class does not take is refused naming its key."""
+    def make_filter(self, filter_cfg: DictConfig, **provided: Any) -> Any:
+        """Build the filter a config node names.
+
+        Args:
+            filter_cfg: the `filter` config node: its class and options (less `filter_consumes`).
+            **provided: the scenario's own arguments (controller, obstacles, agents, ...).
+
+        Returns:
+            The filter.
+
+        Raises:
+            ValueError: an option the class does not take, naming its key.
+        """
         cls = self.filter_class(filter_cfg)
         options = {k: v for k, v in kwargs_of(filter_cfg).items() if k not in self.filter_consumes}
         check_kwargs(cls, options, "filter", provided=list(provided))
         return cls(**provided, **options)
 
     @abc.abstractmethod
-    def build_filter(self, ctrl, world, filter_cfg, variant=None):
-        """The safety filter for one episode (None: the legacy controller alone, where the variant says
-        so)."""
+    def build_filter(
+        self, ctrl: Controller, world: ControlAffineSystem, filter_cfg: DictConfig, variant: Any = None
+    ) -> Any:
+        """The safety filter for one episode.
+
+        Args:
+            ctrl: the controller.
+            world: the world system.
+            filter_cfg: the `filter` config node.
+            variant: one of `variants()`.
+
+        Returns:
+            The filter, or None: the legacy controller alone (where the variant says so).
+        """
 
     @abc.abstractmethod
     def run(
         self,
-        ctrl,
-        world,
-        filt,
-        variant=None,
+        ctrl: Controller,
+        world: ControlAffineSystem,
+        filt: Any,
+        variant: Any = None,
         rng: np.random.Generator | None = None,
         noise: dict | None = None,
         record: bool = True,
         progress: bool = False,
     ) -> Episode:
-        """One episode in the `world` simulator under `filt` (None: unfiltered). `rng` and `noise` perturb the
-        starts (Monte Carlo); `record` keeps the predictions for the rollout file."""
+        """One episode in the world simulator.
+
+        Args:
+            ctrl: the controller.
+            world: the world system.
+            filt: the filter (`build_filter`), or None: unfiltered.
+            variant: one of `variants()`.
+            rng: the generator of the start perturbation (Monte Carlo).
+            noise: the start perturbation (``mc.start_noise``), or None.
+            record: keep the predictions for the rollout file.
+            progress: show a progress bar.
+
+        Returns:
+            The episode: flat metrics computed from the true states, rollout arrays.
+        """
 
     @abc.abstractmethod
-    def write(self, run_dir: Path, episodes: dict, writer=None) -> None:
-        """Rollout files and figures of the episodes ({variant: Episode}) into `run_dir`."""
+    def write(self, run_dir: Path, episodes: dict, writer: Any = None) -> None:
+        """Write the rollout files and figures of an evaluation.
+
+        Args:
+            run_dir: the run folder.
+            episodes: {variant: Episode}.
+            writer: a TensorBoard `SummaryWriter` for the figures, or None.
+        """
 
     def objective(self, metrics: dict) -> float:
-        """What a sweeper optimises (default: the minimum true barrier)."""
+        """What a sweeper optimises for an episode's metrics (default: the minimum true barrier)."""
         return float(metrics.get("min_true_barrier", math.nan))
 
     def summarize(self, rows: list[dict]) -> dict:
-        """A Monte Carlo summary of episode metrics `rows`: collisions, completion, fallbacks and the
-        distribution of every distance metric."""
+        """A Monte Carlo summary.
+
+        Args:
+            rows: the episodes' metrics.
+
+        Returns:
+            Collisions, completion, fallbacks and the distribution (`distribution`) of every distance metric.
+        """
         coll = [int(r.get("collisions", 0)) for r in rows]
         done = [bool(r.get("all_completed", r.get("goal_reached", False))) for r in rows]
         out = {
@@ -142,7 +218,7 @@ class Scenario(abc.ABC):
         return out
 
     def summary_table(self, summary: dict) -> str:
-        """A markdown rendering of a Monte Carlo summary (summary.md)."""
+        """A markdown rendering of a Monte Carlo summary (`summary.md`; default: its scalars)."""
         from kcbf.pipeline.common import format_table
 
         return format_table({k: v for k, v in summary.items() if not isinstance(v, (dict, list))})
@@ -151,16 +227,32 @@ class Scenario(abc.ABC):
         """Monte Carlo ranks episodes by this to keep the worst one (smaller is worse): the objective."""
         return self.objective(metrics)
 
-    def write_monte_carlo(self, run_dir: Path, rows: list[dict], worst) -> None:
-        """Figures of a Monte Carlo run (`worst`: (episode index, Episode) with the smallest `mc_key`)."""
+    def write_monte_carlo(self, run_dir: Path, rows: list[dict], worst: tuple[int, Episode]) -> None:
+        """Write the figures of a Monte Carlo run (default: none).
+
+        Args:
+            run_dir: the run folder.
+            rows: the episodes' metrics.
+            worst: (episode index, Episode) of the episode with the smallest `mc_key`.
+        """
         return None
 
-    def train_report(self, ctrl, system, seed: int) -> dict | None:
-        """A check of the trained controller the training run reports under this scenario's name (None)."""
+    def train_report(self, ctrl: Controller, system: ControlAffineSystem, seed: int) -> dict | None:
+        """A check of the trained controller that the training run reports (`report_name` in
+        train_metrics.json); a scenario that does not override it adds nothing to training runs.
+
+        Args:
+            ctrl: the trained controller.
+            system: the run's system.
+            seed: the run's seed.
+
+        Returns:
+            The report's metrics, or None (the default).
+        """
         return None
 
 
-def distribution(values) -> dict:
+def distribution(values: Iterable[float | None]) -> dict:
     """min / p5 / median / max of the finite numbers among `values` ({} when there are none)."""
     a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
     if not a.size:
@@ -177,13 +269,27 @@ def perturb_starts(
     starts: np.ndarray,
     rng: np.random.Generator,
     noise: dict,
-    position=(0, 1),
-    periodic=(),
+    position: Sequence[int] = (0, 1),
+    periodic: Sequence[int] = (),
     name: str = "the system",
 ) -> np.ndarray:
-    """Starts (N, n) with `noise` drawn from `rng` (``mc.start_noise``): ``position`` the radius of a uniform
-    disc added to the coordinates `position` (two), ``heading`` the half-width of a uniform perturbation of
-    the `periodic` coordinates (refused, naming the key, when there are none)."""
+    """Perturbed starts (Monte Carlo).
+
+    Args:
+        starts: (N, n) starts.
+        rng: the generator drawn from.
+        noise: ``mc.start_noise``: ``position`` the radius of a uniform disc added to the coordinates
+            `position`, ``heading`` the half-width of a uniform perturbation of the `periodic` coordinates.
+        position: the two position coordinates.
+        periodic: the periodic (heading) coordinates.
+        name: the system's name, for messages.
+
+    Returns:
+        (N, n) perturbed starts.
+
+    Raises:
+        ValueError: an unknown noise key, or a heading perturbation without periodic coordinates.
+    """
     unknown = sorted(set(noise) - {"position", "heading"})
     if unknown:
         raise ValueError(f"mc.start_noise.{unknown[0]}: unknown; known: position, heading")

@@ -9,6 +9,7 @@ final-descent check of the trained controller (`train_report`).
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -27,15 +28,25 @@ VARIANTS = {
 
 
 class Landing(Scenario):
-    """Args:
-    starts: [[x, y, z], ...] hover positions of the quadrotors.
-    variant: 1, 2, 3, a list of them, or "all".
-    dt, duration: control period (input held) and the longest episode (s).
-    land_altitude: a quadrotor has landed at z <= this (m).
-    d_min: collision distance (m). ground: {z0, curvature}: the ground barrier z - z0 - c (x^2 + y^2).
-    nominal_substeps: RK4 steps per Ts of the nominal-model flow (variant 2).
-    legacy: the lander's config node (``_target_`` and options), built with the world system.
-    descent_states: hidden final-descent states of the training run's check (`train_report`).
+    """Quadrotors land on one pad (paper V.C, ``scenario=landing``): variant 1 the collision barrier only,
+    2 with the ground barrier on the nominal-model flow, 3 with it on the Koopman model.
+
+    Args:
+        starts: [[x, y, z], ...] hover positions of the quadrotors.
+        legacy: the lander's config node (``_target_`` and options), built with the world system.
+        variant: 1, 2, 3, a list of them, or "all".
+        dt: control period (s); the input is held over it.
+        duration: the longest episode (s).
+        land_altitude: a quadrotor has landed at z <= this (m).
+        d_min: collision distance (m).
+        ground: {z0, curvature}: the ground barrier z - z0 - c (x^2 + y^2).
+        nominal_substeps: RK4 steps per Ts of the nominal-model flow (variant 2).
+        descent_states: hidden final-descent states of the training run's check (`train_report`).
+        name: a label (`Scenario.name`).
+        for_system: the system the numbers are written for (`Scenario.for_system`).
+
+    Raises:
+        ValueError: an option of the wrong type or range, naming `scenario.<key>`.
     """
 
     filter_kinds = ("landing",)
@@ -45,9 +56,9 @@ class Landing(Scenario):
 
     def __init__(
         self,
-        starts,
+        starts: Sequence[Sequence[float]],
         legacy: dict,
-        variant="all",
+        variant: int | Sequence[int] | str = "all",
         dt: float = 0.005,
         duration: float = 12.0,
         land_altitude: float = 0.05,

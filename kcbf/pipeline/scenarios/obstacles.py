@@ -6,6 +6,7 @@ any legacy controller (``scenario.legacy._target_``); the paper's two set-ups ar
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -26,27 +27,35 @@ def _vector(key: str, values, length: int | None = None) -> np.ndarray:
 
 
 class ObstacleCourse(Scenario):
-    """Args:
-    start: the start state (n,) in the system's coordinates.
-    goal: the goal position (2,) in its first two position coordinates.
-    obstacles: [[cx, cy, r], ...] discs (may be empty).
-    duration: seconds simulated (the control period is the checkpoint's Ts).
-    legacy: the legacy controller's config node (``_target_`` and options; `kcbf.legacy` protocol); it
-        is built with goal=..., and with system, start and return_to_start when it takes them.
-    goal_tolerance: m; the goal (and, with return_to_start, the start) counts as reached closer than this.
-    return_to_start: the task is to come back too (metrics report the return).
-    name, for_system: see `Scenario`.
+    """One robot drives from a start to a goal (and back) past circular obstacles (paper V.A;
+    ``scenario=obstacles``, ``obstacle_sim``, ``robotarium``).
+
+    Args:
+        start: the start state (n,) in the system's coordinates.
+        goal: the goal position (2,) in its first two position coordinates.
+        duration: seconds simulated (the control period is the checkpoint's Ts).
+        legacy: the legacy controller's config node (``_target_`` and options; `kcbf.legacy` protocol); it
+            is built with goal=..., and with system, start and return_to_start when it takes them.
+        obstacles: [[cx, cy, r], ...] discs (may be empty).
+        goal_tolerance: m; the goal (and, with return_to_start, the start) counts as reached closer than
+            this.
+        return_to_start: the task is to come back too (metrics report the return).
+        name: a label (`Scenario.name`).
+        for_system: the system the numbers are written for (`Scenario.for_system`).
+
+    Raises:
+        ValueError: an option of the wrong type or range, naming `scenario.<key>`.
     """
 
     filter_kinds = ("robust",)
 
     def __init__(
         self,
-        start,
-        goal,
-        duration,
+        start: Sequence[float],
+        goal: Sequence[float],
+        duration: float,
         legacy: dict,
-        obstacles=(),
+        obstacles: Sequence[Sequence[float]] = (),
         goal_tolerance: float = 0.05,
         return_to_start: bool = False,
         name: str = "obstacles",

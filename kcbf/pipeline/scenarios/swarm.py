@@ -3,6 +3,7 @@ own robust Koopman CBF filter, decentralised (paper V.B; conf/scenario/swarm.yam
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -24,14 +25,29 @@ def _positive(key: str, value, allow_none: bool = False):
 
 
 class SwarmSwap(Scenario):
-    """Args:
-    n_agents, radius, center, angle0, goal_offset: the swap layout (`kcbf.sim.multi_agent.swap_layout`).
-    start_noise: {position, heading} perturbation of the starts in eval.py (Monte Carlo: mc.start_noise).
-    obstacles: [[cx, cy, r], ...] for every robot. d_min: robot-robot distance to keep (centre to centre).
-    duration, deadlock_time, progress_tol: episode length, deadlock rule (`run_swarm_episode`).
-    legacy: the legacy controller of each robot (config node, `kcbf.legacy` protocol; built with its
-        goal, and its start, the system and return_to_start=True when it takes them).
-    animation: eval.py also writes swap.gif.
+    """N robots on a circle swap places through its centre and come back (paper V.B, ``scenario=swarm``).
+
+    Args:
+        n_agents: N.
+        radius: the circle's radius (m); layout as in `kcbf.sim.multi_agent.swap_layout`.
+        legacy: the legacy controller of each robot (config node, `kcbf.legacy` protocol; built with its
+            goal, and its start, the system and return_to_start=True when it takes them).
+        center: the circle's centre [X, Y].
+        angle0: the first robot's angle on the circle (rad).
+        goal_offset: the goals' extra rotation about the centre (rad), or "auto" (`swap_layout`).
+        start_noise: {position, heading} perturbation of the starts in eval.py (Monte Carlo:
+            mc.start_noise).
+        obstacles: [[cx, cy, r], ...] for every robot.
+        d_min: robot-robot distance to keep (centre to centre, m).
+        duration: episode length (s).
+        deadlock_time: an episode without progress for this long ends as a deadlock (s; None: never).
+        progress_tol: the distance drop that counts as progress (m) (`run_swarm_episode`).
+        animation: eval.py also writes swap.gif.
+        name: a label (`Scenario.name`).
+        for_system: the system the numbers are written for (`Scenario.for_system`).
+
+    Raises:
+        ValueError: an option of the wrong type or range, naming `scenario.<key>`.
     """
 
     filter_kinds = ("swarm",)
@@ -39,14 +55,14 @@ class SwarmSwap(Scenario):
 
     def __init__(
         self,
-        n_agents,
-        radius,
+        n_agents: int,
+        radius: float,
         legacy: dict,
-        center=(0.0, 0.0),
+        center: Sequence[float] = (0.0, 0.0),
         angle0: float = 0.0,
-        goal_offset="auto",
-        start_noise=None,
-        obstacles=(),
+        goal_offset: float | str = "auto",
+        start_noise: dict | None = None,
+        obstacles: Sequence[Sequence[float]] = (),
         d_min: float = 0.16,
         duration: float = 90.0,
         deadlock_time: float | None = 10.0,
