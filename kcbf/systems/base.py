@@ -85,7 +85,8 @@ class ControlAffineSystem(abc.ABC):
 
     @property
     @abc.abstractmethod
-    def u_max(self) -> torch.Tensor: ...
+    def u_max(self) -> torch.Tensor:
+        """Upper input bounds (m,) float64 (required): [u_min, u_max] is the input set U."""
 
     @abc.abstractmethod
     def f(self, x: torch.Tensor) -> torch.Tensor:
