@@ -2,7 +2,7 @@
 # samples (Ts = 0.01 s), z0 in [0.2, 2], each cut when z <= 0.05 or once ||(v, omega)|| < 0.05.
 # No trajectory has more than 100 samples: use horizon <= 99 (e.g. horizon=50) so anchors exist.
 for_system: quadrotor   # the system this box is written for (its name); a run with another refuses it
-path: ../shared/reference-data/koopman-cbf/uav_train_data.mat
+path: ${kcbf_data:koopman-cbf/uav_train_data.mat}  # shipped in kcbf/reference_data (MIT, see its LICENSE)
 n_trajectories: 250
 n_samples: 100
 Ts: 0.01

@@ -2,7 +2,7 @@
 # was fitted on it): 250 trajectories of 57..100 samples (Ts = 0.01 s), z0 in [1, 3], each cut once
 # ||(v, omega)|| < 0.05. No trajectory has more than 100 samples: use horizon <= 99 (e.g. horizon=50).
 for_system: quadrotor   # the system this box is written for (its name); a run with another refuses it
-path: ../shared/reference-data/koopman-cbf/training_data_eul.mat
+path: ${kcbf_data:koopman-cbf/training_data_eul.mat}  # shipped in kcbf/reference_data (MIT, see its LICENSE)
 n_trajectories: 250
 n_samples: 100
 Ts: 0.01

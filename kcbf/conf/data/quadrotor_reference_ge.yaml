@@ -2,7 +2,7 @@
 # noise; their 51-function model was fitted on it): 250 trajectories of 56..101 samples (Ts = 0.01 s), z0 in
 # [0.5, 2], min z 0.27 m, each cut once ||(v, omega)|| < 0.05. Use horizon <= 99 (e.g. horizon=50).
 for_system: quadrotor   # the system this box is written for (its name); a run with another refuses it
-path: ../shared/reference-data/koopman-cbf/uav_ge_train_data.mat
+path: ${kcbf_data:koopman-cbf/uav_ge_train_data.mat}  # shipped in kcbf/reference_data (MIT, see its LICENSE)
 n_trajectories: 250
 n_samples: 100
 Ts: 0.01

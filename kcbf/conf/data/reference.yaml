@@ -1,6 +1,6 @@
 # The authors' own Dubins data (200 trajectories from v = v_max, 16 samples each)
 for_system: dubins   # the system this box is written for (its name); a run with another refuses it
-path: ../shared/reference-data/koopman-cbf/dubin_train_data.mat
+path: ${kcbf_data:koopman-cbf/dubin_train_data.mat}  # shipped in kcbf/reference_data (MIT, see its LICENSE)
 n_trajectories: 200
 n_samples: 16
 Ts: 0.1
