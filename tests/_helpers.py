@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-REFERENCE = REPO.parent / "shared" / "reference-data" / "koopman-cbf"
+REFERENCE = REPO / "kcbf" / "reference_data" / "koopman-cbf"  # the authors' data, shipped in the package
 SMALL = ["progress=false", "logger=none", "data.n_trajectories=200"]
 
 

@@ -7,8 +7,11 @@ from pathlib import Path
 import pytest
 import torch
 
-# The authors' reference data live beside the clone: <clone>/../shared/reference-data/koopman-cbf/
-REF_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "reference-data" / "koopman-cbf"
+from kcbf.reference_data import DATA_DIR
+
+# The authors' reference data ship inside the package (kcbf/reference_data/koopman-cbf/, in a clone and in an
+# installed wheel alike): a test that needs a file and finds it missing fails, it never skips.
+REF_DIR = DATA_DIR / "koopman-cbf"
 
 
 def pytest_configure(config):
@@ -20,7 +23,5 @@ def pytest_configure(config):
 
 @pytest.fixture(scope="session")
 def ref_dir() -> Path:
-    """Directory of the authors' .mat files; skips the test when it is absent."""
-    if not (REF_DIR / "dubin_train_data.mat").is_file():
-        pytest.skip(f"reference data not found at {REF_DIR}")
+    """Directory of the authors' .mat files (kcbf/reference_data/koopman-cbf/)."""
     return REF_DIR

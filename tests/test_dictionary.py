@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+import scipy.io
 import torch
 from _helpers import F, lift
 
@@ -122,8 +123,7 @@ def test_dubins_dictionary_order_matches_spec():
 
 
 def test_dubins_dictionary_matches_authors_selector(ref_dir):
-    scipy_io = pytest.importorskip("scipy.io")
-    C_auth = np.asarray(scipy_io.loadmat(ref_dir / "dubin_learned_koopman.mat")["C"], dtype=np.float64)
+    C_auth = np.asarray(scipy.io.loadmat(ref_dir / "dubin_learned_koopman.mat")["C"], dtype=np.float64)
     np.testing.assert_array_equal(dubins_dictionary().selector().numpy(), C_auth)
 
 

@@ -19,6 +19,8 @@ import zipfile
 import pytest
 from _helpers import REPO
 
+from kcbf.reference_data import manifest
+
 
 @pytest.fixture(scope="module")
 def fresh(tmp_path_factory):
@@ -89,6 +91,9 @@ def test_the_wheel_carries_the_configs_and_the_console_scripts(fresh):
         "kcbf/conf/hydra/launcher/local.yaml",
         "kcbf/cli.py",
         "kcbf/pipeline/scenarios/obstacles.py",
+        "kcbf/reference_data/koopman-cbf/LICENSE",  # the authors' MIT notice travels with their data
+        "kcbf/reference_data/koopman-cbf/manifest.json",
+        *(f"kcbf/reference_data/koopman-cbf/{f['name']}" for f in manifest()["files"]),
     ):
         assert f in names, f
     entry = next(n for n in names if n.endswith("entry_points.txt"))
@@ -103,6 +108,17 @@ def test_a_wheel_install_trains_and_evaluates_outside_the_checkout(fresh):
     shutil.copytree(REPO / "examples" / "point_mass", work / "point_mass")
     where = _run([str(env_dir / "bin" / "python"), "-c", "import kcbf; print(kcbf.__file__)"], work, env_dir)
     assert where.returncode == 0 and str(env_dir) in where.stdout, (where.stdout, where.stderr)
+    ref = _run(
+        [
+            str(env_dir / "bin" / "python"),
+            "-c",
+            "from kcbf.config import load_config; from kcbf.reference_data import verify; "
+            "print(load_config(['experiment=dubins_reference']).data.path); assert verify() == [], verify()",
+        ],
+        work,
+        env_dir,
+    )
+    assert ref.returncode == 0 and ref.stdout.startswith(str(env_dir)), (ref.stdout, ref.stderr[-3000:])
     small = ["progress=false", "logger=none", "data.n_trajectories=80"]
     t = _run(["kcbf-train", "experiment=dubins_obstacle", *small, "hydra.run.dir=runs/train"], work, env_dir)
     assert t.returncode == 0, t.stderr[-3000:]

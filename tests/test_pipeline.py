@@ -82,12 +82,9 @@ def test_train_from_recorded_npz_and_reference_mat(trained, tmp_path):
     npz = path.parent / "dataset.npz"
     m = pipeline.train(small_cfg(f"data.path={npz}"), tmp_path / "npz")
     assert m["bound_coverage"] == 1.0
-    if not REFERENCE.exists():
-        pytest.skip("reference data not present")
-    m = pipeline.train(
-        small_cfg("experiment=dubins_reference", f"data.path={REFERENCE / 'dubin_train_data.mat'}"),
-        tmp_path / "mat",
-    )
+    cfg = small_cfg("experiment=dubins_reference")  # data.path: ${kcbf_data:...}, the packaged copy
+    assert cfg.data.path == str(REFERENCE / "dubin_train_data.mat")
+    m = pipeline.train(cfg, tmp_path / "mat")
     assert m["train_trajectories"] == 160 and m["bound_coverage"] == 1.0
 
 

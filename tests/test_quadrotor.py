@@ -20,11 +20,11 @@ from kcbf.data import collect_backup_data, load_mat_trajectories
 from kcbf.dictionaries import QuadrotorDictionary, quadrotor_dictionary
 from kcbf.koopman import fit_edmd
 from kcbf.legacy import LandingPD
+from kcbf.reference_data import data_path
 from kcbf.systems import Quadrotor
 from kcbf.systems.symmetry import TranslationSymmetry
 
 F64 = torch.float64
-REF = Path(__file__).resolve().parents[1].parent / "shared" / "reference-data" / "koopman-cbf"
 TS, TS_INNER = 0.01, 1e-3
 # an operating box around the data (angles up to 0.6 rad, rotor speeds 400..600 rad/s)
 BOX_LO = [-1, -1, 0.05, -0.6, -0.6, -0.4, -2, -2, -2, -1, -1, -1, 400, 400, 400, 400]
@@ -32,10 +32,8 @@ BOX_HI = [1, 1, 2, 0.6, 0.6, 0.4, 2, 2, 2, 1, 1, 1, 600, 600, 600, 600]
 
 
 def _ref(name: str) -> Path:
-    path = REF / name
-    if not path.is_file():
-        pytest.skip(f"reference data not found at {path}")
-    return path
+    """An authors' file, shipped in kcbf/reference_data/koopman-cbf/ (FileNotFoundError if it is absent)."""
+    return data_path(f"koopman-cbf/{name}")
 
 
 def _box(n: int, seed: int, lo=BOX_LO, hi=BOX_HI) -> torch.Tensor:
