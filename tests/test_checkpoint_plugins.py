@@ -408,7 +408,8 @@ def test_components_given_by_the_pipeline(robot_ckpt):
         Controller(*parts, components={"backup": {"_target_": f"{MODULE}.Brake"}})
     with pytest.raises(ValueError, match=r"components: unknown key\(s\) \['dictionary'\]"):
         Controller(*parts, components={"dictionary": {}})
-    with pytest.raises(ValueError, match=r"system\.config\['a_max'\]: np\.float64\(1\.0\) "
+    # its repr: np.float64(1.0) with numpy 2, 1.0 with numpy 1.26 (the floor); the type is named in both
+    with pytest.raises(ValueError, match=r"system\.config\['a_max'\]: (np\.float64\(1\.0\)|1\.0) "
                                          r"\(numpy\.float64\) is not a plain value"):
         Controller(*parts, components={"system": {"config": {"a_max": np.float64(1.0)}}})
 
