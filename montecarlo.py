@@ -7,6 +7,7 @@ writes episodes.jsonl, summary.json, summary.md and figures into the Hydra run f
 import hydra
 from omegaconf import DictConfig
 
+from kcbf.cli import check_launcher
 from kcbf.pipeline import run
 
 
@@ -16,4 +17,5 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
+    check_launcher()  # hydra/launcher=slurm without kcbf[slurm]: say what to install
     main()

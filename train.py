@@ -6,6 +6,7 @@
 import hydra
 from omegaconf import DictConfig
 
+from kcbf.cli import check_launcher
 from kcbf.pipeline import run
 
 
@@ -15,4 +16,5 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
+    check_launcher()  # hydra/launcher=slurm without kcbf[slurm]: say what to install
     main()

@@ -9,15 +9,39 @@ over the configs packaged in kcbf/conf; a user's config folder joins them with `
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 
 import hydra
 from omegaconf import DictConfig
 
+# hydra/launcher=<name> options whose Hydra plugin is an optional extra: (plugin module, pip requirement)
+OPTIONAL_LAUNCHERS = {"slurm": ("hydra_plugins.hydra_submitit_launcher", "kcbf[slurm]")}
+
+
+def check_launcher(argv: list[str] | None = None) -> None:
+    """Exit naming the extra to install when the command line (default: ``sys.argv[1:]``) picks a launcher
+    whose Hydra plugin is not installed: without it Hydra only says that ``hydra/launcher/submitit_slurm`` is
+    not found. Runs before Hydra composes the config (train.py, eval.py, montecarlo.py, the kcbf-* scripts).
+
+    Raises:
+        SystemExit: with the message, e.g. for ``hydra/launcher=slurm`` without hydra-submitit-launcher.
+    """
+    for arg in sys.argv[1:] if argv is None else argv:
+        key, sep, value = arg.lstrip("+").partition("=")
+        if sep and key == "hydra/launcher" and value in OPTIONAL_LAUNCHERS:
+            module, extra = OPTIONAL_LAUNCHERS[value]
+            if importlib.util.find_spec(module) is None:
+                raise SystemExit(
+                    f"{arg}: the launcher's Hydra plugin ({module}) is not installed; "
+                    f"install it with: pip install '{extra}'"
+                )
+
 
 def _main(task: str) -> None:
     from kcbf.pipeline import run
 
+    check_launcher()
     if not any(a.startswith("hydra.job.name=") for a in sys.argv[1:]):
         sys.argv.append(f"hydra.job.name={task}")  # the run folder outputs/<task>/... as the scripts name it
 

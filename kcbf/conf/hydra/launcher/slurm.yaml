@@ -1,4 +1,4 @@
-# The same sweeps on a SLURM cluster through Hydra's submitit launcher (pip package hydra-submitit-launcher):
+# The same sweeps on a SLURM cluster through Hydra's submitit launcher (pip install 'kcbf[slurm]'):
 #   python train.py -m hydra/launcher=slurm dictionary=handcrafted,monomial,neural seed=0,1,2 \
 #       hydra.launcher.partition=cpu
 # Every job is one sbatch array task; its run folder is the usual multirun/<job>/<date>/<time>/<num>/.
