@@ -1,7 +1,10 @@
 # kcbf: the two commands of the README.
 #   make demo   set up a virtual environment, train the Dubins model, run the obstacle scenario (into the
 #               fixed folders $(RUN)/*, replaced at every run: overwrite=true)
-#   make test   set up the same environment and run the default test suite
+#   make test   set up the same environment, lint (ruff) and run the default test suite
+# CI also runs
+#   make test-lowest   a fresh environment with the lowest version pyproject.toml allows of every direct
+#                      dependency (torch stays at $(TORCH_VERSION)) and a fast subset of the tests
 # Elsewhere than on our build machines, get the CPU build of PyTorch with
 #   make demo TORCH_PIP_ARGS="--index-url https://download.pytorch.org/whl/cpu"
 PYTHON ?= python3
@@ -10,8 +13,16 @@ BIN := $(VENV)/bin
 TORCH_VERSION ?= 2.13.0
 TORCH_PIP_ARGS ?=
 RUN ?= runs/demo
+LOWEST_VENV ?= .venv-lowest
+UV_PIP_ARGS ?=
+# test-lowest: the solvers, the filter, checkpoints, configs and launchers, the packaged data, the run outputs
+# (TensorBoard, figures, GIF), one pipeline run on recorded data (~2 min)
+LOWEST_TESTS ?= tests/test_qp.py tests/test_active_set.py tests/test_filter.py tests/test_checkpoint.py \
+	tests/test_config.py tests/test_reference_data.py tests/test_launcher.py tests/test_data_io.py \
+	tests/test_outputs.py tests/test_learned_dictionaries.py::test_sweep_launchers_compose \
+	tests/test_pipeline.py::test_train_from_recorded_npz_and_reference_mat
 
-.PHONY: setup demo test test-all bench bench-swarm bench-landing landing clean
+.PHONY: setup demo test test-all test-lowest bench bench-swarm bench-landing landing clean
 
 setup: $(VENV)/.installed
 
@@ -30,10 +41,24 @@ demo: setup
 	@echo "plots: $(RUN)/eval/path.png $(RUN)/eval_robotarium/path.png; TensorBoard: $(BIN)/tensorboard --logdir $(RUN)"
 
 test: setup
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -m "not slow" -q
 
 test-all: setup
 	$(BIN)/python -m pytest -q
+
+# uv resolves "lowest-direct": the floor of every dependency kcbf declares, the newest of what those need.
+# Elsewhere than on our build machines, UV_PIP_ARGS="--index-url URL" names a mirror of PyPI.
+test-lowest:
+	rm -rf $(LOWEST_VENV)
+	$(PYTHON) -m venv $(LOWEST_VENV)
+	$(LOWEST_VENV)/bin/python -m pip install --quiet uv
+	$(LOWEST_VENV)/bin/python -m pip install --quiet $(TORCH_PIP_ARGS) torch==$(TORCH_VERSION)
+	echo "torch==$(TORCH_VERSION)" > $(LOWEST_VENV)/torch-constraint.txt
+	$(LOWEST_VENV)/bin/uv pip install --quiet --python $(LOWEST_VENV)/bin/python --resolution lowest-direct \
+		-c $(LOWEST_VENV)/torch-constraint.txt $(UV_PIP_ARGS) -e ".[test]"
+	$(LOWEST_VENV)/bin/uv pip list --python $(LOWEST_VENV)/bin/python
+	$(LOWEST_VENV)/bin/python -m pytest -m "not slow" -q -p no:cacheprovider $(LOWEST_TESTS)
 
 bench: setup
 	$(BIN)/python -m pip install --quiet -e ".[bench]"
@@ -52,4 +77,4 @@ bench-swarm: setup
 	$(BIN)/python bench/bench_swarm.py --agents 5 10 20 50
 
 clean:
-	rm -rf $(VENV) runs outputs multirun
+	rm -rf $(VENV) runs outputs multirun $(LOWEST_VENV)
