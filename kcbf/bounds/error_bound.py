@@ -28,6 +28,14 @@ the linear part computed exactly and only the second-order remainder bounded (M_
 nearby anchors and flagged like estimated gains; w the k = K flow gains, so the distance is in metres). Both
 kinds of candidates give valid bounds; the minimum is taken over all of them.
 
+Certificate kind (`kcbf.bounds.kinds`). `gains_kind` says how G was obtained: "certified" (a proof: the
+policy's `flow_gain`, or kcbf's piecewise-affine certifier `kcbf.bounds.pwa`), "pac" (the scenario approach,
+`kcbf.bounds.pac`) or "estimated" (`estimate_flow_gain`); `kind` is the bound's, the weakest of its parts
+(a first-order term's remainder constant is estimated, so such a bound is "estimated"); `assumptions` states
+the model, region and inner step (for pac also eps, beta, the sample count and distribution) it holds under.
+`region_box` (optional): the box of states (some coordinates, the rest free) outside which the bound is +inf
+whatever the policy's region says, e.g. the box a pac statement or a piecewise-affine certificate covers.
+
 Groups (optional, `groups`): the same minimum with the model terms restricted to a subset of the components
 (e.g. z alone and x, y alone), each also capped by the whole-output bound; `evaluate` then returns them in
 info["parts"].
@@ -47,6 +55,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from kcbf._arrays import as_index
+from kcbf.bounds.kinds import BOUND_KINDS, legacy_kind, weakest
 
 
 class ErrorBound:
@@ -67,6 +76,14 @@ class ErrorBound:
         first_order: optional dict with index (N1,) anchors that have sensitivities, S (N1, K+1, p, c)
             (float32), M (K+1,) remainder constants, weights (c,) of the remainder's distance.
         groups: optional {name: indices into components} bounded separately (info["parts"]).
+        kind: how the gains were obtained, one of BOUND_KINDS (None: "certified" if gains_certified else
+            "estimated", as checkpoints written before kinds were recorded).
+        assumptions: plain values stating what the gains hold under (model, region, ts, ...; pac: eps, beta,
+            n_samples, distribution), stored in the checkpoint.
+        region_box: optional (lo (n,), hi (n,)) with -inf / +inf for free coordinates: the bound is +inf at
+            states outside it (info["in_region"] False).
+        search_weights: optional (c,) weights of the nearest-anchor search (default: the k = K gains); a pac
+            bound keeps the weights its samples were scored with (`kcbf.bounds.pac`).
     """
 
     def __init__(
@@ -84,6 +101,10 @@ class ErrorBound:
         prop2: dict | None = None,
         first_order: dict | None = None,
         groups: dict | None = None,
+        kind: str | None = None,
+        assumptions: dict | None = None,
+        region_box: tuple | None = None,
+        search_weights=None,
     ):
         self.components = tuple(int(c) for c in components)
         self.symmetry = symmetry
@@ -91,7 +112,15 @@ class ErrorBound:
         self.rel_future = _np(rel_future)
         self.gains = _np(gains)
         self.jump = _np(jump)
-        self.gains_certified = bool(gains_certified)
+        gk = legacy_kind(bool(gains_certified)) if kind is None else kind
+        if gk not in BOUND_KINDS:
+            raise ValueError(f"bound.kind: must be one of {', '.join(BOUND_KINDS)}, got {gk!r}")
+        if kind is not None and bool(gains_certified) != (gk == "certified"):
+            raise ValueError(f"bound.gains_certified: {bool(gains_certified)} contradicts bound.kind={gk!r}")
+        self.gains_kind = gk
+        self.gains_certified = gk == "certified"
+        self.kind = gk if first_order is None else weakest(gk, "estimated")
+        self.assumptions = dict(assumptions or {})
         self.region_fn = region_fn
         self.K = self.rel_future.shape[1] - 1
         self.n_candidates = int(min(n_candidates, self.anchors.shape[0]))
@@ -113,6 +142,23 @@ class ErrorBound:
         w = self.gains[-1].copy() if self.dcoords else np.zeros(0)
         w[~(w > 0)] = 1e-12
         self.weights = w
+        self.search_weights = None if search_weights is None else _np(search_weights).copy()
+        if self.search_weights is not None:
+            if self.search_weights.shape != w.shape:
+                raise ValueError(f"bound.search_weights: expected {w.shape[0]} values (distance "
+                                 f"coordinates), got shape {self.search_weights.shape}")
+            self.search_weights[~(self.search_weights > 0)] = 1e-12
+        self._search_w = w if self.search_weights is None else self.search_weights
+        self.region_box = None
+        self._box = None
+        if region_box is not None:
+            lo, hi = (_np(a).reshape(-1) for a in region_box)
+            n = self.anchors.shape[1]
+            if lo.shape != (n,) or hi.shape != (n,) or not (lo <= hi).all():  # NaN fails too
+                raise ValueError(f"bound.region_box: expected lo <= hi, (n = {n},) each, without NaN")
+            self.region_box = (lo, hi)
+            cols = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
+            self._box = (cols, lo[cols], hi[cols]) if cols.size else None
         self._tree = cKDTree(self._embed(self.anchors)) if self.dcoords else None
         # one non-periodic distance coordinate (e.g. the Dubins speed under SE(2)): single queries on a line
         line = self._tree is not None and self._tree.m == 1 and bool(np.isfinite(self._tree.data).all())
@@ -145,10 +191,10 @@ class ErrorBound:
         """(B, n) -> (B, e) search coordinates: w_j x_j for each distance coordinate, and for a periodic one
         the point (R cos a, R sin a), a = 2 pi x_j / P_j, on a circle of radius R = w_j P_j / (2 pi)."""
         if not self._any_periodic:
-            return x[:, self.dcoords] * self.weights
+            return x[:, self.dcoords] * self._search_w
         cols = []
         for j, c in enumerate(self.dcoords):
-            w, P = self.weights[j], self.periods[j]
+            w, P = self._search_w[j], self.periods[j]
             if P > 0:
                 ang = 2 * math.pi * x[:, c] / P
                 R = w * P / (2 * math.pi)
@@ -162,7 +208,7 @@ class ErrorBound:
         if self._tree is None:
             return np.zeros((x.shape[0], 1), dtype=np.int64)
         if self._line is not None and x.shape[0] == 1:  # same answer as the tree, without its call overhead
-            idx = self._line.query(float(x[0, self.dcoords[0]] * self.weights[0]), self.n_candidates)
+            idx = self._line.query(float(x[0, self.dcoords[0]] * self._search_w[0]), self.n_candidates)
             if idx is not None:
                 return idx
         _, idx = self._tree.query(self._embed(x), k=self.n_candidates)
@@ -193,8 +239,10 @@ class ErrorBound:
     def evaluate_np(self, x: np.ndarray, xs: np.ndarray, in_region: np.ndarray) -> tuple[np.ndarray, dict]:
         """numpy version of `evaluate` (the filter's per-step path); in_region (B,) bool.
 
-        States outside the certified region, or whose prediction is not finite, get +inf (never NaN)
-        without touching the anchor index."""
+        States outside the certified region (and outside `region_box`), or whose prediction is not finite,
+        get +inf (never NaN) without touching the anchor index."""
+        if self._box is not None:
+            in_region = in_region & self.in_box(x)
         xs_c = xs[:, :, self._comp]  # (B, K+1, p)
         if not (in_region.all() and np.isfinite(xs_c).all() and np.isfinite(x).all()):
             return self._evaluate_partly(x, xs, in_region)
@@ -222,6 +270,29 @@ class ErrorBound:
                 parts[g] = np.minimum(eg, e)  # a bound on the whole output bounds every part
             info["parts"] = parts
         return e, info
+
+    def in_box(self, x: np.ndarray) -> np.ndarray:
+        """(B, n) -> (B,) bool: inside `region_box` (all True without one; NaN is outside)."""
+        if self._box is None:
+            return np.ones(x.shape[0], dtype=bool)
+        cols, lo, hi = self._box
+        xc = x[:, cols]
+        return ((xc >= lo) & (xc <= hi)).all(axis=1)
+
+    def candidate_flow_terms(self, x: np.ndarray, future: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What the flow term of every candidate anchor must cover at x, given x's TRUE future.
+
+        Args:
+            x: (B, n) states; future: (B, K+1, p) their true futures on the bounded components.
+
+        Returns:
+            residual (B, C, K+1) = ||Phi_k(x) - g Phi_k(x_a)|| for the C candidate anchors x_a that `evaluate`
+            uses at x (nearest first), and dist (B, C, c) = |x_j - x_a,j| over the distance coordinates
+            (periodic ones wrapped): the bound at x is valid whenever residual <= dist @ gains.T + jump.
+        """
+        idx = self._candidates(x)
+        carried = self.symmetry.apply(x, self.rel_future.take(idx, axis=0))  # (B, C, K+1, p)
+        return _norm(future[:, None] - carried), np.abs(self._coord_delta(x, idx))
 
     def _totals(self, diff: np.ndarray, x: np.ndarray, idx: np.ndarray):
         """Candidate bounds ||diff|| + sum_j G_kj |x_j - xa_j| + jump_k with NaN -> +inf: diff (B, C, K+1, p),
@@ -302,9 +373,16 @@ class ErrorBound:
             "gains": t(self.gains),
             "jump": t(self.jump),
             "gains_certified": self.gains_certified,
+            "kind": self.kind,
+            "gains_kind": self.gains_kind,
+            "assumptions": dict(self.assumptions),
             "n_candidates": self.n_candidates,
             "ood_distance": self.ood_distance,
         }
+        if self.region_box is not None:
+            out["region_box"] = t(np.stack(self.region_box))
+        if self.search_weights is not None:
+            out["search_weights"] = t(self.search_weights)
         if self.prop2_data is not None:
             out["prop2"] = {k: (t(v) if isinstance(v, np.ndarray) else v) for k, v in self.prop2_data.items()}
         if self.groups:
