@@ -49,6 +49,12 @@ class PointMass(ControlAffineSystem):
         G[:, 2, 0] = G[:, 3, 1] = 1.0
         return G
 
+    def linear_dynamics(self) -> tuple[np.ndarray, np.ndarray]:
+        """x' = F x + G u: the capability kcbf's piecewise-affine certifier reads (`kcbf.bounds.pwa`)."""
+        F = np.zeros((4, 4))
+        F[0, 2] = F[1, 3] = 1.0
+        return F, np.vstack((np.zeros((2, 2)), np.eye(2)))
+
     def config(self) -> dict:
         return {"a_max": self.a_max, "v_max": self.v_max}
 
@@ -70,6 +76,13 @@ class Brake(BackupPolicy):
 
     def certified_region(self, x: torch.Tensor) -> torch.Tensor:
         return x[:, 2:4].abs().amax(dim=1) <= self.system.v_max * (1 + 1e-12)
+
+    def clipped_affine_feedback(self):
+        """pi(x) = clip(L x + l, lo, hi): what this policy is, declared (no flow gain derived by hand); with
+        the system's `linear_dynamics` kcbf certifies the bound's flow gains itself (`kcbf.bounds.pwa`)."""
+        a, L = self.system.a_max, np.zeros((2, 4))
+        L[0, 2] = L[1, 3] = -a / self.v_scale
+        return L, np.zeros(2), np.full(2, -a), np.full(2, a)
 
     def config(self) -> dict:
         return {"v_scale": self.v_scale}

@@ -42,6 +42,15 @@ class BackupPolicy(abc.ABC):
         input_patterns() -> (m, m) float64 with orthonormal columns, input directions u = P d: column 0 the
             one a filter should prefer to move (a quadrotor's collective thrust), the others weighted
             `filter.torque_weight` in the landing filter's cost (`kcbf.safety.landing.LandingCBFFilter`).
+        clipped_affine_feedback() -> (L (m, n), l (m,), lo (m,), hi (m,)) float64: the policy IS
+            pi(x) = clip(L x + l, lo, hi) (lo, hi may be infinite). On a system that declares
+            `linear_dynamics` (`kcbf.systems.base.ControlAffineSystem`), with the base snap, kcbf certifies
+            the bound's flow gains itself, no derivation needed (`kcbf.bounds.pwa`; `bound.gains=auto`
+            or certified); the declaration is checked against `pi_np` at the anchors.
+
+    Certified gains come from `flow_gain` (derived by hand for the policy, e.g. the Dubins brake-and-turn), or
+    from `clipped_affine_feedback` with the system's `linear_dynamics`; without either, `bound.gains=auto`
+    computes pac gains (`kcbf.bounds.pac`), which needs only that `rollout_unchecked` runs under torch.func.
     """
 
     version: str = "0"  # bump whenever the policy changes, so old checkpoints are recognised
@@ -49,6 +58,7 @@ class BackupPolicy(abc.ABC):
     flow_sensitivity_np: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None
     continuous_flow_sensitivity_np: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None
     input_patterns: Callable[[], np.ndarray] | None = None
+    clipped_affine_feedback: Callable[[], tuple[np.ndarray, ...]] | None = None
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)

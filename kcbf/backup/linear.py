@@ -2,8 +2,10 @@
 
 Its closed loop is C^infinity wherever the clip is inactive (the operating box of the shipped configs keeps
 it inactive), so it has a hyperbolic equilibrium at x_ref when F - G K (linearised) has no eigenvalue on the
-imaginary axis. No certified flow gain is known: `flow_gain` returns None and the error bound estimates the
-gains from true sensitivities (flagged as estimates in the checkpoint).
+imaginary axis. It declares what it is, `clipped_affine_feedback()` (u = clip(L x + l, lo, hi) with L = -K,
+l = K x_ref and the system's input box): on a system that declares `linear_dynamics()` (`LinearSystem`) kcbf
+certifies the bound's flow gains itself, clip included (`kcbf.bounds.pwa`); on any other system
+(`SlowManifold`) the gains are pac or estimated (`bound.gains`).
 """
 
 from __future__ import annotations
@@ -42,6 +44,12 @@ class LinearFeedback(BackupPolicy):
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         u = -(x - self.x_ref.to(x)) @ self.K.to(x).T
         return self.system.clip_input(u)
+
+    def clipped_affine_feedback(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """pi(x) = clip(L x + l, lo, hi): L (m, n) = -K, l (m,) = K x_ref, lo, hi (m,) the input box (the
+        capability `clipped_affine_feedback` of `kcbf.backup.base.BackupPolicy`)."""
+        K = self.K.numpy()
+        return -K, K @ self.x_ref.numpy(), self.system.u_min.numpy(), self.system.u_max.numpy()
 
     def config(self) -> dict:
         return {"gain": self.K.tolist(), "x_ref": self.x_ref.tolist()}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -30,6 +31,14 @@ class ControlAffineSystem(abc.ABC):
         prediction_frames: {name: keyword arguments} of frames a model may predict in (e.g. the quadrotor's
             "yaw" frame, `kcbf.koopman.frame`); default {}.
 
+    Optional capability (None here; a system offers it by defining the method, and the method side asks
+    ``callable(getattr(system, name, None))``):
+
+        linear_dynamics() -> (F (n, n), G (n, m)) float64: the system IS x' = F x + G u (f(x) = F x,
+            g(x) = G), stepped by the base RK4 `step` without a `project` rule. With a policy declaring
+            `clipped_affine_feedback` kcbf certifies the bound's flow gains (`kcbf.bounds.pwa`); the
+            declaration is checked against `f`, `g` and `step` at the anchors.
+
     Checkpoints record the class ("package.module.QualName"), `name`, `version` and `config()`;
     `kcbf.load_controller` rebuilds a system as ``cls(**config)``. A class outside kcbf is imported only
     with ``allow_imports=True``, else the object is passed (``system=MyRobot(...)``) and checked against the
@@ -43,6 +52,7 @@ class ControlAffineSystem(abc.ABC):
     periodic_coords: dict[int, float] = {}
     translation_coords: tuple[int, ...] = ()
     prediction_frames: dict[str, dict] = {}
+    linear_dynamics: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None  # optional capability
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)

@@ -79,6 +79,11 @@ class LinearSystem(_SmoothTestSystem):
     def f(self, x: torch.Tensor) -> torch.Tensor:
         return x @ self.F_mat.to(x).T
 
+    def linear_dynamics(self) -> tuple[np.ndarray, np.ndarray]:
+        """(F (n, n), G (n, m)) of x' = F x + G u: the capability `linear_dynamics` of
+        `kcbf.systems.base.ControlAffineSystem` (kcbf's piecewise-affine certifier reads it)."""
+        return self.F_mat.numpy().copy(), self.G_mat.numpy().copy()
+
     def g(self, x: torch.Tensor) -> torch.Tensor:
         return self.G_mat.to(x).expand(x.shape[0], *self.G_mat.shape)
 
