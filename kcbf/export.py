@@ -50,6 +50,8 @@ from kcbf._validate import as_state_batch
 from kcbf.backup.base import BackupPolicy
 from kcbf.bounds.conformal import ConformalMargin
 from kcbf.bounds.error_bound import ErrorBound, as_tensors
+from kcbf.bounds.kinds import BOUND_KINDS, legacy_kind
+from kcbf.bounds.pac import scenario_sample_size
 from kcbf.dictionaries.base import Dictionary
 from kcbf.dictionaries.gated import GatedDictionary
 from kcbf.koopman.frame import frame_model, model_from_frame_spec
@@ -648,8 +650,49 @@ def check_payload(p: dict, path: str | os.PathLike) -> None:
             f.indices(idx, f"bound.groups.{g}", len(comps), f"indices into the {len(comps)} bound components")
     if fo is not None:
         _check_first_order(f, fo, N, K, len(comps), c)
+    _check_kind(f, b, n, c)
     if margin is not None:
         _check_margin(f, margin, n, K)
+
+
+def _check_kind(f: _Fields, b: dict, n: int, c: int) -> None:
+    """The bound's certificate kind (`kcbf.bounds.kinds`) and what it rests on. Checkpoints written before
+    kinds were recorded have none of these fields (their kind: certified if gains_certified else estimated).
+    An unknown kind, a gains' kind that contradicts gains_certified, a pac record whose sample count does not
+    give its eps at its beta, a region box or search weights of the wrong shape, all fail. The bound's own
+    kind is recomputed on load from its parts (gains_kind, and "estimated" with a first-order term), so a
+    stored "kind" can never make a bound stronger than its parts."""
+    gk, kind = b.get("gains_kind"), b.get("kind")
+    for field, v in (("bound.kind", kind), ("bound.gains_kind", gk)):
+        if v is not None and v not in BOUND_KINDS:
+            f.fail(field, f"must be one of {', '.join(BOUND_KINDS)}, got {v!r}")
+    gk = gk if gk is not None else kind if kind is not None else legacy_kind(b["gains_certified"])
+    if b["gains_certified"] != (gk == "certified"):
+        f.fail("bound.gains_certified", f"{b['gains_certified']} contradicts the gains' kind {gk!r}")
+    a = b.get("assumptions", {})
+    if not isinstance(a, dict):
+        f.fail("bound.assumptions", f"must be a dict, got {type(a).__name__}")
+    if gk == "pac":
+        eps = f.real(f.entry(a, "eps", "bound.assumptions.eps"), "bound.assumptions.eps")
+        beta = f.real(f.entry(a, "beta", "bound.assumptions.beta"), "bound.assumptions.beta")
+        for field, v in (("bound.assumptions.eps", eps), ("bound.assumptions.beta", beta)):
+            if not 0 < v < 1:
+                f.fail(field, f"must lie in (0, 1), got {v}")
+        N = f.integer(f.entry(a, "n_samples", "bound.assumptions.n_samples"), "bound.assumptions.n_samples")
+        least = scenario_sample_size(eps, beta)
+        if N < least:
+            f.fail("bound.assumptions.n_samples", f"{N} samples do not give eps = {eps:g} at beta = {beta:g} "
+                   f"(needs >= {least})")
+    if b.get("region_box") is not None:
+        box = f.array(b["region_box"], "bound.region_box", 2)
+        f.shape(box, "bound.region_box", (2, n), "lo and hi of every state coordinate")
+        f.values(box, "bound.region_box", allow_inf=True)
+        if (box[0] > box[1]).any():
+            f.fail("bound.region_box", "needs lo <= hi in every coordinate")
+    if b.get("search_weights") is not None:
+        w = f.array(b["search_weights"], "bound.search_weights", 1)
+        f.shape(w, "bound.search_weights", (c,), "distance coordinates of the symmetry")
+        f.values(w, "bound.search_weights", lo=0, strict=True)
 
 
 def _check_dictionary(f: _Fields, entry: dict) -> None:
@@ -1006,10 +1049,14 @@ def load_controller(path: str | os.PathLike, *, allow_imports: bool = False,
             spec = kp.get("frame_spec")
             model = frame_model(model, sys_obj, "yaw") if spec is None else model_from_frame_spec(model, spec)
         b = p["bound"]
+        box = b.get("region_box")
         bound = ErrorBound(b["components"], make_symmetry(b["symmetry"]), b["anchors"], b["rel_future"],
                            b["gains"], b["jump"], b["gains_certified"], backup.certified_region,
                            n_candidates=b["n_candidates"], ood_distance=b["ood_distance"],
-                           prop2=b.get("prop2"), first_order=b.get("first_order"), groups=b.get("groups"))
+                           prop2=b.get("prop2"), first_order=b.get("first_order"), groups=b.get("groups"),
+                           kind=b.get("gains_kind", b.get("kind")), assumptions=b.get("assumptions"),
+                           region_box=None if box is None else (box[0], box[1]),
+                           search_weights=b.get("search_weights"))
         margin = ConformalMargin.from_state(p["margin"]) if p.get("margin") is not None else None
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: incomplete or inconsistent content ({exc!r})") from exc
