@@ -209,7 +209,7 @@ def test_worked_example_end_to_end_by_the_stock_cli(tmp_path):
     m = json.loads((runs / "eval" / "metrics.json").read_text())
     assert m["collisions"] == 0 and m["goal_reached"] and m["fallback_steps"] < 5
     t = json.loads((runs / "train" / "train_metrics.json").read_text())
-    assert t["bound_coverage"] == 1.0 and t["gains_certified"] is False
+    assert t["bound_coverage"] == 1.0 and t["certificate"] == "certified"  # declared, not derived (pwa)
     code = (
         "import json, torch, kcbf; c = kcbf.load_controller({!r}, allow_imports=True); "
         "x = torch.tensor([[0.1, -0.2, 0.3, -0.1], [0.0, 0.0, 0.0, 0.0]], dtype=torch.float64); "

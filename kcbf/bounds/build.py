@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 
 from kcbf.backup.base import BackupPolicy
 from kcbf.bounds.error_bound import ErrorBound
 from kcbf.bounds.flow_gain import estimate_flow_gain
+from kcbf.bounds.pac import box_text, pac_flow_gain
+from kcbf.bounds.pwa import AffineLoop, affine_loop, certify_affine_loop, mode_coordinates, verify_loop
 from kcbf.data.dataset import TrajectoryDataset
 from kcbf.koopman.edmd import lifted_residuals
 from kcbf.koopman.model import KoopmanModel
@@ -27,6 +31,9 @@ def absorbing_states(policy: BackupPolicy, ts: float):
     return fn
 
 
+GAINS = ("auto", "certified", "pac", "estimated")  # bound.gains
+
+
 def build_error_bound(
     model: KoopmanModel,
     data: TrajectoryDataset,
@@ -41,6 +48,10 @@ def build_error_bound(
     prop2: bool = True,
     first_order: dict | None = None,
     groups: dict | None = None,
+    gains: str = "auto",
+    pac: dict | None = None,
+    region: dict | None = None,
+    progress: bool = False,
 ) -> ErrorBound:
     """Compute every offline constant of the bound.
 
@@ -59,7 +70,20 @@ def build_error_bound(
             the true flow sensitivity at N1 anchors (those in `region` first) for the first-order flow term
             (`first_order_terms`); needs a policy with the capability `flow_sensitivity_np` (`BackupPolicy`).
         groups: {name: indices into the bounded components} bounded separately, e.g. {"xy": [0, 1], "z": [2]}.
+        gains: how the flow gains are obtained (`bound.gains`; the kinds of `kcbf.bounds.kinds`):
+            "certified": by proof, the policy's own `flow_gain` when it offers one, else kcbf's
+                piecewise-affine certifier (`kcbf.bounds.pwa`: a policy declaring `clipped_affine_feedback`
+                on a system declaring `linear_dynamics`); ValueError when neither applies;
+            "pac": the scenario approach (`kcbf.bounds.pac`, options `pac`);
+            "estimated": the largest of 256 sampled sensitivities x 1.5 (`estimate_flow_gain`);
+            "auto" (default): certified when either proof applies, else pac.
+        pac: {"eps": 1e-3, "beta": 1e-6, "samples": None (the least N), "pilot": 1000, "chunk": 2048}.
+        region: {coordinate: [lo, hi]} of distance coordinates: the pac distribution's box there (default: the
+            anchors' bounding box), or a box the piecewise-affine certificate must cover besides the anchors'.
+        progress: a progress bar for the pac samples.
     """
+    if gains not in GAINS:
+        raise ValueError(f"bound.gains: must be one of {', '.join(GAINS)}; got {gains!r}")
     K, comps = model.K, symmetry.components
     windows, _ = data.windows(K, absorbing=absorbing_states(policy, ts))
     if max_anchors is not None and windows.shape[0] > int(max_anchors):
@@ -69,6 +93,11 @@ def build_error_bound(
     rel = symmetry.relative(windows)
     times = torch.arange(K + 1, dtype=torch.float64) * data.Ts
     dcoords = symmetry.distance_coords
+    region = {int(j): (float(a), float(b)) for j, (a, b) in (region or {}).items()}
+    bad = sorted(set(region) - set(dcoords))
+    if bad:
+        raise ValueError(f"bound.region: coordinate {bad[0]} is not a distance coordinate of the symmetry "
+                         f"{symmetry.kind!r} (those are {list(dcoords)})")
     res = (
         policy.flow_gain(times, dcoords, comps, ts=ts)
         if dcoords
@@ -84,34 +113,103 @@ def build_error_bound(
             estimate["full"] = estimate_flow_gain(policy, win[:, 0], ts, data.Ts, K, all_coords, comps)
         return estimate["full"][:, list(coords)]
 
-    certified = res is not None
-    if res is None:
-        gains = estimated(dcoords)
-        jump = torch.zeros(K + 1, dtype=torch.float64)
+    common = dict(n_candidates=n_candidates, ood_distance=float(ood_margin), groups=groups)
+    t0 = time.perf_counter()
+    extra: dict = {}  # region_box, search_weights
+    assumptions = _model_assumptions(policy, ts, data.Ts)
+    loop = None
+    if gains in ("auto", "certified") and res is None:
+        loop = affine_loop(policy, ts)
+        if not isinstance(loop, AffineLoop):
+            if gains == "certified":
+                raise ValueError(
+                    f"bound.gains=certified: no certificate for this closed loop: the backup policy offers "
+                    f"no flow_gain, and kcbf's piecewise-affine certifier does not apply ({loop}); use "
+                    f"bound.gains=pac (or auto) or estimated"
+                )
+            loop = None
+    if gains in ("auto", "certified") and res is not None:
+        kind = "certified"
+        G, jump = res
+        assumptions.update(source=f"{type(policy).__qualname__}.flow_gain (a certificate of the policy)",
+                           region=f"{type(policy).__qualname__}.certified_region")
+    elif loop is not None:
+        kind = "certified"
+        G, jump, box, summary = _affine_gains(loop, policy, windows[:, 0], dcoords, comps, region,
+                                              round(data.Ts / ts), K)
+        extra["region_box"] = box
+        assumptions.update(
+            source="piecewise-affine certifier (kcbf.bounds.pwa): the RK4 map of x' = F x + G u with "
+                   "u = clip(L x + l, lo, hi), the policy's clipped_affine_feedback and the system's "
+                   "linear_dynamics, checked against the code at the anchors",
+            region=f"the box {box_text(*box)} and {type(policy).__qualname__}.certified_region",
+            rounding="not included (~1e-15 relative)",
+            **summary,
+        )
+    elif gains in ("auto", "pac"):
+        kind = "pac"
+        opts = dict(pac or {})
+        unknown = sorted(set(opts) - {"eps", "beta", "samples", "pilot", "chunk"})
+        if unknown:
+            raise ValueError(f"bound.pac.{unknown[0]}: unknown option; known: eps, beta, samples, pilot, "
+                             f"chunk")
+        periods = {**{int(j): float(P) for j, P in dict(policy.system.periodic_coords).items()},
+                   **dict(zip(dcoords, symmetry.periods, strict=True))}
+
+        def make_bound(g, j, sw):
+            return ErrorBound(comps, symmetry, windows[:, 0], rel, g, j, False, policy.certified_region,
+                              kind="pac", search_weights=sw, **common)
+
+        out = pac_flow_gain(
+            policy, make_bound, windows[:, 0], periods, ts, data.Ts, K, dcoords, comps,
+            eps=float(opts.get("eps", 1e-3)), beta=float(opts.get("beta", 1e-6)),
+            n_samples=opts.get("samples"), n_pilot=int(opts.get("pilot", 1000)),
+            jump=None if res is None else res[1].numpy(), region=region, seed=seed,
+            chunk=int(opts.get("chunk", 2048)), progress=progress,
+        )
+        G, jump = torch.from_numpy(out["gains"]), torch.from_numpy(out["jump"])
+        extra.update(region_box=out["region_box"], search_weights=out["search_weights"])
+        assumptions.update(out["assumptions"])
     else:
-        gains, jump = res
+        kind = "estimated"
+        G = estimated(dcoords)
+        jump = torch.zeros(K + 1, dtype=torch.float64)
+        assumptions.update(source="the largest exact sensitivity at <= 256 anchors x 1.5 "
+                                  "(kcbf.bounds.flow_gain.estimate_flow_gain): an estimate, no guarantee",
+                           region=f"{type(policy).__qualname__}.certified_region")
+    assumptions["gains"] = kind
+    assumptions.setdefault("time_s", time.perf_counter() - t0)
 
     fo = None
     if first_order is not None:
         fo = first_order_terms(
-            policy, windows, rel, symmetry, gains[-1].numpy(), ts, data.Ts, K, seed=seed, **first_order
+            policy, windows, rel, symmetry, G[-1].numpy(), ts, data.Ts, K, seed=seed, **first_order
         )
-    if not prop2:
-        return ErrorBound(
-            comps,
-            symmetry,
-            windows[:, 0],
-            rel,
-            gains,
-            jump,
-            certified,
-            policy.certified_region,
-            n_candidates=n_candidates,
-            ood_distance=float(ood_margin),
-            first_order=fo,
-            groups=groups,
-        )
-    # Proposition 2 constants (diagnostic)
+        assumptions["first_order"] = "remainder constant M estimated from pairs of anchors (an estimate)"
+    p2 = None
+    if prop2:
+        p2 = _prop2_constants(model, data, policy, times, all_coords, comps, ts, lipschitz_box, estimated)
+    # mu is weighted by the k = K gains, so the out-of-distribution threshold is in metres of bound
+    return ErrorBound(
+        comps,
+        symmetry,
+        windows[:, 0],
+        rel,
+        G,
+        jump,
+        kind == "certified",
+        policy.certified_region,
+        prop2=p2,
+        first_order=fo,
+        kind=kind,
+        assumptions=assumptions,
+        **common,
+        **extra,
+    )
+
+
+def _prop2_constants(model, data, policy, times, all_coords, comps, ts, lipschitz_box, estimated) -> dict:
+    """The constants of the paper's Proposition 2 (a diagnostic, `ErrorBound.prop2`)."""
     X, Xp = data.pairs()
     d = model.dictionary
     with torch.no_grad():
@@ -124,10 +222,10 @@ def build_error_bound(
     full = policy.flow_gain(times, all_coords, comps, ts=ts)
     if full is None:
         gains_full = estimated(all_coords)
-        jump_full = torch.zeros(K + 1, dtype=torch.float64)
+        jump_full = torch.zeros(len(times), dtype=torch.float64)
     else:
         gains_full, jump_full = full
-    p2 = {
+    return {
         "norms": model.norms(comps).numpy(),
         "L": L,
         "eps_max": eps_max,
@@ -136,22 +234,38 @@ def build_error_bound(
         "jump": jump_full.numpy(),
     }
 
-    # mu is weighted by the k = K gains, so the out-of-distribution threshold is in metres of bound
-    return ErrorBound(
-        comps,
-        symmetry,
-        windows[:, 0],
-        rel,
-        gains,
-        jump,
-        certified,
-        policy.certified_region,
-        n_candidates=n_candidates,
-        ood_distance=float(ood_margin),
-        prop2=p2,
-        first_order=fo,
-        groups=groups,
-    )
+
+def _model_assumptions(policy: BackupPolicy, ts: float, Ts: float) -> dict:
+    """The model every kind of gains is stated for: the sampled flow the data record (plain values)."""
+    system = policy.system
+    pol = type(policy).__qualname__
+    snap = "" if type(policy).snap is BackupPolicy.snap else f", {pol}.snap after each step"
+    return {
+        "model": (f"the sampled backup flow: {type(system).__qualname__}.step with {pol}(x) held every ts"
+                  f"{snap}, recorded every Ts"),
+        "ts": float(ts),
+        "Ts": float(Ts),
+    }
+
+
+def _affine_gains(loop: AffineLoop, policy: BackupPolicy, starts: np.ndarray, dcoords, comps, region: dict,
+                  n_inner: int, K: int):
+    """Certified gains of a clipped affine loop (`kcbf.bounds.pwa`) on the box that holds the anchors (and
+    `region`) in the piece-deciding distance coordinates, the others free -> gains, jump (torch), the box
+    (lo, hi) (n,) each, a summary (plain values)."""
+    n = starts.shape[1]
+    S = set(mode_coordinates(loop).tolist())
+    periodic = {int(j) for j, P in dict(policy.system.periodic_coords).items() if P > 0}
+    lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+    for j in sorted(S & set(dcoords) - periodic):
+        a, b = float(starts[:, j].min()), float(starts[:, j].max())
+        if j in region:
+            a, b = min(a, region[j][0]), max(b, region[j][1])
+        lo[j], hi[j] = a, b
+    pick = np.random.default_rng(0).choice(starts.shape[0], min(2000, starts.shape[0]), replace=False)
+    verify_loop(loop, policy, starts[np.sort(pick)])
+    G, summary = certify_affine_loop(loop, lo, hi, n_inner, K, tuple(dcoords), tuple(comps))
+    return torch.from_numpy(G), torch.zeros(K + 1, dtype=torch.float64), (lo, hi), summary
 
 
 def first_order_terms(

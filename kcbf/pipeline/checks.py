@@ -23,6 +23,7 @@ def check_config(cfg: DictConfig) -> None:
     anchors = number(cfg, "bound.max_anchors", integer=True, allow_none=True)
     require(anchors is None or anchors >= 1, "bound.max_anchors", f"must be >= 1 or null, got {anchors}")
     flag(cfg, "bound.prop2", default=True)
+    _check_gains(cfg)
     require(number(cfg, "data.ts") > 0, "data.ts", f"must be > 0, got {cfg.data.ts}")
     Ts = number(cfg, "data.Ts", allow_none=cfg.data.path is not None)  # null: the recorded file's
     require(Ts is None or Ts > 0, "data.Ts", f"must be > 0, got {Ts}")
@@ -50,6 +51,36 @@ def check_config(cfg: DictConfig) -> None:
     frame = cfg.get("predict_frame", "world")
     require(isinstance(frame, str), "predict_frame", f"must be a frame name, got {frame!r}")
     resolve_device(str(cfg.get("device", "cpu")))
+
+
+def _check_gains(cfg: DictConfig) -> None:
+    """bound.gains, bound.pac, bound.region (kcbf/bounds/build.py)."""
+    from kcbf.bounds.build import GAINS
+    from kcbf.bounds.pac import scenario_sample_size
+
+    gains = cfg.bound.get("gains", "auto")
+    require(gains in GAINS, "bound.gains", f"must be one of {', '.join(GAINS)}; got {gains!r}")
+    if gains in ("auto", "pac") and cfg.bound.get("pac") is not None:
+        eps = number(cfg, "bound.pac.eps")
+        beta = number(cfg, "bound.pac.beta")
+        require(0 < eps < 1, "bound.pac.eps", f"must lie in (0, 1), got {eps}")
+        require(0 < beta < 1, "bound.pac.beta", f"must lie in (0, 1), got {beta}")
+        n = number(cfg, "bound.pac.samples", integer=True, allow_none=True)
+        least = scenario_sample_size(eps, beta)
+        require(n is None or n >= least, "bound.pac.samples",
+                f"must be null or >= {least} (ceil(ln beta / ln(1 - eps))), got {n}")
+        require(number(cfg, "bound.pac.pilot", integer=True) >= 1, "bound.pac.pilot", "must be >= 1")
+        require(number(cfg, "bound.pac.chunk", integer=True) >= 1, "bound.pac.chunk", "must be >= 1")
+    region = cfg.bound.get("region")
+    if region is not None:
+        require(hasattr(region, "items"), "bound.region", f"must be null or {{coordinate: [lo, hi]}}, got "
+                f"{region!r}")
+        for j, box in region.items():
+            key = f"bound.region.{j}"
+            ok = hasattr(box, "__len__") and len(box) == 2 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in box)
+            require(ok and float(box[0]) <= float(box[1]), key,
+                    f"must be [lo, hi] with lo <= hi, got {box!r}")
 
 
 def check_trainer_config(cfg: DictConfig) -> None:

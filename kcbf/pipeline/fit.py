@@ -220,6 +220,10 @@ def fit_controller(
         prop2=bool(b.get("prop2", True)),
         first_order=_container(b.get("first_order")),
         groups=_container(b.get("groups")),
+        gains=str(b.get("gains", "auto")),
+        pac=_container(b.get("pac")),
+        region=_container(b.get("region")),
+        progress=bool(cfg.get("progress", False)),
     )
     cfg_plain = OmegaConf.to_container(cfg, resolve=True)
     if components is None:  # the Python route: the objects say what they are
@@ -302,6 +306,7 @@ def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
             "spectral_radius_A": ctrl.model.spectral_radius(),
             "norm_ChA_K": float(ctrl.model.norms(ctrl.bound_components)[-1]),
             "gains_certified": ctrl.bound.gains_certified,
+            "certificate": ctrl.bound.kind,
         }
     )
     return out

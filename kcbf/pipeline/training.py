@@ -107,6 +107,8 @@ def train(cfg: DictConfig, run_dir: str | Path = ".", writer=None) -> dict:
         metrics.update(validate_controller(ctrl, val_data))
     metrics.update(learning_metrics(cfg, ctrl, train_data, t_fit))
     metrics["gains_certified"] = ctrl.bound.gains_certified
+    metrics["certificate"] = ctrl.bound.kind  # certified | pac | estimated (kcbf.bounds.kinds)
+    metrics["certificate_assumptions"] = dict(ctrl.bound.assumptions)
     ctrl.meta["train_metrics"] = dict(metrics)
     ctrl.save(run_dir / "controller.pt")
     report = scenario.train_report(ctrl, system, int(cfg.seed)) if scenario is not None else None

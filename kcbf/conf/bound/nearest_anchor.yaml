@@ -1,4 +1,5 @@
-# Certified bound: exact model error against the nearest anchor's recorded future + certified flow gain
+# The bound: exact model error against the nearest anchor's recorded future + flow gain x distance (+ jump);
+# its kind (certified | pac | estimated, kcbf/bounds/kinds.py) is recorded in the checkpoint and metrics
 symmetry: auto        # auto: the system's declared symmetry (Dubins: se2; translation_coords: translation;
                       # none otherwise); or a kind the system offers (system.symmetry_kinds)
 n_candidates: 8       # anchors tried per query (the minimum over valid bounds is valid)
@@ -7,3 +8,14 @@ max_anchors: null     # keep at most this many windows as anchors (random, seede
 prop2: true           # also store the paper's Proposition 2 constants (a diagnostic; keeps every data state)
 groups: null          # {name: indices into the bounded components} bounded separately, e.g. {xy: [0, 1], z: [2]}
 first_order: null     # true sensitivities at some anchors: first-order flow term (kcbf/bounds/build.py)
+gains: auto           # flow gains: certified (the policy's flow_gain, or kcbf's piecewise-affine certifier
+                      # kcbf/bounds/pwa.py) | pac (scenario approach, kcbf/bounds/pac.py) | estimated (max of
+                      # 256 sampled sensitivities x 1.5) | auto: certified where a proof applies, else pac
+pac:                  # bound.gains=pac: P(flow term fails at a state uniform on the box) <= eps, confidence 1-beta
+  eps: 1.0e-3
+  beta: 1.0e-6
+  samples: null       # N; null: the least, ceil(ln beta / ln(1 - eps)) = 13,809
+  pilot: 1000         # states whose largest exact sensitivities shape the gains over k (not the guarantee)
+  chunk: 2048         # states per batch
+region: null          # {coordinate: [lo, hi]} of distance coordinates: the pac box / the certified box
+                      # (null: the anchors' bounding box); the bound is +inf outside it

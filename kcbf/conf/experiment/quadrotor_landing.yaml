@@ -24,6 +24,8 @@ bound:
   prop2: false           # no Proposition-2 diagnostic (it would keep every data state in the checkpoint)
   max_anchors: 10000    # ~24 MB of recorded futures in the checkpoint
   groups: {xy: [0, 1], z: [2]}   # separate bounds for x, y and for z
+  gains: estimated       # kept as pinned (tests/test_regression_paper.py): 256 sampled sensitivities x 1.5;
+                         # auto would give pac. The landing filter runs filter.certificate=statistical anyway
   first_order:           # true sensitivities at these anchors: first-order flow term (kcbf/bounds/build.py)
     anchors: 1500        # ~25 MB (float32, 101 x 3 x 14 per anchor)
     region: {2: [0.0, 0.25], 8: [-0.8, 0.3]}   # picked here first: the final descent
