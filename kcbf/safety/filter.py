@@ -14,6 +14,12 @@ problem is feasible exactly when the backup trajectory is certified safe.
 
 The filter cannot certify safety when the QP fails, needs slack, or any bound is infinite (state outside
 the certified region); it then applies the backup input pi(x) and says so in `FilterInfo`.
+
+Certificate kind (`kcbf.bounds.kinds`). Every `FilterInfo` says which kind of certificate the step rests on
+(`certificate`: the bound's kind, "certified", "pac" or "estimated"; "none" with robust=False). With
+``require`` (``filter.require``) a user names the least kind acceptable (certified > pac > statistical >
+estimated); a filter whose certificate does not meet it applies the backup at every step, a fallback whose
+reason says what is required and what is available.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ import torch
 
 from kcbf._arrays import as_index
 from kcbf._validate import as_state_array
+from kcbf.bounds.kinds import bound_kind, require_option, unmet_reason
 from kcbf.safety.barriers import CircleObstacle, obstacles_from_list
 from kcbf.safety.certify import (
     OUTSIDE_REGION,
@@ -62,6 +69,7 @@ class FilterInfo:
     far_from_data: bool = False
     min_robust_h: float = float("nan")
     bound_K: float = float("nan")
+    certificate: str = ""  # the kind of certificate the step rests on (kcbf.bounds.kinds), "" if unknown
     extra: dict = field(default_factory=dict)
 
 
@@ -185,6 +193,12 @@ class RobustCBFFilter:
             "clarabel" (direct, data updated in place) or "cvxpy" (DPP Parameters).
         deadline: seconds; passed to the solver as its time limit, and a solve that still took longer
             (e.g. a stalled process) is not used: the backup is applied instead.
+        require: None or the least certificate kind acceptable ("certified", "pac", "statistical",
+            "estimated"; `kcbf.bounds.kinds`): unmet, the backup is applied at every step.
+
+    Attributes:
+        certificate: the kind every step's `FilterInfo.certificate` reports (the bound's; "none" with
+            robust=False).
     """
 
     kind = "robust"  # what a scenario asks for (filter=...)
@@ -192,7 +206,7 @@ class RobustCBFFilter:
     def __init__(self, controller, obstacles: list[CircleObstacle], alpha: float = 1.0,
                  sample_margin: float | str = "auto", slack_cost: float = 1e6, slack_tol: float = 1e-6,
                  robust: bool = True, ood: str = "warn", backend: str = "active_set", terminal: bool = True,
-                 deadline: float | None = None):
+                 deadline: float | None = None, require: str | None = None):
         self.alpha, self.ood = check_filter_args(alpha, ood)
         slack_cost, self.slack_tol, backend, deadline = qp_options(slack_cost, slack_tol, backend, deadline)
         check_planar_controller(controller, "filter=robust")
@@ -203,6 +217,9 @@ class RobustCBFFilter:
         self.sample_margin = margin_value(sample_margin, self.system.max_speed * controller.Ts / 2,
                                           "filter.sample_margin")
         self.robust = flag("filter.robust", robust)
+        self.require = require_option(require)
+        self.certificate = bound_kind(controller.bound) if self.robust else "none"
+        self._unmet = unmet_reason(self.certificate, self.require)
         self.terminal = flag("filter.terminal", terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)
         self._pos = as_index(self.pos)  # a slice for consecutive coordinates: views, not copies, per step
@@ -241,7 +258,10 @@ class RobustCBFFilter:
         self.last_bound = e_b[0]
         info = FilterInfo(status="", fallback=False, mu=float(binfo["mu"][0]),
                           in_region=bool(binfo["in_region"][0]),
-                          far_from_data=bool(binfo["far_from_data"][0]), bound_K=float(e_np[-1]))
+                          far_from_data=bool(binfo["far_from_data"][0]), bound_K=float(e_np[-1]),
+                          certificate=self.certificate)
+        if self._unmet:  # filter.require is not met: the backup at every step
+            return self._fallback(u_b, info, self._unmet, t0)
         if info.far_from_data and not self._warned_ood:
             log.warning("state %s is far from the training data (mu = %.3g m of bound inflation)",
                         np.array2string(xn[0], precision=3), info.mu)

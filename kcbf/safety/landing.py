@@ -60,6 +60,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from kcbf.bounds.kinds import bound_kind, require_option, unmet_reason
 from kcbf.safety.barriers import GroundParaboloid
 from kcbf.safety.certify import (
     barrier_violation,
@@ -107,6 +108,9 @@ class KoopmanPredictor:
         self.ctrl, self.certificate = ctrl, certificate
         self.K, self.Ts = ctrl.K, ctrl.Ts
         self.kind = f"koopman/{certificate}"
+        # the kind of certificate (kcbf.bounds.kinds): the bound's, the margins' (statistical), or none
+        self.certificate_kind = {"sound": bound_kind(ctrl.bound), "statistical": "statistical"}.get(
+            certificate, "none")
 
     def __call__(self, X: np.ndarray):
         """X (N, n) -> xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1),
@@ -165,6 +169,7 @@ class NominalFlowPredictor:
 
     kind = "nominal-model"
     certificate = "model"
+    certificate_kind = "none"  # the model is taken as exact: no error radius (kcbf.bounds.kinds)
 
     def __init__(self, system, backup, K: int, Ts: float, substeps: int = 1):
         flow = getattr(backup, "continuous_flow_sensitivity_np", None)
@@ -236,6 +241,10 @@ class LandingCBFFilter:
             the next jump of the radii loses the pair).
         drop_redundant: leave out rows that every voltage of the box meets and solve the smallest prebuilt
             QP (8, 16, 32, ... rows) that holds the rest: the same feasible set and solution, fewer rows.
+        require: None or the least certificate kind acceptable (`kcbf.bounds.kinds`; as in
+            `RobustCBFFilter`). The kind is the predictor's `certificate_kind`: filter.certificate=sound
+            gives the bound's (certified, pac or estimated), statistical the margins' ("statistical"), none
+            and the nominal-model flow "none". Unmet, every active agent applies its backup at every step.
 
     Call: ``U, infos = filt(X, U0, active)`` with X (N, n), U0 (N, m) and active (N,) bool; inactive agents
     get U0 back untouched and are not neighbours of anyone. After a call: `last_prediction`, `last_radii`,
@@ -264,6 +273,7 @@ class LandingCBFFilter:
         torque_weight: float = 1.0,
         pair_alpha: float | None = None,
         drop_redundant: bool = True,
+        require: str | None = None,
     ):
         self.ground_alpha = number("filter.ground_alpha", ground_alpha, low=0.0, low_open=True)
         slack_cost, self.slack_tol, backend, self.deadline = qp_options(slack_cost, slack_tol, backend,
@@ -274,6 +284,9 @@ class LandingCBFFilter:
             raise ValueError(f"filter=landing: needs a system with 3 position coordinates (x, y, z); "
                              f"{system.name!r} has {list(system.position_coords)}")
         self.pred, self.system, self.backup = predictor, system, backup
+        self.require = require_option(require)
+        self.certificate = getattr(predictor, "certificate_kind", "none")
+        self._unmet = unmet_reason(self.certificate, self.require)
         self.K, self.Ts = int(predictor.K), float(predictor.Ts)
         self.pair_alpha = (self.ground_alpha if pair_alpha is None
                            else number("filter.pair_alpha", pair_alpha, low=0.0, low_open=True))
@@ -406,7 +419,8 @@ class LandingCBFFilter:
             raise ValueError("X, U0: contain NaN or inf")
         active = np.ones(N, dtype=bool) if active is None else np.asarray(active, dtype=bool)
         U = U0.copy()
-        infos: list[FilterInfo] = [FilterInfo(status="inactive", fallback=False) for _ in range(N)]
+        infos: list[FilterInfo] = [FilterInfo(status="inactive", fallback=False, certificate=self.certificate)
+                                   for _ in range(N)]
         ids = np.flatnonzero(active)
         if ids.size == 0:
             return U, infos
@@ -443,6 +457,8 @@ class LandingCBFFilter:
         """Whether active agent a_i's backup is certified (its prediction, its neighbours', its robust
         barriers): None, or the reason for the fallback. Records the barriers in `info` and the agent's
         normalised rows in `_G`, `_b` (unused rows 0 u >= -1)."""
+        if self._unmet:  # filter.require is not met: the backup at every step
+            return self._unmet
         min_h = np.inf
         if self.ground is not None:
             min_h = info.extra["min_robust_ground"] = float(rows["min_ground"][a_i])

@@ -68,6 +68,7 @@ import numpy as np
 import torch
 
 from kcbf._validate import as_state_array
+from kcbf.bounds.kinds import bound_kind, require_option, unmet_reason
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.safety.certify import OUTSIDE_REGION, barrier_violation, flag, number, rows_met
 from kcbf.safety.filter import (
@@ -116,8 +117,8 @@ class DecentralisedCBFFilter:
         prune: leave out neighbours that provably cannot matter (module docstring); False keeps all.
         drop_redundant: leave out pair rows that every input in U satisfies (exact; module docstring).
         travel_bound: "auto" (max_speed (K+1) Ts) or metres; see the module docstring.
-        sample_margin, slack_cost, slack_tol, robust, ood, backend, terminal, deadline: as in
-            `RobustCBFFilter`.
+        sample_margin, slack_cost, slack_tol, robust, ood, backend, terminal, deadline, require: as in
+            `RobustCBFFilter` (every agent's `FilterInfo.certificate` is the shared bound's kind).
 
     Call: ``U, infos = filt(X, U0)`` with X (N, n) float64 states and U0 (N, m) legacy inputs; returns the
     applied inputs (N, m) and one `FilterInfo` per agent (``info.extra``: neighbours kept, pruned, rows = pair
@@ -148,6 +149,7 @@ class DecentralisedCBFFilter:
         terminal: bool = True,
         deadline: float | None = None,
         drop_redundant: bool = True,
+        require: str | None = None,
     ):
         N = number("scenario.n_agents", n_agents, low=1, integer=True)
         self.alpha, self.ood = check_filter_args(alpha, ood)
@@ -178,6 +180,9 @@ class DecentralisedCBFFilter:
             sample_margin, self.system.max_speed * Ts / 2, "filter.sample_margin"
         )
         self.robust = flag("filter.robust", robust)
+        self.require = require_option(require)
+        self.certificate = bound_kind(controller.bound) if self.robust else "none"
+        self._unmet = unmet_reason(self.certificate, self.require)
         self.deadline = deadline
         self.terminal = flag("filter.terminal", terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)
@@ -358,6 +363,7 @@ class DecentralisedCBFFilter:
                 far_from_data=bool(far[i]),
                 bound_K=float(e[i, -1]),
                 min_robust_h=float(min_h[i]),
+                certificate=self.certificate,
                 extra={
                     "neighbours": int(n_keep[i]),
                     "pruned": int(N - 1 - n_keep[i]),
@@ -415,6 +421,8 @@ class DecentralisedCBFFilter:
         return h_now, h_k0
 
     def _reason(self, i: int, ok, in_region, far, keep, n_pair: int, cap: int) -> str:
+        if self._unmet:  # filter.require is not met: the backup at every step
+            return self._unmet
         if not in_region[i]:
             return OUTSIDE_REGION
         if not ok[i]:

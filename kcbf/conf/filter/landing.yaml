@@ -13,3 +13,5 @@ slack_tol: 1.0e-6
 backend: active_set
 deadline: null
 drop_redundant: true
+require: null        # least certificate kind accepted: certified | pac | statistical | estimated (null: any);
+                     # unmet, the backup at every step (kcbf/bounds/kinds.py)

@@ -8,3 +8,5 @@ slack_tol: 1.0e-6     # relative row tolerance of the certificate (kcbf/safety/c
 ood: warn             # warn | refuse
 backend: active_set   # active_set (exact dual active set; Clarabel when it needs the slack) | clarabel | cvxpy
 deadline: null        # seconds: a QP slower than this is not used (backup applied); null = no limit
+require: null        # least certificate kind accepted: certified | pac | statistical | estimated (null: any);
+                     # unmet, the backup at every step (kcbf/bounds/kinds.py)

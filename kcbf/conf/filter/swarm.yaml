@@ -13,3 +13,5 @@ max_neighbours: null  # the largest QP holds max_neighbours (K+1) pair rows; nul
 prune: true           # leave out neighbours too far to matter within the horizon (rule in the module docstring)
 travel_bound: auto    # auto: max_speed (K + 1) Ts, the distance a robot covers within the horizon
 drop_redundant: true  # leave out pair rows every input of the box meets (exact)
+require: null        # least certificate kind accepted: certified | pac | statistical | estimated (null: any);
+                     # unmet, the backup at every step (kcbf/bounds/kinds.py)

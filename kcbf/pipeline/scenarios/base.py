@@ -160,6 +160,15 @@ class Scenario(abc.ABC):
         return None
 
 
+def certificate_metrics(filt) -> dict:
+    """What an episode's certificate was (`kcbf.bounds.kinds`): the filter's kind ("none" unfiltered) and
+    the kind it was required to have (`filter.require`, None: any)."""
+    return {
+        "certificate_kind": getattr(filt, "certificate", "none") if filt is not None else "none",
+        "certificate_required": getattr(filt, "require", None),
+    }
+
+
 def distribution(values) -> dict:
     """min / p5 / median / max of the finite numbers among `values` ({} when there are none)."""
     a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)

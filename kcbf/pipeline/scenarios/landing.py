@@ -17,7 +17,7 @@ import torch
 from kcbf._io import save_figure, save_npz
 from kcbf.config_checks import as_number, as_points, require
 from kcbf.pipeline.plugins import build
-from kcbf.pipeline.scenarios.base import Episode, Scenario
+from kcbf.pipeline.scenarios.base import Episode, Scenario, certificate_metrics
 
 VARIANTS = {
     1: "collision barrier only",
@@ -147,6 +147,7 @@ class Landing(Scenario):
                 "predictor": getattr(getattr(filt, "pred", None), "kind", "none"),
                 "certificate": cert,
                 "certificate_meaning": _meaning(cert, ctrl),
+                **certificate_metrics(filt),
                 "wall_time_s": wall,
                 "control_steps": int(roll.u.shape[0]),
                 "ground_margin_m": getattr(filt, "ground_margin", float("nan")),
@@ -220,7 +221,8 @@ def _meaning(certificate: str, ctrl) -> str:
     if certificate == "sound":
         return (
             "worst-case error bound (nearest anchor + flow gains; gains "
-            + ("certified" if ctrl.bound.gains_certified else "estimated from true sensitivities")
+            + {"certified": "certified", "pac": "pac, the scenario approach"}.get(
+                getattr(ctrl.bound, "gains_kind", ""), "estimated from true sensitivities")
             + ")"
         )
     if certificate == "statistical":

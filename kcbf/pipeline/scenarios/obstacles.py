@@ -14,7 +14,7 @@ from kcbf._io import save_figure, save_npz
 from kcbf.config_checks import as_number, require
 from kcbf.pipeline.common import scalars
 from kcbf.pipeline.plugins import build
-from kcbf.pipeline.scenarios.base import Episode, Scenario, perturb_starts
+from kcbf.pipeline.scenarios.base import Episode, Scenario, certificate_metrics, perturb_starts
 from kcbf.safety.barriers import obstacles_from_list
 
 
@@ -130,6 +130,7 @@ class ObstacleCourse(Scenario):
         pos = tuple(world.position_coords)[:2]
         metrics = {
             "scenario": self.name,
+            **certificate_metrics(filt),
             **episode_metrics(
                 roll,
                 self.obstacles,

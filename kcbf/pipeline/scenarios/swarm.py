@@ -11,7 +11,7 @@ from kcbf._io import save_figure, save_npz
 from kcbf.config_checks import as_number, require
 from kcbf.pipeline.common import scalars
 from kcbf.pipeline.plugins import build
-from kcbf.pipeline.scenarios.base import Episode, Scenario, distribution
+from kcbf.pipeline.scenarios.base import Episode, Scenario, certificate_metrics, distribution
 from kcbf.safety.barriers import obstacles_from_list
 
 
@@ -156,6 +156,7 @@ class SwarmSwap(Scenario):
         metrics = {
             "scenario": self.name,
             "alpha": getattr(filt, "alpha", float("nan")),
+            **certificate_metrics(filt),
             **swarm_metrics(roll, self.obstacles, legacies, d_min=self.d_min),
         }
         arrays = {
