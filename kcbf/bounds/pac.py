@@ -212,6 +212,7 @@ def pac_flow_gain(policy: BackupPolicy, make_bound, anchors: np.ndarray, periods
         "n_samples": int(N),
         "n_pilot": int(n_pilot),
         "distribution": "uniform on the box " + box_text(lo, hi),
+        "box": {"lo": lo.tolist(), "hi": hi.tolist()},
         "statistic": "max over the bound's candidate anchors and k of the flow residual / "
                      "(w . |x - x_a| + j)",
         "shape": "w: largest exact sensitivity over the pilot; j: largest residual beyond w |d| up to k over "
