@@ -234,7 +234,7 @@ def test_certified_gains_cover_quotients_and_shrunk_ones_do_not(request, system,
     """For each distance coordinate j, 1,500 pairs differing in j alone (|d| in [5, 20] mm or m/s: the gain
     term dominates the jump): ||Phi_k(y) - Phi_k(x)|| <= G_kj |d| + jump_k for all of them; with 0.8 G some
     pair violates it; and G / (largest sampled quotient) is >= 1 and <= `ceiling` at every k >= 1
-    (measured: Dubins 1.00-1.30, point mass 1.000, linear 1.00-1.49)."""
+    (measured: Dubins 1.11-1.41, point mass 1.000, linear 1.00-1.28)."""
     s = request.getfixturevalue(system)
     bound = s["bounds"]["certified"]
     comps, tol = list(bound.components), TOL[system]
