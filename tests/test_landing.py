@@ -557,7 +557,8 @@ def small_landing_bound(world):
         ]
     )
     model = pipeline.fit_model(cfg, world, data, backup=backup)
-    kw = dict(n_candidates=8, ood_margin=0.05, prop2=False, groups={"xy": [0, 1], "z": [2]})
+    kw = dict(n_candidates=8, ood_margin=0.05, prop2=False, groups={"xy": [0, 1], "z": [2]},
+              gains="estimated")  # as the landing experiment (bound.gains=estimated)
     sym = world.symmetry("position_xy")
     b1 = build_error_bound(model, data, backup, sym, ts=1e-3, first_order={"anchors": 300, "pairs": 3}, **kw)
     b0 = build_error_bound(model, data, backup, sym, ts=1e-3, **kw)
