@@ -189,17 +189,20 @@ def pac_flow_gain(policy: BackupPolicy, make_bound, anchors: np.ndarray, periods
               leave=False) as bar:
         pilot = sample_uniform(lo, hi, n_pilot, seed + 1)
         S = sensitivity_norms(policy, pilot, ts, Ts, K, coords, components, chunk=chunk, bar=bar)
+        _finite(S, pilot, "its exact sensitivity")
         w = np.maximum(S.max(axis=0), 1e-12)  # (K+1, c), positive: the search weights w_K are the final ones
         provisional = make_bound(w, np.zeros(K + 1), w[-1])
         Y = sample_uniform(lo, hi, N, seed + 2)
-        excess = excess_residuals(provisional, Y, true_futures(policy, Y, ts, Ts, K, components, chunk=chunk,
-                                                               bar=bar), w, chunk=chunk)
+        fut_Y = true_futures(policy, Y, ts, Ts, K, components, chunk=chunk, bar=bar)
+        _finite(fut_Y, Y, "the simulated flow")
+        excess = excess_residuals(provisional, Y, fut_Y, w, chunk=chunk)
         j = np.maximum.accumulate(np.maximum(excess, ROUNDING))
         if jump is not None:
             j = np.maximum(j, np.asarray(jump, dtype=np.float64))
         t_pilot = time.perf_counter() - t0
         X = sample_uniform(lo, hi, N, seed)
         fut = true_futures(policy, X, ts, Ts, K, components, chunk=chunk, bar=bar)
+        _finite(fut, X, "the simulated flow")
         r = flow_term_ratios(provisional, X, fut, w, j, chunk=chunk)
     r_star = float(r.max())
     box_cols = [c for c in coords if not periods.get(c, 0) > 0]
@@ -225,6 +228,18 @@ def pac_flow_gain(policy: BackupPolicy, make_bound, anchors: np.ndarray, periods
     }
     return {"gains": r_star * w, "jump": r_star * j, "search_weights": w[-1].copy(), "ratio": r_star,
             "region_box": (rlo, rhi), "assumptions": assumptions}
+
+
+def _finite(values: np.ndarray, states: np.ndarray, what: str) -> None:
+    """Refuse a sample where the flow (or its sensitivity) is not finite: the bound cannot hold there."""
+    bad = ~np.isfinite(values.reshape(values.shape[0], -1)).all(axis=1)
+    if bad.any():
+        first = np.array2string(states[np.flatnonzero(bad)[0]], precision=4)
+        raise ValueError(
+            f"bound.gains=pac: {what} is not finite at {int(bad.sum())} of the {bad.size} sampled states "
+            f"(e.g. {first}); the pac distribution is uniform on the anchors' bounding box: narrow it with "
+            f"bound.region, or use bound.gains=estimated"
+        )
 
 
 def box_text(lo: np.ndarray, hi: np.ndarray) -> str:
