@@ -12,7 +12,7 @@ from kcbf._io import save_figure, save_npz
 from kcbf.config_checks import as_number, require
 from kcbf.pipeline.common import scalars
 from kcbf.pipeline.plugins import build
-from kcbf.pipeline.scenarios.base import Episode, Scenario, distribution
+from kcbf.pipeline.scenarios.base import Episode, Scenario, certificate_metrics, distribution
 from kcbf.safety.barriers import obstacles_from_list
 
 
@@ -172,6 +172,7 @@ class SwarmSwap(Scenario):
         metrics = {
             "scenario": self.name,
             "alpha": getattr(filt, "alpha", float("nan")),
+            **certificate_metrics(filt),
             **swarm_metrics(roll, self.obstacles, legacies, d_min=self.d_min),
         }
         arrays = {
