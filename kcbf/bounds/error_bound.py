@@ -114,7 +114,7 @@ class ErrorBound:
         kind: str | None = None,
         assumptions: dict | None = None,
         region_box: tuple | None = None,
-        search_weights=None,
+        search_weights: ArrayLike | None = None,
     ):
         self.components = tuple(int(c) for c in components)
         self.symmetry = symmetry
