@@ -252,9 +252,16 @@ class Scenario(abc.ABC):
         return None
 
 
-def certificate_metrics(filt) -> dict:
-    """What an episode's certificate was (`kcbf.bounds.kinds`): the filter's kind ("none" unfiltered) and
-    the kind it was required to have (`filter.require`, None: any)."""
+def certificate_metrics(filt: object | None) -> dict:
+    """What an episode's certificate was (`kcbf.bounds.kinds`).
+
+    Args:
+        filt: the episode's filter, None when it ran unfiltered.
+
+    Returns:
+        {"certificate_kind": the filter's kind ("none" unfiltered), "certificate_required": the kind it was
+        required to have (`filter.require`, None: any)}.
+    """
     return {
         "certificate_kind": getattr(filt, "certificate", "none") if filt is not None else "none",
         "certificate_required": getattr(filt, "require", None),
