@@ -99,13 +99,17 @@ def test_iteration_limit_is_reported():
     assert nearest_point(A, c)[3] == "solved"
 
 
-# ---- the CBFQP backend ---------------------------------------------------------------------------------
-def test_backend_matches_clarabel_and_hands_it_the_infeasible_problems():
+# ---- the CBFQP backends on the exact path (DAQP, the default, and this module) ------------------------
+def test_the_default_backend_is_daqp():
+    assert CBFQP(2, 3, -np.ones(2), np.ones(2)).backend == "daqp"
+
+
+@pytest.mark.parametrize("backend", ["daqp", "active_set"])
+def test_backend_matches_clarabel_and_hands_it_the_infeasible_problems(backend):
     rng = np.random.default_rng(3)
     m, n_c = 4, 24
     lo, hi = -2.0 * np.ones(m), 2.0 * np.ones(m)
-    fast, ref = CBFQP(m, n_c, lo, hi), CBFQP(m, n_c, lo, hi, backend="clarabel")
-    assert fast.backend == "active_set"
+    fast, ref = CBFQP(m, n_c, lo, hi, backend=backend), CBFQP(m, n_c, lo, hi, backend="clarabel")
     paths = set()
     for k in range(120):
         G = rng.standard_normal((n_c, m))
@@ -115,7 +119,7 @@ def test_backend_matches_clarabel_and_hands_it_the_infeasible_problems():
         ra, rc = fast.solve(G, b, u0), ref.solve(G, b, u0)
         paths.add(fast.last_path)
         assert ra.ok and rc.ok
-        if fast.last_path == "active_set":
+        if fast.last_path in (backend, "nominal"):
             assert ra.slack == 0.0 and rc.slack < 1e-7
             np.testing.assert_allclose(ra.u, rc.u, rtol=0, atol=1e-6)
             assert np.all(ra.u >= lo - 1e-12) and np.all(ra.u <= hi + 1e-12)
@@ -123,13 +127,14 @@ def test_backend_matches_clarabel_and_hands_it_the_infeasible_problems():
             assert rc.slack > 1e-7
             np.testing.assert_allclose(ra.slack, rc.slack, rtol=1e-8, atol=1e-10)
             np.testing.assert_allclose(ra.u, rc.u, rtol=0, atol=1e-8)
-    assert paths == {"active_set", "clarabel"}
+    assert paths == {backend, "clarabel"}
 
 
 def test_backend_uses_clarabel_when_the_active_set_cannot_finish(monkeypatch):
     import kcbf.safety.active_set as mod
 
-    qp = CBFQP(2, 1, -np.ones(2), np.ones(2))
+    qp = CBFQP(2, 1, -np.ones(2), np.ones(2), backend="active_set")
+
     def unfinished(A, c, **kw):
         return np.full(2, np.nan), [], [], "iteration_limit"
 

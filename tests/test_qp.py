@@ -9,7 +9,7 @@ import pytest
 
 from kcbf.safety.qp import CBFQP, QPResult, project_halfspace
 
-BACKENDS = ["active_set", "clarabel", "cvxpy"]
+BACKENDS = ["daqp", "active_set", "clarabel", "cvxpy"]
 BIG = 1e6  # "huge" box half-width
 ATOL = 1e-6
 # With a positive slack the objective is dominated by slack_cost * s (~5e5 here), so the solver's
@@ -156,16 +156,21 @@ def test_backends_agree_on_random_feasible_problems(m, n_c):
     qp_cl = CBFQP(m, n_c, lo, hi, backend="clarabel")
     qp_cv = CBFQP(m, n_c, lo, hi, backend="cvxpy")
     qp_as = CBFQP(m, n_c, lo, hi, backend="active_set")
+    qp_dq = CBFQP(m, n_c, lo, hi, backend="daqp")
     for _ in range(50):
         G, b, u0 = _random_feasible(rng, m, n_c)
         r_cl = qp_cl.solve(G, b, u0)
         r_cv = qp_cv.solve(G, b, u0)
         r_as = qp_as.solve(G, b, u0)
-        assert r_cl.ok and r_cv.ok and r_as.ok, (r_cl.status, r_cv.status, r_as.status)
-        assert qp_as.last_path == "active_set"
+        r_dq = qp_dq.solve(G, b, u0)
+        assert r_cl.ok and r_cv.ok and r_as.ok and r_dq.ok, (r_cl.status, r_cv.status, r_as.status)
+        assert qp_as.last_path in ("active_set", "nominal") and qp_dq.last_path in ("daqp", "nominal")
         np.testing.assert_allclose(r_cl.u, r_cv.u, rtol=0, atol=ATOL)
         np.testing.assert_allclose(r_as.u, r_cl.u, rtol=0, atol=ATOL)
+        np.testing.assert_allclose(r_dq.u, r_as.u, rtol=0, atol=1e-12)  # the two exact paths: to rounding
         np.testing.assert_array_equal(r_as.active, r_cl.active)
+        np.testing.assert_array_equal(r_dq.active, r_as.active)
+        assert r_dq.slack == 0.0 and r_as.slack == 0.0
         # feasible problems: no slack, constraints and box hold
         assert abs(r_cl.slack) <= 1e-7 and abs(r_cv.slack) <= 1e-7
         assert np.all(G @ r_cl.u >= b - 1e-7)

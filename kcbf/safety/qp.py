@@ -13,23 +13,28 @@ with ``m`` inputs and ``n_c`` constraint rows. The number of rows is fixed at
 construction so that the solver can be set up once and only its data updated
 per call.
 
-Three backends are provided:
+Four backends are provided:
 
-* ``"active_set"`` (default): the exact dual active-set method of
-  :mod:`kcbf.safety.active_set` on the hard-constrained problem (slack at zero),
-  in tens of microseconds for the filters' few inputs. A problem it finds
-  infeasible (it then needs the slack) or cannot finish goes to the Clarabel
-  path below, so results and statuses are those of the slack-relaxed problem.
-  One difference, on purpose: a feasible problem whose multipliers sum beyond
-  ``slack_cost`` gets its exact hard-constrained solution (slack 0), where the
-  penalty formulation would trade a small slack for cost.
+* ``"daqp"`` (default): DAQP (Arnstrom, Bemporad and Axehill, IEEE TAC 2022; the ``daqp`` package), an exact
+  dual active-set solver in C, on the hard-constrained problem (slack at zero), its workspace set up once and
+  only the data updated per call: ~10-20 us for the filters' few inputs and tens of rows. A problem it finds
+  infeasible (it then needs the slack), cannot finish (iteration limit, cycling) or answers with a row
+  missed goes to the Clarabel path below, so results and statuses are those of the slack-relaxed problem.
+  One difference, on purpose: a feasible problem whose multipliers sum beyond ``slack_cost`` gets its exact
+  hard-constrained solution (slack 0), where the penalty formulation would trade a small slack for cost.
+* ``"active_set"``: the same hard-constrained problem through the hand-written dual active-set method of
+  :mod:`kcbf.safety.active_set` (plain Python and numpy, no compiled code), with the same hand-over to
+  Clarabel. An independent implementation of the exact path, slower than DAQP once a row is active.
 * ``"clarabel"``: calls Clarabel directly. The solver is built once
   with a fixed sparsity pattern (the ``G`` block is stored densely, explicit
   zeros included) and each :meth:`CBFQP.solve` only pushes new ``q``, ``A``
   values and ``b`` into it via ``DefaultSolver.update``.
 * ``"cvxpy"``: a DPP-compliant cvxpy problem built once with parameters for
-  ``G``, ``b`` and ``u0``, solved with Clarabel through cvxpy. Slower; useful as
-  an independent reference.
+  ``G``, ``b`` and ``u0``, solved with Clarabel through cvxpy. Slower; the reference statement of the QP.
+
+Both exact paths first try the nominal input itself: when u0 meets every row and the box (to 1e-11
+absolute, the active-set method's first test), it is the solution and no solver is called (the common case
+of a filter: nothing is active).
 
 Neither backend raises from the solver path: failures are reported through
 :class:`QPResult` (``ok=False`` and a ``status`` string), so that the caller
@@ -44,12 +49,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kcbf._arrays import all_finite
 from kcbf.safety import active_set
 from kcbf.safety.certify import bounded_nominal, nominal_reach
 
 __all__ = ["QPResult", "CBFQP", "project_halfspace"]
 
-_BACKENDS = ("active_set", "clarabel", "cvxpy")
+_BACKENDS = ("daqp", "active_set", "clarabel", "cvxpy")
+_EXACT = ("daqp", "active_set")  # hard-constrained first, Clarabel for the problems that need the slack
 
 # Interior-point tolerances (Clarabel's duality-gap / feasibility tolerances). Tighter than
 # Clarabel's 1e-8 default: the slack penalty (~1e6) makes the KKT system badly scaled, and at 1e-8
@@ -59,6 +66,12 @@ _BACKENDS = ("active_set", "clarabel", "cvxpy")
 _TOL_GAP_ABS = 1e-10
 _TOL_GAP_REL = 1e-10
 _TOL_FEAS = 1e-10
+# The exact paths take u0 itself when it lies in the box and G u0 - b >= -_MET_TOL (absolute: the first test
+# of the active-set method); DAQP runs at primal tolerance _DAQP_PRIMAL_TOL and its answer must meet every row
+# to _DAQP_CHECK_TOL max(1, |b_i|), else Clarabel answers.
+_MET_TOL = 1e-11
+_DAQP_PRIMAL_TOL = 1e-12
+_DAQP_CHECK_TOL = 1e-9
 # Interior-point answers with slack below _POLISH_SLACK are polished to the exact KKT point of the rows within
 # _POLISH_BAND (relative) of equality (CBFQP._polish); the polished point must lie within 10 bands of u.
 _POLISH_SLACK = 1e-9
@@ -150,7 +163,8 @@ class CBFQP:
             the slack an exact penalty: it is zero whenever the constraints are
             feasible within the box (for slack_cost above the optimal
             multiplier sum).
-        backend: ``"active_set"`` (exact, default), ``"clarabel"`` (direct) or ``"cvxpy"``.
+        backend: ``"daqp"`` (exact, default), ``"active_set"`` (exact, hand-written), ``"clarabel"``
+            (direct) or ``"cvxpy"``.
         active_tol: Relative tolerance for the ``active`` mask (>= 0).
         max_iter: Interior-point iteration limit (>= 1).
         time_limit: Optional solver time limit in seconds (> 0).
@@ -160,10 +174,13 @@ class CBFQP:
         n_constraints: Number of constraint rows.
         u_min: ``(m,)`` lower bounds (copy).
         u_max: ``(m,)`` upper bounds (copy).
-        solver: The ``clarabel.DefaultSolver`` (clarabel backend; ``None`` for cvxpy).
+        solver: The ``clarabel.DefaultSolver`` (every backend but cvxpy: the exact paths hand it the
+            problems that need the slack; ``None`` for cvxpy).
         problem: The ``cvxpy.Problem`` (cvxpy backend; ``None`` for clarabel).
         data_updates: True when the clarabel backend updates data in place;
             False when it has to rebuild the solver per call.
+        last_path: the path of the last solve: ``"nominal"`` (u0 itself), ``"daqp"``, ``"active_set"``,
+            ``"clarabel"`` or ``"cvxpy"``.
 
     Raises:
         ValueError: On invalid arguments; the message names the argument.
@@ -176,7 +193,7 @@ class CBFQP:
         u_min,
         u_max,
         slack_cost: float = 1e6,
-        backend: str = "active_set",
+        backend: str = "daqp",
         active_tol: float = 1e-6,
         max_iter: int = 200,
         time_limit: float | None = None,
@@ -229,15 +246,20 @@ class CBFQP:
         self.data_updates = False
         self.nominal_reach = nominal_reach(u_min, u_max)  # kcbf.safety.certify.bounded_nominal
 
+        self.last_path = ""
         if backend == "clarabel":
             self._init_clarabel()
         elif backend == "active_set":
             self._init_active_set()
+        elif backend == "daqp":
+            self._init_daqp()
         else:
             self._init_cvxpy()
-        if backend != "active_set":  # the polish's rows [G; I; -I] >= [b; u_min; -u_max], G and b per call
-            self._polish_rows = np.concatenate([np.zeros((n_c, m)), np.eye(m), -np.eye(m)])
-            self._polish_rhs = np.concatenate([np.zeros(n_c), self.u_min, -self.u_max])
+        # the box to _MET_TOL, as Python floats (`_nominal`)
+        self._box = ([a - _MET_TOL for a in u_min.tolist()], [c + _MET_TOL for c in u_max.tolist()])
+        # the polish's rows [G; I; -I] >= [b; u_min; -u_max], G and b per call (interior-point answers)
+        self._polish_rows = np.concatenate([np.zeros((n_c, m)), np.eye(m), -np.eye(m)])
+        self._polish_rhs = np.concatenate([np.zeros(n_c), self.u_min, -self.u_max])
 
     # ------------------------------------------------------------------ clarabel
     def _init_clarabel(self) -> None:
@@ -372,7 +394,6 @@ class CBFQP:
         self._rhs[n_c : n_c + m] = self.u_min
         self._rhs[n_c + m :] = -self.u_max
         self._init_clarabel()
-        self.last_path = ""
 
     def _solve_active_set(self, G: np.ndarray, b: np.ndarray, u0: np.ndarray) -> tuple[str, bool]:
         """Exact nearest point of the rows and the box to u0; Clarabel when that needs the slack."""
@@ -388,6 +409,58 @@ class CBFQP:
             self._x[:m] = u0 + v
             self._x[m] = 0.0
             self.last_path = "active_set"
+            return "solved", True
+        self.last_path = "clarabel"
+        return self._solve_clarabel(G, b, u0)
+
+    # ---------------------------------------------------------------------- daqp
+    def _init_daqp(self) -> None:
+        """DAQP's workspace for min 1/2 u^T u - u0^T u (= 1/2 ||u - u0||^2 + const) over the box (DAQP's
+        simple bounds: the first m entries of its bounds) and b <= G u (its general rows, no upper side),
+        set up once; per call only f = -u0, G and b change. Clarabel (the slack-relaxed problem) is built
+        too and solves the problems DAQP finds infeasible or cannot finish: those need the slack, and its
+        value."""
+        import daqp
+
+        m, n_c = self.m, self.n_constraints
+        self._f = np.zeros(m)
+        self._upper = np.full(m + n_c, 1e30)  # DAQP's infinity (its fval_bound): no upper side on the rows
+        self._lower = np.empty(m + n_c)
+        self._upper[:m] = self.u_max
+        self._lower[:m] = self.u_min
+        self._lower[m:] = -1e30
+        self._daqp = daqp.Model()
+        self._daqp.setup(np.eye(m), self._f, np.zeros((n_c, m)), self._upper, self._lower,
+                         np.zeros(m + n_c, dtype=np.int32))
+        settings = self._daqp.settings
+        settings["primal_tol"] = _DAQP_PRIMAL_TOL
+        settings["iter_limit"] = max(100, 4 * (n_c + 3 * m))
+        if self.time_limit is not None:
+            settings["time_limit"] = self.time_limit
+        self._daqp.settings = settings
+        self._init_clarabel()
+
+    def _solve_daqp(self, G: np.ndarray, b: np.ndarray, u0: np.ndarray) -> tuple[str, bool]:
+        """Exact nearest point of the rows and the box to u0 (DAQP); Clarabel when that needs the slack,
+        when DAQP does not finish, or when its answer misses a row by more than _DAQP_CHECK_TOL."""
+        m = self.m
+        np.negative(u0, out=self._f)
+        self._lower[m:] = b
+        try:
+            self._daqp.update(f=self._f, A=G if G.flags.c_contiguous else np.ascontiguousarray(G),
+                              blower=self._lower)
+            u, _, flag, _ = self._daqp.solve()
+            good = flag == 1 and np.isfinite(u).all()
+            if good:
+                r = G @ u
+                r -= b
+                good = bool((r >= -_DAQP_CHECK_TOL * np.maximum(1.0, np.abs(b))).all())
+        except Exception:  # never raise from the solver path: Clarabel decides
+            good = False
+        if good:
+            self._x[:m] = u
+            self._x[m] = 0.0
+            self.last_path = "daqp"
             return "solved", True
         self.last_path = "clarabel"
         return self._solve_clarabel(G, b, u0)
@@ -518,15 +591,27 @@ class CBFQP:
             raise ValueError(f"b must have shape ({n_c},), got {b.shape}")
         if u0.shape != (m,):
             raise ValueError(f"u0 must have shape ({m},), got {u0.shape}")
-        if not (np.isfinite(G).all() and np.isfinite(b).all() and np.isfinite(u0).all()):
+        if not all_finite(G, b, u0):
             return self._fail("nonfinite_data", t0)
-        u0 = bounded_nominal(u0, self.u_min, self.u_max, self.nominal_reach)  # a huge u0: same answer
+        u0, inside = self._nominal(u0)  # a huge u0 moved back (same answer); whether it lies in the box
+        scale = np.maximum(1.0, np.abs(b))
+        if self.backend in _EXACT and inside:
+            resid = G @ u0
+            resid -= b
+            if np.minimum.reduce(resid) >= -_MET_TOL:  # u0 meets every row: it is the solution
+                self.last_path = "nominal"
+                return QPResult(u=u0.copy(), slack=0.0, status="solved", ok=True,
+                                solve_time=time.perf_counter() - t0, active=resid <= self.active_tol * scale)
 
-        if self.backend == "active_set":
+        if self.backend == "daqp":
+            status, ok = self._solve_daqp(G, b, u0)
+        elif self.backend == "active_set":
             status, ok = self._solve_active_set(G, b, u0)
         elif self.backend == "clarabel":
+            self.last_path = "clarabel"
             status, ok = self._solve_clarabel(G, b, u0)
         else:
+            self.last_path = "cvxpy"
             status, ok = self._solve_cvxpy(G, b, u0)
         if not ok:
             return self._fail(status, t0)
@@ -536,13 +621,22 @@ class CBFQP:
 
         u = x[:m].copy()
         s = float(x[m])
-        if self.backend != "active_set" and s <= _POLISH_SLACK:
+        if self.last_path in ("clarabel", "cvxpy") and s <= _POLISH_SLACK:
             u = self._polish(G, b, u0, u)
         resid = G @ u
         if s != 0.0:
             resid += s
         resid -= b
-        active = resid <= self.active_tol * np.maximum(1.0, np.abs(b))
+        active = resid <= self.active_tol * scale
         return QPResult(
             u=u, slack=s, status="solved", ok=True, solve_time=time.perf_counter() - t0, active=active
         )
+
+    def _nominal(self, u0: np.ndarray) -> tuple[np.ndarray, bool]:
+        """`bounded_nominal` of u0 (m,) (finite), and whether u0 lies in the box to _MET_TOL (tested with
+        Python floats; then u0 is returned as it is)."""
+        lo, hi = self._box
+        for a, x, c in zip(lo, u0.tolist(), hi, strict=True):
+            if not a <= x <= c:
+                return bounded_nominal(u0, self.u_min, self.u_max, self.nominal_reach), False
+        return u0, True
