@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from kcbf._arrays import all_finite
+
 
 def as_state_batch(x, n: int, name: str = "x", allow_nonfinite: bool = False) -> torch.Tensor:
     """Check and return a batch of states as a float64 tensor.
@@ -55,7 +57,7 @@ def as_state_array(x, n: int, name: str = "x", allow_nonfinite: bool = False) ->
     if x.dtype != np.float64:
         raise ValueError(f"{name}: expected dtype float64, got numpy {x.dtype}")
     _check_shape(x.shape, n, name)
-    if not allow_nonfinite and not np.isfinite(x).all():
+    if not allow_nonfinite and not all_finite(x):
         bad = np.argwhere(~np.isfinite(x))[0].tolist()
         raise ValueError(f"{name}: contains NaN or inf (first at index {tuple(bad)})")
     return x

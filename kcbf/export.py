@@ -46,7 +46,7 @@ import torch
 from kcbf import __version__
 from kcbf._imports import class_path, import_class, is_class_path
 from kcbf._io import atomic_write
-from kcbf._validate import as_state_batch
+from kcbf._validate import as_state_array, as_state_batch
 from kcbf.backup.base import BackupPolicy
 from kcbf.bounds.conformal import ConformalMargin
 from kcbf.bounds.error_bound import ErrorBound, as_tensors
@@ -61,6 +61,10 @@ FORMAT = "kcbf-controller"
 FORMAT_VERSION = 2
 READS = (1, FORMAT_VERSION)  # format versions read_checkpoint accepts (1: registry names, upgraded on read)
 PERIODIC_RANGE = 1e5  # periods: the certified range |x_j| <= PERIODIC_RANGE P of a periodic coordinate
+# `Controller.predict` and friends: CPU batches up to this size take the numpy path (the filters'). Its
+# matrix products stay below the size at which numpy's BLAS starts threads (~2.6e5 multiply-adds) for the
+# Dubins model up to this batch, so small calls use one thread, whatever the machine's load.
+FAST_PATH_MAX_BATCH = 32
 _GATED = class_path(GatedDictionary)  # the one shipped dictionary that nests another (its "base")
 # format version 1: the registry names of systems, backups and dictionary types, and their classes
 _V1_CLASSES = {
@@ -86,6 +90,11 @@ class Controller:
 
     predict(x)      x: (B, n) float64 -> xs (B, K+1, n), Q (B, K+1, n, n); index 0 is the present.
     error_bound(x)  -> (B, K+1) bound on ||x_k - xs[:, k]|| over the components `bound_components`.
+
+    Both take tensors or numpy arrays and return tensors. Small CPU batches (up to FAST_PATH_MAX_BATCH
+    states) are computed by the numpy path the filters use (`step_quantities`), larger ones and tensors on
+    another device by torch: the same values to rounding, and a one-state call that neither waits for nor
+    depends on torch's intra-op threads.
 
     Periodic coordinates (`system.periodic_coords`, e.g. the Dubins heading): the flow commutes with a shift
     by the period, Phi_k(x + P e_j) = Phi_k(x) + P e_j, but a lift with the coordinate itself as a feature
@@ -148,6 +157,10 @@ class Controller:
         """States where the bound holds: the backup's certified region, with every periodic coordinate
         within PERIODIC_RANGE periods (class docstring). x (B, n) -> (B,) bool."""
         ok = np.asarray(self.backup.certified_region_np(x), dtype=bool)
+        if x.shape[0] == 1:  # one state (the filter's step): the periodic test in Python floats
+            if any(not abs(float(x[0, j])) <= PERIODIC_RANGE * P for j, P, *_ in self._periodic):
+                ok = np.zeros(1, dtype=bool)
+            return ok
         for j, P, *_ in self._periodic:
             ok = ok & (np.abs(x[:, j]) <= PERIODIC_RANGE * P)
         return ok
@@ -167,6 +180,10 @@ class Controller:
     def _shifts(self, x: np.ndarray) -> np.ndarray | None:
         """x (B, n) -> the multiples of their periods (B, n) to take off the periodic coordinates that lie
         beyond half a period of the data, or None when every coordinate is left alone (the common case)."""
+        if x.shape[0] == 1:  # one state: Python floats
+            v = x[0].tolist()
+            if all(a <= v[j] <= b for j, _, a, b, _ in self._periodic):
+                return None
         shift = None
         for j, P, a, b, mid in self._periodic:
             col = x[:, j]
@@ -184,22 +201,70 @@ class Controller:
         xs, Q = self.model.predict(x - s)
         return xs + s[:, None, :], Q
 
+    def _numpy_states(self, x) -> np.ndarray | None:
+        """x as a checked (B, n) float64 numpy array (a view of a CPU tensor) when the numpy path serves it:
+        a CPU float64 batch of at most FAST_PATH_MAX_BATCH states, a model with a numpy path whose arrays
+        are on the CPU. Else None: the torch path (and its checks and messages) answers."""
+        if isinstance(x, torch.Tensor):
+            if x.dtype is not torch.float64 or not x.is_cpu or x.ndim != 2 or x.is_conj():
+                return None
+            x = x.detach().numpy() if x.requires_grad else x.numpy()
+        elif not isinstance(x, np.ndarray) or x.ndim != 2:
+            return None
+        if not 0 < x.shape[0] <= FAST_PATH_MAX_BATCH or not self._numpy_model():
+            return None
+        return as_state_array(x, self.n)  # the checks and messages of as_state_batch
+
+    def _numpy_model(self) -> bool:
+        """Whether the model predicts through numpy (`predict_np`) without torch: a dictionary with a numpy
+        path (`stack_np` or `features_and_jacobian_np`), the model's arrays on the CPU."""
+        m = self.model
+        d = m.dictionary
+        numpy_lift = hasattr(d, "stack_np") or hasattr(d, "features_and_jacobian_np")
+        return numpy_lift and m.CA.device.type == "cpu"
+
     def predict(self, x) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, n) float64 (tensor or numpy array) -> xs (B, K+1, n), Q (B, K+1, n, n), float64 tensors.
+
+        Small CPU batches (B <= FAST_PATH_MAX_BATCH) go through the numpy path of the filters
+        (`step_quantities`), which does not touch torch's intra-op thread pool: one state costs about what
+        `model.predict_np` costs, and stays so when other processes load the CPU. Larger batches, tensors on
+        another device and models without a numpy path take the torch path. The two agree to rounding."""
+        xn = self._numpy_states(x)
+        if xn is not None:
+            xs, Q = self._predict_np(xn)
+            return torch.from_numpy(np.ascontiguousarray(xs)), torch.from_numpy(np.ascontiguousarray(Q))
         x = as_state_batch(x, self.n)
         with torch.no_grad():
             return self._predict_torch(x)
 
     def error_bound(self, x) -> torch.Tensor:
+        """x (B, n) -> the certified bound e (B, K+1) on the prediction error over `bound_components` (+inf
+        outside the certified region); the path as in `predict`."""
         return self.predict_with_bound(x)[2]
 
     def predict_with_bound(self, x):
-        """One lift for everything the filter needs: xs, Q, bound e (B, K+1) and the bound's info dict."""
+        """One lift for everything the filter needs: xs (B, K+1, n), Q (B, K+1, n, n), bound e (B, K+1) and
+        the bound's info dict, all tensors; the path as in `predict`."""
+        xn = self._numpy_states(x)
+        if xn is not None:
+            xs, Q, e, info = self.step_quantities(xn)
+            return (torch.from_numpy(np.ascontiguousarray(xs)), torch.from_numpy(np.ascontiguousarray(Q)),
+                    torch.from_numpy(e), as_tensors(info))
         x = as_state_batch(x, self.n)
         with torch.no_grad():
             xs, Q = self._predict_torch(x)
         x_np = x.detach().cpu().numpy()
         e, info = self.bound.evaluate_np(x_np, xs.numpy(), self.certified_region_np(x_np))
         return xs, Q, torch.from_numpy(e), as_tensors(info)
+
+    def _predict_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`model.predict_np` with the periodic coordinates carried to the data (class docstring)."""
+        shift = self._shifts(x) if self._periodic else None
+        if shift is None:
+            return self.model.predict_np(x)
+        xs, Q = self.model.predict_np(x - shift)
+        return xs + shift[:, None, :], Q
 
     def margins_np(self, x: np.ndarray) -> np.ndarray:
         """The calibrated margins (B, K+1, G) at x (B, n), read at the model's canonical state when it
@@ -209,14 +274,19 @@ class Controller:
         at = getattr(self.model, "canonical_np", None)
         return self.margin.evaluate_np(x if at is None else at(x))
 
-    def step_quantities(self, x: np.ndarray):
+    def step_quantities(self, x: np.ndarray, directions: np.ndarray | None = None):
         """numpy fast path for one control step: x (B, n) float64 (already validated) ->
-        xs (B, K+1, n), Q (B, K+1, n, n), e (B, K+1), info dict of numpy arrays."""
+        xs (B, K+1, n), Q (B, K+1, n, n), e (B, K+1), info dict of numpy arrays.
+
+        With `directions` (B, n, c) (a filter's g(x)), the second output is Q @ directions (B, K+1, n, c)
+        instead of Q, computed with the prediction in one GEMM (`KoopmanModel.predict_directions_np`)."""
         shift = self._shifts(x) if self._periodic else None
-        if shift is None:
-            xs, Q = self.model.predict_np(x)
+        xm = x if shift is None else x - shift
+        if directions is None:
+            xs, Q = self.model.predict_np(xm)
         else:
-            xs, Q = self.model.predict_np(x - shift)
+            xs, Q = self.model.predict_directions_np(xm, directions)
+        if shift is not None:
             xs = xs + shift[:, None, :]
         e, info = self.bound.evaluate_np(x, xs, self.certified_region_np(x))
         return xs, Q, e, info

@@ -240,14 +240,17 @@ def test_gated_dictionary_records_its_base_class_and_loads_from_both_versions(du
     ctrl = load_controller(dubins_ckpt)
     gated = GatedDictionary(ctrl.model.dictionary, 2, [0.05], 0.02)  # two speed bands
     model = KoopmanModel(gated, torch.block_diag(ctrl.model.A, ctrl.model.A), ctrl.K)
-    path = Controller(ctrl.system, ctrl.backup, model, ctrl.bound, ctrl.Ts, ctrl.ts).save(tmp_path / "g.pt")
+    saved = Controller(ctrl.system, ctrl.backup, model, ctrl.bound, ctrl.Ts, ctrl.ts)
+    path = saved.save(tmp_path / "g.pt")
     spec = read_checkpoint(path)["dictionary"]["spec"]
     assert spec["base"]["class"] == "kcbf.dictionaries.polytrig.PolyTrigDictionary"
     x = _states([-1.5, -1.0, 0.0, 0.0], [1.5, 1.0, 0.15, 6.28])
     g2, g1 = load_controller(path), load_controller(_v1_file(read_checkpoint(path), tmp_path / "g1.pt"))
     assert isinstance(g2.model.dictionary, GatedDictionary) and g2.model.dictionary.spec() == gated.spec()
     _assert_same(g2, g1, x)
-    np.testing.assert_array_equal(g2.predict(x)[0].numpy(), model.predict(torch.from_numpy(x))[0].numpy())
+    np.testing.assert_array_equal(g2.predict(x)[0].numpy(), saved.predict(x)[0].numpy())
+    np.testing.assert_array_equal(g2.model.predict(torch.from_numpy(x))[0].numpy(),
+                                  model.predict(torch.from_numpy(x))[0].numpy())
 
 
 # ---- a user's robot --------------------------------------------------------------------------------------
@@ -385,7 +388,8 @@ def test_user_dictionary_needs_allow_imports(robot, robot_ckpt, tmp_path):
 
     gated = GatedDictionary(mine, 2, [0.0], 0.1)
     model = KoopmanModel(gated, torch.block_diag(ctrl.model.A, ctrl.model.A), ctrl.K)
-    path = Controller(ctrl.system, ctrl.backup, model, ctrl.bound, ctrl.Ts, ctrl.ts).save(tmp_path / "g.pt")
+    saved = Controller(ctrl.system, ctrl.backup, model, ctrl.bound, ctrl.Ts, ctrl.ts)
+    path = saved.save(tmp_path / "g.pt")
     with pytest.raises(CheckpointError, match=rf"dictionary\.spec\.base class {MODULE}\.MyPoly is not "
                                               r"part of kcbf"):
         load_controller(path, **robot_objects)

@@ -383,8 +383,11 @@ def test_checkpoint_round_trip_reproduces_the_gated_predictions(gated, fitted_A,
     (xs, Q), (xs2, Q2) = model.predict_np(x), ctrl2.model.predict_np(x)
     np.testing.assert_array_equal(xs2, xs)
     np.testing.assert_array_equal(Q2, Q)
-    (xt, Qt), (xt0, Qt0) = ctrl2.predict(torch.from_numpy(x)), model.predict(torch.from_numpy(x))
-    np.testing.assert_array_equal(xt.numpy(), xt0.numpy())
+    (xt, Qt), (xt0, Qt0) = ctrl2.predict(torch.from_numpy(x)), ctrl.predict(torch.from_numpy(x))
+    np.testing.assert_array_equal(xt.numpy(), xt0.numpy())  # the public API, whichever path it takes
+    np.testing.assert_array_equal(Qt.numpy(), Qt0.numpy())
+    (xt, Qt), (xt0, Qt0) = ctrl2.model.predict(torch.from_numpy(x)), model.predict(torch.from_numpy(x))
+    np.testing.assert_array_equal(xt.numpy(), xt0.numpy())  # and the torch path
     np.testing.assert_array_equal(Qt.numpy(), Qt0.numpy())
 
 

@@ -66,6 +66,10 @@ class BrakeAndTurn(BackupPolicy):
     def pi_np(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> (B, 2): the formulas of `__call__`, written into one array (no stack)."""
         s = self.system
+        if x.shape[0] == 1:  # one state: the same products in Python floats
+            v = float(x[0, 2])
+            sign = 1.0 if v > 0 else -1.0 if v < 0 else 0.0 if v == 0 else v  # np.sign (NaN stays NaN)
+            return np.array([[sign * -s.a_max, abs(v) * (s.r_max / s.v_max)]])
         v = x[:, 2]
         out = np.empty((x.shape[0], 2))
         np.sign(v, out=out[:, 0])

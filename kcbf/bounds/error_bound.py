@@ -46,7 +46,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from kcbf._arrays import as_index
+from kcbf._arrays import all_finite, as_index
 
 
 class ErrorBound:
@@ -195,6 +195,10 @@ class ErrorBound:
 
         States outside the certified region, or whose prediction is not finite, get +inf (never NaN)
         without touching the anchor index."""
+        if x.shape[0] == 1 and not self.groups and self.first_order is None:
+            one = self._evaluate_one(x, xs, in_region)
+            if one is not None:
+                return one
         xs_c = xs[:, :, self._comp]  # (B, K+1, p)
         if not (in_region.all() and np.isfinite(xs_c).all() and np.isfinite(x).all()):
             return self._evaluate_partly(x, xs, in_region)
@@ -222,6 +226,30 @@ class ErrorBound:
                 parts[g] = np.minimum(eg, e)  # a bound on the whole output bounds every part
             info["parts"] = parts
         return e, info
+
+    def _evaluate_one(self, x: np.ndarray, xs: np.ndarray, in_region: np.ndarray):
+        """`evaluate_np` for one state (the filter's step) in fewer numpy calls: the same candidates and the
+        same formulas (NaN counted as +inf by fmin), or None when the state is outside the region or anything
+        is not finite (the general path then answers). x (1, n), xs (1, K+1, n), in_region (1,) ->
+        (e (1, K+1), info) or None."""
+        xs_c = xs[0][:, self._comp]  # (K+1, p)
+        if not (in_region[0] and all_finite(xs_c, x)):
+            return None
+        idx = self._candidates(x)  # (1, C)
+        diff = self.symmetry.apply(x, self.rel_future.take(idx, axis=0))[0]  # (C, K+1, p)
+        diff -= xs_c
+        dist = np.abs(self._coord_delta(x, idx)[0])  # (C, c)
+        flow = dist @ self.gains.T  # (C, K+1)
+        flow += self.jump
+        total = np.hypot(diff[..., 0], diff[..., 1]) if diff.shape[-1] == 2 else _norm(diff)
+        total += flow
+        e = np.fmin.reduce(total, axis=0)  # NaN candidates ignored, as +inf
+        if math.isnan(np.add.reduce(e)):  # a NaN at every candidate somewhere
+            e[np.isnan(e)] = np.inf
+        mu = float(np.minimum.reduce(dist @ self.weights)) if self.dcoords else 0.0
+        info = {"mu": np.array([mu]), "nearest": idx[:, 0], "in_region": in_region,
+                "far_from_data": np.array([mu > self.ood_distance])}
+        return e[None], info
 
     def _totals(self, diff: np.ndarray, x: np.ndarray, idx: np.ndarray):
         """Candidate bounds ||diff|| + sum_j G_kj |x_j - xa_j| + jump_k with NaN -> +inf: diff (B, C, K+1, p),

@@ -12,6 +12,7 @@ L = ||M||_2 is a certified Lipschitz constant of phi on B (w.r.t. the Euclidean 
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 import torch
@@ -222,6 +223,11 @@ class _StackPlan:
         onehot[hit, tcoord[hit], 0] = 1.0
         self.onehot = onehot
         self._consts = np.array([[1.0], [0.0]])  # rows ONE, ZERO
+        # one state (the filter's per-step call): the table in Python floats, one gather, (D, n + 2) products
+        self._pows = [(int(l), float(p)) for l, p in pows]
+        self._dpow = [(int(src), float(p)) for src, (_, p) in zip(self.dpow_src, pows, strict=True)]
+        self._tco = [int(a) for a in tco]
+        self.onehot_one = onehot[:, :, 0]  # (D, n)
 
     def table(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> (rows, B) factor table."""
@@ -239,9 +245,36 @@ class _StackPlan:
             np.negative(tab[self.s0 : self.m0], out=tab[self.m0 :])
         return tab
 
+    def table_one(self, x: list[float]) -> np.ndarray:
+        """One state x (n Python floats) -> the (rows,) factor table of `table`, computed with Python floats:
+        the same operations (x ** p and p x ** (p - 1) through the C library's pow, cos and sin), without a
+        numpy call per row group. Raises OverflowError / ValueError where numpy would give inf or NaN (a
+        huge power, cos of inf): the caller then takes `table`."""
+        t = [1.0, 0.0, *x]
+        for l, p in self._pows:
+            t.append(x[l] ** p)
+        for src, p in self._dpow:
+            t.append(t[src] * p)
+        if self._tco:
+            a = [x[c] for c in self._tco]
+            sin = list(map(math.sin, a))
+            t += map(math.cos, a)
+            t += sin
+            t += [-v for v in sin]
+        return np.array(t)
+
     def stack(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> (D, 1 + n, B): values and Jacobian columns (see `PolyTrigDictionary.stack_np`)."""
         n = self.n
+        if x.shape[0] == 1:  # one state: ~3x fewer numpy calls
+            try:
+                t = self.table_one(x[0].tolist())
+            except (OverflowError, ValueError):  # Python raises where numpy gives inf / NaN: numpy's table
+                t = None
+            if t is not None:
+                P = _product(t.take(self.idx))  # (D, n + 2)
+                P[:, 1 : n + 1] += P[:, n + 1 :] * self.onehot_one
+                return P[:, : n + 1, None]
         P = _product(self.table(x).take(self.idx, 0))  # (D, n + 2, B)
         P[:, 1 : n + 1] += P[:, n + 1 :] * self.onehot
         return P[:, : n + 1]

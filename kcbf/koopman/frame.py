@@ -148,6 +148,12 @@ class YawFrameModel:
         Q[:, :, y, y] += 1.0
         return xs, Q
 
+    def predict_directions_np(self, x: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x (B, n), right (B, n, c) -> xs (B, K+1, n), Q @ right (B, K+1, n, c) in the world frame (from
+        `predict_np`; `kcbf.koopman.model.KoopmanModel.predict_directions_np` has the contract)."""
+        xs, Q = self.predict_np(x)
+        return xs, np.matmul(Q, right[:, None])
+
     def predict_rows_np(self, x: np.ndarray, rows, right: np.ndarray):
         """What a filter needs of `predict_np`, for less: x (B, n), rows (r,) state indices, right
         (B, n, c) -> xs[:, :, rows] (B, K+1, r), Q[:, :, rows] @ right (B, K+1, r, c) (views, k innermost in

@@ -75,18 +75,47 @@ class KoopmanModel:
             Q = Q.transpose(2, 0, 1, 3)
         return xs, Q
 
-    def _predict_stacked(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """s (D, 1 + m, B) = [phi | d phi/dx] per state -> xs (B, K+1, n), Q (B, K+1, n, m).
+    def predict_directions_np(self, x: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What a filter needs of `predict_np`, for less: x (B, n), right (B, n, c) (e.g. g(x)) ->
+        xs (B, K+1, n) and Q @ right (B, K+1, n, c) (k-major).
 
-        The same two products as the `features_and_jacobian_np` path (z C_x A^k, and C_x A^k times the
-        Jacobians of all states side by side), so the results are the same to the last bit; one GEMM over
-        [z | J] would save ~2 us for one state but rounds differently (another BLAS kernel for one row)."""
+        Batches: the dictionary's Jacobian is multiplied by `right` first (D x n times n x c per state),
+        then C_x A^k times [phi | d phi/dx right] of every state side by side, one GEMM ((K+1) n x D) (D x
+        B (1 + c)). One state: C_x A^k [phi | d phi/dx] (the prediction and Q, one GEMM), then Q right.
+        Equal to ``predict_np(x)[1] @ right[:, None]`` up to rounding (batches associate the products the
+        other way)."""
+        d = self.dictionary
+        B, c = x.shape[0], right.shape[2]
+        K1, n, D = self.K + 1, self.n, self.CA.shape[-1]
+        with np.errstate(over="ignore", invalid="ignore"):  # as predict_np: non-finite results, no warnings
+            if hasattr(d, "stack_np"):
+                s = d.stack_np(x)  # (D, 1 + n, B)
+                if B == 1:  # C_x A^k [phi | d phi/dx], then its Jacobian part times right: two small GEMMs
+                    O = self._CA_flat @ s[:, :, 0]  # ((K+1) n, 1 + n)
+                    return O[:, 0].reshape(1, K1, n), (O[:, 1:] @ right[0]).reshape(1, K1, n, c)
+                z, J = s[:, 0].T, s[:, 1:].transpose(2, 0, 1)  # (B, D), (B, D, n)
+            elif hasattr(d, "features_and_jacobian_np"):
+                z, J = d.features_and_jacobian_np(x)
+            else:
+                with torch.no_grad():
+                    xt = torch.from_numpy(x)
+                    z, J = d(xt).cpu().numpy(), d.jacobian(xt).cpu().numpy()
+            W = np.empty((D, B, 1 + c))
+            W[:, :, 0] = z.T
+            W[:, :, 1:] = np.matmul(J, right).transpose(1, 0, 2)
+            O = (self._CA_flat @ W.reshape(D, -1)).reshape(K1, n, B, 1 + c)
+        return O[..., 0].transpose(2, 0, 1), O[..., 1:].transpose(2, 0, 1, 3)
+
+    def _predict_stacked(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """s (D, 1 + m, B) = [phi | d phi/dx] per state -> xs (B, K+1, n), Q (B, K+1, n, m), views.
+
+        One GEMM, C_x A^k times [phi | d phi/dx] of every state side by side: ((K+1) n x D) (D x (1 + m)
+        B)."""
         D, c, B = s.shape
         K1, n = self.K + 1, self.n
-        xs = (s[:, 0, :].T @ self._CA_flat.T).reshape(B, K1, n)
-        J = s[:, 1:, :].transpose(0, 2, 1).reshape(D, B * (c - 1))  # (D, B m), state-major like J.transpose
-        Q = (self._CA_flat @ J).reshape(K1, n, B, c - 1).transpose(2, 0, 1, 3)
-        return xs, Q
+        rhs = s[:, :, 0] if B == 1 else s.reshape(D, c * B)  # one state: a strided view BLAS takes as it is
+        O = (self._CA_flat @ rhs).reshape(K1, n, c, B)
+        return O[:, :, 0].transpose(2, 0, 1), O[:, :, 1:].transpose(3, 0, 1, 2)
 
     def spectral_radius(self) -> float:
         return float(torch.linalg.eigvals(self.A.cpu()).abs().max())

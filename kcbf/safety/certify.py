@@ -109,9 +109,11 @@ def rows_met(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
     """Condition 4: every row of G u >= b (G (r, m), b (r,), u (m,)) holds up to tol times its own scale,
     G_i u - b_i >= -tol (|G_i| . |u| + |b_i|). A NaN anywhere fails."""
     lhs = G @ u
+    lhs -= b
+    if lhs.min(initial=np.inf) >= 0.0:  # every row met exactly (NaN is not >= 0: the full test fails it)
+        return True
     scale = np.abs(G) @ np.abs(u)
     scale += np.abs(b)
-    lhs -= b
     scale *= -tol
     return bool((lhs >= scale).all())
 

@@ -16,7 +16,11 @@ All arrays are float64 numpy arrays (the online path of the filter runs in numpy
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from kcbf._arrays import as_index
 
 
 class Symmetry:
@@ -118,6 +122,7 @@ class SE2Symmetry(Symmetry):
         if len(self.components) != 2:
             raise ValueError("SE2Symmetry: components must be the two planar position coordinates")
         self.heading = int(heading)
+        self._comp = as_index(self.components)
         self.distance_coords = tuple(j for j in range(n) if j not in (*self.components, self.heading))
 
     def relative(self, traj: np.ndarray) -> np.ndarray:
@@ -129,6 +134,12 @@ class SE2Symmetry(Symmetry):
         return np.stack((c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]), axis=-1)
 
     def apply(self, x: np.ndarray, rel: np.ndarray) -> np.ndarray:
+        if x.shape[0] == 1 and math.isfinite(x[0, self.heading]):  # one state: rel Rz(theta)^T + p
+            th = float(x[0, self.heading])
+            c, s = math.cos(th), math.sin(th)
+            out = rel @ np.array([[c, s], [-s, c]])
+            out += x[0, self._comp]
+            return out
         th = x[:, self.heading]
         c, s = np.cos(th)[:, None, None], np.sin(th)[:, None, None]
         px = x[:, None, None, self.components[0]]
