@@ -78,9 +78,9 @@ def test_batched_prediction_equals_single_predictions(ctrl):
     calls = []
     orig = ctrl.step_quantities
 
-    def counting(x):
+    def counting(x, *args):
         calls.append(x.shape)
-        return orig(x)
+        return orig(x, *args)
 
     ctrl.step_quantities = counting
     try:

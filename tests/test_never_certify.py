@@ -32,10 +32,10 @@ from kcbf.safety.landing import LandingCBFFilter
 from kcbf.safety.multi_agent import DecentralisedCBFFilter
 from kcbf.systems.quadrotor import Quadrotor
 
-BACKENDS = ("active_set", "clarabel", "cvxpy")
+BACKENDS = ("daqp", "active_set", "clarabel", "cvxpy")
 # the hypothesis cases' backends: the cvxpy reference path costs ~50 ms per QP to set up, so it gets a smaller
 # share of the cases (>= 100 per filter); the default path the largest
-CASE_BACKENDS = st.sampled_from(["active_set"] * 15 + ["clarabel"] * 4 + ["cvxpy"])
+CASE_BACKENDS = st.sampled_from(["daqp"] * 11 + ["active_set"] * 4 + ["clarabel"] * 4 + ["cvxpy"])
 ROW_TOL = 1e-9  # added to slack_tol: rounding of the rows rebuilt here against the filter's own
 
 

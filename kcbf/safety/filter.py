@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from kcbf._arrays import as_index
+from kcbf._arrays import all_finite, as_index
 from kcbf._validate import as_state_array
 from kcbf.safety.barriers import CircleObstacle, obstacles_from_list
 from kcbf.safety.certify import (
@@ -66,7 +66,8 @@ class FilterInfo:
 
 
 # ---- constraint rows, shared with the multi-agent filter (kcbf.safety.multi_agent) ----------------------
-def distance_barrier_rows(d: np.ndarray, B: np.ndarray, R: np.ndarray, u_b: np.ndarray, alpha: float):
+def distance_barrier_rows(d: np.ndarray, B: np.ndarray, R: np.ndarray, u_b: np.ndarray, alpha: float,
+                          out: tuple[np.ndarray, np.ndarray] | None = None):
     """Robust CBF rows of distance barriers h = ||d||^2 - R^2, batched over any leading dimensions.
 
     d = p_own,k - c is the agent's own predicted position minus a point held fixed (an obstacle centre, or
@@ -79,22 +80,30 @@ def distance_barrier_rows(d: np.ndarray, B: np.ndarray, R: np.ndarray, u_b: np.n
         d: (..., p) offsets. B: (..., p, m) d p_own,k / d u = Q_k[pos] g(x). R: (...) radii.
         u_b: (..., m) backup input pi(x). All broadcast against each other.
         alpha: class-K gain.
+        out: optional arrays (a, b) of the broadcast shapes (..., m) and (...) to write the rows into.
 
     Returns:
         a (..., m), b (...), h (...).
     """
-    h = np.einsum("...i,...i->...", d, d) - R**2
-    a = np.einsum("...i,...im->...m", 2.0 * d, B)
-    b = np.einsum("...m,...m->...", a, u_b) - alpha * h
+    h = np.einsum("...i,...i->...", d, d)
+    h -= R * R
+    a = np.multiply(d[..., 0, None], B[..., 0, :], out=None if out is None else out[0])
+    for i in range(1, d.shape[-1]):  # d^T B over the p coordinates (p is 2 or 3: a sum beats matmul)
+        a += d[..., i, None] * B[..., i, :]
+    a *= 2.0
+    if u_b.ndim == 1:
+        b = np.matmul(a, u_b, out=None if out is None else out[1])
+    else:
+        b = np.einsum("...m,...m->...", a, u_b, out=None if out is None else out[1])
+    b -= alpha * h
     return a, b, h
 
 
-def terminal_barrier_rows(backup, x_K: np.ndarray, Q_K: np.ndarray, gmat: np.ndarray, u_b: np.ndarray,
-                          alpha: float):
-    """Rows of the terminal constraint on h^S(x_hat_K), batched: x_K (B, n), Q_K (B, n, n), gmat (B, n, m),
-    u_b (B, m) -> a (B, m), b (B,)."""
+def terminal_barrier_rows(backup, x_K: np.ndarray, Qg_K: np.ndarray, u_b: np.ndarray, alpha: float):
+    """Rows of the terminal constraint on h^S(x_hat_K), batched: x_K (B, n), Qg_K = Q_K g(x) (B, n, m),
+    u_b (B, m) -> a = grad h^S Q_K g (B, m), b = a . u_b - alpha h^S (B,)."""
     hS, gS = backup.terminal_barrier_np(x_K)
-    a = np.einsum("bi,bij,bjm->bm", gS, Q_K, gmat)
+    a = np.einsum("bi,bim->bm", gS, Qg_K)
     b = np.einsum("bm,bm->b", a, u_b) - alpha * hS
     return a, b
 
@@ -104,7 +113,10 @@ def normalise_rows(G: np.ndarray, b: np.ndarray, floor: float) -> None:
 
     Positive row scaling leaves the feasible set unchanged and keeps the interior-point solver well
     conditioned (unscaled rows made Clarabel need ~400 iterations on benign 2-input problems)."""
-    scale = np.sqrt(np.add.reduce(G * G, axis=-1))  # the row norms, as np.linalg.norm(G, axis=-1)
+    if G.shape[-1] == 2:  # two inputs (the planar filters): one call
+        scale = np.hypot(G[..., 0], G[..., 1])
+    else:
+        scale = np.sqrt(np.add.reduce(G * G, axis=-1))  # the row norms, as np.linalg.norm(G, axis=-1)
     np.maximum(scale, floor, out=scale)
     G /= scale[..., None]
     b /= scale
@@ -181,8 +193,9 @@ class RobustCBFFilter:
             a u >= b holds up to slack_tol (|a| . |u| + |b|) (`kcbf.safety.certify`).
         robust: use the error bound (False gives the non-robust paper QP, for comparison only).
         ood: "warn" (flag states far from data) or "refuse" (apply the backup there).
-        backend: "active_set" (exact dual active set, default; Clarabel for problems that need the slack),
-            "clarabel" (direct, data updated in place) or "cvxpy" (DPP Parameters).
+        backend: "daqp" (exact dual active set in C, default; Clarabel for problems that need the slack),
+            "active_set" (the same exact path, hand-written), "clarabel" (direct, data updated in place) or
+            "cvxpy" (DPP Parameters).
         deadline: seconds; passed to the solver as its time limit, and a solve that still took longer
             (e.g. a stalled process) is not used: the backup is applied instead.
     """
@@ -191,7 +204,7 @@ class RobustCBFFilter:
 
     def __init__(self, controller, obstacles: list[CircleObstacle], alpha: float = 1.0,
                  sample_margin: float | str = "auto", slack_cost: float = 1e6, slack_tol: float = 1e-6,
-                 robust: bool = True, ood: str = "warn", backend: str = "active_set", terminal: bool = True,
+                 robust: bool = True, ood: str = "warn", backend: str = "daqp", terminal: bool = True,
                  deadline: float | None = None):
         self.alpha, self.ood = check_filter_args(alpha, ood)
         slack_cost, self.slack_tol, backend, deadline = qp_options(slack_cost, slack_tol, backend, deadline)
@@ -216,6 +229,9 @@ class RobustCBFFilter:
         self.deadline = deadline
         self._centers = np.array([[o.cx, o.cy] for o in self.obstacles]).reshape(-1, 2)
         self._radii = np.array([o.r for o in self.obstacles])
+        self._radii2 = self._radii**2
+        self._centers3, self._radii3 = self._centers[:, None], self._radii[:, None]  # (M, 1, 2), (M, 1)
+        self._obstacle_rows = len(self.obstacles) * (K + 1)
         self._G = np.zeros((self.n_rows, self.system.m))
         self._b = np.zeros(self.n_rows)
         self.row_floor = 1e-4
@@ -227,59 +243,34 @@ class RobustCBFFilter:
         """x: (n,) or (1, n) float64 state; u0: (m,) nominal input -> applied input (m,) and info."""
         t0 = time.perf_counter()
         xn = _one_state(x, self.system.n)
-        u0 = np.asarray(u0, dtype=np.float64)
-        if u0.shape != (self.system.m,):
-            raise ValueError(f"u0: expected shape ({self.system.m},), got {u0.shape}")
-        if not np.isfinite(u0).all():
-            raise ValueError("u0: nominal input contains NaN or inf")
-        xs_b, Q_b, e_b, binfo = self.ctrl.step_quantities(xn)
+        u0 = _nominal_input(u0, self.system.m)
+        gmat = self.system.g_np(xn)  # (1, n, m)
+        xs_b, Qg_b, e_b, binfo = self.ctrl.step_quantities(xn, gmat)  # Qg = Q g(x): what the rows use
         u_b = self.backup.pi_np(xn)[0]
-        gmat = self.system.g_np(xn)[0]  # (n, m)
-        xs_np, Q_np = xs_b[0], Q_b[0]
+        xs_np, Qg_np = xs_b[0], Qg_b[0]
         e_np = e_b[0] if self.robust else np.zeros(e_b.shape[1])
         self.last_prediction = xs_np
         self.last_bound = e_b[0]
-        info = FilterInfo(status="", fallback=False, mu=float(binfo["mu"][0]),
-                          in_region=bool(binfo["in_region"][0]),
-                          far_from_data=bool(binfo["far_from_data"][0]), bound_K=float(e_np[-1]))
-        if info.far_from_data and not self._warned_ood:
+        mu, far = float(binfo["mu"][0]), bool(binfo["far_from_data"][0])
+        info = FilterInfo(status="", fallback=False, mu=mu, in_region=bool(binfo["in_region"][0]),
+                          far_from_data=far, bound_K=float(e_np[-1]))
+        if far and not self._warned_ood:
             log.warning("state %s is far from the training data (mu = %.3g m of bound inflation)",
-                        np.array2string(xn[0], precision=3), info.mu)
+                        np.array2string(xn[0], precision=3), mu)
             self._warned_ood = True
         reason = ""
         if not info.in_region:
             reason = OUTSIDE_REGION
-        elif self.ood == "refuse" and info.far_from_data:
+        elif self.ood == "refuse" and far:
             reason = "state far from the training data (filter.ood=refuse)"
-        elif not (np.isfinite(xs_np).all() and np.isfinite(Q_np).all() and np.isfinite(e_np).all()):
+        elif not all_finite(xs_np, Qg_np, e_np):
             reason = "non-finite prediction or bound"
         if reason:
             return self._fallback(u_b, info, reason, t0)
 
-        rho = e_np + self.sample_margin  # (K+1,)
-        rho[0] = 0.0  # the present state is measured, not predicted
-        pos = self._pos
-        B = Q_np[:, pos, :] @ gmat  # (K+1, 2, m): d position_k / d u-direction
         G, b = self._G, self._b
-        pk = xs_np[:, pos]  # (K+1, 2)
-        rows = 0
-        min_h = h_now = h_k0 = np.inf
-        if self.obstacles:  # rows ordered obstacle-major: obstacle j, step k at row j (K+1) + k
-            d = pk[None] - self._centers[:, None]  # (M, K+1, 2)
-            a, bb, h = distance_barrier_rows(d, B, self._radii[:, None] + rho, u_b, self.alpha)
-            rows = a.shape[0] * a.shape[1]
-            G[:rows] = a.reshape(rows, -1)
-            b[:rows] = bb.reshape(rows)
-            min_h, h_k0 = float(h.min()), float(h[:, 0].min())
-            d_now = xn[0, pos] - self._centers  # the measured position: the true barriers now
-            h_now = float((np.einsum("ji,ji->j", d_now, d_now) - self._radii**2).min())
-        if self.terminal:
-            a, bb = terminal_barrier_rows(self.backup, xs_np[-1:], Q_np[-1:], gmat[None], u_b[None],
-                                          self.alpha)
-            G[rows] = a[0]
-            b[rows] = bb[0]
+        h_now, h_k0, min_h = self.assemble(xn[0], xs_np, Qg_np, e_np, u_b)
         info.min_robust_h = min_h
-        normalise_rows(G, b, self.row_floor)
         reason = barrier_violation(h_now, h_k0, min_h)
         if reason:
             return self._fallback(u_b, info, reason, t0)
@@ -302,6 +293,41 @@ class RobustCBFFilter:
         info.step_time = time.perf_counter() - t0
         return u, info
 
+    def assemble(self, x: np.ndarray, xs: np.ndarray, Qg: np.ndarray, e: np.ndarray,
+                 u_b: np.ndarray) -> tuple[float, float, float]:
+        """The QP's rows G u >= b (written into `self._G` (n_rows, m) and `self._b` (n_rows,), normalised) at
+        the measured state x (n,) from its prediction xs (K+1, n), the sensitivity times g(x), Qg = Q_k g(x)
+        (K+1, n, m), the error bound e (K+1,) (zeros for the non-robust QP) and pi(x) (m,).
+
+        Rows are obstacle-major (obstacle j, step k at row j (K+1) + k), then the terminal row.
+
+        Returns:
+            (h_now, h_k0, min_h): the smallest true barrier at the measured position, the smallest robust
+            barrier of the prediction of the present (k = 0) and over the whole horizon (+inf without
+            obstacles), for `kcbf.safety.certify.barrier_violation`.
+        """
+        rho = e + self.sample_margin  # (K+1,)
+        rho[0] = 0.0  # the present state is measured, not predicted
+        pos = self._pos
+        G, b = self._G, self._b
+        rows = 0
+        min_h = h_now = h_k0 = math.inf
+        if self.obstacles:  # rows ordered obstacle-major: obstacle j, step k at row j (K+1) + k
+            d = xs[:, pos] - self._centers3  # (M, K+1, 2)
+            rows = self._obstacle_rows
+            a, bb, h = distance_barrier_rows(d, Qg[:, pos], self._radii3 + rho, u_b, self.alpha,
+                                             out=(G[:rows].reshape(d.shape[0], -1, G.shape[1]),
+                                                  b[:rows].reshape(d.shape[0], -1)))
+            min_h, h_k0 = float(np.minimum.reduce(h, axis=None)), float(np.minimum.reduce(h[:, 0]))
+            d_now = x[pos] - self._centers  # the measured position: the true barriers now
+            h_now = float(np.minimum.reduce(np.einsum("ji,ji->j", d_now, d_now) - self._radii2))
+        if self.terminal:
+            hS, gS = self.backup.terminal_barrier_np(xs[-1:])
+            a = np.matmul(gS[0], Qg[-1], out=G[rows])
+            b[rows] = a @ u_b - self.alpha * float(hS[0])
+        normalise_rows(G, b, self.row_floor)
+        return h_now, h_k0, min_h
+
     def _fallback(self, u_b: np.ndarray, info: FilterInfo, reason: str, t0: float):
         info.fallback = True
         info.reason = reason
@@ -312,6 +338,16 @@ class RobustCBFFilter:
             raise RuntimeError("backup policy returned a non-finite input")
         info.step_time = time.perf_counter() - t0
         return u, info
+
+
+def _nominal_input(u0, m: int) -> np.ndarray:
+    """The filter's nominal input, (m,) finite numbers -> float64 array (ValueError naming u0 otherwise)."""
+    u0 = np.asarray(u0, dtype=np.float64)
+    if u0.shape != (m,):
+        raise ValueError(f"u0: expected shape ({m},), got {u0.shape}")
+    if not all_finite(u0):
+        raise ValueError("u0: nominal input contains NaN or inf")
+    return u0
 
 
 def _one_state(x, n: int) -> np.ndarray:

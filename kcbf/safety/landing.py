@@ -266,7 +266,7 @@ class LandingCBFFilter:
         drift: str = "end",
         slack_cost: float = 1e6,
         slack_tol: float = 1e-6,
-        backend: str = "active_set",
+        backend: str = "daqp",
         deadline: float | None = None,
         torque_weight: float = 1.0,
         pair_alpha: float | None = None,

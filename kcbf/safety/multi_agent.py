@@ -63,9 +63,11 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from kcbf._validate import as_state_array
 from kcbf.safety.barriers import CircleObstacle
@@ -83,7 +85,7 @@ from kcbf.safety.filter import (
     qp_options,
     terminal_barrier_rows,
 )
-from kcbf.safety.qp import CBFQP
+from kcbf.safety.qp import _EXACT, _MET_TOL, CBFQP
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +146,7 @@ class DecentralisedCBFFilter:
         slack_tol: float = 1e-6,
         robust: bool = True,
         ood: str = "warn",
-        backend: str = "active_set",
+        backend: str = "daqp",
         terminal: bool = True,
         deadline: float | None = None,
         drop_redundant: bool = True,
@@ -188,31 +190,30 @@ class DecentralisedCBFFilter:
             raise ValueError("filter: nothing to enforce (one agent, no obstacles, no terminal barrier)")
         u_min, u_max = self.system.u_min.numpy(), self.system.u_max.numpy()
         self._u_min, self._u_max = u_min, u_max
-        self.qps = {
-            S: CBFQP(
-                self.system.m,
-                self.n_fixed + S * (K + 1),
-                u_min,
-                u_max,
-                slack_cost=slack_cost,
-                backend=backend,
-                time_limit=deadline,
-            )
-            for S in self.slots
-            if self.n_fixed + S * (K + 1) > 0
-        }
+        self._qp_options = {"slack_cost": slack_cost, "backend": backend, "time_limit": deadline}
+        # one QP per slot size, built on first use (the big ones are rarely needed)
+        self.qps = _QPs(lambda S: CBFQP(self.system.m, self.n_fixed + S * (K + 1), u_min, u_max,
+                                        **self._qp_options))
+        for S in self.slots[:5]:  # the small ones now: no set-up inside the first steps
+            if self.n_fixed + S * (K + 1) > 0:
+                self.qps[S]
         self.n_rows = self.n_fixed + self.max_neighbours * (K + 1)
         self._centers = np.array([[o.cx, o.cy] for o in self.obstacles]).reshape(-1, 2)
         self._radii = np.array([o.r for o in self.obstacles])
-        self._G = np.zeros((self.N, self.n_rows, self.system.m))
-        self._b = np.zeros((self.N, self.n_rows))
-        self._eye = np.eye(self.N, dtype=bool)
+        self._G = np.zeros((self.N, self.n_fixed, self.system.m))  # this step's rows (N, used, m)
+        self._b = np.zeros((self.N, self.n_fixed))
         self.row_floor = 1e-4
         self._warned_ood = False
         self.last_prediction: np.ndarray | None = None
         self.last_bound: np.ndarray | None = None
-        self.last_neighbours: list[np.ndarray] = []
+        self._neighbours: tuple[np.ndarray, np.ndarray] = (np.zeros(0, dtype=np.int64), np.zeros(N, np.int64))
         self.last_timing: dict = {}
+
+    @property
+    def last_neighbours(self) -> list[np.ndarray]:
+        """After a call: for each agent the neighbours kept in its QP (indices, most critical first)."""
+        order, counts = self._neighbours
+        return np.split(order, np.cumsum(counts)[:-1]) if counts.size else []
 
     @property
     def row_layout(self) -> dict:
@@ -248,22 +249,17 @@ class DecentralisedCBFFilter:
         """X: (N, n) float64 states; U0: (N, m) legacy inputs -> applied inputs (N, m), infos (N,)."""
         t0 = time.perf_counter()
         Xn, U0 = self._check(X, U0)
-        N, K, pos = self.N, self.K, self.pos
-        # 1. one batched prediction for every agent
-        xs, Q, e_b, binfo = self.ctrl.step_quantities(Xn)
-        U_b = self.backup.pi_np(Xn)  # (N, m)
+        N, K, pos, m = self.N, self.K, self.pos, self.system.m
+        # 1. one batched prediction for every agent: xs, Q g(x) (what the rows use), e
         gmat = self.system.g_np(Xn)  # (N, n, m)
+        xs, Qg, e_b, binfo = self.ctrl.step_quantities(Xn, gmat)
+        U_b = self.backup.pi_np(Xn)  # (N, m)
         self.last_prediction, self.last_bound = xs, e_b
         t_pred = time.perf_counter()
         e = e_b if self.robust else np.zeros_like(e_b)
         in_region = np.asarray(binfo["in_region"], dtype=bool)
         far = np.asarray(binfo["far_from_data"], dtype=bool)
-        ok = (
-            in_region
-            & np.isfinite(xs).all(axis=(1, 2))
-            & np.isfinite(Q).all(axis=(1, 2, 3))
-            & np.isfinite(e).all(axis=1)
-        )
+        ok = in_region & _finite_rows(xs) & _finite_rows(Qg) & _finite_rows(e)
         if far.any() and not self._warned_ood:
             log.warning(
                 "agents %s are far from the training data (mu up to %.3g m of bound inflation)",
@@ -275,9 +271,10 @@ class DecentralisedCBFFilter:
         rho = e + self.sample_margin  # (N, K+1)
         rho[:, 0] = 0.0  # the present state is measured, not predicted
         rho = np.where(ok[:, None], rho, np.inf)
-        Bm = np.einsum("bkij,bjm->bkim", Q[:, :, pos, :], gmat)  # (N, K+1, p, m): d p_k / d u
+        Bm = Qg[:, :, pos, :]  # (N, K+1, p, m): d p_k / d u
         P = xs[:, :, pos]  # (N, K+1, p)
-        G, b = self._G, self._b
+        nf = self.n_fixed
+        Gf, bf = np.empty((N, nf, m)), np.empty((N, nf))  # the obstacle and terminal rows
         min_h = np.full(N, np.inf)
         M = len(self.obstacles)
         if M:
@@ -285,104 +282,37 @@ class DecentralisedCBFFilter:
             a, bb, h = distance_barrier_rows(
                 d, Bm[:, None], self._radii[None, :, None] + rho[:, None], U_b[:, None, None], self.alpha
             )
-            G[:, : M * (K + 1)] = a.reshape(N, M * (K + 1), -1)
-            b[:, : M * (K + 1)] = bb.reshape(N, M * (K + 1))
+            Gf[:, : M * (K + 1)] = a.reshape(N, M * (K + 1), -1)
+            bf[:, : M * (K + 1)] = bb.reshape(N, M * (K + 1))
             min_h = np.minimum(min_h, h.reshape(N, -1).min(axis=1))
         if self.terminal:
-            a, bb = terminal_barrier_rows(self.backup, xs[:, -1], Q[:, -1], gmat, U_b, self.alpha)
-            G[:, M * (K + 1)] = a
-            b[:, M * (K + 1)] = bb
-        # neighbours: current distances (measured), pruning, most critical first
+            a, bb = terminal_barrier_rows(self.backup, xs[:, -1], Qg[:, -1], U_b, self.alpha)
+            Gf[:, M * (K + 1)] = a
+            bf[:, M * (K + 1)] = bb
+        normalise_rows(Gf, bf, self.row_floor)
+        # neighbours: pairs within reach of a spatial index on the measured positions, pruned exactly
         p0 = Xn[:, pos]
-        D = np.linalg.norm(p0[:, None] - p0[None], axis=-1)  # (N, N)
-        h_now, h_k0 = self._present_barriers(p0, D, P[:, 0])
-        keep = ~self._eye
-        if self.prune:
-            rho_max = rho[:, 1:].max(axis=1) if K > 0 else np.zeros(N)
-            rho_max = np.where(ok, rho_max, 0.0)  # part (b) of the rule needs the speed bound only
-            keep = keep & ~(D > self.prune_distance(rho_max))
-        n_keep = keep.sum(axis=1)
+        pairs = self._pairs(p0, P[:, 0], rho, ok)
+        h_now, h_k0 = self._present_barriers(p0, P[:, 0], pairs)
+        edges = self._pair_rows(pairs, p0, P, Bm, rho, U_b, ok)
         S_max = self.max_neighbours
         cap = S_max * (K + 1)  # pair rows one QP can hold
-        n_pair = np.zeros(N, dtype=np.int64)  # pair rows agent i's QP needs
-        order = np.zeros((N, 0), dtype=np.int64)
-        nb_valid = np.zeros((N, 0), dtype=bool)
-        c = int(n_keep.max()) if S_max > 0 else 0
-        if c > 0:
-            Pc = np.where(np.isfinite(P), P, 0.0)
-            Rc = np.where(np.isfinite(rho), rho, 0.0)
-            d_all = Pc[:, None] - Pc[None]  # (N, N, K+1, p): p_i,k - p_j,k
-            R_all = self.d_min + Rc[:, None] + Rc[None]  # (N, N, K+1)
-            hmin = np.where(keep, (np.einsum("ijkp,ijkp->ijk", d_all, d_all) - R_all**2).min(axis=2), np.inf)
-            order = np.argsort(hmin, axis=1, kind="stable")[:, :c]  # kept neighbours, most critical first
-            nb_valid = np.take_along_axis(keep, order, axis=1)  # (N, c)
-            d = np.take_along_axis(d_all, order[:, :, None, None], axis=1)  # (N, c, K+1, p)
-            Rs = np.take_along_axis(R_all, order[:, :, None], axis=1)
-            a, bb, h = distance_barrier_rows(d, Bm[:, None], Rs, U_b[:, None, None], self.pair_alpha)
-            need = np.broadcast_to(nb_valid[:, :, None], bb.shape)
-            if self.drop_redundant:
-                need = need & ~box_redundant(a, bb, self._u_min, self._u_max)
-            need = need.reshape(N, c * (K + 1))
-            n_pair = need.sum(axis=1)
-            take = min(cap, c * (K + 1))
-            idx = np.argsort(~need, axis=1, kind="stable")[:, :take]  # the needed rows first, in order
-            G[:, self.n_fixed : self.n_fixed + take] = np.take_along_axis(
-                a.reshape(N, -1, a.shape[-1]), idx[:, :, None], axis=1
-            )
-            b[:, self.n_fixed : self.n_fixed + take] = np.take_along_axis(bb.reshape(N, -1), idx, axis=1)
-            hs = np.take_along_axis(hmin, order, axis=1)
-            min_h = np.minimum(min_h, np.where(nb_valid, hs, np.inf).min(axis=1))
-        used = self.n_fixed + (min(cap, c * (K + 1)) if c > 0 else 0)  # rows written this step
-        normalise_rows(G[:, :used], b[:, :used], self.row_floor)
-        if cap > 0:  # unused rows: 0 u >= -1
-            G[:, used:] = 0.0
-            b[:, used:] = -1.0
-            inactive = np.arange(used - self.n_fixed)[None, :] >= n_pair[:, None]
-            Gs, bs = G[:, self.n_fixed : used], b[:, self.n_fixed : used]
-            Gs[inactive] = 0.0
-            bs[inactive] = -1.0
+        n_keep = np.bincount(edges.i, minlength=N)
+        self._neighbours = (edges.j, n_keep)
+        n_pair = np.bincount(edges.i, weights=edges.need.sum(axis=1), minlength=N).astype(np.int64)
+        np.minimum.at(min_h, edges.i, edges.hmin)
+        bad_nb = np.full(N, N)  # smallest kept neighbour whose own prediction is not certified
+        np.minimum.at(bad_nb, edges.i, np.where(ok[edges.j], N, edges.j))
+        # slot of each agent: the smallest prebuilt QP that holds its needed rows (those that fit)
+        slot_rows = np.array([S * (K + 1) for S in self.slots])
+        slot_of = np.searchsorted(slot_rows, np.minimum(n_pair, cap))
+        width = int(slot_rows[slot_of].max()) if N else 0
+        G, b = self._pack(Gf, bf, edges, n_pair, cap, width)
+        n_c = nf + slot_rows[slot_of]  # (N,) rows of each agent's QP
         t_asm = time.perf_counter()
-        # 3. one QP per agent over its own input
-        U = np.empty_like(U0)
-        infos: list[FilterInfo] = []
-        self.last_neighbours = []
-        qp_time = 0.0
-        for i in range(N):
-            ti = time.perf_counter()
-            self.last_neighbours.append(order[i][nb_valid[i]])
-            info = FilterInfo(
-                status="",
-                fallback=False,
-                mu=float(binfo["mu"][i]),
-                in_region=bool(in_region[i]),
-                far_from_data=bool(far[i]),
-                bound_K=float(e[i, -1]),
-                min_robust_h=float(min_h[i]),
-                extra={
-                    "neighbours": int(n_keep[i]),
-                    "pruned": int(N - 1 - n_keep[i]),
-                    "rows": int(n_pair[i]),
-                    "slots": 0,
-                },
-            )
-            reason = self._reason(i, ok, in_region, far, keep, n_pair[i], cap) or barrier_violation(
-                h_now[i], h_k0[i], min_h[i]
-            )
-            if reason:
-                U[i] = self._fallback(U_b[i], info, reason)
-            else:
-                S = next(s for s in self.slots if s * (K + 1) >= n_pair[i])
-                info.extra["slots"] = S
-                n_c = self.n_fixed + S * (K + 1)
-                if (
-                    n_c == 0
-                ):  # nothing to enforce for this agent now (no obstacles, no terminal, no neighbour)
-                    info.status = "unconstrained"
-                    U[i] = np.clip(U0[i], self._u_min, self._u_max)
-                else:
-                    U[i] = self._solve(self.qps[S], G[i, :n_c], b[i, :n_c], U0[i], U_b[i], info)
-            infos.append(info)
-            qp_time += time.perf_counter() - ti
+        # 3. one QP per agent over its own input; the nominal input where it meets every row (vectorised)
+        reasons = self._reasons(ok, in_region, far, bad_nb, n_pair, cap, h_now, h_k0, min_h)
+        U, infos = self._solve_all(G, b, n_c, U0, U_b, reasons, slot_of, n_keep, n_pair, binfo, e, min_h)
         t_end = time.perf_counter()
         shared = (t_asm - t0) / N  # each agent's share of the batched prediction and assembly
         for info in infos:
@@ -390,46 +320,201 @@ class DecentralisedCBFFilter:
         self.last_timing = {
             "predict": t_pred - t0,
             "assemble": t_asm - t_pred,
-            "qp": qp_time,
+            "qp": t_end - t_asm,
             "total": t_end - t0,
         }
         return U, infos
 
-    def _present_barriers(self, p0: np.ndarray, D: np.ndarray, P0: np.ndarray):
-        """Each agent's smallest barrier now (obstacles and every other agent; `kcbf.safety.certify`,
-        conditions 1-2): measured positions p0 (N, p) with their distances D (N, N), and the predictions of
-        the present P0 (N, p) (error radius 0; a non-finite one counts as no constraint: that agent falls
-        back by itself) -> (h_now (N,), h_k0 (N,))."""
+    # ---- neighbours -------------------------------------------------------------------------------------
+    def _pairs(self, p0: np.ndarray, P0: np.ndarray, rho: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """The unordered pairs (i < j) (P, 2) that can matter: every pair the pruning rule keeps, every pair
+        closer than d_min (measured) and every pair whose predictions of the present are closer than d_min.
+
+        With pruning, a kd-tree (scipy cKDTree) on the measured positions p0 (N, p) returns the pairs within
+        the largest distance the rule can keep, d_min + 2 L + 4 max rho_max (and at least d_min + 2 max |P0 -
+        p0|, so that no pair whose present predictions P0 (N, p) overlap is missed), and the rule is then
+        applied pair by pair: the same pairs as the N x N comparison, in O(N log N + pairs)."""
+        N = self.N
+        if N < 2:
+            return np.zeros((0, 2), dtype=np.int64)
+        if not self.prune:
+            i, j = np.triu_indices(N, 1)
+            return np.stack([i, j], axis=1)
+        rho_max = self._rho_max(rho, ok)
+        off = np.abs(P0 - p0).max(axis=1)
+        off = float(off[np.isfinite(off)].max(initial=0.0))
+        reach = max(self.d_min + 2 * self.travel_bound + 4 * float(rho_max.max()), self.d_min + 2 * off)
+        pairs = cKDTree(p0).query_pairs(reach * (1 + 1e-9) + 1e-12, output_type="ndarray").astype(np.int64)
+        return pairs
+
+    def _rho_max(self, rho: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """(N,) largest rho over the horizon (k >= 1) per agent; 0 for an agent whose prediction is not
+        certified (part (b) of the pruning rule needs the speed bound only)."""
+        rho_max = rho[:, 1:].max(axis=1) if self.K > 0 else np.zeros(self.N)
+        return np.where(ok, rho_max, 0.0)
+
+    def _present_barriers(self, p0: np.ndarray, P0: np.ndarray, pairs: np.ndarray):
+        """Each agent's smallest barrier now (obstacles and the other agents; `kcbf.safety.certify`,
+        conditions 1-2): measured positions p0 (N, p) and the predictions of the present P0 (N, p) (error
+        radius 0; a non-finite one counts as no constraint: that agent falls back by itself), over the
+        candidate `pairs` (every pair closer than d_min is one) -> (h_now (N,), h_k0 (N,)). A negative value
+        is exact; a positive one may come from the obstacles and the candidate pairs only."""
         N = self.N
         h_now, h_k0 = np.full(N, np.inf), np.full(N, np.inf)
         if self.obstacles:
             for h, p in ((h_now, p0), (h_k0, P0)):
                 d = p[:, None] - self._centers[None]
                 np.minimum(h, (np.einsum("ijp,ijp->ij", d, d) - self._radii**2).min(axis=1), out=h)
-        if N > 1:
-            off = ~self._eye
-            np.minimum(h_now, np.where(off, D**2 - self.d_min**2, np.inf).min(axis=1), out=h_now)
-            d = P0[:, None] - P0[None]
-            hp = np.einsum("ijp,ijp->ij", d, d) - self.d_min**2
-            np.minimum(h_k0, np.where(off & ~np.isnan(hp), hp, np.inf).min(axis=1), out=h_k0)
+        if pairs.shape[0]:
+            i, j = pairs[:, 0], pairs[:, 1]
+            for h, p in ((h_now, p0), (h_k0, P0)):
+                d = p[i] - p[j]
+                hp = np.einsum("ep,ep->e", d, d) - self.d_min**2
+                hp[np.isnan(hp)] = np.inf
+                np.minimum.at(h, i, hp)
+                np.minimum.at(h, j, hp)
         return h_now, h_k0
 
-    def _reason(self, i: int, ok, in_region, far, keep, n_pair: int, cap: int) -> str:
-        if not in_region[i]:
-            return OUTSIDE_REGION
-        if not ok[i]:
-            return "non-finite prediction or bound"
-        if self.ood == "refuse" and far[i]:
-            return "state far from the training data (filter.ood=refuse)"
-        bad = np.flatnonzero(keep[i] & ~ok)
-        if bad.size:
-            return f"neighbour {int(bad[0])}: backup prediction not certified (outside the bound's region)"
-        if n_pair > cap:
-            return (
-                f"{int(n_pair)} constraining neighbour rows > the {cap} that filter.max_neighbours = "
-                f"{self.max_neighbours} holds"
-            )
-        return ""
+    def _pair_rows(self, pairs: np.ndarray, p0: np.ndarray, P: np.ndarray, Bm: np.ndarray, rho: np.ndarray,
+                   U_b: np.ndarray, ok: np.ndarray) -> _Edges:
+        """The kept pairs, both ways (agent i, neighbour j), with the robust pair rows of agent i, sorted by
+        agent, then most critical neighbour first (smallest robust barrier over the horizon, ties by index).
+
+        pairs (P, 2) candidates from `_pairs`; p0 (N, p) measured positions; P (N, K+1, p) and Bm
+        (N, K+1, p, m) predicted positions and their sensitivity times g; rho (N, K+1); U_b (N, m); ok (N,).
+        Pruning (module docstring) compares the measured distance with d_min + 2 L + 2 (rho_i,max +
+        rho_j,max); rows are normalised; `need` marks the rows the QP holds (all, or those some input of the
+        box misses when `drop_redundant`)."""
+        K1, m = self.K + 1, self.system.m
+        if pairs.shape[0] and self.prune:
+            i, j = pairs[:, 0], pairs[:, 1]
+            rho_max = self._rho_max(rho, ok)
+            D = np.linalg.norm(p0[i] - p0[j], axis=1)
+            keep = ~(D > self.d_min + 2 * self.travel_bound + 2 * (rho_max[i] + rho_max[j]))
+            pairs = pairs[keep]
+        I = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        J = np.concatenate([pairs[:, 1], pairs[:, 0]])
+        E = I.size
+        if E == 0:
+            return _Edges(I, J, np.zeros(0), np.zeros((0, K1, m)), np.zeros((0, K1)), np.zeros((0, K1), bool))
+        Pc = np.where(np.isfinite(P), P, 0.0)
+        Rc = np.where(np.isfinite(rho), rho, 0.0)
+        d = Pc[I] - Pc[J]  # (E, K+1, p): p_i,k - p_j,k
+        R = self.d_min + Rc[I] + Rc[J]  # (E, K+1)
+        a, bb, h = distance_barrier_rows(d, Bm[I], R, U_b[I][:, None], self.pair_alpha)
+        hmin = h.min(axis=1)
+        order = np.lexsort((J, hmin, I))  # by agent, then most critical first, ties by neighbour index
+        I, J, hmin, a, bb = I[order], J[order], hmin[order], a[order], bb[order]
+        need = np.ones((E, K1), dtype=bool)
+        if self.drop_redundant:
+            need = ~box_redundant(a, bb, self._u_min, self._u_max)
+        normalise_rows(a, bb, self.row_floor)
+        return _Edges(I, J, hmin, a, bb, need)
+
+    def _pack(self, Gf: np.ndarray, bf: np.ndarray, edges: _Edges, n_pair: np.ndarray, cap: int,
+              width: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every agent's rows in one array: G (N, n_fixed + width, m), b (N, n_fixed + width): the fixed rows,
+        then its needed pair rows in order (at most `cap`), then inactive rows 0 u >= -1."""
+        N, nf, m = self.N, self.n_fixed, self.system.m
+        G = np.zeros((N, nf + width, m))
+        b = np.full((N, nf + width), -1.0)
+        G[:, :nf], b[:, :nf] = Gf, bf
+        if width and edges.i.size:
+            rows = np.flatnonzero(edges.need.reshape(-1))  # needed rows, agent-major, in order
+            agent = edges.i[rows // (self.K + 1)]
+            start = np.concatenate([[0], np.cumsum(n_pair)[:-1]])
+            slot = np.arange(rows.size) - start[agent]
+            fits = slot < cap
+            rows, agent, slot = rows[fits], agent[fits], slot[fits]
+            G[agent, nf + slot] = edges.a.reshape(-1, m)[rows]
+            b[agent, nf + slot] = edges.b.reshape(-1)[rows]
+        self._G, self._b = G, b
+        return G, b
+
+    def _reasons(self, ok, in_region, far, bad_nb, n_pair, cap: int, h_now, h_k0, min_h) -> list[str]:
+        """(N,) why each agent cannot be certified ("" where it can), in the order of the checks: region,
+        finite prediction, data distance (ood=refuse), a kept neighbour's prediction, the row capacity, then
+        the barriers now and over the horizon (`kcbf.safety.certify.barrier_violation`)."""
+        N = self.N
+        out = [""] * N
+        flagged = ~in_region | ~ok | (n_pair > cap) | (bad_nb < N) | ~(h_now >= 0) | ~(h_k0 >= 0)
+        flagged |= ~(min_h >= 0)
+        if self.ood == "refuse":
+            flagged |= far
+        for i in np.flatnonzero(flagged).tolist():
+            if not in_region[i]:
+                out[i] = OUTSIDE_REGION
+            elif not ok[i]:
+                out[i] = "non-finite prediction or bound"
+            elif self.ood == "refuse" and far[i]:
+                out[i] = "state far from the training data (filter.ood=refuse)"
+            elif bad_nb[i] < N:
+                out[i] = (f"neighbour {int(bad_nb[i])}: backup prediction not certified (outside the bound's "
+                          f"region)")
+            elif n_pair[i] > cap:
+                out[i] = (f"{int(n_pair[i])} constraining neighbour rows > the {cap} that "
+                          f"filter.max_neighbours = {self.max_neighbours} holds")
+            else:
+                out[i] = barrier_violation(h_now[i], h_k0[i], min_h[i])
+        return out
+
+    def _solve_all(self, G, b, n_c, U0, U_b, reasons, slot_of, n_keep, n_pair, binfo, e, min_h):
+        """Every agent's input and `FilterInfo`: the backup where `reasons` says so; the nominal input,
+        tested for all agents at once, where it lies in the box and meets every row (the exact QP
+        backends' first test, `kcbf.safety.qp`: then it is the QP's solution); a QP for the others."""
+        t0 = time.perf_counter()
+        N = self.N
+        lo, hi = self._u_min, self._u_max
+        U = np.empty_like(U0)
+        S_of = [self.slots[k] for k in slot_of.tolist()]
+        n_c_l = n_c.tolist()
+        extra = [{"neighbours": k, "pruned": N - 1 - k, "rows": r, "slots": 0}
+                 for k, r in zip(n_keep.tolist(), n_pair.tolist(), strict=True)]
+        infos = [FilterInfo(status="", fallback=False, mu=mu, in_region=reg, far_from_data=fa, bound_K=bK,
+                            min_robust_h=mh, extra=ex)
+                 for mu, reg, fa, bK, mh, ex in zip(binfo["mu"].tolist(), binfo["in_region"].tolist(),
+                                                     binfo["far_from_data"].tolist(), e[:, -1].tolist(),
+                                                     min_h.tolist(), extra, strict=True)]
+        free = np.array([not r for r in reasons], dtype=bool) & (n_c > 0)
+        nominal = np.zeros(N, dtype=bool)
+        if self._qp_options["backend"] in _EXACT and free.any():
+            inside = ((U0 >= lo - _MET_TOL) & (U0 <= hi + _MET_TOL)).all(axis=1)
+            resid = np.einsum("nrm,nm->nr", G, U0)
+            resid -= b  # inactive rows (0 u >= -1) give 1
+            nominal = free & inside & (resid.min(axis=1, initial=np.inf) >= -_MET_TOL)
+            if nominal.any():
+                u_nom = np.minimum(np.maximum(U0, lo), hi)
+                met = _rows_met_all(G, b, u_nom, self.slack_tol)
+                active = resid <= 1e-6 * np.maximum(1.0, np.abs(b))  # CBFQP's active_tol
+                n_active = active.sum(axis=1).tolist()
+        t_nom = time.perf_counter()
+        share = (t_nom - t0) / max(1, int(nominal.sum()))
+        for i in range(N):
+            info = infos[i]
+            if reasons[i]:
+                U[i] = self._fallback(U_b[i], info, reasons[i])
+                continue
+            info.extra["slots"] = S_of[i]
+            if n_c_l[i] == 0:  # nothing to enforce now (no obstacles, no terminal, no neighbour)
+                info.status = "unconstrained"
+                U[i] = np.clip(U0[i], lo, hi)
+                info.step_time = 0.0
+            elif nominal[i]:
+                info.status, info.solve_time, info.slack = "solved", share, 0.0
+                info.active, info.n_active = active[i, : n_c_l[i]], n_active[i]
+                if self.deadline is not None and share > self.deadline:
+                    U[i] = self._fallback(U_b[i], info, f"QP took {share * 1e3:.2f} ms > deadline "
+                                                        f"{self.deadline * 1e3:.2f} ms")
+                elif not met[i]:
+                    U[i] = self._fallback(U_b[i], info, f"no certified input (a row is missed beyond the "
+                                                        f"relative tolerance {self.slack_tol:g}; QP slack 0)")
+                else:
+                    U[i] = u_nom[i]
+                info.step_time = share
+            else:
+                k = n_c_l[i]
+                U[i] = self._solve(self.qps[S_of[i]], G[i, :k], b[i, :k], U0[i], U_b[i], info)
+        return U, infos
 
     def _solve(
         self, qp: CBFQP, G: np.ndarray, b: np.ndarray, u0: np.ndarray, u_b: np.ndarray, info: FilterInfo
@@ -469,3 +554,52 @@ class DecentralisedCBFFilter:
         if not np.all(np.isfinite(u)):  # pragma: no cover - pi(x) of a finite state is finite
             raise RuntimeError("backup policy returned a non-finite input")
         return u
+
+
+def _finite_rows(a: np.ndarray) -> np.ndarray:
+    """(N, ...) -> (N,) whether every entry of each agent's block is finite (one reduction when all are)."""
+    flat = a.reshape(a.shape[0], -1)
+    total = np.add.reduce(flat, axis=1)
+    out = np.isfinite(total)
+    if not out.all():  # a non-finite block, or a sum of finite entries that overflowed: the exact test there
+        bad = np.flatnonzero(~out)
+        out[bad] = np.isfinite(flat[bad]).all(axis=1)
+    return out
+
+
+def _rows_met_all(G: np.ndarray, b: np.ndarray, U: np.ndarray, tol: float) -> np.ndarray:
+    """`kcbf.safety.certify.rows_met` for every agent at once: G (N, r, m), b (N, r), U (N, m) -> (N,)."""
+    lhs = np.einsum("nrm,nm->nr", G, U)
+    lhs -= b
+    met = lhs.min(axis=1, initial=np.inf) >= 0.0
+    if not met.all():
+        scale = np.einsum("nrm,nm->nr", np.abs(G), np.abs(U))
+        scale += np.abs(b)
+        met |= (lhs >= -tol * scale).all(axis=1)
+    return met
+
+
+@dataclass
+class _Edges:
+    """The kept pairs of one step, both ways, sorted by agent then most critical neighbour first: agent i
+    (E,), neighbour j (E,), the smallest robust pair barrier over the horizon hmin (E,), agent i's rows a
+    (E, K+1, m) and b (E, K+1) (normalised), and need (E, K+1): the rows its QP holds."""
+
+    i: np.ndarray
+    j: np.ndarray
+    hmin: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    need: np.ndarray
+
+
+class _QPs(dict):
+    """Slot size -> `CBFQP`, each built on first use by `make(S)`."""
+
+    def __init__(self, make):
+        super().__init__()
+        self._make = make
+
+    def __missing__(self, S: int) -> CBFQP:
+        qp = self[S] = self._make(S)
+        return qp

@@ -10,6 +10,6 @@ pair_margin: auto     # auto: max_speed Ts / 2
 ground_margin: auto   # auto: a_max Ts^2 / 8
 slack_cost: 1.0e6
 slack_tol: 1.0e-6
-backend: active_set
+backend: daqp         # daqp | active_set (the same exact path, hand-written) | clarabel | cvxpy
 deadline: null
 drop_redundant: true

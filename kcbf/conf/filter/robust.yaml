@@ -6,5 +6,5 @@ sample_margin: auto   # auto: max speed * Ts / 2 (Assumption 1)
 slack_cost: 1.0e6
 slack_tol: 1.0e-6     # relative row tolerance of the certificate (kcbf/safety/certify.py), in [0, 1e-3]
 ood: warn             # warn | refuse
-backend: active_set   # active_set (exact dual active set; Clarabel when it needs the slack) | clarabel | cvxpy
+backend: daqp         # daqp (exact, dual active set in C; Clarabel if it needs the slack) | active_set | clarabel | cvxpy
 deadline: null        # seconds: a QP slower than this is not used (backup applied); null = no limit

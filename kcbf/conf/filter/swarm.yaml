@@ -7,7 +7,7 @@ sample_margin: auto
 slack_cost: 1.0e6
 slack_tol: 1.0e-6
 ood: warn
-backend: active_set
+backend: daqp         # daqp | active_set (the same exact path, hand-written) | clarabel | cvxpy
 deadline: null
 max_neighbours: null  # the largest QP holds max_neighbours (K+1) pair rows; null = N - 1 (never exceeded)
 prune: true           # leave out neighbours too far to matter within the horizon (rule in the module docstring)
