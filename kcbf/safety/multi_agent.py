@@ -69,13 +69,21 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from kcbf._arrays import all_finite
 from kcbf._validate import as_state_array
 from kcbf.safety.barriers import CircleObstacle
-from kcbf.safety.certify import OUTSIDE_REGION, barrier_violation, flag, number, rows_met
+from kcbf.safety.certify import (
+    OUTSIDE_REGION,
+    barrier_violation,
+    bounded_nominal,
+    flag,
+    nominal_reach,
+    number,
+    rows_met,
+)
 from kcbf.safety.filter import (
     FilterInfo,
     as_obstacles,
-    box_redundant,
     check_filter_args,
     check_planar_controller,
     distance_barrier_rows,
@@ -85,7 +93,7 @@ from kcbf.safety.filter import (
     qp_options,
     terminal_barrier_rows,
 )
-from kcbf.safety.qp import _EXACT, _MET_TOL, CBFQP
+from kcbf.safety.qp import _DAQP_CHECK_TOL, _EXACT, _MET_TOL, CBFQP
 
 log = logging.getLogger(__name__)
 
@@ -190,6 +198,7 @@ class DecentralisedCBFFilter:
             raise ValueError("filter: nothing to enforce (one agent, no obstacles, no terminal barrier)")
         u_min, u_max = self.system.u_min.numpy(), self.system.u_max.numpy()
         self._u_min, self._u_max = u_min, u_max
+        self._box_mid, self._box_half = (u_min + u_max) / 2, (u_max - u_min) / 2
         self._qp_options = {"slack_cost": slack_cost, "backend": backend, "time_limit": deadline}
         # one QP per slot size, built on first use (the big ones are rarely needed)
         self.qps = _QPs(lambda S: CBFQP(self.system.m, self.n_fixed + S * (K + 1), u_min, u_max,
@@ -299,7 +308,8 @@ class DecentralisedCBFFilter:
         cap = S_max * (K + 1)  # pair rows one QP can hold
         n_keep = np.bincount(edges.i, minlength=N)
         self._neighbours = (edges.j, n_keep)
-        n_pair = np.bincount(edges.i, weights=edges.need.sum(axis=1), minlength=N).astype(np.int64)
+        rows_per_edge = edges.need[edges.order].sum(axis=1)
+        n_pair = np.bincount(edges.i, weights=rows_per_edge, minlength=N).astype(np.int64)
         np.minimum.at(min_h, edges.i, edges.hmin)
         bad_nb = np.full(N, N)  # smallest kept neighbour whose own prediction is not certified
         np.minimum.at(bad_nb, edges.i, np.where(ok[edges.j], N, edges.j))
@@ -377,14 +387,15 @@ class DecentralisedCBFFilter:
 
     def _pair_rows(self, pairs: np.ndarray, p0: np.ndarray, P: np.ndarray, Bm: np.ndarray, rho: np.ndarray,
                    U_b: np.ndarray, ok: np.ndarray) -> _Edges:
-        """The kept pairs, both ways (agent i, neighbour j), with the robust pair rows of agent i, sorted by
-        agent, then most critical neighbour first (smallest robust barrier over the horizon, ties by index).
+        """The kept pairs, both ways (agent i, neighbour j), with the robust pair rows of agent i.
 
         pairs (P, 2) candidates from `_pairs`; p0 (N, p) measured positions; P (N, K+1, p) and Bm
         (N, K+1, p, m) predicted positions and their sensitivity times g; rho (N, K+1); U_b (N, m); ok (N,).
         Pruning (module docstring) compares the measured distance with d_min + 2 L + 2 (rho_i,max +
-        rho_j,max); rows are normalised; `need` marks the rows the QP holds (all, or those some input of the
-        box misses when `drop_redundant`)."""
+        rho_j,max). The pair barrier h and d = p_i,k - p_j,k are computed once per pair (agent j's rows use
+        -d); `need` marks the rows the QP holds (all, or those some input of the box misses when
+        `drop_redundant`); `order` sorts the edges by agent, then most critical neighbour first (smallest
+        robust barrier over the horizon), ties by neighbour index. The rows are not normalised yet."""
         K1, m = self.K + 1, self.system.m
         if pairs.shape[0] and self.prune:
             i, j = pairs[:, 0], pairs[:, 1]
@@ -392,42 +403,61 @@ class DecentralisedCBFFilter:
             D = np.linalg.norm(p0[i] - p0[j], axis=1)
             keep = ~(D > self.d_min + 2 * self.travel_bound + 2 * (rho_max[i] + rho_max[j]))
             pairs = pairs[keep]
-        I = np.concatenate([pairs[:, 0], pairs[:, 1]])
-        J = np.concatenate([pairs[:, 1], pairs[:, 0]])
-        E = I.size
-        if E == 0:
-            return _Edges(I, J, np.zeros(0), np.zeros((0, K1, m)), np.zeros((0, K1)), np.zeros((0, K1), bool))
+        i, j = pairs[:, 0], pairs[:, 1]
+        n_p = i.size
+        I, J = np.concatenate([i, j]), np.concatenate([j, i])
+        if n_p == 0:
+            z = np.zeros((0, K1))
+            return _Edges(I, J, np.zeros(0), np.zeros((0, K1, m)), z, z.astype(bool), np.zeros(0, np.int64))
         Pc = np.where(np.isfinite(P), P, 0.0)
         Rc = np.where(np.isfinite(rho), rho, 0.0)
-        d = Pc[I] - Pc[J]  # (E, K+1, p): p_i,k - p_j,k
-        R = self.d_min + Rc[I] + Rc[J]  # (E, K+1)
-        a, bb, h = distance_barrier_rows(d, Bm[I], R, U_b[I][:, None], self.pair_alpha)
+        d = Pc[i] - Pc[j]  # (pairs, K+1, p): p_i,k - p_j,k
+        R = Rc[i] + Rc[j]
+        R += self.d_min
+        h = np.einsum("ekp,ekp->ek", d, d)
+        h -= R * R
         hmin = h.min(axis=1)
-        order = np.lexsort((J, hmin, I))  # by agent, then most critical first, ties by neighbour index
-        I, J, hmin, a, bb = I[order], J[order], hmin[order], a[order], bb[order]
-        need = np.ones((E, K1), dtype=bool)
-        if self.drop_redundant:
-            need = ~box_redundant(a, bb, self._u_min, self._u_max)
-        normalise_rows(a, bb, self.row_floor)
-        return _Edges(I, J, hmin, a, bb, need)
+        Bc = np.ascontiguousarray(Bm)
+        a = np.empty((2 * n_p, K1, m))  # agent i's rows: 2 d^T B_i; agent j's: -2 d^T B_j
+        for half, agents, sign in ((a[:n_p], i, 2.0), (a[n_p:], j, -2.0)):
+            B = Bc[agents]  # (pairs, K+1, p, m)
+            np.multiply(d[..., 0, None], B[..., 0, :], out=half)
+            for c in range(1, d.shape[-1]):
+                half += d[..., c, None] * B[..., c, :]
+            half *= sign
+        b = np.einsum("ekm,em->ek", a, U_b[I])
+        b -= np.concatenate([h, h]) * self.pair_alpha
+        if self.drop_redundant:  # min over the box of a . u = a . mid - |a| . half-width, vs b
+            flat = a.reshape(-1, m)
+            lowest = (flat @ self._box_mid - np.abs(flat) @ self._box_half).reshape(b.shape)
+            need = lowest < b + 1e-9 * np.maximum(1.0, np.abs(b))
+        else:
+            need = np.ones(b.shape, dtype=bool)
+        H = np.concatenate([hmin, hmin])
+        order = np.lexsort((J, H, I))  # by agent, then most critical first, ties by neighbour index
+        return _Edges(I[order], J[order], H[order], a, b, need, order)
 
     def _pack(self, Gf: np.ndarray, bf: np.ndarray, edges: _Edges, n_pair: np.ndarray, cap: int,
               width: int) -> tuple[np.ndarray, np.ndarray]:
         """Every agent's rows in one array: G (N, n_fixed + width, m), b (N, n_fixed + width): the fixed rows,
-        then its needed pair rows in order (at most `cap`), then inactive rows 0 u >= -1."""
-        N, nf, m = self.N, self.n_fixed, self.system.m
+        then its needed pair rows in order (at most `cap`, normalised), then inactive rows 0 u >= -1."""
+        N, nf, m, K1 = self.N, self.n_fixed, self.system.m, self.K + 1
         G = np.zeros((N, nf + width, m))
         b = np.full((N, nf + width), -1.0)
         G[:, :nf], b[:, :nf] = Gf, bf
         if width and edges.i.size:
-            rows = np.flatnonzero(edges.need.reshape(-1))  # needed rows, agent-major, in order
-            agent = edges.i[rows // (self.K + 1)]
+            rows = np.flatnonzero(edges.need[edges.order].reshape(-1))  # needed rows, sorted edges, k
+            e_sorted, k = np.divmod(rows, K1)
+            agent = edges.i[e_sorted]
             start = np.concatenate([[0], np.cumsum(n_pair)[:-1]])
             slot = np.arange(rows.size) - start[agent]
             fits = slot < cap
-            rows, agent, slot = rows[fits], agent[fits], slot[fits]
-            G[agent, nf + slot] = edges.a.reshape(-1, m)[rows]
-            b[agent, nf + slot] = edges.b.reshape(-1)[rows]
+            src = edges.order[e_sorted[fits]] * K1 + k[fits]  # the rows in the unsorted arrays
+            a_sel, b_sel = edges.a.reshape(-1, m)[src], edges.b.reshape(-1)[src]
+            normalise_rows(a_sel, b_sel, self.row_floor)
+            agent, slot = agent[fits], slot[fits]
+            G[agent, nf + slot] = a_sel
+            b[agent, nf + slot] = b_sel
         self._G, self._b = G, b
         return G, b
 
@@ -459,61 +489,89 @@ class DecentralisedCBFFilter:
         return out
 
     def _solve_all(self, G, b, n_c, U0, U_b, reasons, slot_of, n_keep, n_pair, binfo, e, min_h):
-        """Every agent's input and `FilterInfo`: the backup where `reasons` says so; the nominal input,
-        tested for all agents at once, where it lies in the box and meets every row (the exact QP
-        backends' first test, `kcbf.safety.qp`: then it is the QP's solution); a QP for the others."""
-        t0 = time.perf_counter()
+        """Every agent's input and `FilterInfo`. The backup where `reasons` says so. With an exact backend
+        (`kcbf.safety.qp`), for all agents at once: the nominal input where it lies in the box and meets
+        every row (the backends' own first test: then it is the QP's solution); DAQP's answers checked
+        against the rows, their active rows and the certificate (`rows_met`). A QP through `CBFQP.solve`
+        (with its hand-over to Clarabel) for the rest."""
         N = self.N
         lo, hi = self._u_min, self._u_max
-        U = np.empty_like(U0)
         S_of = [self.slots[k] for k in slot_of.tolist()]
         n_c_l = n_c.tolist()
-        extra = [{"neighbours": k, "pruned": N - 1 - k, "rows": r, "slots": 0}
-                 for k, r in zip(n_keep.tolist(), n_pair.tolist(), strict=True)]
-        infos = [FilterInfo(status="", fallback=False, mu=mu, in_region=reg, far_from_data=fa, bound_K=bK,
-                            min_robust_h=mh, extra=ex)
-                 for mu, reg, fa, bK, mh, ex in zip(binfo["mu"].tolist(), binfo["in_region"].tolist(),
-                                                     binfo["far_from_data"].tolist(), e[:, -1].tolist(),
-                                                     min_h.tolist(), extra, strict=True)]
-        free = np.array([not r for r in reasons], dtype=bool) & (n_c > 0)
-        nominal = np.zeros(N, dtype=bool)
-        if self._qp_options["backend"] in _EXACT and free.any():
+        fallback = np.array([bool(r) for r in reasons], dtype=bool)
+        free = ~fallback & (n_c > 0)
+        answered = np.zeros(N, dtype=bool)  # agents whose QP answer is settled here, for all at once
+        solve_time = np.full(N, np.nan)
+        backend = self._qp_options["backend"]
+        if backend in _EXACT and free.any():
+            t0 = time.perf_counter()
+            U0b = bounded_nominal(U0, lo, hi, nominal_reach(lo, hi))
             inside = ((U0 >= lo - _MET_TOL) & (U0 <= hi + _MET_TOL)).all(axis=1)
-            resid = np.einsum("nrm,nm->nr", G, U0)
+            resid = np.einsum("nrm,nm->nr", G, U0b)
             resid -= b  # inactive rows (0 u >= -1) give 1
             nominal = free & inside & (resid.min(axis=1, initial=np.inf) >= -_MET_TOL)
-            if nominal.any():
-                u_nom = np.minimum(np.maximum(U0, lo), hi)
-                met = _rows_met_all(G, b, u_nom, self.slack_tol)
-                active = resid <= 1e-6 * np.maximum(1.0, np.abs(b))  # CBFQP's active_tol
-                n_active = active.sum(axis=1).tolist()
-        t_nom = time.perf_counter()
-        share = (t_nom - t0) / max(1, int(nominal.sum()))
-        for i in range(N):
-            info = infos[i]
-            if reasons[i]:
-                U[i] = self._fallback(U_b[i], info, reasons[i])
-                continue
-            info.extra["slots"] = S_of[i]
-            if n_c_l[i] == 0:  # nothing to enforce now (no obstacles, no terminal, no neighbour)
-                info.status = "unconstrained"
-                U[i] = np.clip(U0[i], lo, hi)
-                info.step_time = 0.0
-            elif nominal[i]:
-                info.status, info.solve_time, info.slack = "solved", share, 0.0
-                info.active, info.n_active = active[i, : n_c_l[i]], n_active[i]
-                if self.deadline is not None and share > self.deadline:
-                    U[i] = self._fallback(U_b[i], info, f"QP took {share * 1e3:.2f} ms > deadline "
-                                                        f"{self.deadline * 1e3:.2f} ms")
-                elif not met[i]:
-                    U[i] = self._fallback(U_b[i], info, f"no certified input (a row is missed beyond the "
-                                                        f"relative tolerance {self.slack_tol:g}; QP slack 0)")
-                else:
-                    U[i] = u_nom[i]
-                info.step_time = share
+            solve_time[nominal] = (time.perf_counter() - t0) / max(1, int(nominal.sum()))
+            Usol = U0b.copy()
+            answered = nominal.copy()
+            if backend == "daqp":  # DAQP for the others, one call each; the answers checked below, together
+                for i in np.flatnonzero(free & ~nominal).tolist():
+                    k, ti = n_c_l[i], time.perf_counter()
+                    try:
+                        u, flag = self.qps[S_of[i]].daqp_raw(G[i, :k], b[i, :k], U0b[i])
+                    except Exception:  # CBFQP.solve below decides
+                        continue
+                    if flag == 1:
+                        Usol[i] = u
+                        answered[i] = True
+                    solve_time[i] = time.perf_counter() - ti
+                resid = np.einsum("nrm,nm->nr", G, Usol)
+                resid -= b
+                scale = np.maximum(1.0, np.abs(b))
+                answered &= nominal | (_finite_rows(Usol) & (resid >= -_DAQP_CHECK_TOL * scale).all(axis=1))
             else:
-                k = n_c_l[i]
-                U[i] = self._solve(self.qps[S_of[i]], G[i, :k], b[i, :k], U0[i], U_b[i], info)
+                scale = np.maximum(1.0, np.abs(b))
+            u_clip = np.minimum(np.maximum(Usol, lo), hi)
+            met = _rows_met_all(G, b, u_clip, self.slack_tol)
+            active = resid <= 1e-6 * scale  # CBFQP's active_tol; inactive rows (resid 1) never are
+            n_active = active.sum(axis=1)
+        # every agent's input and info in one pass; the others (QP path, certificate misses) after it
+        unconstrained = ~fallback & (n_c == 0)
+        U = np.minimum(np.maximum(np.where(fallback[:, None], U_b, U0), lo), hi)
+        status = np.where(fallback, "not_solved", np.where(unconstrained, "unconstrained", ""))
+        if answered.any():
+            U[answered] = u_clip[answered]
+            status[answered] = "solved"
+        slack = np.where(answered, 0.0, np.nan)
+        step_time = np.where(answered, solve_time, 0.0)
+        act = [active[i, :k] if a else None
+               for i, (a, k) in enumerate(zip(answered.tolist(), n_c_l, strict=True))]
+        n_act = n_active.tolist() if answered.any() else [0] * N
+        infos = [FilterInfo(status=st, fallback=fb, reason=r, slack=sl, n_active=na if ac is not None else 0,
+                            active=ac, solve_time=stm, step_time=stp, mu=mu, in_region=reg, far_from_data=fa,
+                            min_robust_h=mh, bound_K=bK,
+                            extra={"neighbours": k, "pruned": N - 1 - k, "rows": rw, "slots": 0 if fb else S})
+                 for st, fb, r, sl, na, ac, stm, stp, mu, reg, fa, mh, bK, k, rw, S in zip(
+                     status.tolist(), fallback.tolist(), reasons, slack.tolist(), n_act, act,
+                     solve_time.tolist(), step_time.tolist(), binfo["mu"].tolist(),
+                     binfo["in_region"].tolist(), binfo["far_from_data"].tolist(), min_h.tolist(),
+                     e[:, -1].tolist(), n_keep.tolist(),
+                     n_pair.tolist(), S_of, strict=True)]
+        if not all_finite(U[fallback]):  # pragma: no cover - pi(x) of a finite state is finite
+            raise RuntimeError("backup policy returned a non-finite input")
+        for i in np.flatnonzero(answered).tolist():  # the certificate and the deadline, as `_solve` has them
+            info = infos[i]
+            if self.deadline is not None and solve_time[i] > self.deadline:
+                U[i] = self._fallback(U_b[i], info, f"QP took {solve_time[i] * 1e3:.2f} ms > deadline "
+                                                    f"{self.deadline * 1e3:.2f} ms")
+            elif not met[i]:
+                U[i] = self._fallback(U_b[i], info, f"no certified input (a row is missed beyond the "
+                                                    f"relative tolerance {self.slack_tol:g}; QP slack 0)")
+            else:
+                continue
+            info.step_time = solve_time[i]
+        for i in np.flatnonzero(free & ~answered).tolist():
+            k = n_c_l[i]
+            U[i] = self._solve(self.qps[S_of[i]], G[i, :k], b[i, :k], U0[i], U_b[i], infos[i])
         return U, infos
 
     def _solve(
@@ -533,7 +591,7 @@ class DecentralisedCBFFilter:
             info.slack = res.slack
             info.active = res.active
             info.n_active = int(res.active.sum())
-            u = np.clip(res.u, self._u_min, self._u_max)
+            u = np.minimum(np.maximum(res.u, self._u_min), self._u_max)
             if not rows_met(G, b, u, self.slack_tol):
                 reason = (
                     f"no certified input (a row is missed beyond the relative tolerance "
@@ -550,8 +608,8 @@ class DecentralisedCBFFilter:
         if not info.status:
             info.status = "not_solved"
         info.step_time = 0.0
-        u = np.clip(u_b, self._u_min, self._u_max)
-        if not np.all(np.isfinite(u)):  # pragma: no cover - pi(x) of a finite state is finite
+        u = np.minimum(np.maximum(u_b, self._u_min), self._u_max)
+        if not all_finite(u):  # pragma: no cover - pi(x) of a finite state is finite
             raise RuntimeError("backup policy returned a non-finite input")
         return u
 
@@ -581,9 +639,10 @@ def _rows_met_all(G: np.ndarray, b: np.ndarray, U: np.ndarray, tol: float) -> np
 
 @dataclass
 class _Edges:
-    """The kept pairs of one step, both ways, sorted by agent then most critical neighbour first: agent i
-    (E,), neighbour j (E,), the smallest robust pair barrier over the horizon hmin (E,), agent i's rows a
-    (E, K+1, m) and b (E, K+1) (normalised), and need (E, K+1): the rows its QP holds."""
+    """The kept pairs of one step, both ways (E directed edges). Sorted by agent, then most critical
+    neighbour first: agent i (E,), neighbour j (E,), the smallest robust pair barrier over the horizon hmin
+    (E,). In the unsorted edge order (`order` (E,) sorts them): agent i's rows a (E, K+1, m) and b (E, K+1)
+    (not normalised) and need (E, K+1), the rows its QP holds."""
 
     i: np.ndarray
     j: np.ndarray
@@ -591,6 +650,7 @@ class _Edges:
     a: np.ndarray
     b: np.ndarray
     need: np.ndarray
+    order: np.ndarray
 
 
 class _QPs(dict):

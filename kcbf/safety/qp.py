@@ -440,21 +440,29 @@ class CBFQP:
         self._daqp.settings = settings
         self._init_clarabel()
 
-    def _solve_daqp(self, G: np.ndarray, b: np.ndarray, u0: np.ndarray) -> tuple[str, bool]:
-        """Exact nearest point of the rows and the box to u0 (DAQP); Clarabel when that needs the slack,
-        when DAQP does not finish, or when its answer misses a row by more than _DAQP_CHECK_TOL."""
-        m = self.m
+    def daqp_raw(self, G: np.ndarray, b: np.ndarray, u0: np.ndarray) -> tuple[np.ndarray, int]:
+        """DAQP alone on the hard-constrained problem: G (n_c, m) C-contiguous, b (n_c,), u0 (m,) (finite, in
+        reach of the box) -> DAQP's u (m,) and exit flag (1: solved). No checks and no hand-over: for a
+        caller that checks the answers itself (`_solve_daqp`; the swarm filter, all agents at once)."""
         np.negative(u0, out=self._f)
-        self._lower[m:] = b
+        self._lower[self.m :] = b
+        self._daqp.update(f=self._f, A=G, blower=self._lower)
+        u, _, flag, _ = self._daqp.solve()
+        return u, flag
+
+    def _solve_daqp(self, G: np.ndarray, b: np.ndarray, u0: np.ndarray,
+                    scale: np.ndarray) -> tuple[str, bool]:
+        """Exact nearest point of the rows and the box to u0 (DAQP); Clarabel when that needs the slack,
+        when DAQP does not finish, or when its answer misses a row by more than _DAQP_CHECK_TOL scale
+        (scale = max(1, |b|))."""
+        m = self.m
         try:
-            self._daqp.update(f=self._f, A=G if G.flags.c_contiguous else np.ascontiguousarray(G),
-                              blower=self._lower)
-            u, _, flag, _ = self._daqp.solve()
-            good = flag == 1 and np.isfinite(u).all()
+            u, flag = self.daqp_raw(G if G.flags.c_contiguous else np.ascontiguousarray(G), b, u0)
+            good = flag == 1 and all_finite(u)
             if good:
                 r = G @ u
                 r -= b
-                good = bool((r >= -_DAQP_CHECK_TOL * np.maximum(1.0, np.abs(b))).all())
+                good = bool(np.minimum.reduce(r) >= -_DAQP_CHECK_TOL or (r >= -_DAQP_CHECK_TOL * scale).all())
         except Exception:  # never raise from the solver path: Clarabel decides
             good = False
         if good:
@@ -604,7 +612,7 @@ class CBFQP:
                                 solve_time=time.perf_counter() - t0, active=resid <= self.active_tol * scale)
 
         if self.backend == "daqp":
-            status, ok = self._solve_daqp(G, b, u0)
+            status, ok = self._solve_daqp(G, b, u0, scale)
         elif self.backend == "active_set":
             status, ok = self._solve_active_set(G, b, u0)
         elif self.backend == "clarabel":
