@@ -1,19 +1,26 @@
-"""Filter step benchmark: lift + predict + bound + QP, single Dubins agent (K = 16), through the three QP
-paths on the same states: the exact active-set path (the default), the direct Clarabel path (data updated
-in place) and the cvxpy Parameter (DPP) path.
+"""Filter step benchmark: lift + predict + bound + rows + QP, single Dubins agent (K = 16), one obstacle.
 
-    python bench/bench_filter.py [--checkpoint PATH] [--calls N] [--block B]
+    python bench/bench_filter.py [--checkpoint PATH] [--calls N] [--block B] [--episodes E]
 
-States: the 100 control steps of the filtered obstacle scenario (experiment=dubins_obstacle: the rows turn
-active as the car passes the obstacle) and 500 uniform states of the data box short of the obstacle. The
-paths take turns in blocks of B calls (default 25) on the same states: each block times what a control
-loop calling one filter sees, and the turns spread any drift of the machine over all paths.
+1. QP paths on the same states: DAQP (the default), the hand-written active set, direct Clarabel (data
+   updated in place) and cvxpy (DPP Parameters); the paths take turns in blocks of B calls (default 25):
+   each block times what a control loop calling one filter sees, the turns spread the machine's drift.
+2. The parts of the default step, each timed on its own with the inputs of the same state, one state after
+   the other (every part sees the caches a step leaves): input checks, g(x) and pi(x), the prediction
+   (Q g in one GEMM), the certified region, the bound (its anchor search apart), the row assembly, the QP
+   (and, where the nominal input misses a row, DAQP's own update + solve inside it), the certificate check.
+3. The closed loop: whole obstacle episodes (experiment=dubins_obstacle), DAQP and active-set filters in
+   alternating episodes; the filter's own step time (`FilterInfo.step_time`) of every control step.
+
+States: the 100 control steps of the filtered obstacle scenario (the rows turn active as the car passes
+the obstacle) and 500 uniform states of the data box short of the obstacle.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import time
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -22,9 +29,11 @@ import numpy as np  # noqa: E402
 from common import controller, machine, peak_rss_mb, stats, write  # noqa: E402
 
 from kcbf.safety.barriers import CircleObstacle  # noqa: E402
-from kcbf.safety.filter import RobustCBFFilter  # noqa: E402
+from kcbf.safety.certify import rows_met  # noqa: E402
+from kcbf.safety.filter import RobustCBFFilter, _nominal_input, _one_state  # noqa: E402
 
-BACKENDS = ("active_set", "clarabel", "cvxpy")
+BACKENDS = ("daqp", "active_set", "clarabel", "cvxpy")
+OBSTACLES = [CircleObstacle(0.5, 0.0, 0.05)]
 
 
 def scenario_states(ctrl) -> tuple[np.ndarray, np.ndarray]:
@@ -65,8 +74,99 @@ def agreement(filters: dict, X: np.ndarray, U0: np.ndarray) -> dict:
             u, info = filters[b](x, u0)
             if not (info.fallback or iref.fallback):
                 diff[b] = max(diff[b], float(np.abs(u - ref).max()))
-    return {"max_input_difference_to_clarabel": diff, "active_share": active / len(X),
-            "fallback_share": fallback / len(X)}
+    return {
+        "max_input_difference_to_clarabel": diff,
+        "active_share": active / len(X),
+        "fallback_share": fallback / len(X),
+    }
+
+
+PARTS = (
+    "checks",
+    "g and pi",
+    "prediction (Q g, one GEMM)",
+    "certified region",
+    "bound: anchor search",
+    "bound: the rest",
+    "row assembly",
+    "QP (set-up + solve)",
+    "QP: DAQP update + solve",
+    "certificate check",
+    "whole step",
+)
+
+
+def time_parts(f: RobustCBFFilter, X: np.ndarray, U0: np.ndarray, calls: int) -> dict:
+    """The parts of the default (DAQP) step, each on the inputs of the same state, part after part ->
+    {part: [seconds]} ("QP: DAQP update + solve" only where the nominal input misses a row)."""
+    ctrl, pc = f.ctrl, time.perf_counter
+    out = {p: [] for p in PARTS}
+    n, m = ctrl.n, ctrl.system.m
+    for c in range(calls):
+        x, u0 = X[c % len(X)], U0[c % len(X)]
+        t0 = pc()
+        xn = _one_state(x, n)
+        _nominal_input(u0, m)
+        t1 = pc()
+        g = ctrl.system.g_np(xn)
+        u_b = ctrl.backup.pi_np(xn)[0]
+        t2 = pc()
+        xs, Qg = ctrl.model.predict_directions_np(xn, g)
+        t3 = pc()
+        region = ctrl.certified_region_np(xn)
+        t4 = pc()
+        ctrl.bound._candidates(xn)
+        t5 = pc()
+        e, _ = ctrl.bound.evaluate_np(xn, xs, region)
+        t6 = pc()
+        f.assemble(xn[0], xs[0], Qg[0], e[0].copy(), u_b)
+        t7 = pc()
+        res = f.qp.solve(f._G, f._b, u0)
+        t8 = pc()
+        rows_met(f._G, f._b, res.u, f.slack_tol)
+        t9 = pc()
+        f(x, u0)
+        t10 = pc()
+        for p, dt in zip(
+            PARTS,
+            (
+                t1 - t0,
+                t2 - t1,
+                t3 - t2,
+                t4 - t3,
+                t5 - t4,
+                t6 - t5 - (t5 - t4),
+                t7 - t6,
+                t8 - t7,
+                None,
+                t9 - t8,
+                t10 - t9,
+            ),
+            strict=True,
+        ):
+            if dt is not None:
+                out[p].append(dt)
+        if f.qp.last_path == "daqp":
+            t11 = pc()
+            f.qp.daqp_raw(f._G, f._b, u0)
+            out["QP: DAQP update + solve"].append(pc() - t11)
+    return out
+
+
+def closed_loop(ctrl, episodes: int) -> dict:
+    """Step times of the filter inside whole obstacle episodes, DAQP and active set alternating."""
+    from kcbf import pipeline
+    from kcbf.config import load_config
+
+    out = {b: [] for b in ("daqp", "active_set")}
+    for _ in range(episodes):
+        for b in out:
+            cfg = load_config(
+                ["progress=false", "logger=none", "experiment=dubins_obstacle", f"filter.backend={b}"]
+            )
+            roll = pipeline.episode(cfg, ctrl).rollout
+            out[b] += roll.step_time[:, 0].tolist()
+    return out
 
 
 def main():
@@ -74,43 +174,102 @@ def main():
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--calls", type=int, default=500, help="timed calls per path and state set")
     ap.add_argument("--block", type=int, default=25, help="consecutive calls of one path per turn")
+    ap.add_argument("--episodes", type=int, default=5, help="closed-loop episodes per backend")
     args = ap.parse_args()
     ctrl = controller(args.checkpoint)
-    obstacles = [CircleObstacle(0.5, 0.0, 0.05)]
-    filters = {b: RobustCBFFilter(ctrl, obstacles, alpha=2.0, backend=b) for b in BACKENDS}
+    filters = {b: RobustCBFFilter(ctrl, OBSTACLES, alpha=2.0, backend=b) for b in BACKENDS}
     rng = np.random.default_rng(0)
     sets = {
         "scenario": scenario_states(ctrl),
-        "box": (np.c_[rng.uniform(-0.5, 0.3, 500), rng.uniform(-0.2, 0.2, 500), rng.uniform(0, 0.15, 500),
-                      rng.uniform(-0.5, 0.5, 500)], np.tile([0.05, 0.0], (500, 1))),
+        "box": (
+            np.c_[
+                rng.uniform(-0.5, 0.3, 500),
+                rng.uniform(-0.2, 0.2, 500),
+                rng.uniform(0, 0.15, 500),
+                rng.uniform(-0.5, 0.5, 500),
+            ],
+            np.tile([0.05, 0.0], (500, 1)),
+        ),
     }
     for f in filters.values():  # warm up: imports, first solves
         for x, u0 in zip(*[a[:20] for a in sets["scenario"]], strict=True):
             f(x, u0)
-    res = {"machine": machine(), "K": ctrl.K, "calls": args.calls, "block": args.block, "sets": {}}
+    res = {
+        "machine": machine(),
+        "K": ctrl.K,
+        "calls": args.calls,
+        "block": args.block,
+        "sets": {},
+        "parts": {},
+        "load_before": os.getloadavg(),
+    }
     for name, (X, U0) in sets.items():
         times = time_paths(filters, X, U0, args.calls, args.block)
         r = agreement(filters, X, U0)
         for b in filters:
             r[b] = {"step": stats(times[b]["step"]), "qp_solve": stats(times[b]["qp"])}
         res["sets"][name] = r
+        parts = time_parts(filters["daqp"], X, U0, args.calls)
+        res["parts"][name] = {p: stats(v) if v else None for p, v in parts.items()}
+    loop = closed_loop(ctrl, args.episodes)
+    res["closed_loop"] = {b: stats(v) for b, v in loop.items()}
+    res["load_after"] = os.getloadavg()
     res["peak_rss_mb"] = peak_rss_mb()
 
-    md = [f"Filter step, Dubins single agent, K = {ctrl.K}, one obstacle, {res['machine']['date']}, "
-          f"{res['machine']['cpu']}; paths in turns of {args.block} calls", ""]
+    md = [
+        f"Filter step, Dubins single agent, K = {ctrl.K}, one obstacle, {res['machine']['date']}, "
+        f"{res['machine']['cpu']}, load average {res['load_before'][0]:.1f} before / "
+        f"{res['load_after'][0]:.1f} after (2 cores); paths in turns of {args.block} calls",
+        "",
+    ]
     for name, r in res["sets"].items():
-        md += [f"**{name} states** ({len(sets[name][0])}; a row active in {100 * r['active_share']:.0f}%, "
-               f"fallback in {100 * r['fallback_share']:.0f}%)", "",
-               "| QP path | step median ms | step p99 ms | QP solve median ms | QP solve p99 ms |",
-               "|---|---|---|---|---|"]
+        md += [
+            f"**{name} states** ({len(sets[name][0])}; a row active in {100 * r['active_share']:.0f}%, "
+            f"fallback in {100 * r['fallback_share']:.0f}%)",
+            "",
+            "| QP path | step median ms | step p99 ms | QP solve median ms | QP solve p99 ms |",
+            "|---|---|---|---|---|",
+        ]
         for b in filters:
             s, q = r[b]["step"], r[b]["qp_solve"]
-            md.append(f"| {b} | {s['median_ms']:.3f} | {s['p99_ms']:.3f} | {q['median_ms']:.3f} | "
-                      f"{q['p99_ms']:.3f} |")
+            md.append(
+                f"| {b} | {s['median_ms']:.3f} | {s['p99_ms']:.3f} | {q['median_ms']:.3f} | "
+                f"{q['p99_ms']:.3f} |"
+            )
         d = r["max_input_difference_to_clarabel"]
-        md += ["", "same input as Clarabel's: " + ", ".join(f"max |u_{b} - u_clarabel| = {v:.1e}"
-                                                         for b, v in d.items()), ""]
-    md += [f"peak RSS {res['peak_rss_mb']:.0f} MB"]
+        md += [
+            "",
+            "same input as Clarabel's: "
+            + ", ".join(f"max |u_{b} - u_clarabel| = {v:.1e}" for b, v in d.items()),
+            "",
+        ]
+    md += [
+        "Parts of the default (DAQP) step, each timed alone on the same states (median / p99 us):",
+        "",
+        "| part | " + " | ".join(f"{n} states" for n in sets) + " |",
+        "|---|" + "---|" * len(sets),
+    ]
+    for p in PARTS:
+        cells = []
+        for name in sets:
+            st = res["parts"][name][p]
+            cells.append(
+                "—"
+                if st is None
+                else f"{1e3 * st['median_ms']:.1f} / {1e3 * st['p99_ms']:.1f}"
+                + ("" if p != "QP: DAQP update + solve" else f" ({st['n']} calls)")
+            )
+        md.append(f"| {p} | " + " | ".join(cells) + " |")
+    cl = res["closed_loop"]
+    md += [
+        "",
+        f"Closed loop ({args.episodes} obstacle episodes per backend, alternating; the filter's step "
+        f"time at every control step): DAQP median {1e3 * cl['daqp']['median_ms']:.1f} us, p99 "
+        f"{1e3 * cl['daqp']['p99_ms']:.1f} us; active set median {1e3 * cl['active_set']['median_ms']:.1f}"
+        f" us, p99 {1e3 * cl['active_set']['p99_ms']:.1f} us",
+        "",
+        f"peak RSS {res['peak_rss_mb']:.0f} MB",
+    ]
     write("filter_step", res, "\n".join(md))
 
 

@@ -17,8 +17,11 @@ def as_index(cols) -> slice | list[int]:
 
 
 def all_finite(*arrays: np.ndarray) -> bool:
-    """Whether every entry of the float arrays is finite, in one reduction each: a sum is finite only when
-    every entry is (an inf or NaN entry makes it inf or NaN); only when a sum of finite entries overflowed
-    does the exact test run."""
-    add = np.add.reduce
-    return all(math.isfinite(add(a, axis=None)) or bool(np.isfinite(a).all()) for a in arrays)
+    """Whether every entry of the float arrays is finite, in one dot product each: a . a is finite only when
+    every entry is (an inf or NaN entry makes it inf or NaN; no term is negative); only when it overflowed
+    (entries beyond ~1e154) does the exact test run. (A dot product costs a third of a numpy reduction.)"""
+    for a in arrays:
+        v = a.reshape(-1)
+        if not (math.isfinite(v @ v) or bool(np.isfinite(v).all())):
+            return False
+    return True

@@ -244,9 +244,9 @@ class ErrorBound:
         total = np.hypot(diff[..., 0], diff[..., 1]) if diff.shape[-1] == 2 else _norm(diff)
         total += flow
         e = np.fmin.reduce(total, axis=0)  # NaN candidates ignored, as +inf
-        if math.isnan(np.add.reduce(e)):  # a NaN at every candidate somewhere
+        if math.isnan(e @ e):  # a NaN at every candidate somewhere (e >= 0: e . e is NaN only then)
             e[np.isnan(e)] = np.inf
-        mu = float(np.minimum.reduce(dist @ self.weights)) if self.dcoords else 0.0
+        mu = min((dist @ self.weights).tolist()) if self.dcoords else 0.0  # finite distances: no NaN
         info = {"mu": np.array([mu]), "nearest": idx[:, 0], "in_region": in_region,
                 "far_from_data": np.array([mu > self.ood_distance])}
         return e[None], info

@@ -232,6 +232,7 @@ class RobustCBFFilter:
         self._radii2 = self._radii**2
         self._centers3, self._radii3 = self._centers[:, None], self._radii[:, None]  # (M, 1, 2), (M, 1)
         self._obstacle_rows = len(self.obstacles) * (K + 1)
+        self._obstacle_list = [(o.cx, o.cy, o.r**2) for o in self.obstacles]  # `_true_barrier`
         self._G = np.zeros((self.n_rows, self.system.m))
         self._b = np.zeros(self.n_rows)
         self.row_floor = 1e-4
@@ -319,14 +320,23 @@ class RobustCBFFilter:
                                              out=(G[:rows].reshape(d.shape[0], -1, G.shape[1]),
                                                   b[:rows].reshape(d.shape[0], -1)))
             min_h, h_k0 = float(np.minimum.reduce(h, axis=None)), float(np.minimum.reduce(h[:, 0]))
-            d_now = x[pos] - self._centers  # the measured position: the true barriers now
-            h_now = float(np.minimum.reduce(np.einsum("ji,ji->j", d_now, d_now) - self._radii2))
+            h_now = self._true_barrier(x[pos])
         if self.terminal:
             hS, gS = self.backup.terminal_barrier_np(xs[-1:])
             a = np.matmul(gS[0], Qg[-1], out=G[rows])
             b[rows] = a @ u_b - self.alpha * float(hS[0])
         normalise_rows(G, b, self.row_floor)
         return h_now, h_k0, min_h
+
+    def _true_barrier(self, p: np.ndarray) -> float:
+        """The smallest true obstacle barrier ||p - c||^2 - r^2 at the measured position p (2,) (Python
+        floats for a few obstacles; NaN stays NaN)."""
+        if len(self._obstacle_list) > 8:
+            d = p - self._centers
+            return float(np.minimum.reduce(np.einsum("ji,ji->j", d, d) - self._radii2))
+        px, py = p.tolist()
+        h = [(px - cx) * (px - cx) + (py - cy) * (py - cy) - r2 for cx, cy, r2 in self._obstacle_list]
+        return h[0] if math.isnan(h[0]) else min(h)
 
     def _fallback(self, u_b: np.ndarray, info: FilterInfo, reason: str, t0: float):
         info.fallback = True

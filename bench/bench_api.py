@@ -1,0 +1,135 @@
+"""The public API's latency for one Dubins state: `ctrl.predict` (the documented torch API), against the numpy
+path the filter takes (`ctrl.model.predict_np`) and torch's own path (`ctrl.model.predict`), with the other
+core idle and with it busy (a `python -c "while True: pass"` process started here), in the user's default
+environment: torch's default intra-op threads and numpy's default BLAS threads (this script sets neither).
+
+    python bench/bench_api.py [--checkpoint PATH] [--calls N] [--turn T]
+
+The three calls take turns in blocks of T calls (default 20) on the same states; each call is timed on its
+own (median and p99). Then batches: ctrl.predict against predict_np per state, B = 1 ... 1000.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import torch
+from common import controller, machine, write
+
+
+def turns(fns: dict, states: np.ndarray, calls: int, turn: int) -> dict:
+    """{name: [seconds]}: every function in turn on blocks of `turn` consecutive states."""
+    out = {k: [] for k in fns}
+    pc, c = time.perf_counter, 0
+    while c < calls:
+        block = [states[(c + j) % len(states)] for j in range(min(turn, calls - c))]
+        for k, fn in fns.items():
+            for x in block:
+                t = pc()
+                fn(x)
+                out[k].append(pc() - t)
+        c += len(block)
+    return out
+
+
+def summary(v) -> dict:
+    a = np.asarray(v) * 1e6
+    return {
+        "median_us": float(np.median(a)),
+        "p90_us": float(np.percentile(a, 90)),
+        "p99_us": float(np.percentile(a, 99)),
+        "n": int(a.size),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--calls", type=int, default=4000)
+    ap.add_argument("--turn", type=int, default=20)
+    args = ap.parse_args()
+    ctrl = controller(args.checkpoint)
+    rng = np.random.default_rng(0)
+    states = np.c_[
+        rng.uniform(-1, 1, 200),
+        rng.uniform(-1, 1, 200),
+        rng.uniform(0.0, 0.15, 200),
+        rng.uniform(-np.pi, np.pi, 200),
+    ]
+    tensors = [torch.from_numpy(x[None].copy()) for x in states]
+    index = {id(x): i for i, x in enumerate(states)}
+
+    def api(x):
+        return ctrl.predict(tensors[index[id(x)]])
+
+    def numpy_path(x):
+        return ctrl.model.predict_np(x[None])
+
+    def torch_path(x):
+        with torch.no_grad():
+            return ctrl.model.predict(tensors[index[id(x)]])
+
+    fns = {"ctrl.predict": api, "model.predict_np": numpy_path, "torch model.predict": torch_path}
+    for fn in fns.values():  # warm up
+        for x in states[:50]:
+            fn(x)
+    res = {
+        "machine": machine(),
+        "calls": args.calls,
+        "turn": args.turn,
+        "torch_threads": torch.get_num_threads(),
+        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+        "runs": {},
+    }
+    for load in ("idle", "busy"):
+        hog = None
+        if load == "busy":
+            hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            time.sleep(0.5)
+        try:
+            t = turns(fns, states, args.calls, args.turn)
+        finally:
+            if hog is not None:
+                hog.kill()
+                hog.wait()
+        res["runs"][load] = {k: summary(v) for k, v in t.items()}
+        res["runs"][load]["load_average"] = os.getloadavg()[0]
+    batched = {}
+    for B in (1, 10, 32, 33, 100, 1000):
+        x = np.resize(states, (B, 4))
+        xt = torch.from_numpy(x.copy())
+        reps = 200 if B <= 100 else 30
+        pair = {"api": lambda _, xt=xt: ctrl.predict(xt), "numpy": lambda _, x=x: ctrl.model.predict_np(x)}
+        tt = turns(pair, states, reps, 10)
+        batched[B] = {k: float(np.median(v)) / B * 1e6 for k, v in tt.items()}
+    res["batched_us_per_state"] = batched
+
+    md = [
+        f"Public API, one Dubins state, {res['machine']['date']}, {res['machine']['cpu']}, torch "
+        f"{res['machine']['torch']} with its default {res['torch_threads']} intra-op threads "
+        f"(OMP_NUM_THREADS {res['omp_num_threads'] or 'unset'}); calls in turns of {args.turn}",
+        "",
+        "| other core | call | median us | p90 us | p99 us | p99 / median | median / numpy path |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for load, r in res["runs"].items():
+        base = r["model.predict_np"]["median_us"]
+        for k in fns:
+            s = r[k]
+            md.append(
+                f"| {load} (load {r['load_average']:.1f}) | {k} | {s['median_us']:.1f} | "
+                f"{s['p90_us']:.1f} | {s['p99_us']:.1f} | {s['p99_us'] / s['median_us']:.1f} | "
+                f"{s['median_us'] / base:.2f} |"
+            )
+    md += ["", "| batch | ctrl.predict us/state | predict_np us/state |", "|---|---|---|"]
+    md += [f"| {B} | {v['api']:.2f} | {v['numpy']:.2f} |" for B, v in batched.items()]
+    write("public_api", res, "\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
