@@ -62,28 +62,116 @@ def rk45_dubins(system, x0: np.ndarray, K: int, Ts: float, rtol: float = 1e-3, a
     return out[:, :4], out[:, 4:].reshape(-1, 4, 4)
 
 
-def casadi_dubins(system, K: int, Ts: float, method: str = "rk", steps_per_sample: int = 2):
+def casadi_dubins(
+    system,
+    K: int,
+    Ts: float,
+    method: str = "rk",
+    steps_per_sample: int = 2,
+    smoothing: float = 1e-6,
+    opts: dict | None = None,
+):
     """A CasADi Function x0 -> (X (n, K), dX/dx0 (n K, n)) over the sample grid t_1..t_K.
 
     method "rk": fixed-step RK4 (`steps_per_sample` per Ts; the authors used 20 steps over the horizon) on
     the vector field with sign(v), as the authors had it: after the stop the fixed steps chatter through
     v = 0, which shows in the accuracy column;
     method "cvodes": SUNDIALS CVODES (BDF) with forward sensitivities through CasADi's AD; CVODES cannot
-    step through the sign discontinuity (CV_TOO_MUCH_WORK), so sign(v) is smoothed to tanh(v / 1e-6 m/s)."""
+    step through the sign discontinuity (CV_TOO_MUCH_WORK), so sign(v) is smoothed to tanh(v / smoothing)
+    (m/s); `opts` adds integrator options (e.g. reltol, abstol)."""
     import casadi as ca
 
     w = system.r_max / system.v_max
     x = ca.SX.sym("x", 4)
     v, th = x[2], x[3]
-    sg = ca.sign(v) if method == "rk" else ca.tanh(v / 1e-6)
+    sg = ca.sign(v) if method == "rk" else ca.tanh(v / smoothing)
     f = ca.vertcat(v * ca.cos(th), v * ca.sin(th), -system.a_max * sg, v * sg * w)
     grid = [Ts * (k + 1) for k in range(K)]
-    opts = {"number_of_finite_elements": steps_per_sample} if method == "rk" else {}
-    F = ca.integrator("F", method, {"x": x, "ode": f}, 0.0, grid, opts)
+    o = {"number_of_finite_elements": steps_per_sample} if method == "rk" else {}
+    F = ca.integrator("F", method, {"x": x, "ode": f}, 0.0, grid, {**o, **(opts or {})})
     x0 = ca.MX.sym("x0", 4)
     X = F(x0=x0)["xf"]  # (4, K)
     J = ca.jacobian(ca.vec(X), x0)  # (4K, 4)
     return ca.Function("traj_sens", [x0], [X, J])
+
+
+def _stop_tolerance(system, backup, ts: float) -> float:
+    """The backup's stop rule: a speed within this of 0 after a hold is set to 0 (`BrakeAndTurn.snap`)."""
+    tol = getattr(backup, "stop_tolerance", None)
+    return (ts * system.a_max / 2 if tol is None else tol) * (1 + 1e-9)
+
+
+def casadi_dubins_zoh(system, backup, K: int, Ts: float, ts: float, steps_per_hold: int = 1):
+    """The SAMPLED-DATA backup loop the Koopman model learned (kcbf.backup.base.rollout): pi(x) held over each
+    inner period ts, integrated by fixed-step RK4 (CasADi 'rk''s scheme, `steps_per_hold` steps per hold),
+    then the speed clamp and the backup's stop rule, as CasADi SX expressions unrolled over the horizon;
+    the sensitivity by CasADi's AD. A Function x0 -> (X (4, K), dX/dx0 (4 K, 4)), as `casadi_dubins`."""
+    import casadi as ca
+
+    w, a_max, v_max = system.r_max / system.v_max, system.a_max, system.v_max
+    tol = _stop_tolerance(system, backup, ts)
+    x0 = ca.SX.sym("x", 4)
+    h = ts / steps_per_hold
+
+    def f(x, u):
+        return ca.vertcat(x[2] * ca.cos(x[3]), x[2] * ca.sin(x[3]), u[0], u[1])
+
+    x, out = x0, []
+    for _ in range(K):
+        for _ in range(round(Ts / ts)):
+            u = ca.vertcat(-a_max * ca.sign(x[2]), ca.fabs(x[2]) * w)
+            for _ in range(steps_per_hold):
+                k1 = f(x, u)
+                k2 = f(x + h / 2 * k1, u)
+                k3 = f(x + h / 2 * k2, u)
+                k4 = f(x + h * k3, u)
+                x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            v = ca.fmin(ca.fmax(x[2], -v_max), v_max)
+            x = ca.vertcat(x[0], x[1], ca.if_else(ca.fabs(v) <= tol, 0, v), x[3])
+        out.append(x)
+    X = ca.horzcat(*out)
+    return ca.Function("zoh_traj_sens", [x0], [X, ca.jacobian(ca.vec(X), x0)])
+
+
+def rk45_dubins_zoh(
+    system, backup, x0: np.ndarray, K: int, Ts: float, ts: float, rtol: float = 1e-3, atol: float = 1e-6
+):
+    """scipy RK45 on the SAMPLED-DATA backup loop: one solve_ivp per hold of ts (pi(x) held, so the field is
+    smooth within it) on [x; vec(Q)] with dQ/dt = f_x Q + f_u (dpi/dx Q_start) (the held input's
+    dependence on the state at the hold's start), then the clamp and the stop rule. -> xs (K+1, 4),
+    Q (K+1, 4, 4)."""
+    w, a_max, v_max = system.r_max / system.v_max, system.a_max, system.v_max
+    tol = _stop_tolerance(system, backup, ts)
+    x, Q = np.array(x0, dtype=np.float64), np.eye(4)
+    xs, Qs = [x.copy()], [Q.copy()]
+    for _ in range(K):
+        for _ in range(round(Ts / ts)):
+            v = x[2]
+            u = np.array([-a_max * np.sign(v), abs(v) * w])
+            dpi = np.zeros((2, 4))
+            dpi[1, 2] = np.sign(v) * w  # d|v| w / dv; sign(v) is piecewise constant
+            M = dpi @ Q  # the held input's sensitivity to x0
+
+            def rhs(t, s, u=u, M=M):
+                X, Y, vv, th = s[:4]
+                c, sn = np.cos(th), np.sin(th)
+                Qc = s[4:].reshape(4, 4)
+                fx = np.array([[0, 0, c, -vv * sn], [0, 0, sn, vv * c], [0, 0, 0, 0], [0, 0, 0, 0]])
+                fu = np.array([[0, 0], [0, 0], [1, 0], [0, 1]])
+                return np.concatenate([[vv * c, vv * sn, u[0], u[1]], (fx @ Qc + fu @ M).ravel()])
+
+            sol = solve_ivp(
+                rhs, (0.0, ts), np.concatenate([x, Q.ravel()]), method="RK45", rtol=rtol, atol=atol
+            )
+            s = sol.y[:, -1]
+            x, Q = s[:4].copy(), s[4:].reshape(4, 4).copy()
+            if abs(x[2]) > v_max:  # the clamp: v no longer depends on x0
+                x[2], Q[2] = np.clip(x[2], -v_max, v_max), 0.0
+            if abs(x[2]) <= tol:  # the stop rule
+                x[2], Q[2] = 0.0, 0.0
+        xs.append(x.copy())
+        Qs.append(Q.copy())
+    return np.array(xs), np.array(Qs)
 
 
 def casadi_outputs(fn, x0: np.ndarray, K: int):

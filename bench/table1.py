@@ -37,11 +37,13 @@ import torch  # noqa: E402
 from common import controller, machine, peak_rss_mb, stats, timed, write  # noqa: E402
 from integrators import (  # noqa: E402
     casadi_dubins,
+    casadi_dubins_zoh,
     casadi_outputs,
     casadi_quadrotor,
     quadrotor_flow,
     quadrotor_rhs,
     rk45_dubins,
+    rk45_dubins_zoh,
     rk45_quadrotor,
 )
 
@@ -81,9 +83,39 @@ def interleaved(methods: dict, states: np.ndarray, calls: int, turn: int) -> tup
     return single, turns
 
 
+def sweep(candidates: dict, states: np.ndarray, error, probe: int = 10) -> dict:
+    """Accuracy and a quick time of every candidate setting: candidates {name: (family, setting, fn)},
+    error(fn) -> max position error over the states, probe calls (median) -> {name: {...}}."""
+    out = {}
+    for name, (family, setting, fn) in candidates.items():
+        err = error(fn)
+        fn(states[0])
+        t = [timed(lambda fn=fn, x0=x0: fn(x0)) for x0 in states[:probe]]
+        out[name] = {
+            "family": family,
+            "setting": setting,
+            "max_position_error_m": err,
+            "probe_median_ms": float(np.median(t)) * 1e3,
+        }
+    return out
+
+
+def choose(sw: dict, target: float) -> dict:
+    """Per family the cheapest setting (probe time) whose error is within `target`; where none is, the most
+    accurate one, flagged. -> {family: name}."""
+    best = {}
+    for name, r in sw.items():
+        f = r["family"]
+        ok = r["max_position_error_m"] <= target
+        key = (not ok, r["probe_median_ms"] if ok else r["max_position_error_m"])
+        if f not in best or key < best[f][0]:
+            best[f] = (key, name)
+    return {f: name for f, (_, name) in best.items()}
+
+
 def run_dubins(args, checkpoint: str | None):
     ctrl = controller(checkpoint)
-    s, K, Ts = ctrl.system, ctrl.K, ctrl.Ts
+    s, K, Ts, ts, backup = ctrl.system, ctrl.K, ctrl.Ts, ctrl.ts, ctrl.backup
     rng = np.random.default_rng(0)
     states = np.c_[
         rng.uniform(-1, 1, 100),
@@ -91,41 +123,96 @@ def run_dubins(args, checkpoint: str | None):
         rng.uniform(0.0, 0.15, 100),
         rng.uniform(0, 2 * np.pi, 100),
     ]
-    truth = rollout(s, ctrl.backup, torch.from_numpy(states), ctrl.ts, Ts, K + 1).numpy()[..., :2]
+    truth = rollout(s, backup, torch.from_numpy(states), ts, Ts, K + 1).numpy()[..., :2]
 
-    methods = {"rk45": lambda x0: rk45_dubins(s, x0, K, Ts)[0]}
+    def error(fn) -> float:
+        return max(
+            float(np.linalg.norm(fn(x0)[:, :2] - truth[i], axis=1).max()) for i, x0 in enumerate(states)
+        )
+
+    koopman = {
+        "koopman": lambda x0: ctrl.model.predict_np(x0[None])[0][0],
+        "koopman ctrl.predict": lambda x0: ctrl.predict(torch.from_numpy(x0)[None])[0][0].numpy(),
+        "koopman torch path": lambda x0: _torch_predict(ctrl.model, x0),
+    }
+    k_err = error(koopman["koopman"])
+    # every integrator family over its settings, as `sweep` candidates (name -> family, setting, fn)
+    cands = {}
+    for rtol in (1e-2, 1e-3, 1e-5, 1e-7):
+        cands[f"rk45 rtol {rtol:g}"] = (
+            "scipy RK45, continuous loop, event stop at v = 0",
+            f"rtol {rtol:g}, atol {rtol * 1e-3:g}",
+            lambda x0, r=rtol: rk45_dubins(s, x0, K, Ts, rtol=r, atol=r * 1e-3)[0],
+        )
+    for rtol in (1e-3, 1e-6):
+        cands[f"rk45 zoh rtol {rtol:g}"] = (
+            "scipy RK45, sampled-data loop (pi held over ts)",
+            f"rtol {rtol:g}, atol {rtol * 1e-3:g}",
+            lambda x0, r=rtol: rk45_dubins_zoh(s, backup, x0, K, Ts, ts, rtol=r, atol=r * 1e-3)[0],
+        )
     try:
-        rk = casadi_dubins(s, K, Ts, "rk")
-        cv = casadi_dubins(s, K, Ts, "cvodes")
-        methods["casadi_rk"] = lambda x0: casadi_outputs(rk, x0, K)[0]
-        methods["casadi_cvodes"] = lambda x0: casadi_outputs(cv, x0, K)[0]
+        for n in (1, 2, 4, 8):
+            fn = casadi_dubins(s, K, Ts, "rk", steps_per_sample=n)
+            cands[f"casadi_rk {n}/Ts"] = (
+                "CasADi 'rk' (RK4), continuous loop, sign(v)",
+                f"{n} steps per Ts",
+                lambda x0, fn=fn: casadi_outputs(fn, x0, K)[0],
+            )
+        for width in (1e-2, 1e-3, 1e-4, 1e-6):
+            for tol, opts, said in (("default", {}, "reltol 1e-6 abstol 1e-8"),
+                                    ("loose", {"reltol": 1e-4, "abstol": 1e-7}, "reltol 1e-4 abstol 1e-7")):
+                fn = casadi_dubins(s, K, Ts, "cvodes", smoothing=width, opts=opts)
+                cands[f"casadi_cvodes w {width:g} {tol}"] = (
+                    "CasADi 'cvodes' (BDF), continuous loop, sign(v) ~ tanh(v / w)",
+                    f"w {width:g} m/s, {said}",
+                    lambda x0, fn=fn: casadi_outputs(fn, x0, K)[0],
+                )
+        for n in (1, 2):
+            fn = casadi_dubins_zoh(s, backup, K, Ts, ts, steps_per_hold=n)
+            cands[f"casadi_rk4 zoh {n}/ts"] = (
+                "CasADi SX RK4, sampled-data loop (pi held over ts, stop rule)",
+                f"{n} step(s) per ts = {ts:g} s",
+                lambda x0, fn=fn: casadi_outputs(fn, x0, K)[0],
+            )
     except ImportError:
         print("casadi not installed (pip install casadi): skipping its rows")
-    methods["koopman"] = lambda x0: ctrl.model.predict_np(x0[None])[0][0]
-    methods["koopman_torch"] = lambda x0: ctrl.predict(torch.from_numpy(x0)[None])[0][0].numpy()
-
-    err = {m: 0.0 for m in methods}
-    for i, x0 in enumerate(states):
-        for m, fn in methods.items():
-            xs = fn(x0)
-            err[m] = max(err[m], float(np.linalg.norm(xs[:, :2] - truth[i], axis=1).max()))
+    sw = sweep(cands, states, error)
+    chosen = choose(sw, k_err)
+    methods = {**{chosen[f]: cands[chosen[f]][2] for f in chosen}, **koopman}
     times, warm = interleaved(methods, states, args.calls, args.turn)
-    res = {"machine": machine(), "system": "dubins", "K": K, "Ts": Ts, "turn": args.turn, "methods": {}}
+    res = {
+        "machine": machine(),
+        "system": "dubins",
+        "K": K,
+        "Ts": Ts,
+        "turn": args.turn,
+        "koopman_max_position_error_m": k_err,
+        "sweep": sw,
+        "chosen": chosen,
+        "methods": {},
+        "load_average": os.getloadavg(),
+    }
     for m in methods:
-        res["methods"][m] = {**stats(times[m]), "max_position_error_m": err[m], "in_turns": stats(warm[m])}
+        e = sw[m]["max_position_error_m"] if m in sw else k_err
+        res["methods"][m] = {**stats(times[m]), "max_position_error_m": e, "in_turns": stats(warm[m])}
     kmed = res["methods"]["koopman"]["median_ms"]
     kwarm = res["methods"]["koopman"]["in_turns"]["median_ms"]
     for m in methods:
         r = res["methods"][m]
         r["ratio_to_koopman"] = r["median_ms"] / kmed
         r["in_turns"]["ratio_to_koopman"] = r["in_turns"]["median_ms"] / kwarm
+    res["fastest_comparable"] = _fastest(res["methods"], chosen.values(), k_err)
+    res["fastest_within_2x"] = _fastest(res["methods"], chosen.values(), 2 * k_err)
     batched = {}
-    for B in (1, 10, 100, 1000):
+    for B in (1, 10, 32, 100, 1000):
         xb = torch.from_numpy(np.resize(states, (B, 4)).copy())
         xn = xb.numpy()
-        t_t = [timed(lambda xb=xb: ctrl.predict(xb)) for _ in range(30)]
-        t_n = [timed(lambda xn=xn: ctrl.model.predict_np(xn)) for _ in range(30)]
+        reps = 30 if B < 1000 else 20
+        t_a = [timed(lambda xb=xb: ctrl.predict(xb)) for _ in range(reps)]
+        t_n = [timed(lambda xn=xn: ctrl.model.predict_np(xn)) for _ in range(reps)]
+        t_t = [timed(lambda xb=xb: _torch_predict(ctrl.model, xb)) for _ in range(reps)]
         batched[B] = {
+            "api_us_per_state": float(np.median(t_a) / B * 1e6),
             "torch_us_per_state": float(np.median(t_t) / B * 1e6),
             "numpy_us_per_state": float(np.median(t_n) / B * 1e6),
         }
@@ -134,26 +221,83 @@ def run_dubins(args, checkpoint: str | None):
 
     md = [
         f"Table I, Dubins car (K = {K} steps of {Ts} s), {res['machine']['date']}, {res['machine']['cpu']}, "
-        f"torch {res['machine']['torch']} ({res['machine']['torch_threads']} threads)",
+        f"torch {res['machine']['torch']} ({res['machine']['torch_threads']} threads), load average "
+        f"{res['load_average'][0]:.1f}. Accuracy: max position error over 100 states against the true "
+        f"sampled-data backup flow (pi held over {ts:g} s, the loop the model learned); Koopman: "
+        f"{k_err * 1e3:.2f} mm.",
+        "",
+        "Settings swept (probe: median of 10 calls); per family the cheapest setting that reaches the "
+        "Koopman model's accuracy, else its most accurate one:",
+        "",
+        "| family | setting | max position error | probe ms | reaches Koopman's accuracy |",
+        "|---|---|---|---|---|",
+    ]
+    for name, r in sw.items():
+        mark = " (chosen)" if name in chosen.values() else ""
+        md.append(
+            f"| {r['family']} | {r['setting']}{mark} | {r['max_position_error_m'] * 1e3:.3g} mm | "
+            f"{r['probe_median_ms']:.3f} | {'yes' if r['max_position_error_m'] <= k_err else 'no'} |"
+        )
+    md += [
         "",
         f"| method | median ms, call by call | mean ± std ms | ratio to Koopman | median ms, turns of "
         f"{args.turn} | ratio | max position error vs true flow | paper (ms) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for m, r in res["methods"].items():
-        paper = PAPER_MS.get(m, "")
+        paper = PAPER_MS.get(m.split(" ")[0], "") if m.split(" ")[0] in ("rk45", "koopman") else ""
         w = r["in_turns"]
         md.append(
             f"| {m} | {r['median_ms']:.3f} | {r['mean_ms']:.3f} ± {r['std_ms']:.3f} | "
             f"{r['ratio_to_koopman']:.1f}x | {w['median_ms']:.3f} | {w['ratio_to_koopman']:.1f}x | "
-            f"{r['max_position_error_m']:.2e} m | {paper} |"
+            f"{r['max_position_error_m'] * 1e3:.3g} mm | {paper} |"
         )
-    md += ["", "| batch | torch us/state | numpy us/state |", "|---|---|---|"]
+    for key, what in (
+        ("fastest_comparable", "at least as accurate as the Koopman model"),
+        ("fastest_within_2x", "within 2x of its error"),
+    ):
+        f = res[key]
+        md.append(
+            ""
+            if f is None
+            else f"\nFastest baseline {what}: {f['name']} ({f['error_m'] * 1e3:.3g} mm): Koopman is "
+            f"{f['ratio']:.1f}x faster call by call, {f['ratio_in_turns']:.1f}x in turns."
+        )
     md += [
-        f"| {B} | {v['torch_us_per_state']:.2f} | {v['numpy_us_per_state']:.2f} |" for B, v in batched.items()
+        "",
+        "| batch | ctrl.predict us/state | numpy predict_np us/state | torch path us/state |",
+        "|---|---|---|---|",
+    ]
+    md += [
+        f"| {B} | {v['api_us_per_state']:.2f} | {v['numpy_us_per_state']:.2f} | "
+        f"{v['torch_us_per_state']:.2f} |"
+        for B, v in batched.items()
     ]
     md += ["", f"peak RSS {res['peak_rss_mb']:.0f} MB"]
     write("table1_dubins", res, "\n".join(md))
+
+
+def _torch_predict(model, x):
+    """The torch path of a model, numpy in: x (n,) -> xs (K+1, n); (B, n) -> the model's outputs."""
+    with torch.no_grad():
+        if isinstance(x, torch.Tensor):
+            return model.predict(x)
+        return model.predict(torch.from_numpy(x)[None])[0][0].numpy()
+
+
+def _fastest(methods: dict, names, max_error: float) -> dict | None:
+    """The fastest of the timed `names` (median in turns) with an error <= max_error, and Koopman's ratios."""
+    ok = [m for m in names if methods[m]["max_position_error_m"] <= max_error]
+    if not ok:
+        return None
+    m = min(ok, key=lambda m: methods[m]["in_turns"]["median_ms"])
+    r = methods[m]
+    return {
+        "name": m,
+        "error_m": r["max_position_error_m"],
+        "ratio": r["ratio_to_koopman"],
+        "ratio_in_turns": r["in_turns"]["ratio_to_koopman"],
+    }
 
 
 # ---- quadrotor ------------------------------------------------------------------------------------------

@@ -205,23 +205,32 @@ class Controller:
         """x as a checked (B, n) float64 numpy array (a view of a CPU tensor) when the numpy path serves it:
         a CPU float64 batch of at most FAST_PATH_MAX_BATCH states, a model with a numpy path whose arrays
         are on the CPU. Else None: the torch path (and its checks and messages) answers."""
-        if isinstance(x, torch.Tensor):
-            if x.dtype is not torch.float64 or not x.is_cpu or x.ndim != 2 or x.is_conj():
+        if isinstance(x, torch.Tensor):  # few torch calls: each costs microseconds when the caches are cold
+            if x.dtype is not torch.float64:
                 return None
-            x = x.detach().numpy() if x.requires_grad else x.numpy()
-        elif not isinstance(x, np.ndarray) or x.ndim != 2:
+            try:
+                x = x.numpy()  # a view; refused for a tensor on another device or one that requires grad
+            except (RuntimeError, TypeError):
+                if not (x.requires_grad and x.is_cpu):
+                    return None
+                x = x.detach().numpy()
+        elif not isinstance(x, np.ndarray):
             return None
-        if not 0 < x.shape[0] <= FAST_PATH_MAX_BATCH or not self._numpy_model():
+        if x.ndim != 2 or not 0 < x.shape[0] <= FAST_PATH_MAX_BATCH or not self._numpy_model():
             return None
         return as_state_array(x, self.n)  # the checks and messages of as_state_batch
 
     def _numpy_model(self) -> bool:
         """Whether the model predicts through numpy (`predict_np`) without torch: a dictionary with a numpy
-        path (`stack_np` or `features_and_jacobian_np`), the model's arrays on the CPU."""
-        m = self.model
-        d = m.dictionary
-        numpy_lift = hasattr(d, "stack_np") or hasattr(d, "features_and_jacobian_np")
-        return numpy_lift and m.CA.device.type == "cpu"
+        path (`stack_np` or `features_and_jacobian_np`), the model's arrays on the CPU. Cached for the
+        model's C_x A^k tensor (a model moved to another device has another)."""
+        CA = self.model.CA
+        cached = self.__dict__.get("_numpy_model_for")
+        if cached is None or cached[0] is not CA:
+            d = self.model.dictionary
+            numpy_lift = hasattr(d, "stack_np") or hasattr(d, "features_and_jacobian_np")
+            cached = self.__dict__["_numpy_model_for"] = (CA, numpy_lift and CA.device.type == "cpu")
+        return cached[1]
 
     def predict(self, x) -> tuple[torch.Tensor, torch.Tensor]:
         """x (B, n) float64 (tensor or numpy array) -> xs (B, K+1, n), Q (B, K+1, n, n), float64 tensors.
