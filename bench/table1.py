@@ -159,8 +159,10 @@ def run_dubins(args, checkpoint: str | None):
                 lambda x0, fn=fn: casadi_outputs(fn, x0, K)[0],
             )
         for width in (1e-2, 1e-3, 1e-4, 1e-6):
-            for tol, opts, said in (("default", {}, "reltol 1e-6 abstol 1e-8"),
-                                    ("loose", {"reltol": 1e-4, "abstol": 1e-7}, "reltol 1e-4 abstol 1e-7")):
+            for tol, opts, said in (
+                ("default", {}, "reltol 1e-6 abstol 1e-8"),
+                ("loose", {"reltol": 1e-4, "abstol": 1e-7}, "reltol 1e-4 abstol 1e-7"),
+            ):
                 fn = casadi_dubins(s, K, Ts, "cvodes", smoothing=width, opts=opts)
                 cands[f"casadi_cvodes w {width:g} {tol}"] = (
                     "CasADi 'cvodes' (BDF), continuous loop, sign(v) ~ tanh(v / w)",
@@ -368,6 +370,9 @@ def run_quadrotor(args, checkpoint: str | None):
     rk20 = casadi_quadrotor(system, backup, K, Ts, "rk")  # the authors' 20 RK4 steps over the horizon
     rkK = casadi_quadrotor(system, backup, K, Ts, "rk", steps=K)  # one RK4 step per sample
     cv = casadi_quadrotor(system, backup, K, Ts, "cvodes")
+    rk50 = casadi_quadrotor(system, backup, K, Ts, "rk", steps=K // 2)
+    cv2 = casadi_quadrotor(system, backup, K, Ts, "cvodes", opts={"reltol": 1e-2, "abstol": 1e-4})
+    cv4 = casadi_quadrotor(system, backup, K, Ts, "cvodes", opts={"reltol": 1e-4, "abstol": 1e-6})
 
     def koop_torch(x0):
         with torch.no_grad():
@@ -388,6 +393,20 @@ def run_quadrotor(args, checkpoint: str | None):
         "casadi_rk": (rk20, rk20.ks, f"CasADi 'rk', {rk20.steps} RK4 steps / horizon (authors')"),
         f"casadi_rk{K}": (rkK, rkK.ks, f"CasADi 'rk', {rkK.steps} RK4 steps (1 per Ts)"),
         "casadi_cvodes": (cv, cv.ks, "CasADi 'cvodes' BDF + forward sens., reltol 1e-6 abstol 1e-8"),
+        # the looser settings of each family (the fair comparison: the cheapest that reaches the model)
+        "rk45 rtol 0.1": (
+            lambda x0: rk45_quadrotor(system, backup, x0, K, Ts, rtol=1e-1, atol=1e-4),
+            full,
+            "scipy RK45, rtol 1e-1 atol 1e-4",
+        ),
+        "rk45 rtol 0.01": (
+            lambda x0: rk45_quadrotor(system, backup, x0, K, Ts, rtol=1e-2, atol=1e-5),
+            full,
+            "scipy RK45, rtol 1e-2 atol 1e-5",
+        ),
+        "casadi_rk50": (rk50, rk50.ks, f"CasADi 'rk', {rk50.steps} RK4 steps (every 2nd sample)"),
+        "casadi_cvodes reltol 1e-2": (cv2, cv2.ks, "CasADi 'cvodes', reltol 1e-2 abstol 1e-4"),
+        "casadi_cvodes reltol 1e-4": (cv4, cv4.ks, "CasADi 'cvodes', reltol 1e-4 abstol 1e-6"),
         "koopman": (koop_np, full, "kcbf predict_np, 1 state"),
         "koopman_torch": (koop_torch, full, "kcbf torch predict, 1 state"),
     }
@@ -490,6 +509,30 @@ def run_quadrotor(args, checkpoint: str | None):
         r["ratio_to_koopman"] = r["median_ms"] / kmed
         if "in_turns" in r:
             r["in_turns"]["ratio_to_koopman"] = r["in_turns"]["median_ms"] / kwarm
+    # the fair comparison: integrators at least as accurate as the model (vs the ZOH flow it learned), with
+    # an output at every sample as the model gives, the fastest of them (median in turns)
+    k_err = res["methods"]["koopman"]["max_position_error_zoh_m"]
+    baselines = [m for m in methods if not m.startswith("koopman")]
+    for key, outputs in (("fastest_comparable", K + 1), ("fastest_comparable_any_outputs", 0)):
+        ok = [
+            m
+            for m in baselines
+            if res["methods"][m]["max_position_error_zoh_m"] <= k_err
+            and res["methods"][m]["outputs"] >= outputs
+        ]
+        best = min(ok, key=lambda m: res["methods"][m]["in_turns"]["median_ms"]) if ok else None
+        res[key] = (
+            None
+            if best is None
+            else {
+                "name": best,
+                "error_m": res["methods"][best]["max_position_error_zoh_m"],
+                "outputs": res["methods"][best]["outputs"],
+                "ratio": res["methods"][best]["ratio_to_koopman"],
+                "ratio_in_turns": res["methods"][best]["in_turns"]["ratio_to_koopman"],
+            }
+        )
+    res["load_average"] = os.getloadavg()
     res["peak_rss_mb"] = peak_rss_mb()
 
     mc = res["machine"]
@@ -538,6 +581,17 @@ def run_quadrotor(args, checkpoint: str | None):
         f"max_k ||R_k[:3]||_F (position rows), R from DOP853 at 1e-10/1e-12 on [x; vec(Q)] (continuous) "
         f"or central differences of the batched ZOH rollout.",
         f"- Batched and single-state predict_np agree to {same:.1e}.",
+        *[
+            f"- Fastest baseline at least as accurate as the Koopman model ({k_err * 1e3:.0f} mm vs the ZOH "
+            f"flow){what}: {f['name']} ({f['error_m'] * 1e3:.3g} mm, {f['outputs']} outputs): Koopman is "
+            f"{f['ratio']:.1f}x faster call by call, {f['ratio_in_turns']:.1f}x in turns."
+            for f, what in (
+                (res["fastest_comparable"], ", an output at every sample"),
+                (res["fastest_comparable_any_outputs"], ", any outputs"),
+            )
+            if f is not None
+        ],
+        f"- Load average during the run: {res['load_average'][0]:.1f} (2 cores).",
         f"- Setup: model {t_fit:.1f} s, references {t_truth + t_sref:.1f} s.",
         "",
         f"peak RSS {res['peak_rss_mb']:.0f} MB",
