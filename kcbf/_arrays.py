@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg.blas import ddot
 
 
 def as_index(cols) -> slice | list[int]:
@@ -17,11 +18,23 @@ def as_index(cols) -> slice | list[int]:
 
 
 def all_finite(*arrays: np.ndarray) -> bool:
-    """Whether every entry of the float arrays is finite, in one dot product each: a . a is finite only when
-    every entry is (an inf or NaN entry makes it inf or NaN; no term is negative); only when it overflowed
-    (entries beyond ~1e154) does the exact test run. (A dot product costs a third of a numpy reduction.)"""
+    """Whether every entry of the float arrays is finite, in one dot product each.
+
+    a . a is finite only when every entry is (an inf or NaN entry makes it inf or NaN; no term is negative);
+    only when it overflowed (entries beyond ~1e154) does the exact test run. The dot product is BLAS's ddot
+    for float64 (a third of a numpy reduction, and no floating-point warning when it overflows).
+
+    Args:
+        *arrays: float arrays of any shape.
+
+    Returns:
+        Whether all their entries are finite.
+    """
     for a in arrays:
         v = a.reshape(-1)
-        if not (math.isfinite(v @ v) or bool(np.isfinite(v).all())):
+        if not v.size:
+            continue
+        d = ddot(v, v) if v.dtype == np.float64 else float(v @ v)
+        if not (math.isfinite(d) or bool(np.isfinite(v).all())):
             return False
     return True

@@ -50,6 +50,8 @@ from kcbf._validate import as_state_array, as_state_batch
 from kcbf.backup.base import BackupPolicy
 from kcbf.bounds.conformal import ConformalMargin
 from kcbf.bounds.error_bound import ErrorBound, as_tensors
+from kcbf.bounds.kinds import BOUND_KINDS, legacy_kind
+from kcbf.bounds.pac import scenario_sample_size
 from kcbf.dictionaries.base import Dictionary
 from kcbf.dictionaries.gated import GatedDictionary
 from kcbf.koopman.frame import frame_model, model_from_frame_spec
@@ -108,9 +110,12 @@ class Controller:
     the backup's certified region (`certified_region_np`), and a filter applies the backup.
 
     Args:
-        system, backup: the task's system and backup policy (any `ControlAffineSystem` / `BackupPolicy`).
-        model: the Koopman model of the backup's closed loop; bound: its certified error bound.
-        Ts, ts: the sampling period of the model and the zero-order-hold inner step (s).
+        system (ControlAffineSystem): the task's system.
+        backup (BackupPolicy): its backup policy.
+        model: the Koopman model of the backup's closed loop.
+        bound: its certified error bound.
+        Ts: the sampling period of the model (s).
+        ts: the zero-order-hold inner step (s).
         cfg: the composed config it was trained with (plain values), stored as it is.
         meta: anything else worth recording (data provenance, fit summaries).
         margin: optional calibrated conformal margins (statistical, not certified).
@@ -143,14 +148,17 @@ class Controller:
 
     @property
     def n(self) -> int:
+        """State dimension."""
         return self.system.n
 
     @property
     def K(self) -> int:
+        """Backup horizon: predictions have K + 1 samples, the present first."""
         return self.model.K
 
     @property
     def bound_components(self) -> tuple[int, ...]:
+        """The state coordinates the error bound bounds (e.g. the position)."""
         return self.bound.components
 
     def certified_region_np(self, x: np.ndarray) -> np.ndarray:
@@ -233,12 +241,22 @@ class Controller:
         return cached[1]
 
     def predict(self, x) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (B, n) float64 (tensor or numpy array) -> xs (B, K+1, n), Q (B, K+1, n, n), float64 tensors.
+        """The predicted backup trajectory and its sensitivity.
 
         Small CPU batches (B <= FAST_PATH_MAX_BATCH) go through the numpy path of the filters
         (`step_quantities`), which does not touch torch's intra-op thread pool: one state costs about what
         `model.predict_np` costs, and stays so when other processes load the CPU. Larger batches, tensors on
-        another device and models without a numpy path take the torch path. The two agree to rounding."""
+        another device and models without a numpy path take the torch path. The two agree to rounding.
+
+        Args:
+            x (torch.Tensor | numpy.ndarray): (B, n) float64 states, finite.
+
+        Returns:
+            xs (B, K+1, n) and Q (B, K+1, n, n) = d xs / dx, float64 tensors; index 0 is the present.
+
+        Raises:
+            ValueError: a state of the wrong shape or dtype, or not finite.
+        """
         xn = self._numpy_states(x)
         if xn is not None:
             xs, Q = self._predict_np(xn)
@@ -248,13 +266,25 @@ class Controller:
             return self._predict_torch(x)
 
     def error_bound(self, x) -> torch.Tensor:
-        """x (B, n) -> the certified bound e (B, K+1) on the prediction error over `bound_components` (+inf
-        outside the certified region); the path as in `predict`."""
+        """The certified bound on the prediction error; the path as in `predict`.
+
+        Args:
+            x (torch.Tensor | numpy.ndarray): (B, n) float64 states.
+
+        Returns:
+            (B, K+1) bound on ||x_k - xs[:, k]|| over `bound_components` (+inf where nothing is certified).
+        """
         return self.predict_with_bound(x)[2]
 
-    def predict_with_bound(self, x):
-        """One lift for everything the filter needs: xs (B, K+1, n), Q (B, K+1, n, n), bound e (B, K+1) and
-        the bound's info dict, all tensors; the path as in `predict`."""
+    def predict_with_bound(self, x) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+        """One lift for everything the filter needs; the path as in `predict`.
+
+        Args:
+            x (torch.Tensor | numpy.ndarray): (B, n) float64 states.
+
+        Returns:
+            xs (B, K+1, n), Q (B, K+1, n, n), the bound e (B, K+1) and the bound's info dict, all tensors.
+        """
         xn = self._numpy_states(x)
         if xn is not None:
             xs, Q, e, info = self.step_quantities(xn)
@@ -325,6 +355,7 @@ class Controller:
         }
 
     def save(self, path: str | os.PathLike) -> Path:
+        """Write the checkpoint atomically (`save_checkpoint`) and return its path."""
         return save_checkpoint(self.state(), path)
 
 
@@ -385,6 +416,16 @@ def _check_plain(value, field: str) -> None:
 
 
 def save_checkpoint(payload: dict, path: str | os.PathLike) -> Path:
+    """Write a payload (`Controller.state`) as a checkpoint, atomically: the payload pickled (tensors and
+    plain values only) with its SHA-256 in a versioned outer record.
+
+    Args:
+        payload: the checkpoint's content.
+        path: the file to write (its folder is created).
+
+    Returns:
+        The path written.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
@@ -727,8 +768,49 @@ def check_payload(p: dict, path: str | os.PathLike) -> None:
             f.indices(idx, f"bound.groups.{g}", len(comps), f"indices into the {len(comps)} bound components")
     if fo is not None:
         _check_first_order(f, fo, N, K, len(comps), c)
+    _check_kind(f, b, n, c)
     if margin is not None:
         _check_margin(f, margin, n, K)
+
+
+def _check_kind(f: _Fields, b: dict, n: int, c: int) -> None:
+    """The bound's certificate kind (`kcbf.bounds.kinds`) and what it rests on. Checkpoints written before
+    kinds were recorded have none of these fields (their kind: certified if gains_certified else estimated).
+    An unknown kind, a gains' kind that contradicts gains_certified, a pac record whose sample count does not
+    give its eps at its beta, a region box or search weights of the wrong shape, all fail. The bound's own
+    kind is recomputed on load from its parts (gains_kind, and "estimated" with a first-order term), so a
+    stored "kind" can never make a bound stronger than its parts."""
+    gk, kind = b.get("gains_kind"), b.get("kind")
+    for field, v in (("bound.kind", kind), ("bound.gains_kind", gk)):
+        if v is not None and v not in BOUND_KINDS:
+            f.fail(field, f"must be one of {', '.join(BOUND_KINDS)}, got {v!r}")
+    gk = gk if gk is not None else kind if kind is not None else legacy_kind(b["gains_certified"])
+    if b["gains_certified"] != (gk == "certified"):
+        f.fail("bound.gains_certified", f"{b['gains_certified']} contradicts the gains' kind {gk!r}")
+    a = b.get("assumptions", {})
+    if not isinstance(a, dict):
+        f.fail("bound.assumptions", f"must be a dict, got {type(a).__name__}")
+    if gk == "pac":
+        eps = f.real(f.entry(a, "eps", "bound.assumptions.eps"), "bound.assumptions.eps")
+        beta = f.real(f.entry(a, "beta", "bound.assumptions.beta"), "bound.assumptions.beta")
+        for field, v in (("bound.assumptions.eps", eps), ("bound.assumptions.beta", beta)):
+            if not 0 < v < 1:
+                f.fail(field, f"must lie in (0, 1), got {v}")
+        N = f.integer(f.entry(a, "n_samples", "bound.assumptions.n_samples"), "bound.assumptions.n_samples")
+        least = scenario_sample_size(eps, beta)
+        if N < least:
+            f.fail("bound.assumptions.n_samples", f"{N} samples do not give eps = {eps:g} at beta = {beta:g} "
+                   f"(needs >= {least})")
+    if b.get("region_box") is not None:
+        box = f.array(b["region_box"], "bound.region_box", 2)
+        f.shape(box, "bound.region_box", (2, n), "lo and hi of every state coordinate")
+        f.values(box, "bound.region_box", allow_inf=True)
+        if (box[0] > box[1]).any():
+            f.fail("bound.region_box", "needs lo <= hi in every coordinate")
+    if b.get("search_weights") is not None:
+        w = f.array(b["search_weights"], "bound.search_weights", 1)
+        f.shape(w, "bound.search_weights", (c,), "distance coordinates of the symmetry")
+        f.values(w, "bound.search_weights", lo=0, strict=True)
 
 
 def _check_dictionary(f: _Fields, entry: dict) -> None:
@@ -1049,6 +1131,9 @@ def load_controller(path: str | os.PathLike, *, allow_imports: bool = False,
         backup: the backup policy object to use (checked against the record); it must drive the system
             used (``backup.system``).
 
+    Returns:
+        The controller.
+
     Raises:
         CheckpointError: naming the file and, for bad content, the field; for a class it may not import,
             the class and both ways to load it.
@@ -1085,10 +1170,14 @@ def load_controller(path: str | os.PathLike, *, allow_imports: bool = False,
             spec = kp.get("frame_spec")
             model = frame_model(model, sys_obj, "yaw") if spec is None else model_from_frame_spec(model, spec)
         b = p["bound"]
+        box = b.get("region_box")
         bound = ErrorBound(b["components"], make_symmetry(b["symmetry"]), b["anchors"], b["rel_future"],
                            b["gains"], b["jump"], b["gains_certified"], backup.certified_region,
                            n_candidates=b["n_candidates"], ood_distance=b["ood_distance"],
-                           prop2=b.get("prop2"), first_order=b.get("first_order"), groups=b.get("groups"))
+                           prop2=b.get("prop2"), first_order=b.get("first_order"), groups=b.get("groups"),
+                           kind=b.get("gains_kind", b.get("kind")), assumptions=b.get("assumptions"),
+                           region_box=None if box is None else (box[0], box[1]),
+                           search_weights=b.get("search_weights"))
         margin = ConformalMargin.from_state(p["margin"]) if p.get("margin") is not None else None
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: incomplete or inconsistent content ({exc!r})") from exc

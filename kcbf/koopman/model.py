@@ -14,7 +14,10 @@ class KoopmanModel:
     Args:
         dictionary: the lift phi (D features).
         A: (D, D) float64.
-        K: horizon; C_x A^k is stored for k = 0..K as `CA` (K+1, n, D).
+        K: horizon (>= 1); C_x A^k is stored for k = 0..K as `CA` (K+1, n, D).
+
+    Raises:
+        ValueError: K < 1, or A not (D, D).
     """
 
     def __init__(self, dictionary: Dictionary, A: torch.Tensor, K: int):
@@ -36,13 +39,26 @@ class KoopmanModel:
 
     @property
     def n(self) -> int:
+        """State dimension."""
         return self.C.shape[0]
 
     def lift(self, x: torch.Tensor) -> torch.Tensor:
+        """z = phi(x): (B, n) -> (B, D)."""
         return self.dictionary(x)
 
-    def predict(self, x: torch.Tensor, with_sensitivity: bool = True):
-        """x: (B, n) -> xs (B, K+1, n) and, if asked, Q (B, K+1, n, n)."""
+    def predict(
+        self, x: torch.Tensor, with_sensitivity: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Predicted backup trajectory and its sensitivity (eq. 11).
+
+        Args:
+            x: (B, n) initial states.
+            with_sensitivity: also compute Q.
+
+        Returns:
+            xs (B, K+1, n) with xs[:, k] = C_x A^k phi(x), and Q (B, K+1, n, n) = C_x A^k dphi/dx(x), or None
+            when not asked.
+        """
         z = self.dictionary(x)
         xs = torch.einsum("knd,bd->bkn", self.CA, z)
         if not with_sensitivity:
@@ -52,9 +68,17 @@ class KoopmanModel:
         return xs, Q
 
     def predict_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """numpy fast path of `predict` for small batches: (B, n) -> xs (B, K+1, n), Q (B, K+1, n, n).
+        """The numpy fast path of `predict` for small batches.
+
         Uses the dictionary's `stack_np` (values and Jacobians in one array) or `features_and_jacobian_np`
-        when it has one, else its torch path. Q is a transposed view."""
+        when it has one, else its torch path. Non-finite results (extreme states) are returned as they are.
+
+        Args:
+            x: (B, n) float64 states.
+
+        Returns:
+            xs (B, K+1, n) and Q (B, K+1, n, n) (Q a transposed view).
+        """
         d = self.dictionary
         # extreme states may overflow to inf/NaN here; callers (the bound, the filter) treat non-finite
         # predictions as "cannot certify", so the floating-point warnings are silenced, not the results
@@ -76,14 +100,21 @@ class KoopmanModel:
         return xs, Q
 
     def predict_directions_np(self, x: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """What a filter needs of `predict_np`, for less: x (B, n), right (B, n, c) (e.g. g(x)) ->
-        xs (B, K+1, n) and Q @ right (B, K+1, n, c) (k-major).
+        """What a filter needs of `predict_np`, for less.
 
         Batches: the dictionary's Jacobian is multiplied by `right` first (D x n times n x c per state),
         then C_x A^k times [phi | d phi/dx right] of every state side by side, one GEMM ((K+1) n x D) (D x
         B (1 + c)). One state: C_x A^k [phi | d phi/dx] (the prediction and Q, one GEMM), then Q right.
         Equal to ``predict_np(x)[1] @ right[:, None]`` up to rounding (batches associate the products the
-        other way)."""
+        other way).
+
+        Args:
+            x: (B, n) float64 states.
+            right: (B, n, c) directions the sensitivity is multiplied by (e.g. g(x)).
+
+        Returns:
+            xs (B, K+1, n) and Q @ right (B, K+1, n, c) (k-major).
+        """
         d = self.dictionary
         B, c = x.shape[0], right.shape[2]
         K1, n, D = self.K + 1, self.n, self.CA.shape[-1]
@@ -110,7 +141,8 @@ class KoopmanModel:
         """s (D, 1 + m, B) = [phi | d phi/dx] per state -> xs (B, K+1, n), Q (B, K+1, n, m), views.
 
         One GEMM, C_x A^k times [phi | d phi/dx] of every state side by side: ((K+1) n x D) (D x (1 + m)
-        B)."""
+        B). It rounds differently from the `features_and_jacobian_np` path (another BLAS kernel), equal
+        to it up to rounding."""
         D, c, B = s.shape
         K1, n = self.K + 1, self.n
         rhs = s[:, :, 0] if B == 1 else s.reshape(D, c * B)  # one state: a strided view BLAS takes as it is
@@ -118,6 +150,7 @@ class KoopmanModel:
         return O[:, :, 0].transpose(2, 0, 1), O[:, :, 1:].transpose(3, 0, 1, 2)
 
     def spectral_radius(self) -> float:
+        """rho(A), the largest eigenvalue modulus."""
         return float(torch.linalg.eigvals(self.A.cpu()).abs().max())
 
     def constant_index(self) -> int | None:
@@ -141,9 +174,15 @@ class KoopmanModel:
         out["norm_CA"] = torch.linalg.matrix_norm(self.CA.cpu(), ord=2).tolist()
         return out
 
-    def to(self, device) -> KoopmanModel:
-        """A copy whose dictionary, A and C_x A^k live on `device`; its `predict` takes (B, n) tensors there
-        (`predict_np` stays on the CPU)."""
+    def to(self, device: torch.device | str) -> KoopmanModel:
+        """A copy whose dictionary, A and C_x A^k live on `device`.
+
+        Args:
+            device: e.g. "cuda".
+
+        Returns:
+            The copy; its `predict` takes (B, n) tensors on `device` (`predict_np` stays on the CPU).
+        """
         import copy
 
         m = copy.copy(self)
@@ -152,6 +191,13 @@ class KoopmanModel:
         return m
 
     def norms(self, components: tuple[int, ...] | None = None) -> torch.Tensor:
-        """||C_h A^k||_2 for k = 0..K, with C_h the rows `components` of C_x. (K+1,)."""
+        """Spectral norms ||C_h A^k||_2 for k = 0..K.
+
+        Args:
+            components: the rows of C_x that make C_h (None: all).
+
+        Returns:
+            (K+1,) norms.
+        """
         CA = self.CA if components is None else self.CA[:, list(components)]
         return torch.linalg.matrix_norm(CA, ord=2)

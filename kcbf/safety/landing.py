@@ -56,11 +56,13 @@ from __future__ import annotations
 import functools
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
+from numpy.typing import ArrayLike
 
+from kcbf.bounds.kinds import bound_kind, require_option, unmet_reason
 from kcbf.safety.barriers import GroundParaboloid
 from kcbf.safety.certify import (
     barrier_violation,
@@ -80,7 +82,12 @@ from kcbf.safety.filter import (
 )
 from kcbf.safety.qp import CBFQP
 
-__all__ = ["KoopmanPredictor", "NominalFlowPredictor", "LandingCBFFilter", "max_acceleration"]
+if TYPE_CHECKING:
+    from kcbf.backup.base import BackupPolicy
+    from kcbf.export import Controller
+    from kcbf.systems.base import ControlAffineSystem
+
+__all__ = ["KoopmanPredictor", "NominalFlowPredictor", "LandingCBFFilter"]
 
 CERTIFICATES = ("sound", "statistical", "none")
 RADII = ("xy", "z_below", "z_above")  # horizontal error ball; how far the true z can lie below / above x_hat
@@ -95,9 +102,16 @@ class KoopmanPredictor:
 
     The filter asks for `rows`: the position rows of the prediction and of its sensitivity times [g, f_pi]
     only, which a `YawFrameModel` computes for a fraction of the full prediction's cost.
+
+    Args:
+        ctrl: the controller.
+        certificate: "sound", "statistical" or "none" (above).
+
+    Raises:
+        ValueError: an unknown certificate, or "statistical" for a controller without margins.
     """
 
-    def __init__(self, ctrl, certificate: str = "sound"):
+    def __init__(self, ctrl: Controller, certificate: str = "sound"):
         if certificate not in CERTIFICATES:
             raise ValueError(f"filter.certificate: must be one of {CERTIFICATES}, got {certificate!r}")
         if certificate == "statistical" and getattr(ctrl, "margin", None) is None:
@@ -108,10 +122,20 @@ class KoopmanPredictor:
         self.ctrl, self.certificate = ctrl, certificate
         self.K, self.Ts = ctrl.K, ctrl.Ts
         self.kind = f"koopman/{certificate}"
+        # the kind of certificate (kcbf.bounds.kinds): the bound's, the margins' (statistical), or none
+        self.certificate_kind = {"sound": bound_kind(ctrl.bound), "statistical": "statistical"}.get(
+            certificate, "none")
 
-    def __call__(self, X: np.ndarray):
-        """X (N, n) -> xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1),
-        ok (N,)."""
+    def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        """Predictions with their error radii.
+
+        Args:
+            X: (N, n) float64 states.
+
+        Returns:
+            xs (N, K+1, n), Q (N, K+1, n, n), radii {"xy", "z_below", "z_above"} (N, K+1) each, and ok (N,)
+            bool: the prediction is finite and inside the certified region.
+        """
         ctrl = self.ctrl
         if self.certificate == "sound":
             xs, Q, e, info = ctrl.step_quantities(X)
@@ -128,10 +152,21 @@ class KoopmanPredictor:
             radii = self._radii(X, xs.shape[:2])
         return xs, Q, radii, ok
 
-    def rows(self, X: np.ndarray, rows, right: np.ndarray):
-        """What the filter needs, for less: X (N, n), rows (r,) state indices, right (N, n, c) ->
-        xs[:, :, rows] (N, K+1, r), Q[:, :, rows] @ right (N, K+1, r, c), radii, ok (N,) as `__call__`. Only
-        the model's `predict_rows_np` (a `YawFrameModel`) makes it cheaper; else it is `__call__` sliced."""
+    def rows(
+        self, X: np.ndarray, rows: Sequence[int], right: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        """What the filter needs, for less. Only the model's `predict_rows_np` (a `YawFrameModel`) makes it
+        cheaper; else it is `__call__` sliced.
+
+        Args:
+            X: (N, n) float64 states.
+            rows: (r,) state indices.
+            right: (N, n, c) directions the sensitivity is multiplied by.
+
+        Returns:
+            xs[:, :, rows] (N, K+1, r), Q[:, :, rows] @ right (N, K+1, r, c), radii and ok (N,) as
+            `__call__`.
+        """
         model = self.ctrl.model
         if self.certificate == "sound" or not hasattr(model, "predict_rows_np"):
             xs, Q, radii, ok = self(X)
@@ -158,7 +193,9 @@ class NominalFlowPredictor:
     Args:
         system: the nominal model whose closed loop is integrated.
         backup: a policy offering `continuous_flow_sensitivity_np(system, x0, Ts, K, substeps)`.
-        K: horizon (samples); Ts: sample period (s); substeps: integration steps per Ts.
+        K: horizon (samples).
+        Ts: sample period (s).
+        substeps: integration steps per Ts.
 
     Raises:
         ValueError: the backup offers no `continuous_flow_sensitivity_np`.
@@ -166,8 +203,11 @@ class NominalFlowPredictor:
 
     kind = "nominal-model"
     certificate = "model"
+    certificate_kind = "none"  # the model is taken as exact: no error radius (kcbf.bounds.kinds)
 
-    def __init__(self, system, backup, K: int, Ts: float, substeps: int = 1):
+    def __init__(
+        self, system: ControlAffineSystem, backup: BackupPolicy, K: int, Ts: float, substeps: int = 1
+    ):
         flow = getattr(backup, "continuous_flow_sensitivity_np", None)
         if not callable(flow):
             name = getattr(backup, "name", type(backup).__name__)
@@ -183,39 +223,39 @@ class NominalFlowPredictor:
             int(substeps),
         )
 
-    def __call__(self, X: np.ndarray):
+    def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        """As `KoopmanPredictor.__call__`, with radii 0."""
         xs, Q = self._flow(self.system, X, self.Ts, self.K, substeps=self.substeps)
         ok = np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
         z = np.zeros(xs.shape[:2])
         return xs, Q, {g: z for g in RADII}, ok
 
 
-def max_acceleration(system) -> float:
-    """A bound on ||dv/dt|| of the quadrotor world: rotor speeds below the motor's equilibrium at full
-    voltage (from any start below it), thrust amplified by at most gamma(ground_effect_min_z), plus g."""
-    a, b = system.k_t, 1.0 / (system.K_v**2 * system.motor_resistance)
-    c = -system.voltage_max / (system.K_v * system.motor_resistance)
-    om = (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)  # k_t W + Omega / (K_v^2 R) = V / (K_v R)
-    om = max(om, 600.0)
-    gamma = 1.0
-    if getattr(system, "ground_effect", False):
-        gamma = float(
-            system.ground_effect_gain(torch.tensor([system.ground_effect_min_z], dtype=torch.float64))
-        )
-    return 4 * system.k_f * om**2 * gamma / system.mass + system.gravity
+def _max_acceleration(system) -> float:
+    """The system's declared bound on ||d velocity / dt|| (`ControlAffineSystem.max_acceleration`), which the
+    ground margin "auto" needs."""
+    try:
+        return float(system.max_acceleration)
+    except NotImplementedError as exc:
+        raise ValueError(f"filter.ground_margin=auto: {exc}; set filter.ground_margin in metres") from exc
 
 
 class LandingCBFFilter:
-    """Args:
+    """Robust CBF filter of N quadrotors over their voltages: ground and pairwise rows on every agent's
+    predicted backup (module docstring).
+
+    Args:
         predictor: `KoopmanPredictor` or `NominalFlowPredictor`.
-        system, backup: the nominal quadrotor model and the backup policy (pi(x), g(x)).
+        system: the nominal quadrotor model (g(x), the input box).
+        backup: the backup policy (pi(x)).
         n_agents: N.
         ground_alpha: class-K gain of the ground rows (filter.ground_alpha).
         d_min: collision distance (m), barrier ||p_i - p_j||^2 - d_min^2.
         ground: None (scenario 1: no ground barrier) or a `GroundParaboloid`, h_g = z - z0 - curvature
             (x^2 + y^2) (a mapping {z0, curvature}, both required, is converted:
             `GroundParaboloid.from_config`).
-        pair_margin: "auto" = max_speed Ts / 2. ground_margin: "auto" = a_max Ts^2 / 8.
+        pair_margin: inter-sample margin of the pair rows (m); "auto" = max_speed Ts / 2.
+        ground_margin: inter-sample margin of the ground rows (m); "auto" = a_max Ts^2 / 8.
         buffer: extra radius (m) at k = K, growing linearly from 0 at k = 0, in the QP's rows only, not in
             the certificate check: the QP keeps the prediction this much inside the certified set, so that
             the small jumps of the radii from one control step to the next (region changes, a new nearest
@@ -224,38 +264,47 @@ class LandingCBFFilter:
             k = K only, where the horizon's end brings new, unchecked trajectory into view; at interior k the
             time shift only re-indexes the same trajectory (its minimum over k does not move), and there the
             term would make u = pi(x) violate rows wherever the backup still approaches a barrier (QPs
-            infeasible while the backup is certified: measured in the landing). "flow" computes Q_k f_pi(x)
-            with the nominal f, the exact rate of the model's own prediction (measured along a descent: it and
-            the input term give the one-step change of x_hat_k to ~1%); "shift" the predicted trajectory's
-            rate along k, (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned
-            model (off by up to 2x, often in sign, in the same measurement); "none" drops it (eq. 15 as
-            printed).
-        slack_cost, slack_tol, backend, deadline: as in `RobustCBFFilter`.
+            infeasible while the backup is certified). "flow" computes Q_k f_pi(x) with the nominal f, the
+            exact rate of the model's own prediction; "shift" the predicted trajectory's rate along k,
+            (x_hat_{k+1} - x_hat_{k-1}) / (2 Ts), equal for an exact flow but not for a learned model;
+            "none" drops it (eq. 15 as printed).
+        slack_cost: as in `RobustCBFFilter`.
+        slack_tol: as in `RobustCBFFilter`.
+        backend: as in `RobustCBFFilter`.
+        deadline: as in `RobustCBFFilter`.
         torque_weight: >= 1; the QP's cost is d_0^2 + torque_weight (d_1^2 + ... + d_{m-1}^2) of the change
             from the lander's input in the backup's orthonormal input patterns, u - u0 = P d (its capability
             `input_patterns`, `BackupPolicy`; for the hover PD collective^2 + torque_weight (roll^2 + pitch^2
             + yaw^2) in the mixer's voltage patterns), so the filter moves the collective thrust rather than
-            passing a lander's saturated torques through (measured in the landing: 817 fallbacks from 1 m at
-            1, none at 10). 1: the plain ||u - u0||^2. Other values need a backup offering input_patterns.
+            passing a lander's saturated torques through (docs/landing.md). 1: the plain ||u - u0||^2. Other
+            values need a backup offering input_patterns.
         pair_alpha: class-K gain of the pairwise rows (None: ground_alpha). The landing uses 150 on the
             ground (at 2 the quadrotor hovers at 0.11 m: the rows cap how far the voltage may drop below the
             backup's, which climbs in the ground effect) and 2 on pairs (at 150 the agents close in fast and
             the next jump of the radii loses the pair).
         drop_redundant: leave out rows that every voltage of the box meets and solve the smallest prebuilt
             QP (8, 16, 32, ... rows) that holds the rest: the same feasible set and solution, fewer rows.
+        require: None or the least certificate kind acceptable (`kcbf.bounds.kinds`; as in
+            `RobustCBFFilter`). The kind is the predictor's `certificate_kind`: filter.certificate=sound
+            gives the bound's (certified, pac or estimated), statistical the margins' ("statistical"), none
+            and the nominal-model flow "none". Unmet, every active agent applies its backup at every step.
 
     Call: ``U, infos = filt(X, U0, active)`` with X (N, n), U0 (N, m) and active (N,) bool; inactive agents
     get U0 back untouched and are not neighbours of anyone. After a call: `last_prediction`, `last_radii`,
     `last_timing` (predict, qp, total seconds).
+
+    Raises:
+        ValueError: an option out of range (naming `filter.<key>`), a system without three position
+            coordinates, nothing to enforce (one agent and no ground barrier).
     """
 
     kind = "landing"  # what a scenario asks for (filter=...)
 
     def __init__(
         self,
-        predictor,
-        system,
-        backup,
+        predictor: KoopmanPredictor | NominalFlowPredictor,
+        system: ControlAffineSystem,
+        backup: BackupPolicy,
         n_agents: int,
         ground_alpha: float = 1.0,
         d_min: float = 0.15,
@@ -271,6 +320,7 @@ class LandingCBFFilter:
         torque_weight: float = 1.0,
         pair_alpha: float | None = None,
         drop_redundant: bool = True,
+        require: str | None = None,
     ):
         self.ground_alpha = number("filter.ground_alpha", ground_alpha, low=0.0, low_open=True)
         slack_cost, self.slack_tol, backend, self.deadline = qp_options(slack_cost, slack_tol, backend,
@@ -281,12 +331,15 @@ class LandingCBFFilter:
             raise ValueError(f"filter=landing: needs a system with 3 position coordinates (x, y, z); "
                              f"{system.name!r} has {list(system.position_coords)}")
         self.pred, self.system, self.backup = predictor, system, backup
+        self.require = require_option(require)
+        self.certificate = getattr(predictor, "certificate_kind", "none")
+        self._unmet = unmet_reason(self.certificate, self.require)
         self.K, self.Ts = int(predictor.K), float(predictor.Ts)
         self.pair_alpha = (self.ground_alpha if pair_alpha is None
                            else number("filter.pair_alpha", pair_alpha, low=0.0, low_open=True))
         self.ground = ground = GroundParaboloid.from_config(ground)
         self.pair_margin = margin_value(pair_margin, system.max_speed * self.Ts / 2, "filter.pair_margin")
-        self.ground_margin = margin_value(ground_margin, max_acceleration(system) * self.Ts**2 / 8,
+        self.ground_margin = margin_value(ground_margin, _max_acceleration(system) * self.Ts**2 / 8,
                                           "filter.ground_margin")
         self.buffer = number("filter.buffer", buffer, low=0.0)
         self.drift = choice("filter.drift", drift, ("end", "flow", "shift", "none"))
@@ -402,7 +455,23 @@ class LandingCBFFilter:
             self._last = (X, xs)
         return xs
 
-    def __call__(self, X, U0, active=None) -> tuple[np.ndarray, list[FilterInfo]]:
+    def __call__(
+        self, X: ArrayLike, U0: ArrayLike, active: ArrayLike | None = None
+    ) -> tuple[np.ndarray, list[FilterInfo]]:
+        """Filter the legacy inputs of all agents for one control step.
+
+        Args:
+            X: (N, n) states.
+            U0: (N, m) legacy inputs.
+            active: (N,) bool, the agents still flying (None: all); the others get U0 back and are nobody's
+                neighbour.
+
+        Returns:
+            The applied inputs (N, m) and one `FilterInfo` per agent.
+
+        Raises:
+            ValueError: X or U0 of the wrong shape, or not finite.
+        """
         t0 = time.perf_counter()
         X = np.ascontiguousarray(np.asarray(X, dtype=np.float64))
         U0 = np.asarray(U0, dtype=np.float64)
@@ -413,7 +482,8 @@ class LandingCBFFilter:
             raise ValueError("X, U0: contain NaN or inf")
         active = np.ones(N, dtype=bool) if active is None else np.asarray(active, dtype=bool)
         U = U0.copy()
-        infos: list[FilterInfo] = [FilterInfo(status="inactive", fallback=False) for _ in range(N)]
+        infos: list[FilterInfo] = [FilterInfo(status="inactive", fallback=False, certificate=self.certificate)
+                                   for _ in range(N)]
         ids = np.flatnonzero(active)
         if ids.size == 0:
             return U, infos
@@ -450,6 +520,8 @@ class LandingCBFFilter:
         """Whether active agent a_i's backup is certified (its prediction, its neighbours', its robust
         barriers): None, or the reason for the fallback. Records the barriers in `info` and the agent's
         normalised rows in `_G`, `_b` (unused rows 0 u >= -1)."""
+        if self._unmet:  # filter.require is not met: the backup at every step
+            return self._unmet
         min_h = np.inf
         if self.ground is not None:
             min_h = info.extra["min_robust_ground"] = float(rows["min_ground"][a_i])

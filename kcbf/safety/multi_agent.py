@@ -71,6 +71,7 @@ from scipy.spatial import cKDTree
 
 from kcbf._arrays import all_finite
 from kcbf._validate import as_state_array
+from kcbf.bounds.kinds import bound_kind, require_option, unmet_reason
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.safety.certify import (
     OUTSIDE_REGION,
@@ -116,7 +117,7 @@ class DecentralisedCBFFilter:
     """Robust Koopman CBF filter for N agents that share one backup model.
 
     Args:
-        controller: a `kcbf.Controller` (model, bound, system, backup), shared by all agents.
+        controller (Controller): a `kcbf.Controller` (model, bound, system, backup), shared by all agents.
         n_agents: N (>= 1), fixed at construction.
         obstacles: list of `CircleObstacle` for every agent (may be empty).
         alpha: class-K gain (linear) of the obstacle and terminal rows.
@@ -126,8 +127,15 @@ class DecentralisedCBFFilter:
         prune: leave out neighbours that provably cannot matter (module docstring); False keeps all.
         drop_redundant: leave out pair rows that every input in U satisfies (exact; module docstring).
         travel_bound: "auto" (max_speed (K+1) Ts) or metres; see the module docstring.
-        sample_margin, slack_cost, slack_tol, robust, ood, backend, terminal, deadline: as in
-            `RobustCBFFilter`.
+        sample_margin: as in `RobustCBFFilter`.
+        slack_cost: as in `RobustCBFFilter`.
+        slack_tol: as in `RobustCBFFilter`.
+        robust: as in `RobustCBFFilter`.
+        ood: as in `RobustCBFFilter`.
+        backend: as in `RobustCBFFilter`.
+        terminal: as in `RobustCBFFilter`.
+        deadline: as in `RobustCBFFilter`.
+        require: as in `RobustCBFFilter` (every agent's `FilterInfo.certificate` is the shared bound's kind).
 
     Call: ``U, infos = filt(X, U0)`` with X (N, n) float64 states and U0 (N, m) legacy inputs; returns the
     applied inputs (N, m) and one `FilterInfo` per agent (``info.extra``: neighbours kept, pruned, rows = pair
@@ -158,6 +166,7 @@ class DecentralisedCBFFilter:
         terminal: bool = True,
         deadline: float | None = None,
         drop_redundant: bool = True,
+        require: str | None = None,
     ):
         N = number("scenario.n_agents", n_agents, low=1, integer=True)
         self.alpha, self.ood = check_filter_args(alpha, ood)
@@ -188,6 +197,9 @@ class DecentralisedCBFFilter:
             sample_margin, self.system.max_speed * Ts / 2, "filter.sample_margin"
         )
         self.robust = flag("filter.robust", robust)
+        self.require = require_option(require)
+        self.certificate = bound_kind(controller.bound) if self.robust else "none"
+        self._unmet = unmet_reason(self.certificate, self.require)
         self.deadline = deadline
         self.terminal = flag("filter.terminal", terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)
@@ -462,10 +474,15 @@ class DecentralisedCBFFilter:
         return G, b
 
     def _reasons(self, ok, in_region, far, bad_nb, n_pair, cap: int, h_now, h_k0, min_h) -> list[str]:
-        """(N,) why each agent cannot be certified ("" where it can), in the order of the checks: region,
-        finite prediction, data distance (ood=refuse), a kept neighbour's prediction, the row capacity, then
-        the barriers now and over the horizon (`kcbf.safety.certify.barrier_violation`)."""
+        """(N,) why each agent cannot be certified ("" where it can), in the order of the checks.
+
+        The certificate kind (filter.require), the region, a finite prediction, the data distance
+        (ood=refuse), a kept neighbour's prediction, the row capacity, then the barriers now and over the
+        horizon (`kcbf.safety.certify.barrier_violation`).
+        """
         N = self.N
+        if self._unmet:  # filter.require is not met: the backup at every step
+            return [self._unmet] * N
         out = [""] * N
         flagged = ~in_region | ~ok | (n_pair > cap) | (bad_nb < N) | ~(h_now >= 0) | ~(h_k0 >= 0)
         flagged |= ~(min_h >= 0)
@@ -548,7 +565,7 @@ class DecentralisedCBFFilter:
         n_act = n_active.tolist() if answered.any() else [0] * N
         infos = [FilterInfo(status=st, fallback=fb, reason=r, slack=sl, n_active=na if ac is not None else 0,
                             active=ac, solve_time=stm, step_time=stp, mu=mu, in_region=reg, far_from_data=fa,
-                            min_robust_h=mh, bound_K=bK,
+                            min_robust_h=mh, bound_K=bK, certificate=self.certificate,
                             extra={"neighbours": k, "pruned": N - 1 - k, "rows": rw, "slots": 0 if fb else S})
                  for st, fb, r, sl, na, ac, stm, stp, mu, reg, fa, mh, bK, k, rw, S in zip(
                      status.tolist(), fallback.tolist(), reasons, slack.tolist(), n_act, act,

@@ -8,3 +8,5 @@ slack_tol: 1.0e-6     # relative row tolerance of the certificate (kcbf/safety/c
 ood: warn             # warn | refuse
 backend: daqp         # daqp (exact, dual active set in C; Clarabel if it needs the slack) | active_set | clarabel | cvxpy
 deadline: null        # seconds: a QP slower than this is not used (backup applied); null = no limit
+require: null        # least certificate kind accepted: certified | pac | statistical | estimated (null: any);
+                     # unmet, the backup at every step (kcbf/bounds/kinds.py)

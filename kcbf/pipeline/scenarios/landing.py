@@ -9,6 +9,7 @@ final-descent check of the trained controller (`train_report`).
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ import torch
 from kcbf._io import save_figure, save_npz
 from kcbf.config_checks import as_number, as_points, require
 from kcbf.pipeline.plugins import build
-from kcbf.pipeline.scenarios.base import Episode, Scenario
+from kcbf.pipeline.scenarios.base import Episode, Scenario, certificate_metrics
 
 VARIANTS = {
     1: "collision barrier only",
@@ -27,15 +28,25 @@ VARIANTS = {
 
 
 class Landing(Scenario):
-    """Args:
-    starts: [[x, y, z], ...] hover positions of the quadrotors.
-    variant: 1, 2, 3, a list of them, or "all".
-    dt, duration: control period (input held) and the longest episode (s).
-    land_altitude: a quadrotor has landed at z <= this (m).
-    d_min: collision distance (m). ground: {z0, curvature}: the ground barrier z - z0 - c (x^2 + y^2).
-    nominal_substeps: RK4 steps per Ts of the nominal-model flow (variant 2).
-    legacy: the lander's config node (``_target_`` and options), built with the world system.
-    descent_states: hidden final-descent states of the training run's check (`train_report`).
+    """Quadrotors land on one pad (paper V.C, ``scenario=landing``): variant 1 the collision barrier only,
+    2 with the ground barrier on the nominal-model flow, 3 with it on the Koopman model.
+
+    Args:
+        starts: [[x, y, z], ...] hover positions of the quadrotors.
+        legacy: the lander's config node (``_target_`` and options), built with the world system.
+        variant: 1, 2, 3, a list of them, or "all".
+        dt: control period (s); the input is held over it.
+        duration: the longest episode (s).
+        land_altitude: a quadrotor has landed at z <= this (m).
+        d_min: collision distance (m).
+        ground: {z0, curvature}: the ground barrier z - z0 - c (x^2 + y^2).
+        nominal_substeps: RK4 steps per Ts of the nominal-model flow (variant 2).
+        descent_states: hidden final-descent states of the training run's check (`train_report`).
+        name: a label (`Scenario.name`).
+        for_system: the system the numbers are written for (`Scenario.for_system`).
+
+    Raises:
+        ValueError: an option of the wrong type or range, naming `scenario.<key>`.
     """
 
     filter_kinds = ("landing",)
@@ -45,9 +56,9 @@ class Landing(Scenario):
 
     def __init__(
         self,
-        starts,
+        starts: Sequence[Sequence[float]],
         legacy: dict,
-        variant="all",
+        variant: int | Sequence[int] | str = "all",
         dt: float = 0.005,
         duration: float = 12.0,
         land_altitude: float = 0.05,
@@ -147,6 +158,7 @@ class Landing(Scenario):
                 "predictor": getattr(getattr(filt, "pred", None), "kind", "none"),
                 "certificate": cert,
                 "certificate_meaning": _meaning(cert, ctrl),
+                **certificate_metrics(filt),
                 "wall_time_s": wall,
                 "control_steps": int(roll.u.shape[0]),
                 "ground_margin_m": getattr(filt, "ground_margin", float("nan")),
@@ -220,7 +232,8 @@ def _meaning(certificate: str, ctrl) -> str:
     if certificate == "sound":
         return (
             "worst-case error bound (nearest anchor + flow gains; gains "
-            + ("certified" if ctrl.bound.gains_certified else "estimated from true sensitivities")
+            + {"certified": "certified", "pac": "pac, the scenario approach"}.get(
+                getattr(ctrl.bound, "gains_kind", ""), "estimated from true sensitivities")
             + ")"
         )
     if certificate == "statistical":
@@ -273,13 +286,12 @@ def descent_certification(
     bound and the conformal margins certify (robust ground barrier >= 0 at every k)?"""
     from kcbf.data.landing import rollout_np
     from kcbf.safety.barriers import GroundParaboloid
-    from kcbf.safety.landing import max_acceleration
 
     ground = GroundParaboloid.from_config(ground)
     require(
         ground is not None, "scenario.ground", "the final-descent check needs the ground barrier, got null"
     )
-    m_g = max_acceleration(world) * ctrl.Ts**2 / 8 if margin_m is None else margin_m
+    m_g = world.max_acceleration * ctrl.Ts**2 / 8 if margin_m is None else margin_m
     X = final_descent_states(n, seed, world.hover_speed)
     K = ctrl.K
     true = rollout_np(world, ctrl.backup, X, ctrl.ts, ctrl.Ts, K + 1)
