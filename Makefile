@@ -69,10 +69,11 @@ test-lowest:
 	$(LOWEST_VENV)/bin/uv pip list --python $(LOWEST_VENV)/bin/python
 	$(LOWEST_VENV)/bin/python -m pytest -m "not slow" -q -p no:cacheprovider $(LOWEST_TESTS)
 
+# make bench: every speed figure side by side (~12 min on 2 cores; make bench BENCH_ARGS=--quick: ~5 min)
+BENCH_ARGS ?=
 bench: setup
 	$(BIN)/python -m pip install --quiet -e ".[bench]"
-	$(BIN)/python bench/table1.py
-	$(BIN)/python bench/bench_filter.py
+	$(BIN)/python bench/run_all.py $(BENCH_ARGS)
 
 bench-landing: setup
 	$(BIN)/python bench/bench_landing.py

@@ -23,11 +23,12 @@ from common import controller, machine, write
 
 
 def turns(fns: dict, states: np.ndarray, calls: int, turn: int) -> dict:
-    """{name: [seconds]}: every function in turn on blocks of `turn` consecutive states."""
+    """{name: [seconds]}: every function in turn on blocks of `turn` consecutive states (called with the
+    state's index)."""
     out = {k: [] for k in fns}
     pc, c = time.perf_counter, 0
     while c < calls:
-        block = [states[(c + j) % len(states)] for j in range(min(turn, calls - c))]
+        block = [(c + j) % len(states) for j in range(min(turn, calls - c))]
         for k, fn in fns.items():
             for x in block:
                 t = pc()
@@ -62,22 +63,22 @@ def main():
         rng.uniform(-np.pi, np.pi, 200),
     ]
     tensors = [torch.from_numpy(x[None].copy()) for x in states]
-    index = {id(x): i for i, x in enumerate(states)}
+    arrays = [x[None].copy() for x in states]
 
-    def api(x):
-        return ctrl.predict(tensors[index[id(x)]])
+    def api(i):
+        return ctrl.predict(tensors[i])
 
-    def numpy_path(x):
-        return ctrl.model.predict_np(x[None])
+    def numpy_path(i):
+        return ctrl.model.predict_np(arrays[i])
 
-    def torch_path(x):
+    def torch_path(i):
         with torch.no_grad():
-            return ctrl.model.predict(tensors[index[id(x)]])
+            return ctrl.model.predict(tensors[i])
 
     fns = {"ctrl.predict": api, "model.predict_np": numpy_path, "torch model.predict": torch_path}
     for fn in fns.values():  # warm up
-        for x in states[:50]:
-            fn(x)
+        for i in range(50):
+            fn(i)
     res = {
         "machine": machine(),
         "calls": args.calls,

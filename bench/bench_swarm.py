@@ -170,6 +170,7 @@ def run_traffic(
         "goals_reached": int(sum(lg.goals_reached for lg in legacies)),
         "robots_ever_stalled": int(ever_stalled.sum()),
         "robots_stalled_at_end": stalled_end,
+        "load_average": os.getloadavg()[0],
     }
 
 
@@ -295,12 +296,14 @@ def main():
     )
     if args.scenario == "traffic":
         rows = [run_traffic(ctrl, N, args.steps) for N in (args.agents or [100, 200, 500, 1000])]
-        print(traffic_table(rows, machine, ctrl.K))
+        md = traffic_table(rows, machine, ctrl.K)
     else:
         rows = [bench_swap(ctrl, N, args.max_steps) for N in (args.agents or [5, 10, 20, 50])]
-        print(swap_table(rows, machine, ctrl.K))
+        md = swap_table(rows, machine, ctrl.K)
+    print(md)
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine, "K": ctrl.K, "rows": rows}, indent=2))
+        Path(args.json).with_suffix(".md").write_text(md + "\n")
 
 
 if __name__ == "__main__":

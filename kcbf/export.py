@@ -63,10 +63,11 @@ FORMAT = "kcbf-controller"
 FORMAT_VERSION = 2
 READS = (1, FORMAT_VERSION)  # format versions read_checkpoint accepts (1: registry names, upgraded on read)
 PERIODIC_RANGE = 1e5  # periods: the certified range |x_j| <= PERIODIC_RANGE P of a periodic coordinate
-# `Controller.predict` and friends: CPU batches up to this size take the numpy path (the filters'). Its
-# matrix products stay below the size at which numpy's BLAS starts threads (~2.6e5 multiply-adds) for the
-# Dubins model up to this batch, so small calls use one thread, whatever the machine's load.
-FAST_PATH_MAX_BATCH = 32
+# `Controller.predict` and friends: CPU batches up to this size take the numpy path (the filters'). Up to
+# ~32 Dubins states its matrix products stay below the size at which numpy's BLAS starts threads (~2.6e5
+# multiply-adds), so small calls use one thread whatever the machine's load; beyond, it still measured 5-20x
+# faster per state than the torch path (B = 100 and 1,000 on the 2-core CPU of docs/benchmarks.md).
+FAST_PATH_MAX_BATCH = 1024
 _GATED = class_path(GatedDictionary)  # the one shipped dictionary that nests another (its "base")
 # format version 1: the registry names of systems, backups and dictionary types, and their classes
 _V1_CLASSES = {
@@ -93,8 +94,8 @@ class Controller:
     predict(x)      x: (B, n) float64 -> xs (B, K+1, n), Q (B, K+1, n, n); index 0 is the present.
     error_bound(x)  -> (B, K+1) bound on ||x_k - xs[:, k]|| over the components `bound_components`.
 
-    Both take tensors or numpy arrays and return tensors. Small CPU batches (up to FAST_PATH_MAX_BATCH
-    states) are computed by the numpy path the filters use (`step_quantities`), larger ones and tensors on
+    Both take tensors or numpy arrays and return tensors. CPU batches up to FAST_PATH_MAX_BATCH (1,024)
+    states are computed by the numpy path the filters use (`step_quantities`), larger ones and tensors on
     another device by torch: the same values to rounding, and a one-state call that neither waits for nor
     depends on torch's intra-op threads.
 
@@ -243,7 +244,7 @@ class Controller:
     def predict(self, x) -> tuple[torch.Tensor, torch.Tensor]:
         """The predicted backup trajectory and its sensitivity.
 
-        Small CPU batches (B <= FAST_PATH_MAX_BATCH) go through the numpy path of the filters
+        CPU batches up to FAST_PATH_MAX_BATCH states go through the numpy path of the filters
         (`step_quantities`), which does not touch torch's intra-op thread pool: one state costs about what
         `model.predict_np` costs, and stays so when other processes load the CPU. Larger batches, tensors on
         another device and models without a numpy path take the torch path. The two agree to rounding.

@@ -182,6 +182,7 @@ def test_a_pac_bound_is_infinite_outside_its_box(ctrls):
     assert ctrl.backup.certified_region_np(x)[0]
     _, _, e, info = ctrl.step_quantities(x)
     assert np.isinf(e).all() and not info["in_region"][0]
+    assert torch.isinf(ctrl.error_bound(torch.from_numpy(x))).all()  # the public API's numpy path too
     _, finfo = RobustCBFFilter(ctrl, OBSTACLE)(x[0], np.zeros(2))
     assert finfo.fallback and "certified region" in finfo.reason and finfo.certificate == "pac"
 
