@@ -84,7 +84,7 @@ landing: setup
 		hydra.run.dir=runs/landing/eval overwrite=true
 
 bench-swarm: setup
-	$(BIN)/python bench/bench_swarm.py --agents 5 10 20 50
+	$(BIN)/python bench/bench_swarm.py --scenario swap --agents 5 10 20 50
 
 clean:
 	rm -rf $(VENV) runs outputs multirun site $(LOWEST_VENV)
