@@ -46,7 +46,7 @@ import torch
 from kcbf import __version__
 from kcbf._imports import class_path, import_class, is_class_path
 from kcbf._io import atomic_write
-from kcbf._validate import as_state_batch
+from kcbf._validate import as_state_array, as_state_batch
 from kcbf.backup.base import BackupPolicy
 from kcbf.bounds.conformal import ConformalMargin
 from kcbf.bounds.error_bound import ErrorBound, as_tensors
@@ -63,6 +63,11 @@ FORMAT = "kcbf-controller"
 FORMAT_VERSION = 2
 READS = (1, FORMAT_VERSION)  # format versions read_checkpoint accepts (1: registry names, upgraded on read)
 PERIODIC_RANGE = 1e5  # periods: the certified range |x_j| <= PERIODIC_RANGE P of a periodic coordinate
+# `Controller.predict` and friends: CPU batches up to this size take the numpy path (the filters'). Up to
+# ~32 Dubins states its matrix products stay below the size at which numpy's BLAS starts threads (~2.6e5
+# multiply-adds), so small calls use one thread whatever the machine's load; beyond, it still measured 5-20x
+# faster per state than the torch path (B = 100 and 1,000 on the 2-core CPU of docs/benchmarks.md).
+FAST_PATH_MAX_BATCH = 1024
 _GATED = class_path(GatedDictionary)  # the one shipped dictionary that nests another (its "base")
 # format version 1: the registry names of systems, backups and dictionary types, and their classes
 _V1_CLASSES = {
@@ -88,6 +93,11 @@ class Controller:
 
     predict(x)      x: (B, n) float64 -> xs (B, K+1, n), Q (B, K+1, n, n); index 0 is the present.
     error_bound(x)  -> (B, K+1) bound on ||x_k - xs[:, k]|| over the components `bound_components`.
+
+    Both take tensors or numpy arrays and return tensors. CPU batches up to FAST_PATH_MAX_BATCH (1,024)
+    states are computed by the numpy path the filters use (`step_quantities`), larger ones and tensors on
+    another device by torch: the same values to rounding, and a one-state call that neither waits for nor
+    depends on torch's intra-op threads.
 
     Periodic coordinates (`system.periodic_coords`, e.g. the Dubins heading): the flow commutes with a shift
     by the period, Phi_k(x + P e_j) = Phi_k(x) + P e_j, but a lift with the coordinate itself as a feature
@@ -156,6 +166,10 @@ class Controller:
         """States where the bound holds: the backup's certified region, with every periodic coordinate
         within PERIODIC_RANGE periods (class docstring). x (B, n) -> (B,) bool."""
         ok = np.asarray(self.backup.certified_region_np(x), dtype=bool)
+        if x.shape[0] == 1:  # one state (the filter's step): the periodic test in Python floats
+            if any(not abs(float(x[0, j])) <= PERIODIC_RANGE * P for j, P, *_ in self._periodic):
+                ok = np.zeros(1, dtype=bool)
+            return ok
         for j, P, *_ in self._periodic:
             ok = ok & (np.abs(x[:, j]) <= PERIODIC_RANGE * P)
         return ok
@@ -175,6 +189,10 @@ class Controller:
     def _shifts(self, x: np.ndarray) -> np.ndarray | None:
         """x (B, n) -> the multiples of their periods (B, n) to take off the periodic coordinates that lie
         beyond half a period of the data, or None when every coordinate is left alone (the common case)."""
+        if x.shape[0] == 1:  # one state: Python floats
+            v = x[0].tolist()
+            if all(a <= v[j] <= b for j, _, a, b, _ in self._periodic):
+                return None
         shift = None
         for j, P, a, b, mid in self._periodic:
             col = x[:, j]
@@ -192,41 +210,101 @@ class Controller:
         xs, Q = self.model.predict(x - s)
         return xs + s[:, None, :], Q
 
+    def _numpy_states(self, x) -> np.ndarray | None:
+        """x as a checked (B, n) float64 numpy array (a view of a CPU tensor) when the numpy path serves it:
+        a CPU float64 batch of at most FAST_PATH_MAX_BATCH states, a model with a numpy path whose arrays
+        are on the CPU. Else None: the torch path (and its checks and messages) answers."""
+        if isinstance(x, torch.Tensor):  # few torch calls: each costs microseconds when the caches are cold
+            if x.dtype is not torch.float64:
+                return None
+            try:
+                x = x.numpy()  # a view; refused for a tensor on another device or one that requires grad
+            except (RuntimeError, TypeError):
+                if not (x.requires_grad and x.is_cpu):
+                    return None
+                x = x.detach().numpy()
+        elif not isinstance(x, np.ndarray):
+            return None
+        if x.ndim != 2 or not 0 < x.shape[0] <= FAST_PATH_MAX_BATCH or not self._numpy_model():
+            return None
+        return as_state_array(x, self.n)  # the checks and messages of as_state_batch
+
+    def _numpy_model(self) -> bool:
+        """Whether the model predicts through numpy (`predict_np`) without torch: a dictionary with a numpy
+        path (`stack_np` or `features_and_jacobian_np`), the model's arrays on the CPU. Cached for the
+        model's C_x A^k tensor (a model moved to another device has another)."""
+        CA = self.model.CA
+        cached = self.__dict__.get("_numpy_model_for")
+        if cached is None or cached[0] is not CA:
+            d = self.model.dictionary
+            numpy_lift = hasattr(d, "stack_np") or hasattr(d, "features_and_jacobian_np")
+            cached = self.__dict__["_numpy_model_for"] = (CA, numpy_lift and CA.device.type == "cpu")
+        return cached[1]
+
     def predict(self, x) -> tuple[torch.Tensor, torch.Tensor]:
         """The predicted backup trajectory and its sensitivity.
 
+        CPU batches up to FAST_PATH_MAX_BATCH states go through the numpy path of the filters
+        (`step_quantities`), which does not touch torch's intra-op thread pool: one state costs about what
+        `model.predict_np` costs, and stays so when other processes load the CPU. Larger batches, tensors on
+        another device and models without a numpy path take the torch path. The two agree to rounding.
+
         Args:
-            x (torch.Tensor | numpy.ndarray): (B, n) or (n,) float64 states, finite.
+            x (torch.Tensor | numpy.ndarray): (B, n) float64 states, finite.
 
         Returns:
-            xs (B, K+1, n) and Q (B, K+1, n, n) = d xs / dx; index 0 is the present.
+            xs (B, K+1, n) and Q (B, K+1, n, n) = d xs / dx, float64 tensors; index 0 is the present.
 
         Raises:
             ValueError: a state of the wrong shape or dtype, or not finite.
         """
+        xn = self._numpy_states(x)
+        if xn is not None:
+            xs, Q = self._predict_np(xn)
+            return torch.from_numpy(np.ascontiguousarray(xs)), torch.from_numpy(np.ascontiguousarray(Q))
         x = as_state_batch(x, self.n)
         with torch.no_grad():
             return self._predict_torch(x)
 
     def error_bound(self, x) -> torch.Tensor:
-        """The certified bound on the prediction error.
+        """The certified bound on the prediction error; the path as in `predict`.
 
         Args:
-            x (torch.Tensor | numpy.ndarray): (B, n) or (n,) float64 states.
+            x (torch.Tensor | numpy.ndarray): (B, n) float64 states.
 
         Returns:
             (B, K+1) bound on ||x_k - xs[:, k]|| over `bound_components` (+inf where nothing is certified).
         """
         return self.predict_with_bound(x)[2]
 
-    def predict_with_bound(self, x):
-        """One lift for everything the filter needs: xs, Q, bound e (B, K+1) and the bound's info dict."""
+    def predict_with_bound(self, x) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+        """One lift for everything the filter needs; the path as in `predict`.
+
+        Args:
+            x (torch.Tensor | numpy.ndarray): (B, n) float64 states.
+
+        Returns:
+            xs (B, K+1, n), Q (B, K+1, n, n), the bound e (B, K+1) and the bound's info dict, all tensors.
+        """
+        xn = self._numpy_states(x)
+        if xn is not None:
+            xs, Q, e, info = self.step_quantities(xn)
+            return (torch.from_numpy(np.ascontiguousarray(xs)), torch.from_numpy(np.ascontiguousarray(Q)),
+                    torch.from_numpy(e), as_tensors(info))
         x = as_state_batch(x, self.n)
         with torch.no_grad():
             xs, Q = self._predict_torch(x)
         x_np = x.detach().cpu().numpy()
         e, info = self.bound.evaluate_np(x_np, xs.numpy(), self.certified_region_np(x_np))
         return xs, Q, torch.from_numpy(e), as_tensors(info)
+
+    def _predict_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`model.predict_np` with the periodic coordinates carried to the data (class docstring)."""
+        shift = self._shifts(x) if self._periodic else None
+        if shift is None:
+            return self.model.predict_np(x)
+        xs, Q = self.model.predict_np(x - shift)
+        return xs + shift[:, None, :], Q
 
     def margins_np(self, x: np.ndarray) -> np.ndarray:
         """The calibrated margins (B, K+1, G) at x (B, n), read at the model's canonical state when it
@@ -236,14 +314,19 @@ class Controller:
         at = getattr(self.model, "canonical_np", None)
         return self.margin.evaluate_np(x if at is None else at(x))
 
-    def step_quantities(self, x: np.ndarray):
+    def step_quantities(self, x: np.ndarray, directions: np.ndarray | None = None):
         """numpy fast path for one control step: x (B, n) float64 (already validated) ->
-        xs (B, K+1, n), Q (B, K+1, n, n), e (B, K+1), info dict of numpy arrays."""
+        xs (B, K+1, n), Q (B, K+1, n, n), e (B, K+1), info dict of numpy arrays.
+
+        With `directions` (B, n, c) (a filter's g(x)), the second output is Q @ directions (B, K+1, n, c)
+        instead of Q, computed with the prediction in one GEMM (`KoopmanModel.predict_directions_np`)."""
         shift = self._shifts(x) if self._periodic else None
-        if shift is None:
-            xs, Q = self.model.predict_np(x)
+        xm = x if shift is None else x - shift
+        if directions is None:
+            xs, Q = self.model.predict_np(xm)
         else:
-            xs, Q = self.model.predict_np(x - shift)
+            xs, Q = self.model.predict_directions_np(xm, directions)
+        if shift is not None:
             xs = xs + shift[:, None, :]
         e, info = self.bound.evaluate_np(x, xs, self.certified_region_np(x))
         return xs, Q, e, info

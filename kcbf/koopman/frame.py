@@ -169,6 +169,21 @@ class YawFrameModel:
         Q[:, :, y, y] += 1.0
         return xs, Q
 
+    def predict_directions_np(self, x: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Prediction and Q @ right in the world frame, from `predict_np`.
+
+        `kcbf.koopman.model.KoopmanModel.predict_directions_np` has the contract.
+
+        Args:
+            x: (B, n) float64 states.
+            right: (B, n, c) directions the sensitivity is multiplied by.
+
+        Returns:
+            xs (B, K+1, n) and Q @ right (B, K+1, n, c).
+        """
+        xs, Q = self.predict_np(x)
+        return xs, np.matmul(Q, right[:, None])
+
     def predict_rows_np(
         self, x: np.ndarray, rows: Sequence[int], right: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

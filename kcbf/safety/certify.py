@@ -119,9 +119,11 @@ def rows_met(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
         Whether every row holds (a NaN anywhere fails).
     """
     lhs = G @ u
+    lhs -= b
+    if lhs.min(initial=np.inf) >= 0.0:  # every row met exactly (NaN is not >= 0: the full test fails it)
+        return True
     scale = np.abs(G) @ np.abs(u)
     scale += np.abs(b)
-    lhs -= b
     scale *= -tol
     return bool((lhs >= scale).all())
 
