@@ -140,36 +140,83 @@ def monomial(
     )
 
 
+def rest_set(data: TrajectoryDataset, tolerance: float = 0.1) -> tuple[list[int], list[float]]:
+    """The backup's rest set as the data show it: the coordinates in which the recorded trajectories end at
+    one value.
+
+    A coordinate j is a rest coordinate when the spread (5% to 95% quantile) of the trajectories' last states
+    in j is below `tolerance` times the range of all training states in j; its rest value is their median.
+    Dubins braking: v (every trajectory ends stopped, v = 0); a hovering quadrotor: tilt, velocities, rates
+    and rotor speeds (position and yaw end anywhere); a loop with an isolated equilibrium: every coordinate.
+
+    Args:
+        data: the training trajectories (they must run until the backup has (nearly) settled).
+        tolerance: the spread allowed, relative to the coordinate's range.
+
+    Returns:
+        (coordinates, values): sorted rest coordinates and their rest values (empty when none settles).
+    """
+    ends = np.stack([data.x[i, L - 1] for i, L in enumerate(data.lengths)])
+    states = np.concatenate([data.x[i, :L] for i, L in enumerate(data.lengths)])
+    span = states.max(0) - states.min(0)
+    q05, q50, q95 = np.quantile(ends, [0.05, 0.5, 0.95], axis=0)
+    coords = [j for j in range(data.n) if span[j] > 0 and q95[j] - q05[j] < tolerance * span[j]]
+    return coords, [float(q50[j]) for j in coords]
+
+
 def neural(
     ctx: LiftContext,
     width: int = 32,
     depth: int = 2,
-    features: int = 24,
+    features: int = 8,
     activation: str = "tanh",
     input_coords: Sequence[int] | str | None = "auto",
     angle_coords: Sequence[int] | str = "auto",
+    rest_coords: Sequence[int] | str | None = None,
+    rest_tolerance: float = 0.1,
+    modulate_coords: Sequence[int] | str | None = "auto",
 ) -> Dictionary:
-    """phi(x) = [1, x, N(s(x))] (`kcbf.dictionaries.neural.NeuralDictionary`), normalised on the data box.
+    """phi(x) = [1, x, f(x)] (`kcbf.dictionaries.neural.NeuralDictionary`), normalised on the data box.
 
     Args:
-        ctx: the build context (its data give the normalisation box, its seed the initial weights).
+        ctx: the build context (its data give the normalisation box and the rest set, its seed the initial
+            weights).
         width: hidden units per layer of the MLP N.
         depth: hidden layers.
-        features: outputs of N (learned features).
-        activation: "tanh" (the Lipschitz certificate assumes a 1-Lipschitz activation).
+        features: outputs of N (learned features before the modulation).
+        activation: "tanh" or "softplus" (the Lipschitz certificates assume a 1-Lipschitz activation).
         input_coords: the coordinates N sees; "auto": those the backup flow is not invariant to under the
-            bound's symmetry (plus an SE(2) heading, which rotates the output); None: all.
+            bound's symmetry (an SE(2) heading too unless it is modulated: the features then turn with it);
+            None: all.
         angle_coords: which of them are angles (fed as cos/sin); "auto": those the system declares periodic.
+        rest_coords: the rest gate's coordinates; "auto": where the data's trajectories end at one value
+            (`rest_set`), values from the data, unless every coordinate settles (an isolated equilibrium:
+            no gate); None or [] (default): no gate; a list: those, values from the data.
+        rest_tolerance: `rest_set`'s tolerance (auto).
+        modulate_coords: angles whose (cos, sin) multiply the features; "auto": the bound's SE(2) heading
+            (Dubins: theta), none otherwise; None or []: no modulation.
 
     Returns:
         The (untrained) dictionary.
 
     Raises:
-        ValueError: width, depth or features not an integer >= 1, bad angle coordinates.
+        ValueError: width, depth or features not an integer >= 1, bad coordinates.
     """
     sym = ctx.symmetry
     heading = getattr(sym, "heading", None)
-    extra = {int(heading)} if heading is not None else set()
+    if modulate_coords == "auto":
+        modulate = [] if heading is None else [int(heading)]
+    else:
+        modulate = [] if modulate_coords is None else [int(j) for j in modulate_coords]
+        extra_angle = None if heading is None else {int(heading)}
+        allowed = _angles(ctx, "auto", "dictionary.modulate_coords", extra_angle)
+        bad = [j for j in modulate if j not in allowed]
+        if bad:
+            raise ValueError(
+                f"dictionary.modulate_coords: {bad} are not angle coordinates of system {ctx.system.name} "
+                "(its periodic_coords or the bound's SE(2) heading)"
+            )
+    extra = {int(heading)} if heading is not None and int(heading) not in modulate else set()
     if input_coords == "auto":
         input_coords = sorted(set(sym.distance_coords) | extra)
     elif input_coords is None:  # every coordinate
@@ -182,6 +229,22 @@ def neural(
     for key, val in (("width", width), ("depth", depth), ("features", features)):
         if isinstance(val, bool) or not isinstance(val, int) or val < 1:
             raise ValueError(f"dictionary.{key}: must be an integer >= 1, got {val!r}")
+    if not (isinstance(rest_tolerance, (int, float)) and 0 < float(rest_tolerance) < 1):
+        raise ValueError(f"dictionary.rest_tolerance: must be in (0, 1), got {rest_tolerance!r}")
+    rest, values = [], []
+    if rest_coords is not None and rest_coords != [] and ctx.data is not None:
+        found, found_values = rest_set(ctx.data, float(rest_tolerance))
+        if rest_coords == "auto" and len(found) < ctx.system.n:
+            rest, values = found, found_values
+        elif rest_coords == "auto":  # an isolated equilibrium: no gate (measured: the slow manifold's
+            rest, values = [], []  # eigenvalue mu1^2 is missed by 1.3e-2 with it, 2e-4 without)
+        else:
+            rest = [int(j) for j in rest_coords]
+            ends = np.stack([ctx.data.x[i, L - 1] for i, L in enumerate(ctx.data.lengths)])
+            values = [float(np.median(ends[:, j])) for j in rest]
+    elif rest_coords not in (None, "auto") and list(rest_coords):
+        rest = [int(j) for j in rest_coords]  # a dry build: only the indices are checked
+        values = [0.0] * len(rest)
     lo, hi = ctx.box()
     return NeuralDictionary(
         ctx.system.n,
@@ -194,6 +257,9 @@ def neural(
         input_coords=input_coords,
         angle_coords=angles,
         seed=ctx.seed,
+        rest_coords=rest,
+        rest_values=values,
+        modulate_coords=modulate,
     )
 
 
