@@ -119,3 +119,58 @@ def collect_backup_data(
         x[torch.arange(n_samples)[None, :] >= torch.from_numpy(lengths)[:, None]] = float("nan")
         meta["terminated"] = int(hit.sum())
     return TrajectoryDataset(x.numpy(), lengths, Ts, meta)
+
+
+def extend_with_backup(
+    data: TrajectoryDataset,
+    system: ControlAffineSystem,
+    policy: BackupPolicy,
+    ts: float,
+    n_samples: int,
+) -> TrajectoryDataset:
+    """Continue the recorded trajectories shorter than `n_samples` by the simulated backup flow from their
+    last recorded state, so that every start of a log cut early (e.g. the authors' quadrotor data, cut once
+    ||(v, omega)|| < 0.05) has a K-step future for the bound, the margins and the held-out coverage.
+
+    The continuation is the model's (`kcbf.backup.base.rollout`), not a measurement: meta["recorded_lengths"]
+    keeps how much of each trajectory was recorded, so that accuracy on recorded samples only can still be
+    scored (`kcbf.eval.metrics.recorded_position_error`). A continuation ends where the policy's
+    `terminate` fires (that sample kept), as in `collect_backup_data`.
+
+    Args:
+        data: the recorded trajectories, (M, L, n).
+        system: the (world) system.
+        policy: the backup policy the data were recorded under.
+        ts: inner (hold) step (s); data.Ts must be a multiple of it.
+        n_samples: samples every trajectory should have (e.g. horizon + 1).
+
+    Returns:
+        The dataset, (M, max(L, n_samples), n); `data` itself when no trajectory is shorter.
+    """
+    short = np.flatnonzero(data.lengths < int(n_samples))
+    if short.size == 0:
+        return data
+    M, L, n = data.x.shape
+    Lout = max(L, int(n_samples))
+    x = np.full((M, Lout, n), np.nan)
+    x[:, :L] = data.x
+    lengths = data.lengths.copy()
+    last = torch.from_numpy(data.x[short, data.lengths[short] - 1].copy())
+    extra = int(n_samples) - int(data.lengths[short].min()) + 1
+    with torch.no_grad():
+        cont = rollout(system, policy, last, ts, data.Ts, extra).numpy()  # (S, extra, n), cont[:, 0] = last
+        stop = policy.terminate(torch.from_numpy(cont.reshape(-1, n)))
+    stop = np.zeros(cont.shape[:2], bool) if stop is None else stop.numpy().reshape(cont.shape[:2])
+    stop[:, 0] = False
+    for row, i in enumerate(short):
+        need = int(n_samples) - int(data.lengths[i])  # samples to add
+        hit = np.flatnonzero(stop[row, 1 : need + 1])
+        add = need if hit.size == 0 else int(hit[0]) + 1
+        x[i, data.lengths[i] : data.lengths[i] + add] = cont[row, 1 : add + 1]
+        lengths[i] = data.lengths[i] + add
+    meta = {
+        **data.meta,
+        "recorded_lengths": [int(v) for v in data.meta.get("recorded_lengths", data.lengths)],
+        "extended": {"trajectories": int(short.size), "to_samples": int(n_samples), "by": policy.name},
+    }
+    return TrajectoryDataset(x, lengths, data.Ts, meta)

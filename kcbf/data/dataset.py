@@ -113,13 +113,20 @@ class TrajectoryDataset:
             seed: seed of the permutation.
 
         Returns:
-            (first, second) datasets, each keeping the recorded order of its trajectories.
+            (first, second) datasets, each keeping the recorded order of its trajectories (and its part of
+            the per-trajectory meta["recorded_lengths"], when there is one).
         """
         rng = np.random.default_rng(seed)
         perm = rng.permutation(self.n_trajectories)
         k = self.split_size(self.n_trajectories, fraction)
         a, b = np.sort(perm[:k]), np.sort(perm[k:])
-        mk = lambda ix: TrajectoryDataset(self.x[ix], self.lengths[ix], self.Ts, dict(self.meta))  # noqa: E731
+
+        def mk(ix: np.ndarray) -> TrajectoryDataset:
+            meta = dict(self.meta)
+            if "recorded_lengths" in meta:
+                meta["recorded_lengths"] = [int(meta["recorded_lengths"][i]) for i in ix]
+            return TrajectoryDataset(self.x[ix], self.lengths[ix], self.Ts, meta)
+
         return mk(a), mk(b)
 
     @staticmethod

@@ -8,7 +8,7 @@ every non-finite number as null): null means "did not happen / not measured", ne
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -222,3 +222,54 @@ def swarm_metrics(
         out["bound_K_median_m"] = float(np.median(b))
         out["bound_K_max_m"] = float(b.max())
     return out
+
+
+def recorded_prediction_error(
+    predict: Callable[[np.ndarray], np.ndarray],
+    x: np.ndarray,
+    recorded: ArrayLike,
+    K: int,
+    components: Sequence[int],
+    starts: str = "all",
+    chunk: int = 2048,
+) -> dict:
+    """Pooled k-step prediction error on recorded samples only (never on a simulated continuation).
+
+    From each start j of trajectory i (every recorded sample but the last, or only j = 0), the prediction
+    x_hat_{j+k}, k = 1..K, is compared with the recorded x_{j+k} wherever j + k < recorded[i]; the errors
+    ||x_hat - x|| on `components` (e.g. the position) of all such (i, j, k) are pooled.
+
+    Args:
+        predict: (B, n) -> (B, K+1, n) predicted trajectories (index 0 the start).
+        x: (M, L, n) trajectories (NaN or anything past the recorded part).
+        recorded: (M,) recorded samples per trajectory.
+        K: horizon.
+        components: state coordinates compared.
+        starts: "all" (every recorded start) or "first" (j = 0 only).
+        chunk: starts predicted per call.
+
+    Returns:
+        {"mean": pooled mean, "max": pooled max, "count": errors pooled, "per_k_mean": (K,) mean error per k
+        (NaN where no sample)}.
+    """
+    rec = np.asarray(recorded, dtype=np.int64)
+    comps = list(components)
+    rows = [(i, j) for i in range(x.shape[0]) for j in (range(rec[i] - 1) if starts == "all" else [0])]
+    total, count, worst = np.zeros(K), np.zeros(K), 0.0
+    for s in range(0, len(rows), chunk):
+        ij = np.asarray(rows[s : s + chunk])
+        pred = np.asarray(predict(x[ij[:, 0], ij[:, 1]].copy()))[:, 1 : K + 1][..., comps]  # (B, K, c)
+        t = ij[:, 1:2] + np.arange(1, K + 1)[None]  # (B, K) target sample index
+        ok = t < rec[ij[:, 0]][:, None]
+        truth = x[ij[:, 0][:, None], np.minimum(t, x.shape[1] - 1)][..., comps]
+        err = np.where(ok, np.linalg.norm(pred - truth, axis=-1), 0.0)
+        total += err.sum(0)
+        count += ok.sum(0)
+        worst = max(worst, float(err.max()))
+    n = float(count.sum())
+    return {
+        "mean": float(total.sum() / n) if n else float("nan"),
+        "max": worst if n else float("nan"),
+        "count": int(n),
+        "per_k_mean": np.where(count > 0, total / np.maximum(count, 1), np.nan),
+    }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from pathlib import Path
@@ -10,6 +11,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from kcbf.config_checks import flag
 from kcbf.rundir import prepare_run_dir
+
+log = logging.getLogger(__name__)
 
 
 def user_path(path: str | os.PathLike) -> str:
@@ -38,9 +41,45 @@ def prepare_run(
     return prepare_run_dir(run_dir, flag(cfg, "overwrite"), inputs or {}, keep)
 
 
+def data_file(path: str | os.PathLike) -> str:
+    """The recorded-data file `data.path` names, made absolute.
+
+    An absolute path is taken as it is (the loader says if it is missing). A relative one is looked up where
+    the user started the run (`user_path`) and, if it is not there, among the files shipped in
+    ``kcbf/reference_data`` (``<path>`` or ``<source>/<path>``, e.g. ``uav_ge_train_data.mat`` is
+    ``koopman-cbf/uav_ge_train_data.mat``), so the authors' file names work from any folder.
+
+    Args:
+        path: the value of `data.path`.
+
+    Returns:
+        The absolute path of the file.
+
+    Raises:
+        FileNotFoundError: a relative path found in neither place, naming `data.path` and both places.
+    """
+    from kcbf.reference_data import DATA_DIR
+
+    if Path(path).is_absolute():
+        return str(path)
+    here = Path(user_path(path))
+    if here.is_file():
+        return str(here)
+    shipped = [DATA_DIR / path] + [d / path for d in sorted(DATA_DIR.iterdir()) if d.is_dir()]
+    for cand in shipped:
+        if cand.resolve().is_relative_to(DATA_DIR) and cand.is_file():
+            log.info("data.path: %s is not in %s; using the shipped %s", path, here.parent, cand)
+            return str(cand)
+    raise FileNotFoundError(
+        f"data.path: {str(path)!r} is neither in the folder the run was started from ({here} does not exist)"
+        f" nor among the data shipped with kcbf ({DATA_DIR}/<source>/{path} does not exist for any "
+        f"source); give an absolute path or one relative to where you start the run"
+    )
+
+
 def data_inputs(cfg: DictConfig) -> dict:
-    """{"data.path": the recorded data the run reads, or None}."""
-    return {"data.path": None if cfg.data.path is None else user_path(cfg.data.path)}
+    """{"data.path": the recorded data the run reads (`data_file`), or None}."""
+    return {"data.path": None if cfg.data.path is None else data_file(cfg.data.path)}
 
 
 def scalars(metrics: dict) -> dict:

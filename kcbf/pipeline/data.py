@@ -9,18 +9,21 @@ then clears ``data.for_system``.
 
 from __future__ import annotations
 
+import logging
 from typing import TYPE_CHECKING
 
 from omegaconf import DictConfig
 
 from kcbf.config_checks import require, vector
-from kcbf.data import TrajectoryDataset, collect_backup_data, load_dataset
-from kcbf.pipeline.common import user_path
+from kcbf.data import TrajectoryDataset, collect_backup_data, extend_with_backup, load_dataset
+from kcbf.pipeline.common import data_file
 from kcbf.pipeline.plugins import build
 
 if TYPE_CHECKING:
     from kcbf.backup.base import BackupPolicy
     from kcbf.systems.base import ControlAffineSystem
+
+log = logging.getLogger(__name__)
 
 
 def check_data_config(cfg: DictConfig, system: ControlAffineSystem) -> None:
@@ -77,11 +80,27 @@ def get_data(
     """
     d = cfg.data
     if d.path is not None:
-        ds = load_dataset(user_path(d.path), Ts=d.get("Ts"))
+        ds = load_dataset(data_file(d.path), Ts=d.get("Ts"))
         if ds.n != system.n:
             raise ValueError(
                 f"data.path: trajectories have {ds.n} states, system {system.name} has {system.n}"
             )
+        K = cfg.get("horizon")
+        if K is not None and int(ds.lengths.min()) < int(K) + 1:
+            short = int((ds.lengths < int(K) + 1).sum())
+            log.warning(
+                "data.path: %d of %d recorded trajectories have fewer than horizon + 1 = %d samples "
+                "(shortest %d); continuing them by the simulated backup %s from their last state, so "
+                "their starts get a %d-step future for the bound and the margins "
+                "(meta['recorded_lengths'] keeps what was recorded)",
+                short,
+                ds.n_trajectories,
+                int(K) + 1,
+                int(ds.lengths.min()),
+                backup.name,
+                int(K),
+            )
+            ds = extend_with_backup(ds, system, backup, float(d.ts), int(K) + 1)
         return ds
     n = int(d.n_trajectories) if n_trajectories is None else int(n_trajectories)
     seed = int(cfg.seed) if seed is None else int(seed)

@@ -17,6 +17,7 @@ from kcbf.bounds.build import absorbing_states, build_error_bound
 from kcbf.data import TrajectoryDataset
 from kcbf.dictionaries.base import Dictionary
 from kcbf.dictionaries.factories import LiftContext
+from kcbf.eval.metrics import recorded_prediction_error
 from kcbf.export import Controller
 from kcbf.koopman import KoopmanModel, fit_edmd
 from kcbf.koopman.edmd import cap_spectrum, fit_gated
@@ -317,7 +318,9 @@ def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset)
 
 def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
     """The held-out check: k-step error of the model and coverage and size of the bound (jointly over k),
-    beside the paper's Proposition 2 when the controller stores its constants.
+    beside the paper's Proposition 2 when the controller stores its constants; and the k-step error on
+    recorded samples only (`val_recorded_err_*`: pooled over every recorded start and k = 1..K, and from the
+    first sample only; a simulated continuation, `kcbf.data.extend_with_backup`, is never scored).
 
     Args:
         ctrl: the controller.
@@ -345,6 +348,16 @@ def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
         "bound_K_max_m": float(e[finite, -1].max()) if finite.any() else math.inf,
         "bound_tightness_median": float(np.median(ratio[np.isfinite(ratio)])),
     }
+    recorded = data.meta.get("recorded_lengths", data.lengths)
+    for starts in ("all", "first"):
+        rec = recorded_prediction_error(
+            lambda x: ctrl.model.predict_np(x)[0], data.x, recorded, ctrl.K, comps, starts=starts
+        )
+        tag = "" if starts == "all" else "_from_first"
+        out[f"val_recorded_err_mean_m{tag}"] = rec["mean"]
+        out[f"val_recorded_err_max_m{tag}"] = rec["max"]
+        for k in sorted({1, min(10, ctrl.K), ctrl.K}):
+            out[f"val_recorded_err_k{k}_m{tag}"] = float(rec["per_k_mean"][k - 1])
     if ctrl.bound.prop2_data is not None:
         p2 = ctrl.bound.prop2(x0).numpy()
         out.update(
