@@ -173,11 +173,16 @@ def test_spectral_radius_estimate_is_an_upper_bound_that_converges():
 
 # ---- training ------------------------------------------------------------------------------------------
 def test_stability_penalty_brings_rho_below_target():
-    """Dubins: plain least squares on the learned lift has a spurious rho(A') > 1; the penalty fixes it."""
-    cfg0, system, backup, train, _ = _world_and_data(*TINY_DUBINS, "trainer.stability.weight=0")
+    """Dubins: plain least squares on a plain learned lift [1, x, N(s(x))] (no rest gate, no heading
+    modulation: with them the lift maps stopped states to themselves and rho(A') = 1 comes by construction)
+    has a spurious rho(A') > 1; the penalty fixes it."""
+    plain_lift = ("dictionary.rest_coords=null", "dictionary.modulate_coords=null")
+    cfg0, system, backup, train, _ = _world_and_data(*TINY_DUBINS, *plain_lift, "trainer.stability.weight=0")
     target = 1.001
     plain = pipeline.fit_model(cfg0, system, train, backup=backup)
-    cfg1 = small_cfg(*TINY_DUBINS, "trainer.stability.weight=1", f"trainer.stability.target={target}")
+    cfg1 = small_cfg(
+        *TINY_DUBINS, *plain_lift, "trainer.stability.weight=1", f"trainer.stability.target={target}"
+    )
     stab = pipeline.fit_model(cfg1, system, train, backup=backup)
     assert plain.info["spectral_radius_dynamic"] > target
     assert stab.info["spectral_radius_dynamic"] <= target
@@ -386,12 +391,49 @@ def test_refuse_unstable_fit(tmp_path):
         ("dictionary=neural trainer.stability.kind=trace", "trainer.stability.kind"),
         ("edmd.max_spectral_radius=-1", "edmd.max_spectral_radius"),
         ("device=tpu", "device"),
+        ("dictionary=neural trainer.window_starts=0", "trainer.window_starts"),
     ],
 )
 def test_impossible_learning_config_fails_naming_the_key(tmp_path, override, key):
     with pytest.raises(ValueError, match=key.replace(".", r"\.")):
         pipeline.train(small_cfg(*override.split()), tmp_path)
     assert not (tmp_path / "dataset.npz").exists()
+
+
+def test_device_auto_is_cuda_when_torch_sees_a_gpu_else_cpu():
+    from kcbf.koopman.trainer import resolve_device
+
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert resolve_device("cpu").type == "cpu"
+
+
+def test_window_starts_pick_columns_of_the_all_starts_batch():
+    """A batch of windows at starts S (trainer.window_starts) has exactly the all-starts batch's targets and
+    validity at those starts, and the same snapshot pairs for the head (padded, unequal lengths)."""
+    from kcbf.koopman.trainer import _Batch
+
+    rng = np.random.default_rng(0)
+    B, L, n, K = 3, 9, 2, 4
+    x = torch.from_numpy(rng.normal(size=(B, L, n)))
+    mask = torch.arange(L)[None] < torch.tensor([9, 6, 3])[:, None]
+    x = torch.where(mask[..., None], x, torch.zeros(()))
+
+    def lift(z):
+        return torch.cat((torch.ones(z.shape[0], 1, dtype=z.dtype), z, z**2), dim=1)
+
+    full = _Batch(x, mask, lift, K)
+    starts = torch.tensor([0, 2, 5, 7])
+    part = _Batch(x, mask, lift, K, starts)
+    torch.testing.assert_close(part.target, full.target[:, :, starts], rtol=0, atol=0)
+    torch.testing.assert_close(part.valid, full.valid[:, :, starts], rtol=0, atol=0)
+    torch.testing.assert_close(part.Zs, full.Z[:, starts], rtol=0, atol=0)
+    torch.testing.assert_close(part.Z0, full.Z0, rtol=0, atol=0)
+    # validity by hand: start j, step k counts where j + k < length
+    lengths = [9, 6, 3]
+    for b in range(B):
+        for k in range(1, K + 1):
+            for c, j in enumerate(starts.tolist()):
+                assert bool(part.valid[b, k - 1, c]) == (j < lengths[b] and j + k < lengths[b])
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")

@@ -49,8 +49,11 @@ class TrainingDivergedError(RuntimeError):
 
 
 def resolve_device(name: str) -> torch.device:
-    """'cpu', 'cuda' or 'cuda:N'; a clear error when CUDA is asked for but absent."""
+    """'auto' (CUDA when torch sees a GPU, else the CPU), 'cpu', 'cuda' or 'cuda:N'; a clear error when CUDA
+    is asked for but absent."""
     name = str(name)
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda"):
         if not torch.cuda.is_available():
             raise ValueError(
@@ -59,7 +62,7 @@ def resolve_device(name: str) -> torch.device:
             )
         return torch.device(name)
     if name != "cpu":
-        raise ValueError(f"device: unknown device {name!r}; use cpu or cuda")
+        raise ValueError(f"device: unknown device {name!r}; use auto, cpu or cuda")
     return torch.device("cpu")
 
 
@@ -100,9 +103,13 @@ def network_lipschitz_estimate(
 
 
 class _Batch:
-    """A batch of (padded) trajectories, lifted once: Z (B, L, D) and the snapshot pairs Z0, Z1 (N, D)."""
+    """A batch of (padded) trajectories, lifted once: Z (B, L, D) and the snapshot pairs Z0, Z1 (N, D).
 
-    def __init__(self, x, mask, dictionary, K):
+    The multi-step targets are the windows that start at `starts` ((S,) sample indices, shared by the
+    batch; None: every sample): Zs (B, S, D), target (B, K, S, n) and valid (B, K, S). The head is fitted on
+    every snapshot pair of the batch either way."""
+
+    def __init__(self, x, mask, dictionary, K, starts: torch.Tensor | None = None):
         self.x, self.mask = x, mask
         B, L, n = x.shape
         self.Z = dictionary(x.reshape(B * L, n)).reshape(B, L, -1)
@@ -113,13 +120,15 @@ class _Batch:
         else:
             self.Z0, self.Z1 = self.Z[:, :-1][pair], self.Z[:, 1:][pair]
         self.K = K
-        # targets x_{j+k} for every start j and k = 1..K, with their validity (padding and trajectory ends)
+        # targets x_{j+k} for the starts j and k = 1..K, with their validity (padding and trajectory ends)
+        j = torch.arange(L, device=x.device) if starts is None else starts.to(x.device)
+        self.Zs = self.Z if starts is None else self.Z[:, j]
         steps = torch.arange(1, K + 1, device=x.device)
-        idx = torch.arange(L, device=x.device)[None] + steps[:, None]  # (K, L)
+        idx = j[None] + steps[:, None]  # (K, S)
         xpad = torch.cat((x, x.new_zeros(B, K, n)), dim=1)
         mpad = torch.cat((mask, mask.new_zeros(B, K)), dim=1)
-        self.target = xpad[:, idx]  # (B, K, L, n)
-        self.valid = (mpad[:, idx] & mask[:, None, :]).to(x.dtype)  # (B, K, L)
+        self.target = xpad[:, idx]  # (B, K, S, n)
+        self.valid = (mpad[:, idx] & mask[:, None, j]).to(x.dtype)  # (B, K, S)
 
 
 def _prediction_error(A, batch: _Batch, state_index, sigma) -> tuple[torch.Tensor, torch.Tensor]:
@@ -130,7 +139,7 @@ def _prediction_error(A, batch: _Batch, state_index, sigma) -> tuple[torch.Tenso
         powers.append(P)
         P = P @ A
     CA = torch.stack(powers)  # (K, n, D)
-    xhat = torch.einsum("bld,knd->bkln", batch.Z, CA)  # (B, K, L, n)
+    xhat = torch.einsum("bld,knd->bkln", batch.Zs, CA)  # (B, K, S, n)
     diff = xhat - batch.target
     V = batch.valid
     n = batch.x.shape[-1]
@@ -280,6 +289,8 @@ def _train(dictionary, data_train, data_val, cfg, writer, run_dir, resume):
         log.info("trainer: resumed from %s at epoch %d", last_path, start)
 
     epochs, patience = int(tc.epochs), int(tc.patience)
+    n_starts = tc.get("window_starts")  # windows per trajectory and step (None: all)
+    n_starts = None if n_starts is None or int(n_starts) <= 0 else int(n_starts)
     power_vectors: dict = {}  # warm-started power iteration for the Lipschitz penalty
     M = Xtr.shape[0]
     bs = M if int(tc.batch_size) <= 0 else min(int(tc.batch_size), M)
@@ -303,7 +314,10 @@ def _train(dictionary, data_train, data_val, cfg, writer, run_dir, resume):
         rho_est = math.nan
         for b0 in range(0, M, bs):
             idx = perm[b0 : b0 + bs].to(device)
-            batch = _Batch(Xtr[idx], Mtr[idx], dictionary, K)
+            starts = None
+            if n_starts is not None and n_starts < Xtr.shape[1] - 1:
+                starts = torch.randperm(Xtr.shape[1] - 1, generator=gen)[:n_starts].sort().values
+            batch = _Batch(Xtr[idx], Mtr[idx], dictionary, K, starts)
             A = ridge_head(batch.Z0, batch.Z1, ridge * batch.Z0.shape[0], bool(cfg.edmd.increment), fixed)
             pred, _ = _prediction_error(A, batch, state_index, sigma)
             loss = pred
@@ -355,11 +369,11 @@ def _train(dictionary, data_train, data_val, cfg, writer, run_dir, resume):
                 _diverged_msg(val_loss, epoch, n_steps, last_path, hist, tc, "validation")
             )
         summ = spectral_summary(A_full.cpu().numpy(), const)
-        L_cert = _lipschitz(dictionary, lo_box, hi_box)
-        L_emp = math.nan
+        L_cert = L_emp = math.nan
         if int(tc.log_every) > 0 and (epoch % int(tc.log_every) == 0 or epoch == epochs - 1):
             from kcbf.bounds.lipschitz import empirical_lipschitz
 
+            L_cert = _lipschitz(dictionary, lo_box, hi_box)  # a certificate costs more than an epoch
             L_emp = empirical_lipschitz(
                 dictionary, lo_box, hi_box, n_samples=1000, ascent_steps=0, seed=int(cfg.seed)
             )["max"]

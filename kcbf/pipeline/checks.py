@@ -63,6 +63,8 @@ def check_trainer_config(cfg: DictConfig) -> None:
     integer("epochs", 1)
     integer("patience", 1)
     integer("batch_size", 0)
+    if t.get("window_starts") is not None:
+        integer("window_starts", 1)
     integer("stability.log2_power", 0)
     for key, least in (
         ("lr", None),

@@ -2,6 +2,8 @@
 # Each step fits A in closed form on the batch; loss = multi-step state error over the horizon + penalties.
 epochs: 150
 batch_size: 64        # trajectories per step (0: all)
+window_starts: null   # multi-step windows per trajectory and step, at random starts shared by the batch (null:
+                      # every start); the head is fitted on all the batch's snapshot pairs either way
 lr: 5.0e-3            # Adam
 lr_schedule: cosine   # cosine (to 2% of lr at the last epoch) | constant
 weight_decay: 0.0
