@@ -261,3 +261,70 @@ def test_model_powers_and_norms(broad_model):
     torch.testing.assert_close(norms[0], torch.tensor(1.0, dtype=F64), rtol=0, atol=1e-15)
     # broad data make the fit marginally stable (a fixed point exists: rho = 1 for the constant)
     assert 1.0 - 1e-9 <= m.spectral_radius() < 1.01
+
+
+# ---- conditioning (edmd.max_scaled_norm) -----------------------------------------------------------------
+def _collinear(seed: int = 0, eps: float = 1e-9):
+    """z = [1, x, x + eps noise] for a contracting 1-D map: the last two features are nearly collinear, so
+    plain least squares puts huge opposite weights on them; features of very different units (x 1e3)."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, 400)
+    xp = 0.9 * x + 0.01 * rng.normal(size=x.size)
+
+    def lift(v, noise):
+        return np.stack([np.ones_like(v), 1e3 * v, v + eps * noise], axis=1)
+
+    return lift(x, rng.normal(size=x.size)), lift(xp, rng.normal(size=x.size))
+
+
+def test_scaled_norm_is_unit_free_and_matches_a_direct_computation():
+    from kcbf.pipeline.fit import scaled_norm
+
+    rng = np.random.default_rng(1)
+    Z = rng.normal(size=(50, 3)) * np.array([1.0, 1e3, 1e-3])
+    A = rng.normal(size=(3, 3))
+    S = np.diag(np.sqrt((Z**2).mean(0)))
+    direct = np.linalg.norm(np.linalg.inv(S) @ A @ S, 2)
+    assert scaled_norm(A, Z) == pytest.approx(direct, rel=1e-12)
+    T = np.diag([1.0, 1e-4, 1e5])  # new units for the features: A -> T A T^-1, Z -> Z T
+    assert scaled_norm(T @ A @ np.linalg.inv(T), Z @ T) == pytest.approx(direct, rel=1e-9)
+
+
+def test_an_ill_conditioned_fit_is_regularised_and_logged(caplog):
+    from omegaconf import OmegaConf
+
+    from kcbf.pipeline.fit import conditioned_fit, scaled_norm
+
+    Z, Zp = _collinear()
+    fixed = {0: np.eye(3)[0]}
+
+    def fit(r):
+        return fit_edmd(Z, Zp, ridge=r, increment=False, fixed_rows=fixed)
+
+    plain = fit(0.0)
+    assert scaled_norm(plain, Z) > 1e3  # the premise: least squares blows up on the collinear pair
+    cfg = OmegaConf.create({"edmd": {"max_scaled_norm": 100.0, "max_ridge": 1.0}})
+    with caplog.at_level("WARNING", logger="kcbf.pipeline.fit"):
+        A, info = conditioned_fit(cfg, fit, 0.0, Z)
+    assert info["norm_A_scaled"] == pytest.approx(scaled_norm(A, Z), rel=1e-12) and info["norm_A_scaled"] <= 100
+    assert info["ridge_used"] > 0 and info["ridge_configured"] == 0.0
+    assert "edmd.max_scaled_norm" in caplog.text and "refitting with ridge" in caplog.text
+    # the regularised model still predicts: one step of x within 3 sigma of the noise
+    pred = (Z @ A.T)[:, 1] / 1e3
+    assert np.abs(pred - Zp[:, 1] / 1e3).max() < 0.05
+    # a sane fit is left alone and nothing is logged
+    caplog.clear()
+    A2, info2 = conditioned_fit(cfg, lambda r: fit_edmd(Z[:, :2], Zp[:, :2], ridge=r, increment=False), 0.0,
+                                Z[:, :2])
+    assert "ridge_used" not in info2 and caplog.text == ""
+
+
+def test_an_ill_conditioned_fit_beyond_the_largest_ridge_is_refused():
+    from omegaconf import OmegaConf
+
+    from kcbf.pipeline.fit import conditioned_fit
+
+    Z, Zp = _collinear()
+    cfg = OmegaConf.create({"edmd": {"max_scaled_norm": 100.0, "max_ridge": 1e-12}})
+    with pytest.raises(ValueError, match=r"edmd\.max_scaled_norm"):
+        conditioned_fit(cfg, lambda r: fit_edmd(Z, Zp, ridge=r, increment=False), 0.0, Z)

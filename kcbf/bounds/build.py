@@ -215,6 +215,7 @@ def first_order_terms(
     xa = starts[index][:, dc]
     tree = cKDTree(xa * w)
     _, nb = tree.query(xa * w, k=min(pairs + 1, index.size))
+    nb = np.asarray(nb).reshape(index.size, -1)  # one anchor: cKDTree gives a 1-D answer
     M = np.zeros(K + 1)
     for col in range(1, nb.shape[1]):
         b = nb[:, col]

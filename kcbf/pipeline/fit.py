@@ -128,7 +128,12 @@ def fit_model(
         const = [i for i in range(dictionary.D) if np.allclose(Z[:, i], 1.0)]
         if const:
             fixed[const[0]] = np.eye(dictionary.D)[const[0]]
-    A = fit_edmd(Z, Zp, ridge=float(cfg.edmd.ridge), increment=bool(cfg.edmd.increment), fixed_rows=fixed)
+    A, conditioning = conditioned_fit(
+        cfg,
+        lambda r: fit_edmd(Z, Zp, ridge=r, increment=bool(cfg.edmd.increment), fixed_rows=fixed),
+        float(cfg.edmd.ridge),
+        Z,
+    )
     capped = {}
     cap = cfg.edmd.get("spectral_cap")
     if cap is not None:
@@ -149,7 +154,7 @@ def fit_model(
                 float(cap),
             )
     model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
-    model.info = {**_check_stability(cfg, model), **capped}
+    model.info = {**_check_stability(cfg, model), **capped, **conditioning}
     return model
 
 
@@ -159,17 +164,24 @@ def _fit_gated(cfg: DictConfig, dictionary, X: np.ndarray, Xp: np.ndarray) -> Ko
         raise ValueError(
             "edmd.spectral_cap is not supported with a gated dictionary (it would mix the blocks)"
         )
-    A = fit_gated(
-        dictionary,
-        X,
-        Xp,
-        dictionary.fit_bands,
-        ridge=float(cfg.edmd.ridge),
-        increment=bool(cfg.edmd.increment),
-        fix_constant=bool(cfg.edmd.fix_constant),
+    with torch.no_grad():
+        Z = dictionary(torch.from_numpy(X)).numpy()
+    A, conditioning = conditioned_fit(
+        cfg,
+        lambda r: fit_gated(
+            dictionary,
+            X,
+            Xp,
+            dictionary.fit_bands,
+            ridge=r,
+            increment=bool(cfg.edmd.increment),
+            fix_constant=bool(cfg.edmd.fix_constant),
+        ),
+        float(cfg.edmd.ridge),
+        Z,
     )
     model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
-    model.info = {**_check_stability(cfg, model), "blocks": dictionary.P}
+    model.info = {**_check_stability(cfg, model), "blocks": dictionary.P, **conditioning}
     return model
 
 
@@ -191,8 +203,11 @@ def _fit_learned(cfg: DictConfig, system, data: TrajectoryDataset, backup, write
         Z = dictionary(torch.from_numpy(X)).numpy()
         Zp = dictionary(torch.from_numpy(Xp)).numpy()
     fixed = fixed_rows_of(dictionary, data.Ts, bool(cfg.edmd.fix_constant))
-    A = fit_edmd(
-        Z, Zp, ridge=float(t.ridge) * Z.shape[0], increment=bool(cfg.edmd.increment), fixed_rows=fixed
+    A, conditioning = conditioned_fit(
+        cfg,
+        lambda r: fit_edmd(Z, Zp, ridge=r, increment=bool(cfg.edmd.increment), fixed_rows=fixed),
+        float(t.ridge) * Z.shape[0],
+        Z,
     )
     model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
     info = {
@@ -205,8 +220,75 @@ def _fit_learned(cfg: DictConfig, system, data: TrajectoryDataset, backup, write
         info["eigenvalues_continuous"] = [
             [float(v.real), float(v.imag)] for v in dictionary.continuous_eigenvalues()
         ]
-    model.info = {**info, **_check_stability(cfg, model)}
+    model.info = {**info, **_check_stability(cfg, model), **conditioning}
     return model
+
+
+def scaled_norm(A: np.ndarray, Z: np.ndarray) -> float:
+    """||S^-1 A S||_2 with S = diag(RMS of the lifted data's columns): the norm of the one-step map between
+    unit-RMS features. The raw ||A|| mixes the features' units (rotor speeds ~500 rad/s beside features of
+    ~1e-3: ||A|| ~ 1e6 for a well-posed fit), this one does not.
+
+    Args:
+        A: (D, D) the fitted matrix.
+        Z: (N, D) the lifted training states.
+
+    Returns:
+        The scaled spectral norm.
+    """
+    s = np.sqrt(np.mean(np.asarray(Z, dtype=np.float64) ** 2, axis=0))
+    s[s < 1e-300] = 1.0
+    return float(np.linalg.norm(A * s[None, :] / s[:, None], 2))
+
+
+def conditioned_fit(cfg: DictConfig, fit, ridge: float, Z: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Fit A, and refit with a larger ridge while its scaled norm (`scaled_norm`) exceeds
+    ``edmd.max_scaled_norm``: each try multiplies the ridge by 10 (from at least 1e-9), up to
+    ``edmd.max_ridge``; every refit is logged with its reason.
+
+    Args:
+        cfg: the composed config (``edmd.max_scaled_norm``: null disables the check; ``edmd.max_ridge``).
+        fit: ridge -> (D, D) A (the closed-form fit, in the ridge units of its caller).
+        ridge: the configured ridge.
+        Z: (N, D) the lifted training states.
+
+    Returns:
+        (A, info): info holds norm_A_scaled, and ridge_used / ridge_configured when the ridge was raised.
+
+    Raises:
+        ValueError: naming edmd.max_scaled_norm, when even the largest ridge leaves the norm above it.
+    """
+    limit = cfg.edmd.get("max_scaled_norm")
+    A = fit(ridge)
+    norm = scaled_norm(A, Z)
+    info = {"norm_A_scaled": norm}
+    if limit is None or norm <= float(limit):
+        return A, info
+    top = float(cfg.edmd.get("max_ridge", 1.0))
+    r, first = max(10.0 * ridge, 1e-9), norm
+    while r <= top * (1 + 1e-12):
+        prev = norm
+        A = fit(r)
+        norm = scaled_norm(A, Z)
+        log.warning(
+            "edmd.max_scaled_norm: the fit has ||S^-1 A S|| = %.4g > %g (ill-conditioned least squares: "
+            "nearly collinear features); refitting with ridge %.3g: ||S^-1 A S|| = %.4g, ||A|| = %.4g",
+            prev,
+            float(limit),
+            r,
+            norm,
+            float(np.linalg.norm(A, 2)),
+        )
+        info = {"norm_A_scaled": norm, "ridge_used": r, "ridge_configured": ridge}
+        if norm <= float(limit):
+            return A, info
+        r *= 10.0
+    raise ValueError(
+        f"edmd.max_scaled_norm: the fitted A has ||S^-1 A S|| = {first:.4g} > {float(limit):g} (S: the "
+        f"features' RMS) and still {norm:.4g} with ridge up to edmd.max_ridge = {top:g}; refusing an "
+        "ill-conditioned model. Remove nearly collinear features, raise edmd.max_ridge, or set "
+        "edmd.max_scaled_norm=null"
+    )
 
 
 def _check_stability(cfg: DictConfig, model: KoopmanModel) -> dict:
@@ -388,7 +470,10 @@ def learning_metrics(cfg: DictConfig, ctrl: Controller, data: TrajectoryDataset,
         "train_time_s": float(info.get("train_time_s", time.perf_counter() - t_fit)),
         "spectral_radius_dynamic": float(info.get("spectral_radius_dynamic", math.nan)),
         "norm_A": float(info.get("norm_A", math.nan)),
+        "norm_A_scaled": float(info.get("norm_A_scaled", math.nan)),
     }
+    if "ridge_used" in info:
+        out["ridge_used"] = float(info["ridge_used"])
     if fit_kind(cfg) == "learned":
         from kcbf.bounds.lipschitz import empirical_lipschitz
 
