@@ -306,7 +306,8 @@ def test_an_ill_conditioned_fit_is_regularised_and_logged(caplog):
     cfg = OmegaConf.create({"edmd": {"max_scaled_norm": 100.0, "max_ridge": 1.0}})
     with caplog.at_level("WARNING", logger="kcbf.pipeline.fit"):
         A, info = conditioned_fit(cfg, fit, 0.0, Z)
-    assert info["norm_A_scaled"] == pytest.approx(scaled_norm(A, Z), rel=1e-12) and info["norm_A_scaled"] <= 100
+    assert info["norm_A_scaled"] == pytest.approx(scaled_norm(A, Z), rel=1e-12)
+    assert info["norm_A_scaled"] <= 100
     assert info["ridge_used"] > 0 and info["ridge_configured"] == 0.0
     assert "edmd.max_scaled_norm" in caplog.text and "refitting with ridge" in caplog.text
     # the regularised model still predicts: one step of x within 3 sigma of the noise

@@ -461,8 +461,9 @@ def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
 
 
 def learning_metrics(cfg: DictConfig, ctrl: Controller, data: TrajectoryDataset, t_fit: float) -> dict:
-    """Training time, rho(A'), ||A|| and, for learned dictionaries, the empirical Lipschitz constant (10,000
-    random states of the data box + gradient ascent) beside the certified one (`lipschitz_L`)."""
+    """Training time, rho(A'), ||A|| (raw and scaled) and, for learned dictionaries, the empirical Lipschitz
+    constant on the data box (10,000 random states + gradient ascent) beside the certified one on the same
+    box (`lipschitz_L_certified`, the dictionary's `lipschitz_bound`) and their ratio."""
     info = ctrl.model.info if hasattr(ctrl.model, "info") else {}
     out = {
         "dictionary": dictionary_label(cfg),
@@ -487,6 +488,11 @@ def learning_metrics(cfg: DictConfig, ctrl: Controller, data: TrajectoryDataset,
             seed=int(cfg.seed),
         )
         out["lipschitz_L_empirical"] = float(emp["max"])
+        t_cert = time.perf_counter()
+        cert = float(ctrl.model.dictionary.lipschitz_bound(states.min(0), states.max(0)))
+        out["lipschitz_L_certified"] = cert
+        out["lipschitz_certified_over_empirical"] = cert / out["lipschitz_L_empirical"]
+        out["time_lipschitz_certificate_s"] = time.perf_counter() - t_cert
         out["epochs_run"] = int(info["epochs_run"])
         out["best_epoch"] = int(info["best_epoch"])
     return out
