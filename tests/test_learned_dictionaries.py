@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from _helpers import small_cfg
+from _helpers import small_cfg, train_small
 
 from kcbf import load_controller, pipeline
 from kcbf.bounds.lipschitz import empirical_lipschitz
@@ -504,3 +504,16 @@ def test_sweep_launchers_compose(launcher, target):
         assert cfg.hydra.launcher.cpus_per_task == 2 and cfg.hydra.launcher.timeout_min == 60
     else:
         assert cfg.hydra.launcher.n_jobs == -1
+
+
+@pytest.mark.slow
+def test_neural_lift_within_twice_the_handcrafted_error_on_dubins(tmp_path):
+    """Issue 18: the default Dubins set-up (400 trajectories, K = 16, held-out trajectories), neural k = 16
+    mean error <= 2x the paper's 21 functions on the same data and windows; certified L within 2x of the
+    empirical one."""
+    hand = train_small(tmp_path / "hand", "data.n_trajectories=400")[1]
+    neural = train_small(tmp_path / "neural", "data.n_trajectories=400", "dictionary=neural")[1]
+    assert neural["val_windows"] == hand["val_windows"]
+    assert neural["val_err_K_mean_m"] <= 2 * hand["val_err_K_mean_m"]
+    assert neural["lipschitz_L_certified"] >= neural["lipschitz_L_empirical"]
+    assert neural["lipschitz_L_certified"] <= 2 * neural["lipschitz_L_empirical"]

@@ -18,7 +18,7 @@ backup:
   land_altitude: 0.041 # record the backup down to the ground barrier's base (the critical final centimetre)
 trainer:                 # learned lifts (dictionary=neural | eigenfunction) on these 16-state, 100-step windows
   epochs: 60             # ~2 min on 2 CPU cores (data.path=uav_ge_train_data.mat, 200 trajectories)
-  window_starts: 16      # 16 random window starts per trajectory and step (of ~100): 6x cheaper, same optimum
+  window_starts: 16      # 16 random window starts per trajectory and step (of ~100): ~6x cheaper steps
 edmd:
   ridge: 1.0e-6
   max_spectral_radius: 1.01  # refuse an unstable fit (the 51 functions: rho = 8.3 on these data)

@@ -8,5 +8,8 @@ defaults:
   - override /dictionary: eigenfunction
 backup:
   gain: [[1.5, 0.0], [0.0, 0.0]]
+trainer:               # the schedule its documented results were measured with
+  epochs: 150
+  patience: 25
 bound:
   symmetry: none

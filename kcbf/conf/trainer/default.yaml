@@ -1,6 +1,7 @@
 # Training of learned dictionaries (dictionary=neural | eigenfunction), kcbf/koopman/trainer.py.
 # Each step fits A in closed form on the batch; loss = multi-step state error over the horizon + penalties.
-epochs: 150
+epochs: 60            # the whole cosine schedule runs (patience = epochs): Dubins neural k = 16, 3 seeds, 0.060 mm
+                      # in ~30 s; 150 epochs with patience 25 stopped at a high lr (0.076 / 0.074 / 0.26 mm)
 batch_size: 64        # trajectories per step (0: all)
 window_starts: null   # multi-step windows per trajectory and step, at random starts shared by the batch (null:
                       # every start); the head is fitted on all the batch's snapshot pairs either way
@@ -8,7 +9,7 @@ lr: 5.0e-3            # Adam
 lr_schedule: cosine   # cosine (to 2% of lr at the last epoch) | constant
 weight_decay: 0.0
 grad_clip: 1.0        # max gradient norm per step (null: none); keeps Adam's moments sane after a bad first batch
-patience: 25          # early stopping: epochs without a relative validation improvement of min_delta
+patience: 60          # early stopping: epochs without a relative validation improvement of min_delta
 min_delta: 1.0e-3
 val_fraction: 0.2     # of the training trajectories, held out for early stopping (split by trajectory)
 ridge: 1.0e-8         # Tikhonov weight per snapshot pair of the head, in training and in the final refit
