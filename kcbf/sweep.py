@@ -3,8 +3,10 @@
     python -m kcbf.sweep multirun/train/2026-12-13/10-00-00
 
 Every job folder (``<sweep>/<num>/``) holding a ``train_metrics.json`` gives one row: its overrides, the
-k-step error on held-out trajectories (mean and max at k = K), the bound's coverage (jointly over k) and
-tightness (median bound / true error), rho(A') and rho(A), and the training time. A second table groups
+k-step error on held-out trajectories (mean and max at k = K over every window; at k = 1 and 10 and pooled
+over k = 1..K on recorded samples only, from every start and from the first), the bound's coverage (jointly
+over k) and tightness (median bound / true error), rho(A') and rho(A), ||A|| raw and scaled by the features'
+RMS, and the training time. A second table groups
 runs that differ only in ``seed`` (mean +- std). Jobs without metrics are listed as failed; a metric that is
 null in train_metrics.json (not measured, e.g. a bound that is infinite everywhere) shows as "—". Writes
 ``sweep_table.md`` and ``sweep_table.csv`` into the sweep folder (or --out) and prints the markdown.
@@ -26,11 +28,18 @@ from kcbf._io import write_text
 COLUMNS = [  # (metrics key, header, format)
     ("val_err_K_mean_m", "k-step err at K, mean (mm)", lambda v: f"{1e3 * v:.3f}"),
     ("val_err_K_max_m", "max (mm)", lambda v: f"{1e3 * v:.2f}"),
+    ("val_recorded_err_k1_m", "err k=1 (mm)", lambda v: f"{1e3 * v:.4f}"),
+    ("val_recorded_err_k10_m", "err k=10 (mm)", lambda v: f"{1e3 * v:.3f}"),
+    ("val_recorded_err_mean_m", "err k=1..K pooled (mm)", lambda v: f"{1e3 * v:.3f}"),
+    ("val_recorded_err_mean_m_from_first", "pooled, from the first sample (mm)", lambda v: f"{1e3 * v:.3f}"),
+    ("val_recorded_err_max_m", "pooled max (mm)", lambda v: f"{1e3 * v:.2f}"),
     ("bound_coverage", "bound coverage", lambda v: f"{100 * v:.1f}%"),
     ("bound_tightness_median", "tightness (bound / err, median)", lambda v: f"{v:.3g}"),
     ("bound_K_median_m", "bound at K, median (mm)", lambda v: f"{1e3 * v:.3f}"),
     ("spectral_radius_dynamic", "rho(A')", lambda v: f"{v:.5f}"),
     ("spectral_radius_A", "rho(A)", lambda v: f"{v:.5f}"),
+    ("norm_A", "||A||", lambda v: f"{v:.3g}"),
+    ("norm_A_scaled", "||S^-1 A S||", lambda v: f"{v:.3g}"),
     ("train_time_s", "training time (s)", lambda v: f"{v:.1f}"),
 ]
 
