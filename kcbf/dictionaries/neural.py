@@ -458,6 +458,17 @@ class NeuralDictionary(Dictionary):
         factors = self.net.lipschitz_factors(self.norm.slot_gains())
         return float(np.prod(factors)) * _ROUNDING ** len(factors)
 
+    def network_lipschitz_sdp(self) -> float | None:
+        """Certified L_N of the MLP on all of R^n by LipSDP (`kcbf.dictionaries.lipsdp`: tanh and softplus
+        are slope-restricted in [0, 1]), first layer with the normaliser's gains folded in; None when the
+        SDP's multipliers do not verify."""
+        from kcbf.dictionaries.lipsdp import lipsdp_bound
+
+        g = self.norm.slot_gains().detach().cpu().to(torch.float64)
+        Ws = [lin.weight.detach().cpu().to(torch.float64) for lin in self.net.layers]
+        Ws[0] = Ws[0] * g[None]
+        return lipsdp_bound([W.numpy() for W in Ws])
+
     def active_coords(self) -> list[int]:
         """The coordinates f depends on (the MLP's inputs, the rest and modulation coordinates)."""
         return sorted(set(self.norm.input_coords) | set(self.rest_coords) | set(self.modulate_coords))
@@ -494,20 +505,24 @@ class NeuralDictionary(Dictionary):
         df = dN[:, :, None, :] * a[:, None, :, None] + N[:, :, None, None] * da[:, None, :, :]
         return df.reshape(C, -1, self.n)
 
-    def lipschitz_certificate(self, lo=None, hi=None, tol: float = 0.02, max_cells: int = 20_000) -> dict:
+    def lipschitz_certificate(
+        self, lo=None, hi=None, tol: float = 0.02, max_cells: int = 20_000, sdp: bool = True
+    ) -> dict:
         """Certified Lipschitz constant of phi on the box by interval bisection (`interval.certify_sup_norm`
-        on J_f over the coordinates f depends on), with the global product bound for a plain lift.
+        on J_f over the coordinates f depends on), with the global product and LipSDP bounds for a plain lift.
 
         Args:
             lo: (n,) lower corner (default: the normaliser's box, i.e. the training data's range).
             hi: (n,) upper corner.
             tol: relative gap between the certified and the best lower bound at which bisection stops.
             max_cells: cell budget of the bisection.
+            sdp: also try the LipSDP certificate (`network_lipschitz_sdp`; plain lifts only).
 
         Returns:
-            {"L": certified L = sqrt(1 + S^2) with S >= sup ||J_f||, "L_product": the global product bound
-            (plain lifts; +inf otherwise), "L_lower": sqrt(1 + max ||J_f(c)||^2) over the cell centres (a
-            lower bound of the true constant), "cells", "converged"}.
+            {"L": certified L = sqrt(1 + S^2) with S >= sup ||J_f||, the least of: "L_product" (the global
+            product bound; plain lifts, +inf otherwise), "L_sdp" (global LipSDP; plain lifts, +inf otherwise
+            or when the SDP does not verify) and the bisection's; "L_lower": sqrt(1 + max ||J_f(c)||^2) over
+            the cell centres (a lower bound of the true constant), "cells", "converged"}.
         """
         lo, hi = self._box(lo, hi)
         act = self.active_coords()
@@ -533,9 +548,14 @@ class NeuralDictionary(Dictionary):
             res = iv.certify_sup_norm(point, enclosure, lo_t[act], hi_t[act], tol=tol, max_cells=max_cells)
         L_prod = math.sqrt(1.0 + self.network_lipschitz() ** 2) * _ROUNDING if self.plain else math.inf
         L_box = math.sqrt(1.0 + res["upper"] ** 2) * _ROUNDING
+        L_sdp = math.inf
+        if self.plain and sdp:
+            LN = self.network_lipschitz_sdp()
+            L_sdp = math.inf if LN is None else math.sqrt(1.0 + LN**2) * _ROUNDING
         return {
-            "L": min(L_box, L_prod),
+            "L": min(L_box, L_prod, L_sdp),
             "L_product": L_prod,
+            "L_sdp": L_sdp,
             "L_lower": math.sqrt(1.0 + res["lower"] ** 2),
             "cells": res["cells"],
             "converged": res["converged"],
