@@ -208,7 +208,7 @@ def certify_sup_norm(
                 break
             # bisect every remaining cell along its widest side (relative to the box)
             j = torch.argmax((ch - cl) / width, dim=1)
-            rows = torch.arange(cl.shape[0])
+            rows = torch.arange(cl.shape[0], device=cl.device)
             midpt = (cl[rows, j] + ch[rows, j]) / 2
             left_h, right_l = ch.clone(), cl.clone()
             left_h[rows, j] = midpt

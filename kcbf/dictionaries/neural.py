@@ -506,7 +506,12 @@ class NeuralDictionary(Dictionary):
         return df.reshape(C, -1, self.n)
 
     def lipschitz_certificate(
-        self, lo=None, hi=None, tol: float = 0.02, max_cells: int = 20_000, sdp: bool = True
+        self,
+        lo: ArrayLike | None = None,
+        hi: ArrayLike | None = None,
+        tol: float = 0.02,
+        max_cells: int = 20_000,
+        sdp: bool = True,
     ) -> dict:
         """Certified Lipschitz constant of phi on the box by interval bisection (`interval.certify_sup_norm`
         on J_f over the coordinates f depends on), with the global product and LipSDP bounds for a plain lift.
