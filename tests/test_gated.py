@@ -266,7 +266,8 @@ def test_pipeline_fits_the_configured_bands(pairs, fitted_A):
     # two-sample trajectories: data.pairs() gives back exactly (X, Xp)
     data = TrajectoryDataset(np.stack([X, Xp], 1), np.full(len(X), 2), 0.01)
     ov = ["progress=false", "logger=none", "experiment=quadrotor_landing", "dictionary=quadrotor47_gated",
-          "horizon=4", "edmd.max_spectral_radius=null"]
+          "horizon=4", "edmd.max_spectral_radius=null",
+          "edmd.max_scaled_norm=null"]  # the synthetic pairs are ill-conditioned; this checks the wiring only
     cfg = load_config(ov)
     model = pipeline.fit_model(cfg, Quadrotor(), data)
     d = model.dictionary
@@ -277,7 +278,9 @@ def test_pipeline_fits_the_configured_bands(pairs, fitted_A):
     assert model.K == 4 and model.info["blocks"] == 2
     for key, value, match in (("dictionary.fit_bands", None, r"dictionary\.fit_bands: needs one"),
                               ("dictionary.fit_bands", [[None, None]], "need 2 bands"),
-                              ("edmd.spectral_cap", 0.99, "spectral_cap is not supported")):
+                              ("edmd.spectral_cap", 0.99, "spectral_cap is not supported"),
+                              # the default conditioning check: ridge up to 1 leaves ||S^-1 A S|| ~ 123 here
+                              ("edmd.max_scaled_norm", 100.0, r"edmd\.max_scaled_norm: the fitted A")):
         bad = copy.deepcopy(cfg)
         OmegaConf.update(bad, key, value)
         with pytest.raises(ValueError, match=match):
