@@ -25,8 +25,8 @@ progress: true     # tqdm progress bars
 mc:                # montecarlo.py (swarm scenarios): seeded episodes with random start perturbations
   episodes: 50
   start_noise: {position: 0.03, heading: 0.12}  # m (uniform in a disc), rad (uniform in +-)
-device: auto       # auto (cuda when torch sees a GPU, else cpu) | cpu | cuda: where learned dictionaries train
-                   # (checkpoints are always CPU tensors)
+device: auto       # auto (cuda when torch sees a GPU, else cpu) | cpu | cuda: where learned dictionaries
+                   # train (checkpoints are always CPU tensors)
 threads: null      # torch CPU threads for the whole run (null: torch's default; training uses trainer.threads)
 
 hydra:

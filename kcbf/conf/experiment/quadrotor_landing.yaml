@@ -16,7 +16,7 @@ horizon: 100           # K: 100 steps of Ts = 0.01 s (1 s)
 predict_frame: yaw     # predict from the canonical state (p_xy = 0, psi = 0; kcbf/koopman/frame.py) | world
 backup:
   land_altitude: 0.041 # record the backup down to the ground barrier's base (the critical final centimetre)
-trainer:                 # learned lifts (dictionary=neural | eigenfunction) on these 16-state, 100-step windows
+trainer:                 # learned lifts (dictionary=neural) on these 16-state, 100-step windows
   epochs: 60             # ~2 min on 2 CPU cores (data.path=uav_ge_train_data.mat, 200 trajectories)
   window_starts: 16      # 16 random window starts per trajectory and step (of ~100): ~6x cheaper steps
 edmd:

@@ -1,10 +1,10 @@
 # Training of learned dictionaries (dictionary=neural | eigenfunction), kcbf/koopman/trainer.py.
 # Each step fits A in closed form on the batch; loss = multi-step state error over the horizon + penalties.
-epochs: 60            # the whole cosine schedule runs (patience = epochs): Dubins neural k = 16, 3 seeds, 0.060 mm
-                      # in ~30 s; 150 epochs with patience 25 stopped at a high lr (0.076 / 0.074 / 0.26 mm)
+epochs: 60            # the whole cosine schedule runs (patience = epochs): Dubins neural k = 16, 3 seeds,
+                      # 0.060 mm in ~30 s; 150 epochs, patience 25 stopped at a high lr (0.076 / 0.074 / 0.26)
 batch_size: 64        # trajectories per step (0: all)
-window_starts: null   # multi-step windows per trajectory and step, at random starts shared by the batch (null:
-                      # every start); the head is fitted on all the batch's snapshot pairs either way
+window_starts: null   # multi-step windows per trajectory and step, at random starts shared by the batch
+                      # (null: every start); the head is fitted on all the batch's snapshot pairs either way
 lr: 5.0e-3            # Adam
 lr_schedule: cosine   # cosine (to 2% of lr at the last epoch) | constant
 weight_decay: 0.0
