@@ -17,6 +17,7 @@ from kcbf.bounds.build import absorbing_states, build_error_bound
 from kcbf.data import TrajectoryDataset
 from kcbf.dictionaries.base import Dictionary
 from kcbf.dictionaries.factories import LiftContext
+from kcbf.eval.metrics import recorded_prediction_error
 from kcbf.export import Controller
 from kcbf.koopman import KoopmanModel, fit_edmd
 from kcbf.koopman.edmd import cap_spectrum, fit_gated
@@ -127,7 +128,12 @@ def fit_model(
         const = [i for i in range(dictionary.D) if np.allclose(Z[:, i], 1.0)]
         if const:
             fixed[const[0]] = np.eye(dictionary.D)[const[0]]
-    A = fit_edmd(Z, Zp, ridge=float(cfg.edmd.ridge), increment=bool(cfg.edmd.increment), fixed_rows=fixed)
+    A, conditioning = conditioned_fit(
+        cfg,
+        lambda r: fit_edmd(Z, Zp, ridge=r, increment=bool(cfg.edmd.increment), fixed_rows=fixed),
+        float(cfg.edmd.ridge),
+        Z,
+    )
     capped = {}
     cap = cfg.edmd.get("spectral_cap")
     if cap is not None:
@@ -148,7 +154,7 @@ def fit_model(
                 float(cap),
             )
     model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
-    model.info = {**_check_stability(cfg, model), **capped}
+    model.info = {**_check_stability(cfg, model), **capped, **conditioning}
     return model
 
 
@@ -158,17 +164,24 @@ def _fit_gated(cfg: DictConfig, dictionary, X: np.ndarray, Xp: np.ndarray) -> Ko
         raise ValueError(
             "edmd.spectral_cap is not supported with a gated dictionary (it would mix the blocks)"
         )
-    A = fit_gated(
-        dictionary,
-        X,
-        Xp,
-        dictionary.fit_bands,
-        ridge=float(cfg.edmd.ridge),
-        increment=bool(cfg.edmd.increment),
-        fix_constant=bool(cfg.edmd.fix_constant),
+    with torch.no_grad():
+        Z = dictionary(torch.from_numpy(X)).numpy()
+    A, conditioning = conditioned_fit(
+        cfg,
+        lambda r: fit_gated(
+            dictionary,
+            X,
+            Xp,
+            dictionary.fit_bands,
+            ridge=r,
+            increment=bool(cfg.edmd.increment),
+            fix_constant=bool(cfg.edmd.fix_constant),
+        ),
+        float(cfg.edmd.ridge),
+        Z,
     )
     model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
-    model.info = {**_check_stability(cfg, model), "blocks": dictionary.P}
+    model.info = {**_check_stability(cfg, model), "blocks": dictionary.P, **conditioning}
     return model
 
 
@@ -190,8 +203,11 @@ def _fit_learned(cfg: DictConfig, system, data: TrajectoryDataset, backup, write
         Z = dictionary(torch.from_numpy(X)).numpy()
         Zp = dictionary(torch.from_numpy(Xp)).numpy()
     fixed = fixed_rows_of(dictionary, data.Ts, bool(cfg.edmd.fix_constant))
-    A = fit_edmd(
-        Z, Zp, ridge=float(t.ridge) * Z.shape[0], increment=bool(cfg.edmd.increment), fixed_rows=fixed
+    A, conditioning = conditioned_fit(
+        cfg,
+        lambda r: fit_edmd(Z, Zp, ridge=r, increment=bool(cfg.edmd.increment), fixed_rows=fixed),
+        float(t.ridge) * Z.shape[0],
+        Z,
     )
     model = KoopmanModel(dictionary, torch.from_numpy(A), int(cfg.horizon))
     info = {
@@ -204,8 +220,75 @@ def _fit_learned(cfg: DictConfig, system, data: TrajectoryDataset, backup, write
         info["eigenvalues_continuous"] = [
             [float(v.real), float(v.imag)] for v in dictionary.continuous_eigenvalues()
         ]
-    model.info = {**info, **_check_stability(cfg, model)}
+    model.info = {**info, **_check_stability(cfg, model), **conditioning}
     return model
+
+
+def scaled_norm(A: np.ndarray, Z: np.ndarray) -> float:
+    """||S^-1 A S||_2 with S = diag(RMS of the lifted data's columns): the norm of the one-step map between
+    unit-RMS features. The raw ||A|| mixes the features' units (rotor speeds ~500 rad/s beside features of
+    ~1e-3: ||A|| ~ 1e6 for a well-posed fit), this one does not.
+
+    Args:
+        A: (D, D) the fitted matrix.
+        Z: (N, D) the lifted training states.
+
+    Returns:
+        The scaled spectral norm.
+    """
+    s = np.sqrt(np.mean(np.asarray(Z, dtype=np.float64) ** 2, axis=0))
+    s[s < 1e-300] = 1.0
+    return float(np.linalg.norm(A * s[None, :] / s[:, None], 2))
+
+
+def conditioned_fit(cfg: DictConfig, fit, ridge: float, Z: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Fit A, and refit with a larger ridge while its scaled norm (`scaled_norm`) exceeds
+    ``edmd.max_scaled_norm``: each try multiplies the ridge by 10 (from at least 1e-9), up to
+    ``edmd.max_ridge``; every refit is logged with its reason.
+
+    Args:
+        cfg: the composed config (``edmd.max_scaled_norm``: null disables the check; ``edmd.max_ridge``).
+        fit: ridge -> (D, D) A (the closed-form fit, in the ridge units of its caller).
+        ridge: the configured ridge.
+        Z: (N, D) the lifted training states.
+
+    Returns:
+        (A, info): info holds norm_A_scaled, and ridge_used / ridge_configured when the ridge was raised.
+
+    Raises:
+        ValueError: naming edmd.max_scaled_norm, when even the largest ridge leaves the norm above it.
+    """
+    limit = cfg.edmd.get("max_scaled_norm")
+    A = fit(ridge)
+    norm = scaled_norm(A, Z)
+    info = {"norm_A_scaled": norm}
+    if limit is None or norm <= float(limit):
+        return A, info
+    top = float(cfg.edmd.get("max_ridge", 1.0))
+    r, first = max(10.0 * ridge, 1e-9), norm
+    while r <= top * (1 + 1e-12):
+        prev = norm
+        A = fit(r)
+        norm = scaled_norm(A, Z)
+        log.warning(
+            "edmd.max_scaled_norm: the fit has ||S^-1 A S|| = %.4g > %g (ill-conditioned least squares: "
+            "nearly collinear features); refitting with ridge %.3g: ||S^-1 A S|| = %.4g, ||A|| = %.4g",
+            prev,
+            float(limit),
+            r,
+            norm,
+            float(np.linalg.norm(A, 2)),
+        )
+        info = {"norm_A_scaled": norm, "ridge_used": r, "ridge_configured": ridge}
+        if norm <= float(limit):
+            return A, info
+        r *= 10.0
+    raise ValueError(
+        f"edmd.max_scaled_norm: the fitted A has ||S^-1 A S|| = {first:.4g} > {float(limit):g} (S: the "
+        f"features' RMS) and still {norm:.4g} with ridge up to edmd.max_ridge = {top:g}; refusing an "
+        "ill-conditioned model. Remove nearly collinear features, raise edmd.max_ridge, or set "
+        "edmd.max_scaled_norm=null"
+    )
 
 
 def _check_stability(cfg: DictConfig, model: KoopmanModel) -> dict:
@@ -321,7 +404,9 @@ def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset)
 
 def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
     """The held-out check: k-step error of the model and coverage and size of the bound (jointly over k),
-    beside the paper's Proposition 2 when the controller stores its constants.
+    beside the paper's Proposition 2 when the controller stores its constants; and the k-step error on
+    recorded samples only (`val_recorded_err_*`: pooled over every recorded start and k = 1..K, and from the
+    first sample only; a simulated continuation, `kcbf.data.extend_with_backup`, is never scored).
 
     Args:
         ctrl: the controller.
@@ -349,6 +434,16 @@ def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
         "bound_K_max_m": float(e[finite, -1].max()) if finite.any() else math.inf,
         "bound_tightness_median": float(np.median(ratio[np.isfinite(ratio)])),
     }
+    recorded = data.meta.get("recorded_lengths", data.lengths)
+    for starts in ("all", "first"):
+        rec = recorded_prediction_error(
+            lambda x: ctrl.model.predict_np(x)[0], data.x, recorded, ctrl.K, comps, starts=starts
+        )
+        tag = "" if starts == "all" else "_from_first"
+        out[f"val_recorded_err_mean_m{tag}"] = rec["mean"]
+        out[f"val_recorded_err_max_m{tag}"] = rec["max"]
+        for k in sorted({1, min(10, ctrl.K), ctrl.K}):
+            out[f"val_recorded_err_k{k}_m{tag}"] = float(rec["per_k_mean"][k - 1])
     if ctrl.bound.prop2_data is not None:
         p2 = ctrl.bound.prop2(x0).numpy()
         out.update(
@@ -371,8 +466,9 @@ def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
 
 
 def learning_metrics(cfg: DictConfig, ctrl: Controller, data: TrajectoryDataset, t_fit: float) -> dict:
-    """Training time, rho(A'), ||A|| and, for learned dictionaries, the empirical Lipschitz constant (10,000
-    random states of the data box + gradient ascent) beside the certified one (`lipschitz_L`)."""
+    """Training time, rho(A'), ||A|| (raw and scaled) and, for learned dictionaries, the empirical Lipschitz
+    constant on the data box (10,000 random states + gradient ascent) beside the certified one on the same
+    box (`lipschitz_L_certified`, the dictionary's `lipschitz_bound`) and their ratio."""
     info = ctrl.model.info if hasattr(ctrl.model, "info") else {}
     out = {
         "dictionary": dictionary_label(cfg),
@@ -380,7 +476,10 @@ def learning_metrics(cfg: DictConfig, ctrl: Controller, data: TrajectoryDataset,
         "train_time_s": float(info.get("train_time_s", time.perf_counter() - t_fit)),
         "spectral_radius_dynamic": float(info.get("spectral_radius_dynamic", math.nan)),
         "norm_A": float(info.get("norm_A", math.nan)),
+        "norm_A_scaled": float(info.get("norm_A_scaled", math.nan)),
     }
+    if "ridge_used" in info:
+        out["ridge_used"] = float(info["ridge_used"])
     if fit_kind(cfg) == "learned":
         from kcbf.bounds.lipschitz import empirical_lipschitz
 
@@ -394,6 +493,11 @@ def learning_metrics(cfg: DictConfig, ctrl: Controller, data: TrajectoryDataset,
             seed=int(cfg.seed),
         )
         out["lipschitz_L_empirical"] = float(emp["max"])
+        t_cert = time.perf_counter()
+        cert = float(ctrl.model.dictionary.lipschitz_bound(states.min(0), states.max(0)))
+        out["lipschitz_L_certified"] = cert
+        out["lipschitz_certified_over_empirical"] = cert / out["lipschitz_L_empirical"]
+        out["time_lipschitz_certificate_s"] = time.perf_counter() - t_cert
         out["epochs_run"] = int(info["epochs_run"])
         out["best_epoch"] = int(info["best_epoch"])
     return out
