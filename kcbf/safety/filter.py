@@ -133,15 +133,16 @@ def terminal_barrier_rows(backup, x_K: np.ndarray, Qg_K: np.ndarray, u_b: np.nda
     return a, b
 
 
-def normalise_rows(G: np.ndarray, b: np.ndarray, floor: float) -> None:
-    """Divide each row of G u >= b (G (..., r, m), b (..., r)) by max(||G_row||, floor), in place.
+def normalise_rows(G: np.ndarray, b: np.ndarray, floor: float, out: np.ndarray | None = None) -> None:
+    """Divide each row of G u >= b (G (..., r, m), b (..., r)) by max(||G_row||, floor), in place (`out`: an
+    optional (..., r) buffer for the row norms).
 
     Positive row scaling leaves the feasible set unchanged and keeps the interior-point solver well
     conditioned (unscaled rows made Clarabel need ~400 iterations on benign 2-input problems)."""
     if G.shape[-1] == 2:  # two inputs (the planar filters): one call
-        scale = np.hypot(G[..., 0], G[..., 1])
+        scale = np.hypot(G[..., 0], G[..., 1], out=out)
     else:
-        scale = np.sqrt(np.add.reduce(G * G, axis=-1))  # the row norms, as np.linalg.norm(G, axis=-1)
+        scale = np.sqrt(np.add.reduce(G * G, axis=-1), out=out)  # row norms, as np.linalg.norm(G, axis=-1)
     np.maximum(scale, floor, out=scale)
     G /= scale[..., None]
     b /= scale
@@ -275,6 +276,14 @@ class RobustCBFFilter:
         self._obstacle_list = [(o.cx, o.cy, o.r**2) for o in self.obstacles]  # `_true_barrier`
         self._G = np.zeros((self.n_rows, self.system.m))
         self._b = np.zeros(self.n_rows)
+        # per-step buffers and views of them, made once (the step allocates none of these)
+        M, rows = len(self.obstacles), self._obstacle_rows
+        self._rho = np.empty(K + 1)  # e + margin
+        self._R = np.empty((M, K + 1))  # the inflated radii r_j + rho_k
+        self._d = np.empty((M, K + 1, 2))  # predicted position minus each centre
+        self._G_obs = self._G[:rows].reshape(M, K + 1, self.system.m)  # the obstacle rows, as views
+        self._b_obs = self._b[:rows].reshape(M, K + 1)
+        self._scale = np.empty(self.n_rows)  # the row norms of `normalise_rows`
         self.row_floor = 1e-4
         self._warned_ood = False
         self.last_prediction: np.ndarray | None = None
@@ -324,7 +333,7 @@ class RobustCBFFilter:
                                              f"{self.deadline * 1e3:.2f} ms", t0)
         if not res.ok:
             return self._fallback(u_b, info, f"QP failed ({res.status})", t0)
-        if res.u is None or not np.isfinite(res.u).all():
+        if res.u is None or not all(map(math.isfinite, res.u.tolist())):
             return self._fallback(u_b, info, "QP returned a non-finite input", t0)
         info.slack = res.slack
         info.active = res.active
@@ -349,25 +358,24 @@ class RobustCBFFilter:
             barrier of the prediction of the present (k = 0) and over the whole horizon (+inf without
             obstacles), for `kcbf.safety.certify.barrier_violation`.
         """
-        rho = e + self.sample_margin  # (K+1,)
+        rho = np.add(e, self.sample_margin, out=self._rho)  # (K+1,)
         rho[0] = 0.0  # the present state is measured, not predicted
         pos = self._pos
         G, b = self._G, self._b
         rows = 0
         min_h = h_now = h_k0 = math.inf
         if self.obstacles:  # rows ordered obstacle-major: obstacle j, step k at row j (K+1) + k
-            d = xs[:, pos] - self._centers3  # (M, K+1, 2)
+            d = np.subtract(xs[:, pos], self._centers3, out=self._d)  # (M, K+1, 2)
             rows = self._obstacle_rows
-            a, bb, h = distance_barrier_rows(d, Qg[:, pos], self._radii3 + rho, u_b, self.alpha,
-                                             out=(G[:rows].reshape(d.shape[0], -1, G.shape[1]),
-                                                  b[:rows].reshape(d.shape[0], -1)))
+            a, bb, h = distance_barrier_rows(d, Qg[:, pos], np.add(self._radii3, rho, out=self._R), u_b,
+                                             self.alpha, out=(self._G_obs, self._b_obs))
             min_h, h_k0 = float(np.minimum.reduce(h, axis=None)), float(np.minimum.reduce(h[:, 0]))
             h_now = self._true_barrier(x[pos])
         if self.terminal:
             hS, gS = self.backup.terminal_barrier_np(xs[-1:])
             a = np.matmul(gS[0], Qg[-1], out=G[rows])
             b[rows] = a @ u_b - self.alpha * float(hS[0])
-        normalise_rows(G, b, self.row_floor)
+        normalise_rows(G, b, self.row_floor, self._scale)
         return h_now, h_k0, min_h
 
     def _true_barrier(self, p: np.ndarray) -> float:
