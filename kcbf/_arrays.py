@@ -7,6 +7,8 @@ import math
 import numpy as np
 from scipy.linalg.blas import ddot
 
+_F64 = np.dtype(np.float64)
+
 
 def as_index(cols) -> slice | list[int]:
     """Columns to index an axis with: a slice when they are consecutive and ascending (indexing gives a view,
@@ -31,10 +33,10 @@ def all_finite(*arrays: np.ndarray) -> bool:
         Whether all their entries are finite.
     """
     for a in arrays:
-        v = a.reshape(-1)
+        v = a if a.ndim == 1 else a.reshape(-1)
         if not v.size:
             continue
-        d = ddot(v, v) if v.dtype == np.float64 else float(v @ v)
+        d = ddot(v, v) if v.dtype is _F64 or v.dtype == _F64 else float(v @ v)  # `is`: the common case, fast
         if not (math.isfinite(d) or bool(np.isfinite(v).all())):
             return False
     return True

@@ -284,6 +284,9 @@ class RobustCBFFilter:
         self._G_obs = self._G[:rows].reshape(M, K + 1, self.system.m)  # the obstacle rows, as views
         self._b_obs = self._b[:rows].reshape(M, K + 1)
         self._scale = np.empty(self.n_rows)  # the row norms of `normalise_rows`
+        self._h = np.empty((M, K + 1))  # the robust barriers
+        self._tmp = np.empty((M, K + 1, self.system.m))
+        self._d0, self._d1 = self._d[..., 0, None], self._d[..., 1, None]  # (M, K+1, 1) views
         self.row_floor = 1e-4
         self._warned_ood = False
         self.last_prediction: np.ndarray | None = None
@@ -367,8 +370,16 @@ class RobustCBFFilter:
         if self.obstacles:  # rows ordered obstacle-major: obstacle j, step k at row j (K+1) + k
             d = np.subtract(xs[:, pos], self._centers3, out=self._d)  # (M, K+1, 2)
             rows = self._obstacle_rows
-            a, bb, h = distance_barrier_rows(d, Qg[:, pos], np.add(self._radii3, rho, out=self._R), u_b,
-                                             self.alpha, out=(self._G_obs, self._b_obs))
+            # `distance_barrier_rows` with p = 2, in the buffers: the same operations in the same order
+            R, h, a = np.add(self._radii3, rho, out=self._R), self._h, self._G_obs
+            np.einsum("...i,...i->...", d, d, out=h)
+            h -= np.multiply(R, R, out=R)
+            B = Qg[:, pos]  # (K+1, 2, m)
+            np.multiply(self._d0, B[:, 0], out=a)
+            a += np.multiply(self._d1, B[:, 1], out=self._tmp)
+            a *= 2.0
+            np.matmul(a, u_b, out=self._b_obs)
+            self._b_obs -= np.multiply(h, self.alpha, out=R)
             min_h, h_k0 = float(np.minimum.reduce(h, axis=None)), float(np.minimum.reduce(h[:, 0]))
             h_now = self._true_barrier(x[pos])
         if self.terminal:
