@@ -287,6 +287,10 @@ class RobustCBFFilter:
         self._h = np.empty((M, K + 1))  # the robust barriers
         self._tmp = np.empty((M, K + 1, self.system.m))
         self._d0, self._d1 = self._d[..., 0, None], self._d[..., 1, None]  # (M, K+1, 1) views
+        self._G_term = self._G[rows] if self.terminal else None  # the terminal row, a view
+        # `normalise_rows` on our buffers: the column views of G (two inputs) and the norms as a column
+        self._G_cols = (self._G[:, 0], self._G[:, 1]) if self.system.m == 2 else None
+        self._scale_col = self._scale[:, None]
         self.row_floor = 1e-4
         self._warned_ood = False
         self.last_prediction: np.ndarray | None = None
@@ -384,9 +388,15 @@ class RobustCBFFilter:
             h_now = self._true_barrier(x[pos])
         if self.terminal:
             hS, gS = self.backup.terminal_barrier_np(xs[-1:])
-            a = np.matmul(gS[0], Qg[-1], out=G[rows])
+            a = np.matmul(gS[0], Qg[-1], out=self._G_term)
             b[rows] = a @ u_b - self.alpha * float(hS[0])
-        normalise_rows(G, b, self.row_floor, self._scale)
+        if self._G_cols is None:
+            normalise_rows(G, b, self.row_floor, self._scale)
+        else:  # `normalise_rows` for two inputs, on the views made at construction: the same operations
+            scale = np.hypot(*self._G_cols, out=self._scale)
+            np.maximum(scale, self.row_floor, out=scale)
+            G /= self._scale_col
+            b /= scale
         return h_now, h_k0, min_h
 
     def _true_barrier(self, p: np.ndarray) -> float:
