@@ -48,6 +48,7 @@ data box and eps_max the largest *lifted* one-step residual on the data.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
@@ -495,15 +496,16 @@ class _LineIndex:
     def __init__(self, values: np.ndarray):
         self._order = np.argsort(values, kind="stable")
         self._sorted = values[self._order]
+        self._sorted_list = self._sorted.tolist()  # Python floats: bisect and slices without numpy calls
 
     def query(self, q: float, k: int) -> np.ndarray | None:
         """q: the query point; 1 <= k <= number of points -> (1, k) int64 indices, nearest first, or None."""
         if not math.isfinite(q):
             return None
-        i = int(self._sorted.searchsorted(q))
+        i = bisect.bisect_left(self._sorted_list, q)  # = searchsorted(q) (side="left"), the values finite
         lo = max(0, i - k - 1)  # the k + 1 nearest lie in [i - k - 1, i + k + 1)
         d2 = [
-            (a - q) * (a - q) for a in self._sorted[lo : i + k + 1].tolist()
+            (a - q) * (a - q) for a in self._sorted_list[lo : i + k + 1]
         ]  # squared, as the tree compares
         rank = sorted(range(len(d2)), key=d2.__getitem__)
         if len(rank) > k and d2[rank[k - 1]] == d2[rank[k]]:
