@@ -30,17 +30,21 @@ log = logging.getLogger(__name__)
 ROUNDING = 1.0 + 1e-9
 
 
-def _matrix(weights: list[np.ndarray], t: np.ndarray) -> np.ndarray:
-    """M(0, diag(t)) of the module docstring, (n_0 + n_h) square."""
+def _stacked(weights: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """A = [blkdiag(W_0, ..., W_{L-2}), 0] and B = [0, I] of the module docstring, (n_h, n_0 + n_h) each."""
     n0 = weights[0].shape[1]
-    hidden = [W.shape[0] for W in weights[:-1]]
-    nh = sum(hidden)
+    nh = sum(W.shape[0] for W in weights[:-1])
     A = np.zeros((nh, n0 + nh))
     r, c = 0, 0
     for W in weights[:-1]:
         A[r : r + W.shape[0], c : c + W.shape[1]] = W
         r, c = r + W.shape[0], c + W.shape[1]
-    B = np.hstack([np.zeros((nh, n0)), np.eye(nh)])
+    return A, np.hstack([np.zeros((nh, n0)), np.eye(nh)])
+
+
+def _matrix(weights: list[np.ndarray], t: np.ndarray) -> np.ndarray:
+    """M(0, diag(t)) of the module docstring, (n_0 + n_h) square."""
+    A, B = _stacked(weights)
     TB = t[:, None] * B
     M = A.T @ TB + TB.T @ A - 2 * B.T @ TB
     WL = weights[-1]
@@ -97,12 +101,7 @@ def lipsdp_bound(weights: list[np.ndarray], solver: str | None = None) -> float 
         return None
     t = cp.Variable(nh, nonneg=True)
     rho = cp.Variable(nonneg=True)
-    A = np.zeros((nh, n0 + nh))
-    r, c = 0, 0
-    for W in weights[:-1]:
-        A[r : r + W.shape[0], c : c + W.shape[1]] = W
-        r, c = r + W.shape[0], c + W.shape[1]
-    B = np.hstack([np.zeros((nh, n0)), np.eye(nh)])
+    A, B = _stacked(weights)
     T = cp.diag(t)
     WL = weights[-1]
     E = np.zeros((n0 + nh, n0 + nh))
