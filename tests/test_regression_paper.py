@@ -95,11 +95,11 @@ MC = {
         ],
     ),
 }
-LANDING_V3 = {
-    "times": (1.465, 2.715, 3.925),
-    "impacts": (0.0318933156399518, 0.01886926001239072, 0.01935647469054685),
-    "min_pairwise_distance_m": 0.5616642923828961,
-    "min_ground_barrier": 0.009869625827233908,
+LANDING_V3 = {  # re-pinned 2026-12-20 after edmd.max_scaled_norm (issue 18) raised the gated fit's ridge
+    "times": (1.45, 2.685, 3.8850000000000002),
+    "impacts": (0.022494078349144096, 0.02097843680960833, 0.021321539689551562),
+    "min_pairwise_distance_m": 0.5617476712761142,
+    "min_ground_barrier": 0.009914416727360088,
 }
 
 
