@@ -25,3 +25,12 @@ def pytest_configure(config):
 def ref_dir() -> Path:
     """Directory of the authors' .mat files (kcbf/reference_data/koopman-cbf/)."""
     return REF_DIR
+
+
+@pytest.fixture(scope="session")
+def small_dubins_checkpoint(tmp_path_factory) -> Path:
+    """One small Dubins checkpoint (`_helpers.train_small`) for the modules that only read it."""
+    from _helpers import train_small
+
+    path, _ = train_small(tmp_path_factory.mktemp("small_dubins"))
+    return path

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from _helpers import small_cfg, train_small
+from _helpers import small_cfg
 
 from kcbf import load_controller, pipeline
 from kcbf.backup.base import rollout
@@ -20,9 +20,8 @@ from kcbf.sim.multi_agent import make_swap_legacies, run_swarm_episode, swap_lay
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    path, _ = train_small(tmp_path_factory.mktemp("train"))
-    return path
+def ckpt(small_dubins_checkpoint):
+    return small_dubins_checkpoint
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _helpers import train_small
 
 from kcbf import load_controller
 from kcbf.export import FAST_PATH_MAX_BATCH
@@ -32,9 +31,8 @@ BENCH = Path(__file__).resolve().parents[1] / "bench"
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    path, _ = train_small(tmp_path_factory.mktemp("speed"))
-    return path
+def ckpt(small_dubins_checkpoint):
+    return small_dubins_checkpoint
 
 
 @pytest.fixture(scope="module")
