@@ -68,6 +68,7 @@ PERIODIC_RANGE = 1e5  # periods: the certified range |x_j| <= PERIODIC_RANGE P o
 # multiply-adds), so small calls use one thread whatever the machine's load; beyond, it still measured 5-20x
 # faster per state than the torch path (B = 100 and 1,000 on the 2-core CPU of docs/benchmarks.md).
 FAST_PATH_MAX_BATCH = 1024
+_F64 = np.dtype(np.float64)
 _GATED = class_path(GatedDictionary)  # the one shipped dictionary that nests another (its "base")
 # format version 1: the registry names of systems, backups and dictionary types, and their classes
 _V1_CLASSES = {
@@ -258,13 +259,38 @@ class Controller:
         Raises:
             ValueError: a state of the wrong shape or dtype, or not finite.
         """
-        xn = self._numpy_states(x)
+        xn = self._one_state_np(x)
+        if xn is None:
+            xn = self._numpy_states(x)
         if xn is not None:
             xs, Q = self._predict_np(xn)
             return torch.from_numpy(np.ascontiguousarray(xs)), torch.from_numpy(np.ascontiguousarray(Q))
         x = as_state_batch(x, self.n)
         with torch.no_grad():
             return self._predict_torch(x)
+
+    def _one_state_np(self, x) -> np.ndarray | None:
+        """The common call of the online API, checked in Python floats: one finite (1, n) float64 state (a CPU
+        tensor without grad, or a numpy array) whose periodic coordinates need no shift -> the state as a
+        (1, n) numpy array (a view of the tensor). Anything else -> None, and `_numpy_states` or the torch
+        path answers with their checks and messages."""
+        if type(x) is torch.Tensor:
+            if x.dtype is not torch.float64 or x.requires_grad:
+                return None
+            try:
+                x = x.numpy()
+            except (RuntimeError, TypeError):  # another device
+                return None
+        elif type(x) is not np.ndarray or x.dtype is not _F64:
+            return None
+        if x.shape != (1, self.n) or not self._numpy_model():
+            return None
+        v = x[0].tolist()
+        if not math.isfinite(sum(v)):  # a NaN or inf (or an overflowing sum: the general path decides)
+            return None
+        if self._periodic and not all(a <= v[j] <= b for j, _, a, b, _ in self._periodic):
+            return None
+        return x
 
     def error_bound(self, x) -> torch.Tensor:
         """The certified bound on the prediction error; the path as in `predict`.

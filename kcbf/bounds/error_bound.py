@@ -58,7 +58,9 @@ import torch
 from numpy.typing import ArrayLike
 from scipy.spatial import cKDTree
 
+from kcbf import _jit
 from kcbf._arrays import all_finite, as_index
+from kcbf.bounds import kernels
 from kcbf.bounds.kinds import BOUND_KINDS, legacy_kind, weakest
 
 if TYPE_CHECKING:
@@ -317,7 +319,20 @@ class ErrorBound:
             (e (1, K+1), info) as `evaluate_np`, or None.
         """
         xs_c = xs[0][:, self._comp]  # (K+1, p)
-        if not (in_region[0] and all_finite(xs_c, x)):
+        if not in_region[0]:
+            return None
+        if _jit.enabled():
+            plan = self._kernel_plan()
+            if plan is not None and math.isfinite(sum(x[0].tolist())):  # else: the checks below decide
+                idx = self._candidates(x)  # (1, C)
+                e = np.empty(self.K + 1)
+                mu = kernels.bound_one(x[0], xs_c, idx[0], *plan, e)
+                if mu < 0:  # a non-finite prediction: the general path answers
+                    return None
+                info = {"mu": np.array([mu]), "nearest": idx[:, 0], "in_region": in_region,
+                        "far_from_data": np.array([mu > self.ood_distance])}
+                return e[None], info
+        if not all_finite(xs_c, x):
             return None
         idx = self._candidates(x)  # (1, C)
         diff = self.symmetry.apply(x, self.rel_future.take(idx, axis=0))[0]  # (C, K+1, p)
@@ -334,6 +349,23 @@ class ErrorBound:
         info = {"mu": np.array([mu]), "nearest": idx[:, 0], "in_region": in_region,
                 "far_from_data": np.array([mu > self.ood_distance])}
         return e[None], info
+
+    def _kernel_plan(self) -> tuple | None:
+        """The arrays `kcbf.bounds.kernels.bound_one` takes after (x, xs_c, idx): the bound's own arrays (so
+        that changing them in place, or assigning new ones, is what the kernel sees), the symmetry's spec and
+        scratch; None when the symmetry has no `kernel_spec` (the numpy path answers)."""
+        arrays = (self.rel_future, self._anchor_d, self.gains, self.jump, self.weights)
+        cached = self.__dict__.get("_plan")
+        if cached is None or any(a is not b for a, b in zip(cached[0], arrays, strict=True)) \
+                or cached[1] is not self.symmetry:
+            spec = self.symmetry.kernel_spec()
+            plan = None
+            if spec is not None:
+                rel, anchor_d, gains, jump, weights = arrays
+                plan = (rel, anchor_d, np.array(self.dcoords, dtype=np.int64), self.periods, gains, jump,
+                        weights, *spec, np.empty(len(self.components)), np.empty(len(self.dcoords)))
+            cached = self.__dict__["_plan"] = (arrays, self.symmetry, plan)
+        return cached[2]
 
     def in_box(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> (B,) bool: inside `region_box` (all True without one; NaN is outside)."""

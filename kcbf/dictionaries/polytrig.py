@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
+from kcbf import _jit
 from kcbf.dictionaries.base import Dictionary
 
 _TRIG = {"none": 0, "cos": 1, "sin": 2}
@@ -128,6 +129,8 @@ class PolyTrigDictionary(Dictionary):
         """(B, n) float64 numpy -> phi (B, D) and, if asked, d phi/dx (B, D, n) (C-contiguous)."""
         p = self._plan()
         if not jacobian:
+            if x.shape[0] <= JIT_MAX_BATCH and _jit.enabled():  # the values `stack_np` gives, to the bit
+                return np.ascontiguousarray(p.stack(x)[:, 0].T), None
             return np.ascontiguousarray(p.values(x).T), None
         s = p.stack(x)
         return np.ascontiguousarray(s[:, 0].T), np.ascontiguousarray(s[:, 1:].transpose(2, 0, 1))
@@ -200,6 +203,8 @@ class _StackPlan:
     def __init__(self, E: np.ndarray, kind: np.ndarray, tcoord: np.ndarray):
         D, n = E.shape
         self.n = n
+        self.E, self.kind, self.tcoord = E.astype(np.int64), kind.astype(np.int64), tcoord.astype(np.int64)
+        self.emax = int(E.max(initial=0))
         pows = [(l, p) for l in range(n) for p in range(2, int(E[:, l].max(initial=0)) + 1)]
         tco = sorted({int(tcoord[i]) for i in range(D) if kind[i] > 0})
         self.p0 = self.X0 + n  # powers, then their derivatives, then cos, sin, -sin
@@ -290,8 +295,16 @@ class _StackPlan:
         return np.array(t)
 
     def stack(self, x: np.ndarray) -> np.ndarray:
-        """(B, n) -> (D, 1 + n, B): values and Jacobian columns (see `PolyTrigDictionary.stack_np`)."""
+        """(B, n) -> (D, 1 + n, B): values and Jacobian columns (see `PolyTrigDictionary.stack_np`).
+
+        Batches of up to JIT_MAX_BATCH states take the compiled kernel `_stack_kernel` when it is enabled
+        (`kcbf._jit`): one call instead of a dozen numpy calls (one Dubins state: 2.3-3.3 against 13-15 us,
+        docs/benchmarks.md); larger batches the vectorised numpy plan, which is faster per state there."""
         n = self.n
+        if x.shape[0] <= JIT_MAX_BATCH and _jit.enabled():
+            out = self.stack_compiled(x)
+            if out is not None:
+                return out
         if x.shape[0] == 1:  # one state: ~3x fewer numpy calls
             try:
                 t = self.table_one(x[0].tolist())
@@ -308,6 +321,69 @@ class _StackPlan:
     def values(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> phi (D, B)."""
         return _product(self.table(x).take(self.idx_value, 0))
+
+    def stack_compiled(self, x: np.ndarray) -> np.ndarray | None:
+        """`stack` by the compiled kernel (D, 1 + n, B), or None when it cannot compile (then the kernels are
+        disabled for the process, `kcbf._jit.disable`, and the numpy plan answers)."""
+        args = self.__dict__.get("_kernel_args")
+        if args is None:
+            args = self._kernel_args = (np.ascontiguousarray(self.E), self.kind, self.tcoord, self.emax)
+        out = np.empty((args[0].shape[0], self.n + 1, x.shape[0]))
+        try:
+            _stack_kernel(np.ascontiguousarray(x), *args, out)
+        except Exception as exc:  # noqa: BLE001 - a numba compile error: fall back, never fail the step
+            if not isinstance(exc, _jit.numba.core.errors.NumbaError):  # pragma: no cover
+                raise
+            _jit.disable(f"PolyTrigDictionary kernel: {exc}")
+            return None
+        return out
+
+
+JIT_MAX_BATCH = 64  # `_StackPlan.stack`: the compiled kernel up to this many states, the numpy plan above
+
+
+@_jit.njit
+def _stack_kernel(x, E, kind, tcoord, emax, out):  # pragma: no cover - compiled (tests call it compiled)
+    """Values and Jacobian columns of products of monomials and one trig factor, state by state.
+
+    x (B, n) float64; E (D, n) int64 exponents; kind (D,) 0 none / 1 cos / 2 sin; tcoord (D,) the trig
+    coordinate; emax the largest exponent; out (D, 1 + n, B): out[i, 0, b] = phi_i(x_b), out[i, 1 + j, b] =
+    d phi_i / d x_j. The formulas of `_StackPlan` (factors x_l^0 left out, coordinates ascending, the trig
+    factor last); the powers by repeated multiplication, which may differ from pow() in the last place."""
+    B, n = x.shape
+    D = E.shape[0]
+    pw = np.empty((n, emax + 1))
+    for b in range(B):
+        for l in range(n):
+            pw[l, 0] = 1.0
+            for p in range(1, emax + 1):
+                pw[l, p] = pw[l, p - 1] * x[b, l]
+        for i in range(D):
+            k = kind[i]
+            T, dT = 1.0, 0.0
+            if k == 1:
+                T, dT = math.cos(x[b, tcoord[i]]), -math.sin(x[b, tcoord[i]])
+            elif k == 2:
+                T, dT = math.sin(x[b, tcoord[i]]), math.cos(x[b, tcoord[i]])
+            mono = 1.0
+            for l in range(n):
+                if E[i, l] > 0:
+                    mono *= pw[l, E[i, l]]
+            out[i, 0, b] = mono * T
+            for j in range(n):
+                d = 0.0
+                if E[i, j] > 0:
+                    d = 1.0
+                    for l in range(n):
+                        el = E[i, l]
+                        if l == j:
+                            d *= el * pw[l, el - 1]
+                        elif el > 0:
+                            d *= pw[l, el]
+                    d *= T
+                if k > 0 and tcoord[i] == j:
+                    d += mono * dT
+                out[i, 1 + j, b] = d
 
 
 def _product(g: np.ndarray) -> np.ndarray:

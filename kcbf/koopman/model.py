@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from kcbf import _jit
 from kcbf.dictionaries.base import Dictionary
+from kcbf.koopman import kernels
 
 
 class KoopmanModel:
@@ -36,6 +38,7 @@ class KoopmanModel:
         self.CA = torch.stack(powers)  # (K+1, n, D)
         self._CA_np = self.CA.numpy()
         self._CA_flat = self._CA_np.reshape(-1, self.CA.shape[-1])
+        self._CA_T = np.ascontiguousarray(self._CA_flat.T)  # (D, (K+1) n): the compiled kernels' layout
 
     @property
     def n(self) -> int:
@@ -80,6 +83,12 @@ class KoopmanModel:
             xs (B, K+1, n) and Q (B, K+1, n, n) (Q a transposed view).
         """
         d = self.dictionary
+        if x.shape[0] == 1 and _jit.enabled() and hasattr(d, "stack_np"):  # one state: the compiled kernel
+            S = d.stack_np(x)[:, :, 0]
+            K1, n = self.K + 1, self.n
+            xs, Q = np.empty((1, K1, n)), np.empty((1, K1, n, n))
+            kernels.predict_one(S, self._CA_T, xs[0], Q[0])
+            return xs, Q
         # extreme states may overflow to inf/NaN here; callers (the bound, the filter) treat non-finite
         # predictions as "cannot certify", so the floating-point warnings are silenced, not the results
         with np.errstate(over="ignore", invalid="ignore"):
@@ -118,6 +127,11 @@ class KoopmanModel:
         d = self.dictionary
         B, c = x.shape[0], right.shape[2]
         K1, n, D = self.K + 1, self.n, self.CA.shape[-1]
+        if B == 1 and _jit.enabled() and hasattr(d, "stack_np"):  # one state: the compiled kernel
+            xs, Qr = np.empty((1, K1, n)), np.empty((1, K1, n, c))
+            kernels.predict_directions_one(d.stack_np(x)[:, :, 0], self._CA_T, np.ascontiguousarray(right[0]),
+                                           xs[0], Qr[0], np.empty((K1, n, n)))
+            return xs, Qr
         with np.errstate(over="ignore", invalid="ignore"):  # as predict_np: non-finite results, no warnings
             if hasattr(d, "stack_np"):
                 s = d.stack_np(x)  # (D, 1 + n, B)

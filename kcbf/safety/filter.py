@@ -32,9 +32,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from kcbf import _jit
 from kcbf._arrays import all_finite, as_index
 from kcbf._validate import as_state_array
 from kcbf.bounds.kinds import bound_kind, require_option, unmet_reason
+from kcbf.safety import kernels
 from kcbf.safety.barriers import CircleObstacle, obstacles_from_list
 from kcbf.safety.certify import (
     OUTSIDE_REGION,
@@ -292,6 +294,8 @@ class RobustCBFFilter:
         self._G_cols = (self._G[:, 0], self._G[:, 1]) if self.system.m == 2 else None
         self._scale_col = self._scale[:, None]
         self.row_floor = 1e-4
+        self._hs = np.empty(3)  # what the compiled assembly returns: h_now, h_k0, min_h
+        self._no_gradient = np.zeros(self.system.n)
         self._warned_ood = False
         self.last_prediction: np.ndarray | None = None
         self.last_bound: np.ndarray | None = None
@@ -365,6 +369,16 @@ class RobustCBFFilter:
             barrier of the prediction of the present (k = 0) and over the whole horizon (+inf without
             obstacles), for `kcbf.safety.certify.barrier_violation`.
         """
+        if _jit.enabled():  # the same formulas in one compiled call (kcbf.safety.kernels)
+            hS, gS = 0.0, self._no_gradient
+            if self.terminal:
+                hS_b, gS_b = self.backup.terminal_barrier_np(xs[-1:])
+                hS, gS = float(hS_b[0]), gS_b[0]
+            out = self._hs
+            kernels.planar_rows(x, xs, Qg, e, u_b, self.pos[0], self.pos[1], self._centers, self._radii,
+                                self.sample_margin, self.alpha, self.terminal, hS, gS, self.row_floor,
+                                self._G, self._b, out)
+            return out[0], out[1], out[2]
         rho = np.add(e, self.sample_margin, out=self._rho)  # (K+1,)
         rho[0] = 0.0  # the present state is measured, not predicted
         pos = self._pos

@@ -67,6 +67,15 @@ class Symmetry:
         """
         return rel
 
+    def kernel_spec(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """`apply` as the compiled bound kernel takes it (`kcbf.bounds.kernels.bound_one`): (heading, out,
+        coord) with out = R(x[heading]) rel + shifts, R the planar rotation of output components 0 and 1 by
+        x[heading] (heading -1: none) and out[..., out_s] += x[coord_s]. None for a symmetry it cannot
+        express (a subclass with its own `apply`): the numpy path answers."""
+        if type(self).apply is not Symmetry.apply:
+            return None
+        return -1, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+
     def config(self) -> dict:
         """Plain values that `make_symmetry` rebuilds this symmetry from (stored in checkpoints)."""
         return {
@@ -102,6 +111,12 @@ class TranslationSymmetry(Symmetry):
 
     def apply(self, x: np.ndarray, rel: np.ndarray) -> np.ndarray:
         return x[:, None, None, list(self.components)] + rel
+
+    def kernel_spec(self):
+        if type(self).apply is not TranslationSymmetry.apply:
+            return None
+        p = len(self.components)
+        return -1, np.arange(p, dtype=np.int64), np.array(self.components, dtype=np.int64)
 
 
 class PartialTranslationSymmetry(Symmetry):
@@ -144,6 +159,11 @@ class PartialTranslationSymmetry(Symmetry):
         out = rel.copy()
         out[..., self._shift] += x[:, None, None, list(self.translated)]
         return out
+
+    def kernel_spec(self):
+        if type(self).apply is not PartialTranslationSymmetry.apply:
+            return None
+        return -1, np.array(self._shift, dtype=np.int64), np.array(self.translated, dtype=np.int64)
 
     def config(self) -> dict:
         return {**super().config(), "translated": list(self.translated)}
@@ -198,6 +218,11 @@ class SE2Symmetry(Symmetry):
         out[..., 0] = px + c * rel[..., 0] - s * rel[..., 1]
         out[..., 1] = py + s * rel[..., 0] + c * rel[..., 1]
         return out
+
+    def kernel_spec(self):
+        if type(self).apply is not SE2Symmetry.apply:
+            return None
+        return self.heading, np.arange(2, dtype=np.int64), np.array(self.components, dtype=np.int64)
 
     def config(self) -> dict:
         return {**super().config(), "heading": self.heading}

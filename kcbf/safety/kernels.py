@@ -1,0 +1,81 @@
+"""Compiled row assembly of the single-robot filter (`kcbf._jit`): `RobustCBFFilter.assemble` in one call.
+
+The formulas and the order of operations of the numpy path (`RobustCBFFilter.assemble`,
+`distance_barrier_rows`): for obstacle j and step k, with d = p_hat_k - c_j, R = r_j + rho_k (rho_0 = 0,
+rho_k = e_k + sample margin), h = d . d - R^2 and B = Q_k[pos] g(x),
+
+    a = 2 d^T B,   b = a . pi(x) - alpha h,
+
+then the terminal row a = grad h^S Q_K g(x), b = a . pi(x) - alpha h^S, then every row divided by
+max(||a||, floor).
+"""
+
+from __future__ import annotations
+
+import math
+
+from kcbf._jit import njit
+
+
+@njit
+def planar_rows(x, xs, Qg, e, u_b, p0, p1, centers, radii, margin, alpha, terminal, hS, gS, floor, G, b,
+                out):  # pragma: no cover - compiled (tests call it compiled)
+    """Rows G u >= b of the robust CBF-QP at one state, written into G (rows, m) and b (rows,).
+
+    Args:
+        x: (n,) the measured state. xs: (K+1, n) its prediction. Qg: (K+1, n, m) Q_k g(x). e: (K+1,) the
+        error bound. u_b: (m,) pi(x). p0, p1: the position coordinates. centers: (M, 2), radii: (M,) the
+        obstacles. margin: the inter-sample margin. alpha: the class-K gain. terminal: add the terminal
+        row, from hS (float) and gS (n,) = grad h^S at xs[K]. floor: the row-norm floor.
+        G, b: the outputs, obstacle-major (obstacle j, step k at row j (K+1) + k), then the terminal row.
+        out: (3,) output: the smallest true barrier at x, the smallest robust barrier at k = 0 and over
+        the horizon (+inf without obstacles).
+    """
+    K1 = xs.shape[0]
+    m = Qg.shape[2]
+    h_now = h_k0 = min_h = math.inf
+    row = 0
+    for j in range(centers.shape[0]):
+        cx, cy, r = centers[j, 0], centers[j, 1], radii[j]
+        hx = (x[p0] - cx) * (x[p0] - cx) + (x[p1] - cy) * (x[p1] - cy) - r * r
+        h_now = min(h_now, hx)
+        for k in range(K1):
+            R = r + (0.0 if k == 0 else e[k] + margin)
+            d0, d1 = xs[k, p0] - cx, xs[k, p1] - cy
+            h = d0 * d0 + d1 * d1
+            h -= R * R
+            bb = 0.0
+            for q in range(m):
+                a = d0 * Qg[k, p0, q]
+                a += d1 * Qg[k, p1, q]
+                a *= 2.0
+                G[row, q] = a
+                bb += a * u_b[q]
+            b[row] = bb - alpha * h
+            min_h = min(min_h, h)
+            if k == 0:
+                h_k0 = min(h_k0, h)
+            row += 1
+    if terminal:
+        bb = 0.0
+        for q in range(m):
+            a = 0.0
+            for i in range(gS.shape[0]):
+                a += gS[i] * Qg[K1 - 1, i, q]
+            G[row, q] = a
+            bb += a * u_b[q]
+        b[row] = bb - alpha * hS
+        row += 1
+    for i in range(row):
+        if m == 2:
+            s = math.hypot(G[i, 0], G[i, 1])
+        else:
+            s = 0.0
+            for q in range(m):
+                s += G[i, q] * G[i, q]
+            s = math.sqrt(s)
+        s = max(s, floor)
+        for q in range(m):
+            G[i, q] /= s
+        b[i] /= s
+    out[0], out[1], out[2] = h_now, h_k0, min_h

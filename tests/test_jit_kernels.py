@@ -1,0 +1,217 @@
+"""The compiled one-state kernels (`kcbf._jit`) against the numpy paths they replace and against closed forms.
+
+Each kernel is checked on seeded states in float64: the lift's values and Jacobian (against the torch
+formulas and finite differences), the prediction and Q g (against the numpy path and the model's torch
+predict), the error bound (against the batched numpy path, for every shipped symmetry), the filter's rows
+(against the numpy assembly), and the whole filter step with the kernels on and off. Plus: KCBF_JIT=0 turns
+them off in a fresh process, and a symmetry the kernel cannot express takes the numpy path.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+import torch
+
+from kcbf import _jit, load_controller
+from kcbf.bounds import kernels as bound_kernels
+from kcbf.dictionaries.polytrig import PolyTrigDictionary, _stack_kernel, dubins_dictionary
+from kcbf.safety.barriers import CircleObstacle
+from kcbf.safety.filter import RobustCBFFilter
+from kcbf.systems.symmetry import (
+    PartialTranslationSymmetry,
+    SE2Symmetry,
+    Symmetry,
+    TranslationSymmetry,
+)
+
+pytestmark = pytest.mark.skipif(not _jit.enabled(), reason="numba is not installed or KCBF_JIT=0")
+
+
+@contextmanager
+def numpy_paths():
+    """The kernels off inside the block (the numpy paths answer), on again after."""
+    _jit.ENABLED = False
+    try:
+        yield
+    finally:
+        _jit.ENABLED = True
+
+
+@pytest.fixture(scope="module")
+def ctrl(small_dubins_checkpoint):
+    return load_controller(small_dubins_checkpoint)
+
+
+def _dubins_states(rng, B):
+    return np.c_[rng.uniform(-0.6, 0.6, B), rng.uniform(-0.3, 0.3, B), rng.uniform(-0.05, 0.16, B),
+                 rng.uniform(-3.0, 3.0, B)]
+
+
+def test_kernel_answers_were_compiled():
+    assert hasattr(_stack_kernel, "signatures") and hasattr(bound_kernels.bound_one, "signatures")
+
+
+@pytest.mark.parametrize("B", [1, 7, 64])
+def test_polytrig_kernel_matches_torch_and_numpy(B):
+    rng = np.random.default_rng(B)
+    d = PolyTrigDictionary(rng.integers(0, 4, (30, 3)).tolist() + np.eye(3, dtype=int).tolist(),
+                           [rng.choice(["none", "cos", "sin"]) for _ in range(30)] + ["none"] * 3,
+                           rng.integers(0, 3, 33).tolist())
+    x = rng.uniform(-1.5, 1.5, (B, 3))
+    out = d._plan().stack_compiled(x)  # (D, 1 + n, B)
+    xt = torch.from_numpy(x)
+    np.testing.assert_allclose(out[:, 0].T, d(xt).numpy(), rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(out[:, 1:].transpose(2, 0, 1), d.jacobian(xt).numpy(), rtol=1e-13, atol=1e-13)
+    with numpy_paths():
+        ref = d.stack_np(x)
+    np.testing.assert_allclose(out, ref, rtol=1e-13, atol=1e-14)
+    h = 1e-6  # central differences of the values give the Jacobian columns
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = h
+        fd = (d._plan().stack_compiled(x + e)[:, 0] - d._plan().stack_compiled(x - e)[:, 0]) / (2 * h)
+        np.testing.assert_allclose(out[:, 1 + j], fd, rtol=1e-6, atol=1e-7)
+
+
+def test_polytrig_kernel_fails_when_a_derivative_is_wrong():
+    """The comparison above can fail: one exponent off by one in the kernel's input changes the answer."""
+    d = dubins_dictionary()
+    plan = d._plan()
+    x = np.array([[0.1, -0.2, 0.12, 0.7]])
+    E, kind, tc, emax = plan.E, plan.kind, plan.tcoord, plan.emax
+    bad = E.copy()
+    bad[6, 2] += 1
+    out_good, out_bad = np.empty((d.D, 5, 1)), np.empty((d.D, 5, 1))
+    _stack_kernel(x, E, kind, tc, emax + 1, out_good)
+    _stack_kernel(x, bad, kind, tc, emax + 1, out_bad)
+    assert np.abs(out_good - out_bad).max() > 1e-4
+
+
+def test_prediction_kernels_match_numpy_and_torch(ctrl):
+    rng = np.random.default_rng(0)
+    model = ctrl.model
+    for x in _dubins_states(rng, 50):
+        x = x[None]
+        g = ctrl.system.g_np(x)
+        xs, Q = model.predict_np(x)
+        xs_d, Qg = model.predict_directions_np(x, g)
+        with numpy_paths():
+            xs0, Q0 = model.predict_np(x)
+            xs0_d, Qg0 = model.predict_directions_np(x, g)
+        scale = np.abs(model._CA_flat).sum(1).max()  # rounding of the sums scales with |C_x A^k|
+        np.testing.assert_allclose(xs, xs0, rtol=0, atol=1e-14 * scale)
+        np.testing.assert_allclose(Q, Q0, rtol=0, atol=1e-14 * scale)
+        np.testing.assert_allclose(xs_d, xs0_d, rtol=0, atol=1e-14 * scale)
+        np.testing.assert_allclose(Qg, Qg0, rtol=0, atol=1e-14 * scale)
+        xt, Qt = model.predict(torch.from_numpy(x))
+        np.testing.assert_allclose(xs, xt.numpy(), rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(Q, Qt.numpy(), rtol=0, atol=1e-12 * scale)
+
+
+def test_public_predict_one_state_takes_the_kernel_and_matches_torch(ctrl):
+    x = torch.tensor([[0.1, -0.05, 0.09, 0.4]], dtype=torch.float64)
+    xs, Q = ctrl.predict(x)
+    assert xs.is_contiguous() and Q.is_contiguous() and xs.dtype == Q.dtype == torch.float64
+    xt, Qt = ctrl._predict_torch(x)
+    torch.testing.assert_close(xs, xt, rtol=0, atol=1e-12)
+    torch.testing.assert_close(Q, Qt, rtol=0, atol=1e-12)
+    assert ctrl._one_state_np(x) is not None  # the express lane, not the general checks
+    nan = torch.tensor([[float("nan"), 0, 0, 0]], dtype=torch.float64)
+    for bad in (x.float(), x.clone().requires_grad_(True), nan, np.zeros((2, 4)), [[0.0, 0.0, 0.0, 0.0]]):
+        assert ctrl._one_state_np(bad) is None
+    with pytest.raises(ValueError, match="NaN or inf"):
+        ctrl.predict(torch.tensor([[float("nan"), 0, 0, 0]], dtype=torch.float64))
+
+
+def _bound_both_paths(bound, x, xs):
+    """The bound at one state through the kernel, and through the batched numpy path (two copies)."""
+    region = np.ones(1, dtype=bool)
+    e, info = bound.evaluate_np(x, xs, region)
+    e2, info2 = bound.evaluate_np(np.concatenate([x, x]), np.concatenate([xs, xs]), np.ones(2, dtype=bool))
+    return e, info, e2[:1], {k: v[:1] for k, v in info2.items()}
+
+
+def test_bound_kernel_matches_numpy_on_the_dubins_checkpoint(ctrl):
+    rng = np.random.default_rng(1)
+    b = ctrl.bound
+    for x in _dubins_states(rng, 200):
+        x = x[None]
+        xs = ctrl.model.predict_np(x)[0]
+        e, info, e2, info2 = _bound_both_paths(b, x, xs)
+        np.testing.assert_allclose(e, e2, rtol=1e-13, atol=1e-16)
+        assert info["nearest"][0] == info2["nearest"][0]
+        np.testing.assert_allclose(info["mu"], info2["mu"], rtol=1e-13, atol=1e-16)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: Symmetry(3, (0, 1), {2: 2 * np.pi}),
+    lambda: TranslationSymmetry(3, (0, 1), {2: 2 * np.pi}),
+    lambda: PartialTranslationSymmetry(3, (0, 1), (0,), {2: 2 * np.pi}),
+    lambda: SE2Symmetry(4, (0, 1), 3, {}),
+])
+def test_bound_kernel_matches_numpy_for_every_symmetry(make):
+    from kcbf.bounds.error_bound import ErrorBound
+
+    sym = make()
+    rng = np.random.default_rng(2)
+    n, K, N = sym.n, 6, 300
+    traj = rng.normal(size=(N, K + 1, n)).cumsum(axis=1) * 0.1
+    c = len(sym.distance_coords)
+    bound = ErrorBound((0, 1), sym, traj[:, 0], sym.relative(traj), np.abs(rng.normal(size=(K + 1, c))),
+                       np.abs(rng.normal(size=K + 1)) * 1e-3, True, lambda x: torch.ones(len(x), dtype=bool),
+                       n_candidates=5)
+    for i in range(60):
+        x = traj[i % N, :1] + rng.normal(size=(1, n)) * 0.05
+        xs = traj[i % N][None] + rng.normal(size=(1, K + 1, n)) * 0.01
+        e, info, e2, info2 = _bound_both_paths(bound, x, xs)
+        np.testing.assert_allclose(e, e2, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(info["mu"], info2["mu"], rtol=1e-12, atol=1e-15)
+    e_before = bound.evaluate_np(x, xs, np.ones(1, dtype=bool))[0]
+    bound.gains = bound.gains * 2.0  # assigned anew: the kernel must see the new gains
+    e_after = bound.evaluate_np(x, xs, np.ones(1, dtype=bool))[0]
+    assert (e_after[1:] > e_before[1:]).all()
+
+
+def test_a_symmetry_the_kernel_cannot_express_takes_the_numpy_path():
+    class Mirrored(TranslationSymmetry):
+        def apply(self, x, rel):
+            return -super().apply(x, rel)
+
+    assert Mirrored(3, (0, 1)).kernel_spec() is None
+    assert TranslationSymmetry(3, (0, 1)).kernel_spec() is not None
+
+
+@pytest.mark.parametrize("obstacles", [[CircleObstacle(0.5, 0.0, 0.05)],
+                                       [CircleObstacle(0.5, 0.0, 0.05), CircleObstacle(0.2, 0.12, 0.03)], []])
+def test_filter_step_with_and_without_kernels(ctrl, obstacles):
+    f = RobustCBFFilter(ctrl, obstacles, alpha=2.0)
+    rng = np.random.default_rng(3)
+    X = _dubins_states(rng, 300)
+    X[:100, :2] = [0.5, 0.0] + rng.uniform(-0.12, 0.12, (100, 2))
+    U = rng.uniform(-1, 1, (300, 2)) * [0.5, 3.0]
+    for x, u0 in zip(X, U, strict=True):
+        u, info = f(x, u0)
+        G, b = f._G.copy(), f._b.copy()
+        with numpy_paths():
+            u0_, info0 = f(x, u0)
+        assert info.fallback == info0.fallback and info.reason == info0.reason and info.status == info0.status
+        np.testing.assert_allclose(u, u0_, rtol=0, atol=1e-10)
+        if not info.fallback:
+            np.testing.assert_allclose(f._G, G, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(f._b, b, rtol=0, atol=1e-10)
+
+
+def test_kcbf_jit_0_turns_the_kernels_off():
+    code = ("import kcbf._jit as j, numpy as np\n"
+            "from kcbf.dictionaries.polytrig import dubins_dictionary\n"
+            "d = dubins_dictionary(); d.stack_np(np.zeros((1, 4)))\n"
+            "print(j.enabled())\n")
+    env = {**os.environ, "KCBF_JIT": "0"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split()[0] == "False"
