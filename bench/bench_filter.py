@@ -5,6 +5,8 @@
 1. QP paths on the same states: DAQP (the default), the hand-written active set, direct Clarabel (data
    updated in place) and cvxpy (DPP Parameters); the paths take turns in blocks of B calls (default 25):
    each block times what a control loop calling one filter sees, the turns spread the machine's drift.
+   With the compiled kernels on (`kcbf._jit`), "daqp, numpy paths" is the default step with them off, in
+   the same turns: what the kernels buy, measured in one process.
 2. The parts of the default step, each timed on its own with the inputs of the same state, one state after
    the other (every part sees the caches a step leaves): input checks, g(x) and pi(x), the prediction
    (Q g in one GEMM), the certified region, the bound (its anchor search apart), the row assembly, the QP
@@ -28,12 +30,29 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 from common import controller, machine, peak_rss_mb, stats, write  # noqa: E402
 
+from kcbf import _jit  # noqa: E402
+from kcbf.bounds import kernels as bound_kernels  # noqa: E402
 from kcbf.safety.barriers import CircleObstacle  # noqa: E402
 from kcbf.safety.certify import rows_met  # noqa: E402
 from kcbf.safety.filter import RobustCBFFilter, _nominal_input, _one_state  # noqa: E402
 
 BACKENDS = ("daqp", "active_set", "clarabel", "cvxpy")
 OBSTACLES = [CircleObstacle(0.5, 0.0, 0.05)]
+
+
+class NumpyPaths:
+    """A filter called with the compiled kernels off (`kcbf._jit`): the numpy paths they replace, timed in
+    the same turns as the default."""
+
+    def __init__(self, f: RobustCBFFilter):
+        self.f = f
+
+    def __call__(self, x, u0):
+        _jit.ENABLED = False
+        try:
+            return self.f(x, u0)
+        finally:
+            _jit.ENABLED = True
 
 
 def scenario_states(ctrl) -> tuple[np.ndarray, np.ndarray]:
@@ -115,7 +134,15 @@ def time_parts(f: RobustCBFFilter, X: np.ndarray, U0: np.ndarray, calls: int) ->
         t3 = pc()
         region = ctrl.certified_region_np(xn)
         t4 = pc()
-        ctrl.bound._candidates(xn)
+        line = ctrl.bound._line
+        if _jit.enabled() and line is not None:  # the compiled step's search, alone
+            idx = np.empty(ctrl.bound.n_candidates, dtype=np.int64)
+            q = float(xn[0, ctrl.bound.dcoords[0]] * ctrl.bound._search_w[0])
+            t4 = pc()
+            bound_kernels.line_query(line._sorted, line._order, q, idx.shape[0], idx)
+        else:
+            t4 = pc()
+            ctrl.bound._candidates(xn)
         t5 = pc()
         e, _ = ctrl.bound.evaluate_np(xn, xs, region)
         t6 = pc()
@@ -178,6 +205,8 @@ def main():
     args = ap.parse_args()
     ctrl = controller(args.checkpoint)
     filters = {b: RobustCBFFilter(ctrl, OBSTACLES, alpha=2.0, backend=b) for b in BACKENDS}
+    if _jit.enabled():  # the default step without its compiled kernels, in the same turns
+        filters["daqp, numpy paths"] = NumpyPaths(RobustCBFFilter(ctrl, OBSTACLES, alpha=2.0, backend="daqp"))
     rng = np.random.default_rng(0)
     sets = {
         "scenario": scenario_states(ctrl),
@@ -219,7 +248,8 @@ def main():
     md = [
         f"Filter step, Dubins single agent, K = {ctrl.K}, one obstacle, {res['machine']['date']}, "
         f"{res['machine']['cpu']}, load average {res['load_before'][0]:.1f} before / "
-        f"{res['load_after'][0]:.1f} after (2 cores); paths in turns of {args.block} calls",
+        f"{res['load_after'][0]:.1f} after (2 cores); paths in turns of {args.block} calls; compiled kernels "
+        f"{'on' if _jit.enabled() else 'off (numba missing or KCBF_JIT=0)'}",
         "",
     ]
     for name, r in res["sets"].items():

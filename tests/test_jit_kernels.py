@@ -215,3 +215,35 @@ def test_kcbf_jit_0_turns_the_kernels_off():
     env = {**os.environ, "KCBF_JIT": "0"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split()[0] == "False"
+
+
+def test_qp_and_certificate_kernels_match_numpy():
+    from kcbf.safety import kernels
+    from kcbf.safety.certify import rows_met
+    from kcbf.safety.qp import CBFQP
+
+    rng = np.random.default_rng(4)
+    qp = CBFQP(2, 12, np.array([-0.5, -3.0]), np.array([0.5, 3.0]))
+    solved_both = 0
+    for trial in range(400):
+        G = rng.normal(size=(12, 2))
+        b = rng.normal(size=12) * (0.05 if trial % 2 else 2.0)
+        u0 = rng.uniform(-1, 1, 2) * [0.5, 3.0]
+        if trial % 50 == 0:
+            G[3, 1] = np.nan
+        r = qp.solve(G, b, u0)
+        with numpy_paths():
+            r0 = qp.solve(G, b, u0)
+        assert (r.ok, r.status) == (r0.ok, r0.status)
+        if r.ok:
+            solved_both += 1
+            np.testing.assert_allclose(r.u, r0.u, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(r.active, r0.active)
+        u = rng.uniform(-1, 1, 2)
+        for tol in (0.0, 1e-6, 1e-3):
+            with numpy_paths():
+                want = rows_met(G, b, u, tol)
+            assert kernels.rows_met(G, b, u, tol) == want
+    assert solved_both > 100
+    G, b, u = np.array([[1.0, 0.0]]), np.array([1.0]), np.array([1.0 - 1e-7, 0.0])  # missed by 1e-7
+    assert kernels.rows_met(G, b, u, 1e-6) and not kernels.rows_met(G, b, u, 1e-8)

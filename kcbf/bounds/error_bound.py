@@ -324,9 +324,16 @@ class ErrorBound:
         if _jit.enabled():
             plan = self._kernel_plan()
             if plan is not None and math.isfinite(sum(x[0].tolist())):  # else: the checks below decide
-                idx = self._candidates(x)  # (1, C)
                 e = np.empty(self.K + 1)
-                mu = kernels.bound_one(x[0], xs_c, idx[0], *plan, e)
+                mu = -2.0
+                if self._line is not None:  # the line search and the bound in one call
+                    idx = np.empty((1, self.n_candidates), dtype=np.int64)
+                    line = self._line
+                    mu = kernels.bound_one_line(x[0], xs_c, line._sorted, line._order, self.dcoords[0],
+                                                float(self._search_w[0]), idx[0], *plan, e)
+                if mu == -2.0:  # no line index, or a tie on it: the tree's candidates
+                    idx = self._candidates(x)  # (1, C)
+                    mu = kernels.bound_one(x[0], xs_c, idx[0], *plan, e)
                 if mu < 0:  # a non-finite prediction: the general path answers
                     return None
                 info = {"mu": np.array([mu]), "nearest": idx[:, 0], "in_region": in_region,

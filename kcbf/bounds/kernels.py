@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from kcbf._jit import njit
 
 
@@ -79,3 +81,48 @@ def bound_one(x, xs_c, idx, rel_future, anchor_d, dcoords, periods, gains, jump,
             if total < e[k]:  # NaN never replaces: fmin's "NaN as +inf"
                 e[k] = total
     return mu
+
+
+@njit
+def line_query(sorted_values, order, q, k, idx):  # pragma: no cover - compiled
+    """The k nearest of points on a line to q, as `kcbf.bounds.error_bound._LineIndex.query` answers them.
+
+    Args:
+        sorted_values: (N,) the points' values, ascending. order: (N,) their indices. q: the query (finite).
+        k: 1 <= k <= N. idx: (k,) output, the indices of the k nearest, nearest first.
+
+    Returns:
+        False when ties make the answer depend on a tree's search order (idx is then not meaningful).
+    """
+    N = sorted_values.shape[0]
+    i = np.searchsorted(sorted_values, q)  # side="left", as bisect_left
+    lo = max(0, i - k - 1)
+    hi = min(N, i + k + 1)
+    L = hi - lo
+    d2 = np.empty(L)
+    for t in range(L):
+        a = sorted_values[lo + t]
+        d2[t] = (a - q) * (a - q)
+    rank = np.argsort(d2, kind="mergesort")  # stable, as Python's sorted
+    if L > k and d2[rank[k - 1]] == d2[rank[k]]:
+        return False
+    if k > 1 and d2[rank[0]] == d2[rank[1]]:
+        return False
+    for t in range(k):
+        idx[t] = order[lo + rank[t]]
+    return True
+
+
+@njit
+def bound_one_line(x, xs_c, sorted_values, order, line_coord, line_weight, idx, rel_future, anchor_d, dcoords,
+                   periods, gains, jump, weights, heading, shift_out, shift_coord, carried, dist,
+                   e):  # pragma: no cover - compiled
+    """`line_query` at x[line_coord] * line_weight into idx, then `bound_one`. Returns what `bound_one`
+    returns, or -2.0 when the line query met a tie (the caller asks the tree)."""
+    q = x[line_coord] * line_weight
+    if not math.isfinite(q):
+        return -1.0
+    if not line_query(sorted_values, order, q, idx.shape[0], idx):
+        return -2.0
+    return bound_one(x, xs_c, idx, rel_future, anchor_d, dcoords, periods, gains, jump, weights, heading,
+                     shift_out, shift_coord, carried, dist, e)

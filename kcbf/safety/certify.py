@@ -39,6 +39,9 @@ from numbers import Real
 
 import numpy as np
 
+from kcbf import _jit
+from kcbf.safety import kernels
+
 # A nominal input farther than this many (largest) box widths outside the box is moved back to that distance.
 NOMINAL_REACH = 100.0
 # The largest relative row tolerance a filter accepts: beyond it a "solution" would not be one.
@@ -118,6 +121,8 @@ def rows_met(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
     Returns:
         Whether every row holds (a NaN anywhere fails).
     """
+    if _jit.enabled() and G.ndim == 2 and G.dtype == np.float64 and b.dtype == np.float64:
+        return kernels.rows_met(G, b, np.asarray(u, dtype=np.float64), float(tol))  # the same test, compiled
     lhs = G @ u
     lhs -= b
     if lhs.min(initial=np.inf) >= 0.0:  # every row met exactly (NaN is not >= 0: the full test fails it)

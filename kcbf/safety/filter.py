@@ -299,6 +299,18 @@ class RobustCBFFilter:
         self._warned_ood = False
         self.last_prediction: np.ndarray | None = None
         self.last_bound: np.ndarray | None = None
+        if _jit.enabled():
+            self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One step at a data state, its results discarded, so that the compiled kernels (`kcbf._jit`) are
+        compiled or loaded from numba's cache now and not at the first control step (measured: 12 s the first
+        time in a fresh environment on the 2-core CI-sized machine, 0.7 s from the cache)."""
+        anchors = getattr(self.ctrl.bound, "anchors", None)
+        x = np.array(anchors[0] if anchors is not None and len(anchors) else np.zeros(self.system.n))
+        saved = (self._warned_ood, self.last_prediction, self.last_bound)
+        self(x, np.zeros(self.system.m))
+        self._warned_ood, self.last_prediction, self.last_bound = saved
 
     def __call__(self, x, u0) -> tuple[np.ndarray, FilterInfo]:
         """x: (n,) or (1, n) float64 state; u0: (m,) nominal input -> applied input (m,) and info."""

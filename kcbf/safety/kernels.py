@@ -79,3 +79,44 @@ def planar_rows(x, xs, Qg, e, u_b, p0, p1, centers, radii, margin, alpha, termin
             G[i, q] /= s
         b[i] /= s
     out[0], out[1], out[2] = h_now, h_k0, min_h
+
+
+@njit
+def nominal_rows(G, b, u0, met_tol, active_tol, scale, active):  # pragma: no cover - compiled
+    """The exact QP paths' first test (`CBFQP.solve`): G (r, m), b (r,), u0 (m,) -> 0 when an entry is not
+    finite, 1 when u0 meets every row G_i u0 - b_i >= -met_tol (then u0 is the solution; active (r,) gets
+    G_i u0 - b_i <= active_tol scale_i), 2 when a solver must answer. scale (r,) gets max(1, |b_i|)."""
+    r, m = G.shape
+    for q in range(m):
+        if not math.isfinite(u0[q]):
+            return 0
+    lowest = math.inf
+    for i in range(r):
+        if not math.isfinite(b[i]):
+            return 0
+        s = 0.0
+        for q in range(m):
+            if not math.isfinite(G[i, q]):
+                return 0
+            s += G[i, q] * u0[q]
+        s -= b[i]
+        scale[i] = max(1.0, abs(b[i]))
+        active[i] = s <= active_tol * scale[i]
+        lowest = min(lowest, s)
+    return 1 if lowest >= -met_tol else 2
+
+
+@njit
+def rows_met(G, b, u, tol):  # pragma: no cover - compiled
+    """`kcbf.safety.certify.rows_met`: every row G_i u - b_i >= -tol (|G_i| . |u| + |b_i|) (NaN fails)."""
+    r, m = G.shape
+    for i in range(r):
+        lhs = 0.0
+        mag = 0.0
+        for q in range(m):
+            lhs += G[i, q] * u[q]
+            mag += abs(G[i, q]) * abs(u[q])
+        lhs -= b[i]
+        if not lhs >= -tol * (mag + abs(b[i])):
+            return False
+    return True

@@ -49,8 +49,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kcbf import _jit
 from kcbf._arrays import all_finite
-from kcbf.safety import active_set
+from kcbf.safety import active_set, kernels
 from kcbf.safety.certify import bounded_nominal, nominal_reach
 
 __all__ = ["QPResult", "CBFQP", "project_halfspace"]
@@ -599,10 +600,22 @@ class CBFQP:
             raise ValueError(f"b must have shape ({n_c},), got {b.shape}")
         if u0.shape != (m,):
             raise ValueError(f"u0 must have shape ({m},), got {u0.shape}")
-        if not all_finite(G, b, u0):
-            return self._fail("nonfinite_data", t0)
-        u0, inside = self._nominal(u0)  # a huge u0 moved back (same answer); whether it lies in the box
-        scale = np.maximum(1.0, np.abs(b))
+        if self.backend in _EXACT and _jit.enabled() and G.flags.c_contiguous:  # the same tests, compiled
+            scale, active = np.empty(n_c), np.empty(n_c, dtype=np.bool_)
+            code = kernels.nominal_rows(G, b, u0, _MET_TOL, self.active_tol, scale, active)
+            if code == 0:
+                return self._fail("nonfinite_data", t0)
+            u0, inside = self._nominal(u0)
+            if code == 1 and inside:
+                self.last_path = "nominal"
+                return QPResult(u=u0.copy(), slack=0.0, status="solved", ok=True,
+                                solve_time=time.perf_counter() - t0, active=active)
+            inside = False  # tested: a solver answers
+        else:
+            if not all_finite(G, b, u0):
+                return self._fail("nonfinite_data", t0)
+            u0, inside = self._nominal(u0)  # a huge u0 moved back (same answer); whether it lies in the box
+            scale = np.maximum(1.0, np.abs(b))
         if self.backend in _EXACT and inside:
             resid = G @ u0
             resid -= b
