@@ -43,7 +43,7 @@ from typing import NoReturn
 import numpy as np
 import torch
 
-from kcbf import __version__
+from kcbf import __version__, _jit
 from kcbf._imports import class_path, import_class, is_class_path
 from kcbf._io import atomic_write
 from kcbf._validate import as_state_array, as_state_batch
@@ -260,6 +260,10 @@ class Controller:
             ValueError: a state of the wrong shape or dtype, or not finite.
         """
         xn = self._one_state_np(x)
+        if xn is not None and _jit.enabled() and type(self.model) is KoopmanModel:  # the compiled kernel:
+            # contiguous arrays (no copy), and the express lane checked that no periodic shift is needed
+            xs, Q = self.model.predict_np(xn)
+            return torch.from_numpy(xs), torch.from_numpy(Q)
         if xn is None:
             xn = self._numpy_states(x)
         if xn is not None:

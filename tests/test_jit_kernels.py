@@ -247,3 +247,25 @@ def test_qp_and_certificate_kernels_match_numpy():
     assert solved_both > 100
     G, b, u = np.array([[1.0, 0.0]]), np.array([1.0]), np.array([1.0 - 1e-7, 0.0])  # missed by 1e-7
     assert kernels.rows_met(G, b, u, 1e-6) and not kernels.rows_met(G, b, u, 1e-8)
+
+
+def test_one_state_kernel_for_a_dictionary_without_a_stack():
+    """A dictionary with only `features_and_jacobian_np` (the quadrotor's) goes through the same compiled
+    product: equal to the numpy path and to torch's predict, in float64."""
+    from _helpers import quad_starts
+
+    from kcbf.dictionaries.quadrotor import QuadrotorDictionary
+    from kcbf.koopman.model import KoopmanModel
+
+    d = QuadrotorDictionary(51)
+    rng = np.random.default_rng(5)
+    A = np.eye(d.D) + 0.01 * rng.normal(size=(d.D, d.D))
+    model = KoopmanModel(d, torch.from_numpy(A), K=12)
+    for x in quad_starts(rng, 20):
+        x = x[None]
+        xs, Q = model.predict_np(x)
+        with numpy_paths():
+            xs0, Q0 = model.predict_np(x)
+        xt, Qt = model.predict(torch.from_numpy(x))
+        for got, want in ((xs, xs0), (Q, Q0), (xs, xt.numpy()), (Q, Qt.numpy())):
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())

@@ -5,7 +5,9 @@ Both kernels take S (D, 1 + n): column 0 phi(x), column 1 + j d phi / dx_j (a di
 one state), and CAT (D, (K+1) n) = the rows of C_x A^k, k = 0..K, side by side (`KoopmanModel._CA_T`), so
 that the innermost loop runs along contiguous memory and is vectorised by the compiler (measured against
 three other loop orders and numpy's matmul on the Dubins model, D = 21, K = 16: 1.8-2.6 us against 2.5-8.5
-us). The sums run over the D features in order; BLAS may associate them differently: equal to rounding.
+us), and the zero entries of S are skipped (a Jacobian is sparse: each feature depends on few coordinates).
+The sums run over the D features in order; BLAS may associate them differently: equal to rounding (a
+skipped zero changes nothing: C_x A^k is finite; a NaN or inf in S propagates as in a matrix product).
 """
 
 from __future__ import annotations
@@ -27,8 +29,9 @@ def predict_one(S, CAT, xs, Q):  # pragma: no cover - compiled (tests call it co
     for d in range(D):
         for q in range(c):
             sq = S[d, q]
-            for r in range(R):
-                O[q, r] += sq * CAT[d, r]
+            if sq != 0.0:  # Jacobians are sparse (a feature depends on few coordinates): skip the zeros
+                for r in range(R):
+                    O[q, r] += sq * CAT[d, r]
     K1, n = xs.shape
     finite = True
     for k in range(K1):

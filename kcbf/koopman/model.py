@@ -83,12 +83,13 @@ class KoopmanModel:
             xs (B, K+1, n) and Q (B, K+1, n, n) (Q a transposed view).
         """
         d = self.dictionary
-        if x.shape[0] == 1 and _jit.enabled() and hasattr(d, "stack_np"):  # one state: the compiled kernel
-            S = d.stack_np(x)[:, :, 0]
-            K1, n = self.K + 1, self.n
-            xs, Q = np.empty((1, K1, n)), np.empty((1, K1, n, n))
-            kernels.predict_one(S, self._CA_T, xs[0], Q[0])
-            return xs, Q
+        if x.shape[0] == 1 and _jit.enabled():  # one state: the compiled product (kcbf.koopman.kernels)
+            S = self._stack_one(x)
+            if S is not None:
+                K1, n = self.K + 1, self.n
+                xs, Q = np.empty((1, K1, n)), np.empty((1, K1, n, n))
+                kernels.predict_one(S, self._CA_T, xs[0], Q[0])
+                return xs, Q
         # extreme states may overflow to inf/NaN here; callers (the bound, the filter) treat non-finite
         # predictions as "cannot certify", so the floating-point warnings are silenced, not the results
         with np.errstate(over="ignore", invalid="ignore"):
@@ -127,11 +128,13 @@ class KoopmanModel:
         d = self.dictionary
         B, c = x.shape[0], right.shape[2]
         K1, n, D = self.K + 1, self.n, self.CA.shape[-1]
-        if B == 1 and _jit.enabled() and hasattr(d, "stack_np"):  # one state: the compiled kernel
-            xs, Qr = np.empty((1, K1, n)), np.empty((1, K1, n, c))
-            kernels.predict_directions_one(d.stack_np(x)[:, :, 0], self._CA_T, np.ascontiguousarray(right[0]),
-                                           xs[0], Qr[0], np.empty((K1, n, n)))
-            return xs, Qr
+        if B == 1 and _jit.enabled():  # one state: the compiled product (kcbf.koopman.kernels)
+            S = self._stack_one(x)
+            if S is not None:
+                xs, Qr = np.empty((1, K1, n)), np.empty((1, K1, n, c))
+                kernels.predict_directions_one(S, self._CA_T, np.ascontiguousarray(right[0]), xs[0], Qr[0],
+                                               np.empty((K1, n, n)))
+                return xs, Qr
         with np.errstate(over="ignore", invalid="ignore"):  # as predict_np: non-finite results, no warnings
             if hasattr(d, "stack_np"):
                 s = d.stack_np(x)  # (D, 1 + n, B)
@@ -150,6 +153,20 @@ class KoopmanModel:
             W[:, :, 1:] = np.matmul(J, right).transpose(1, 0, 2)
             O = (self._CA_flat @ W.reshape(D, -1)).reshape(K1, n, B, 1 + c)
         return O[..., 0].transpose(2, 0, 1), O[..., 1:].transpose(2, 0, 1, 3)
+
+    def _stack_one(self, x: np.ndarray) -> np.ndarray | None:
+        """[phi | d phi/dx] (D, 1 + n) of one state (1, n) from the dictionary's numpy path (`stack_np`, or
+        `features_and_jacobian_np` side by side), or None for a dictionary with neither."""
+        d = self.dictionary
+        if hasattr(d, "stack_np"):
+            return d.stack_np(x)[:, :, 0]
+        if not hasattr(d, "features_and_jacobian_np"):
+            return None
+        with np.errstate(over="ignore", invalid="ignore"):  # as predict_np: non-finite results, no warnings
+            z, J = d.features_and_jacobian_np(x)
+        S = np.empty((z.shape[1], 1 + J.shape[2]))
+        S[:, 0], S[:, 1:] = z[0], J[0]
+        return S
 
     def _predict_stacked(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """s (D, 1 + m, B) = [phi | d phi/dx] per state -> xs (B, K+1, n), Q (B, K+1, n, m), views.
