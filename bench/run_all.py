@@ -111,7 +111,10 @@ def summary(ran: dict, quick: bool, seconds: float) -> str:
         rows.append(
             (
                 f"Dubins filter step, back to back (load {load:.1f})",
-                f"{b2b:.0f} us median (parts timed alone: whole {whole:.0f} us, QP {qp:.0f} us)",
+                f"{b2b:.0f} us median (parts timed alone: whole {whole:.0f} us, QP {qp:.0f} us)"
+                + ("" if "daqp, numpy paths" not in flt["sets"]["scenario"] else
+                   f"; without the compiled kernels, same turns: "
+                   f"{flt['sets']['scenario']['daqp, numpy paths']['step']['median_ms'] * 1e3:.0f} us"),
                 "<= 100 us",
                 _mark(b2b <= 100),
             )

@@ -223,3 +223,18 @@ def test_crowded_traffic_of_200_robots_has_no_collision(ctrl):
     assert row["neighbours_mean"] > 3  # crowded
     assert row["fallback_agent_steps"] < 0.1 * 200 * 60
     assert row["goals_reached"] >= 1
+
+
+def test_single_thread_matmul_is_the_product_in_column_blocks():
+    import numpy as np
+
+    from kcbf.koopman import model as km
+
+    rng = np.random.default_rng(0)
+    A, B = rng.normal(size=(68, 21)), rng.normal(size=(21, 5003))
+    out = km.single_thread_matmul(A, B)
+    width = km.SINGLE_THREAD_MACS // (68 * 21)
+    assert 5003 > width > 1  # several blocks, the last one short
+    np.testing.assert_allclose(out, A @ B, rtol=1e-13, atol=1e-12)
+    small = B[:, :width]
+    np.testing.assert_array_equal(km.single_thread_matmul(A, small), A @ small)

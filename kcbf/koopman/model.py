@@ -102,10 +102,12 @@ class KoopmanModel:
                     xt = torch.from_numpy(x)
                     z, J = d(xt).cpu().numpy(), d.jacobian(xt).cpu().numpy()
             B, D = z.shape
-            xs = (z @ self._CA_flat.T).reshape(B, self.K + 1, self.n)
+            xs = single_thread_matmul(self._CA_flat, np.ascontiguousarray(z.T)).T
+            xs = xs.reshape(B, self.K + 1, self.n)
             # Q[b, k] = CA[k] @ J[b], as one GEMM: (K+1) n x D times D x (B n)
             m = J.shape[2]
-            Q = (self._CA_flat @ J.transpose(1, 0, 2).reshape(D, B * m)).reshape(self.K + 1, self.n, B, m)
+            Q = single_thread_matmul(self._CA_flat, J.transpose(1, 0, 2).reshape(D, B * m))
+            Q = Q.reshape(self.K + 1, self.n, B, m)
             Q = Q.transpose(2, 0, 1, 3)
         return xs, Q
 
@@ -151,7 +153,7 @@ class KoopmanModel:
             W = np.empty((D, B, 1 + c))
             W[:, :, 0] = z.T
             W[:, :, 1:] = np.matmul(J, right).transpose(1, 0, 2)
-            O = (self._CA_flat @ W.reshape(D, -1)).reshape(K1, n, B, 1 + c)
+            O = single_thread_matmul(self._CA_flat, W.reshape(D, -1)).reshape(K1, n, B, 1 + c)
         return O[..., 0].transpose(2, 0, 1), O[..., 1:].transpose(2, 0, 1, 3)
 
     def _stack_one(self, x: np.ndarray) -> np.ndarray | None:
@@ -177,7 +179,7 @@ class KoopmanModel:
         D, c, B = s.shape
         K1, n = self.K + 1, self.n
         rhs = s[:, :, 0] if B == 1 else s.reshape(D, c * B)  # one state: a strided view BLAS takes as it is
-        O = (self._CA_flat @ rhs).reshape(K1, n, c, B)
+        O = single_thread_matmul(self._CA_flat, rhs).reshape(K1, n, c, B)
         return O[:, :, 0].transpose(2, 0, 1), O[:, :, 1:].transpose(3, 0, 1, 2)
 
     def spectral_radius(self) -> float:
@@ -232,3 +234,24 @@ class KoopmanModel:
         """
         CA = self.CA if components is None else self.CA[:, list(components)]
         return torch.linalg.matrix_norm(CA, ord=2)
+
+
+# OpenBLAS (numpy's BLAS) multiplies on one thread up to about this many multiply-adds (its default
+# GEMM_MULTITHREAD_THRESHOLD 4 x 65,536) and on all its threads above. Threads help an idle machine and
+# collapse on a busy one (1,000 Dubins states: 0.75 us per state idle, 18-24 us with the other core busy,
+# docs/benchmarks.md), so the numpy paths multiply in column blocks below it: one thread, whatever the load.
+SINGLE_THREAD_MACS = 250_000
+
+
+def single_thread_matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """A @ B (A (r, k), B (k, c)) in column blocks of at most SINGLE_THREAD_MACS multiply-adds each, so that
+    BLAS never starts its threads (the same products, column block by column block)."""
+    r, k = A.shape
+    c = B.shape[1]
+    width = max(1, SINGLE_THREAD_MACS // max(1, r * k))
+    if c <= width:
+        return A @ B
+    out = np.empty((r, c), dtype=np.result_type(A, B))
+    for s in range(0, c, width):
+        np.matmul(A, B[:, s : s + width], out=out[:, s : s + width])
+    return out
