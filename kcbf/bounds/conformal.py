@@ -13,7 +13,8 @@ Construction (split conformal, Mondrian over regions, coverage jointly over k an
 2. Each region's windows are split in two. On the first part the normaliser sigma[g, k] is the
    `norm_quantile` of the k-step error of group g (e.g. xy or z position error), floored.
 3. On the second part (n windows) the score of a window is s = max over g, k of err[g, k] / sigma[g, k]; q is
-   the ceil((n + 1) level)-th smallest score (+inf when n is too small for the level).
+   the ceil((n + 1) level)-th smallest score (+inf when n is too small for the level: a finite q needs
+   n >= level / (1 - level) windows in the region, `min_calibration_windows`; 19 at 95%, 999 at 99.9%).
 4. The margin of a state in that region is q sigma[g, k].
 
 For a new window drawn like the calibration windows of its region, P(err[g, k] <= margin[g, k] for every g
@@ -23,12 +24,38 @@ own, which falls short jointly: docs/landing.md). States outside every region ge
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
 from numpy.typing import ArrayLike
+
+log = logging.getLogger(__name__)
+
+
+def min_calibration_windows(level: float) -> int:
+    """The fewest quantile-half windows n of a region for which ceil((n + 1) level) <= n, i.e. a finite q at
+    `level` (19 at 0.95, 99 at 0.99, 999 at 0.999). A region has about half its calibration windows there."""
+    if not 0 < level < 1:
+        raise ValueError(f"margin.level: must be in (0, 1), got {level}")
+    n = max(1, math.floor(level / (1 - level)) - 1)
+    while math.ceil((n + 1) * level) > n:
+        n += 1
+    return n
+
+
+def conformal_rank_quantile(scores: np.ndarray, level: float) -> float:
+    """The ceil((n + 1) level)-th smallest of n scores: +inf when that rank exceeds n (too few scores for the
+    level), 0 when level <= 0 (the rank is < 1)."""
+    n = scores.size
+    rank = math.ceil((n + 1) * level)
+    if rank > n:
+        return math.inf
+    if rank < 1:
+        return 0.0
+    return float(np.partition(scores, rank - 1)[rank - 1])
 
 
 class ConformalMargin:
@@ -46,6 +73,9 @@ class ConformalMargin:
         level: target joint coverage.
         local: None, or the local difficulty model of `calibrate_conformal` (kind "knn" or "ridge").
         support: None, or (2, n) [lo; hi]: margins are +inf outside this box.
+        scores: None, or per region the (n_cal,) conformity scores q was taken from (normalised by the local
+            difficulty): what `quantile_at` re-ranks at another level (adaptive conformal,
+            `kcbf.bounds.adaptive`).
 
     Raises:
         ValueError: a group side other than both, below or above (or one-sided over several components).
@@ -63,6 +93,7 @@ class ConformalMargin:
         level: float,
         local: dict | None = None,
         support: ArrayLike | None = None,
+        scores: Sequence[ArrayLike] | None = None,
     ):
         self.groups, self.sides = {}, {}
         for k, v in groups.items():
@@ -95,6 +126,9 @@ class ConformalMargin:
         self.K = self.sigma.shape[2] - 1
         # the box of the calibration starts: the margins say nothing outside it (+inf there)
         self.support = None if support is None else np.asarray(support, dtype=np.float64).reshape(2, -1)
+        self.scores = None if scores is None else [np.sort(np.asarray(a, dtype=np.float64)) for a in scores]
+        if self.scores is not None and len(self.scores) != R:
+            raise ValueError(f"margin: {len(self.scores)} score arrays for {R} regions")
         self.margins = self.q[:, None, None] * self.sigma  # (R, G, K+1)
         self.margins[~np.isfinite(self.margins)] = np.inf
         # locally normalised margins: a difficulty d(x) from the k nearest fit-half windows of the region
@@ -209,6 +243,31 @@ class ConformalMargin:
         out[sel] = m
         return out
 
+    def quantile_at(self, level: float) -> np.ndarray:
+        """(R,) the conformal quantile of every region at another `level` (its stored scores re-ranked; +inf
+        where a region has too few for it, 0 at level <= 0). ValueError without stored scores."""
+        if self.scores is None:
+            raise ValueError("margin: these margins keep no calibration scores (calibrated before they were "
+                             "stored); recalibrate to use filter.adaptive")
+        return np.array([conformal_rank_quantile(a, level) if a.size else math.inf for a in self.scores])
+
+    def covered(self, pred: np.ndarray, true: np.ndarray, margins: np.ndarray) -> np.ndarray:
+        """Whether the truth lies within the margins jointly over k and groups.
+
+        Args:
+            pred: (B, K+1, n) predictions.
+            true: (B, K+1, n) true trajectories (NaN samples are not checked).
+            margins: (B, K+1, G) margins (`evaluate_np`, or scaled ones).
+
+        Returns:
+            (B,) bool: err[g, k] <= margin[g, k] for every group g and every k.
+        """
+        ok = np.ones(pred.shape[0], dtype=bool)
+        for i, (g, c) in enumerate(self.groups.items()):
+            e = group_error(pred, true, c, self.sides[g])
+            ok &= ~(e > margins[..., i]).any(axis=1)  # NaN errors (an ended truth) compare False
+        return ok
+
     def group(self, name: str) -> int:
         """The index of output group `name` in the margins' last axis (KeyError for an unknown one)."""
         if name not in self.groups:
@@ -262,6 +321,7 @@ class ConformalMargin:
             "n_cal": torch.from_numpy(self.n_cal),
             "level": self.level,
             "support": None if self.support is None else torch.from_numpy(self.support),
+            "scores": None if self.scores is None else [torch.from_numpy(a) for a in self.scores],
         }
 
     @classmethod
@@ -278,6 +338,7 @@ class ConformalMargin:
             s["level"],
             local=s.get("local"),
             support=None if s.get("support") is None else np.asarray(s["support"]),
+            scores=None if s.get("scores") is None else [np.asarray(a) for a in s["scores"]],
         )
 
 
@@ -381,6 +442,7 @@ def calibrate_conformal(
     log_range = np.zeros((len(regions), 2))
     loc_states = [np.zeros((0, windows.shape[2])) for _ in regions]
     loc_scores = [np.zeros(0) for _ in regions]
+    cal_scores = [np.zeros(0) for _ in regions]
     for r in range(len(regions)):
         idx = np.flatnonzero(reg == r)
         if idx.size == 0:
@@ -420,13 +482,19 @@ def calibrate_conformal(
             scores = scores / np.maximum(first_scores[nb].mean(axis=1), local_floor)
             loc_states[r], loc_scores[r] = first, first_scores
         n = scores.size
-        rank = math.ceil((n + 1) * level)
         n_cal[r] = n
-        q[r] = np.sort(scores)[rank - 1] if rank <= n else np.inf
+        cal_scores[r] = scores
+        q[r] = conformal_rank_quantile(scores, level)
+        if not np.isfinite(q[r]):
+            log.warning(
+                "margin.level=%g: region %r has %d quantile windows, a finite margin needs >= %d; its "
+                "margins are +inf (the filter falls back there). More calibration trajectories: "
+                "margin.calibration_scale", level, regions[r]["name"], n, min_calibration_windows(level))
     if ridge:
         local = {"kind": "ridge", "mean": mean, "scale": scale, "weights": weights, "log_range": log_range,
                  "coords": coords}
-        return ConformalMargin(groups, regions, sigma, q, n_cal, level, local=local, support=support)
+        return ConformalMargin(groups, regions, sigma, q, n_cal, level, local=local, support=support,
+                               scores=cal_scores)
     local = (
         None
         if local_k is None
@@ -439,7 +507,8 @@ def calibrate_conformal(
             "scores": loc_scores,
         }
     )
-    return ConformalMargin(groups, regions, sigma, q, n_cal, level, local=local, support=support)
+    return ConformalMargin(groups, regions, sigma, q, n_cal, level, local=local, support=support,
+                           scores=cal_scores)
 
 
 def group_error(pred: np.ndarray, true: np.ndarray, components, side: str = "both") -> np.ndarray:
