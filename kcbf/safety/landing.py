@@ -120,6 +120,7 @@ class KoopmanPredictor:
                 "(train it with experiment=quadrotor_landing, whose `margin` section calibrates them)"
             )
         self.ctrl, self.certificate = ctrl, certificate
+        self.adaptive = None  # an AdaptiveConformal, set by the filter with filter.adaptive
         self.K, self.Ts = ctrl.K, ctrl.Ts
         self.kind = f"koopman/{certificate}"
         # the kind of certificate (kcbf.bounds.kinds): the bound's, the margins' (statistical), or none
@@ -179,6 +180,10 @@ class KoopmanPredictor:
         """The statistical margins or zero radii (certificate "none"), (N, K+1) each."""
         if self.certificate == "statistical":
             m = self.ctrl.margins_np(X)
+            if self.adaptive is not None:  # ACI: the margins at level 1 - alpha_t (kcbf.bounds.adaptive)
+                at = getattr(self.ctrl.model, "canonical_np", None)
+                f = self.adaptive.factor(self.ctrl.margin.region_of(X if at is None else at(X)))
+                m = np.where(np.isinf(m), np.inf, m * f[:, None, None])
             return {g: m[..., self.ctrl.margin.group(g)] for g in RADII}
         z = np.zeros(shape)
         return {g: z for g in RADII}
@@ -288,6 +293,13 @@ class LandingCBFFilter:
             `RobustCBFFilter`). The kind is the predictor's `certificate_kind`: filter.certificate=sound
             gives the bound's (certified, pac or estimated), statistical the margins' ("statistical"), none
             and the nominal-model flow "none". Unmet, every active agent applies its backup at every step.
+        adaptive: None, or ``filter.adaptive`` {enabled, gamma, alpha, source, every, batch}: online
+            recalibration of the statistical margins by adaptive conformal inference from the filter's past
+            predictions against the states that followed (`kcbf.safety.adaptive`; needs
+            certificate=statistical and margins that keep their scores). Off unless enabled: true.
+        control_period: the period of the filter's calls (s; the scenario's dt), for filter.adaptive.
+        truth: for filter.adaptive.source=simulator, x0 (B, n) -> (B, K+1, n) the true backup flow (the
+            scenario gives its world's).
 
     Call: ``U, infos = filt(X, U0, active)`` with X (N, n), U0 (N, m) and active (N,) bool; inactive agents
     get U0 back untouched and are not neighbours of anyone. After a call: `last_prediction`, `last_radii`,
@@ -321,6 +333,9 @@ class LandingCBFFilter:
         pair_alpha: float | None = None,
         drop_redundant: bool = True,
         require: str | None = None,
+        adaptive: Mapping | None = None,
+        control_period: float | None = None,
+        truth=None,
     ):
         self.ground_alpha = number("filter.ground_alpha", ground_alpha, low=0.0, low_open=True)
         slack_cost, self.slack_tol, backend, self.deadline = qp_options(slack_cost, slack_tol, backend,
@@ -375,6 +390,29 @@ class LandingCBFFilter:
         self._last = (None, None)  # the active agents' states of the last call, their predictions or None
         self.last_radii = None
         self.last_timing: dict = {}
+        self.feedback = self._adaptive(adaptive, control_period, truth)
+
+    def _adaptive(self, adaptive, control_period, truth):
+        """The `ConformalFeedback` of filter.adaptive, or None (off)."""
+        from kcbf.safety.adaptive import check_adaptive
+
+        opts = check_adaptive(adaptive)
+        if opts is None:
+            return None
+        if not hasattr(self.pred, "adaptive"):
+            return None  # the nominal-model flow (scenario 2) has no margins to recalibrate
+        if getattr(self.pred, "certificate", None) != "statistical":
+            raise ValueError("filter.adaptive: needs filter.certificate=statistical (it recalibrates the "
+                             "conformal margins)")
+        from kcbf.bounds.adaptive import AdaptiveConformal
+        from kcbf.safety.adaptive import ConformalFeedback
+
+        if control_period is None:
+            raise ValueError("filter.adaptive: the scenario gave no control period")
+        aci = AdaptiveConformal(self.pred.ctrl.margin, gamma=opts["gamma"], alpha=opts["alpha"])
+        self.pred.adaptive = aci
+        return ConformalFeedback(aci, self.pos, self.K, self.Ts, float(control_period), source=opts["source"],
+                                 truth=truth, every=opts["every"], batch=opts["batch"])
 
     def ground_value(self, P: np.ndarray, rz: np.ndarray, rxy: np.ndarray) -> np.ndarray:
         """Robust ground barrier (z - rz) - z0 - c (||(x, y)|| + rxy)^2 (`GroundParaboloid.robust_h`):
@@ -487,6 +525,8 @@ class LandingCBFFilter:
         ids = np.flatnonzero(active)
         if ids.size == 0:
             return U, infos
+        if self.feedback is not None:
+            self.feedback.observe(X)
         Xa = X[ids]
         U0a = bounded_nominal(U0[ids], self._u_min, self._u_max, self._reach)  # a huge U0: same answer
         U_b = self.backup.pi_np(Xa)
@@ -510,6 +550,8 @@ class LandingCBFFilter:
             if reason:
                 info.fallback, info.reason = True, reason
                 info.status = info.status or "not_solved"
+        if self.feedback is not None:
+            self.feedback.record(ids, Xa, P, radii, rows["ok"], np.array([infos[i].fallback for i in ids]))
         t_end = time.perf_counter()
         self.last_timing = {"predict": t_pred - t0, "qp": qp_time, "total": t_end - t0}
         for i in ids:

@@ -15,3 +15,11 @@ deadline: null
 drop_redundant: true
 require: null        # least certificate kind accepted: certified | pac | statistical | estimated (null: any);
                      # unmet, the backup at every step (kcbf/bounds/kinds.py)
+adaptive:            # online recalibration of statistical margins (adaptive conformal, kcbf/safety/adaptive.py)
+  enabled: false     # off: the margins stay as calibrated
+  gamma: 0.005       # ACI step: alpha_t += gamma (alpha - miss) after each checked window
+  alpha: null        # target miscoverage (null: 1 - margin.level)
+  source: backup     # backup: windows where the backup was applied (what a robot sees) | simulator: the world's
+                     # true backup flow from every visited state, used once the window has elapsed (a twin)
+  every: 1           # simulator: check a window every this many calls
+  batch: 64          # simulator: windows simulated at once

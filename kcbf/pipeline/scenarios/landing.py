@@ -114,6 +114,14 @@ class Landing(Scenario):
             pred = NominalFlowPredictor(nominal, ctrl.backup, ctrl.K, ctrl.Ts, substeps=self.nominal_substeps)
         else:
             pred = KoopmanPredictor(ctrl, str(filter_cfg.get("certificate", "sound")))
+        extra = {}
+        ad = filter_cfg.get("adaptive")
+        if ad is not None and bool(ad.get("enabled", False)):
+            extra["control_period"] = self.dt
+            if str(ad.get("source", "backup")) == "simulator":
+                from kcbf.pipeline.coverage import backup_truth
+
+                extra["truth"] = lambda x0: backup_truth(world, ctrl.backup, x0, ctrl.ts, ctrl.Ts, ctrl.K)
         return self.make_filter(
             filter_cfg,
             predictor=pred,
@@ -122,6 +130,7 @@ class Landing(Scenario):
             n_agents=len(self.starts),
             d_min=self.d_min,
             ground=ground,
+            **extra,
         )
 
     def run(
@@ -159,6 +168,7 @@ class Landing(Scenario):
                 "certificate": cert,
                 "certificate_meaning": _meaning(cert, ctrl),
                 **certificate_metrics(filt),
+                **_adaptive_metrics(filt),
                 "wall_time_s": wall,
                 "control_steps": int(roll.u.shape[0]),
                 "ground_margin_m": getattr(filt, "ground_margin", float("nan")),
@@ -219,6 +229,12 @@ class Landing(Scenario):
         return descent_certification(
             ctrl, system, n=self.descent_states, seed=seed + 12345, ground=self.ground
         )
+
+
+def _adaptive_metrics(filt) -> dict:
+    """filter.adaptive's state at the end of the episode (`ConformalFeedback.summary`), flat; {} when off."""
+    fb = getattr(filt, "feedback", None)
+    return {} if fb is None else {f"adaptive_{k}": v for k, v in fb.summary().items()}
 
 
 def _perturb_positions(starts: np.ndarray, rng, noise: dict) -> np.ndarray:
