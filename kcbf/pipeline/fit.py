@@ -375,18 +375,31 @@ def fit_controller(
     )
 
 
-def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset):
+def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset,
+                      extra: tuple[np.ndarray, np.ndarray] | None = None, replace: bool = False):
     """The split-conformal margins of `cfg.margin` (`kcbf.bounds.conformal`) on the calibration data `cal`:
-    a statistical alternative to the bound, named as such in the checkpoint."""
+    a statistical alternative to the bound, named as such in the checkpoint.
+
+    extra: None, or (windows (M, K+1, n), group index (M,)) more calibration windows (closed-loop ones,
+    `kcbf.pipeline.coverage.closed_loop_windows`); each group counts as a trajectory of its own (one window
+    per group and region). replace: calibrate on `extra` only."""
     from kcbf.bounds.conformal import calibrate_conformal
 
     mc = cfg.margin
     model = ctrl.model
     windows, idx = cal.windows(ctrl.K, absorbing=absorbing_states(ctrl.backup, ctrl.ts))
+    traj = idx[:, 0]
+    if extra is not None:
+        ew, ei = np.asarray(extra[0], dtype=np.float64), np.asarray(extra[1], dtype=np.int64)
+        if replace:
+            windows, traj = ew, ei
+        else:
+            windows = np.concatenate((windows, ew))
+            traj = np.concatenate((traj, traj.max(initial=-1) + 1 + ei))
     return calibrate_conformal(
         lambda x: model.predict_np(x)[0],
         windows,
-        idx[:, 0],
+        traj,
         _container(mc.groups),
         _container(mc.regions),
         level=float(mc.level),

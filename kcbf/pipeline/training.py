@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 from omegaconf import DictConfig
 
@@ -73,6 +74,30 @@ def _resumed_outputs(cfg: DictConfig) -> tuple[str, ...]:
     return ("trainer", "tb") if resume else ()
 
 
+def _closed_loop_recalibration(cfg: DictConfig, ctrl, world, cal) -> dict:
+    """`margin.closed_loop`: run filtered episodes of the configured scenario with the first calibration,
+    simulate backup windows from the states they visited, and calibrate the margins again on the on-policy
+    windows plus these (or these only: `replace`). The calibration distribution then contains the filtered
+    closed loop, where the margins are used (`kcbf.pipeline.coverage.closed_loop_windows`)."""
+    from kcbf.pipeline.coverage import closed_loop_windows
+
+    cl = cfg.margin.closed_loop
+    t0 = time.perf_counter()
+    wins, ep, info = closed_loop_windows(
+        cfg, ctrl, world, int(cl.episodes), int(cfg.seed) + int(cl.get("seed_offset", 104729)),
+        int(cl.get("states_per_episode", 400)), variant=cl.get("variant", 3),
+        start_xy=float(cl.get("start_xy", 0.05)), start_z=float(cl.get("start_z", 0.2)))
+    # one group per window (every visited state its own backup trajectory), or per episode (exact
+    # exchangeability, as many windows per region as episodes)
+    group = ep if bool(cl.get("one_per_episode", False)) else np.arange(ep.size)
+    replace = bool(cl.get("replace", False))
+    ctrl.margin = calibrate_margins(cfg, ctrl, cal, extra=(wins, group), replace=replace)
+    info["time_s"] = time.perf_counter() - t0
+    log.info("margin.closed_loop: %d windows from %d episodes, recalibrated in %.0f s", info["windows"],
+             info["episodes"], info["time_s"])
+    return info
+
+
 def train(cfg: DictConfig, run_dir: str | Path = ".", writer: SummaryWriter | None = None) -> dict:
     """Collect or load data, fit the model, its bound and (with ``margin``) the conformal margins.
 
@@ -126,6 +151,9 @@ def train(cfg: DictConfig, run_dir: str | Path = ".", writer: SummaryWriter | No
         n_cal = max(2, round(float(cfg.margin.calibration_scale) * int(cfg.data.n_trajectories)))
         cal = get_data(cfg, system, backup, seed=int(cfg.seed) + 7919, n_trajectories=n_cal)
         ctrl.margin = calibrate_margins(cfg, ctrl, cal)
+        cl = cfg.margin.get("closed_loop")
+        if cl is not None and int(cl.get("episodes", 0)) > 0:
+            metrics["margin_closed_loop"] = _closed_loop_recalibration(cfg, ctrl, system, cal)
         metrics.update(
             {
                 "calibration_trajectories": int(cal.n_trajectories),

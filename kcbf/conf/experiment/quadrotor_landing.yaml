@@ -52,7 +52,18 @@ margin:                  # split-conformal margins (kcbf/bounds/conformal.py): s
   local_ridge: 0.01
   support_pad: 0.0       # +inf margins outside the box of the calibration starts (null: no such check)
   level: 0.95            # joint coverage over k = 0..K and the groups, per region
-  calibration_scale: 1.0 # calibration trajectories per box, as a share of data.n_trajectories (fresh seed)
+  calibration_scale: 1.0 # calibration trajectories per box, as a share of data.n_trajectories (fresh seed);
+                         # a finite q needs >= level / (1 - level) quantile windows per region (19 at 0.95,
+                         # 999 at 0.999): level 0.999 needs calibration_scale 6 (the smallest region gets ~0.1
+                         # window per trajectory), else that region's margins are +inf (logged)
+  closed_loop:           # calibration like the filtered closed loop (kcbf/pipeline/coverage.py): after the first
+    episodes: 0          # calibration run this many filtered episodes (0: off), randomised hover starts,
+    states_per_episode: 400  # draw this many visited agent-steps per episode, simulate the true backup from each
+    variant: 3           # the scenario variant run
+    start_xy: 0.05       # m, hover starts moved by a disc of this radius
+    start_z: 0.2         # m, and by U[-start_z, start_z] in altitude
+    one_per_episode: false  # true: one window per episode and region (exactly exchangeable, few windows)
+    replace: false       # true: calibrate on the closed-loop windows only; false: add them to the on-policy ones
   groups:                # xy: horizontal error ball; z_below / z_above: how far the true z lies below / above
     xy: [0, 1]
     z_below: {components: [2], side: below}

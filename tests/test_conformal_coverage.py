@@ -1,0 +1,308 @@
+"""Statistical margins where they are used (issue 15): joint coverage over k and groups checked against an
+independent integrator on hidden states, a shrunk quantile caught, level 0.999 (finite with enough
+calibration windows, +inf and a log line naming the key without), adaptive conformal (ACI) update rules,
+its feedback from the filter's past predictions, and the closed-loop calibration's extra windows."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from kcbf.backup.quadrotor import HoverPD
+from kcbf.bounds.adaptive import AdaptiveConformal, aci_update
+from kcbf.bounds.conformal import (
+    ConformalMargin,
+    calibrate_conformal,
+    conformal_rank_quantile,
+    min_calibration_windows,
+)
+from kcbf.data.landing import rollout_np
+from kcbf.pipeline.coverage import coverage_along
+from kcbf.safety.adaptive import ConformalFeedback, check_adaptive
+from kcbf.systems.quadrotor import Quadrotor
+from kcbf.systems.quadrotor_np import ground_effect_gain_np, rates_np
+
+GROUPS = {
+    "xy": [0, 1],
+    "z_below": {"components": [2], "side": "below"},
+    "z_above": {"components": [2], "side": "above"},
+}
+K, TS, TS_INNER = 20, 0.01, 1e-3
+
+
+def _near_ground_states(rng, B):
+    """Slow, nearly level quadrotors at 5-40 cm, where the ground effect the predictor ignores acts."""
+    X = np.zeros((B, 16))
+    X[:, 0:2] = rng.uniform(-0.05, 0.05, (B, 2))
+    X[:, 2] = rng.uniform(0.05, 0.4, B)
+    X[:, 3:6] = rng.uniform(-0.05, 0.05, (B, 3))
+    X[:, 6:9] = rng.uniform(-0.3, 0.3, (B, 3))
+    X[:, 9:12] = rng.uniform(-0.2, 0.2, (B, 3))
+    X[:, 12:16] = 497.61 * rng.uniform(0.9, 1.05, (B, 4))
+    return X
+
+
+def _dop853_backup(world, backup, X):
+    """The true backup flow by scipy's DOP853 (rtol 1e-9, atol 1e-10): pi(x) held over every inner step
+    ts, ground effect d = k_f sum(W) (gamma(z) - 1) along b3 written out here; the batch is one ODE.
+    (B, K+1, 16)."""
+    B = X.shape[0]
+    out = np.empty((B, K + 1, 16))
+    out[:, 0] = x = X.copy()
+    n_inner = round(TS / TS_INNER)
+    for k in range(1, K + 1):
+        for _ in range(n_inner):
+            u = backup.pi_np(x)
+
+            def rhs(_t, y, u=u):
+                s = y.reshape(B, 16)
+                gam = ground_effect_gain_np(world, s[:, 2].copy())[0]
+                extra = world.k_f * (s[:, 12:16] ** 2).sum(1) * (gam - 1.0)
+                return rates_np(world, s, u, extra).ravel()
+
+            sol = solve_ivp(rhs, (0.0, TS_INNER), x.ravel(), method="DOP853", rtol=1e-9, atol=1e-10)
+            x = sol.y[:, -1].reshape(B, 16)
+        out[:, k] = x
+    return out
+
+
+def _calibrated():
+    """Margins at level 0.9 for the no-ground-effect simulator as predictor of the ground-effect world,
+    calibrated on the world simulator's windows; hidden states with their DOP853 truth."""
+    world, nominal = Quadrotor(ground_effect=True), Quadrotor(ground_effect=False)
+    backup = HoverPD(Quadrotor())
+
+    def predict(x0):
+        return rollout_np(nominal, backup, x0, TS_INNER, TS, K + 1)
+
+    rng = np.random.default_rng(0)
+    Xc = _near_ground_states(rng, 1600)
+    wins = rollout_np(world, backup, Xc, TS_INNER, TS, K + 1)
+    regions = [{"name": "low", "box": {2: [0.0, 0.2]}}, {"name": "rest", "box": {}}]
+    m = calibrate_conformal(predict, wins, np.arange(Xc.shape[0]), GROUPS, regions, level=0.9,
+                            norm_quantile=0.9, floor=1e-5, seed=0)
+    Xh = _near_ground_states(np.random.default_rng(1), 500)
+    return m, Xh, predict(Xh), _dop853_backup(world, backup, Xh), wins, Xc, predict
+
+
+@pytest.fixture(scope="module")
+def calibrated():
+    return _calibrated()
+
+
+def test_simulator_windows_are_the_independent_integrators(calibrated):
+    """The windows the margins were calibrated on come from the simulator; the hidden truth from DOP853:
+    they agree to far below the margins."""
+    world, backup = Quadrotor(ground_effect=True), HoverPD(Quadrotor())
+    m, Xh, pred, true, *_ = calibrated
+    sim = rollout_np(world, backup, Xh[:50], TS_INNER, TS, K + 1)
+    assert np.abs(sim[..., :3] - true[:50, :, :3]).max() < 1e-7
+    assert m.margins[np.isfinite(m.margins)].min() >= 1e-5
+
+
+def test_joint_coverage_on_hidden_states_meets_the_level(calibrated):
+    m, Xh, pred, true, *_ = calibrated
+    c = coverage_along(m, pred, true, m.evaluate_np(Xh))
+    assert c["finite"] == Xh.shape[0]  # every hidden state is in a calibrated region
+    sd = math.sqrt(0.9 * 0.1 / c["finite"])
+    assert c["coverage"] >= 0.9 - 3 * sd, c["coverage"]
+    assert c["coverage"] <= 0.99  # and not trivially wide
+    # the errors the margins cover are real: the predictor misses the ground effect
+    assert np.abs(pred[:, -1, 2] - true[:, -1, 2]).max() > 1e-3
+
+
+def test_a_shrunk_quantile_loses_the_level(calibrated):
+    """Margins x 0.8 on the same hidden states fall below the level: the coverage check can fail."""
+    m, Xh, pred, true, *_ = calibrated
+    c = coverage_along(m, pred, true, 0.8 * m.evaluate_np(Xh))
+    assert c["coverage"] < 0.9 - 3 * math.sqrt(0.09 / c["finite"]), c["coverage"]
+
+
+def test_covered_is_joint_over_k_and_groups():
+    m = ConformalMargin(GROUPS, [{"name": "all", "box": {}}], np.ones((1, 3, 3)), [1.0], [10], 0.9)
+    pred = np.zeros((3, 3, 3))
+    true = np.zeros((3, 3, 3))
+    true[1, 2, 0] = 1.5  # one k of group xy out
+    true[2, 1, 2] = -1.5  # truth below the prediction: z_below out at one k
+    assert m.covered(pred, true, np.ones((3, 3, 3))).tolist() == [True, False, False]
+    true[2, 1, 2] = +1.5  # above, but z_above covers it... not at 1.5 > 1
+    assert m.covered(pred, true, np.ones((3, 3, 3))).tolist() == [True, False, False]
+    wide = np.ones((3, 3, 3))
+    wide[..., 2] = 2.0
+    assert m.covered(pred, true, wide).tolist() == [True, False, True]
+
+
+# ---------------------------------------------------------------------------------------- level 0.999
+def _windows(rng, M):
+    x0 = rng.uniform(0, 1, (M, 3))
+    truth = np.repeat(x0[:, None], 6, axis=1) + 1e-3 * rng.standard_normal((M, 6, 3))
+    truth[:, 0] = x0
+    return x0, truth
+
+
+def _zero_predict(x0):
+    return np.repeat(x0[:, None], 6, axis=1)
+
+
+def test_min_calibration_windows_and_the_rank():
+    assert [min_calibration_windows(lv) for lv in (0.9, 0.95, 0.99, 0.999)] == [9, 19, 99, 999]
+    for lv in (0.9, 0.95, 0.99, 0.999):
+        n = min_calibration_windows(lv)
+        s = np.arange(1.0, n + 1)
+        assert math.isfinite(conformal_rank_quantile(s, lv))
+        assert math.isinf(conformal_rank_quantile(s[:-1], lv))
+    assert conformal_rank_quantile(np.arange(1.0, 100.0), 0.5) == 50.0
+    with pytest.raises(ValueError, match="margin.level"):
+        min_calibration_windows(1.0)
+
+
+def test_level_0999_is_finite_with_enough_windows_and_inf_without(caplog):
+    rng = np.random.default_rng(5)
+    regions = [{"name": "all", "box": {}}]
+    x0, truth = _windows(rng, 2000)  # half of them (1000 >= 999) decide q
+    m = calibrate_conformal(_zero_predict, truth, np.arange(2000), GROUPS, regions, level=0.999)
+    assert m.n_cal[0] == 1000 and np.isfinite(m.q).all() and np.isfinite(m.margins).all()
+    # q is the largest but one of the 1000 scores: ceil(1001 * 0.999) = 1000
+    assert m.q[0] == pytest.approx(np.sort(m.scores[0])[999])
+    with caplog.at_level(logging.WARNING, logger="kcbf.bounds.conformal"):
+        few = calibrate_conformal(_zero_predict, truth[:1900], np.arange(1900), GROUPS, regions, level=0.999)
+    assert np.isinf(few.q).all() and np.isinf(few.evaluate_np(x0[:5])).all()
+    assert "margin.calibration_scale" in caplog.text and ">= 999" in caplog.text
+    # fresh windows: the 0.999 margins cover them (joint over k and groups)
+    x1, t1 = _windows(rng, 3000)
+    cov = m.covered(_zero_predict(x1), t1, m.evaluate_np(x1)).mean()
+    assert cov >= 0.999 - 3 * math.sqrt(0.999 * 0.001 / 3000)
+
+
+def test_scores_survive_the_state_round_trip_and_re_rank():
+    rng = np.random.default_rng(6)
+    x0, truth = _windows(rng, 400)
+    m = calibrate_conformal(_zero_predict, truth, np.arange(400), GROUPS, [{"name": "all", "box": {}}],
+                            level=0.9)
+    m2 = ConformalMargin.from_state(m.state())
+    np.testing.assert_array_equal(m2.scores[0], m.scores[0])
+    assert m2.quantile_at(0.9)[0] == m.q[0]  # re-ranking at the calibration level gives q back
+    assert m2.quantile_at(0.95)[0] > m.q[0] and np.isinf(m2.quantile_at(0.999)[0])
+    assert m2.quantile_at(-0.1)[0] == 0.0
+    old = m.state()
+    old.pop("scores")  # a checkpoint from before the scores were kept
+    with pytest.raises(ValueError, match="filter.adaptive"):
+        AdaptiveConformal(ConformalMargin.from_state(old))
+
+
+# ---------------------------------------------------------------------------------------- ACI
+def _margin_with_scores(scores, level=0.9):
+    s = np.asarray(scores, dtype=np.float64)
+    q = conformal_rank_quantile(s, level)
+    return ConformalMargin({"e": [0]}, [{"name": "all", "box": {}}], np.ones((1, 1, 2)), [q], [s.size],
+                           level, scores=[s])
+
+
+def test_aci_update_rule():
+    assert aci_update(0.1, 0.1, 0.01, True) == pytest.approx(0.1 - 0.01 * 0.9)
+    assert aci_update(0.1, 0.1, 0.01, False) == pytest.approx(0.1 + 0.01 * 0.1)
+    aci = AdaptiveConformal(_margin_with_scores(np.arange(1.0, 100.0)), gamma=0.05)
+    assert aci.alpha == pytest.approx(0.1) and aci.factor(np.array([0]))[0] == pytest.approx(1.0)
+    aci.update(True)  # a miss: a higher level, wider margins
+    assert aci.alpha_t == pytest.approx(0.1 - 0.05 * 0.9) and aci.factor(np.array([0]))[0] > 1.0
+    for _ in range(3):
+        aci.update(True)
+    assert aci.alpha_t < 0 and np.isinf(aci.factor(np.array([0]))[0])  # more than the scores can give
+    assert aci.factor(np.array([-1]))[0] == 1.0  # no region: the margins stay +inf anyway
+    for _ in range(400):
+        aci.update(False)
+    assert aci.alpha_t > 1 and aci.factor(np.array([0]))[0] == 0.0
+    assert aci.summary()["feedback_rounds"] == 404
+    with pytest.raises(ValueError, match="gamma"):
+        AdaptiveConformal(_margin_with_scores(np.arange(1.0, 100.0)), gamma=0.0)
+
+
+def test_aci_holds_the_long_run_level_under_a_shift_where_static_margins_do_not():
+    """Calibrated on N(0, 1) scores, tested on scores 1.5x larger: static margins miss ~3x alpha; ACI's
+    miss rate over T rounds is within (max(alpha, 1 - alpha) + gamma) / (gamma T) of alpha."""
+    rng = np.random.default_rng(7)
+    alpha, gamma, T = 0.05, 0.02, 4000
+    m = _margin_with_scores(np.abs(rng.standard_normal(2000)), level=1 - alpha)
+    aci = AdaptiveConformal(m, gamma=gamma)
+    static_miss = aci_miss = 0
+    for _ in range(T):
+        s = 1.5 * abs(rng.standard_normal())
+        static_miss += s > m.q[0]
+        aci.update(bool(s > m.q[0] * aci.factor(np.array([0]))[0]))
+    aci_miss = aci.misses
+    assert static_miss / T > 2 * alpha
+    assert abs(aci_miss / T - alpha) <= (max(alpha, 1 - alpha) + gamma) / (gamma * T) + 1e-12
+
+
+def test_feedback_from_backup_windows():
+    """Source backup: a window opened at a fallback is a miss as soon as the measured position leaves its
+    margin, covered after K samples of backup, and gives nothing when the backup is interrupted."""
+    m = ConformalMargin(GROUPS, [{"name": "all", "box": {}}], np.full((1, 3, 3), 0.1), [1.0], [99], 0.9,
+                        scores=[np.linspace(0.5, 1.5, 99)])
+    aci = AdaptiveConformal(m, gamma=0.01)
+    fb = ConformalFeedback(aci, [0, 1, 2], K=2, Ts=0.01, control_period=0.005, source="backup")
+    X = np.zeros((1, 16))
+    P = np.zeros((1, 3, 3))  # predicted at rest
+    radii = {g: np.full((1, 3), 0.1) for g in GROUPS}
+
+    def call(x, fallback):
+        fb.observe(x)
+        fb.record(np.array([0]), x, P, radii, np.array([True]), np.array([fallback]))
+
+    for _ in range(5):  # t = 0..4, a window opened at each; at rest as predicted
+        call(X, True)
+    assert aci.rounds == 1 and aci.misses == 0  # t = 0's window reached k = K = 2 (4 calls) covered
+    X2 = X.copy()
+    X2[0, 2] = -0.5  # 0.5 m below every prediction
+    fb.observe(X2)  # t = 5: the windows of t = 1 (k = 2) and t = 3 (k = 1) miss; t = 2, 4 are between samples
+    assert aci.rounds == 3 and aci.misses == 2
+    # interrupted: no round
+    fb2 = ConformalFeedback(AdaptiveConformal(m, gamma=0.01), [0, 1, 2], 2, 0.01, 0.005, source="backup")
+    fb2.observe(X)
+    fb2.record(np.array([0]), X, P, radii, np.array([True]), np.array([True]))
+    fb2.observe(X)
+    fb2.record(np.array([0]), X, P, radii, np.array([True]), np.array([False]))
+    for _ in range(6):
+        fb2.observe(X2)
+        fb2.record(np.array([0]), X, P, radii, np.array([True]), np.array([False]))
+    assert fb2.aci.rounds == 0
+
+
+def test_feedback_from_the_simulator_waits_for_the_window():
+    m = ConformalMargin(GROUPS, [{"name": "all", "box": {}}], np.full((1, 3, 3), 0.1), [1.0], [99], 0.9,
+                        scores=[np.linspace(0.5, 1.5, 99)])
+    aci = AdaptiveConformal(m, gamma=0.01)
+
+    def truth(x0):  # the truth falls 1 m below every prediction at k = 2
+        out = np.repeat(x0[:, None], 3, axis=1)
+        out[:, 2, 2] -= 1.0
+        return out
+
+    fb = ConformalFeedback(aci, [0, 1, 2], K=2, Ts=0.01, control_period=0.005, source="simulator",
+                           truth=truth, batch=1)
+    X = np.zeros((1, 16))
+    P = np.zeros((1, 3, 3))
+    radii = {g: np.full((1, 3), 0.1) for g in GROUPS}
+    for t in range(6):
+        fb.observe(X)
+        assert aci.rounds == max(0, t - 3)  # window s is due at s + K Ts / dt = s + 4
+        fb.record(np.array([0]), X, P, radii, np.array([True]), np.array([False]))
+    assert aci.misses == aci.rounds == 2
+    with pytest.raises(ValueError, match="simulator"):
+        ConformalFeedback(aci, [0, 1, 2], 2, 0.01, 0.005, source="simulator")
+    with pytest.raises(ValueError, match="whole number"):
+        ConformalFeedback(aci, [0, 1, 2], 2, 0.01, 0.003)
+
+
+def test_check_adaptive_options():
+    assert check_adaptive(None) is None and check_adaptive({"enabled": False}) is None
+    opts = check_adaptive({"enabled": True, "gamma": 0.01, "source": "simulator"})
+    assert opts["gamma"] == 0.01 and opts["source"] == "simulator" and opts["alpha"] is None
+    with pytest.raises(ValueError, match="unknown keys"):
+        check_adaptive({"enabled": True, "gama": 0.01})
+    with pytest.raises(ValueError, match="filter.adaptive.gamma"):
+        check_adaptive({"enabled": True, "gamma": -1})
