@@ -306,3 +306,70 @@ def test_check_adaptive_options():
         check_adaptive({"enabled": True, "gama": 0.01})
     with pytest.raises(ValueError, match="filter.adaptive.gamma"):
         check_adaptive({"enabled": True, "gamma": -1})
+
+
+# ---------------------------------------------------------------------------------------- calibration data
+class _StayModel:
+    """A 'model' predicting that the state stays put."""
+
+    def __init__(self, K):
+        self.K = K
+
+    def predict_np(self, x):
+        return np.repeat(x[:, None], self.K + 1, axis=1), None
+
+
+def _cal_setup(preselect: bool):
+    from types import SimpleNamespace
+
+    from omegaconf import OmegaConf
+
+    from kcbf.backup.base import BackupPolicy
+    from kcbf.data.dataset import TrajectoryDataset
+
+    K = 3
+    rng = np.random.default_rng(8)
+    x = np.cumsum(1e-3 * rng.standard_normal((300, 12, 3)), axis=1) + rng.uniform(0, 1, (300, 1, 3))
+    lengths = np.full(300, 12)
+    lengths[:5] = 6  # short ones: only their first 3 starts have a recorded K-step future
+    x[:5, 6:] = np.nan
+    cal = TrajectoryDataset(x, lengths, 0.01)
+    cfg = OmegaConf.create({"seed": 0, "margin": {
+        "groups": {"p": [0, 1, 2]}, "regions": [{"name": "low", "box": {"2": [0.0, 0.5]}},
+                                                {"name": "rest", "box": {}}],
+        "level": 0.9, "norm_quantile": 0.9, "preselect": preselect}})
+    backup = SimpleNamespace(snap=lambda x, ts: x, closed_loop=lambda x: x * 0 + 1)
+    assert not isinstance(backup, BackupPolicy)
+    return cfg, SimpleNamespace(K=K, model=_StayModel(K), backup=backup, ts=0.01), cal
+
+
+def test_preselected_windows_are_one_per_trajectory_and_region():
+    from kcbf.pipeline.fit import _preselected_windows
+
+    cfg, ctrl, cal = _cal_setup(True)
+    wins, traj = _preselected_windows(cfg, ctrl, cal)
+    assert wins.shape[1:] == (4, 3) and np.isfinite(wins).all()
+    reg = np.where((wins[:, 0, 2] >= 0) & (wins[:, 0, 2] <= 0.5), 0, 1)
+    pairs = set(zip(traj.tolist(), reg.tolist(), strict=True))
+    assert len(pairs) == traj.size  # never two windows of one trajectory in one region
+    for w, t in zip(wins[:20], traj[:20], strict=True):  # each is a real window of its trajectory
+        j = int(np.flatnonzero(np.all(cal.x[t, :, :] == w[0], axis=1))[0])
+        np.testing.assert_array_equal(w, cal.x[t, j : j + 4])
+
+
+def test_closed_loop_windows_extend_or_replace_the_calibration():
+    from kcbf.pipeline.fit import calibrate_margins
+
+    cfg, ctrl, cal = _cal_setup(True)
+    base = calibrate_margins(cfg, ctrl, cal)
+    rng = np.random.default_rng(9)
+    x0 = rng.uniform(0, 0.4, (400, 3))  # closed-loop windows, all in region "low", with 10x the errors
+    extra = np.repeat(x0[:, None], 4, axis=1) + 1e-2 * rng.standard_normal((400, 4, 3))
+    extra[:, 0] = x0
+    added = calibrate_margins(cfg, ctrl, cal, extra=(extra, np.arange(400)))
+    only = calibrate_margins(cfg, ctrl, cal, extra=(extra, np.arange(400)), replace=True)
+    assert added.n_cal[0] > base.n_cal[0] and added.n_cal[1] == base.n_cal[1]
+    assert only.n_cal[1] == 0 and only.n_cal[0] == 200
+    assert added.margins[0, 0, -1] > 3 * base.margins[0, 0, -1]  # the harder windows widen the margins
+    per_episode = calibrate_margins(cfg, ctrl, cal, extra=(extra, np.arange(400) // 40), replace=True)
+    assert per_episode.n_cal[0] == 5  # one window per episode and region: 10 episodes, half decide q

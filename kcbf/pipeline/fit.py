@@ -387,8 +387,11 @@ def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset,
 
     mc = cfg.margin
     model = ctrl.model
-    windows, idx = cal.windows(ctrl.K, absorbing=absorbing_states(ctrl.backup, ctrl.ts))
-    traj = idx[:, 0]
+    if bool(mc.get("preselect", False)):
+        windows, traj = _preselected_windows(cfg, ctrl, cal)
+    else:
+        windows, idx = cal.windows(ctrl.K, absorbing=absorbing_states(ctrl.backup, ctrl.ts))
+        traj = idx[:, 0]
     if extra is not None:
         ew, ei = np.asarray(extra[0], dtype=np.float64), np.asarray(extra[1], dtype=np.int64)
         if replace:
@@ -413,6 +416,35 @@ def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset,
         at=getattr(model, "canonical_np", None),
         support_pad=mc.get("support_pad"),
     )
+
+
+def _preselected_windows(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset):
+    """`margin.preselect`: per trajectory and region, one window drawn at random among those starting there
+    (what `calibrate_conformal` keeps anyway), built without materialising every window first (2000
+    trajectories of 151 samples hold 1.3 GB of windows at K = 100; the 12,000 that level 0.999 needs, 8 GB).
+    Only windows whose K-step future was recorded count (no absorbing-state padding). -> (M, K+1, n), (M,)."""
+    from kcbf.bounds.conformal import ConformalMargin
+
+    K, x, lengths = ctrl.K, cal.x, np.asarray(cal.lengths)
+    regions = _container(cfg.margin.regions)
+    proto = ConformalMargin(_container(cfg.margin.groups), regions, np.ones((len(regions), 1, K + 1)),
+                            np.ones(len(regions)), np.zeros(len(regions)), 0.5)
+    n_starts = np.maximum(lengths - K, 0)
+    ti = np.repeat(np.arange(lengths.size), n_starts)
+    j = np.concatenate([np.arange(n) for n in n_starts]) if ti.size else np.zeros(0, np.int64)
+    S = x[ti, j]
+    at = getattr(ctrl.model, "canonical_np", None)
+    reg = proto.region_of(S if at is None else np.asarray(at(S)))
+    keep = reg >= 0
+    ti, j, reg = ti[keep], j[keep], reg[keep]
+    rng = np.random.default_rng(int(cfg.seed) + 1)
+    order = np.lexsort((rng.random(ti.size), reg, ti))  # random order within each (trajectory, region)
+    ti, j, reg = ti[order], j[order], reg[order]
+    first = np.ones(ti.size, dtype=bool)
+    first[1:] = (ti[1:] != ti[:-1]) | (reg[1:] != reg[:-1])
+    ti, j = ti[first], j[first]
+    windows = x[ti[:, None], j[:, None] + np.arange(K + 1)[None]]
+    return windows, ti
 
 
 def validate_controller(ctrl: Controller, data: TrajectoryDataset) -> dict:
