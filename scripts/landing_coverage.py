@@ -10,9 +10,10 @@ true backup closed loop from that state with the world simulator (`kcbf.pipeline
 and checks err[g, k] <= margin[g, k] for every group g and k = 0..K. Coverage = covered share of the
 states whose margins were finite (elsewhere the filter falls back and uses none).
 
-With --level / --scale / --closed-loop the checkpoint's margins are first recalibrated (level, calibration
-trajectories as a share of data.n_trajectories, closed-loop episodes: `margin.closed_loop`); --margins FILE
-saves them there, or loads them from there when the file exists. Prints a markdown table.
+With --level / --scale / --closed-loop (--preselect, --states-per-episode) the checkpoint's margins are first
+recalibrated (level, calibration trajectories as a share of data.n_trajectories, closed-loop episodes:
+`margin.closed_loop`); --margins FILE saves them there, or loads them from there when the file exists.
+Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -63,6 +64,9 @@ def main():
     ap.add_argument("--level", type=float, default=None, help="recalibrate at this level")
     ap.add_argument("--scale", type=float, default=None, help="margin.calibration_scale of the recalibration")
     ap.add_argument("--closed-loop", type=int, default=0, help="margin.closed_loop.episodes")
+    ap.add_argument("--preselect", action="store_true", help="margin.preselect=true (large calibrations)")
+    ap.add_argument("--states-per-episode", type=int, default=None,
+                    help="margin.closed_loop.states_per_episode")
     ap.add_argument("--margins", default=None, help="save the recalibrated margins here / load them")
     ap.add_argument("--adaptive", default="off", choices=("off", "backup", "simulator"))
     ap.add_argument("--gamma", type=float, default=0.005)
@@ -75,6 +79,10 @@ def main():
     over = ["progress=false", "logger=none", "experiment=quadrotor_landing", "filter.certificate=statistical"]
     if args.level is not None:
         over.append(f"margin.level={args.level}")
+    if args.preselect:
+        over.append("margin.preselect=true")
+    if args.states_per_episode is not None:
+        over.append(f"margin.closed_loop.states_per_episode={args.states_per_episode}")
     if args.duration is not None:
         over.append(f"scenario.duration={args.duration}")
     if args.adaptive != "off":
