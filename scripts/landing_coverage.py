@@ -103,7 +103,7 @@ def main():
     margin = ctrl.margin
     scenario = pipeline.make_scenario(cfg)
     base = [list(p) for p in scenario.starts]
-    rows, pooled = [], {"cov": [], "fin": [], "cov08": []}
+    rows, pooled = [], {"cov": [], "fin": [], "cov08": [], "reg": []}
     t_all = time.perf_counter()
     for r in range(args.runs):
         rng = np.random.default_rng(args.seed0 + r)
@@ -129,11 +129,17 @@ def main():
         pooled["cov"].append(c["covered_mask"] & c["finite_mask"])
         pooled["fin"].append(c["finite_mask"])
         pooled["cov08"].append(c08["covered_mask"] & c08["finite_mask"])
+        at = getattr(ctrl.model, "canonical_np", None)
+        pooled["reg"].append(margin.region_of(X if at is None else at(X)))
         brief = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}
         print(json.dumps(brief), flush=True)
     scenario.starts = base
     cov, fin, cov08 = (np.concatenate(pooled[k]) for k in ("cov", "fin", "cov08"))
     per_run = np.array([row["coverage"] for row in rows])
+    reg = np.concatenate(pooled["reg"])
+    by_region = {r["name"]: {"finite": int(fin[reg == i].sum()),
+                             "coverage": float(cov[reg == i].sum() / max(1, fin[reg == i].sum()))}
+                 for i, r in enumerate(margin.regions)}
     summary = {
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "machine": f"{platform.machine()} {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}",
@@ -152,6 +158,7 @@ def main():
         "coverage_run_min": float(np.nanmin(per_run)),
         "coverage_run_median": float(np.nanmedian(per_run)),
         "runs_below_level": int((per_run < margin.level).sum()),
+        "by_region": by_region,
         "all_landed_runs": int(sum(row["landed"] == 3 for row in rows)),
         "collisions": int(sum(row["collisions"] for row in rows)),
         "wall_s": time.perf_counter() - t_all,

@@ -292,6 +292,12 @@ def test_feedback_from_the_simulator_waits_for_the_window():
         assert aci.rounds == max(0, t - 3)  # window s is due at s + K Ts / dt = s + 4
         fb.record(np.array([0]), X, P, radii, np.array([True]), np.array([False]))
     assert aci.misses == aci.rounds == 2
+    # margins ACI made +inf (alpha_t < 0) cover whatever happens: covered rounds, so alpha_t rises again
+    inf = {g: np.full((1, 3), np.inf) for g in GROUPS}
+    for _ in range(6):
+        fb.observe(X)
+        fb.record(np.array([0]), X, P, inf, np.array([True]), np.array([False]))
+    assert aci.misses == 6 and aci.rounds == 8  # t = 2..5 missed (finite radii), t = 6, 7 covered
     with pytest.raises(ValueError, match="simulator"):
         ConformalFeedback(aci, [0, 1, 2], 2, 0.01, 0.005, source="simulator")
     with pytest.raises(ValueError, match="whole number"):

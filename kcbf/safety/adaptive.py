@@ -127,7 +127,9 @@ class ConformalFeedback:
             X: (A, n) their states.
             P: (A, 3, K+1) their predicted positions.
             radii: {group: (A, K+1)} the margins used.
-            usable: (A,) the prediction was certified (finite margins, ok).
+            usable: (A,) a calibrated prediction (finite, in the model's region, finite margins before
+                ACI's factor). Margins that ACI made +inf (alpha_t < 0) still open a window: it is a covered
+                round (an infinite set covers), without which alpha_t could never rise again.
             fallback: (A,) the agent applies its backup from this call on.
         """
         R = np.stack([np.asarray(radii[g]) for g, _, _ in self.groups], axis=-1)  # (A, K+1, G)
@@ -137,12 +139,12 @@ class ConformalFeedback:
                 if not fallback[a]:
                     self._open.pop(i, None)  # its backup is interrupted: no feedback
                     continue
-                if usable[a] and np.isfinite(R[a]).all():
+                if usable[a]:
                     self._open.setdefault(i, []).append((self.t, P[a].T.copy(), R[a].copy()))
         else:
             if self.t % self.every == 0:
                 for a in range(ids.size):
-                    if usable[a] and np.isfinite(R[a]).all():
+                    if usable[a]:
                         self._queue.append((self.t, X[a].copy(), P[a].T.copy(), R[a].copy()))
             if len(self._queue) >= self.batch:
                 self.flush()

@@ -121,6 +121,7 @@ class KoopmanPredictor:
             )
         self.ctrl, self.certificate = ctrl, certificate
         self.adaptive = None  # an AdaptiveConformal, set by the filter with filter.adaptive
+        self.last_base_finite = None  # (N,) the last call's calibrated margins were finite (statistical)
         self.K, self.Ts = ctrl.K, ctrl.Ts
         self.kind = f"koopman/{certificate}"
         # the kind of certificate (kcbf.bounds.kinds): the bound's, the margins' (statistical), or none
@@ -180,6 +181,7 @@ class KoopmanPredictor:
         """The statistical margins or zero radii (certificate "none"), (N, K+1) each."""
         if self.certificate == "statistical":
             m = self.ctrl.margins_np(X)
+            self.last_base_finite = np.isfinite(m).all(axis=(1, 2))  # calibrated here (before any ACI factor)
             if self.adaptive is not None:  # ACI: the margins at level 1 - alpha_t (kcbf.bounds.adaptive)
                 at = getattr(self.ctrl.model, "canonical_np", None)
                 f = self.adaptive.factor(self.ctrl.margin.region_of(X if at is None else at(X)))
@@ -551,7 +553,9 @@ class LandingCBFFilter:
                 info.fallback, info.reason = True, reason
                 info.status = info.status or "not_solved"
         if self.feedback is not None:
-            self.feedback.record(ids, Xa, P, radii, rows["ok"], np.array([infos[i].fallback for i in ids]))
+            usable = rows["ok"] & self.pred.last_base_finite  # a calibrated prediction (ACI may have made
+            # its margins +inf: such a window is a covered round, else alpha_t could never recover)
+            self.feedback.record(ids, Xa, P, radii, usable, np.array([infos[i].fallback for i in ids]))
         t_end = time.perf_counter()
         self.last_timing = {"predict": t_pred - t0, "qp": qp_time, "total": t_end - t0}
         for i in ids:
