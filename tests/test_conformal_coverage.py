@@ -341,7 +341,7 @@ def _cal_setup(preselect: bool):
     x[:5, 6:] = np.nan
     cal = TrajectoryDataset(x, lengths, 0.01)
     cfg = OmegaConf.create({"seed": 0, "margin": {
-        "groups": {"p": [0, 1, 2]}, "regions": [{"name": "low", "box": {"2": [0.0, 0.5]}},
+        "groups": {"xy": [0, 1], "z": [2]}, "regions": [{"name": "low", "box": {"2": [0.0, 0.5]}},
                                                 {"name": "rest", "box": {}}],
         "level": 0.9, "norm_quantile": 0.9, "preselect": preselect}})
     backup = SimpleNamespace(snap=lambda x, ts: x, closed_loop=lambda x: x * 0 + 1)

@@ -426,8 +426,8 @@ def _preselected_windows(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDatas
     from kcbf.bounds.conformal import ConformalMargin
 
     K, x, lengths = ctrl.K, cal.x, np.asarray(cal.lengths)
-    regions = _container(cfg.margin.regions)
-    proto = ConformalMargin(_container(cfg.margin.groups), regions, np.ones((len(regions), 1, K + 1)),
+    regions, groups = _container(cfg.margin.regions), _container(cfg.margin.groups)
+    proto = ConformalMargin(groups, regions, np.ones((len(regions), len(groups), K + 1)),
                             np.ones(len(regions)), np.zeros(len(regions)), 0.5)
     n_starts = np.maximum(lengths - K, 0)
     ti = np.repeat(np.arange(lengths.size), n_starts)
