@@ -41,10 +41,16 @@ def recalibrate(cfg, ctrl, world, backup, scale: float, closed_loop: int) -> dic
     from kcbf.pipeline.training import _closed_loop_recalibration
 
     n_cal = max(2, round(scale * int(cfg.data.n_trajectories)))
+    col = cfg.data.get("collector")
+    if col is not None and col.get("n_runs") is not None and scale > 1:
+        # the descents the starts are drawn from: near-ground starts are capped at the pool's, so 400
+        # runs gave the pad region 718 quantile windows of 12,000 trajectories (238 of 2,000 with 400 runs)
+        col.n_runs = round(scale * int(col.n_runs))
     t0 = time.perf_counter()
     cal = pipeline.get_data(cfg, world, backup, seed=int(cfg.seed) + 7919, n_trajectories=n_cal)
     ctrl.margin = calibrate_margins(cfg, ctrl, cal)
-    info = {"calibration_trajectories": n_cal, "time_s": time.perf_counter() - t0}
+    info = {"calibration_trajectories": n_cal, "time_s": time.perf_counter() - t0,
+            "descent_runs": None if col is None else int(col.get("n_runs", 0))}
     if closed_loop > 0:
         cfg.margin.closed_loop.episodes = closed_loop
         info["closed_loop"] = _closed_loop_recalibration(cfg, ctrl, world, cal)

@@ -55,7 +55,8 @@ margin:                  # split-conformal margins (kcbf/bounds/conformal.py): s
   calibration_scale: 1.0 # calibration trajectories per box, as a share of data.n_trajectories (fresh seed);
                          # a finite q needs >= level / (1 - level) quantile windows per region (19 at 0.95,
                          # 999 at 0.999): level 0.999 needs calibration_scale 6 (the smallest region gets ~0.1
-                         # window per trajectory), else that region's margins are +inf (logged)
+                         # window per trajectory) and data.collector.n_runs 2400 (near-ground starts are capped
+                         # at the descents' pool), else that region's margins are +inf (logged)
   preselect: false       # true: one window per trajectory and region drawn before any window is built (memory:
                          # 12,000 trajectories' windows at K = 100 are 8 GB); false: as pinned
   closed_loop:           # calibration like the filtered closed loop (kcbf/pipeline/coverage.py): after the first
