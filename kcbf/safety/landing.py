@@ -553,8 +553,9 @@ class LandingCBFFilter:
                 info.fallback, info.reason = True, reason
                 info.status = info.status or "not_solved"
         if self.feedback is not None:
-            usable = rows["ok"] & self.pred.last_base_finite  # a calibrated prediction (ACI may have made
-            # its margins +inf: such a window is a covered round, else alpha_t could never recover)
+            # a calibrated prediction: ok before the radii (rows["ok"] also asks for finite radii, and ACI may
+            # have made them +inf: such a window is a covered round, else alpha_t could never recover)
+            usable = ok & self.pred.last_base_finite
             self.feedback.record(ids, Xa, P, radii, usable, np.array([infos[i].fallback for i in ids]))
         t_end = time.perf_counter()
         self.last_timing = {"predict": t_pred - t0, "qp": qp_time, "total": t_end - t0}
