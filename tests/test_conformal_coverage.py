@@ -379,3 +379,40 @@ def test_closed_loop_windows_extend_or_replace_the_calibration():
     assert added.margins[0, 0, -1] > 3 * base.margins[0, 0, -1]  # the harder windows widen the margins
     per_episode = calibrate_margins(cfg, ctrl, cal, extra=(extra, np.arange(400) // 40), replace=True)
     assert per_episode.n_cal[0] == 5  # one window per episode and region: 10 episodes, half decide q
+
+
+# ---------------------------------------------------------------------------------------- end to end
+@pytest.mark.slow
+def test_closed_loop_calibration_and_adaptive_filter_end_to_end_small(tmp_path):
+    """~40 s: train a tiny landing controller with margin.closed_loop (2 filtered episodes), then scenario 3
+    with filter.adaptive (simulator feedback): the extra windows reach the calibration, ACI gets rounds, and
+    the coverage along the run is measured on the margins the filter used."""
+    from kcbf import pipeline
+    from kcbf.config import load_config
+    from kcbf.export import load_controller
+    from kcbf.pipeline.coverage import RecordingFilter, backup_truth
+
+    ov = ["progress=false", "logger=none", "experiment=quadrotor_landing", "horizon=20", "data.n_samples=31",
+          "data.n_trajectories=160", "data.collector.n_runs=30", "data.collector.descent.run_time=1.5",
+          "bound.max_anchors=800", "bound.first_order.anchors=60", "scenario.descent_states=50",
+          "scenario.duration=0.3", "edmd.max_spectral_radius=null", "margin.closed_loop.episodes=2",
+          "margin.closed_loop.states_per_episode=50"]
+    m = pipeline.train(load_config(ov), tmp_path / "train")
+    assert m["margin_closed_loop"]["episodes"] == 2 and m["margin_closed_loop"]["windows"] == 100
+    ctrl = load_controller(tmp_path / "train" / "controller.pt", system="quadrotor")
+    assert ctrl.margin.scores is not None
+    cfg = load_config([*ov, "filter.adaptive.enabled=true", "filter.adaptive.source=simulator",
+                       "filter.adaptive.batch=8"])
+    world, backup = pipeline.make_world(cfg)
+    sc = pipeline.make_scenario(cfg)
+    filt = RecordingFilter(sc.build_filter(ctrl, world, cfg.filter, 3))
+    ep = sc.run(ctrl, world, filt, 3)
+    assert ep.metrics["adaptive_source"] == "simulator" and ep.metrics["adaptive_feedback_rounds"] > 0
+    assert ep.metrics["adaptive_horizon_calls"] == 40  # K Ts / dt = 20 x 0.01 / 0.005
+    X, radii, _ = filt.recorded()
+    true = backup_truth(world, backup, X, ctrl.ts, ctrl.Ts, ctrl.K)
+    c = coverage_along(ctrl.margin, ctrl.model.predict_np(X)[0], true, radii)
+    assert c["states"] == X.shape[0] > 0 and 0.0 <= c["coverage"] <= 1.0
+    with pytest.raises(ValueError, match="filter.adaptive"):
+        sc.build_filter(ctrl, world, load_config([*ov, "filter.adaptive.enabled=true",
+                                                  "filter.certificate=none"]).filter, 3)
