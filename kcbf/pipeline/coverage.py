@@ -14,6 +14,8 @@ windows that start where filtered runs go (issue 15).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -48,7 +50,7 @@ class RecordingFilter:
         filt: a filter with `last_radii` after each call (`kcbf.safety.landing.LandingCBFFilter`).
     """
 
-    def __init__(self, filt):
+    def __init__(self, filt: Any):
         self.filt = filt
         self.states: list[np.ndarray] = []
         self.radii: list[dict] = []

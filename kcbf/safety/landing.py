@@ -56,7 +56,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -337,7 +337,7 @@ class LandingCBFFilter:
         require: str | None = None,
         adaptive: Mapping | None = None,
         control_period: float | None = None,
-        truth=None,
+        truth: Callable[[np.ndarray], np.ndarray] | None = None,
     ):
         self.ground_alpha = number("filter.ground_alpha", ground_alpha, low=0.0, low_open=True)
         slack_cost, self.slack_tol, backend, self.deadline = qp_options(slack_cost, slack_tol, backend,
