@@ -170,7 +170,7 @@ class ConformalFeedback:
 def check_adaptive(options: Mapping | None) -> dict | None:
     """The ``filter.adaptive`` node as a plain dict with defaults, None when off.
 
-    Keys: enabled (false), gamma (0.005), alpha (null: 1 - margin.level), source (backup | simulator),
+    Keys: enabled (false), gamma (0.0005), alpha (null: 1 - margin.level), source (backup | simulator),
     every (1), batch (64).
     """
     if options is None:
@@ -181,7 +181,7 @@ def check_adaptive(options: Mapping | None) -> dict | None:
         raise ValueError(f"filter.adaptive: unknown keys {sorted(unknown)}")
     if not bool(opts.get("enabled", False)):
         return None
-    gamma = float(opts.get("gamma", 0.005))
+    gamma = float(opts.get("gamma", 0.0005))
     if not (math.isfinite(gamma) and gamma > 0):
         raise ValueError(f"filter.adaptive.gamma: must be > 0, got {gamma}")
     return {

@@ -17,7 +17,8 @@ require: null        # least certificate kind accepted: certified | pac | statis
                      # unmet, the backup at every step (kcbf/bounds/kinds.py)
 adaptive:            # online recalibration of statistical margins (adaptive conformal, kcbf/safety/adaptive.py)
   enabled: false     # off: the margins stay as calibrated
-  gamma: 0.005       # ACI step: alpha_t += gamma (alpha - miss) after each checked window
+  gamma: 0.0005      # ACI step: alpha_t += gamma (alpha - miss) after each checked window (Gibbs & Candes use
+                     # 0.005; the landing's feedback comes one horizon late and 0.005 drove alpha_t to -1.1)
   alpha: null        # target miscoverage (null: 1 - margin.level)
   source: backup     # backup: windows where the backup was applied (what a robot sees) | simulator: the world's
                      # true backup flow from every visited state, used once the window has elapsed (a twin)
