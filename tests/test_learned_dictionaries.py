@@ -81,7 +81,7 @@ def _random_neural(seed=0, scale=1.5):
     return d
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])  # seed 1: 36 s of SDP
 def test_neural_certified_lipschitz_dominates_sampling_and_ascent(seed):
     d = _random_neural(seed)
     emp = empirical_lipschitz(d, DUBINS_LO, DUBINS_HI, n_samples=10_000, ascent_steps=100, seed=seed)
