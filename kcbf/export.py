@@ -361,6 +361,50 @@ class Controller:
         e, info = self.bound.evaluate_np(x, xs, self.certified_region_np(x))
         return xs, Q, e, info
 
+    def step_one(self, x: np.ndarray, directions: np.ndarray):
+        """`step_quantities` of one state through the compiled kernels (`kcbf._jit`), as plain numbers: the
+        single-robot filter's per-step path (a few Python calls instead of a few dozen).
+
+        Args:
+            x: (n,) float64 state, finite (the caller checked it).
+            directions: (n, c) C-contiguous float64 directions (the filter's g(x)).
+
+        Returns:
+            (xs (K+1, n), Q @ directions (K+1, n, c), e (K+1,), mu, in_region, finite), new arrays: finite
+            says whether xs and Q @ directions are; outside the region e and mu are +inf, as
+            `step_quantities` gives them. None when the kernels do not serve this controller (kernels off,
+            a model other than `KoopmanModel`, a dictionary without a numpy path, a bound the kernel cannot
+            evaluate) or the prediction is not finite inside the region: `step_quantities` answers then.
+        """
+        if type(self.model) is not KoopmanModel or not _jit.enabled():
+            return None
+        xn = x[None]
+        xm, shift = xn, None
+        if self._periodic:  # Python floats; a shift when a periodic coordinate lies beyond the data
+            v = x.tolist()
+            for j, P, a, b, mid in self._periodic:
+                if not a <= v[j] <= b:
+                    shift = np.zeros(x.shape[0]) if shift is None else shift
+                    shift[j] = P * round((v[j] - mid) / P)  # round half to even, as np.round
+            if shift is not None:
+                xm = xn - shift
+        one = self.model.predict_directions_one(xm, directions)
+        if one is None:
+            return None
+        xs, Qd, finite = one
+        if shift is not None:
+            xs += shift
+        in_region = bool(self.certified_region_np(xn)[0])
+        bound = self.bound
+        if in_region and bound._box is not None:
+            in_region = bool(bound.in_box(xn)[0])
+        if not in_region:  # +inf, without touching the anchors (as `ErrorBound.evaluate_np`)
+            return xs, Qd, np.full(self.model.K + 1, np.inf), math.inf, False, finite
+        b = bound.evaluate_one(x, xs) if finite else None
+        if b is None:  # a non-finite prediction, or a bound the kernel cannot evaluate: the general path
+            return None
+        return xs, Qd, b[0], b[1], True, True
+
     # ---- persistence -----------------------------------------------------------------------------------
     def state(self) -> dict:
         """The checkpoint's payload (module docstring)."""

@@ -91,12 +91,18 @@ class BrakeAndTurn(BackupPolicy):
         return out
 
     def terminal_barrier_np(self, x: np.ndarray):
-        v = x[:, 2]
         grad = np.zeros(x.shape)
+        if x.shape[0] == 1:  # one state (the filter's step): Python floats, the same products
+            v = float(x[0, 2])
+            grad[0, 2] = v * -2
+            return np.array([self.s0_speed**2 - v**2]), grad
+        v = x[:, 2]
         np.multiply(v, -2, out=grad[:, 2])
         return self.s0_speed**2 - v**2, grad
 
     def certified_region_np(self, x: np.ndarray) -> np.ndarray:
+        if x.shape[0] == 1:  # one state: a Python comparison (NaN is outside, as in numpy)
+            return np.array([abs(float(x[0, 2])) <= self.system.v_max * (1 + 1e-12)])
         return np.abs(x[:, 2]) <= self.system.v_max * (1 + 1e-12)
 
     def flow_gain(self, times: torch.Tensor, coords: tuple[int, ...], components: tuple[int, ...],

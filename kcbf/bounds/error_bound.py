@@ -318,27 +318,16 @@ class ErrorBound:
         Returns:
             (e (1, K+1), info) as `evaluate_np`, or None.
         """
-        xs_c = xs[0][:, self._comp]  # (K+1, p)
         if not in_region[0]:
             return None
         if _jit.enabled():
-            plan = self._kernel_plan()
-            if plan is not None and math.isfinite(sum(x[0].tolist())):  # else: the checks below decide
-                e = np.empty(self.K + 1)
-                mu = -2.0
-                if self._line is not None:  # the line search and the bound in one call
-                    idx = np.empty((1, self.n_candidates), dtype=np.int64)
-                    line = self._line
-                    mu = kernels.bound_one_line(x[0], xs_c, line._sorted, line._order, self.dcoords[0],
-                                                float(self._search_w[0]), idx[0], *plan, e)
-                if mu == -2.0:  # no line index, or a tie on it: the tree's candidates
-                    idx = self._candidates(x)  # (1, C)
-                    mu = kernels.bound_one(x[0], xs_c, idx[0], *plan, e)
-                if mu < 0:  # a non-finite prediction: the general path answers
-                    return None
-                info = {"mu": np.array([mu]), "nearest": idx[:, 0], "in_region": in_region,
+            one = self.evaluate_one(x[0], xs[0])
+            if one is not None:
+                e, mu, nearest = one
+                info = {"mu": np.array([mu]), "nearest": np.array([nearest]), "in_region": in_region,
                         "far_from_data": np.array([mu > self.ood_distance])}
                 return e[None], info
+        xs_c = xs[0][:, self._comp]  # (K+1, p)
         if not all_finite(xs_c, x):
             return None
         idx = self._candidates(x)  # (1, C)
@@ -357,22 +346,65 @@ class ErrorBound:
                 "far_from_data": np.array([mu > self.ood_distance])}
         return e[None], info
 
-    def _kernel_plan(self) -> tuple | None:
-        """The arrays `kcbf.bounds.kernels.bound_one` takes after (x, xs_c, idx): the bound's own arrays (so
-        that changing them in place, or assigning new ones, is what the kernel sees), the symmetry's spec and
-        scratch; None when the symmetry has no `kernel_spec` (the numpy path answers)."""
-        arrays = (self.rel_future, self._anchor_d, self.gains, self.jump, self.weights)
-        cached = self.__dict__.get("_plan")
-        if cached is None or any(a is not b for a, b in zip(cached[0], arrays, strict=True)) \
-                or cached[1] is not self.symmetry:
-            spec = self.symmetry.kernel_spec()
-            plan = None
-            if spec is not None:
-                rel, anchor_d, gains, jump, weights = arrays
-                plan = (rel, anchor_d, np.array(self.dcoords, dtype=np.int64), self.periods, gains, jump,
-                        weights, *spec, np.empty(len(self.components)), np.empty(len(self.dcoords)))
-            cached = self.__dict__["_plan"] = (arrays, self.symmetry, plan)
-        return cached[2]
+    def evaluate_one(self, x: np.ndarray, xs: np.ndarray) -> tuple[np.ndarray, float, int] | None:
+        """The bound at one state inside its region, by the compiled kernel (`kcbf.bounds.kernels`): what the
+        filter's step needs, as plain numbers.
+
+        Args:
+            x: (n,) float64 state (inside the certified region and `region_box`: the caller tested).
+            xs: (K+1, n) its prediction.
+
+        Returns:
+            (e (K+1,), mu, index of the nearest candidate anchor), or None when the kernel cannot answer
+            (kernels off, a symmetry without `kernel_spec`, output groups or first-order terms, a
+            non-finite state or prediction): `evaluate_np` answers then.
+        """
+        plan = self.__dict__.get("_plan")
+        if plan is None:
+            plan = self._kernel_plan()
+        if not plan or not _jit.enabled():
+            return None
+        xs_c = xs[:, self._comp]  # (K+1, p), a view for consecutive components
+        e = np.empty(self.K + 1)
+        idx = np.empty(self.n_candidates, dtype=np.int64)
+        mu = -2.0
+        line = self._line
+        if line is not None:  # the line search and the bound in one call
+            mu = kernels.bound_one_line(x, xs_c, line._sorted, line._order, plan[0], plan[1], idx, *plan[2:],
+                                        e)
+        if mu == -2.0:  # no line index, or a tie on it: the tree's candidates
+            if not math.isfinite(sum(x.tolist())):
+                return None
+            idx = self._candidates(x[None])[0]
+            mu = kernels.bound_one(x, xs_c, idx, *plan[2:], e)
+        if mu < 0:  # a non-finite state or prediction: the general path answers
+            return None
+        return e, mu, int(idx[0])
+
+    # what `_kernel_plan` is made of: assigning any of these drops the plan (`__setattr__`)
+    _PLAN_FIELDS = frozenset({"rel_future", "_anchor_d", "gains", "jump", "weights", "symmetry", "dcoords",
+                              "periods", "groups", "first_order", "_search_w", "_line", "_comp"})
+
+    def __setattr__(self, name, value):
+        if name in ErrorBound._PLAN_FIELDS:
+            self.__dict__.pop("_plan", None)
+        object.__setattr__(self, name, value)
+
+    def _kernel_plan(self) -> tuple:
+        """The arguments `kcbf.bounds.kernels.bound_one_line` takes besides (x, xs_c, the line's arrays, idx,
+        e): the line's coordinate and weight, then what `bound_one` takes after (x, xs_c, idx): the bound's
+        own arrays (so that changing them in place is what the kernel sees; assigning new ones drops the
+        plan, `__setattr__`), the symmetry's spec and scratch. () when the kernel does not apply (a symmetry
+        without `kernel_spec`, output groups, first-order terms): the numpy path answers."""
+        spec = self.symmetry.kernel_spec()
+        plan: tuple = ()
+        if spec is not None and not self.groups and self.first_order is None:
+            line = (int(self.dcoords[0]), float(self._search_w[0])) if self._line is not None else (0, 0.0)
+            plan = (*line, self.rel_future, self._anchor_d, np.array(self.dcoords, dtype=np.int64),
+                    self.periods, self.gains, self.jump, self.weights, *spec, np.empty(len(self.components)),
+                    np.empty(len(self.dcoords)))
+        self.__dict__["_plan"] = plan
+        return plan
 
     def in_box(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> (B,) bool: inside `region_box` (all True without one; NaN is outside)."""

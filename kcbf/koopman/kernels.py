@@ -20,9 +20,8 @@ from kcbf._jit import njit
 
 
 @njit
-def predict_one(S, CAT, xs, Q):  # pragma: no cover - compiled (tests call it compiled)
-    """xs (K+1, n) = C_x A^k phi, Q (K+1, n, c - 1) = C_x A^k S[:, 1:] for S (D, c); returns whether every
-    entry of both is finite."""
+def _products(S, CAT):  # pragma: no cover - compiled
+    """O (c, (K+1) n): O[q] = the rows of C_x A^k times S[:, q], k-major; the zero entries of S skipped."""
     D, R = CAT.shape
     c = S.shape[1]
     O = np.zeros((c, R))
@@ -32,6 +31,15 @@ def predict_one(S, CAT, xs, Q):  # pragma: no cover - compiled (tests call it co
             if sq != 0.0:  # Jacobians are sparse (a feature depends on few coordinates): skip the zeros
                 for r in range(R):
                     O[q, r] += sq * CAT[d, r]
+    return O
+
+
+@njit
+def predict_one(S, CAT, xs, Q):  # pragma: no cover - compiled (tests call it compiled)
+    """xs (K+1, n) = C_x A^k phi, Q (K+1, n, c - 1) = C_x A^k S[:, 1:] for S (D, c); returns whether every
+    entry of both is finite."""
+    O = _products(S, CAT)
+    c, R = O.shape
     K1, n = xs.shape
     finite = True
     for k in range(K1):
@@ -48,17 +56,28 @@ def predict_one(S, CAT, xs, Q):  # pragma: no cover - compiled (tests call it co
 
 
 @njit
-def predict_directions_one(S, CAT, right, xs, Qr, Q):  # pragma: no cover - compiled
+def predict_directions_one(S, CAT, right, xs, Qr):  # pragma: no cover - compiled
     """xs (K+1, n) = C_x A^k phi, Qr (K+1, n, c) = (C_x A^k dphi/dx) right for right (n, c), associated as
-    the numpy path of one state does; Q (K+1, n, n) scratch. Returns whether xs and Q are finite."""
-    finite = predict_one(S, CAT, xs, Q)
+    the numpy path of one state does (C_x A^k dphi/dx first). Returns whether xs, C_x A^k dphi/dx and Qr are
+    finite."""
+    O = _products(S, CAT)
+    R = O.shape[1]
     K1, n = xs.shape
     c = right.shape[1]
+    finite = True
+    for q in range(O.shape[0]):
+        for r in range(R):
+            if not math.isfinite(O[q, r]):
+                finite = False
     for k in range(K1):
         for i in range(n):
+            r = k * n + i
+            xs[k, i] = O[0, r]
             for q in range(c):
                 s = 0.0
                 for j in range(n):
-                    s += Q[k, i, j] * right[j, q]
+                    s += O[1 + j, r] * right[j, q]
                 Qr[k, i, q] = s
+                if not math.isfinite(s):
+                    finite = False
     return finite

@@ -39,6 +39,7 @@ class KoopmanModel:
         self._CA_np = self.CA.numpy()
         self._CA_flat = self._CA_np.reshape(-1, self.CA.shape[-1])
         self._CA_T = np.ascontiguousarray(self._CA_flat.T)  # (D, (K+1) n): the compiled kernels' layout
+        self._n = int(self.C.shape[0])
 
     @property
     def n(self) -> int:
@@ -131,12 +132,9 @@ class KoopmanModel:
         B, c = x.shape[0], right.shape[2]
         K1, n, D = self.K + 1, self.n, self.CA.shape[-1]
         if B == 1 and _jit.enabled():  # one state: the compiled product (kcbf.koopman.kernels)
-            S = self._stack_one(x)
-            if S is not None:
-                xs, Qr = np.empty((1, K1, n)), np.empty((1, K1, n, c))
-                kernels.predict_directions_one(S, self._CA_T, np.ascontiguousarray(right[0]), xs[0], Qr[0],
-                                               np.empty((K1, n, n)))
-                return xs, Qr
+            one = self.predict_directions_one(x, np.ascontiguousarray(right[0]))
+            if one is not None:
+                return one[0][None], one[1][None]
         with np.errstate(over="ignore", invalid="ignore"):  # as predict_np: non-finite results, no warnings
             if hasattr(d, "stack_np"):
                 s = d.stack_np(x)  # (D, 1 + n, B)
@@ -155,6 +153,27 @@ class KoopmanModel:
             W[:, :, 1:] = np.matmul(J, right).transpose(1, 0, 2)
             O = single_thread_matmul(self._CA_flat, W.reshape(D, -1)).reshape(K1, n, B, 1 + c)
         return O[..., 0].transpose(2, 0, 1), O[..., 1:].transpose(2, 0, 1, 3)
+
+    def predict_directions_one(self, x: np.ndarray,
+                               right: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool] | None:
+        """`predict_directions_np` of one state by the compiled kernel (`kcbf.koopman.kernels`).
+
+        Args:
+            x: (1, n) float64 state.
+            right: (n, c) C-contiguous float64 directions.
+
+        Returns:
+            (xs (K+1, n), Q @ right (K+1, n, c), whether both are finite), new arrays; or None when the
+            kernels are off or the dictionary has no numpy path.
+        """
+        if not _jit.enabled():
+            return None
+        S = self._stack_one(x)
+        if S is None:
+            return None
+        xs, Qr = np.empty((self.K + 1, self._n)), np.empty((self.K + 1, self._n, right.shape[1]))
+        finite = kernels.predict_directions_one(S, self._CA_T, right, xs, Qr)
+        return xs, Qr, finite
 
     def _stack_one(self, x: np.ndarray) -> np.ndarray | None:
         """[phi | d phi/dx] (D, 1 + n) of one state (1, n) from the dictionary's numpy path (`stack_np`, or

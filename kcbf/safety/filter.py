@@ -52,6 +52,7 @@ from kcbf.safety.qp import _BACKENDS as QP_BACKENDS
 from kcbf.safety.qp import CBFQP
 
 log = logging.getLogger(__name__)
+_F64 = np.dtype(np.float64)
 
 
 @dataclass
@@ -267,6 +268,8 @@ class RobustCBFFilter:
         if self.n_rows == 0:
             raise ValueError("filter: nothing to enforce (no obstacles and no terminal barrier)")
         self._u_min, self._u_max = self.system.u_min.numpy(), self.system.u_max.numpy()
+        self._u_lo, self._u_hi = self._u_min.tolist(), self._u_max.tolist()
+        self._x_shape, self._u_shape = (self.system.n,), (self.system.m,)
         self.qp = CBFQP(self.system.m, self.n_rows, self._u_min, self._u_max,
                         slack_cost=slack_cost, backend=backend, time_limit=deadline)
         self.deadline = deadline
@@ -315,18 +318,24 @@ class RobustCBFFilter:
     def __call__(self, x, u0) -> tuple[np.ndarray, FilterInfo]:
         """x: (n,) or (1, n) float64 state; u0: (m,) nominal input -> applied input (m,) and info."""
         t0 = time.perf_counter()
-        xn = _one_state(x, self.system.n)
-        u0 = _nominal_input(u0, self.system.m)
+        xn, u0 = self._inputs(x, u0)
         gmat = self.system.g_np(xn)  # (1, n, m)
-        xs_b, Qg_b, e_b, binfo = self.ctrl.step_quantities(xn, gmat)  # Qg = Q g(x): what the rows use
+        # Qg = Q g(x): what the rows use; the compiled one-state path when it serves this controller
+        one = self.ctrl.step_one(xn[0], np.ascontiguousarray(gmat[0])) if _jit.enabled() else None
+        if one is not None:
+            xs_np, Qg_np, e_b, mu, in_region, finite = one
+            far = mu > self.ctrl.bound.ood_distance
+        else:
+            xs_b, Qg_b, e_bb, binfo = self.ctrl.step_quantities(xn, gmat)
+            xs_np, Qg_np, e_b = xs_b[0], Qg_b[0], e_bb[0]
+            mu, far = float(binfo["mu"][0]), bool(binfo["far_from_data"][0])
+            in_region, finite = bool(binfo["in_region"][0]), None
         u_b = self.backup.pi_np(xn)[0]
-        xs_np, Qg_np = xs_b[0], Qg_b[0]
-        e_np = e_b[0] if self.robust else np.zeros(e_b.shape[1])
+        e_np = e_b if self.robust else np.zeros(e_b.shape[0])
         self.last_prediction = xs_np
-        self.last_bound = e_b[0]
-        mu, far = float(binfo["mu"][0]), bool(binfo["far_from_data"][0])
-        info = FilterInfo(status="", fallback=False, mu=mu, in_region=bool(binfo["in_region"][0]),
-                          far_from_data=far, bound_K=float(e_np[-1]), certificate=self.certificate)
+        self.last_bound = e_b
+        info = FilterInfo(status="", fallback=False, mu=mu, in_region=in_region, far_from_data=far,
+                          bound_K=float(e_np[-1]), certificate=self.certificate)
         if self._unmet:  # filter.require is not met: the backup at every step
             return self._fallback(u_b, info, self._unmet, t0)
         if far and not self._warned_ood:
@@ -334,11 +343,11 @@ class RobustCBFFilter:
                         np.array2string(xn[0], precision=3), mu)
             self._warned_ood = True
         reason = ""
-        if not info.in_region:
+        if not in_region:
             reason = OUTSIDE_REGION
         elif self.ood == "refuse" and far:
             reason = "state far from the training data (filter.ood=refuse)"
-        elif not all_finite(xs_np, Qg_np, e_np):
+        elif not (all_finite(xs_np, Qg_np, e_np) if finite is None else finite and _finite_sum(e_np)):
             reason = "non-finite prediction or bound"
         if reason:
             return self._fallback(u_b, info, reason, t0)
@@ -356,17 +365,32 @@ class RobustCBFFilter:
                                              f"{self.deadline * 1e3:.2f} ms", t0)
         if not res.ok:
             return self._fallback(u_b, info, f"QP failed ({res.status})", t0)
-        if res.u is None or not all(map(math.isfinite, res.u.tolist())):
+        if res.u is None:
+            return self._fallback(u_b, info, "QP returned a non-finite input", t0)
+        uv = res.u.tolist()
+        if not math.isfinite(sum(uv)) and not all(map(math.isfinite, uv)):
             return self._fallback(u_b, info, "QP returned a non-finite input", t0)
         info.slack = res.slack
         info.active = res.active
         info.n_active = int(np.count_nonzero(res.active))
-        u = np.minimum(np.maximum(res.u, self._u_min), self._u_max)  # = np.clip for a finite u, cheaper
+        u = res.u  # a new array of the QP's, clipped to the box (= np.clip for a finite u)
+        if not all(lo <= v <= hi for lo, v, hi in zip(self._u_lo, uv, self._u_hi, strict=True)):
+            u = np.minimum(np.maximum(u, self._u_min), self._u_max)
         if not rows_met(G, b, u, self.slack_tol):
             return self._fallback(u_b, info, f"no certified input (a row is missed beyond the relative "
                                              f"tolerance {self.slack_tol:g}; QP slack {res.slack:.3g})", t0)
         info.step_time = time.perf_counter() - t0
         return u, info
+
+    def _inputs(self, x, u0) -> tuple[np.ndarray, np.ndarray]:
+        """The step's arguments checked: x -> (1, n) and u0 -> (m,) float64 (`_one_state`, `_nominal_input`;
+        ValueError naming x or u0). The common call, finite float64 numpy arrays of the right shapes, is
+        tested in Python floats."""
+        if (type(x) is np.ndarray and type(u0) is np.ndarray and x.dtype is _F64 and u0.dtype is _F64
+                and x.shape == self._x_shape and u0.shape == self._u_shape
+                and math.isfinite(sum(x.tolist()) + sum(u0.tolist()))):  # an overflowing sum: checked below
+            return x.reshape(1, -1), u0
+        return np.ascontiguousarray(_one_state(x, self.system.n)), _nominal_input(u0, self.system.m)
 
     def assemble(self, x: np.ndarray, xs: np.ndarray, Qg: np.ndarray, e: np.ndarray,
                  u_b: np.ndarray) -> tuple[float, float, float]:
@@ -445,6 +469,12 @@ class RobustCBFFilter:
             raise RuntimeError("backup policy returned a non-finite input")
         info.step_time = time.perf_counter() - t0
         return u, info
+
+
+def _finite_sum(e: np.ndarray) -> bool:
+    """Whether every entry of e (>= 0 or +inf, a bound) is finite: its sum in Python floats, and the exact
+    test only when the sum overflows."""
+    return math.isfinite(sum(e.tolist())) or bool(np.isfinite(e).all())
 
 
 def _nominal_input(u0, m: int) -> np.ndarray:

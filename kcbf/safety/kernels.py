@@ -82,14 +82,19 @@ def planar_rows(x, xs, Qg, e, u_b, p0, p1, centers, radii, margin, alpha, termin
 
 
 @njit
-def nominal_rows(G, b, u0, met_tol, active_tol, scale, active):  # pragma: no cover - compiled
+def nominal_rows(G, b, u0, met_tol, active_tol, lo, hi, scale, active):  # pragma: no cover - compiled
     """The exact QP paths' first test (`CBFQP.solve`): G (r, m), b (r,), u0 (m,) -> 0 when an entry is not
-    finite, 1 when u0 meets every row G_i u0 - b_i >= -met_tol (then u0 is the solution; active (r,) gets
-    G_i u0 - b_i <= active_tol scale_i), 2 when a solver must answer. scale (r,) gets max(1, |b_i|)."""
+    finite, 1 when u0 lies in the box lo <= u0 <= hi (m,) (the bounds already widened by the tolerance) and
+    meets every row G_i u0 - b_i >= -met_tol (then u0 is the solution; active (r,) gets G_i u0 - b_i <=
+    active_tol scale_i), 2 when a solver must answer and u0 lies in the box, 3 when it lies outside.
+    scale (r,) gets max(1, |b_i|)."""
     r, m = G.shape
+    inside = True
     for q in range(m):
         if not math.isfinite(u0[q]):
             return 0
+        if not lo[q] <= u0[q] <= hi[q]:
+            inside = False
     lowest = math.inf
     for i in range(r):
         if not math.isfinite(b[i]):
@@ -103,7 +108,29 @@ def nominal_rows(G, b, u0, met_tol, active_tol, scale, active):  # pragma: no co
         scale[i] = max(1.0, abs(b[i]))
         active[i] = s <= active_tol * scale[i]
         lowest = min(lowest, s)
+    if not inside:
+        return 3
     return 1 if lowest >= -met_tol else 2
+
+
+@njit
+def solution_rows(G, b, u, slack, check_tol, active_tol, scale, active):  # pragma: no cover - compiled
+    """What the exact QP paths check of a solver's answer u (m,) with slack: 0 when u is not finite, 2 when a
+    row misses G_i u - b_i >= -check_tol scale_i (scale (r,) = max(1, |b_i|)), else 1; active (r,) gets
+    G_i u + slack - b_i <= active_tol scale_i (written for every row when the answer is 1)."""
+    r, m = G.shape
+    for q in range(m):
+        if not math.isfinite(u[q]):
+            return 0
+    for i in range(r):
+        s = 0.0
+        for q in range(m):
+            s += G[i, q] * u[q]
+        s -= b[i]
+        if not s >= -check_tol * scale[i]:
+            return 2
+        active[i] = s + slack <= active_tol * scale[i]
+    return 1
 
 
 @njit

@@ -70,6 +70,7 @@ _TOL_FEAS = 1e-10
 # The exact paths take u0 itself when it lies in the box and G u0 - b >= -_MET_TOL (absolute: the first test
 # of the active-set method); DAQP runs at primal tolerance _DAQP_PRIMAL_TOL and its answer must meet every row
 # to _DAQP_CHECK_TOL max(1, |b_i|), else Clarabel answers.
+_F64 = np.dtype(np.float64)
 _MET_TOL = 1e-11
 _DAQP_PRIMAL_TOL = 1e-12
 _DAQP_CHECK_TOL = 1e-9
@@ -258,6 +259,8 @@ class CBFQP:
             self._init_cvxpy()
         # the box to _MET_TOL, as Python floats (`_nominal`)
         self._box = ([a - _MET_TOL for a in u_min.tolist()], [c + _MET_TOL for c in u_max.tolist()])
+        self._box_np = tuple(np.array(v, dtype=np.float64) for v in self._box)  # the compiled nominal test
+        self._shapes = ((self.n_constraints, self.m), (self.n_constraints,), (self.m,))
         # the polish's rows [G; I; -I] >= [b; u_min; -u_max], G and b per call (interior-point answers)
         self._polish_rows = np.concatenate([np.zeros((n_c, m)), np.eye(m), -np.eye(m)])
         self._polish_rhs = np.concatenate([np.zeros(n_c), self.u_min, -self.u_max])
@@ -590,6 +593,10 @@ class CBFQP:
                 names the argument).
         """
         t0 = time.perf_counter()
+        if (type(G) is np.ndarray and type(b) is np.ndarray and type(u0) is np.ndarray and G.dtype is _F64
+                and b.dtype is _F64 and u0.dtype is _F64 and G.shape == self._shapes[0]
+                and b.shape == self._shapes[1] and u0.shape == self._shapes[2]):  # the common call
+            return self._solve(G, b, u0, t0)
         m, n_c = self.m, self.n_constraints
         G = np.asarray(G, dtype=np.float64)
         b = np.asarray(b, dtype=np.float64)
@@ -600,17 +607,39 @@ class CBFQP:
             raise ValueError(f"b must have shape ({n_c},), got {b.shape}")
         if u0.shape != (m,):
             raise ValueError(f"u0 must have shape ({m},), got {u0.shape}")
-        if self.backend in _EXACT and _jit.enabled() and G.flags.c_contiguous:  # the same tests, compiled
+        return self._solve(G, b, u0, t0)
+
+    def _solve(self, G: np.ndarray, b: np.ndarray, u0: np.ndarray, t0: float) -> QPResult:
+        """`solve` after its checks; t0 the time the call started."""
+        m, n_c = self.m, self.n_constraints
+        backend = self.backend
+        if backend in _EXACT and _jit.enabled() and G.flags.c_contiguous:  # the same tests, compiled
             scale, active = np.empty(n_c), np.empty(n_c, dtype=np.bool_)
-            code = kernels.nominal_rows(G, b, u0, _MET_TOL, self.active_tol, scale, active)
+            code = kernels.nominal_rows(G, b, u0, _MET_TOL, self.active_tol, self._box_np[0], self._box_np[1],
+                                        scale, active)
             if code == 0:
                 return self._fail("nonfinite_data", t0)
-            u0, inside = self._nominal(u0)
-            if code == 1 and inside:
+            if code == 1:
                 self.last_path = "nominal"
                 return QPResult(u=u0.copy(), slack=0.0, status="solved", ok=True,
                                 solve_time=time.perf_counter() - t0, active=active)
+            if code == 3:  # outside the box: a huge u0 moved back (same answer)
+                u0 = bounded_nominal(u0, self.u_min, self.u_max, self.nominal_reach)
             inside = False  # tested: a solver answers
+            if backend == "daqp":  # `_solve_daqp` with its checks and the active rows in one compiled call
+                try:
+                    u, flag = self.daqp_raw(G, b, u0)
+                    code = 2
+                    if flag == 1:
+                        code = kernels.solution_rows(G, b, u, 0.0, _DAQP_CHECK_TOL, self.active_tol, scale,
+                                                     active)
+                except Exception:  # never raise from the solver path: Clarabel decides
+                    code = 2
+                if code == 1:
+                    self.last_path = "daqp"
+                    return QPResult(u=np.array(u, dtype=np.float64), slack=0.0, status="solved", ok=True,
+                                    solve_time=time.perf_counter() - t0, active=active)
+                backend = "clarabel"  # DAQP needs the slack, did not finish or missed a row: Clarabel
         else:
             if not all_finite(G, b, u0):
                 return self._fail("nonfinite_data", t0)
@@ -624,11 +653,11 @@ class CBFQP:
                 return QPResult(u=u0.copy(), slack=0.0, status="solved", ok=True,
                                 solve_time=time.perf_counter() - t0, active=resid <= self.active_tol * scale)
 
-        if self.backend == "daqp":
+        if backend == "daqp":
             status, ok = self._solve_daqp(G, b, u0, scale)
-        elif self.backend == "active_set":
+        elif backend == "active_set":
             status, ok = self._solve_active_set(G, b, u0)
-        elif self.backend == "clarabel":
+        elif backend == "clarabel":
             self.last_path = "clarabel"
             status, ok = self._solve_clarabel(G, b, u0)
         else:
