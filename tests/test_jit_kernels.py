@@ -207,6 +207,38 @@ def test_filter_step_with_and_without_kernels(ctrl, obstacles):
             np.testing.assert_allclose(f._b, b, rtol=0, atol=1e-10)
 
 
+def test_step_one_matches_step_quantities(ctrl):
+    """`Controller.step_one` (the filter's compiled one-state path) against the batched numpy path: inside
+    the region, with the heading beyond the data (a periodic shift), outside the region (|v| > v_max: +inf),
+    and None for a prediction that is not finite."""
+    rng = np.random.default_rng(5)
+    X = _dubins_states(rng, 200)
+    X[:40, 3] += rng.choice([-2, 2], 40) * 2 * np.pi  # headings a period or two away: shifted
+    X[40:60, 2] = rng.uniform(0.16, 0.3, 20) * rng.choice([-1, 1], 20)  # outside |v| <= v_max
+    shifted = outside = 0
+    for x in X:
+        g = ctrl.system.g_np(x[None])
+        one = ctrl.step_one(x, g[0])
+        with numpy_paths():
+            xs, Qg, e, info = ctrl.step_quantities(x[None], g)
+        assert one is not None
+        xs1, Qg1, e1, mu1, in_region, finite = one
+        scale = np.abs(ctrl.model._CA_flat).sum(1).max()
+        np.testing.assert_allclose(xs1, xs[0], rtol=0, atol=1e-13 * scale)
+        np.testing.assert_allclose(Qg1, Qg[0], rtol=0, atol=1e-13 * scale)
+        assert in_region == bool(info["in_region"][0]) and finite
+        np.testing.assert_allclose(e1, e[0], rtol=1e-12, atol=1e-15)
+        assert mu1 == pytest.approx(float(info["mu"][0]), rel=1e-12, abs=1e-15)
+        shifted += ctrl._shifts(x[None]) is not None
+        outside += not in_region
+    assert shifted >= 30 and outside >= 20
+    x = np.array([0.1, 0.0, 0.1, 0.3])
+    g = ctrl.system.g_np(x[None])[0]
+    g[2, 0] = np.inf  # Q g not finite inside the region: the general path must answer
+    assert ctrl.step_one(x, g) is None
+    assert ctrl.model.predict_directions_one(x[None], g)[2] is False
+
+
 def test_kcbf_jit_0_turns_the_kernels_off():
     code = ("import kcbf._jit as j, numpy as np\n"
             "from kcbf.dictionaries.polytrig import dubins_dictionary\n"
@@ -229,12 +261,19 @@ def test_qp_and_certificate_kernels_match_numpy():
         G = rng.normal(size=(12, 2))
         b = rng.normal(size=12) * (0.05 if trial % 2 else 2.0)
         u0 = rng.uniform(-1, 1, 2) * [0.5, 3.0]
+        if trial % 3 == 1:  # outside the box: the compiled box test, then the solver
+            u0 *= 3.0
+        if trial % 40 == 7:  # far outside: moved back along its direction first (`bounded_nominal`)
+            u0 *= 1e6
         if trial % 50 == 0:
             G[3, 1] = np.nan
         r = qp.solve(G, b, u0)
+        path = qp.last_path
         with numpy_paths():
             r0 = qp.solve(G, b, u0)
         assert (r.ok, r.status) == (r0.ok, r0.status)
+        if r.ok:
+            assert path == qp.last_path
         if r.ok:
             solved_both += 1
             np.testing.assert_allclose(r.u, r0.u, rtol=0, atol=1e-12)
