@@ -83,6 +83,22 @@ def test_step_matches_ode_integration(car, dt):
     assert got[1, 2] == car.v_max  # the clip is applied after the step
 
 
+@pytest.mark.parametrize("dt", [0.02, 0.1])
+def test_step_np_matches_the_torch_step_and_the_ode(car, dt):
+    """The numpy step (the closed loop's world step) is `step` to rounding, and the ODE to 1e-10, across the
+    series threshold (|r dt| around 2e-2) and with the speed saturated within the step."""
+    rng = np.random.default_rng(7)
+    x, u = _random_step_cases(rng, 80)
+    x[1, 2], u[1, 0] = 0.149, 0.2
+    u[2:12, 1] = np.linspace(-3e-2, 3e-2, 10) / dt  # both sides of the series threshold
+    got = car.step_np(x, u, dt)
+    want = car.step(_t(x), _t(u), dt).numpy()
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
+    ref = np.stack([_ode_step(x[i], u[i], dt, car.v_max) for i in range(len(x))])
+    assert np.abs(got - ref).max() < 1e-10
+    assert got[1, 2] == car.v_max
+
+
 def test_step_accurate_just_above_series_threshold(car):
     dt = 1.0
     w = np.array([1.05e-4, 1.5e-4, 2e-4, 3e-4, 5e-4])

@@ -110,6 +110,8 @@ def run_episode(
     xs, us, u0s, fine = [x0], [], [], [x0]
     fb, solve, step, preds, bounds, infos = [], [], [], [], [], []
     x = x0
+    step_np = getattr(system, "step_np", None)
+    step_np = step_np if callable(step_np) else None
     for i in tqdm(range(n_steps), desc="closed loop", disable=not progress, unit="step"):
         t = i * dt
         u0 = np.asarray(legacy(t, x), dtype=np.float64)
@@ -126,18 +128,25 @@ def run_episode(
             fb.append(False)
             solve.append(np.nan)
             step.append(np.nan)
-        xt = torch.from_numpy(x)[None]
-        ut = torch.from_numpy(u)[None]
         backup_now = filt is not None and fb[-1]
-        for _ in range(n_inner):
-            if backup_now:
-                # a fallback runs the backup as the model learned it: recomputed every inner step, with its
-                # stop rule (holding pi(x) for the whole control period would leave the certified flow)
-                xt = filt.backup.snap(system.step(xt, filt.backup(xt), ts), ts)
-            else:
-                xt = system.step(xt, ut, ts)
-            fine.append(xt[0].numpy().copy())
-        x = xt[0].numpy().copy()
+        if step_np is not None and not backup_now:  # the system's numpy step (a capability), u held
+            xn, un = x[None], np.asarray(u, dtype=np.float64)[None]
+            for _ in range(n_inner):
+                xn = step_np(xn, un, ts)
+                fine.append(xn[0].copy())
+            x = xn[0].copy()
+        else:
+            xt = torch.from_numpy(x)[None]
+            ut = torch.from_numpy(u)[None]
+            for _ in range(n_inner):
+                if backup_now:
+                    # a fallback runs the backup as the model learned it: recomputed every inner step, with
+                    # its stop rule (holding pi(x) for a whole control period would leave the certified flow)
+                    xt = filt.backup.snap(system.step(xt, filt.backup(xt), ts), ts)
+                else:
+                    xt = system.step(xt, ut, ts)
+                fine.append(xt[0].numpy().copy())
+            x = xt[0].numpy().copy()
         xs.append(x)
         us.append(u)
         u0s.append(u0)

@@ -46,6 +46,9 @@ class ControlAffineSystem(abc.ABC):
             g(x) = G), stepped by the base RK4 `step` without a `project` rule. With a policy declaring
             `clipped_affine_feedback` kcbf certifies the bound's flow gains (`kcbf.bounds.pwa`); the
             declaration is checked against `f`, `g` and `step` at the anchors.
+        step_np(x (B, n), u (B, m), dt) -> (B, n) float64: `step` in numpy, the same map to rounding; the
+            closed-loop simulation (`kcbf.sim.closed_loop`) advances the world with it between control steps
+            (torch's small-op dispatch costs more than the step, and leaves the filter's caches cold).
 
     Checkpoints record the class ("package.module.QualName"), `name`, `version` and `config()`;
     `kcbf.load_controller` rebuilds a system as ``cls(**config)``. A class outside kcbf is imported only
@@ -61,6 +64,7 @@ class ControlAffineSystem(abc.ABC):
     translation_coords: tuple[int, ...] = ()
     prediction_frames: dict[str, dict] = {}
     linear_dynamics: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None  # optional capability
+    step_np: Callable[[np.ndarray, np.ndarray, float], np.ndarray] | None = None  # optional capability
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)

@@ -39,6 +39,19 @@ def _trig_integrals(w: torch.Tensor):
     return S1, C1, S2, C2
 
 
+def _trig_integrals_np(w: np.ndarray):
+    """`_trig_integrals` in numpy, the same formulas in the same order."""
+    small = np.abs(w) < _SMALL
+    ws = np.where(small, 1.0, w)
+    s, c = np.sin(ws), np.cos(ws)
+    w2 = w * w
+    S1 = np.where(small, 1 - w2 / 6 * (1 - w2 / 20 * (1 - w2 / 42)), s / ws)
+    C1 = np.where(small, w / 2 * (1 - w2 / 12 * (1 - w2 / 30 * (1 - w2 / 56))), (1 - c) / ws)
+    S2 = np.where(small, 0.5 - w2 / 8 + w2 * w2 / 144 - w2**3 / 5760, (c + ws * s - 1) / ws**2)
+    C2 = np.where(small, w / 3 - w * w2 / 30 + w * w2 * w2 / 840 - w * w2**3 / 45360, (s - ws * c) / ws**2)
+    return S1, C1, S2, C2
+
+
 class DubinsCar(ControlAffineSystem):
     """Dubins car with acceleration and yaw-rate inputs and speed saturation (SPEC §2).
 
@@ -108,6 +121,24 @@ class DubinsCar(ControlAffineSystem):
         vn = v + a * dt
         thn = th + r * dt
         return self.project(torch.stack((Xn, Yn, vn, thn), dim=1))
+
+    def step_np(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """`step` in numpy (the optional capability of `ControlAffineSystem`): (B, 4), (B, 2) float64 ->
+        (B, 4), the same formulas; the closed-loop simulation uses it between control steps."""
+        X, Y, v, th = x.T
+        a, r = u[:, 0], u[:, 1]
+        S1, C1, S2, C2 = _trig_integrals_np(r * dt)
+        c, s = np.cos(th), np.sin(th)
+        ic = dt * (c * S1 - s * C1)
+        is_ = dt * (s * S1 + c * C1)
+        jc = dt**2 * (c * S2 - s * C2)
+        js = dt**2 * (s * S2 + c * C2)
+        out = np.empty(x.shape)
+        out[:, 0] = X + v * ic + a * jc
+        out[:, 1] = Y + v * is_ + a * js
+        np.clip(v + a * dt, -self.v_max, self.v_max, out=out[:, 2])
+        out[:, 3] = th + r * dt
+        return out
 
     def project(self, x: torch.Tensor) -> torch.Tensor:
         v = x[:, 2].clamp(-self.v_max, self.v_max)
