@@ -147,6 +147,8 @@ class Controller:
         self.meta = meta or {}
         self.components = _components(system, backup, model.dictionary, components or {})
         self._periodic = self._periodic_plan()
+        self._left_alone = [(j, a, b) for j, _, a, b, _ in self._periodic]  # `_one_state_np`
+        self._one_shape = (1, int(system.n))
 
     @property
     def n(self) -> int:
@@ -168,8 +170,9 @@ class Controller:
         within PERIODIC_RANGE periods (class docstring). x (B, n) -> (B,) bool."""
         ok = np.asarray(self.backup.certified_region_np(x), dtype=bool)
         if x.shape[0] == 1:  # one state (the filter's step): the periodic test in Python floats
-            if any(not abs(float(x[0, j])) <= PERIODIC_RANGE * P for j, P, *_ in self._periodic):
-                ok = np.zeros(1, dtype=bool)
+            for j, P, *_ in self._periodic:
+                if not abs(float(x[0, j])) <= PERIODIC_RANGE * P:
+                    return np.zeros(1, dtype=bool)
             return ok
         for j, P, *_ in self._periodic:
             ok = ok & (np.abs(x[:, j]) <= PERIODIC_RANGE * P)
@@ -287,13 +290,14 @@ class Controller:
                 return None
         elif type(x) is not np.ndarray or x.dtype is not _F64:
             return None
-        if x.shape != (1, self.n) or not self._numpy_model():
+        if x.shape != self._one_shape or not self._numpy_model():
             return None
         v = x[0].tolist()
         if not math.isfinite(sum(v)):  # a NaN or inf (or an overflowing sum: the general path decides)
             return None
-        if self._periodic and not all(a <= v[j] <= b for j, _, a, b, _ in self._periodic):
-            return None
+        for j, a, b in self._left_alone:  # a periodic coordinate beyond the data: the general path shifts it
+            if not a <= v[j] <= b:
+                return None
         return x
 
     def error_bound(self, x) -> torch.Tensor:

@@ -87,7 +87,7 @@ class KoopmanModel:
         if x.shape[0] == 1 and _jit.enabled():  # one state: the compiled product (kcbf.koopman.kernels)
             S = self._stack_one(x)
             if S is not None:
-                K1, n = self.K + 1, self.n
+                K1, n = self.K + 1, self._n
                 xs, Q = np.empty((1, K1, n)), np.empty((1, K1, n, n))
                 kernels.predict_one(S, self._CA_T, xs[0], Q[0])
                 return xs, Q
@@ -130,7 +130,7 @@ class KoopmanModel:
         """
         d = self.dictionary
         B, c = x.shape[0], right.shape[2]
-        K1, n, D = self.K + 1, self.n, self.CA.shape[-1]
+        K1, n, D = self.K + 1, self._n, self.CA.shape[-1]
         if B == 1 and _jit.enabled():  # one state: the compiled product (kcbf.koopman.kernels)
             one = self.predict_directions_one(x, np.ascontiguousarray(right[0]))
             if one is not None:
@@ -196,7 +196,7 @@ class KoopmanModel:
         B). It rounds differently from the `features_and_jacobian_np` path (another BLAS kernel), equal
         to it up to rounding."""
         D, c, B = s.shape
-        K1, n = self.K + 1, self.n
+        K1, n = self.K + 1, self._n
         rhs = s[:, :, 0] if B == 1 else s.reshape(D, c * B)  # one state: a strided view BLAS takes as it is
         O = single_thread_matmul(self._CA_flat, rhs).reshape(K1, n, c, B)
         return O[:, :, 0].transpose(2, 0, 1), O[:, :, 1:].transpose(3, 0, 1, 2)
