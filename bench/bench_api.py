@@ -6,7 +6,9 @@ environment: torch's default intra-op threads and numpy's default BLAS threads (
     python bench/bench_api.py [--checkpoint PATH] [--calls N] [--turn T]
 
 The three calls take turns in blocks of T calls (default 20) on the same states; each call is timed on its
-own (median and p99). Then batches: ctrl.predict against predict_np per state, B = 1 ... 1000.
+own (median and p99). Then the public call and the numpy path each on its own, N calls back to back (what
+a control loop calling only it sees: the tail without the other paths' cache traffic in between). Then
+batches: ctrl.predict against predict_np per state, B = 1 ... 1000.
 """
 
 from __future__ import annotations
@@ -94,12 +96,16 @@ def main():
             time.sleep(0.5)
         try:
             t = turns(fns, states, args.calls, args.turn)
+            # each path on its own, call after call: a control loop calling only it (its own tail)
+            alone = {k: turns({k: fns[k]}, states, args.calls, args.calls)[k]
+                     for k in ("ctrl.predict", "model.predict_np")}
         finally:
             if hog is not None:
                 hog.kill()
                 hog.wait()
         res["runs"][load] = {k: summary(v) for k, v in t.items()}
         res["runs"][load]["load_average"] = os.getloadavg()[0]
+        res["alone"] = {**res.get("alone", {}), load: {k: summary(v) for k, v in alone.items()}}
     batched = {}
     for B in (1, 10, 32, 33, 100, 1000):
         x = np.resize(states, (B, 4))
@@ -127,6 +133,14 @@ def main():
                 f"{s['p90_us']:.1f} | {s['p99_us']:.1f} | {s['p99_us'] / s['median_us']:.1f} | "
                 f"{s['median_us'] / base:.2f} |"
             )
+    md += ["", "Each path on its own, call after call (a loop calling only it):", "",
+           "| other core | call | median us | p90 us | p99 us | p99 / median | median / numpy path |",
+           "|---|---|---|---|---|---|---|"]
+    for load, r in res["alone"].items():
+        base = r["model.predict_np"]["median_us"]
+        for k, s in r.items():
+            md.append(f"| {load} | {k} | {s['median_us']:.1f} | {s['p90_us']:.1f} | {s['p99_us']:.1f} | "
+                      f"{s['p99_us'] / s['median_us']:.1f} | {s['median_us'] / base:.2f} |")
     md += ["", "| batch | ctrl.predict us/state | predict_np us/state |", "|---|---|---|"]
     md += [f"| {B} | {v['api']:.2f} | {v['numpy']:.2f} |" for B, v in batched.items()]
     write("public_api", res, "\n".join(md))

@@ -9,7 +9,7 @@
    the same turns: what the kernels buy, measured in one process.
 2. The parts of the default step, each timed on its own with the inputs of the same state, one state after
    the other (every part sees the caches a step leaves): input checks, g(x) and pi(x), the prediction
-   (Q g in one GEMM), the certified region, the bound (its anchor search apart), the row assembly, the QP
+   (Q g), the certified region, the bound (its anchor search apart), the row assembly, the QP
    (and, where the nominal input misses a row, DAQP's own update + solve inside it), the certificate check.
 3. The closed loop: whole obstacle episodes (experiment=dubins_obstacle), DAQP and active-set filters in
    alternating episodes; the filter's own step time (`FilterInfo.step_time`) of every control step.
@@ -34,7 +34,7 @@ from kcbf import _jit  # noqa: E402
 from kcbf.bounds import kernels as bound_kernels  # noqa: E402
 from kcbf.safety.barriers import CircleObstacle  # noqa: E402
 from kcbf.safety.certify import rows_met  # noqa: E402
-from kcbf.safety.filter import RobustCBFFilter, _nominal_input, _one_state  # noqa: E402
+from kcbf.safety.filter import RobustCBFFilter  # noqa: E402
 
 BACKENDS = ("daqp", "active_set", "clarabel", "cvxpy")
 OBSTACLES = [CircleObstacle(0.5, 0.0, 0.05)]
@@ -103,7 +103,7 @@ def agreement(filters: dict, X: np.ndarray, U0: np.ndarray) -> dict:
 PARTS = (
     "checks",
     "g and pi",
-    "prediction (Q g, one GEMM)",
+    "prediction (Q g)",
     "certified region",
     "bound: anchor search",
     "bound: the rest",
@@ -116,37 +116,47 @@ PARTS = (
 
 
 def time_parts(f: RobustCBFFilter, X: np.ndarray, U0: np.ndarray, calls: int) -> dict:
-    """The parts of the default (DAQP) step, each on the inputs of the same state, part after part ->
-    {part: [seconds]} ("QP: DAQP update + solve" only where the nominal input misses a row)."""
+    """The parts of the default (DAQP) step as the step calls them, each on the inputs of the same state,
+    part after part -> {part: [seconds]} ("QP: DAQP update + solve" only where the nominal input misses a
+    row). With the compiled kernels on, the prediction is `Controller.step_one`'s (`predict_directions_one`)
+    and the bound `ErrorBound.evaluate_one` (its anchor search, on the speed line, timed apart and taken off);
+    with them off, the numpy paths of `step_quantities`."""
     ctrl, pc = f.ctrl, time.perf_counter
+    bound = ctrl.bound
     out = {p: [] for p in PARTS}
-    n, m = ctrl.n, ctrl.system.m
+    jit = _jit.enabled()
     for c in range(calls):
         x, u0 = X[c % len(X)], U0[c % len(X)]
         t0 = pc()
-        xn = _one_state(x, n)
-        _nominal_input(u0, m)
+        xn, u0 = f._inputs(x, u0)
         t1 = pc()
         g = ctrl.system.g_np(xn)
         u_b = ctrl.backup.pi_np(xn)[0]
         t2 = pc()
-        xs, Qg = ctrl.model.predict_directions_np(xn, g)
+        if jit:
+            xs, Qg, _ = ctrl.model.predict_directions_one(xn, np.ascontiguousarray(g[0]))
+        else:
+            xs, Qg = ctrl.model.predict_directions_np(xn, g)
+            xs, Qg = xs[0], Qg[0]
         t3 = pc()
         region = ctrl.certified_region_np(xn)
         t4 = pc()
-        line = ctrl.bound._line
-        if _jit.enabled() and line is not None:  # the compiled step's search, alone
-            idx = np.empty(ctrl.bound.n_candidates, dtype=np.int64)
-            q = float(xn[0, ctrl.bound.dcoords[0]] * ctrl.bound._search_w[0])
+        line = bound._line
+        if jit and line is not None:  # the compiled step's search, alone
+            idx = np.empty(bound.n_candidates, dtype=np.int64)
+            q = float(xn[0, bound.dcoords[0]] * bound._search_w[0])
             t4 = pc()
             bound_kernels.line_query(line._sorted, line._order, q, idx.shape[0], idx)
         else:
             t4 = pc()
-            ctrl.bound._candidates(xn)
+            bound._candidates(xn)
         t5 = pc()
-        e, _ = ctrl.bound.evaluate_np(xn, xs, region)
+        if jit:
+            e = bound.evaluate_one(xn[0], xs)[0]
+        else:
+            e = bound.evaluate_np(xn, xs[None], region)[0][0]
         t6 = pc()
-        f.assemble(xn[0], xs[0], Qg[0], e[0].copy(), u_b)
+        f.assemble(xn[0], xs, Qg, e, u_b)
         t7 = pc()
         res = f.qp.solve(f._G, f._b, u0)
         t8 = pc()

@@ -96,6 +96,18 @@ def summary(ran: dict, quick: bool, seconds: float) -> str:
                     _mark(ratio <= 2 and (load == "idle" or tail <= 3)),
                 )
             )
+        for load, r in api.get("alone", {}).items():
+            a, n = r["ctrl.predict"], r["model.predict_np"]
+            ratio, tail = a["median_us"] / n["median_us"], a["p99_us"] / a["median_us"]
+            rows.append(
+                (
+                    f"ctrl.predict alone, call after call, other core {load}",
+                    f"{a['median_us']:.1f} us median = {ratio:.2f}x numpy path alone "
+                    f"({n['median_us']:.1f} us); p99 {a['p99_us']:.1f} us = {tail:.1f}x median",
+                    "<= 2x numpy" + ("; p99 <= 3x median" if load == "busy" else ""),
+                    _mark(ratio <= 2 and (load == "idle" or tail <= 3)),
+                )
+            )
     flt = _load("filter_step") if "filter" in ran else None
     if flt:
         whole = flt["parts"]["scenario"]["whole step"]["median_ms"] * 1e3
