@@ -5,15 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from _helpers import train_small
 
 from kcbf import load_controller
 
 
 @pytest.fixture(scope="module")
-def ctrl(tmp_path_factory):
-    path, _ = train_small(tmp_path_factory.mktemp("train"))
-    return load_controller(path)
+def ctrl(small_dubins_checkpoint):
+    return load_controller(small_dubins_checkpoint)
 
 
 GOOD = torch.tensor([[0.0, 0.0, 0.1, 0.0]], dtype=torch.float64)

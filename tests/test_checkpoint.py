@@ -7,16 +7,14 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from _helpers import train_small
 
 from kcbf import CheckpointError, load_controller
 from kcbf.export import FORMAT_VERSION, read_checkpoint, save_checkpoint
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    path, _ = train_small(tmp_path_factory.mktemp("train"))
-    return path
+def ckpt(small_dubins_checkpoint):
+    return small_dubins_checkpoint
 
 
 def _states(n=64, seed=0):

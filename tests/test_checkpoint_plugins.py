@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _helpers import REPO, train_small
+from _helpers import REPO
 
 from kcbf import CheckpointError, load_controller
 from kcbf._imports import class_path, import_class
@@ -126,8 +126,8 @@ def _assert_same(a: Controller, b: Controller, x: np.ndarray) -> None:
 
 
 @pytest.fixture(scope="module")
-def dubins_ckpt(tmp_path_factory) -> Path:
-    return train_small(tmp_path_factory.mktemp("dubins"))[0]
+def dubins_ckpt(small_dubins_checkpoint) -> Path:
+    return small_dubins_checkpoint
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _helpers import train_small
 
 from kcbf import CheckpointError, load_controller
 from kcbf.bounds.conformal import ConformalMargin
@@ -28,9 +27,8 @@ from kcbf.export import FORMAT, FORMAT_VERSION, check_payload, read_checkpoint, 
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> Path:
-    path, _ = train_small(tmp_path_factory.mktemp("train"))
-    return path
+def ckpt(small_dubins_checkpoint) -> Path:
+    return small_dubins_checkpoint
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,6 @@ import math
 import numpy as np
 import pytest
 import torch
-from _helpers import train_small
 from scipy.spatial import cKDTree
 
 from kcbf import load_controller
@@ -29,9 +28,8 @@ SIZES = (1, 7, 1000)
 
 
 @pytest.fixture(scope="module")
-def ctrl(tmp_path_factory):
-    path, _ = train_small(tmp_path_factory.mktemp("train"))
-    return load_controller(path)
+def ctrl(small_dubins_checkpoint):
+    return load_controller(small_dubins_checkpoint)
 
 
 def _states(B: int, seed: int, v_lo: float = -0.15, v_hi: float = 0.15) -> np.ndarray:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from _helpers import train_small
 
 from kcbf import load_controller
 from kcbf.safety.barriers import CircleObstacle, obstacles_from_list
@@ -14,9 +13,8 @@ from kcbf.safety.qp import QPResult
 
 
 @pytest.fixture(scope="module")
-def ctrl(tmp_path_factory):
-    path, _ = train_small(tmp_path_factory.mktemp("train"))
-    return load_controller(path)
+def ctrl(small_dubins_checkpoint):
+    return load_controller(small_dubins_checkpoint)
 
 
 OBS = [CircleObstacle(0.5, 0.0, 0.05)]

@@ -18,7 +18,6 @@ import math
 
 import numpy as np
 import pytest
-from _helpers import train_small
 
 from kcbf import load_controller
 from kcbf.safety.barriers import CircleObstacle
@@ -31,9 +30,8 @@ OBS = [CircleObstacle(0.5, 0.0, 0.05), CircleObstacle(0.2, 0.12, 0.03)]
 
 
 @pytest.fixture(scope="module")
-def ctrl(tmp_path_factory):
-    path, _ = train_small(tmp_path_factory.mktemp("train"))
-    return load_controller(path)
+def ctrl(small_dubins_checkpoint):
+    return load_controller(small_dubins_checkpoint)
 
 
 def _states(seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 import scipy.io
-from _helpers import small_cfg, train_small
+from _helpers import small_cfg
 
 from kcbf import load_controller, pipeline
 from kcbf.config import load_config
@@ -16,10 +16,9 @@ from kcbf.data import TrajectoryDataset
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def trained(small_dubins_checkpoint):
     """A small Dubins controller and the dataset it was fitted on (Ts = 0.1 s)."""
-    path, _ = train_small(tmp_path_factory.mktemp("train"))
-    return path, path.parent / "dataset.npz"
+    return small_dubins_checkpoint, small_dubins_checkpoint.parent / "dataset.npz"
 
 
 def _key(key: str) -> str:

@@ -19,7 +19,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from _helpers import train_small
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -40,9 +39,8 @@ ROW_TOL = 1e-9  # added to slack_tol: rounding of the rows rebuilt here against 
 
 
 @pytest.fixture(scope="module")
-def ctrl(tmp_path_factory):
-    path, _ = train_small(tmp_path_factory.mktemp("never"))
-    return load_controller(path)
+def ctrl(small_dubins_checkpoint):
+    return load_controller(small_dubins_checkpoint)
 
 
 def _box(system):
