@@ -384,8 +384,8 @@ class Controller:
             return None
         xn = x[None]
         xm, shift = xn, None
+        v = x.tolist()
         if self._periodic:  # Python floats; a shift when a periodic coordinate lies beyond the data
-            v = x.tolist()
             for j, P, a, b, mid in self._periodic:
                 if not a <= v[j] <= b:
                     shift = np.zeros(x.shape[0]) if shift is None else shift
@@ -398,7 +398,11 @@ class Controller:
         xs, Qd, finite = one
         if shift is not None:
             xs += shift
-        in_region = bool(self.certified_region_np(xn)[0])
+        in_region = bool(self.backup.certified_region_np(xn)[0])  # `certified_region_np`, one state
+        if in_region:
+            for j, P, *_ in self._periodic:
+                if not abs(v[j]) <= PERIODIC_RANGE * P:
+                    in_region = False
         bound = self.bound
         if in_region and bound._box is not None:
             in_region = bool(bound.in_box(xn)[0])

@@ -374,9 +374,12 @@ class RobustCBFFilter:
         info.active = res.active
         info.n_active = int(np.count_nonzero(res.active))
         u = res.u  # a new array of the QP's, clipped to the box (= np.clip for a finite u)
-        if not all(lo <= v <= hi for lo, v, hi in zip(self._u_lo, uv, self._u_hi, strict=True)):
-            u = np.minimum(np.maximum(u, self._u_min), self._u_max)
-        if not rows_met(G, b, u, self.slack_tol):
+        for lo, v, hi in zip(self._u_lo, uv, self._u_hi, strict=True):
+            if not lo <= v <= hi:
+                u = np.minimum(np.maximum(u, self._u_min), self._u_max)
+                break
+        met = (kernels.rows_met if _jit.enabled() else rows_met)(G, b, u, self.slack_tol)  # our float64 rows
+        if not met:
             return self._fallback(u_b, info, f"no certified input (a row is missed beyond the relative "
                                              f"tolerance {self.slack_tol:g}; QP slack {res.slack:.3g})", t0)
         info.step_time = time.perf_counter() - t0
