@@ -387,10 +387,10 @@ class RobustCBFFilter:
 
     def _inputs(self, x, u0) -> tuple[np.ndarray, np.ndarray]:
         """The step's arguments checked: x -> (1, n) and u0 -> (m,) float64 (`_one_state`, `_nominal_input`;
-        ValueError naming x or u0). The common call, finite float64 numpy arrays of the right shapes, is
-        tested in Python floats."""
+        ValueError naming x or u0). The common call, finite float64 numpy arrays of the right shapes (x
+        contiguous: the kernels are compiled for that layout), is tested in Python floats."""
         if (type(x) is np.ndarray and type(u0) is np.ndarray and x.dtype is _F64 and u0.dtype is _F64
-                and x.shape == self._x_shape and u0.shape == self._u_shape
+                and x.shape == self._x_shape and u0.shape == self._u_shape and x.strides[0] == 8
                 and math.isfinite(sum(x.tolist()) + sum(u0.tolist()))):  # an overflowing sum: checked below
             return x.reshape(1, -1), u0
         return np.ascontiguousarray(_one_state(x, self.system.n)), _nominal_input(u0, self.system.m)
