@@ -365,7 +365,8 @@ class Controller:
         e, info = self.bound.evaluate_np(x, xs, self.certified_region_np(x))
         return xs, Q, e, info
 
-    def step_one(self, x: np.ndarray, directions: np.ndarray):
+    def step_one(self, x: np.ndarray, directions: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, bool, bool] | None:
         """`step_quantities` of one state through the compiled kernels (`kcbf._jit`), as plain numbers: the
         single-robot filter's per-step path (a few Python calls instead of a few dozen).
 
