@@ -129,6 +129,34 @@ def test_infeasible_rows_use_shared_slack(backend):
     assert res.active.all()
 
 
+@pytest.mark.parametrize("fault", ["misses_a_row", "not_finite", "raises", "flag"])
+def test_daqp_answers_that_fail_their_check_go_to_clarabel(monkeypatch, fault):
+    """DAQP's answer is checked before it is used (the compiled check when the kernels are on): a point that
+    misses a row beyond 1e-9, a non-finite one, an exception or an exit flag other than 1 hands the problem
+    to Clarabel, whose answer equals the reference (cvxpy) and meets every row."""
+    rng = np.random.default_rng(11)
+    G, b, u0 = _random_feasible(rng, 2, 12)
+    while CBFQP(2, 12, *_box(2, 2.0), backend="daqp").solve(G, b, u0).status != "solved" or \
+            np.all(G @ u0 >= b):  # a problem where the nominal input misses a row: a solver must answer
+        G, b, u0 = _random_feasible(rng, 2, 12)
+    qp = CBFQP(2, 12, *_box(2, 2.0), backend="daqp")
+    want = CBFQP(2, 12, *_box(2, 2.0), backend="cvxpy").solve(G, b, u0)
+
+    def broken(G_, b_, u0_):
+        if fault == "raises":
+            raise RuntimeError("daqp exploded")
+        if fault == "flag":
+            return np.zeros(2), -3
+        bad = np.array([np.nan, 0.0]) if fault == "not_finite" else u0_.copy()  # u0 misses a row
+        return bad, 1
+
+    monkeypatch.setattr(qp, "daqp_raw", broken)
+    res = qp.solve(G, b, u0)
+    assert res.ok and qp.last_path == "clarabel"
+    np.testing.assert_allclose(res.u, want.u, rtol=0, atol=1e-6)
+    assert np.all(G @ res.u >= b - 1e-7)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_infeasible_because_of_box(backend):
     # u1 >= 1.5, u2 >= 1.2 with |u| <= 1: u = (1, 1), s = 0.5; the looser row is not active.
