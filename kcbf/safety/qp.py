@@ -264,6 +264,24 @@ class CBFQP:
         # the polish's rows [G; I; -I] >= [b; u_min; -u_max], G and b per call (interior-point answers)
         self._polish_rows = np.concatenate([np.zeros((n_c, m)), np.eye(m), -np.eye(m)])
         self._polish_rhs = np.concatenate([np.zeros(n_c), self.u_min, -self.u_max])
+        if backend in _EXACT and _jit.enabled():
+            self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Compile (or load from numba's cache) the kernels `solve` calls, on zeros, so that the first
+        control step whose nominal input misses a row does not pay for it (a second or more the first time
+        in a fresh environment)."""
+        G, b, u = np.zeros(self._shapes[0]), np.zeros(self._shapes[1]), np.zeros(self.m)
+        scale, active = np.ones(self.n_constraints), np.empty(self.n_constraints, dtype=np.bool_)
+        lo, hi = self._box_np
+        try:
+            kernels.nominal_rows(G, b, u, _MET_TOL, self.active_tol, lo, hi, scale, active)
+            kernels.solution_rows(G, b, u, 0.0, _DAQP_CHECK_TOL, self.active_tol, scale, active)
+            kernels.rows_met(G, b, u, 0.0)
+        except Exception as exc:  # noqa: BLE001 - a numba compile error: the numpy paths answer instead
+            if not isinstance(exc, _jit.numba.core.errors.NumbaError):  # pragma: no cover
+                raise
+            _jit.disable(f"CBFQP kernels: {exc}")
 
     # ------------------------------------------------------------------ clarabel
     def _init_clarabel(self) -> None:
