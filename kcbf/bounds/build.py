@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
@@ -12,6 +13,7 @@ from kcbf.bounds.error_bound import ErrorBound
 from kcbf.bounds.flow_gain import estimate_flow_gain
 from kcbf.bounds.pac import box_text, pac_flow_gain
 from kcbf.bounds.pwa import AffineLoop, affine_loop, certify_affine_loop, mode_coordinates, verify_loop
+from kcbf.bounds.smooth import NotCertifiable, certify_smooth_loop, interval_region
 from kcbf.data.dataset import TrajectoryDataset
 from kcbf.koopman.edmd import lifted_residuals
 from kcbf.koopman.model import KoopmanModel
@@ -31,7 +33,11 @@ def absorbing_states(policy: BackupPolicy, ts: float):
     return fn
 
 
+log = logging.getLogger(__name__)
+
 GAINS = ("auto", "certified", "pac", "estimated")  # bound.gains
+CERTIFIERS = ("auto", "policy", "pwa", "interval")  # bound.certifier: which proof certified gains come from
+INTERVAL_OPTIONS = {"cells": 4096, "rho": 0.05, "max_dims": 2, "chunk": 8192}  # bound.interval
 
 
 def build_error_bound(
@@ -52,6 +58,8 @@ def build_error_bound(
     pac: dict | None = None,
     region: dict | None = None,
     progress: bool = False,
+    certifier: str = "auto",
+    interval: dict | None = None,
 ) -> ErrorBound:
     """Compute every offline constant of the bound.
 
@@ -75,12 +83,19 @@ def build_error_bound(
             (`first_order_terms`); needs a policy with the capability `flow_sensitivity_np` (`BackupPolicy`).
         groups: {name: indices into the bounded components} bounded separately, e.g. {"xy": [0, 1], "z": [2]}.
         gains: how the flow gains are obtained (`bound.gains`; the kinds of `kcbf.bounds.kinds`):
-            "certified": by proof, the policy's own `flow_gain` when it offers one, else kcbf's
-                piecewise-affine certifier (`kcbf.bounds.pwa`: a policy declaring `clipped_affine_feedback`
-                on a system declaring `linear_dynamics`); ValueError when neither applies;
+            "certified": by proof, the first of `certifier` that applies; ValueError when none does;
             "pac": the scenario approach (`kcbf.bounds.pac`, options `pac`);
             "estimated": the largest of 256 sampled sensitivities x 1.5 (`estimate_flow_gain`);
-            "auto" (default): certified when either proof applies, else pac.
+            "auto" (default): certified when a proof applies, else pac (the reasons logged).
+        certifier: which proofs give certified gains (`bound.certifier`), "auto" (default) trying in order:
+            "policy": the policy's own `flow_gain` (hand-derived, e.g. the Dubins brake-and-turn);
+            "pwa": kcbf's piecewise-affine certifier (`kcbf.bounds.pwa`: a policy declaring
+                `clipped_affine_feedback` on a system declaring `linear_dynamics`);
+            "interval": kcbf's interval certifier of the step as written in torch (`kcbf.bounds.smooth`),
+                where the symmetry has at most `interval.max_dims` distance coordinates.
+            A named one is the only one tried (e.g. "interval" to compare with the policy's own gains).
+        interval: options of the interval certifier {"cells": 4096, "rho": 0.05, "max_dims": 2,
+            "chunk": 8192} (`kcbf.bounds.smooth.certify_smooth_loop`).
         pac: {"eps": 1e-3, "beta": 1e-6, "samples": None (the least N), "pilot": 1000, "chunk": 2048}.
         region: {coordinate: [lo, hi]} of distance coordinates: the pac distribution's box there (default: the
             anchors' bounding box), or a box the piecewise-affine certificate must cover besides the anchors'.
@@ -91,6 +106,9 @@ def build_error_bound(
     """
     if gains not in GAINS:
         raise ValueError(f"bound.gains: must be one of {', '.join(GAINS)}; got {gains!r}")
+    if certifier not in CERTIFIERS:
+        raise ValueError(f"bound.certifier: must be one of {', '.join(CERTIFIERS)}; got {certifier!r}")
+    iopts = _interval_options(interval)
     K, comps = model.K, symmetry.components
     windows, _ = data.windows(K, absorbing=absorbing_states(policy, ts))
     if max_anchors is not None and windows.shape[0] > int(max_anchors):
@@ -124,23 +142,23 @@ def build_error_bound(
     t0 = time.perf_counter()
     extra: dict = {}  # region_box, search_weights
     assumptions = _model_assumptions(policy, ts, data.Ts)
-    loop = None
-    if gains in ("auto", "certified") and res is None:
-        loop = affine_loop(policy, ts)
-        if not isinstance(loop, AffineLoop):
+    proof = None
+    if gains in ("auto", "certified"):
+        proof, reasons = _first_proof(certifier, res, policy, ts, windows[:, 0], symmetry, region, iopts,
+                                      round(data.Ts / ts), K)
+        if proof is None:
+            why = "; ".join(reasons)
             if gains == "certified":
-                raise ValueError(
-                    f"bound.gains=certified: no certificate for this closed loop: the backup policy offers "
-                    f"no flow_gain, and kcbf's piecewise-affine certifier does not apply ({loop}); use "
-                    f"bound.gains=pac (or auto) or estimated"
-                )
-            loop = None
-    if gains in ("auto", "certified") and res is not None:
+                raise ValueError(f"bound.gains=certified: no certificate for this closed loop: {why}; use "
+                                 f"bound.gains=pac (or auto) or estimated")
+            log.warning("bound.gains=auto: no certificate for this closed loop (%s); pac gains instead", why)
+    if proof is not None and proof[0] == "policy":
         kind = "certified"
         G, jump = res
         assumptions.update(source=f"{type(policy).__qualname__}.flow_gain (a certificate of the policy)",
                            region=f"{type(policy).__qualname__}.certified_region")
-    elif loop is not None:
+    elif proof is not None and proof[0] == "pwa":
+        loop = proof[1]
         kind = "certified"
         G, jump, box, summary = _affine_gains(loop, policy, windows[:, 0], dcoords, comps, region,
                                               round(data.Ts / ts), K)
@@ -151,6 +169,25 @@ def build_error_bound(
                    "linear_dynamics, checked against the code at the anchors",
             region=f"the box {box_text(*box)} and {type(policy).__qualname__}.certified_region",
             rounding="not included (~1e-15 relative)",
+            **summary,
+        )
+    elif proof is not None:  # interval
+        kind = "certified"
+        G, jump, box, summary = proof[1]
+        extra["region_box"] = box
+        system = policy.system
+        assumptions.update(
+            source=f"interval certifier (kcbf.bounds.smooth): {type(system).__qualname__}.step, "
+                   f"{type(policy).__qualname__}.__call__ and .snap as written in torch, evaluated in "
+                   f"interval arithmetic with derivatives on {summary['cells']} cells of the distance "
+                   f"coordinates",
+            region=f"the box {box_text(*box)} of the distance coordinates and "
+                   f"{type(policy).__qualname__}.certified_region; the other coordinates at 0, by the "
+                   f"symmetry {symmetry.kind!r} (the flow commutes with it and moves the output by "
+                   f"isometries)",
+            inner_step=f"{type(system).__qualname__}.step with dt = ts = {ts:g} s, {round(data.Ts / ts)} per "
+                       f"recorded step",
+            rounding="not included (~1e-15 relative per operation)",
             **summary,
         )
     elif gains in ("auto", "pac"):
@@ -253,6 +290,53 @@ def _model_assumptions(policy: BackupPolicy, ts: float, Ts: float) -> dict:
         "ts": float(ts),
         "Ts": float(Ts),
     }
+
+
+def _interval_options(opts: dict | None) -> dict:
+    """bound.interval with its defaults, checked (ValueError naming the key)."""
+    opts = dict(opts or {})
+    unknown = sorted(set(opts) - set(INTERVAL_OPTIONS))
+    if unknown:
+        raise ValueError(f"bound.interval.{unknown[0]}: unknown option; known: {', '.join(INTERVAL_OPTIONS)}")
+    out = {**INTERVAL_OPTIONS, **{k: v for k, v in opts.items() if v is not None}}
+    for key in ("cells", "max_dims", "chunk"):
+        if isinstance(out[key], bool) or not float(out[key]).is_integer() or int(out[key]) < 1:
+            raise ValueError(f"bound.interval.{key}: must be an integer >= 1, got {out[key]!r}")
+        out[key] = int(out[key])
+    if not (0 <= float(out["rho"]) < 10):
+        raise ValueError(f"bound.interval.rho: must lie in [0, 10), got {out['rho']!r}")
+    out["rho"] = float(out["rho"])
+    return out
+
+
+def _first_proof(certifier: str, res, policy: BackupPolicy, ts: float, starts: np.ndarray, symmetry: Symmetry,
+                 region: dict, iopts: dict, n_inner: int, K: int):
+    """The first certifier of `certifier`'s order that applies -> ((name, what it gives) or None, the
+    reasons of those that did not)."""
+    order = ("policy", "pwa", "interval") if certifier == "auto" else (certifier,)
+    reasons = []
+    for name in order:
+        if name == "policy":
+            if res is not None:
+                return ("policy", res), reasons
+            reasons.append("policy: the backup policy offers no flow_gain for this output")
+        elif name == "pwa":
+            loop = affine_loop(policy, ts)
+            if isinstance(loop, AffineLoop):
+                return ("pwa", loop), reasons
+            reasons.append(f"pwa: kcbf's piecewise-affine certifier does not apply ({loop})")
+        else:
+            try:
+                box = interval_region(starts, symmetry.distance_coords, symmetry.periods, region,
+                                      iopts["max_dims"])
+                G, jump, summary = certify_smooth_loop(
+                    policy, ts, n_inner, K, tuple(symmetry.distance_coords), tuple(symmetry.components),
+                    *box, cells=iopts["cells"], rho=iopts["rho"], chunk=iopts["chunk"])
+            except NotCertifiable as err:
+                reasons.append(f"interval: kcbf's interval certifier does not apply ({err})")
+                continue
+            return ("interval", (torch.from_numpy(G), torch.from_numpy(jump), box, summary)), reasons
+    return None, reasons
 
 
 def _affine_gains(loop: AffineLoop, policy: BackupPolicy, starts: np.ndarray, dcoords, comps, region: dict,

@@ -184,7 +184,6 @@ def certify_smooth_loop(
         "rho": float(rho),
         "broken_cells_at_K": int(broken[-1].sum()),
         "boxes_at_K": int(n_boxes),
-        "largest_cell_gain": gain[:, ~broken[-1]].max(axis=1).tolist() if (~broken[-1]).any() else None,
         "certify_s": time.perf_counter() - t0,
     }
     return G, J.sum(axis=1), summary

@@ -55,11 +55,18 @@ def check_config(cfg: DictConfig) -> None:
 
 def _check_gains(cfg: DictConfig) -> None:
     """bound.gains, bound.pac, bound.region (kcbf/bounds/build.py)."""
-    from kcbf.bounds.build import GAINS
+    from kcbf.bounds.build import CERTIFIERS, GAINS, _interval_options
     from kcbf.bounds.pac import scenario_sample_size
 
     gains = cfg.bound.get("gains", "auto")
     require(gains in GAINS, "bound.gains", f"must be one of {', '.join(GAINS)}; got {gains!r}")
+    certifier = cfg.bound.get("certifier", "auto")
+    require(certifier in CERTIFIERS, "bound.certifier",
+            f"must be one of {', '.join(CERTIFIERS)}; got {certifier!r}")
+    interval = cfg.bound.get("interval")
+    if interval is not None:
+        require(hasattr(interval, "items"), "bound.interval", f"must be null or a mapping, got {interval!r}")
+        _interval_options(dict(interval))  # ValueError naming bound.interval.<key>
     if gains in ("auto", "pac") and cfg.bound.get("pac") is not None:
         eps = number(cfg, "bound.pac.eps")
         beta = number(cfg, "bound.pac.beta")

@@ -357,6 +357,8 @@ def fit_controller(
         pac=_container(b.get("pac")),
         region=_container(b.get("region")),
         progress=bool(cfg.get("progress", False)),
+        certifier=str(b.get("certifier", "auto")),
+        interval=_container(b.get("interval")),
     )
     cfg_plain = OmegaConf.to_container(cfg, resolve=True)
     if components is None:  # the Python route: the objects say what they are

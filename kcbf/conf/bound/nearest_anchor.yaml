@@ -8,9 +8,17 @@ max_anchors: null     # keep at most this many windows as anchors (random, seede
 prop2: true           # also store the paper's Proposition 2 constants (a diagnostic; keeps every data state)
 groups: null          # {name: indices into the bounded components} bounded separately, e.g. {xy: [0, 1], z: [2]}
 first_order: null     # true sensitivities at some anchors: first-order flow term (kcbf/bounds/build.py)
-gains: auto           # flow gains: certified (the policy's flow_gain, or kcbf's piecewise-affine certifier
-                      # kcbf/bounds/pwa.py) | pac (scenario approach, kcbf/bounds/pac.py) | estimated (max of
-                      # 256 sampled sensitivities x 1.5) | auto: certified where a proof applies, else pac
+gains: auto           # flow gains: certified (by the first proof of bound.certifier that applies) | pac
+                      # (scenario approach, kcbf/bounds/pac.py) | estimated (max of 256 sampled sensitivities
+                      # x 1.5) | auto: certified where a proof applies, else pac (the reasons logged)
+certifier: auto       # the proofs certified gains come from: policy (its own flow_gain, hand-derived) | pwa
+                      # (piecewise-affine loops, kcbf/bounds/pwa.py) | interval (the step as written in torch,
+                      # interval arithmetic, kcbf/bounds/smooth.py) | auto: policy, then pwa, then interval
+interval:             # the interval certifier (bound.certifier=interval, or auto when the others do not apply)
+  cells: 4096         # cells of the distance coordinates' box (cells ** (1 / c) per coordinate)
+  rho: 0.05           # gains = (1 + rho) x the largest cell's sensitivity; the margin pays for jumps
+  max_dims: 2         # applies to symmetries with at most this many distance coordinates
+  chunk: 8192         # cells evaluated together
 pac:                  # bound.gains=pac: P(flow term fails at a state uniform on the box) <= eps, confidence 1-beta
   eps: 1.0e-3
   beta: 1.0e-6
