@@ -50,9 +50,18 @@ def _bshape(*xs) -> tuple[int, ...]:
 
 def _mul(alo, ahi, blo, bhi):
     """[alo, ahi] * [blo, bhi] (0 * inf = 0: the values are finite)."""
-    p = torch.stack(torch.broadcast_tensors(alo * blo, alo * bhi, ahi * blo, ahi * bhi))
-    p = torch.nan_to_num(p, nan=0.0, posinf=math.inf, neginf=-math.inf)
-    return p.amin(0), p.amax(0)
+    if blo is bhi or alo is ahi:  # a point factor: two products
+        p, q = alo * blo, ahi * bhi
+        lo, hi = torch.minimum(p, q), torch.maximum(p, q)
+    else:
+        p, q, r, t = alo * blo, alo * bhi, ahi * blo, ahi * bhi
+        lo = torch.minimum(torch.minimum(p, q), torch.minimum(r, t))
+        hi = torch.maximum(torch.maximum(p, q), torch.maximum(r, t))
+    if bool(torch.isnan(lo).any() | torch.isnan(hi).any()):
+        ps = torch.stack(torch.broadcast_tensors(alo * blo, alo * bhi, ahi * blo, ahi * bhi))
+        ps = torch.nan_to_num(ps, nan=0.0, posinf=math.inf, neginf=-math.inf)
+        return ps.amin(0), ps.amax(0)
+    return lo, hi
 
 
 def _scale(lo, hi, s: float):

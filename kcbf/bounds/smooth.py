@@ -147,15 +147,18 @@ def certify_smooth_loop(
         with torch.no_grad():
             for k in range(1, K + 1):
                 for _ in range(int(n_inner)):
+                    # the one-step Jacobian over each box (seeded with the identity), then D <- J D as an
+                    # interval matrix product: derivatives pushed through the step's own operations instead
+                    # would meet each entry of D many times in one step (dependency) and blow up
+                    seed = torch.eye(n, dtype=torch.float64).expand(x.shape[0], n, n)
                     try:
-                        x, o, jmp = evaluate(one_step, x)
+                        y, o, jmp = evaluate(one_step, Interval(x.lo, x.hi, seed, seed))
                     except UnsupportedOperation as err:
                         raise NotCertifiable(str(err)) from err
+                    Jlo, Jhi = (y.dlo, y.dhi) if y.dlo is not None else (torch.zeros(y.shape[0], n, n),) * 2
+                    x = Interval(y.lo, y.hi, *_matmul(Jlo, Jhi, x.dlo[o], x.dhi[o]))
                     owner = owner[o]
                     cell_broken[owner[jmp]] = True
-                    if x.dlo is None:  # the step ignores its input: a constant map
-                        z = torch.zeros(x.shape[0], n, c, dtype=torch.float64)
-                        x = Interval(x.lo, x.hi, z, z.clone())
                     centre = Interval(evaluate(one_step, centre)[0].lo)
                     x = _mean_value(x, owner, cell_broken, centre.lo, radius)
                     x, owner = _merge(x, owner, B)
@@ -199,6 +202,15 @@ def _record(x: Interval, owner: torch.Tensor, B: int, comps: list[int]) -> tuple
     lo = torch.full((B, p), math.inf, dtype=torch.float64).index_reduce_(0, owner, x.lo[:, comps], "amin")
     hi = torch.full((B, p), -math.inf, dtype=torch.float64).index_reduce_(0, owner, x.hi[:, comps], "amax")
     return g.numpy(), torch.linalg.vector_norm(hi - lo, dim=1).numpy()
+
+
+def _matmul(alo, ahi, blo, bhi):
+    """Interval matrix product (R, n, n) x (R, n, c), midpoint-radius."""
+    ac, ar = (alo + ahi) / 2, (ahi - alo) / 2
+    bc, br = (blo + bhi) / 2, (bhi - blo) / 2
+    cen = ac @ bc
+    rad = ac.abs() @ br + ar @ (bc.abs() + br)
+    return cen - rad, cen + rad
 
 
 def _mean_value(x: Interval, owner, cell_broken, centre: torch.Tensor, radius: torch.Tensor) -> Interval:
