@@ -2,10 +2,12 @@
 
 Systems and kinds: the Dubins car (certified: the brake-and-turn's hand-derived gains; pac), the point mass
 of examples/point_mass (certified: kcbf's piecewise-affine certifier from its declarations; pac) and a linear
-system whose clipped feedback saturates (certified, piecewise affine). For each, 2,000 hidden states: the
-bound must cover the true backup flow jointly over k, on every state for certified, on all but eps of them for
-pac (0 observed). The certified gains must cover the true difference quotients, not be absurdly larger (the
-ratio is checked), and shrunk by 20% they must undercover somewhere: the check is not vacuous.
+system whose clipped feedback saturates (certified, piecewise affine); all three also certified by kcbf's
+interval certifier (`bound.certifier=interval`, kcbf/bounds/smooth.py: no derivation, no declaration).
+For each, 2,000 hidden states: the bound must cover the true backup flow jointly over k, on every state for
+certified, on all but eps of them for pac (0 observed). The certified gains must cover the true difference
+quotients, not be absurdly larger (the ratio is checked), and shrunk by 20% they must undercover somewhere:
+the check is not vacuous.
 
 Tolerances: 1e-12 m where the integrator agrees with the simulator to rounding (Dubins DOP853 at 1e-11,
 point-mass closed form); 1e-9 m for the linear system, whose certificate is for kcbf's RK4 step and whose
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +48,7 @@ LIN_F, LIN_G, LIN_GAIN, LIN_UMAX = ((0.0, 1.0), (-1.0, -0.5)), ((0.0,), (1.0,)),
 LIN_LO, LIN_HI = [-1.0, -1.0], [1.0, 1.0]
 TOL = {"dubins": 1e-12, "point_mass": 1e-12, "linear": 1e-9}
 PAC_TEST = {"pilot": 300}  # a smaller pilot than the default 1,000: it shapes the gains, N carries the claim
+INTERVAL_TEST = {"cells": 2048}  # half the default bound.interval.cells (Dubins jump: 2 G h + the true one)
 
 
 # ---------------------------------------------------------------------------------- independent truths
@@ -123,20 +127,27 @@ def dubins():
     sym = SE2Symmetry(4, (0, 1), heading=3)
     bounds = {kind: build_error_bound(model, data, policy, sym, ts=TS_INNER, prop2=False, gains=g,
                                       pac=PAC_TEST) for kind, g in (("certified", "auto"), ("pac", "pac"))}
+    t0 = time.perf_counter()
+    bounds["interval"] = build_error_bound(model, data, policy, sym, ts=TS_INNER, prop2=False,
+                                           gains="certified", certifier="interval", interval=INTERVAL_TEST)
+    print(f"dubins: interval certificate in {time.perf_counter() - t0:.1f} s")
     return {"policy": policy, "model": model, "bounds": bounds, "lo": DUBINS_LO, "hi": DUBINS_HI}
 
 
-def _fitted(system, backup, lo, hi, n_traj: int, *overrides: str, gains=("auto", "pac")) -> dict:
-    """The pipeline's fit (monomial dictionary) with bound.gains=auto (certified here) and pac."""
+def _fitted(system, backup, lo, hi, n_traj: int, *overrides: str, gains=("auto", "pac", "interval")) -> dict:
+    """The pipeline's fit (monomial dictionary) with bound.gains=auto (certified here), pac, and certified by
+    the interval certifier (bound.certifier=interval)."""
     data = collect_backup_data(system, backup, lo, hi, n_traj, 33, TS, TS_INNER, seed=0, progress=False)
     bounds, model = {}, None
     for g in gains:
-        cfg = small_cfg("dictionary=monomial", "dictionary.angle_coords=[]", "bound.prop2=false",
-                        f"bound.gains={g}", "bound.pac.pilot=300", *overrides)
+        how = ("bound.gains=certified", "bound.certifier=interval") if g == "interval" else (
+            f"bound.gains={g}",)
+        cfg = small_cfg("dictionary=monomial", "dictionary.angle_coords=[]", "bound.prop2=false", *how,
+                        "bound.pac.pilot=300", *overrides)
         ctrl = pipeline.fit_controller(cfg, system, backup, data)
         bounds["certified" if g == "auto" else g] = ctrl.bound
         model = ctrl.model
-    assert all(b.kind == kind for kind, b in bounds.items())
+    assert all(b.kind == ("certified" if kind == "interval" else kind) for kind, b in bounds.items())
     return {"policy": backup, "model": model, "bounds": bounds, "lo": lo, "hi": hi}
 
 
@@ -153,13 +164,15 @@ def point_mass():
 @pytest.fixture(scope="module")
 def linear():
     system = LinearSystem(F=LIN_F, G=LIN_G, u_max=LIN_UMAX)
-    return _fitted(system, LinearFeedback(system, gain=LIN_GAIN), LIN_LO, LIN_HI, 200, gains=("auto",))
+    return _fitted(system, LinearFeedback(system, gain=LIN_GAIN), LIN_LO, LIN_HI, 200,
+                   gains=("auto", "interval"))
 
 
 # ------------------------------------------------------------------------------------------- coverage
-@pytest.mark.parametrize("system, kind", [("dubins", "certified"), ("dubins", "pac"),
+@pytest.mark.parametrize("system, kind", [("dubins", "certified"), ("dubins", "pac"), ("dubins", "interval"),
                                           ("point_mass", "certified"), ("point_mass", "pac"),
-                                          ("linear", "certified")])
+                                          ("point_mass", "interval"), ("linear", "certified"),
+                                          ("linear", "interval")])
 def test_bound_covers_the_true_backup_flow(request, system, kind):
     """2,000 hidden states, fresh seeds: certified, the box the data were drawn from; pac, the stated
     distribution (uniform on the box its assumptions record). Jointly over k = 0..K."""
@@ -178,8 +191,8 @@ def test_bound_covers_the_true_backup_flow(request, system, kind):
     missed = ~(e >= err - TOL[system]).all(axis=1)
     finite = np.isfinite(e[:, -1])
     assert finite.mean() > 0.95, f"{system}/{kind}: only {finite.mean():.1%} of the states certified"
-    if kind == "certified":
-        assert not missed.any(), f"{system}: {missed.sum()} of {N_HIDDEN} states not covered"
+    if kind != "pac":
+        assert not missed.any(), f"{system}/{kind}: {missed.sum()} of {N_HIDDEN} states not covered"
     else:
         assert missed.sum() <= math.floor(EPS * N_HIDDEN), f"{system}/pac: {missed.sum()} misses"
         assert missed.sum() == 0  # measured: none
@@ -190,8 +203,9 @@ def test_bound_covers_the_true_backup_flow(request, system, kind):
     err_K = float(np.median(err[finite, -1]))
     print(f"{system}/{kind}: median bound at K {np.median(e[finite, -1]):.3g} m, model error {err_K:.3g} m, "
           f"{finite.mean():.1%} certified")
-    # usable (measured medians at k = K: Dubins 0.35 / 0.32 mm, point mass 20 mm (model error 2.6 mm, anchors
-    # ~1 cm apart in v), linear 45 mm (the cubic lift of a saturating loop errs by 23 mm))
+    # usable (measured medians at k = K: Dubins 0.35 / 0.32 / 0.24 mm (certified / pac / interval), point mass
+    # 20 mm (model error 2.6 mm, anchors ~1 cm apart in v), linear 45 mm (the cubic lift of a saturating loop
+    # errs by 23 mm))
     assert np.median(e[finite, -1]) < {"dubins": 2e-3, "point_mass": 0.05, "linear": 0.1}[system]
 
 
@@ -229,14 +243,17 @@ def _quotient_pairs(system: str, lo, hi, coord: int, n: int, seed: int, delta=(0
     return x, y, y[:, coord] - x[:, coord]
 
 
-@pytest.mark.parametrize("system, ceiling", [("dubins", 1.5), ("point_mass", 1.02), ("linear", 1.6)])
-def test_certified_gains_cover_quotients_and_shrunk_ones_do_not(request, system, ceiling):
+@pytest.mark.parametrize("system, kind, ceiling", [
+    ("dubins", "certified", 1.5), ("point_mass", "certified", 1.02), ("linear", "certified", 1.6),
+    ("dubins", "interval", 1.25), ("point_mass", "interval", 1.07), ("linear", "interval", 3.5)])
+def test_certified_gains_cover_quotients_and_shrunk_ones_do_not(request, system, kind, ceiling):
     """For each distance coordinate j, 1,500 pairs differing in j alone (|d| in [5, 20] mm or m/s: the gain
     term dominates the jump): ||Phi_k(y) - Phi_k(x)|| <= G_kj |d| + jump_k for all of them; with 0.8 G some
     pair violates it; and G / (largest sampled quotient) is >= 1 and <= `ceiling` at every k >= 1
-    (measured: Dubins 1.11-1.41, point mass 1.000, linear 1.00-1.28)."""
+    (measured: certified, Dubins 1.11-1.41, point mass 1.000, linear 1.00-1.28; interval, see
+    docs/certificate.md)."""
     s = request.getfixturevalue(system)
-    bound = s["bounds"]["certified"]
+    bound = s["bounds"][kind]
     comps, tol = list(bound.components), TOL[system]
     lo, hi = _certified_box(s, bound)
     for col, j in enumerate(bound.dcoords):
@@ -247,16 +264,18 @@ def test_certified_gains_cover_quotients_and_shrunk_ones_do_not(request, system,
         assert (diff > np.abs(d)[:, None] * (0.8 * G) + bound.jump + tol).any(), "a 20% smaller gain passes"
         q = ((diff - bound.jump) / np.abs(d)[:, None]).max(axis=0)[1:]
         ratio = G[1:] / q
-        print(f"{system} x{j}: certified / sampled quotient at k = 1..K: {np.round(ratio, 3).tolist()}")
+        print(f"{system}/{kind} x{j}: certified / sampled quotient at k = 1..K: "
+              f"{np.round(ratio, 3).tolist()}")
         assert ratio.min() >= 1 - 1e-9 and ratio.max() <= ceiling, f"{system} x{j}: ratio {ratio.round(3)}"
 
 
-@pytest.mark.parametrize("system", ["dubins", "point_mass", "linear"])
-def test_certified_gains_cover_pairs_differing_in_every_distance_coordinate(request, system):
+@pytest.mark.parametrize("system, kind", [(s, k) for s in ("dubins", "point_mass", "linear")
+                                          for k in ("certified", "interval")])
+def test_certified_gains_cover_pairs_differing_in_every_distance_coordinate(request, system, kind):
     """The bound's flow term sum_j G_kj |x_j - y_j| + jump_k for pairs that differ in all distance
     coordinates at once (the staircase argument of kcbf/bounds/pwa.py), 1,500 pairs."""
     s = request.getfixturevalue(system)
-    bound = s["bounds"]["certified"]
+    bound = s["bounds"][kind]
     comps, dc = list(bound.components), list(bound.dcoords)
     lo, hi = (np.asarray(a) for a in _certified_box(s, bound))
     rng = np.random.default_rng(5)
@@ -292,3 +311,37 @@ def test_auto_gives_the_dubins_car_its_own_certified_gains(dubins):
     np.testing.assert_array_equal(cert.jump, jump.numpy())
     assert cert.region_box is None and cert.search_weights is None
     assert cert.assumptions["source"].startswith("BrakeAndTurn.flow_gain")
+
+
+# ----------------------------------------------------------------- the interval certifier against the others
+def test_interval_gains_near_the_hand_derived_dubins_gains(dubins):
+    """No derivation: the interval certifier's Dubins gains are within 1.5 x BrakeAndTurn.flow_gain at every
+    k (measured 0.76-1.03 with 2,048 cells), its jump within 1.5 x the hand-derived 4 a_max ts^2 (measured
+    1.2 x with 2,048 cells, 0.44 x with the default 4,096: it is ~2 G h + the true one), and the median bound
+    at K within 1.5 x the hand-derived one; its assumptions name the step map it certified."""
+    cert, auto = dubins["bounds"]["interval"], dubins["bounds"]["certified"]
+    ratio = cert.gains[1:, 0] / auto.gains[1:, 0]
+    print(f"dubins: interval / hand-derived gain at k = 1..K: {np.round(ratio, 3).tolist()}; jump "
+          f"{cert.jump.max():.3g} vs {auto.jump.max():.3g} m")
+    assert ratio.max() <= 1.5 and cert.jump.max() <= 1.5 * auto.jump.max()
+    a = cert.assumptions
+    assert a["gains"] == "certified" and a["source"].startswith("interval certifier")
+    assert "DubinsCar.step" in a["inner_step"] and "BrakeAndTurn.snap" in a["model"] and "rounding" in a
+    x = _uniform(DUBINS_LO, DUBINS_HI, 500, seed=31)
+    xs, _ = dubins["model"].predict_np(x)
+    inside = dubins["policy"].certified_region_np(x)
+    med = {name: np.nanmedian(np.where(np.isfinite(e := b.evaluate_np(x, xs, inside)[0][:, -1]), e, np.nan))
+           for name, b in (("interval", cert), ("hand", auto))}
+    print(f"dubins: median bound at K, interval {med['interval']:.3g} m, hand-derived {med['hand']:.3g} m")
+    assert med["interval"] <= 1.5 * med["hand"]
+
+
+@pytest.mark.parametrize("system, ceiling", [("point_mass", 1.06), ("linear", 3.0)])
+def test_interval_gains_against_the_piecewise_affine_ones(request, system, ceiling):
+    """Both certify the same RK4 loop from nothing the user derived: the interval gains over the pwa ones are
+    measured at 1.05 for the point mass (the margin rho) and 1.05-2.7 for the linear system (the interval
+    Jacobian products of cells that straddle the clip wrap, where pwa keeps the pieces apart); no jump."""
+    s = request.getfixturevalue(system)
+    ratio = s["bounds"]["interval"].gains[1:] / s["bounds"]["certified"].gains[1:]
+    print(f"{system}: interval / pwa gains at k = 1..K: {np.round(ratio.max(axis=1), 3).tolist()}")
+    assert ratio.max() <= ceiling and (s["bounds"]["interval"].jump == 0).all()
