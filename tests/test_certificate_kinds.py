@@ -190,9 +190,12 @@ def test_a_pac_bound_is_infinite_outside_its_box(ctrls):
 def test_bound_gains_certified_without_a_proof_is_refused():
     system = LinearSystem(u_max=1.0)
 
-    class Opaque(LinearFeedback):  # declares nothing the certifier could use
+    class Opaque(LinearFeedback):  # declares nothing a certifier could use; erf: unknown to the intervals
         name = "opaque"
         clipped_affine_feedback = None
+
+        def __call__(self, x):
+            return torch.erf(super().__call__(x))
 
     policy = Opaque(system, gain=[[1.0, 1.0]])
     data = collect_backup_data(system, policy, [-1, -1], [1, 1], 20, 18, TS, TS_INNER, seed=0, progress=False)

@@ -1,0 +1,195 @@
+"""The interval arithmetic of kcbf/bounds/intervals.py against sampled evaluation, and the interval
+certifier's refusals (issue 15).
+
+Every supported operation: on 40 random input boxes (float64), 64 points per box (its corners among them),
+the exact torch value of each point must lie in the output enclosure, and its derivative (torch.func.jacrev)
+in the derivative enclosure, to 1e-12 relative; for the discontinuous operations (sign, comparisons with
+where) in one of the output rows `evaluate` gives for that box, the derivative only where no jump is flagged.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import pytest
+import torch
+from _helpers import small_cfg
+
+from kcbf import pipeline
+from kcbf.backup import LinearFeedback
+from kcbf.bounds.build import build_error_bound
+from kcbf.bounds.intervals import Interval, UnsupportedOperation, evaluate
+from kcbf.bounds.smooth import NotCertifiable, certify_smooth_loop
+from kcbf.data import collect_backup_data
+from kcbf.pipeline.checks import check_config
+from kcbf.systems import LinearSystem
+
+B, S, RTOL = 40, 64, 1e-12
+M = torch.tensor([[0.5, -1.0, 2.0], [0.0, 1.5, -0.25]], dtype=torch.float64)  # a constant (2, 3)
+
+
+def _boxes(n: int, seed: int, lo: float, hi: float, width: float):
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(lo, hi, (B, n))
+    w = rng.uniform(0, width, (B, n)) * (rng.random((B, n)) < 0.9)  # some degenerate sides
+    return torch.from_numpy(a), torch.from_numpy(np.minimum(a + w, hi))
+
+
+def _points(lo: torch.Tensor, hi: torch.Tensor, seed: int) -> torch.Tensor:
+    """(B, S, n) points of each box, its two extreme corners first."""
+    t = torch.from_numpy(np.random.default_rng(seed).random((B, S, lo.shape[1])))
+    t[:, 0], t[:, 1] = 0.0, 1.0
+    return lo[:, None] + (hi - lo)[:, None] * t
+
+
+OPS = {  # name: (fn of (B, n) rows -> (B, m), n, (lo, hi, width) of the boxes)
+    "add, sub, neg": (lambda x: torch.stack((x[:, 0] + x[:, 1], x[:, 0] - 2.5, -x[:, 1], 1.0 - x[:, 0]), 1),
+                      2, (-2, 2, 1)),
+    "mul, div": (lambda x: torch.stack((x[:, 0] * x[:, 1], x[:, 0] / x[:, 1], 3.0 / x[:, 1], x[:, 0] * -0.5,
+                                        x[:, 0] / 4.0), 1), 2, (0.2, 3, 1)),
+    "mul of signed": (lambda x: torch.stack((x[:, 0] * x[:, 1], x[:, 0] * x[:, 0]), 1), 2, (-2, 2, 2)),
+    "sin, cos": (lambda x: torch.stack((torch.sin(x[:, 0]), torch.cos(x[:, 0]), x[:, 1].sin(),
+                                        x[:, 1].cos()), 1), 2, (-7, 7, 4)),
+    "exp, tanh": (lambda x: torch.stack((torch.exp(x[:, 0]), torch.tanh(x[:, 0])), 1), 1, (-3, 3, 2)),
+    "sqrt, pow": (lambda x: torch.stack((torch.sqrt(x[:, 0]), x[:, 0] ** 0.5, x[:, 0] ** 3, x[:, 0] ** -2,
+                                         torch.pow(x[:, 0], 2)), 1), 1, (0.1, 3, 1)),
+    "even pow across 0": (lambda x: torch.stack((x[:, 0] ** 2, x[:, 0] ** 3, x[:, 0] ** 4), 1), 1,
+                          (-2, 2, 2)),
+    "abs": (lambda x: torch.stack((x[:, 0].abs(), torch.abs(x[:, 1])), 1), 2, (-1, 1, 1)),
+    "clamp, clip": (lambda x: torch.stack((x[:, 0].clamp(-0.3, 0.4), torch.clamp(x[:, 1], min=0.0),
+                                           torch.clip(x[:, 0], max=0.1)), 1), 2, (-1, 1, 1)),
+    "maximum, minimum": (lambda x: torch.stack((torch.maximum(x[:, 0], x[:, 1]),
+                                                torch.minimum(x[:, 0], 0.2 + 0 * x[:, 1])), 1),
+                         2, (-1, 1, 1)),
+    "stack, cat, index, unbind": (lambda x: torch.cat((x[:, 1:], x[:, :1], torch.stack(x.unbind(1)[::-1], 1),
+                                                       x[:, None, 0]), 1), 3, (-1, 1, 1)),
+    "einsum, matmul, sum": (lambda x: torch.cat((x @ M.T, torch.einsum("ij,bj->bi", M, x),
+                                                 (x * x).sum(1, keepdim=True)), 1), 3, (-1, 1, 0.5)),
+    "sign": (lambda x: torch.stack((torch.sign(x[:, 0]), x[:, 1].sign() * x[:, 0]), 1), 2, (-1, 1, 0.5)),
+    "where with comparisons": (lambda x: torch.stack((
+        torch.where(x[:, 0] < 0.1, x[:, 0] ** 2, 2 - x[:, 0]),
+        torch.where(x[:, 1].abs() <= 0.3, torch.zeros_like(x[:, 1]), 1 / x[:, 1]),
+        torch.where((x[:, 0] > 0) & (x[:, 1] >= -0.5), x[:, 1], x[:, 0])), 1), 2, (-1, 1, 0.6)),
+}
+
+
+@pytest.mark.parametrize("name", list(OPS))
+def test_enclosure_of_every_supported_operation(name):
+    fn, n, (a, b, width) = OPS[name]
+    lo, hi = _boxes(n, list(OPS).index(name), a, b, width)
+    seed = torch.eye(n, dtype=torch.float64).expand(B, n, n)
+    out, owner, jumps = evaluate(fn, Interval(lo, hi, seed, seed))
+    pts = _points(lo, hi, 1)
+    with torch.no_grad():
+        val = fn(pts.reshape(-1, n)).reshape(B, S, -1)  # (B, S, m)
+    jac = torch.func.vmap(torch.func.jacrev(lambda p: fn(p[None])[0]))(pts.reshape(-1, n))
+    jac = jac.reshape(B, S, -1, n)
+
+    def inside(v, lo_, hi_):  # v (S, ...), lo_ and hi_ (...) -> (S,)
+        tol = RTOL * (1 + v.abs())
+        return ((v >= lo_ - tol) & (v <= hi_ + tol)).reshape(v.shape[0], -1).all(-1)
+
+    covered = torch.zeros(B, S, dtype=torch.bool)
+    for r in range(out.shape[0]):
+        b_ = owner[r]
+        ok = inside(val[b_], out.lo[r], out.hi[r])
+        if not jumps[r]:
+            ok &= inside(jac[b_], out.dlo[r], out.dhi[r])
+        covered[b_] |= ok
+    assert covered.all(), f"{name}: {(~covered).sum().item()} sampled points outside the enclosure"
+    if name not in ("sign", "where with comparisons"):
+        assert not jumps.any() and out.shape[0] == B
+
+
+def test_sign_and_where_split_into_the_branches_that_occur():
+    """A box across a comparison's threshold gives one output row per branch, contracted to it: the row
+    where x >= 0.5 is taken has x in [0.5, 1] (not the hull, which would hold both formulas' values)."""
+    x = Interval(torch.tensor([[0.0]], dtype=torch.float64), torch.tensor([[1.0]], dtype=torch.float64))
+    out, owner, jumps = evaluate(lambda z: torch.where(z < 0.5, torch.zeros_like(z), z), x)
+    rows = sorted((float(out.lo[r, 0]), float(out.hi[r, 0])) for r in range(out.shape[0]))
+    assert rows == [(0.0, 0.0), (0.5, 1.0)] and jumps.all() and (owner == 0).all()
+
+
+def test_unsupported_operations_are_named():
+    x = Interval(torch.zeros(3, 2, dtype=torch.float64), torch.ones(3, 2, dtype=torch.float64))
+    with pytest.raises(UnsupportedOperation, match=r"torch\.erf is not supported"):
+        torch.erf(x)
+    with pytest.raises(UnsupportedOperation, match="Python control flow"):
+        bool(x[0, 0])
+    with pytest.raises(UnsupportedOperation, match="undetermined on the intervals, outside"):
+        x[:, 0] > 0.5  # noqa: B015 - the comparison itself raises
+    with pytest.raises(UnsupportedOperation, match="sqrt of an interval reaching below 0"):
+        (x - 0.5).sqrt()
+
+
+class _ErfFeedback(LinearFeedback):
+    """A smooth saturation the interval arithmetic does not know (torch.erf), declaring nothing."""
+
+    name = "erf_feedback"
+    clipped_affine_feedback = None
+
+    def __call__(self, x):
+        return 0.5 * torch.erf(-(x[:, :1] + x[:, 1:2]))
+
+
+def test_an_unsupported_operation_gives_pac_under_auto_and_an_error_under_certified(caplog):
+    system = LinearSystem(u_max=1.0)
+    policy = _ErfFeedback(system, gain=[[1.0, 1.0]])
+    data = collect_backup_data(system, policy, [-1, -1], [1, 1], 20, 18, 0.1, 0.02, seed=0, progress=False)
+    cfg = small_cfg("dictionary=monomial", "dictionary.angle_coords=[]", "bound.prop2=false", "horizon=8",
+                    "bound.gains=certified", "bound.certifier=interval")
+    refused = r"bound\.gains=certified: .*interval certifier does not apply .*erf"
+    with pytest.raises(ValueError, match=refused):
+        pipeline.fit_controller(cfg, system, policy, data)
+    cfg = small_cfg("dictionary=monomial", "dictionary.angle_coords=[]", "bound.prop2=false", "horizon=8",
+                    "bound.pac.pilot=20")
+    with caplog.at_level(logging.WARNING, logger="kcbf.bounds.build"):
+        assert pipeline.fit_controller(cfg, system, policy, data).bound.kind == "pac"
+    assert "torch.erf is not supported" in caplog.text and "pac gains instead" in caplog.text
+
+
+def test_a_smooth_nonlinear_loop_is_certified_without_declarations():
+    """tanh saturation (neither a flow_gain nor a clipped affine feedback): auto certifies it."""
+
+    class TanhFeedback(_ErfFeedback):
+        name = "tanh_feedback"
+
+        def __call__(self, x):
+            return 0.5 * torch.tanh(-(x[:, :1] + x[:, 1:2]))
+
+    system = LinearSystem(u_max=1.0)
+    policy = TanhFeedback(system, gain=[[1.0, 1.0]])
+    lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    G, jump, summary = certify_smooth_loop(policy, 0.02, 5, 8, (0, 1), (0, 1), lo, hi, cells=256)
+    assert np.isfinite(G).all() and (jump == 0).all() and summary["broken_cells_at_K"] == 0
+    x = torch.from_numpy(np.random.default_rng(0).uniform(-1, 1, (300, 2)))
+    from kcbf.backup.base import rollout_unchecked
+
+    flow = torch.func.jacrev(lambda z: rollout_unchecked(system, policy, z[None], 0.02, 0.1, 9)[0])
+    J = torch.func.vmap(flow)(x)
+    sampled = torch.linalg.vector_norm(J, dim=2).amax(0).numpy()  # (K+1, 2): columns d/dx_j
+    assert (G >= sampled - 1e-12).all() and (G <= 1.2 * sampled + 1e-12).all()
+
+
+def test_bad_keys_are_refused_naming_them():
+    with pytest.raises(ValueError, match=r"bound\.certifier: must be one of auto, policy, pwa, interval"):
+        check_config(small_cfg("bound.certifier=proof"))
+    with pytest.raises(ValueError, match=r"bound\.interval\.cellz: unknown option"):
+        check_config(small_cfg("+bound.interval.cellz=3"))
+    with pytest.raises(ValueError, match=r"bound\.interval\.cells: must be an integer >= 1"):
+        check_config(small_cfg("bound.interval.cells=0"))
+    with pytest.raises(ValueError, match=r"bound\.interval\.rho"):
+        check_config(small_cfg("bound.interval.rho=-1"))
+
+
+def test_the_certifier_refuses_what_it_cannot_treat():
+    system = LinearSystem(u_max=1.0)
+    policy = LinearFeedback(system, gain=[[1.0, 1.0]])
+    inf = np.full(2, math.inf)
+    with pytest.raises(NotCertifiable, match="not finite on the distance coordinates"):
+        certify_smooth_loop(policy, 0.02, 5, 4, (0, 1), (0, 1), -inf, inf)
+    data = collect_backup_data(system, policy, [-1, -1], [1, 1], 10, 6, 0.1, 0.02, seed=0, progress=False)
+    with pytest.raises(ValueError, match=r"bound\.certifier: must be one of"):
+        build_error_bound(None, data, policy, system.symmetry(), 0.02, certifier="proof")
