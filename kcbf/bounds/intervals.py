@@ -72,13 +72,19 @@ class Interval:
     """Entries in [lo, hi], derivatives (w.r.t. c directions) in [dlo, dhi] (module docstring).
 
     Args:
-        lo, hi: equal-shape float64 tensors, lo <= hi.
-        dlo, dhi: (*shape, c) derivative enclosure, or None (a constant).
+        lo: the lower ends (float64 tensor).
+        hi: the upper ends, the shape of lo, lo <= hi (None: a point, hi = lo).
+        dlo: (*shape, c) the derivative enclosure's lower ends, or None (a constant).
+        dhi: its upper ends (None: dlo).
+        origin: (parent, "abs" | "neg" | "shift" | "scale", constant) or None: what the interval was computed
+            from, so that a branch's contraction of it also contracts its parent.
     """
 
     __slots__ = ("lo", "hi", "dlo", "dhi", "origin")
 
-    def __init__(self, lo, hi=None, dlo=None, dhi=None, origin=None):
+    def __init__(self, lo: torch.Tensor | float, hi: torch.Tensor | float | None = None,
+                 dlo: torch.Tensor | None = None, dhi: torch.Tensor | None = None,
+                 origin: tuple | None = None):
         self.lo = _t(lo).to(torch.float64)
         self.hi = self.lo if hi is None else _t(hi).to(torch.float64)
         self.dlo, self.dhi = dlo, (dlo if dhi is None else dhi)

@@ -91,9 +91,13 @@ def certify_smooth_loop(
 
     Args:
         policy: the backup policy; its system's `step` and its `__call__` / `snap` are evaluated on intervals.
-        ts: the inner zero-order-hold step (s); n_inner: inner steps per recorded step; K: recorded steps.
-        coords: the distance coordinates (x and y may differ in them); components: the bounded output.
-        box_lo, box_hi: (n,) the box X0 on `coords` (finite there).
+        ts: the inner zero-order-hold step (s).
+        n_inner: inner steps per recorded step.
+        K: recorded steps.
+        coords: the distance coordinates (x and y may differ in them).
+        components: the bounded output.
+        box_lo: (n,) the lower corner of the box X0 (finite on `coords`).
+        box_hi: (n,) its upper corner.
         cells: the grid's cells in all (cells ** (1 / len(coords)) per coordinate, at least 2).
         rho: margin of the gains over the largest cell's sensitivity (module docstring).
         chunk: cells evaluated together.
