@@ -245,7 +245,10 @@ def test_bound_falls_back_to_estimated_gains(setup):
     assert policy.flow_gain(torch.arange(K + 1, dtype=F64) * TS, (2,), (0, 1)) is None
     data = collect_backup_data(car, policy, OMEGA_LO, OMEGA_HI, 30, K + 1, Ts=TS, ts=TS_INNER, seed=3,
                                progress=False)
-    bound = build_error_bound(setup["model"], data, policy, SE2Symmetry(4, (0, 1), heading=3), ts=TS_INNER)
+    # bound.certifier=policy: the policy's proof or none (auto would certify this loop by intervals, as
+    # tests/test_certificates.py does for the Dubins car)
+    bound = build_error_bound(setup["model"], data, policy, SE2Symmetry(4, (0, 1), heading=3), ts=TS_INNER,
+                              certifier="policy")
     assert not bound.gains_certified
     certified = setup["bounds"]["se2"].gains
     assert bound.gains.shape == certified.shape and np.all(np.isfinite(bound.gains))
