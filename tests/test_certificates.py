@@ -345,3 +345,23 @@ def test_interval_gains_against_the_piecewise_affine_ones(request, system, ceili
     ratio = s["bounds"]["interval"].gains[1:] / s["bounds"]["certified"].gains[1:]
     print(f"{system}: interval / pwa gains at k = 1..K: {np.round(ratio.max(axis=1), 3).tolist()}")
     assert ratio.max() <= ceiling and (s["bounds"]["interval"].jump == 0).all()
+
+
+@pytest.mark.slow
+def test_interval_gains_at_the_default_cells_beat_the_hand_derived_bound(dubins):
+    """bound.interval defaults (4,096 cells): jump 0.07 mm (< 4 a_max ts^2 = 0.16 mm), median bound at K
+    0.24 mm against 0.35 mm (measured, docs/certificate.md); ~25-60 s on the 2-core VM."""
+    car, auto = dubins["policy"], dubins["bounds"]["certified"]
+    data = collect_backup_data(car.system, car, DUBINS_LO, DUBINS_HI, 300, 33, Ts=TS, ts=TS_INNER, seed=0,
+                               progress=False)
+    cert = build_error_bound(dubins["model"], data, car, SE2Symmetry(4, (0, 1), heading=3), ts=TS_INNER,
+                             prop2=False, gains="certified", certifier="interval")
+    assert cert.jump.max() < auto.jump.max() and (cert.gains[1:, 0] <= 1.05 * auto.gains[1:, 0]).all()
+    x = _uniform(DUBINS_LO, DUBINS_HI, N_HIDDEN, seed=2025)
+    xs, _ = dubins["model"].predict_np(x)
+    truth = dubins_truth(x)
+    err = np.linalg.norm(truth[..., :2] - xs[..., :2], axis=-1)
+    e, _ = cert.evaluate_np(x, xs, car.certified_region_np(x))
+    assert (e >= err - TOL["dubins"]).all()
+    finite = np.isfinite(e[:, -1])
+    assert np.median(e[finite, -1]) < np.median(auto.evaluate_np(x, xs, car.certified_region_np(x))[0][:, -1])

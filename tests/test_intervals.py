@@ -150,17 +150,35 @@ def test_an_unsupported_operation_gives_pac_under_auto_and_an_error_under_certif
     assert "torch.erf is not supported" in caplog.text and "pac gains instead" in caplog.text
 
 
-def test_a_smooth_nonlinear_loop_is_certified_without_declarations():
-    """tanh saturation (neither a flow_gain nor a clipped affine feedback): auto certifies it."""
+class _TanhFeedback(_ErfFeedback):
+    """A smooth saturation, declaring nothing."""
 
-    class TanhFeedback(_ErfFeedback):
-        name = "tanh_feedback"
+    name = "tanh_feedback"
 
-        def __call__(self, x):
-            return 0.5 * torch.tanh(-(x[:, :1] + x[:, 1:2]))
+    def __call__(self, x):
+        return 0.5 * torch.tanh(-(x[:, :1] + x[:, 1:2]))
 
+
+def test_auto_certifies_a_smooth_loop_by_intervals():
+    """tanh saturation: neither a flow_gain nor a clipped affine feedback, so auto reaches the interval
+    certifier, and the checkpoint's assumptions say which step map it certified."""
     system = LinearSystem(u_max=1.0)
-    policy = TanhFeedback(system, gain=[[1.0, 1.0]])
+    policy = _TanhFeedback(system, gain=[[1.0, 1.0]])
+    data = collect_backup_data(system, policy, [-1, -1], [1, 1], 20, 10, 0.1, 0.02, seed=0, progress=False)
+    cfg = small_cfg("dictionary=monomial", "dictionary.angle_coords=[]", "bound.prop2=false", "horizon=8",
+                    "bound.interval.cells=256")
+    bound = pipeline.fit_controller(cfg, system, policy, data).bound
+    a = bound.assumptions
+    assert bound.kind == "certified" and a["source"].startswith("interval certifier")
+    assert a["inner_step"].startswith("LinearSystem.step with dt = ts = 0.02 s") and a["cells"] == 256
+    assert bound.region_box is not None and "rounding" in a
+
+
+def test_a_smooth_nonlinear_loop_is_certified_without_declarations():
+    """The tanh loop's interval gains cover its exact sensitivities (jacrev of the rollout) at 300 states,
+    within 1.2 x."""
+    system = LinearSystem(u_max=1.0)
+    policy = _TanhFeedback(system, gain=[[1.0, 1.0]])
     lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
     G, jump, summary = certify_smooth_loop(policy, 0.02, 5, 8, (0, 1), (0, 1), lo, hi, cells=256)
     assert np.isfinite(G).all() and (jump == 0).all() and summary["broken_cells_at_K"] == 0
