@@ -200,11 +200,13 @@ def _record(x: Interval, owner: torch.Tensor, B: int, comps: list[int]) -> tuple
     """Per cell: (sup over the cell of ||D[C] e_j|| per direction (B, c), ||width[C]|| of the hull of its
     boxes (B,)); a broken cell's derivative is not used."""
     mag = torch.maximum(x.dlo.abs(), x.dhi.abs())[:, comps, :]  # (R, p, c)
-    g = torch.zeros(B, mag.shape[-1], dtype=torch.float64).index_reduce_(
-        0, owner, torch.linalg.vector_norm(mag, dim=1), "amax", include_self=False)
-    p = len(comps)
-    lo = torch.full((B, p), math.inf, dtype=torch.float64).index_reduce_(0, owner, x.lo[:, comps], "amin")
-    hi = torch.full((B, p), -math.inf, dtype=torch.float64).index_reduce_(0, owner, x.hi[:, comps], "amax")
+    def per_cell(values: torch.Tensor, fill: float, how: str) -> torch.Tensor:
+        out = torch.full((B, values.shape[1]), fill, dtype=torch.float64)
+        return out.scatter_reduce_(0, owner[:, None].expand_as(values), values, how)
+
+    g = per_cell(torch.linalg.vector_norm(mag, dim=1), 0.0, "amax")
+    lo = per_cell(x.lo[:, comps], math.inf, "amin")
+    hi = per_cell(x.hi[:, comps], -math.inf, "amax")
     return g.numpy(), torch.linalg.vector_norm(hi - lo, dim=1).numpy()
 
 
