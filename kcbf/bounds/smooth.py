@@ -200,6 +200,7 @@ def _record(x: Interval, owner: torch.Tensor, B: int, comps: list[int]) -> tuple
     """Per cell: (sup over the cell of ||D[C] e_j|| per direction (B, c), ||width[C]|| of the hull of its
     boxes (B,)); a broken cell's derivative is not used."""
     mag = torch.maximum(x.dlo.abs(), x.dhi.abs())[:, comps, :]  # (R, p, c)
+
     def per_cell(values: torch.Tensor, fill: float, how: str) -> torch.Tensor:
         out = torch.full((B, values.shape[1]), fill, dtype=torch.float64)
         return out.scatter_reduce_(0, owner[:, None].expand_as(values), values, how)
@@ -235,9 +236,10 @@ def _mean_value(x: Interval, owner, cell_broken, centre: torch.Tensor, radius: t
 
 
 def _merge(x: Interval, owner: torch.Tensor, B: int, cap: int = 16) -> tuple[Interval, torch.Tensor]:
-    """Merge the boxes of a cell that overlap (their hull adds no state the two do not cover along every
-    coordinate but one ... a hull of overlapping boxes is what one box would have been); if a cell still has
-    more than `cap` boxes, its boxes are replaced by their hull (sound, looser)."""
+    """Replace overlapping boxes of a cell by their hull (boxes that share points are one region of the image;
+    the branches worth keeping apart, such as stopped and still moving, do not overlap), and a cell's boxes by
+    their hull if it still has more than `cap` of them. Both are sound (a hull holds what it replaces), only
+    looser."""
     R = x.shape[0]
     if R == B:
         return x, owner
