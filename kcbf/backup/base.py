@@ -49,8 +49,11 @@ class BackupPolicy(abc.ABC):
             or certified); the declaration is checked against `pi_np` at the anchors.
 
     Certified gains come from `flow_gain` (derived by hand for the policy, e.g. the Dubins brake-and-turn), or
-    from `clipped_affine_feedback` with the system's `linear_dynamics`; without either, `bound.gains=auto`
-    computes pac gains (`kcbf.bounds.pac`), which needs only that `rollout_unchecked` runs under torch.func.
+    from `clipped_affine_feedback` with the system's `linear_dynamics`, or, with neither, from kcbf's interval
+    certifier (`kcbf.bounds.smooth`: `__call__`, `snap` and the system's `step` evaluated on intervals as
+    written, when they use the operations of `kcbf.bounds.intervals` and the symmetry has few distance
+    coordinates); failing all, `bound.gains=auto` computes pac gains (`kcbf.bounds.pac`), which needs only
+    that `rollout_unchecked` runs under torch.func.
 
     Args:
         system: the system whose closed loop this policy closes.
