@@ -37,7 +37,8 @@ log = logging.getLogger(__name__)
 
 GAINS = ("auto", "certified", "pac", "estimated")  # bound.gains
 CERTIFIERS = ("auto", "policy", "pwa", "interval")  # bound.certifier: which proof certified gains come from
-INTERVAL_OPTIONS = {"cells": 4096, "rho": 0.05, "max_dims": 2, "chunk": 8192}  # bound.interval
+# bound.interval: the interval certifier's options (kcbf.bounds.smooth.certify_smooth_loop)
+INTERVAL_OPTIONS = {"cells": 4096, "rho": 0.05, "max_dims": 2, "chunk": 8192, "kinks": "hull"}
 
 
 def build_error_bound(
@@ -95,7 +96,7 @@ def build_error_bound(
                 where the symmetry has at most `interval.max_dims` distance coordinates.
             A named one is the only one tried (e.g. "interval" to compare with the policy's own gains).
         interval: options of the interval certifier {"cells": 4096, "rho": 0.05, "max_dims": 2,
-            "chunk": 8192} (`kcbf.bounds.smooth.certify_smooth_loop`).
+            "chunk": 8192, "kinks": "hull"} (`kcbf.bounds.smooth.certify_smooth_loop`).
         pac: {"eps": 1e-3, "beta": 1e-6, "samples": None (the least N), "pilot": 1000, "chunk": 2048}.
         region: {coordinate: [lo, hi]} of distance coordinates: the pac distribution's box there (default: the
             anchors' bounding box), or a box the piecewise-affine certificate must cover besides the anchors'.
@@ -306,6 +307,8 @@ def _interval_options(opts: dict | None) -> dict:
     if not (0 <= float(out["rho"]) < 10):
         raise ValueError(f"bound.interval.rho: must lie in [0, 10), got {out['rho']!r}")
     out["rho"] = float(out["rho"])
+    if out["kinks"] not in ("hull", "split"):
+        raise ValueError(f"bound.interval.kinks: must be hull or split, got {out['kinks']!r}")
     return out
 
 
@@ -331,7 +334,7 @@ def _first_proof(certifier: str, res, policy: BackupPolicy, ts: float, starts: n
                                       iopts["max_dims"])
                 G, jump, summary = certify_smooth_loop(
                     policy, ts, n_inner, K, tuple(symmetry.distance_coords), tuple(symmetry.components),
-                    *box, cells=iopts["cells"], rho=iopts["rho"], chunk=iopts["chunk"])
+                    *box, cells=iopts["cells"], rho=iopts["rho"], chunk=iopts["chunk"], kinks=iopts["kinks"])
             except NotCertifiable as err:
                 reasons.append(f"interval: kcbf's interval certifier does not apply ({err})")
                 continue

@@ -247,7 +247,7 @@ class Interval:
         return self.lo, self.hi
 
     # ---- comparisons: answered by `evaluate` where undetermined -------------------------------------------
-    def _compare(self, o, strict: bool, flip: bool) -> torch.Tensor:
+    def _compare(self, o, strict: bool, flip: bool, jump: bool = True) -> torch.Tensor:
         a, b = (lift(o), _sub(self)) if flip else (_sub(self), lift(o))  # a < b (or a <= b)
         if strict:
             yes, no = a.hi < b.lo, a.lo >= b.hi
@@ -261,7 +261,7 @@ class Interval:
             run.contract(b, torch.where(ans, torch.maximum(b.lo, a.lo), b.lo),
                          torch.where(ans, b.hi, torch.minimum(b.hi, a.hi)))
 
-        return _answer(yes, no, contract)
+        return _answer(yes, no, contract, jump)
 
     def __lt__(self, o):
         return self._compare(o, True, False)
@@ -492,13 +492,21 @@ def _dindex(idx):
 
 
 def maximum(a, b) -> Interval:
+    """max(a, b). Where the kink lies inside the intervals, the derivative is the hull of both (Clarke); or,
+    inside `evaluate(split_kinks=True)`, a branch (a >= b or not) that does not jump, each branch keeping
+    its own derivative."""
     a, b = lift(a), lift(b)
+    if _ACTIVE and _ACTIVE[-1].split_kinks:
+        return where(a._compare(b, False, True, jump=False), a, b)  # b <= a
     out = Interval(torch.maximum(a.lo, b.lo), torch.maximum(a.hi, b.hi))
     return _select_derivative(out, a, b, a.lo >= b.hi, b.lo >= a.hi)
 
 
 def minimum(a, b) -> Interval:
+    """min(a, b), as `maximum`."""
     a, b = lift(a), lift(b)
+    if _ACTIVE and _ACTIVE[-1].split_kinks:
+        return where(a._compare(b, False, False, jump=False), a, b)  # a <= b
     out = Interval(torch.minimum(a.lo, b.lo), torch.minimum(a.hi, b.hi))
     return _select_derivative(out, a, b, a.hi <= b.lo, b.hi <= a.lo)
 
@@ -661,12 +669,14 @@ class _Branching:
     the answers imply: the compared intervals contracted (and their origins: x for |x|, -x, x + s, s x), which
     later uses of the same objects in this run see (`_sub`), and the rows where a branch is impossible."""
 
-    def __init__(self, answers: dict[int, bool], rows: int):
-        self.answers, self.rows = answers, rows
+    def __init__(self, answers: dict[int, bool], rows: int, split_kinks: bool = False):
+        self.answers, self.rows, self.split_kinks = answers, rows, split_kinks
         self.calls = 0
         self.undetermined: list[int] = []
-        self.jumps = torch.zeros(rows, dtype=torch.bool)
+        self.jumps = torch.zeros(rows, dtype=torch.bool)  # an undetermined comparison that may jump
+        self.forked = torch.zeros(rows, dtype=torch.bool)  # any undetermined comparison (also a kink)
         self.empty = torch.zeros(rows, dtype=torch.bool)
+        self.unknown_rows: dict[int, torch.Tensor] = {}  # comparison -> the rows it was undetermined on
         self.table: dict[int, tuple[Interval, torch.Tensor, torch.Tensor]] = {}
 
     def _rows(self, mask: torch.Tensor) -> torch.Tensor:
@@ -674,8 +684,11 @@ class _Branching:
             return mask.reshape(self.rows, -1).any(dim=1)
         return torch.full((self.rows,), bool(mask.any()))
 
-    def flag(self, mask: torch.Tensor) -> None:
-        self.jumps |= self._rows(mask)
+    def flag(self, mask: torch.Tensor, jump: bool = True) -> None:
+        rows = self._rows(mask)
+        self.forked |= rows
+        if jump:
+            self.jumps |= rows
 
     def contract(self, x: Interval, lo: torch.Tensor, hi: torch.Tensor) -> None:
         """x lies in [lo, hi] on this run's points; so do its origins, by the inverse of each step."""
@@ -719,8 +732,9 @@ def _sub(x: Interval) -> Interval:
     return Interval(got[1], got[2], x.dlo, x.dhi, origin=x.origin)
 
 
-def _answer(yes: torch.Tensor, no: torch.Tensor, contract=None) -> torch.Tensor:
-    """The comparison's answer where it is determined; where not, the answer the running `evaluate` chose."""
+def _answer(yes: torch.Tensor, no: torch.Tensor, contract=None, jump: bool = True) -> torch.Tensor:
+    """The comparison's answer where it is determined; where not, the answer the running `evaluate` chose
+    (`jump`: the branches may differ there; False for a kink of a continuous function, max / min)."""
     unknown = ~(yes | no)
     if _ACTIVE:
         _ACTIVE[-1].calls += 1
@@ -732,14 +746,15 @@ def _answer(yes: torch.Tensor, no: torch.Tensor, contract=None) -> torch.Tensor:
     run = _ACTIVE[-1]
     i = run.calls - 1
     run.undetermined.append(i)
-    run.flag(unknown)
+    run.unknown_rows[i] = run._rows(unknown)
+    run.flag(unknown, jump)
     ans = torch.where(unknown, run.answers.get(i, True), yes)
     if contract is not None:
         contract(run, ans)
     return ans
 
 
-def evaluate(fn: Callable[[Interval], Interval], x: Interval, max_branches: int = 8
+def evaluate(fn: Callable[[Interval], Interval], x: Interval, max_branches: int = 8, split_kinks: bool = False
              ) -> tuple[Interval, torch.Tensor, torch.Tensor]:
     """fn(x) over every point of x, rows (dim 0) independent, one output row per combination of answers to
     the comparisons undetermined on an input row (module docstring): their union encloses fn(x_row).
@@ -748,6 +763,8 @@ def evaluate(fn: Callable[[Interval], Interval], x: Interval, max_branches: int 
         fn: a torch function of (B, ...) rows, e.g. one step of a closed loop.
         x: the (B, ...) input Interval.
         max_branches: at most this many undetermined comparisons in one call (2^max_branches runs).
+        split_kinks: treat a kink of maximum / minimum (clamp) inside the intervals as two branches, each
+            with its own derivative, instead of one derivative hull (tighter, more rows).
 
     Returns:
         (the (R, ...) output Interval, R >= B; owner (R,): the input row each output row encloses a part of;
@@ -756,20 +773,26 @@ def evaluate(fn: Callable[[Interval], Interval], x: Interval, max_branches: int 
     Raises:
         UnsupportedOperation: an operation not enclosed, or more undetermined comparisons than allowed.
     """
-    out, run = _run(fn, x, {})
+    out, run = _run(fn, x, {}, split_kinks)
     B = x.shape[0]
     if not run.undetermined:
         return out, torch.arange(B), run.jumps
-    rows = torch.nonzero(run.jumps).flatten()
-    keep = torch.nonzero(~run.jumps).flatten()
+    rows = torch.nonzero(run.forked).flatten()
+    keep = torch.nonzero(~run.forked).flatten()
     sub = x[rows]
     leaves: list[Interval] = []
 
     def explore(answers: dict[int, bool]) -> None:
-        o, r = _run(fn, sub, answers)
+        o, r = _run(fn, sub, answers, split_kinks)
         todo = [i for i in r.undetermined if i not in answers]
         if not todo:
-            leaves.append((o, ~r.empty))  # rows where this branch's answers are impossible drop out
+            # a row drops out where the answers are impossible for it, and where an answer False was given to
+            # a comparison determined on it: it computed the same as under True, which another leaf has
+            keep = ~r.empty
+            for i, answer in answers.items():
+                if not answer:
+                    keep &= r.unknown_rows.get(i, torch.zeros_like(keep))
+            leaves.append((o, keep, r.jumps))
             return
         if len(answers) >= max_branches:
             raise UnsupportedOperation(f"interval arithmetic: more than {max_branches} undetermined "
@@ -778,18 +801,16 @@ def evaluate(fn: Callable[[Interval], Interval], x: Interval, max_branches: int 
         explore({**answers, todo[0]: False})
 
     explore({})
-    parts, owners = [out[keep]], [keep]
-    for o, possible in leaves:
+    parts, owners, jumps = [out[keep]], [keep], [torch.zeros(keep.numel(), dtype=torch.bool)]
+    for o, possible, jumped in leaves:
         parts.append(o[possible])
         owners.append(rows[possible])
-    owner = torch.cat(owners)
-    jumps = torch.cat([torch.zeros(keep.numel(), dtype=torch.bool),
-                       torch.ones(owner.numel() - keep.numel(), dtype=torch.bool)])
-    return cat(parts, 0), owner, jumps
+        jumps.append(jumped[possible])
+    return cat(parts, 0), torch.cat(owners), torch.cat(jumps)
 
 
-def _run(fn, x: Interval, answers: dict[int, bool]):
-    run = _Branching(answers, x.shape[0])
+def _run(fn, x: Interval, answers: dict[int, bool], split_kinks: bool = False):
+    run = _Branching(answers, x.shape[0], split_kinks)
     _ACTIVE.append(run)
     try:
         out = fn(x)

@@ -86,6 +86,7 @@ def certify_smooth_loop(
     cells: int = 4096,
     rho: float = 0.02,
     chunk: int = 8192,
+    kinks: str = "hull",
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Certified flow gains of the policy's sampled closed loop on the box (module docstring).
 
@@ -101,6 +102,8 @@ def certify_smooth_loop(
         cells: the grid's cells in all (cells ** (1 / len(coords)) per coordinate, at least 2).
         rho: margin of the gains over the largest cell's sensitivity (module docstring).
         chunk: cells evaluated together.
+        kinks: "hull" (a clamp / max / min kink inside a box: the hull of both derivatives) or "split" (two
+            branches, each with its own derivative: tighter where a loop saturates, slower).
 
     Returns:
         gains (K+1, len(coords)), jump (K+1,) with ||Phi_k(x)[C] - Phi_k(y)[C]|| <= sum_j gains[k, j]
@@ -112,6 +115,8 @@ def certify_smooth_loop(
             interval around 0).
     """
     t0 = time.perf_counter()
+    if kinks not in ("hull", "split"):
+        raise ValueError(f"bound.interval.kinks: must be hull or split, got {kinks!r}")
     system = policy.system
     n, c = system.n, len(coords)
     coords, comps = tuple(int(j) for j in coords), list(components)
@@ -156,7 +161,8 @@ def certify_smooth_loop(
                     # would meet each entry of D many times in one step (dependency) and blow up
                     seed = torch.eye(n, dtype=torch.float64).expand(x.shape[0], n, n)
                     try:
-                        y, o, jmp = evaluate(one_step, Interval(x.lo, x.hi, seed, seed))
+                        y, o, jmp = evaluate(one_step, Interval(x.lo, x.hi, seed, seed),
+                                             split_kinks=kinks == "split")
                     except UnsupportedOperation as err:
                         raise NotCertifiable(str(err)) from err
                     Jlo, Jhi = (y.dlo, y.dhi) if y.dlo is not None else (torch.zeros(y.shape[0], n, n),) * 2
@@ -165,7 +171,7 @@ def certify_smooth_loop(
                     cell_broken[owner[jmp]] = True
                     centre = Interval(evaluate(one_step, centre)[0].lo)
                     x = _mean_value(x, owner, cell_broken, centre.lo, radius)
-                    x, owner = _merge(x, owner, B)
+                    x, owner = _merge(x, owner, B, cell_broken)
                 gain[k, sl], diam[k, sl] = _record(x, owner, B, comps)
                 broken[k, sl] = cell_broken.numpy()
                 ok = np.isfinite(diam[k, sl]).all() and np.isfinite(gain[k, sl][~broken[k, sl]]).all()
@@ -189,6 +195,7 @@ def certify_smooth_loop(
         "cells_per_coordinate": int(per),
         "cell_width": h.tolist(),
         "rho": float(rho),
+        "kinks": kinks,
         "broken_cells_at_K": int(broken[-1].sum()),
         "boxes_at_K": int(n_boxes),
         "certify_s": time.perf_counter() - t0,
@@ -226,8 +233,11 @@ def _mean_value(x: Interval, owner, cell_broken, centre: torch.Tensor, radius: t
     rows = ~cell_broken[owner]
     if not bool(rows.any()):
         return x
-    mag = torch.maximum(x.dlo[rows].abs(), x.dhi[rows].abs())  # (R, n, c)
-    rad = mag @ radius
+    # the segment from the centre to a point may cross kinks: the largest |D| over all the cell's boxes
+    mag = torch.maximum(x.dlo.abs(), x.dhi.abs()).flatten(1)  # (R, n c)
+    cell = torch.zeros(int(owner.max()) + 1, mag.shape[1], dtype=torch.float64)
+    cell = cell.scatter_reduce_(0, owner[:, None].expand_as(mag), mag, "amax")
+    rad = cell[owner[rows]].reshape(-1, *x.dlo.shape[1:]) @ radius
     cen = centre[owner[rows]]
     lo, hi = x.lo.clone(), x.hi.clone()
     lo[rows] = torch.maximum(lo[rows], cen - rad)
@@ -235,20 +245,31 @@ def _mean_value(x: Interval, owner, cell_broken, centre: torch.Tensor, radius: t
     return Interval(lo, hi, x.dlo, x.dhi)
 
 
-def _merge(x: Interval, owner: torch.Tensor, B: int, cap: int = 16) -> tuple[Interval, torch.Tensor]:
-    """Replace overlapping boxes of a cell by their hull (boxes that share points are one region of the image;
-    the branches worth keeping apart, such as stopped and still moving, do not overlap), and a cell's boxes by
-    their hull if it still has more than `cap` of them. Both are sound (a hull holds what it replaces), only
-    looser."""
+def _merge(x: Interval, owner: torch.Tensor, B: int, cell_broken: torch.Tensor, cap: int = 8
+           ) -> tuple[Interval, torch.Tensor]:
+    """Replace overlapping boxes of a broken cell by their hull (boxes that share points are one region of
+    the image; the branches worth keeping apart, such as stopped and still moving, do not overlap), and all
+    the boxes of a cell by their hull once it has more than `cap` of them. A smooth cell's boxes (the
+    branches of its kinks) are kept apart otherwise: each keeps its own derivative. Both are sound (a hull
+    holds what it replaces), only looser."""
     R = x.shape[0]
     if R == B:
         return x, owner
     counts = torch.bincount(owner, minlength=B)
-    multi = torch.nonzero(counts > 1).flatten().tolist()
     lo, hi = x.lo.clone(), x.hi.clone()
     dlo, dhi = x.dlo.clone(), x.dhi.clone()
     alive = torch.ones(R, dtype=torch.bool)
-    for cell in multi:
+    full = counts > cap
+    if bool(full.any()):  # one box per such cell: the hull, in the cell's first row
+        rows = full[owner]
+        first = torch.full((B,), R, dtype=torch.long).scatter_reduce_(0, owner, torch.arange(R), "amin")
+        for a, how in ((lo, "amin"), (hi, "amax"), (dlo, "amin"), (dhi, "amax")):
+            flat = a.reshape(R, -1)
+            red = flat[first.clamp(max=R - 1)].clone()
+            red.scatter_reduce_(0, owner[rows][:, None].expand(-1, flat.shape[1]), flat[rows], how)
+            flat[first[full]] = red[full]
+        alive &= ~rows | (torch.arange(R) == first[owner])
+    for cell in torch.nonzero((counts > 1) & cell_broken & ~full).flatten().tolist():
         rows = torch.nonzero(owner == cell).flatten().tolist()
         changed = True
         while changed:
@@ -265,12 +286,6 @@ def _merge(x: Interval, owner: torch.Tensor, B: int, cap: int = 16) -> tuple[Int
                         break
                 if changed:
                     break
-        if len(rows) > cap:
-            a, rest = rows[0], rows[1:]
-            lo[a], hi[a] = torch.minimum(lo[a], lo[rest].amin(0)), torch.maximum(hi[a], hi[rest].amax(0))
-            dlo[a] = torch.minimum(dlo[a], dlo[rest].amin(0))
-            dhi[a] = torch.maximum(dhi[a], dhi[rest].amax(0))
-            alive[rest] = False
     keep = torch.nonzero(alive).flatten()
     return Interval(lo[keep], hi[keep], dlo[keep], dhi[keep]), owner[keep]
 
