@@ -75,12 +75,13 @@ OPS = {  # name: (fn of (B, n) rows -> (B, m), n, (lo, hi, width) of the boxes)
 }
 
 
-@pytest.mark.parametrize("name", list(OPS))
-def test_enclosure_of_every_supported_operation(name):
+@pytest.mark.parametrize("name, split", [(name, False) for name in OPS] +
+                         [("clamp, clip", True), ("maximum, minimum", True)])
+def test_enclosure_of_every_supported_operation(name, split):
     fn, n, (a, b, width) = OPS[name]
     lo, hi = _boxes(n, list(OPS).index(name), a, b, width)
     seed = torch.eye(n, dtype=torch.float64).expand(B, n, n)
-    out, owner, jumps = evaluate(fn, Interval(lo, hi, seed, seed))
+    out, owner, jumps = evaluate(fn, Interval(lo, hi, seed, seed), split_kinks=split)
     pts = _points(lo, hi, 1)
     with torch.no_grad():
         val = fn(pts.reshape(-1, n)).reshape(B, S, -1)  # (B, S, m)
@@ -91,16 +92,19 @@ def test_enclosure_of_every_supported_operation(name):
         tol = RTOL * (1 + v.abs())
         return ((v >= lo_ - tol) & (v <= hi_ + tol)).reshape(v.shape[0], -1).all(-1)
 
+    # at a tie of maximum / minimum torch's autograd gives the average of both sides, not a derivative; split
+    # branches hold each side's (along any segment the derivative is a branch's almost everywhere)
+    tie = (jac == 0.5).flatten(2).any(-1) if split else torch.zeros(B, S, dtype=torch.bool)
     covered = torch.zeros(B, S, dtype=torch.bool)
     for r in range(out.shape[0]):
         b_ = owner[r]
         ok = inside(val[b_], out.lo[r], out.hi[r])
         if not jumps[r]:
-            ok &= inside(jac[b_], out.dlo[r], out.dhi[r])
+            ok &= inside(jac[b_], out.dlo[r], out.dhi[r]) | tie[b_]
         covered[b_] |= ok
     assert covered.all(), f"{name}: {(~covered).sum().item()} sampled points outside the enclosure"
     if name not in ("sign", "where with comparisons"):
-        assert not jumps.any() and out.shape[0] == B
+        assert not jumps.any() and (out.shape[0] > B if split else out.shape[0] == B)  # kinks do not jump
 
 
 def test_sign_and_where_split_into_the_branches_that_occur():
@@ -110,6 +114,36 @@ def test_sign_and_where_split_into_the_branches_that_occur():
     out, owner, jumps = evaluate(lambda z: torch.where(z < 0.5, torch.zeros_like(z), z), x)
     rows = sorted((float(out.lo[r, 0]), float(out.hi[r, 0])) for r in range(out.shape[0]))
     assert rows == [(0.0, 0.0), (0.5, 1.0)] and jumps.all() and (owner == 0).all()
+
+
+def test_split_kinks_keep_each_branch_derivative():
+    """clamp(x, 0, 1) on [-0.5, 0.5]: hull, one row with derivative [0, 1]; split, two rows (x <= 0: value 0,
+    derivative 0; x >= 0: value [0, 0.5], derivative 1), neither flagged as a jump."""
+    one = torch.ones(1, 1, 1, dtype=torch.float64)
+    x = Interval(torch.tensor([[-0.5]], dtype=torch.float64), torch.tensor([[0.5]], dtype=torch.float64),
+                 one, one)
+    out, _, jumps = evaluate(lambda z: z.clamp(0.0, 1.0), x)
+    assert out.shape[0] == 1 and (float(out.dlo), float(out.dhi)) == (0.0, 1.0)
+    out, _, jumps = evaluate(lambda z: z.clamp(0.0, 1.0), x, split_kinks=True)
+    rows = sorted((float(out.lo[r]), float(out.hi[r]), float(out.dlo[r]), float(out.dhi[r]))
+                  for r in range(2))
+    assert rows == [(0.0, 0.0, 0.0, 0.0), (0.0, 0.5, 1.0, 1.0)] and not jumps.any()
+
+
+def test_split_kinks_tighten_a_saturating_loop_soundly():
+    """The saturating linear loop of tests/test_certificates.py on 64 cells, K = 4: split gains cover the
+    exact sensitivities (jacrev of the rollout at 2,000 states) and are below the hull ones."""
+    from kcbf.backup.base import rollout_unchecked
+
+    system = LinearSystem(F=((0.0, 1.0), (-1.0, -0.5)), G=((0.0,), (1.0,)), u_max=0.3)
+    policy = LinearFeedback(system, gain=[[1.0, 1.0]])
+    lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    G = {k: certify_smooth_loop(policy, 0.02, 5, 4, (0, 1), (0, 1), lo, hi, cells=64, kinks=k)[0]
+         for k in ("hull", "split")}
+    x = torch.from_numpy(np.random.default_rng(0).uniform(-1, 1, (2000, 2)))
+    flow = torch.func.jacrev(lambda z: rollout_unchecked(system, policy, z[None], 0.02, 0.1, 5)[0])
+    sampled = torch.linalg.vector_norm(torch.func.vmap(flow)(x), dim=2).amax(0).numpy()
+    assert (G["split"] >= sampled - 1e-12).all() and (G["split"] <= G["hull"] + 1e-12).all()
 
 
 def test_unsupported_operations_are_named():
@@ -200,6 +234,8 @@ def test_bad_keys_are_refused_naming_them():
         check_config(small_cfg("bound.interval.cells=0"))
     with pytest.raises(ValueError, match=r"bound\.interval\.rho"):
         check_config(small_cfg("bound.interval.rho=-1"))
+    with pytest.raises(ValueError, match=r"bound\.interval\.kinks: must be hull or split"):
+        check_config(small_cfg("bound.interval.kinks=cut"))
 
 
 def test_the_certifier_refuses_what_it_cannot_treat():
