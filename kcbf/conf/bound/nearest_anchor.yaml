@@ -20,8 +20,8 @@ interval:             # the interval certifier (bound.certifier=interval, or aut
   max_dims: 2         # applies to symmetries with at most this many distance coordinates
   chunk: 8192         # cells evaluated together
   kinks: hull         # a clamp / max / min kink inside a cell: hull (both derivatives' hull) | split (two
-                      # branches, each its own derivative: the saturating linear loop 1.05-1.25x pwa instead
-                      # of 1.05-1.96x, ~10x slower)
+                      # branches, each its own derivative: the saturating linear loop 1.04-1.25x pwa instead
+                      # of 1.05-1.96x, 10-100x slower; docs/certificate.md)
 pac:                  # bound.gains=pac: P(flow term fails at a state uniform on the box) <= eps, confidence 1-beta
   eps: 1.0e-3
   beta: 1.0e-6
