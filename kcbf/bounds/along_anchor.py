@@ -1,0 +1,168 @@
+"""Certified first-order remainders along anchors' trajectories by interval arithmetic (issue 15, prototype).
+
+What is certified. For a sampled closed loop x_{i+1} = step(x_i) (one inner step, a torch function of (B, n)
+rows, evaluated unchanged on `kcbf.bounds.intervals.Interval`s) and an anchor x_a, let Phi_k be n_inner k
+steps, B_0 the box x_a + [-r, r] in the coordinates `coords` (the other coordinates equal to x_a's) and S_k
+any (p, c) matrix (by default the derivative of Phi_k[C] at x_a in the coordinates `coords`). Then for every
+x in B_0
+
+    ||Phi_k(x)[C] - Phi_k(x_a)[C] - S_k (x - x_a)[coords]||_2 <= sum_j slope[k, j] |x_j - x_a,j|,
+
+slope[k, j] = || sup over D in D_k of |D[C, j] - S_k[:, j]| ||_2 (entrywise sup, then the column's 2-norm),
+with D_k an interval matrix enclosing dPhi_k / dx[coords] over all of B_0 (mean-value theorem on the segment
+from x_a to x, which lies in the convex B_0). No second derivatives are needed.
+
+How D_k is obtained (a Lohner-style per-step form). B_i encloses Phi_i(B_0) and D_i encloses dPhi_i over B_0:
+    J_i  = the one-step Jacobian enclosed over the box B_i (the step run on an Interval seeded with the
+           identity: first derivatives through the step's own torch operations),
+    D_{i+1} = J_i D_i (interval matrix product, midpoint-radius),
+    B_{i+1} = [step(B_i)] intersected with x_a,i+1 +- |D_{i+1}| r (the mean-value form around the anchor's
+              own point trajectory x_a,i+1 = step(x_a,i): the box is re-centred on it every step).
+By the chain rule dPhi_{i+1}(x) = J(Phi_i(x)) dPhi_i(x) with Phi_i(x) in B_i, so the recursion encloses.
+Saturations and other continuous kinks (clamp, max, abs) enter as Clarke hulls of the one-sided derivatives
+(the mean-value inequality holds with them). A comparison undetermined on some box (a branch, a jump) makes
+that anchor *broken* from then on: its slopes are +inf (derivatives say nothing across a jump).
+
+Not included: floating-point rounding (~1e-15 relative per operation, as `kcbf.bounds.intervals`); the
+point trajectory is this module's own evaluation of `step` (a recorded trajectory computed by the same step
+agrees with it to rounding).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from kcbf.bounds.intervals import Interval, evaluate
+
+__all__ = ["certify_along_anchor"]
+
+
+def _imatmul(alo, ahi, blo, bhi):
+    """Interval matrix product (R, n, n) x (R, n, c), midpoint-radius (encloses every product)."""
+    ac, ar = (alo + ahi) / 2, (ahi - alo) / 2
+    bc, br = (blo + bhi) / 2, (bhi - blo) / 2
+    cen = ac @ bc
+    rad = ac.abs() @ br + ar @ (bc.abs() + br)
+    return cen - rad, cen + rad
+
+
+def certify_along_anchor(
+    step: Callable,
+    x0,
+    radius,
+    n_inner: int,
+    K: int,
+    coords,
+    components,
+    S=None,
+    max_branches: int = 8,
+) -> dict:
+    """Certified remainder slopes of the first-order flow term along each anchor's trajectory (module doc).
+
+    Args:
+        step: one inner step of the closed loop, torch (B, n) -> (B, n); it must run on Intervals.
+        x0: (B, n) the anchors' starts.
+        radius: half-widths of B_0 in `coords`: a number, (c,) or (B, c).
+        n_inner: inner steps per recorded step.
+        K: recorded steps (k = 0..K).
+        coords: the c coordinates x may differ from x_a in.
+        components: the p bounded output components C.
+        S: (B, K+1, p, c) the linear part to measure against, or None: the derivative at the anchor (the
+            centre of the enclosure over the point x_a).
+
+    Returns:
+        dict of numpy arrays: "slope" (B, K+1, c) (the bound above; +inf where broken or not finite),
+        "states" (B, K+1, n) the anchor's point trajectory, "S" (B, K+1, p, c) the linear part used,
+        "box_radius" (B, K+1, n) half-widths of the enclosure of Phi_k(B_0) around states, "d_width"
+        (B, K+1) the largest width of D_k[C], "broken" (B, K+1) bool, and "seconds" (float).
+
+    Raises:
+        UnsupportedOperation: the step uses an operation the interval arithmetic does not enclose.
+    """
+    t0 = time.perf_counter()
+    x0 = torch.as_tensor(np.asarray(x0, dtype=np.float64))
+    B, n = x0.shape
+    coords, comps = [int(j) for j in coords], [int(i) for i in components]
+    c = len(coords)
+    r = torch.as_tensor(np.broadcast_to(np.asarray(radius, dtype=np.float64), (B, c)).copy())
+    if not bool((r >= 0).all()):
+        raise ValueError("along_anchor: radius must be >= 0")
+    # rows 0..B-1: the boxes; rows B..2B-1: the anchors' points (their derivative enclosures give S)
+    lo = torch.cat([x0, x0]).clone()
+    hi = lo.clone()
+    lo[:B, coords] -= r
+    hi[:B, coords] += r
+    Dlo = torch.zeros(2 * B, n, c, dtype=torch.float64)
+    for col, j in enumerate(coords):
+        Dlo[:, j, col] = 1.0
+    Dhi = Dlo.clone()
+    xc = x0.clone()  # the anchors' point trajectories
+    rr = torch.cat([r, torch.zeros_like(r)])  # (2B, c)
+    eye = torch.eye(n, dtype=torch.float64).expand(2 * B, n, n)
+    broken = torch.zeros(B, dtype=torch.bool)
+    out_states = np.zeros((B, K + 1, n))
+    out_D = np.zeros((2, 2 * B, K + 1, len(comps), c))  # lo, hi of D_k[C]
+    out_rad = np.zeros((B, K + 1, n))
+    out_broken = np.zeros((B, K + 1), dtype=bool)
+
+    def record(k):
+        out_states[:, k] = xc.numpy()
+        out_D[0, :, k] = Dlo[:, comps].numpy()
+        out_D[1, :, k] = Dhi[:, comps].numpy()
+        out_rad[:, k] = torch.maximum(hi[:B] - xc, xc - lo[:B]).numpy()
+        out_broken[:, k] = broken.numpy()
+
+    record(0)
+    with torch.no_grad():
+        for k in range(1, int(K) + 1):
+            for _ in range(int(n_inner)):
+                y, owner, jumps = evaluate(step, Interval(lo, hi, eye, eye), max_branches=max_branches)
+                if y.shape[0] != 2 * B:  # branches: hull per row (values stay enclosed), derivative broken
+                    ylo = torch.full((2 * B, n), math.inf, dtype=torch.float64)
+                    yhi = torch.full((2 * B, n), -math.inf, dtype=torch.float64)
+                    ylo = ylo.scatter_reduce(0, owner[:, None].expand(-1, n), y.lo, "amin")
+                    yhi = yhi.scatter_reduce(0, owner[:, None].expand(-1, n), y.hi, "amax")
+                    Jl, Jh = y.dfull()
+                    jlo = torch.full((2 * B, n * n), math.inf, dtype=torch.float64).scatter_reduce(
+                        0, owner[:, None].expand(-1, n * n), Jl.reshape(-1, n * n), "amin").reshape(-1, n, n)
+                    jhi = torch.full((2 * B, n * n), -math.inf, dtype=torch.float64).scatter_reduce(
+                        0, owner[:, None].expand(-1, n * n), Jh.reshape(-1, n * n), "amax").reshape(-1, n, n)
+                else:
+                    ylo, yhi = y.lo, y.hi
+                    jlo, jhi = y.dfull()
+                    owner = torch.arange(2 * B)
+                hit = torch.zeros(2 * B, dtype=torch.bool)
+                hit[owner[jumps]] = True
+                broken |= hit[:B] | hit[B:]
+                Dlo, Dhi = _imatmul(jlo, jhi, Dlo, Dhi)
+                xc = step(xc)
+                mag = torch.maximum(Dlo.abs(), Dhi.abs())  # (2B, n, c)
+                rad = (mag @ rr[:, :, None])[..., 0]  # (2B, n): |Phi_i(x) - Phi_i(x_a)| <= |D_i| r
+                cen = torch.cat([xc, xc])
+                lo = torch.maximum(ylo, cen - rad)
+                hi = torch.minimum(yhi, cen + rad)
+                if not bool((lo <= hi).all()):  # rounding only: keep a valid (degenerate) box
+                    lo, hi = torch.minimum(lo, hi), torch.maximum(lo, hi)
+            record(k)
+    Dlo_k, Dhi_k = out_D[0, :B], out_D[1, :B]
+    if S is None:
+        S = 0.5 * (out_D[0, B:] + out_D[1, B:])
+    S = np.asarray(S, dtype=np.float64)
+    dev = np.maximum(np.abs(Dlo_k - S), np.abs(Dhi_k - S))  # (B, K+1, p, c)
+    slope = np.linalg.norm(dev, axis=2)
+    bad = out_broken | ~np.isfinite(slope).all(axis=2)
+    slope[bad] = np.inf
+    return {
+        "slope": slope,
+        "states": out_states,
+        "S": S,
+        "box_radius": out_rad,
+        "d_width": (Dhi_k - Dlo_k).reshape(B, K + 1, -1).max(axis=2),
+        "broken": out_broken,
+        "seconds": time.perf_counter() - t0,
+    }
