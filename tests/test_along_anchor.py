@@ -9,6 +9,7 @@ mean-value bound nearly attained: the test can fail).
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from kcbf.bounds.along_anchor import certify_along_anchor
@@ -45,11 +46,12 @@ def _remainders(res, x0, radius, n_inner, K, seed=0):
     return np.concatenate(ratio)
 
 
-def test_slopes_hold_and_are_nearly_attained_at_a_saturation():
+@pytest.mark.parametrize("method", ["blocks", "direct"])
+def test_slopes_hold_and_are_nearly_attained_at_a_saturation(method):
     rng = np.random.default_rng(1)
     B, n_inner, K, radius = 100, 2, 3, 0.05
     x0 = np.stack((0.25 - rng.uniform(0.0, 0.005, B), rng.uniform(-0.2, 0.2, B)), axis=1)  # kink at a = 0.25
-    res = certify_along_anchor(_step, x0, radius, n_inner, K, coords=(0, 1), components=(0, 1))
+    res = certify_along_anchor(_step, x0, radius, n_inner, K, coords=(0, 1), components=(0, 1), method=method)
     assert np.isfinite(res["slope"]).all() and not res["broken"].any()
     np.testing.assert_allclose(res["states"], _flow(torch.from_numpy(x0), n_inner, K).numpy(), atol=1e-14)
     ratio = _remainders(res, x0, radius, n_inner, K)
@@ -66,3 +68,11 @@ def test_a_given_linear_part_is_measured_against():
     off = certify_along_anchor(_step, x0, 0.01, 1, 2, coords=(0, 1), components=(0,), S=base["S"] + 0.1)
     b, o = base["slope"][:, 1:], off["slope"][:, 1:]
     assert (o <= b + 0.1 + 1e-12).all() and (o >= 0.1 - b - 1e-12).all() and (o > b).any()
+
+
+def test_unwrapped_sum_is_no_looser_than_the_interval_product():
+    x0 = np.array([[0.1, 0.05], [-0.3, 0.1]])
+    kw = dict(coords=(0, 1), components=(0, 1))
+    blocks = certify_along_anchor(_step, x0, 0.01, 5, 6, **kw)
+    direct = certify_along_anchor(_step, x0, 0.01, 5, 6, method="direct", **kw)
+    assert (blocks["slope"] <= direct["slope"] + 1e-12).all()

@@ -12,10 +12,17 @@ slope[k, j] = || sup over D in D_k of |D[C, j] - S_k[:, j]| ||_2 (entrywise sup,
 with D_k an interval matrix enclosing dPhi_k / dx[coords] over all of B_0 (mean-value theorem on the segment
 from x_a to x, which lies in the convex B_0). No second derivatives are needed.
 
-How D_k is obtained (a Lohner-style per-step form). B_i encloses Phi_i(B_0) and D_i encloses dPhi_i over B_0:
+How D_k is obtained (a per-step mean-value form). B_i encloses Phi_i(B_0) and D_i encloses dPhi_i over B_0:
     J_i  = the one-step Jacobian enclosed over the box B_i (the step run on an Interval seeded with the
            identity: first derivatives through the step's own torch operations),
-    D_{i+1} = J_i D_i (interval matrix product, midpoint-radius),
+    D_{i+1} = J_i D_i. With J_i = Jc_i + [-Jr_i, Jr_i] (centre, radius), D_i = P_i + E_i: P_{i+1} = Jc_i P_i
+           is a point matrix and E_{i+1} = Jc_i E_i + N_i with the fresh error N_i in [-Jr_i |D_i|, Jr_i
+           |D_i|]. E_i is carried as a sum of point matrices times centred intervals, M [-E_s, E_s] + sum_l
+           G_l [-N_l, N_l], the point matrices multiplied by Jc_i every step, and wrapped into one interval
+           (|M| E_s + sum_l |G_l| N_l) only every `block` steps (default never: |G_l| is taken once, at the
+           step that reads D): the plain interval product (method "direct") wraps every step, |Jc| instead
+           of Jc, and compounds that over the horizon (on the quadrotor's final descent it is infinite by
+           k = 50 at r = 1e-4; wrapped every 10 steps, k = 30 is 250x the unwrapped value).
     B_{i+1} = [step(B_i)] intersected with x_a,i+1 +- |D_{i+1}| r (the mean-value form around the anchor's
               own point trajectory x_a,i+1 = step(x_a,i): the box is re-centred on it every step).
 By the chain rule dPhi_{i+1}(x) = J(Phi_i(x)) dPhi_i(x) with Phi_i(x) in B_i, so the recursion encloses.
@@ -60,6 +67,8 @@ def certify_along_anchor(
     coords,
     components,
     S=None,
+    method: str = "blocks",
+    block: int | None = None,
     max_branches: int = 8,
 ) -> dict:
     """Certified remainder slopes of the first-order flow term along each anchor's trajectory (module doc).
@@ -74,6 +83,9 @@ def certify_along_anchor(
         components: the p bounded output components C.
         S: (B, K+1, p, c) the linear part to measure against, or None: the derivative at the anchor (the
             centre of the enclosure over the point x_a).
+        method: "blocks" (the sum form above, wrapped every `block` inner steps) or "direct" (the interval
+            product J D every step: wraps, blows up over long horizons).
+        block: inner steps per wrapping (None: never; memory grows with the steps, n^2 per box and step).
 
     Returns:
         dict of numpy arrays: "slope" (B, K+1, c) (the bound above; +inf where broken or not finite),
@@ -102,6 +114,15 @@ def certify_along_anchor(
         Dlo[:, j, col] = 1.0
     Dhi = Dlo.clone()
     xc = x0.clone()  # the anchors' point trajectories
+    if method not in ("blocks", "direct"):
+        raise ValueError(f"along_anchor: method must be 'blocks' or 'direct', got {method!r}")
+    blk = 0 if block is None else int(block)  # 0: never wrap
+    P = Dlo.clone()  # D = P + Mb [-Er, Er] + sum_l G_l [-N_l, N_l] (method "blocks")
+    Mb = torch.eye(n, dtype=torch.float64).expand(2 * B, n, n)
+    Er = torch.zeros(2 * B, n, c, dtype=torch.float64)
+    Dr = Er.clone()
+    gens: list = []
+    steps = 0
     rr = torch.cat([r, torch.zeros_like(r)])  # (2B, c)
     eye = torch.eye(n, dtype=torch.float64).expand(2 * B, n, n)
     broken = torch.zeros(B, dtype=torch.bool)
@@ -139,7 +160,19 @@ def certify_along_anchor(
                 hit = torch.zeros(2 * B, dtype=torch.bool)
                 hit[owner[jumps]] = True
                 broken |= hit[:B] | hit[B:]
-                Dlo, Dhi = _imatmul(jlo, jhi, Dlo, Dhi)
+                if method == "direct":
+                    Dlo, Dhi = _imatmul(jlo, jhi, Dlo, Dhi)
+                else:  # D = P + sum of point matrices times centred intervals (docstring)
+                    Jc, Jr = (jlo + jhi) / 2, (jhi - jlo) / 2
+                    Nr = Jr @ (P.abs() + Dr)  # (J - Jc) D, centred at 0
+                    P = Jc @ P
+                    Mb = Jc @ Mb
+                    gens = [(Jc if G is None else Jc @ G, r_) for G, r_ in gens] + [(None, Nr)]
+                    Dr = Mb.abs() @ Er + sum(r_ if G is None else G.abs() @ r_ for G, r_ in gens)
+                    steps += 1
+                    if blk > 0 and steps % blk == 0:  # wrap once per block
+                        Er, Mb, gens = Dr, torch.eye(n, dtype=torch.float64).expand(2 * B, n, n), []
+                    Dlo, Dhi = P - Dr, P + Dr
                 xc = step(xc)
                 mag = torch.maximum(Dlo.abs(), Dhi.abs())  # (2B, n, c)
                 rad = (mag @ rr[:, :, None])[..., 0]  # (2B, n): |Phi_i(x) - Phi_i(x_a)| <= |D_i| r
