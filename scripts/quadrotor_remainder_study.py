@@ -235,11 +235,12 @@ def query_boxes(args, ctrl, step, X, idx, j, delta, K, n_inner, dc, comps, rng) 
           f"broken {res['broken'][:, -1].mean():.0%}, "
           f"certified bound covers the truth jointly: {cover.mean():.0%}")
     print("| k | certified remainder (median) | estimated remainder (median) "
-          "| ||linear-part residual|| (median) |")
-    print("|---|---|---|---|")
-    for k in sorted({1, 2, 5, K} & set(range(1, K + 1))):
+          "| ||linear-part residual|| (median) | finite |")
+    print("|---|---|---|---|---|")
+    for k in sorted({1, 2, 5, 10, 20, 30, 50, K} & set(range(1, K + 1))):
         print(f"| {k} | {np.median(rem_c[:, k]):.2e} | {np.median(rem_e[:, k]):.2e} | "
-              f"{np.median(np.linalg.norm(diff[:, k], axis=-1)):.2e} |")
+              f"{np.median(np.linalg.norm(diff[:, k], axis=-1)):.2e} | "
+              f"{np.isfinite(rem_c[:, k]).mean():.0%} |")
     cc, ce = certified(rem_c), certified(rem_e)
     # today's bound (the checkpoint's: zeroth-order candidates with estimated gains and the estimated
     # first-order term), with the train report's criterion, on the same queries and k <= K
