@@ -60,13 +60,13 @@ def _imatmul(alo, ahi, blo, bhi):
 
 def certify_along_anchor(
     step: Callable,
-    x0,
-    radius,
+    x0: np.ndarray | torch.Tensor,
+    radius: float | np.ndarray,
     n_inner: int,
     K: int,
-    coords,
-    components,
-    S=None,
+    coords: tuple[int, ...] | list[int],
+    components: tuple[int, ...] | list[int],
+    S: np.ndarray | None = None,
     method: str = "blocks",
     block: int | None = None,
     max_branches: int = 8,
@@ -86,6 +86,7 @@ def certify_along_anchor(
         method: "blocks" (the sum form above, wrapped every `block` inner steps) or "direct" (the interval
             product J D every step: wraps, blows up over long horizons).
         block: inner steps per wrapping (None: never; memory grows with the steps, n^2 per box and step).
+        max_branches: undetermined comparisons allowed per step (`kcbf.bounds.intervals.evaluate`).
 
     Returns:
         dict of numpy arrays: "slope" (B, K+1, c) (the bound above; +inf where broken or not finite),
