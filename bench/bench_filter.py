@@ -115,6 +115,18 @@ PARTS = (
 )
 
 
+def time_alone(f: RobustCBFFilter, X: np.ndarray, U0: np.ndarray, calls: int) -> list[float]:
+    """The default step called back to back, nothing else in between (a control loop calling only the
+    filter, as fast as it can) -> [seconds] of `calls` calls cycling over the states."""
+    pc, out = time.perf_counter, []
+    for c in range(calls):
+        x, u0 = X[c % len(X)], U0[c % len(X)]
+        t = pc()
+        f(x, u0)
+        out.append(pc() - t)
+    return out
+
+
 def time_parts(f: RobustCBFFilter, X: np.ndarray, U0: np.ndarray, calls: int) -> dict:
     """The parts of the default (DAQP) step as the step calls them, each on the inputs of the same state,
     part after part -> {part: [seconds]} ("QP: DAQP update + solve" only where the nominal input misses a
@@ -248,6 +260,7 @@ def main():
         for b in filters:
             r[b] = {"step": stats(times[b]["step"]), "qp_solve": stats(times[b]["qp"])}
         res["sets"][name] = r
+        res.setdefault("alone", {})[name] = stats(time_alone(filters["daqp"], X, U0, args.calls))
         parts = time_parts(filters["daqp"], X, U0, args.calls)
         res["parts"][name] = {p: stats(v) if v else None for p, v in parts.items()}
     loop = closed_loop(ctrl, args.episodes)
@@ -284,6 +297,10 @@ def main():
             "",
         ]
     md += [
+        "The default (DAQP) step alone, call after call (nothing else in between; median / p99 us): "
+        + ", ".join(f"{n} states {1e3 * a['median_ms']:.1f} / {1e3 * a['p99_ms']:.1f}"
+                    for n, a in res["alone"].items()),
+        "",
         "Parts of the default (DAQP) step, each timed alone on the same states (median / p99 us):",
         "",
         "| part | " + " | ".join(f"{n} states" for n in sets) + " |",

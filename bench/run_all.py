@@ -120,15 +120,25 @@ def summary(ran: dict, quick: bool, seconds: float) -> str:
             if k != "whole step" and v is not None and "median_ms" in v
         )
         load = flt["load_before"][0]
+        alone = {k: v["median_ms"] * 1e3 for k, v in flt.get("alone", {}).items()}
+        if alone:
+            rows.append(
+                (
+                    f"Dubins filter step, back to back (the default step alone, load {load:.1f})",
+                    ", ".join(f"{k} states {v:.0f} us median" for k, v in alone.items()),
+                    "<= 100 us",
+                    _mark(max(alone.values()) <= 100),
+                )
+            )
         rows.append(
             (
-                f"Dubins filter step, back to back (load {load:.1f})",
+                f"Dubins filter step, in turns with the other QP paths (blocks of {flt['block']})",
                 f"{b2b:.0f} us median (parts timed alone: whole {whole:.0f} us, QP {qp:.0f} us)"
                 + ("" if "daqp, numpy paths" not in flt["sets"]["scenario"] else
                    f"; without the compiled kernels, same turns: "
                    f"{flt['sets']['scenario']['daqp, numpy paths']['step']['median_ms'] * 1e3:.0f} us"),
-                "<= 100 us",
-                _mark(b2b <= 100),
+                "" if alone else "<= 100 us",
+                "" if alone else _mark(b2b <= 100),
             )
         )
         rows.append(
