@@ -83,26 +83,20 @@ def summary(ran: dict, quick: bool, seconds: float) -> str:
     rows: list[tuple[str, str, str, str]] = []  # (what, measured, target, met)
     api = _load("public_api") if "api" in ran else None
     if api:
+        runs = []
         for load in ("idle", "busy"):
             r = api["runs"][load]
+            what = f"ctrl.predict, one Dubins state, other core {load} (load {r['load_average']:.1f})"
+            runs.append((what, "", load, r))
+        runs += [(f"ctrl.predict alone, call after call, other core {load}", " alone", load, r)
+                 for load, r in api.get("alone", {}).items()]
+        for what, alone, load, r in runs:
             a, n = r["ctrl.predict"], r["model.predict_np"]
             ratio, tail = a["median_us"] / n["median_us"], a["p99_us"] / a["median_us"]
             rows.append(
                 (
-                    f"ctrl.predict, one Dubins state, other core {load} (load {r['load_average']:.1f})",
-                    f"{a['median_us']:.1f} us median = {ratio:.2f}x numpy path ({n['median_us']:.1f} us); "
-                    f"p99 {a['p99_us']:.1f} us = {tail:.1f}x median",
-                    "<= 2x numpy" + ("; p99 <= 3x median" if load == "busy" else ""),
-                    _mark(ratio <= 2 and (load == "idle" or tail <= 3)),
-                )
-            )
-        for load, r in api.get("alone", {}).items():
-            a, n = r["ctrl.predict"], r["model.predict_np"]
-            ratio, tail = a["median_us"] / n["median_us"], a["p99_us"] / a["median_us"]
-            rows.append(
-                (
-                    f"ctrl.predict alone, call after call, other core {load}",
-                    f"{a['median_us']:.1f} us median = {ratio:.2f}x numpy path alone "
+                    what,
+                    f"{a['median_us']:.1f} us median = {ratio:.2f}x numpy path{alone} "
                     f"({n['median_us']:.1f} us); p99 {a['p99_us']:.1f} us = {tail:.1f}x median",
                     "<= 2x numpy" + ("; p99 <= 3x median" if load == "busy" else ""),
                     _mark(ratio <= 2 and (load == "idle" or tail <= 3)),
