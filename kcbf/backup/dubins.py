@@ -95,7 +95,7 @@ class BrakeAndTurn(BackupPolicy):
         if x.shape[0] == 1:  # one state (the filter's step): Python floats, the same products
             v = float(x[0, 2])
             grad[0, 2] = v * -2
-            return np.array([self.s0_speed**2 - v**2]), grad
+            return np.array([self.s0_speed * self.s0_speed - v * v]), grad  # v * v: inf, where v**2 raises
         v = x[:, 2]
         np.multiply(v, -2, out=grad[:, 2])
         return self.s0_speed**2 - v**2, grad
