@@ -17,6 +17,9 @@ TORCH_PIP_ARGS ?=
 RUN ?= runs/demo
 LOWEST_VENV ?= .venv-lowest
 UV_PIP_ARGS ?=
+# the default suite on up to 4 processes (pytest-xdist), one test module per process at a time (module
+# fixtures stay shared); TEST_WORKERS= runs it in one process
+TEST_WORKERS ?= -n auto --maxprocesses 4 --dist loadfile
 # test-lowest: the solvers, the filter, checkpoints, configs and launchers, the packaged data, the run outputs
 # (TensorBoard, figures, GIF), one pipeline run on recorded data (~2 min)
 LOWEST_TESTS ?= tests/test_qp.py tests/test_active_set.py tests/test_filter.py tests/test_checkpoint.py \
@@ -44,7 +47,7 @@ demo: setup
 
 test: setup docs
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -m "not slow" -q
+	$(BIN)/python -m pytest -m "not slow" -q $(TEST_WORKERS)
 
 test-all: setup
 	$(BIN)/python -m pytest -q

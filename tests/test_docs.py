@@ -44,6 +44,7 @@ def test_every_package_has_an_api_page():
         assert f"api/{pkg}.md" in nav, pkg
 
 
+@pytest.mark.slow  # `make test` builds the same site with --strict before the suite (the docs target)
 @pytest.mark.skipif(
     not _docs_extra_installed(), reason="the [docs] extra is not installed (make test installs it)"
 )
