@@ -13,6 +13,7 @@ from kcbf.backup import BrakeAndTurn
 from kcbf.backup.base import rollout, rollout_unchecked
 from kcbf.data import load_mat_trajectories
 from kcbf.systems import DubinsCar
+from kcbf.systems.dubins import _SMALL, _trig_integrals
 
 TS, TS_INNER, N_SAMPLES = 0.1, 0.02, 16
 F64 = torch.float64
@@ -97,6 +98,20 @@ def test_step_np_matches_the_torch_step_and_the_ode(car, dt):
     ref = np.stack([_ode_step(x[i], u[i], dt, car.v_max) for i in range(len(x))])
     assert np.abs(got - ref).max() < 1e-10
     assert got[1, 2] == car.v_max
+
+
+def test_trig_integrals_numpy_and_torch_agree_to_the_bit():
+    """One `_trig_integrals` serves `step` (torch) and `step_np` (numpy): the two modules give the same bits
+    at 0, around the series switch `_SMALL` (one ulp either side), tiny, negative and large w."""
+    eps = np.array([np.nextafter(_SMALL, 0), _SMALL, np.nextafter(_SMALL, 1), 1e-300, 1e-8, 1e-4])
+    grid = np.concatenate([[0.0], eps, -eps, np.linspace(-0.05, 0.05, 101), np.linspace(-40, 40, 161),
+                           [1e3, -1e6, 1e8]])
+    with np.errstate(over="ignore"):  # the discarded series branch overflows w2**3 at w = 1e8
+        got_np = _trig_integrals(grid, np)
+    got_torch = _trig_integrals(torch.from_numpy(grid))
+    for name, a, b in zip(("S1", "C1", "S2", "C2"), got_np, got_torch, strict=True):
+        assert np.isfinite(a).all(), name
+        assert np.array_equal(a, b.numpy()), name
 
 
 def test_step_accurate_just_above_series_threshold(car):

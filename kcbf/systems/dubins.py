@@ -24,31 +24,25 @@ from kcbf.systems.symmetry import Symmetry
 _SMALL = 2e-2  # below this |r h| the closed forms cancel badly; the 4-term series is exact to ~1e-20 there
 
 
-def _trig_integrals(w: torch.Tensor):
-    """Return S1, C1, S2, C2 with w = r h:
+def _trig_integrals(w, xp=torch):
+    """Return S1, C1, S2, C2 with w = r h, each shaped like w:
     S1 = sin w / w, C1 = (1 - cos w) / w, S2 = int_0^1 t cos(w t) dt, C2 = int_0^1 t sin(w t) dt.
-    Series near w = 0 keep them accurate and differentiable."""
-    small = w.abs() < _SMALL
-    ws = torch.where(small, torch.ones_like(w), w)
-    s, c = torch.sin(ws), torch.cos(ws)
-    w2 = w * w
-    S1 = torch.where(small, 1 - w2 / 6 * (1 - w2 / 20 * (1 - w2 / 42)), s / ws)
-    C1 = torch.where(small, w / 2 * (1 - w2 / 12 * (1 - w2 / 30 * (1 - w2 / 56))), (1 - c) / ws)
-    S2 = torch.where(small, 0.5 - w2 / 8 + w2 * w2 / 144 - w2**3 / 5760, (c + ws * s - 1) / ws**2)
-    C2 = torch.where(small, w / 3 - w * w2 / 30 + w * w2 * w2 / 840 - w * w2**3 / 45360, (s - ws * c) / ws**2)
-    return S1, C1, S2, C2
+    Series near w = 0 keep them accurate and differentiable.
 
-
-def _trig_integrals_np(w: np.ndarray):
-    """`_trig_integrals` in numpy, the same formulas in the same order."""
-    small = np.abs(w) < _SMALL
-    ws = np.where(small, 1.0, w)
-    s, c = np.sin(ws), np.cos(ws)
+    Args:
+        w: (B,) a torch tensor with `xp=torch` (`DubinsCar.step`) or a numpy array with `xp=numpy`
+            (`DubinsCar.step_np`); both modules run the same formulas in the same order, so the two agree to
+            the bit.
+        xp: the array module, `torch` or `numpy`.
+    """
+    small = xp.abs(w) < _SMALL
+    ws = xp.where(small, 1.0, w)
+    s, c = xp.sin(ws), xp.cos(ws)
     w2 = w * w
-    S1 = np.where(small, 1 - w2 / 6 * (1 - w2 / 20 * (1 - w2 / 42)), s / ws)
-    C1 = np.where(small, w / 2 * (1 - w2 / 12 * (1 - w2 / 30 * (1 - w2 / 56))), (1 - c) / ws)
-    S2 = np.where(small, 0.5 - w2 / 8 + w2 * w2 / 144 - w2**3 / 5760, (c + ws * s - 1) / ws**2)
-    C2 = np.where(small, w / 3 - w * w2 / 30 + w * w2 * w2 / 840 - w * w2**3 / 45360, (s - ws * c) / ws**2)
+    S1 = xp.where(small, 1 - w2 / 6 * (1 - w2 / 20 * (1 - w2 / 42)), s / ws)
+    C1 = xp.where(small, w / 2 * (1 - w2 / 12 * (1 - w2 / 30 * (1 - w2 / 56))), (1 - c) / ws)
+    S2 = xp.where(small, 0.5 - w2 / 8 + w2 * w2 / 144 - w2**3 / 5760, (c + ws * s - 1) / ws**2)
+    C2 = xp.where(small, w / 3 - w * w2 / 30 + w * w2 * w2 / 840 - w * w2**3 / 45360, (s - ws * c) / ws**2)
     return S1, C1, S2, C2
 
 
@@ -127,7 +121,7 @@ class DubinsCar(ControlAffineSystem):
         (B, 4), the same formulas; the closed-loop simulation uses it between control steps."""
         X, Y, v, th = x.T
         a, r = u[:, 0], u[:, 1]
-        S1, C1, S2, C2 = _trig_integrals_np(r * dt)
+        S1, C1, S2, C2 = _trig_integrals(r * dt, np)
         c, s = np.cos(th), np.sin(th)
         ic = dt * (c * S1 - s * C1)
         is_ = dt * (s * S1 + c * C1)
