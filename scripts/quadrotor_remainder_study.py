@@ -33,33 +33,9 @@ from kcbf.systems.quadrotor import Quadrotor
 
 
 def world_step(system: Quadrotor, policy, ts: float):
-    """One inner step of the world's closed loop, `Quadrotor.step` (ground effect, no noise) with u = pi(x)
-    held, written with plain operators (`Quadrotor._rk4` uses torch.add(alpha=), which the intervals do not
-    take). Checked against `Quadrotor.step` below."""
-    n_sub = max(1, int(np.ceil(ts / system.integration_step - 1e-9)))
-    h = ts / n_sub
-
-    def rk4(rates, x, h, k1):
-        k2 = rates(x + (0.5 * h) * k1)
-        k3 = rates(x + (0.5 * h) * k2)
-        k4 = rates(x + h * k3)
-        return x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-
-    def step(x):
-        u = policy(x)
-
-        def rates(y):
-            return system._rates(y, u, system._extra_thrust(y, None))
-
-        for _ in range(n_sub):
-            k1 = rates(x)
-            coarse = rk4(rates, x, h, k1)
-            half = rk4(rates, x, 0.5 * h, k1)
-            fine = rk4(rates, half, 0.5 * h, rates(half))
-            x = fine + (fine - coarse) / 15.0
-        return x
-
-    return step
+    """One inner step of the world's closed loop: x -> `Quadrotor.step(x, pi(x), ts, noise=False)`, the
+    ground effect as configured and no noise; (B, 16) -> (B, 16), on tensors and on Intervals."""
+    return lambda x: system.step(x, policy(x), ts, noise=False)
 
 
 def flow(step, x: np.ndarray, n_inner: int, K: int) -> np.ndarray:
@@ -110,9 +86,6 @@ def main() -> None:
     print(f"checkpoint {args.checkpoint}: ts {ts}, Ts {Ts}, n_inner {n_inner}; {fo['index'].size} "
           f"first-order anchors, {pool.size} in the final-descent box, {pick.size} sampled; "
           f"K = {K} of {ctrl.K}")
-    xt = torch.from_numpy(x0)
-    gap = float((step(xt) - system.step(xt, pol(xt), ts)).abs().max())
-    print(f"world_step vs Quadrotor.step: max |diff| {gap:.1e}")
     rec = b.rel_future[fo["index"][pick], : K + 1]  # (A, K+1, p) the recorded (carried) futures
     own = flow(step, x0, n_inner, K)[..., comps]
     print(f"recorded futures vs this script's point trajectories: max |diff| {np.abs(rec - own).max():.1e} m")

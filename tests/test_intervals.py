@@ -47,6 +47,10 @@ def _points(lo: torch.Tensor, hi: torch.Tensor, seed: int) -> torch.Tensor:
 OPS = {  # name: (fn of (B, n) rows -> (B, m), n, (lo, hi, width) of the boxes)
     "add, sub, neg": (lambda x: torch.stack((x[:, 0] + x[:, 1], x[:, 0] - 2.5, -x[:, 1], 1.0 - x[:, 0]), 1),
                       2, (-2, 2, 1)),
+    "add with alpha": (lambda x: torch.stack((torch.add(x[:, 0], x[:, 1], alpha=-1.5),
+                                              torch.add(x[:, 0], x[:, 1]),
+                                              torch.add(x[:, 1], 2.0, alpha=0.25)), 1),
+                       2, (-2, 2, 1)),
     "mul, div": (lambda x: torch.stack((x[:, 0] * x[:, 1], x[:, 0] / x[:, 1], 3.0 / x[:, 1], x[:, 0] * -0.5,
                                         x[:, 0] / 4.0), 1), 2, (0.2, 3, 1)),
     "mul of signed": (lambda x: torch.stack((x[:, 0] * x[:, 1], x[:, 0] * x[:, 0]), 1), 2, (-2, 2, 2)),
@@ -156,6 +160,8 @@ def test_unsupported_operations_are_named():
         x[:, 0] > 0.5  # noqa: B015 - the comparison itself raises
     with pytest.raises(UnsupportedOperation, match="sqrt of an interval reaching below 0"):
         (x - 0.5).sqrt()
+    with pytest.raises(UnsupportedOperation, match="non-number alpha"):
+        torch.add(x, x, alpha=torch.tensor(2.0))
 
 
 class _ErfFeedback(LinearFeedback):

@@ -4,12 +4,13 @@ fallbacks, the acceleration bound behind the ground inter-sample margin, and the
 
 from __future__ import annotations
 
+import importlib.util
 import math
 
 import numpy as np
 import pytest
 import torch
-from _helpers import quad_starts
+from _helpers import REPO, quad_starts
 
 from kcbf.backup.base import rollout
 from kcbf.backup.quadrotor import HoverPD
@@ -315,6 +316,39 @@ def test_landing_episode_applies_the_worlds_seeded_thrust_noise():
     np.testing.assert_array_equal(noisy, again)
     assert np.abs(noisy[..., 2] - quiet[..., 2]).max() > 1e-4
     assert np.abs(noisy[..., 2] - other[..., 2]).max() > 1e-5
+
+
+def test_remainder_study_steps_the_noise_free_world_on_points_and_intervals(world):
+    """scripts/quadrotor_remainder_study.py's world step is `Quadrotor.step(..., noise=False)`: on hover-ish
+    states near the ground it is the step of the same world without noise (and `world_step_np`) to 1e-14, a
+    noisy world's noise process is left as it was, and on Interval boxes (the certificate's use) it encloses
+    the stepped points."""
+    from kcbf.bounds.intervals import Interval, evaluate
+    from kcbf.systems.quadrotor_np import world_step_np
+
+    spec = importlib.util.spec_from_file_location("quadrotor_remainder_study",
+                                                  REPO / "scripts" / "quadrotor_remainder_study.py")
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    rng = np.random.default_rng(15)
+    x = torch.from_numpy(_states(rng, 6, z=(0.05, 0.3)))
+    pol, ts = HoverPD(world), 0.01
+    u = pol(x)
+    clean = world.step(x, u, ts)
+    noisy = Quadrotor(**{**world.config(), "thrust_noise": 0.05})
+    step = study.world_step(noisy, pol, ts)
+    torch.testing.assert_close(step(x), clean, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(world_step_np(noisy, x.numpy(), u.numpy(), ts), clean.numpy(), rtol=0,
+                               atol=1e-14)
+    first = noisy.step(x, u, ts)  # the noise process starts as a fresh world's: no draw was taken above
+    assert torch.equal(first, Quadrotor(**noisy.config()).step(x, u, ts))
+    assert (first - clean).abs().max() > 1e-6
+    r = 1e-4
+    y, owner, jumps = evaluate(step, Interval(x - r, x + r))
+    assert torch.equal(owner, torch.arange(6)) and not jumps.any()  # no branch splits these boxes
+    got = step(x + torch.from_numpy(rng.uniform(-r, r, (6, 16))))
+    tol = 1e-12 * (1 + got.abs())
+    assert ((got >= y.lo - tol) & (got <= y.hi + tol)).all()
 
 
 def test_legacy_alone_hits_the_ground_fast_and_metrics_say_so(world):

@@ -8,10 +8,10 @@ Every operation returns an enclosure: each value (and derivative) the exact oper
 its inputs lies in the output. Rounding is not directed (float64, ~1e-16 relative per operation): the results
 are enclosures of the real-number computation up to that.
 
-Supported: + - * / (negation, reciprocal), ** (a constant exponent), sin, cos, exp, tanh, sqrt, abs, sign,
-clamp / clip, maximum, minimum, where, stack, cat, unbind, indexing (also assignment), reshape, unsqueeze,
-expand, sum, einsum, matmul (@), comparisons, zeros_like and friends (constants). Anything else raises
-`UnsupportedOperation` naming the operation.
+Supported: + - * / (negation, reciprocal; torch.add with a number alpha), ** (a constant exponent), sin, cos,
+exp, tanh, sqrt, abs, sign, clamp / clip, maximum, minimum, where, stack, cat, unbind, indexing (also
+assignment), reshape, unsqueeze, expand, sum, einsum, matmul (@), comparisons, zeros_like and friends
+(constants). Anything else raises `UnsupportedOperation` naming the operation.
 
 Derivatives of the piecewise-smooth but continuous operations (abs, clamp, maximum, minimum at their kinks)
 are the hull of the one-sided derivatives (Clarke's generalized derivative): the mean-value inequality holds
@@ -630,12 +630,19 @@ def _const(fn):
     return make
 
 
+def _add(a, b, *args, alpha=1, **kwargs):
+    """torch.add(a, b, alpha=s) = a + b * s, s a number (`Quadrotor.step`'s RK4 stages use it)."""
+    if args or kwargs or isinstance(alpha, bool) or not isinstance(alpha, int | float):
+        raise UnsupportedOperation("interval arithmetic: add with extra arguments or a non-number alpha")
+    return lift(a) + (b if alpha == 1 else lift(b) * alpha)
+
+
 def _tensor_to(x, *args, **kwargs):
     return x.to(torch.float64) if isinstance(x, torch.Tensor) else x
 
 
 _TORCH: dict[str, Callable] = {
-    "add": _binary("__add__"), "__add__": _binary("__add__"), "__radd__": _binary("__radd__"),
+    "add": _add, "__add__": _binary("__add__"), "__radd__": _binary("__radd__"),
     "sub": _binary("__sub__"), "__sub__": _binary("__sub__"), "__rsub__": _binary("__rsub__"),
     "mul": _binary("__mul__"), "__mul__": _binary("__mul__"), "__rmul__": _binary("__rmul__"),
     "div": _binary("__truediv__"), "true_divide": _binary("__truediv__"),

@@ -312,7 +312,7 @@ class Quadrotor(ControlAffineSystem):
             self._generator.manual_seed(self.noise_seed if seed is None else int(seed))
         self._noise_xi, self._noise_age = None, 0.0
 
-    def step(self, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
+    def step(self, x: torch.Tensor, u: torch.Tensor, dt: float, noise: bool = True) -> torch.Tensor:
         """World step of length dt with u held, ground effect and noise as configured.
 
         Substeps of length h <= `integration_step`, each a classical RK4 step of h extrapolated with two RK4
@@ -320,20 +320,22 @@ class Quadrotor(ControlAffineSystem):
         the first stage being shared). The noise draw is held over the step and redrawn every `noise_hold`.
 
         Args:
-            x: (B, 16) states.
+            x: (B, 16) states (also `kcbf.bounds.intervals.Interval`s with `noise=False`).
             u: (B, 4) voltages, held over the step.
             dt: step length (s).
+            noise: False steps with the noise off whatever `thrust_noise` is, without drawing (the noise
+                process is left as it was): the clean world step, the one `world_step_np` computes.
 
         Returns:
             (B, 16) states after dt.
         """
         n_sub = max(1, math.ceil(dt / self.integration_step - 1e-9))
         h = dt / n_sub
-        noise = self.draw_noise(x, dt)
-        if not self.ground_effect and noise is None:
+        force = self.draw_noise(x, dt) if noise else None
+        if not self.ground_effect and force is None:
             rates = lambda y: self._rates(y, u, None)  # noqa: E731
         else:
-            rates = lambda y: self._rates(y, u, self._extra_thrust(y, noise))  # noqa: E731
+            rates = lambda y: self._rates(y, u, self._extra_thrust(y, force))  # noqa: E731
         for _ in range(n_sub):
             k1 = rates(x)
             coarse = _rk4(rates, x, h, k1)
