@@ -20,7 +20,7 @@ from _helpers import small_cfg
 from kcbf import pipeline
 from kcbf.backup import LinearFeedback
 from kcbf.bounds.build import build_error_bound
-from kcbf.bounds.intervals import Interval, UnsupportedOperation, evaluate
+from kcbf.bounds.intervals import Interval, UnsupportedOperation, evaluate, seed_box
 from kcbf.bounds.smooth import NotCertifiable, certify_smooth_loop
 from kcbf.data import collect_backup_data
 from kcbf.pipeline.checks import check_config
@@ -148,6 +148,19 @@ def test_split_kinks_tighten_a_saturating_loop_soundly():
     flow = torch.func.jacrev(lambda z: rollout_unchecked(system, policy, z[None], 0.02, 0.1, 5)[0])
     sampled = torch.linalg.vector_norm(torch.func.vmap(flow)(x), dim=2).amax(0).numpy()
     assert (G["split"] >= sampled - 1e-12).all() and (G["split"] <= G["hull"] + 1e-12).all()
+
+
+def test_seed_box_differentiates_along_the_given_coordinates():
+    """`seed_box` (both certifiers' start): the identity in all coordinates or in `coords` only, so a linear
+    map's enclosed Jacobian is its matrix, or those columns of it."""
+    lo, hi = _boxes(3, 0, -1, 1, 0.5)
+    full, part = seed_box(lo, hi), seed_box(lo, hi, (2, 0))
+    assert torch.equal(full.lo, lo) and torch.equal(full.hi, hi)
+    assert torch.equal(full.dlo, torch.eye(3, dtype=torch.float64).expand(B, 3, 3)) and full.dhi is full.dlo
+    assert part.dlo.shape == (B, 3, 2) and torch.equal(part.dlo, part.dhi) and part.dhi is not part.dlo
+    for x, cols in ((full, [0, 1, 2]), (part, [2, 0])):
+        y = evaluate(lambda z: z @ M.T, x)[0]
+        assert torch.equal(y.dlo, M[:, cols].expand(B, 2, len(cols))) and torch.equal(y.dhi, y.dlo)
 
 
 def test_unsupported_operations_are_named():

@@ -44,7 +44,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from kcbf.bounds.intervals import Interval, evaluate
+from kcbf.bounds.intervals import evaluate, seed_box
 
 __all__ = ["certify_along_anchor"]
 
@@ -110,10 +110,8 @@ def certify_along_anchor(
     hi = lo.clone()
     lo[:B, coords] -= r
     hi[:B, coords] += r
-    Dlo = torch.zeros(2 * B, n, c, dtype=torch.float64)
-    for col, j in enumerate(coords):
-        Dlo[:, j, col] = 1.0
-    Dhi = Dlo.clone()
+    start = seed_box(lo, hi, coords)  # D_0: the identity in `coords`
+    Dlo, Dhi = start.dlo, start.dhi
     xc = x0.clone()  # the anchors' point trajectories
     if method not in ("blocks", "direct"):
         raise ValueError(f"along_anchor: method must be 'blocks' or 'direct', got {method!r}")
@@ -125,7 +123,6 @@ def certify_along_anchor(
     gens: list = []
     steps = 0
     rr = torch.cat([r, torch.zeros_like(r)])  # (2B, c)
-    eye = torch.eye(n, dtype=torch.float64).expand(2 * B, n, n)
     broken = torch.zeros(B, dtype=torch.bool)
     out_states = np.zeros((B, K + 1, n))
     out_D = np.zeros((2, 2 * B, K + 1, len(comps), c))  # lo, hi of D_k[C]
@@ -143,7 +140,7 @@ def certify_along_anchor(
     with torch.no_grad():
         for k in range(1, int(K) + 1):
             for _ in range(int(n_inner)):
-                y, owner, jumps = evaluate(step, Interval(lo, hi, eye, eye), max_branches=max_branches)
+                y, owner, jumps = evaluate(step, seed_box(lo, hi), max_branches=max_branches)
                 if y.shape[0] != 2 * B:  # branches: hull per row (values stay enclosed), derivative broken
                     ylo = torch.full((2 * B, n), math.inf, dtype=torch.float64)
                     yhi = torch.full((2 * B, n), -math.inf, dtype=torch.float64)

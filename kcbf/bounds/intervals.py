@@ -29,11 +29,11 @@ there the function may jump and derivatives say nothing.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 
-__all__ = ["Interval", "UnsupportedOperation", "evaluate"]
+__all__ = ["Interval", "UnsupportedOperation", "evaluate", "seed_box"]
 
 
 class UnsupportedOperation(TypeError):
@@ -454,6 +454,29 @@ class Interval:
             raise UnsupportedOperation(f"interval arithmetic: torch.{name} is not supported (kcbf.bounds."
                                        f"intervals: {', '.join(sorted(_TORCH))})")
         return impl(*args, **kwargs)
+
+
+def seed_box(lo: torch.Tensor, hi: torch.Tensor, coords: Sequence[int] | None = None) -> Interval:
+    """Boxes [lo, hi] as Intervals carrying the derivative of the identity, the start of a Jacobian enclosure.
+
+    Args:
+        lo: (B, n) float64 lower corners.
+        hi: (B, n) upper corners (hi >= lo).
+        coords: the c coordinates the derivative is taken along, or None: all n (c = n).
+
+    Returns:
+        (B, n) Interval with the point derivative dlo = dhi = (B, n, c), 1 at [:, coords[col], col] and 0
+        elsewhere (with coords None the identity, one expanded (n, n) eye, read-only): a function run on it
+        through `evaluate` encloses its Jacobian over the boxes in those coordinates.
+    """
+    B, n = lo.shape
+    if coords is None:
+        eye = torch.eye(n, dtype=torch.float64).expand(B, n, n)
+        return Interval(lo, hi, eye, eye)
+    d = torch.zeros(B, n, len(coords), dtype=torch.float64)
+    for col, j in enumerate(coords):
+        d[:, j, col] = 1.0
+    return Interval(lo, hi, d, d.clone())
 
 
 def _id(d):

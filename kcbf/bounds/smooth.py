@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from kcbf.backup.base import BackupPolicy
-from kcbf.bounds.intervals import Interval, UnsupportedOperation, evaluate
+from kcbf.bounds.intervals import Interval, UnsupportedOperation, evaluate, seed_box
 
 __all__ = ["NotCertifiable", "certify_smooth_loop", "interval_region"]
 
@@ -144,10 +144,7 @@ def certify_smooth_loop(
     for s0 in range(0, M, int(chunk)):
         sl = slice(s0, min(M, s0 + int(chunk)))
         B = sl.stop - sl.start
-        d = torch.zeros(B, n, c, dtype=torch.float64)
-        for col, j in enumerate(coords):
-            d[:, j, col] = 1.0
-        x = Interval(torch.from_numpy(lo[sl]), torch.from_numpy(hi[sl]), d, d.clone())
+        x = seed_box(torch.from_numpy(lo[sl]), torch.from_numpy(hi[sl]), coords)
         centre = Interval((x.lo + x.hi) / 2)  # the cells' centres (points), for the mean-value form
         radius = torch.from_numpy(h / 2)  # (c,)
         owner = torch.arange(B)  # the cell each box belongs to (a broken cell's image is a union of boxes)
@@ -159,10 +156,8 @@ def certify_smooth_loop(
                     # the one-step Jacobian over each box (seeded with the identity), then D <- J D as an
                     # interval matrix product: derivatives pushed through the step's own operations instead
                     # would meet each entry of D many times in one step (dependency) and blow up
-                    seed = torch.eye(n, dtype=torch.float64).expand(x.shape[0], n, n)
                     try:
-                        y, o, jmp = evaluate(one_step, Interval(x.lo, x.hi, seed, seed),
-                                             split_kinks=kinks == "split")
+                        y, o, jmp = evaluate(one_step, seed_box(x.lo, x.hi), split_kinks=kinks == "split")
                     except UnsupportedOperation as err:
                         raise NotCertifiable(str(err)) from err
                     Jlo, Jhi = (y.dlo, y.dhi) if y.dlo is not None else (torch.zeros(y.shape[0], n, n),) * 2
