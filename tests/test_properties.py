@@ -83,8 +83,8 @@ def test_wrong_shapes_and_dtypes(ctrl, shape, dtype):
 
 @SETTINGS
 @given(vals=state, u=st.lists(value, min_size=2, max_size=2))
-# found by hypothesis (2026-12-21): a finite state near the float limit predicts a speed of 1e302, whose square
-# overflowed with OverflowError in the one-state barrier's Python floats instead of giving inf
+# found by hypothesis (2026-12-21): a finite state near the float limit predicts a speed of 1e302, whose
+# square overflowed with OverflowError in the one-state barrier's Python floats instead of giving inf
 @example(vals=[8.988465674311579e+307, 8.98846567431158e+307, 0.0, 0.0], u=[0.0, 0.0])
 def test_filter_never_returns_nonfinite(filt, ctrl, vals, u):
     x = np.array(vals, dtype=np.float64)
