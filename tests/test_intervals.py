@@ -20,7 +20,7 @@ from _helpers import small_cfg
 from kcbf import pipeline
 from kcbf.backup import LinearFeedback
 from kcbf.bounds.build import build_error_bound
-from kcbf.bounds.intervals import Interval, UnsupportedOperation, evaluate
+from kcbf.bounds.intervals import Interval, UnsupportedOperation, evaluate, seed_box
 from kcbf.bounds.smooth import NotCertifiable, certify_smooth_loop
 from kcbf.data import collect_backup_data
 from kcbf.pipeline.checks import check_config
@@ -47,6 +47,10 @@ def _points(lo: torch.Tensor, hi: torch.Tensor, seed: int) -> torch.Tensor:
 OPS = {  # name: (fn of (B, n) rows -> (B, m), n, (lo, hi, width) of the boxes)
     "add, sub, neg": (lambda x: torch.stack((x[:, 0] + x[:, 1], x[:, 0] - 2.5, -x[:, 1], 1.0 - x[:, 0]), 1),
                       2, (-2, 2, 1)),
+    "add with alpha": (lambda x: torch.stack((torch.add(x[:, 0], x[:, 1], alpha=-1.5),
+                                              torch.add(x[:, 0], x[:, 1]),
+                                              torch.add(x[:, 1], 2.0, alpha=0.25)), 1),
+                       2, (-2, 2, 1)),
     "mul, div": (lambda x: torch.stack((x[:, 0] * x[:, 1], x[:, 0] / x[:, 1], 3.0 / x[:, 1], x[:, 0] * -0.5,
                                         x[:, 0] / 4.0), 1), 2, (0.2, 3, 1)),
     "mul of signed": (lambda x: torch.stack((x[:, 0] * x[:, 1], x[:, 0] * x[:, 0]), 1), 2, (-2, 2, 2)),
@@ -146,6 +150,19 @@ def test_split_kinks_tighten_a_saturating_loop_soundly():
     assert (G["split"] >= sampled - 1e-12).all() and (G["split"] <= G["hull"] + 1e-12).all()
 
 
+def test_seed_box_differentiates_along_the_given_coordinates():
+    """`seed_box` (both certifiers' start): the identity in all coordinates or in `coords` only, so a linear
+    map's enclosed Jacobian is its matrix, or those columns of it."""
+    lo, hi = _boxes(3, 0, -1, 1, 0.5)
+    full, part = seed_box(lo, hi), seed_box(lo, hi, (2, 0))
+    assert torch.equal(full.lo, lo) and torch.equal(full.hi, hi)
+    assert torch.equal(full.dlo, torch.eye(3, dtype=torch.float64).expand(B, 3, 3)) and full.dhi is full.dlo
+    assert part.dlo.shape == (B, 3, 2) and torch.equal(part.dlo, part.dhi) and part.dhi is not part.dlo
+    for x, cols in ((full, [0, 1, 2]), (part, [2, 0])):
+        y = evaluate(lambda z: z @ M.T, x)[0]
+        assert torch.equal(y.dlo, M[:, cols].expand(B, 2, len(cols))) and torch.equal(y.dhi, y.dlo)
+
+
 def test_unsupported_operations_are_named():
     x = Interval(torch.zeros(3, 2, dtype=torch.float64), torch.ones(3, 2, dtype=torch.float64))
     with pytest.raises(UnsupportedOperation, match=r"torch\.erf is not supported"):
@@ -156,6 +173,8 @@ def test_unsupported_operations_are_named():
         x[:, 0] > 0.5  # noqa: B015 - the comparison itself raises
     with pytest.raises(UnsupportedOperation, match="sqrt of an interval reaching below 0"):
         (x - 0.5).sqrt()
+    with pytest.raises(UnsupportedOperation, match="non-number alpha"):
+        torch.add(x, x, alpha=torch.tensor(2.0))
 
 
 class _ErfFeedback(LinearFeedback):
