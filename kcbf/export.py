@@ -338,7 +338,8 @@ class Controller:
         if shift is None:
             return self.model.predict_np(x)
         xs, Q = self.model.predict_np(x - shift)
-        return xs + shift[:, None, :], Q
+        xs += shift[:, None, :]  # predict_np's arrays are new (or views of one): no second (B, K+1, n) array
+        return xs, Q
 
     def margins_np(self, x: np.ndarray) -> np.ndarray:
         """The calibrated margins (B, K+1, G) at x (B, n), read at the model's canonical state when it

@@ -124,6 +124,77 @@ def test_lift_plan_is_rebuilt_after_load_state_dict():
     assert other.stack_np(x[:, :3]).shape == (other.D, 4, 3)
 
 
+@pytest.mark.parametrize("name", list(DICTIONARIES))
+def test_jacobian_sparsity_holds_and_the_sparse_stack_matches_the_stack(name):
+    """Outside `jacobian_sparsity`'s rows the torch Jacobian is exactly 0, a constant column is the same at
+    every state, and `sparse_stack_np` holds the entries of `stack_np` there."""
+    make, n = DICTIONARIES[name]
+    d = make()
+    x = np.random.default_rng(3).normal(size=(200, n)) * 0.8
+    J = d.jacobian(torch.from_numpy(x)).numpy()  # (B, D, n)
+    rows, constant = d.jacobian_sparsity()
+    s, P = d.stack_np(x), d.sparse_stack_np(x)
+    _close(P[: d.D], s[:, 0])
+    at = d.D
+    for j in range(n):
+        if rows[j] is None:
+            np.testing.assert_array_equal(J[:, :, j], np.broadcast_to(constant[:, j], J[:, :, j].shape))
+            continue
+        off = np.setdiff1d(np.arange(d.D), rows[j])
+        assert np.all(J[:, off, j] == 0) and not np.any(constant[:, j])
+        _close(P[at : at + rows[j].size].T, J[:, rows[j], j])
+        at += rows[j].size
+    assert P.shape == (at, x.shape[0])
+    if name == "dubins":  # X and Y enter as themselves: 49 of the 105 entries (docs/benchmarks.md)
+        assert rows[0] is None and rows[1] is None and at == 49
+
+
+@pytest.mark.parametrize("name", list(DICTIONARIES))
+def test_batched_predict_through_the_sparsity_matches_torch(name, monkeypatch):
+    """Batches from SPARSE_MIN_BATCH states on take `_predict_sparse`: C-contiguous arrays equal to the
+    torch prediction and to the dense numpy path (1e-12 of |C_x A^k|'s row sums)."""
+    from kcbf.koopman import model as model_module
+    from kcbf.koopman.model import SPARSE_MIN_BATCH, KoopmanModel
+
+    make, n = DICTIONARIES[name]
+    d = make()
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(d.D, d.D))
+    A *= 0.95 / np.abs(np.linalg.eigvals(A)).max()
+    model = KoopmanModel(d, torch.from_numpy(A), 12)
+    scale = np.abs(model._CA_flat).sum(1).max()
+    for B in (SPARSE_MIN_BATCH - 1, SPARSE_MIN_BATCH, 1000):
+        x = rng.normal(size=(B, n)) * 0.8
+        xs, Q = model.predict_np(x)
+        assert B < SPARSE_MIN_BATCH or (xs.flags.c_contiguous and Q.flags.c_contiguous)  # smaller: views
+        assert xs.shape == (B, 13, n) and Q.shape == (B, 13, n, n)
+        xt, Qt = model.predict(torch.from_numpy(x))
+        np.testing.assert_allclose(xs, xt.numpy(), rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(Q, Qt.numpy(), rtol=0, atol=1e-12 * scale)
+        with monkeypatch.context() as mp:
+            mp.setattr(model_module, "SPARSE_MIN_BATCH", 10**9)
+            xs0, Q0 = model.predict_np(x)
+        np.testing.assert_allclose(xs, xs0, rtol=0, atol=1e-13 * scale)
+        np.testing.assert_allclose(Q, Q0, rtol=0, atol=1e-13 * scale)
+
+
+def test_batched_predict_follows_a_dictionary_reloaded_under_the_model():
+    from kcbf.koopman.model import SPARSE_MIN_BATCH, KoopmanModel
+
+    d = dubins_dictionary()
+    A = np.eye(d.D) * 0.9
+    model = KoopmanModel(d, torch.from_numpy(A), 3)
+    x = _states(SPARSE_MIN_BATCH, seed=5)
+    model.predict_np(x)  # builds the sparse plan
+    spec = d.spec()
+    spec["exponents"][1] = [2, 0, 0, 0]  # X^2 instead of X: column X is no longer constant
+    spec["exponents"][5] = [1, 0, 0, 0]  # and the state coordinate X moves to feature 5
+    d.load_state_dict(PolyTrigDictionary.from_spec(spec).state_dict())
+    xs, Q = model.predict_np(x)
+    assert d.jacobian_sparsity()[0][0] is not None
+    _close(Q, torch.einsum("knd,bdm->bknm", model.CA, d.jacobian(torch.from_numpy(x))).numpy())
+
+
 # ---- prediction --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("B", SIZES)
 def test_predict_np_matches_torch(ctrl, B):

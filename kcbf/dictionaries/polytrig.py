@@ -125,6 +125,25 @@ class PolyTrigDictionary(Dictionary):
         copying it first (the result is a view into a slightly larger array)."""
         return self._plan().stack(x)
 
+    def jacobian_sparsity(self) -> tuple[tuple[np.ndarray | None, ...], np.ndarray]:
+        """Where d phi / dx may be nonzero, from the exponents and trig factors alone.
+
+        Returns:
+            (rows, constant), read-only and the same objects until the buffers change (`load_state_dict`):
+            rows[j] (j = 0..n-1) the features i with d phi_i / dx_j not identically zero, ascending, or None
+            when column j is the same for every x (x_j enters only as the feature x_j itself); constant
+            (D, n) those constant columns (zeros in the others).
+        """
+        p = self._plan()
+        return p.sparse_rows, p.sparse_constant
+
+    def sparse_stack_np(self, x: np.ndarray) -> np.ndarray:
+        """(B, n) float64 numpy -> (W, B): phi(x) (rows 0..D-1), then d phi_i / dx_j at the rows i of
+        `jacobian_sparsity` of each column j that varies, j ascending (W = D + their count). The products
+        of `stack_np`'s numpy plan, only where the Jacobian can be nonzero: `KoopmanModel.predict_np`'s
+        batched path (Dubins: 49 of 105 entries)."""
+        return self._plan().sparse_stack(x)
+
     def features_and_jacobian_np(self, x: np.ndarray, jacobian: bool = True):
         """(B, n) float64 numpy -> phi (B, D) and, if asked, d phi/dx (B, D, n) (C-contiguous)."""
         p = self._plan()
@@ -259,14 +278,53 @@ class _StackPlan:
         self._dpow = [(int(src), float(p)) for src, (_, p) in zip(self.dpow_src, pows, strict=True)]
         self._tco = [int(a) for a in tco]
         self.onehot_one = onehot[:, :, 0]  # (D, n)
+        self._sparse(E, kind, tcoord)
 
-    def table(self, x: np.ndarray) -> np.ndarray:
-        """(B, n) -> (rows, B) factor table."""
+    def _sparse(self, E: np.ndarray, kind: np.ndarray, tcoord: np.ndarray) -> None:
+        """The plan of `sparse_stack`: per coordinate j the rows where d phi / dx_j may be nonzero (None for
+        a constant column), and gathers of the value column and those part1 / part2 entries of `idx`."""
+        D, n = E.shape
+        self.sparse_rows, self.sparse_constant = [], np.zeros((D, n))
+        picks = [self.idx[:, :, 0]]  # (S, D) values
+        part2, at = [], D
+        for j in range(n):
+            rows = [i for i in range(D) if E[i, j] > 0 or (kind[i] > 0 and tcoord[i] == j)]
+            unit = [i for i in rows if kind[i] == 0 and E[i, j] == 1 and E[i].sum() == 1]
+            if len(unit) == len(rows):  # x_j enters only as itself: d phi / dx_j = sum of unit vectors
+                self.sparse_rows.append(None)
+                self.sparse_constant[rows, j] = 1.0
+                continue
+            self.sparse_rows.append(np.array(rows, dtype=np.int64))
+            picks.append(self.idx[:, rows, 1 + j])
+            part2 += [(at + k, i) for k, i in enumerate(rows) if kind[i] > 0 and tcoord[i] == j]
+            at += len(rows)
+        self.sparse_rows = tuple(self.sparse_rows)
+        for a in (self.sparse_constant, *(r for r in self.sparse_rows if r is not None)):
+            a.flags.writeable = False
+        self.sparse_idx = np.concatenate(picks, axis=1)  # (S, W)
+        self.sparse_pos2 = np.array([w for w, _ in part2], dtype=np.int64)
+        self.sparse_idx2 = self.idx[:, [i for _, i in part2], n + 1] if part2 else None  # (S, W2)
+
+    def sparse_stack(self, x: np.ndarray) -> np.ndarray:
+        """(B, n) -> (W, B) (see `PolyTrigDictionary.sparse_stack_np`)."""
+        tab = self.table(x, multiply=True)
+        P = _product(tab.take(self.sparse_idx, 0))
+        if self.sparse_idx2 is not None:
+            P[self.sparse_pos2] += _product(tab.take(self.sparse_idx2, 0))
+        return P
+
+    def table(self, x: np.ndarray, multiply: bool = False) -> np.ndarray:
+        """(B, n) -> (rows, B) factor table; the powers by np.power, or with `multiply` by repeated
+        multiplication x^p = x^(p-1) x (as the compiled kernel: faster, may differ in the last place)."""
         xT = x.T
         tab = np.empty((self.rows, x.shape[0]))
         tab[: self.X0] = self._consts
         tab[self.X0 : self.p0] = xT
-        if self.pow_coord.size:
+        if self.pow_coord.size and multiply:
+            for k, (src, l) in enumerate(zip(self.dpow_src, self.pow_coord, strict=True)):
+                np.multiply(tab[src], tab[self.X0 + l], out=tab[self.p0 + k])  # pows ascend in p per l
+            np.multiply(tab.take(self.dpow_src, 0), self.pow_exp, out=tab[self.d0 : self.c0])
+        elif self.pow_coord.size:
             np.power(xT.take(self.pow_coord, 0), self.pow_exp, out=tab[self.p0 : self.d0])
             np.multiply(tab.take(self.dpow_src, 0), self.pow_exp, out=tab[self.d0 : self.c0])  # p x^(p-1)
         if self.trig_coord.size:

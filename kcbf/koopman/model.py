@@ -94,6 +94,8 @@ class KoopmanModel:
         # extreme states may overflow to inf/NaN here; callers (the bound, the filter) treat non-finite
         # predictions as "cannot certify", so the floating-point warnings are silenced, not the results
         with np.errstate(over="ignore", invalid="ignore"):
+            if x.shape[0] >= SPARSE_MIN_BATCH and hasattr(d, "sparse_stack_np"):
+                return self._predict_sparse(x)
             if hasattr(d, "stack_np"):
                 return self._predict_stacked(d.stack_np(x))
             if hasattr(d, "features_and_jacobian_np"):
@@ -189,6 +191,43 @@ class KoopmanModel:
         S[:, 0], S[:, 1:] = z[0], J[0]
         return S
 
+    def _predict_sparse(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`predict_np` of a batch (B, n) through the Jacobian's structure (`sparse_stack_np`): xs by one GEMM
+        C_x A^k phi (written in xs's own layout), each Jacobian column that varies by a GEMM over its rows
+        that may be nonzero only, a constant column (a coordinate that enters as itself alone, like X and Y of
+        the Dubins lift) once for all states; xs (B, K+1, n) and Q (B, K+1, n, n) C-contiguous, no copy.
+        Dubins (21 functions, K = 16): 49 of the 105 products per state (docs/benchmarks.md)."""
+        d = self.dictionary
+        rows, constant = d.jacobian_sparsity()  # the same objects until the dictionary's buffers change
+        plan = self.__dict__.get("_sparse_plan")
+        if plan is None or plan[0] is not rows:
+            fixed = self._CA_flat @ constant  # ((K+1) n, n): the constant columns, zeros elsewhere
+            cols, at = [], d.D
+            for j in range(self._n):
+                if rows[j] is not None:
+                    r = np.asarray(rows[j], dtype=np.int64)
+                    cols.append((j, slice(at, at + r.size), np.ascontiguousarray(self._CA_flat[:, r])))
+                    at += r.size
+            plan = self._sparse_plan = (rows, fixed, cols)
+        _, fixed, cols = plan
+        B, K1, n, D = x.shape[0], self.K + 1, self._n, d.D
+        R = K1 * n
+        xs, Q = np.empty((B, K1, n)), np.empty((B, K1, n, n))
+        xs2, Qr = xs.reshape(B, R), Q.reshape(B, R, n)
+        step = SPARSE_CHUNK if B > SPARSE_CHUNK else B
+        col = np.empty((step, R)) if cols else None
+        for s in range(0, B, step):  # chunks: the temporaries stay in cache, only xs and Q stream out
+            e = min(B, s + step)
+            P = d.sparse_stack_np(x[s:e])  # (W, e - s): phi, then the varying Jacobian columns at their rows
+            single_thread_matmul(self._CA_flat, P[:D], out=xs2[s:e].T)
+            Qc = Qr[s:e]
+            Qc[:] = fixed  # one contiguous broadcast; the varying columns are overwritten below
+            for j, at, CAj in cols:
+                c = col[: e - s]
+                single_thread_matmul(CAj, P[at], out=c.T)
+                Qc[:, :, j] = c
+        return xs, Q
+
     def _predict_stacked(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """s (D, 1 + m, B) = [phi | d phi/dx] per state -> xs (B, K+1, n), Q (B, K+1, n, m), views.
 
@@ -260,17 +299,23 @@ class KoopmanModel:
 # collapse on a busy one (1,000 Dubins states: 0.75 us per state idle, 18-24 us with the other core busy,
 # docs/benchmarks.md), so the numpy paths multiply in column blocks below it: one thread, whatever the load.
 SINGLE_THREAD_MACS = 250_000
+# `predict_np`: batches of at least this many states go through the Jacobian's structure
+# (`KoopmanModel._predict_sparse`) when the dictionary offers it; smaller ones through the compiled lift
+SPARSE_MIN_BATCH = 64
+SPARSE_CHUNK = 256  # states per pass of `_predict_sparse` (its temporaries: ~0.5 MB for the Dubins lift)
 
 
-def single_thread_matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+def single_thread_matmul(A: np.ndarray, B: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """A @ B (A (r, k), B (k, c)) in column blocks of at most SINGLE_THREAD_MACS multiply-adds each, so that
-    BLAS never starts its threads (the same products, column block by column block)."""
+    BLAS never starts its threads (the same products, column block by column block); into `out` (r, c)
+    when given (any strides BLAS takes, e.g. the transpose of a C-contiguous (c, r) array)."""
     r, k = A.shape
     c = B.shape[1]
     width = max(1, SINGLE_THREAD_MACS // max(1, r * k))
     if c <= width:
-        return A @ B
-    out = np.empty((r, c), dtype=np.result_type(A, B))
+        return A @ B if out is None else np.matmul(A, B, out=out)
+    if out is None:
+        out = np.empty((r, c), dtype=np.result_type(A, B))
     for s in range(0, c, width):
         np.matmul(A, B[:, s : s + width], out=out[:, s : s + width])
     return out
