@@ -75,7 +75,9 @@ class KoopmanModel:
         """The numpy fast path of `predict` for small batches.
 
         Uses the dictionary's `stack_np` (values and Jacobians in one array) or `features_and_jacobian_np`
-        when it has one, else its torch path. Non-finite results (extreme states) are returned as they are.
+        when it has one, else its torch path; batches of SPARSE_MIN_BATCH states or more go through
+        `sparse_stack_np` and `jacobian_sparsity` when it has those (`_predict_sparse`: C-contiguous outputs).
+        Non-finite results (extreme states) are returned as they are.
 
         Args:
             x: (B, n) float64 states.
