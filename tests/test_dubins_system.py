@@ -98,6 +98,20 @@ def test_step_np_matches_the_torch_step_and_the_ode(car, dt):
     ref = np.stack([_ode_step(x[i], u[i], dt, car.v_max) for i in range(len(x))])
     assert np.abs(got - ref).max() < 1e-10
     assert got[1, 2] == car.v_max
+    # one state at a time: the Python-float path (the closed loop's), the same numbers to rounding
+    one = np.concatenate([car.step_np(x[i : i + 1], u[i : i + 1], dt) for i in range(len(x))])
+    np.testing.assert_allclose(one, want, rtol=0, atol=1e-15)
+    assert one[1, 2] == car.v_max
+
+
+def test_step_np_of_one_state_where_python_floats_raise_gives_what_numpy_gives(car):
+    """sin of an infinite heading raises in Python's math: the one-state step answers with numpy (NaN)."""
+    x, u = np.array([[0.0, 0.0, 0.1, np.inf]]), np.array([[0.0, 0.0]])
+    with np.errstate(invalid="ignore"):
+        got = car.step_np(x, u, 0.02)
+        want = car.step_np(np.repeat(x, 2, 0), np.repeat(u, 2, 0), 0.02)[:1]
+    np.testing.assert_array_equal(got, want)
+    assert np.isnan(got[0, 0]) and got[0, 3] == np.inf
 
 
 def test_trig_integrals_numpy_and_torch_agree_to_the_bit():

@@ -46,6 +46,19 @@ def _trig_integrals(w, xp=torch):
     return S1, C1, S2, C2
 
 
+def _trig_integrals_one(w: float) -> tuple[float, float, float, float]:
+    """`_trig_integrals` of one Python float (the closed loop's one-robot world step): the same formulas with
+    a branch for the series; agrees with the array versions to rounding (powers as products here)."""
+    w2 = w * w
+    if abs(w) < _SMALL:
+        return (1 - w2 / 6 * (1 - w2 / 20 * (1 - w2 / 42)),
+                w / 2 * (1 - w2 / 12 * (1 - w2 / 30 * (1 - w2 / 56))),
+                0.5 - w2 / 8 + w2 * w2 / 144 - w2 * w2 * w2 / 5760,
+                w / 3 - w * w2 / 30 + w * w2 * w2 / 840 - w * w2 * w2 * w2 / 45360)
+    s, c = math.sin(w), math.cos(w)
+    return s / w, (1 - c) / w, (c + w * s - 1) / w2, (s - w * c) / w2
+
+
 class DubinsCar(ControlAffineSystem):
     """Dubins car with acceleration and yaw-rate inputs and speed saturation (SPEC §2).
 
@@ -118,7 +131,13 @@ class DubinsCar(ControlAffineSystem):
 
     def step_np(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """`step` in numpy (the optional capability of `ControlAffineSystem`): (B, 4), (B, 2) float64 ->
-        (B, 4), the same formulas; the closed-loop simulation uses it between control steps."""
+        (B, 4), the same formulas; the closed-loop simulation uses it between control steps (one state: in
+        Python floats, ~3x faster than the numpy calls on 1-element arrays, equal to rounding)."""
+        if x.shape[0] == 1:
+            try:
+                return self._step_one(x[0].tolist(), u[0].tolist(), float(dt))
+            except (OverflowError, ValueError):  # Python raises where numpy gives inf / NaN (sin of inf)
+                pass
         X, Y, v, th = x.T
         a, r = u[:, 0], u[:, 1]
         S1, C1, S2, C2 = _trig_integrals(r * dt, np)
@@ -133,6 +152,18 @@ class DubinsCar(ControlAffineSystem):
         np.clip(v + a * dt, -self.v_max, self.v_max, out=out[:, 2])
         out[:, 3] = th + r * dt
         return out
+
+    def _step_one(self, x: list[float], u: list[float], dt: float) -> np.ndarray:
+        """`step_np` of one state, Python floats -> (1, 4)."""
+        X, Y, v, th = x
+        a, r = u
+        S1, C1, S2, C2 = _trig_integrals_one(r * dt)
+        c, s = math.cos(th), math.sin(th)
+        h2 = dt * dt
+        vm = self.v_max
+        return np.array([[X + v * (dt * (c * S1 - s * C1)) + a * (h2 * (c * S2 - s * C2)),
+                          Y + v * (dt * (s * S1 + c * C1)) + a * (h2 * (s * S2 + c * C2)),
+                          min(max(v + a * dt, -vm), vm), th + r * dt]])
 
     def project(self, x: torch.Tensor) -> torch.Tensor:
         v = x[:, 2].clamp(-self.v_max, self.v_max)
