@@ -218,6 +218,25 @@ def test_predict_np_of_a_huge_state_is_not_finite_and_the_bound_infinite(ctrl):
     assert np.all(np.isinf(e)) and np.isinf(info["mu"][0]) and info["nearest"][0] == -1
 
 
+def test_a_huge_state_in_a_large_batch_is_not_finite_and_leaves_the_others_alone(ctrl):
+    """The batched path (B >= SPARSE_MIN_BATCH): the huge state's prediction is not finite and its bound is
+    infinite; every other state's numbers are those of the batch without it."""
+    from kcbf.koopman.model import SPARSE_MIN_BATCH
+
+    x = _states(SPARSE_MIN_BATCH + 6, seed=21)
+    big = x.copy()
+    big[5] = [0.0, 0.0, 1e80, 0.0]
+    with np.errstate(over="ignore", invalid="ignore"):
+        xs, Q = ctrl.model.predict_np(big)
+        e, info = ctrl.bound.evaluate_np(big, xs, ctrl.backup.certified_region_np(big))
+    xs0, Q0 = ctrl.model.predict_np(x)
+    assert not np.all(np.isfinite(xs[5])) and np.all(np.isinf(e[5]))
+    keep = np.arange(len(x)) != 5
+    np.testing.assert_array_equal(xs[keep], xs0[keep])
+    np.testing.assert_array_equal(Q[keep], Q0[keep])
+    assert np.isfinite(e[keep]).all()  # the other states lie in the certified region, near the data
+
+
 # ---- error bound -------------------------------------------------------------------------------------------
 def _embed(bound, x):
     cols = []
