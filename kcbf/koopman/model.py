@@ -207,7 +207,7 @@ class KoopmanModel:
             cols, at = [], d.D
             for j in range(self._n):
                 if rows[j] is not None:
-                    r = np.asarray(rows[j], dtype=np.int64)
+                    r = rows[j]
                     cols.append((j, slice(at, at + r.size), np.ascontiguousarray(self._CA_flat[:, r])))
                     at += r.size
             plan = self._sparse_plan = (rows, fixed, cols)
@@ -224,9 +224,9 @@ class KoopmanModel:
             single_thread_matmul(self._CA_flat, P[:D], out=xs2[s:e].T)
             Qc = Qr[s:e]
             Qc[:] = fixed  # one contiguous broadcast; the varying columns are overwritten below
-            for j, at, CAj in cols:
+            for j, part, CAj in cols:  # part: the slice of P holding column j's rows
                 c = col[: e - s]
-                single_thread_matmul(CAj, P[at], out=c.T)
+                single_thread_matmul(CAj, P[part], out=c.T)
                 Qc[:, :, j] = c
         return xs, Q
 
