@@ -20,7 +20,7 @@ from _helpers import small_cfg
 from kcbf import pipeline
 from kcbf.backup import LinearFeedback
 from kcbf.bounds.build import build_error_bound
-from kcbf.bounds.intervals import Interval, UnsupportedOperation, evaluate, seed_box
+from kcbf.bounds.intervals import Interval, UnsupportedOperation, evaluate, interval_matmul, seed_box
 from kcbf.bounds.smooth import NotCertifiable, certify_smooth_loop
 from kcbf.data import collect_backup_data
 from kcbf.pipeline.checks import check_config
@@ -266,3 +266,26 @@ def test_the_certifier_refuses_what_it_cannot_treat():
     data = collect_backup_data(system, policy, [-1, -1], [1, 1], 10, 6, 0.1, 0.02, seed=0, progress=False)
     with pytest.raises(ValueError, match=r"bound\.certifier: must be one of"):
         build_error_bound(None, data, policy, system.symmetry(), 0.02, certifier="proof")
+
+
+def test_interval_matmul_encloses_every_product_and_is_tight_for_points():
+    """Random interval matrices: products of matrices drawn from the boxes lie inside; point boxes give the
+    product itself; shrunk by 20% about its centre the enclosure misses some sampled product."""
+    g = torch.Generator().manual_seed(0)
+    alo = torch.randn(5, 3, 3, generator=g, dtype=torch.float64)
+    ahi = alo + torch.rand(5, 3, 3, generator=g, dtype=torch.float64)
+    blo = torch.randn(5, 3, 2, generator=g, dtype=torch.float64)
+    bhi = blo + torch.rand(5, 3, 2, generator=g, dtype=torch.float64)
+    lo, hi = interval_matmul(alo, ahi, blo, bhi)
+    corners = []
+    for _ in range(4000):
+        ta = torch.randint(0, 2, alo.shape, generator=g).to(torch.float64)
+        tb = torch.randint(0, 2, blo.shape, generator=g).to(torch.float64)
+        corners.append((alo + ta * (ahi - alo)) @ (blo + tb * (bhi - blo)))
+    P = torch.stack(corners)
+    assert bool((P >= lo - 1e-12).all() and (P <= hi + 1e-12).all())
+    mid, rad = (lo + hi) / 2, (hi - lo) / 2
+    assert bool(((P < mid - 0.8 * rad) | (P > mid + 0.8 * rad)).any())
+    plo, phi = interval_matmul(alo, alo, blo, blo)
+    torch.testing.assert_close(plo, alo @ blo, rtol=0, atol=1e-14)
+    torch.testing.assert_close(phi, alo @ blo, rtol=0, atol=1e-14)

@@ -44,18 +44,9 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from kcbf.bounds.intervals import evaluate, seed_box
+from kcbf.bounds.intervals import evaluate, interval_matmul, seed_box
 
 __all__ = ["certify_along_anchor"]
-
-
-def _imatmul(alo, ahi, blo, bhi):
-    """Interval matrix product (R, n, n) x (R, n, c), midpoint-radius (encloses every product)."""
-    ac, ar = (alo + ahi) / 2, (ahi - alo) / 2
-    bc, br = (blo + bhi) / 2, (bhi - blo) / 2
-    cen = ac @ bc
-    rad = ac.abs() @ br + ar @ (bc.abs() + br)
-    return cen - rad, cen + rad
 
 
 def certify_along_anchor(
@@ -159,7 +150,7 @@ def certify_along_anchor(
                 hit[owner[jumps]] = True
                 broken |= hit[:B] | hit[B:]
                 if method == "direct":
-                    Dlo, Dhi = _imatmul(jlo, jhi, Dlo, Dhi)
+                    Dlo, Dhi = interval_matmul(jlo, jhi, Dlo, Dhi)
                 else:  # D = P + sum of point matrices times centred intervals (docstring)
                     Jc, Jr = (jlo + jhi) / 2, (jhi - jlo) / 2
                     Nr = Jr @ (P.abs() + Dr)  # (J - Jc) D, centred at 0

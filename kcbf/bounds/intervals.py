@@ -33,7 +33,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-__all__ = ["Interval", "UnsupportedOperation", "evaluate", "seed_box"]
+__all__ = ["Interval", "UnsupportedOperation", "evaluate", "interval_matmul", "seed_box"]
 
 
 class UnsupportedOperation(TypeError):
@@ -477,6 +477,18 @@ def seed_box(lo: torch.Tensor, hi: torch.Tensor, coords: Sequence[int] | None = 
     for col, j in enumerate(coords):
         d[:, j, col] = 1.0
     return Interval(lo, hi, d, d.clone())
+
+
+def interval_matmul(alo: torch.Tensor, ahi: torch.Tensor, blo: torch.Tensor,
+                    bhi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Interval matrix product [alo, ahi] @ [blo, bhi] in midpoint-radius form: (R, n, n) x (R, n, c) ->
+    lo, hi (R, n, c), enclosing every product of matrices from the two boxes (centre ac bc, radius |ac| br +
+    ar (|bc| + br)). The interval certifiers' D <- J D (`kcbf.bounds.smooth`, `kcbf.bounds.along_anchor`)."""
+    ac, ar = (alo + ahi) / 2, (ahi - alo) / 2
+    bc, br = (blo + bhi) / 2, (bhi - blo) / 2
+    cen = ac @ bc
+    rad = ac.abs() @ br + ar @ (bc.abs() + br)
+    return cen - rad, cen + rad
 
 
 def _id(d):

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from kcbf.backup.base import BackupPolicy
-from kcbf.bounds.intervals import Interval, UnsupportedOperation, evaluate, seed_box
+from kcbf.bounds.intervals import Interval, UnsupportedOperation, evaluate, interval_matmul, seed_box
 
 __all__ = ["NotCertifiable", "certify_smooth_loop", "interval_region"]
 
@@ -161,7 +161,7 @@ def certify_smooth_loop(
                     except UnsupportedOperation as err:
                         raise NotCertifiable(str(err)) from err
                     Jlo, Jhi = (y.dlo, y.dhi) if y.dlo is not None else (torch.zeros(y.shape[0], n, n),) * 2
-                    x = Interval(y.lo, y.hi, *_matmul(Jlo, Jhi, x.dlo[o], x.dhi[o]))
+                    x = Interval(y.lo, y.hi, *interval_matmul(Jlo, Jhi, x.dlo[o], x.dhi[o]))
                     owner = owner[o]
                     cell_broken[owner[jmp]] = True
                     centre = Interval(evaluate(one_step, centre)[0].lo)
@@ -211,15 +211,6 @@ def _record(x: Interval, owner: torch.Tensor, B: int, comps: list[int]) -> tuple
     lo = per_cell(x.lo[:, comps], math.inf, "amin")
     hi = per_cell(x.hi[:, comps], -math.inf, "amax")
     return g.numpy(), torch.linalg.vector_norm(hi - lo, dim=1).numpy()
-
-
-def _matmul(alo, ahi, blo, bhi):
-    """Interval matrix product (R, n, n) x (R, n, c), midpoint-radius."""
-    ac, ar = (alo + ahi) / 2, (ahi - alo) / 2
-    bc, br = (blo + bhi) / 2, (bhi - blo) / 2
-    cen = ac @ bc
-    rad = ac.abs() @ br + ar @ (bc.abs() + br)
-    return cen - rad, cen + rad
 
 
 def _mean_value(x: Interval, owner, cell_broken, centre: torch.Tensor, radius: torch.Tensor) -> Interval:
