@@ -284,21 +284,21 @@ class _StackPlan:
         """The plan of `sparse_stack`: per coordinate j the rows where d phi / dx_j may be nonzero (None for
         a constant column), and gathers of the value column and those part1 / part2 entries of `idx`."""
         D, n = E.shape
-        self.sparse_rows, self.sparse_constant = [], np.zeros((D, n))
+        sparse_rows, self.sparse_constant = [], np.zeros((D, n))
         picks = [self.idx[:, :, 0]]  # (S, D) values
         part2, at = [], D
         for j in range(n):
             rows = [i for i in range(D) if E[i, j] > 0 or (kind[i] > 0 and tcoord[i] == j)]
             unit = [i for i in rows if kind[i] == 0 and E[i, j] == 1 and E[i].sum() == 1]
             if len(unit) == len(rows):  # x_j enters only as itself: d phi / dx_j = sum of unit vectors
-                self.sparse_rows.append(None)
+                sparse_rows.append(None)
                 self.sparse_constant[rows, j] = 1.0
                 continue
-            self.sparse_rows.append(np.array(rows, dtype=np.int64))
+            sparse_rows.append(np.array(rows, dtype=np.int64))
             picks.append(self.idx[:, rows, 1 + j])
             part2 += [(at + k, i) for k, i in enumerate(rows) if kind[i] > 0 and tcoord[i] == j]
             at += len(rows)
-        self.sparse_rows = tuple(self.sparse_rows)
+        self.sparse_rows = tuple(sparse_rows)
         for a in (self.sparse_constant, *(r for r in self.sparse_rows if r is not None)):
             a.flags.writeable = False
         self.sparse_idx = np.concatenate(picks, axis=1)  # (S, W)
@@ -320,12 +320,12 @@ class _StackPlan:
         tab = np.empty((self.rows, x.shape[0]))
         tab[: self.X0] = self._consts
         tab[self.X0 : self.p0] = xT
-        if self.pow_coord.size and multiply:
-            for k, (src, l) in enumerate(zip(self.dpow_src, self.pow_coord, strict=True)):
-                np.multiply(tab[src], tab[self.X0 + l], out=tab[self.p0 + k])  # pows ascend in p per l
-            np.multiply(tab.take(self.dpow_src, 0), self.pow_exp, out=tab[self.d0 : self.c0])
-        elif self.pow_coord.size:
-            np.power(xT.take(self.pow_coord, 0), self.pow_exp, out=tab[self.p0 : self.d0])
+        if self.pow_coord.size:
+            if multiply:  # x^p = x^(p-1) x: the powers of each coordinate ascend in p, so the source is ready
+                for k, (src, l) in enumerate(zip(self.dpow_src, self.pow_coord, strict=True)):
+                    np.multiply(tab[src], tab[self.X0 + l], out=tab[self.p0 + k])
+            else:
+                np.power(xT.take(self.pow_coord, 0), self.pow_exp, out=tab[self.p0 : self.d0])
             np.multiply(tab.take(self.dpow_src, 0), self.pow_exp, out=tab[self.d0 : self.c0])  # p x^(p-1)
         if self.trig_coord.size:
             a = xT.take(self.trig_coord, 0)
