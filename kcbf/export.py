@@ -279,26 +279,27 @@ class Controller:
     def _one_state_np(self, x) -> np.ndarray | None:
         """The common call of the online API, checked in Python floats: one finite (1, n) float64 state (a CPU
         tensor without grad, or a numpy array) whose periodic coordinates need no shift -> the state as a
-        (1, n) numpy array (a view of the tensor). Anything else -> None, and `_numpy_states` or the torch
-        path answers with their checks and messages."""
+        (1, n) numpy array (a view of a numpy array; for a tensor, a new array of its values: `tolist` costs
+        a third of `numpy()` and gives the floats the checks need). Anything else -> None, and
+        `_numpy_states` or the torch path answers with their checks and messages."""
         if type(x) is torch.Tensor:
-            if x.dtype is not torch.float64 or x.requires_grad:
+            if (x.dtype is not torch.float64 or x.requires_grad or not x.is_cpu
+                    or x.shape != self._one_shape or not self._numpy_model()):
                 return None
-            try:
-                x = x.numpy()
-            except (RuntimeError, TypeError):  # another device
+            rows = x.tolist()
+            v = rows[0]
+        elif type(x) is np.ndarray and x.dtype is _F64:
+            if x.shape != self._one_shape or not self._numpy_model():
                 return None
-        elif type(x) is not np.ndarray or x.dtype is not _F64:
+            rows, v = None, x[0].tolist()
+        else:
             return None
-        if x.shape != self._one_shape or not self._numpy_model():
-            return None
-        v = x[0].tolist()
         if not math.isfinite(sum(v)):  # a NaN or inf (or an overflowing sum: the general path decides)
             return None
         for j, a, b in self._left_alone:  # a periodic coordinate beyond the data: the general path shifts it
             if not a <= v[j] <= b:
                 return None
-        return x
+        return x if rows is None else np.array(rows)
 
     def error_bound(self, x) -> torch.Tensor:
         """The certified bound on the prediction error; the path as in `predict`.

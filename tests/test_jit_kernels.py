@@ -122,6 +122,12 @@ def test_public_predict_one_state_takes_the_kernel_and_matches_torch(ctrl):
     torch.testing.assert_close(xs, xt, rtol=0, atol=1e-12)
     torch.testing.assert_close(Q, Qt, rtol=0, atol=1e-12)
     assert ctrl._one_state_np(x) is not None  # the express lane, not the general checks
+    strided = torch.zeros(3, 8, dtype=torch.float64)[1:2, ::2]  # a (1, 4) view that is not contiguous
+    strided.copy_(x)
+    assert not strided.is_contiguous() and ctrl._one_state_np(strided) is not None
+    xs2, Q2 = ctrl.predict(strided)
+    torch.testing.assert_close(xs2, xs, rtol=0, atol=0)
+    torch.testing.assert_close(Q2, Q, rtol=0, atol=0)
     nan = torch.tensor([[float("nan"), 0, 0, 0]], dtype=torch.float64)
     for bad in (x.float(), x.clone().requires_grad_(True), nan, np.zeros((2, 4)), [[0.0, 0.0, 0.0, 0.0]]):
         assert ctrl._one_state_np(bad) is None
