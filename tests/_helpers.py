@@ -73,3 +73,32 @@ def lift(
 
 
 F = "kcbf.dictionaries.factories."  # the factories' import path, for `lift` nodes
+
+
+def dop853_backup(world, backup, X, K: int, Ts: float, ts: float):
+    """The quadrotor's true backup flow by scipy's DOP853 (rtol 1e-9, atol 1e-10), independent of kcbf's
+    simulator: pi(x) held over every inner step ts, the ground effect d = k_f sum(W) (gamma(z) - 1) along b3
+    written out here; the batch is one ODE. X (B, 16) -> (B, K+1, 16), sampled every Ts."""
+    import numpy as np
+    from scipy.integrate import solve_ivp
+
+    from kcbf.systems.quadrotor_np import ground_effect_gain_np, rates_np
+
+    B = X.shape[0]
+    out = np.empty((B, K + 1, 16))
+    out[:, 0] = x = np.array(X, dtype=np.float64)
+    n_inner = round(Ts / ts)
+    for k in range(1, K + 1):
+        for _ in range(n_inner):
+            u = backup.pi_np(x)
+
+            def rhs(_t, y, u=u):
+                s = y.reshape(B, 16)
+                gam = ground_effect_gain_np(world, s[:, 2].copy())[0]
+                extra = world.k_f * (s[:, 12:16] ** 2).sum(1) * (gam - 1.0)
+                return rates_np(world, s, u, extra).ravel()
+
+            sol = solve_ivp(rhs, (0.0, ts), x.ravel(), method="DOP853", rtol=1e-9, atol=1e-10)
+            x = sol.y[:, -1].reshape(B, 16)
+        out[:, k] = x
+    return out

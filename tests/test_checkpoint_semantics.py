@@ -173,7 +173,8 @@ def test_optional_sections_and_legitimate_infinities_load(payload, tmp_path, loc
     assert ctrl.margin is not None and ctrl.bound.ood_distance == math.inf
     x = _states().numpy()
     _, _, e, info = ctrl.step_quantities(x)  # the filter's path (the torch `evaluate` cannot hold groups)
-    assert e.shape == (16, ctrl.K + 1) and bool((e >= 0).all()) and set(info["parts"]) == {"x", "y"}
+    assert e.shape == (16, ctrl.K + 1) and bool((e >= 0).all()) and set(info["parts"]) == {
+        "x", "y", "x_below", "x_above", "y_below", "y_above"}
     m = ctrl.margins_np(x)
     assert m.shape == (16, ctrl.K + 1, 2) and not np.isnan(m).any()
 

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
+from _helpers import dop853_backup
 
 from kcbf.backup.quadrotor import HoverPD
 from kcbf.bounds.adaptive import AdaptiveConformal, aci_update
@@ -24,7 +24,6 @@ from kcbf.data.landing import rollout_np
 from kcbf.pipeline.coverage import coverage_along
 from kcbf.safety.adaptive import ConformalFeedback, check_adaptive
 from kcbf.systems.quadrotor import Quadrotor
-from kcbf.systems.quadrotor_np import ground_effect_gain_np, rates_np
 
 GROUPS = {
     "xy": [0, 1],
@@ -46,30 +45,6 @@ def _near_ground_states(rng, B):
     return X
 
 
-def _dop853_backup(world, backup, X):
-    """The true backup flow by scipy's DOP853 (rtol 1e-9, atol 1e-10): pi(x) held over every inner step
-    ts, ground effect d = k_f sum(W) (gamma(z) - 1) along b3 written out here; the batch is one ODE.
-    (B, K+1, 16)."""
-    B = X.shape[0]
-    out = np.empty((B, K + 1, 16))
-    out[:, 0] = x = X.copy()
-    n_inner = round(TS / TS_INNER)
-    for k in range(1, K + 1):
-        for _ in range(n_inner):
-            u = backup.pi_np(x)
-
-            def rhs(_t, y, u=u):
-                s = y.reshape(B, 16)
-                gam = ground_effect_gain_np(world, s[:, 2].copy())[0]
-                extra = world.k_f * (s[:, 12:16] ** 2).sum(1) * (gam - 1.0)
-                return rates_np(world, s, u, extra).ravel()
-
-            sol = solve_ivp(rhs, (0.0, TS_INNER), x.ravel(), method="DOP853", rtol=1e-9, atol=1e-10)
-            x = sol.y[:, -1].reshape(B, 16)
-        out[:, k] = x
-    return out
-
-
 def _calibrated():
     """Margins at level 0.9 for the no-ground-effect simulator as predictor of the ground-effect world,
     calibrated on the world simulator's windows; hidden states with their DOP853 truth."""
@@ -86,7 +61,7 @@ def _calibrated():
     m = calibrate_conformal(predict, wins, np.arange(Xc.shape[0]), GROUPS, regions, level=0.9,
                             norm_quantile=0.9, floor=1e-5, seed=0)
     Xh = _near_ground_states(np.random.default_rng(1), 500)
-    return m, Xh, predict(Xh), _dop853_backup(world, backup, Xh), wins, Xc, predict
+    return m, Xh, predict(Xh), dop853_backup(world, backup, Xh, K, TS, TS_INNER), wins, Xc, predict
 
 
 @pytest.fixture(scope="module")

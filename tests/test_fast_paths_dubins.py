@@ -274,6 +274,9 @@ def _reference_bound(bound, x, xs, in_region):
     B, K1, comps = x.shape[0], bound.K + 1, list(bound.components)
     e, mu, nearest = np.full((B, K1), np.inf), np.full(B, np.inf), np.full(B, -1)
     parts = {g: np.full((B, K1), np.inf) for g in bound.groups}
+    sided = {g: cols[0] for g, cols in bound.groups.items() if len(cols) == 1}
+    for g in sided:
+        parts[g + "_below"], parts[g + "_above"] = np.full((B, K1), np.inf), np.full((B, K1), np.inf)
     tree = cKDTree(_embed(bound, bound.anchors))
     fo = bound.first_order
     fo_tree = cKDTree(_embed(bound, bound.anchors[fo["index"]])) if fo is not None else None
@@ -303,6 +306,11 @@ def _reference_bound(bound, x, xs, in_region):
         nearest[b] = idx[0]
         for g, cols in bound.groups.items():
             parts[g][b] = np.minimum(_best(cands, cols), e[b])
+        for g, c in sided.items():  # x_hat - x <= flow - d and x - x_hat <= flow + d, d = carried - x_hat
+            for side, sign in (("_below", -1.0), ("_above", 1.0)):
+                one = np.array([fl + sign * df[:, c] for df, fl in cands])
+                one = np.where(np.isnan(one), np.inf, one).min(axis=0)
+                parts[g + side][b] = np.clip(one, 0.0, parts[g][b])
     return e, mu, nearest, parts
 
 
@@ -322,7 +330,8 @@ def _check_bound(bound, x, xs, in_region):
     _close(info["mu"][np.isfinite(mur)], mur[np.isfinite(mur)])
     np.testing.assert_array_equal(info["nearest"], nr)
     np.testing.assert_array_equal(info["far_from_data"], info["mu"] > bound.ood_distance)
-    for g in bound.groups:
+    assert set(info.get("parts", {})) == set(pr) == set(bound.part_names())
+    for g in pr:
         _close(info["parts"][g][fin], pr[g][fin])
     return e, info
 

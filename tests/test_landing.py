@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from _helpers import REPO, quad_starts
+from _helpers import REPO, dop853_backup, quad_starts
 
 from kcbf.backup.base import rollout
 from kcbf.backup.quadrotor import HoverPD
@@ -632,6 +632,33 @@ def test_first_order_bound_covers_and_is_tighter(world, small_landing_bound):
         b1.symmetry.apply(xa, b1.rel_future[fo["index"][:5], None])[:, 0] - xs_a[..., :3], axis=-1
     )
     np.testing.assert_allclose(e_a, exact, atol=1e-9)
+
+
+def test_one_sided_z_parts_hold_against_an_independent_integrator(world, small_landing_bound):
+    """The bound's one-sided z parts (how far the true z lies below / above the prediction, the signed model
+    term with the flow term both ways) on hidden near-ground states: they hold against scipy's DOP853 at every
+    k, never exceed the two-sided part, are tighter on one side where the model's error has a sign, and
+    swapped (below for above) they fail: the sign is what they are about."""
+    model, backup, _, b1 = small_landing_bound
+    assert {"z_below", "z_above", "xy", "z"} <= set(b1.part_names())
+    rng = np.random.default_rng(11)
+    fo = b1.first_order
+    low = fo["index"][b1.anchors[fo["index"], 2] < 0.3][:40]  # first-order anchors near the ground
+    xa = b1.anchors[low]
+    scale = np.r_[10, 10, np.ones(10), np.full(4, 300)]  # x, y are free (translation); rotor speeds in rad/s
+    x = xa + 0.002 * rng.normal(size=xa.shape) * scale
+    x[:, 2] = np.maximum(x[:, 2], 0.045)
+    true = dop853_backup(world, backup, x, model.K, 0.01, 1e-3)
+    xs, _ = model.predict_np(x)
+    _, info = b1.evaluate_np(x, xs, np.ones(len(x), dtype=bool))
+    p = info["parts"]
+    below = xs[..., 2] - true[..., 2]  # > 0: the truth lies below the prediction
+    assert np.isfinite(p["z_below"]).all() and (p["z_below"] >= 0).all() and (p["z_above"] >= 0).all()
+    assert (below <= p["z_below"] + 1e-12).all() and (-below <= p["z_above"] + 1e-12).all()
+    assert (p["z_below"] <= p["z"]).all() and (p["z_above"] <= p["z"]).all()
+    assert (np.minimum(p["z_below"], p["z_above"])[:, 1:] < 0.5 * p["z"][:, 1:]).mean() > 0.5
+    swapped_fails = (below > p["z_above"] + 1e-12).any() or (-below > p["z_below"] + 1e-12).any()
+    assert swapped_fails
 
 
 def test_first_order_bound_survives_the_checkpoint(world, small_landing_bound, tmp_path):

@@ -38,7 +38,17 @@ whatever the policy's region says, e.g. the box a pac statement or a piecewise-a
 
 Groups (optional, `groups`): the same minimum with the model terms restricted to a subset of the components
 (e.g. z alone and x, y alone), each also capped by the whole-output bound; `evaluate` then returns them in
-info["parts"].
+info["parts"]. A group of one component c also gets its two one-sided bounds, "<name>_below" and
+"<name>_above": how far the true x_k,c can lie below / above x_hat_k,c. The model term is exact and signed,
+d = (g Phi_k(x_d) - x_hat_k(x))_c, and the flow term F bounds the norm of Phi_k(x) - g Phi_k(x_d) over all the
+components, so |(Phi_k(x) - g Phi_k(x_d))_c| <= F and
+
+    x_hat_k,c - x_k,c <= F - d,        x_k,c - x_hat_k,c <= F + d
+
+(the same with the first-order candidates' d and remainder), the minimum over the candidates, clipped to
+[0, the two-sided part]. Where the model's error has a sign (the landing's model underestimates the ground
+effect's lift: the true z lies above the prediction by up to 7 cm at k = 100 near the pad), only the side that
+matters for a barrier pays for it.
 
 `prop2` evaluates the paper's bound with the corrected residual sum, for comparison:
     ||C_h A^k|| L mu + eps_max sum_{i=0}^{k-1} ||C_h A^i|| + sum_j G_kj |x_j - x_d,j|,
@@ -85,7 +95,8 @@ class ErrorBound:
         prop2: optional dict with norms (K+1,), L, eps_max, data (M, n), gains_full (K+1, n), jump.
         first_order: optional dict with index (N1,) anchors that have sensitivities, S (N1, K+1, p, c)
             (float32), M (K+1,) remainder constants, weights (c,) of the remainder's distance.
-        groups: optional {name: indices into components} bounded separately (info["parts"]).
+        groups: optional {name: indices into components} bounded separately (info["parts"]); a group of one
+            component also gives "<name>_below" and "<name>_above" (module docstring).
         kind: how the gains were obtained, one of BOUND_KINDS (None: "certified" if gains_certified else
             "estimated", as checkpoints written before kinds were recorded).
         assumptions: plain values stating what the gains hold under (model, region, ts, ...; pac: eps, beta,
@@ -179,6 +190,13 @@ class ErrorBound:
         self._full_tree = None
         # output groups bounded separately (indices into `components`), e.g. {"xy": [0, 1], "z": [2]}
         self.groups = {str(g): [int(i) for i in v] for g, v in (groups or {}).items()}
+        # the one-sided parts of the one-component groups: {group: (component column, below name, above name)}
+        self._sided = {g: (cols[0], f"{g}_below", f"{g}_above") for g, cols in self.groups.items()
+                       if len(cols) == 1}
+        taken = sorted(set(self.groups) & {n for _, lo, hi in self._sided.values() for n in (lo, hi)})
+        if taken:
+            raise ValueError(f"bound.groups: {taken[0]!r} is the name of a one-sided part of another group "
+                             f"(a group of one component gets <name>_below and <name>_above); rename it")
         self.first_order = None
         if first_order is not None:
             fo = {
@@ -301,8 +319,19 @@ class ErrorBound:
                 if fo is not None:
                     eg = np.minimum(eg, fo["parts"][g])
                 parts[g] = np.minimum(eg, e)  # a bound on the whole output bounds every part
+            for g, (c, below, above) in self._sided.items():  # signed model term (module docstring)
+                d = diff[..., c]  # (B, C, K+1) g Phi_k(x_a) - x_hat_k, exact
+                lo, hi = _min_candidates(flow0 - d), _min_candidates(flow0 + d)
+                if fo is not None:
+                    lo, hi = np.minimum(lo, fo["parts"][below]), np.minimum(hi, fo["parts"][above])
+                parts[below] = np.clip(lo, 0.0, parts[g])
+                parts[above] = np.clip(hi, 0.0, parts[g])
             info["parts"] = parts
         return e, info
+
+    def part_names(self) -> list[str]:
+        """The keys of info["parts"]: the groups, then the one-sided parts of one-component groups."""
+        return [*self.groups, *(n for _, lo, hi in self._sided.values() for n in (lo, hi))]
 
     def _evaluate_one(self, x: np.ndarray, xs: np.ndarray, in_region: np.ndarray):
         """`evaluate_np` for one state (the filter's step) in fewer numpy calls.
@@ -448,7 +477,7 @@ class ErrorBound:
         e = np.full((B, self.K + 1), np.inf)
         mu = np.full(B, np.inf)
         nearest = np.full(B, -1, dtype=np.int64)
-        parts = {g: np.full((B, self.K + 1), np.inf) for g in self.groups}
+        parts = {g: np.full((B, self.K + 1), np.inf) for g in self.part_names()}
         if ok.any():
             e_ok, info_ok = self.evaluate_np(x[ok], xs[ok], in_region[ok])
             e[ok], mu[ok], nearest[ok] = e_ok, info_ok["mu"], info_ok["nearest"]
@@ -478,6 +507,9 @@ class ErrorBound:
         out = {"total": _min_candidates(_norm(diff) + rem), "parts": {}}
         for g, cols in self.groups.items():
             out["parts"][g] = _min_candidates(_norm(diff[..., cols]) + rem)
+        for c, below, above in self._sided.values():  # signed linear part, remainder both ways
+            out["parts"][below] = _min_candidates(rem - diff[..., c])
+            out["parts"][above] = _min_candidates(rem + diff[..., c])
         return out
 
     def prop2(self, x: torch.Tensor) -> torch.Tensor:

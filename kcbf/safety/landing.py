@@ -5,7 +5,7 @@ Every control step, for the active (not yet landed) agents:
 
 1. a *predictor* gives each agent's backup trajectory xs (N, K+1, n), its sensitivity Q (N, K+1, n, n) and
    error radii (N, K+1): "xy" (horizontal error ball), "z_below" and "z_above" (how far the true altitude can
-   lie below / above the prediction; the sound bound gives one radius for all three):
+   lie below / above the prediction; the sound bound's one-sided z parts, `kcbf.bounds.error_bound`):
    - `KoopmanPredictor`: the learned model, with the sound bound (`certificate="sound"`, the controller's
      `ErrorBound`) or the calibrated conformal margins (`certificate="statistical"`, `ConformalMargin`);
    - `NominalFlowPredictor`: forward integration of the nominal model (no ground effect) with its
@@ -96,9 +96,10 @@ RADII = ("xy", "z_below", "z_above")  # horizontal error ball; how far the true 
 class KoopmanPredictor:
     """Backup predictions of a `kcbf.Controller` with error radii per group.
 
-    certificate: "sound" (the controller's `ErrorBound`: its z and xy parts when it has groups, else the
-    position bound for every radius), "statistical" (its `ConformalMargin`, groups "xy", "z_below",
-    "z_above"), or "none" (radii 0: the paper's non-robust QP).
+    certificate: "sound" (the controller's `ErrorBound`: its xy part and the one-sided parts z_below and
+    z_above of its z group when it has those groups, else the position bound for every radius),
+    "statistical" (its `ConformalMargin`, groups "xy", "z_below", "z_above"), or "none" (radii 0: the
+    paper's non-robust QP).
 
     The filter asks for `rows`: the position rows of the prediction and of its sensitivity times [g, f_pi]
     only, which a `YawFrameModel` computes for a fraction of the full prediction's cost.
@@ -149,7 +150,7 @@ class KoopmanPredictor:
         if self.certificate == "sound":
             parts = info.get("parts", {})
             ez, exy = parts.get("z", e), parts.get("xy", e)
-            radii = {"xy": exy, "z_below": ez, "z_above": ez}
+            radii = {"xy": exy, "z_below": parts.get("z_below", ez), "z_above": parts.get("z_above", ez)}
         else:
             radii = self._radii(X, xs.shape[:2])
         return xs, Q, radii, ok

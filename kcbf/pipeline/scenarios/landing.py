@@ -316,8 +316,11 @@ def descent_certification(
     e, binfo = ctrl.bound.evaluate_np(X, xs, in_region)
     parts = binfo.get("parts", {})
     ez, exy = parts.get("z", e), parts.get("xy", e)
+    # the one-sided parts of the z group (kcbf.bounds.error_bound): how far the truth lies below / above
+    ez_below, ez_above = parts.get("z_below", ez), parts.get("z_above", ez)
     err = np.linalg.norm(xs[..., :3] - true[..., :3], axis=-1)
-    err_z = np.abs(xs[..., 2] - true[..., 2])
+    dz_true = xs[..., 2] - true[..., 2]  # > 0: the truth lies below the prediction
+    err_z = np.abs(dz_true)
     err_xy = np.linalg.norm(xs[..., :2] - true[..., :2], axis=-1)
 
     hg = ground.radial
@@ -334,14 +337,20 @@ def descent_certification(
         "n_states": n,
         "truly_safe": int(safe.sum()),
         "sound_coverage_joint": float(
-            ((err <= e + 1e-12) & (err_z <= ez + 1e-12) & (err_xy <= exy + 1e-12)).all(axis=1).mean()
+            ((err <= e + 1e-12) & (err_z <= ez + 1e-12) & (err_xy <= exy + 1e-12)
+             & (dz_true <= ez_below + 1e-12) & (-dz_true <= ez_above + 1e-12)).all(axis=1).mean()
         ),
         "sound_bound_median_m": {f"k{k}": float(np.median(e[:, k])) for k in ks},
         "sound_bound_z_median_m": {f"k{k}": float(np.median(ez[:, k])) for k in ks},
-        "sound_certified_share_of_safe": float(certified(ez, exy)[safe].mean())
+        "sound_bound_z_below_median_m": {f"k{k}": float(np.median(ez_below[:, k])) for k in ks},
+        # the ground barrier needs how far the truth lies below: the one-sided part
+        "sound_certified_share_of_safe": float(certified(ez_below, exy)[safe].mean())
         if safe.any()
         else float("nan"),
-        "sound_certified_unsafe": int((certified(ez, exy) & ~safe).sum()),
+        "sound_certified_unsafe": int((certified(ez_below, exy) & ~safe).sum()),
+        "sound_two_sided_certified_share_of_safe": float(certified(ez, exy)[safe].mean())
+        if safe.any()
+        else float("nan"),
     }
     if ctrl.margin is not None:
         mm = ctrl.margins_np(X)
