@@ -901,7 +901,9 @@ def test_seeded_landing_bound_and_scenario_3(tmp_path):
     its first-order term) covers the true backup jointly over k = 0..100, certifies no unsafe state, and
     certifies more of the truly safe ones than the zeroth-order bound's 0-18% baseline lower end; then the
     seeded scenario 3 lands all three quadrotors at <= 0.3 m/s, 0.15 m apart or more, true ground barrier
-    >= 0 until touchdown, under the statistical margins (metrics say so)."""
+    >= 0 until touchdown, under the statistical margins (metrics say so), and again under the sound bound
+    (filter.certificate=sound: its one-sided z parts; kind "estimated"), which certifies at least half of the
+    truly safe final-descent states (53.4% measured, 11.2% with the two-sided z part)."""
     import json
 
     from kcbf import pipeline
@@ -913,20 +915,25 @@ def test_seeded_landing_bound_and_scenario_3(tmp_path):
     print("\nfinal descent:", fd)
     assert fd["n_states"] >= 500 and fd["truly_safe"] >= 400
     assert fd["sound_coverage_joint"] == 1.0 and fd["sound_certified_unsafe"] == 0
-    assert fd["sound_certified_share_of_safe"] > 0.05
+    assert fd["sound_certified_share_of_safe"] >= 0.5 > fd["sound_two_sided_certified_share_of_safe"]
     assert fd["margin_certified_unsafe"] == 0
-    cfg = load_config(
-        [
-            "progress=false",
-            "logger=none",
-            "experiment=quadrotor_landing",
-            "scenario.variant=3",
-            f"checkpoint={tmp_path / 'train' / 'controller.pt'}",
-        ]
-    )
-    pipeline.evaluate(cfg, tmp_path / "eval")
+    cfg_args = [
+        "progress=false",
+        "logger=none",
+        "experiment=quadrotor_landing",
+        "scenario.variant=3",
+        f"checkpoint={tmp_path / 'train' / 'controller.pt'}",
+    ]
+    pipeline.evaluate(load_config(cfg_args), tmp_path / "eval")
     v3 = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     print("scenario 3:", [(v3[f"q{q}_landing_time_s"], v3[f"q{q}_impact_speed_m_s"]) for q in range(3)])
     assert v3["all_landed"] and v3["certificate"] == "statistical"
     assert v3["max_impact_speed_m_s"] <= 0.3 and v3["collisions"] == 0
     assert v3["min_pairwise_distance_m"] >= 0.15 and v3["min_ground_barrier"] >= 0.0
+    pipeline.evaluate(load_config([*cfg_args, "filter.certificate=sound"]), tmp_path / "eval_sound")
+    v3s = json.loads((tmp_path / "eval_sound" / "metrics.json").read_text())
+    print("scenario 3, sound:", [(v3s[f"q{q}_landing_time_s"], v3s[f"q{q}_impact_speed_m_s"])
+                                 for q in range(3)])
+    assert v3s["all_landed"] and v3s["certificate"] == "sound" and v3s["certificate_kind"] == "estimated"
+    assert v3s["max_impact_speed_m_s"] <= 0.3 and v3s["collisions"] == 0
+    assert v3s["min_pairwise_distance_m"] >= 0.15 and v3s["min_ground_barrier"] >= 0.0
