@@ -6,8 +6,9 @@ environment: torch's default intra-op threads and numpy's default BLAS threads (
     python bench/bench_api.py [--checkpoint PATH] [--calls N] [--turn T]
 
 The three calls take turns in blocks of T calls (default 20) on the same states; each call is timed on its
-own (median and p99). Then the public call and the numpy path each on its own, N calls back to back (what
-a control loop calling only it sees: the tail without the other paths' cache traffic in between). Then
+own (median and p99). Then the public call and the numpy path each on its own, N calls each in blocks of
+500 consecutive calls taking turns (what a control loop calling only it sees: the tail without the other
+paths' cache traffic in between; the blocks spread the machine's drift over both). Then
 batches: ctrl.predict against predict_np per state, B = 1 ... 1000.
 """
 
@@ -22,6 +23,8 @@ import time
 import numpy as np
 import torch
 from common import controller, machine, write
+
+ALONE_BLOCK = 500  # consecutive calls of one path in the "alone" runs (a control loop calling only it)
 
 
 def turns(fns: dict, states: np.ndarray, calls: int, turn: int) -> dict:
@@ -96,9 +99,10 @@ def main():
             time.sleep(0.5)
         try:
             t = turns(fns, states, args.calls, args.turn)
-            # each path on its own, call after call: a control loop calling only it (its own tail)
-            alone = {k: turns({k: fns[k]}, states, args.calls, args.calls)[k]
-                     for k in ("ctrl.predict", "model.predict_np")}
+            # each path on its own, call after call: a control loop calling only it (its own tail), in
+            # blocks of ALONE_BLOCK calls taking turns: the machine's drift (docs/benchmarks.md) hits both
+            alone = turns({k: fns[k] for k in ("ctrl.predict", "model.predict_np")}, states, args.calls,
+                          min(ALONE_BLOCK, args.calls))
         finally:
             if hog is not None:
                 hog.kill()

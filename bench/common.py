@@ -64,3 +64,23 @@ def write(name: str, result: dict, markdown: str) -> None:
     (RESULTS / f"{name}.md").write_text(markdown + "\n")
     print(markdown)
     print(f"\n(written to {RESULTS / name}.json and .md)")
+
+
+def speed_probe(reps: int = 3000) -> float:
+    """This machine's speed now: the median microseconds of a fixed workload that touches no kcbf code (a
+    short Python loop and three numpy calls on a 4 x 4 matrix, the kind of work a one-state call does). On
+    the 2-core VM of docs/benchmarks.md it read 9.6-12.3 us on 2026-12-21 at 08:40, while one Dubins
+    `predict_np` took 12-14 us (6.8 us at other times of the same day): every per-call figure of a benchmark
+    moves with it, the ratios of calls measured in turns much less."""
+    a, b = np.arange(16.0).reshape(4, 4), np.ones(4)
+    pc, out = time.perf_counter, []
+    for _ in range(reps):
+        t = pc()
+        s = 0.0
+        for i in range(40):
+            s += i * 0.5
+        c = a @ b
+        s += float(np.sqrt(c).sum())
+        out.append(pc() - t)
+    out.sort()
+    return out[len(out) // 2] * 1e6

@@ -29,6 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from common import speed_probe
+
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 
@@ -79,8 +81,15 @@ def _ratio_mark(f: dict, target: float) -> str:
 
 
 def summary(ran: dict, quick: bool, seconds: float) -> str:
-    """The side-by-side table from the scripts' JSON results (those that ran in this call)."""
+    """The side-by-side table from the scripts' JSON results: ran {part: {"rc", "probe_us", ...}}, the parts
+    that ran in this call (those with rc 0 are tabulated) and "end", the speed probe after the last."""
+    probes = {k: v["probe_us"] for k, v in ran.items() if "probe_us" in v}
+    ran = {k for k, v in ran.items() if v["rc"] == 0 and k != "end"}
     rows: list[tuple[str, str, str, str]] = []  # (what, measured, target, met)
+    if probes:
+        rows.append(("machine speed probe, a fixed workload (`bench/common.py`), before each part",
+                     ", ".join(f"{k} {v:.1f} us" for k, v in probes.items()),
+                     "(lower is faster: this VM's speed drifts ~2x)", ""))
     api = _load("public_api") if "api" in ran else None
     if api:
         runs = []
@@ -225,15 +234,17 @@ def main():
         if part == "swarm":
             cmd += ["--json", str(RESULTS / "swarm_traffic.json")]
         print(f"\n$ {' '.join(cmd)}", flush=True)
+        probe = speed_probe()  # the machine's speed just before this part (its phase: docs/benchmarks.md)
         ts = time.perf_counter()
         # the checkout this script lives in is what is timed, whatever the environment has installed
         path = os.pathsep.join([str(HERE.parent), os.environ.get("PYTHONPATH", "")])
         env = {**os.environ, "PYTHONPATH": path}
         r = subprocess.run(cmd, cwd=HERE.parent, env=env)
-        ran[part] = {"rc": r.returncode, "s": time.perf_counter() - ts}
+        ran[part] = {"rc": r.returncode, "s": time.perf_counter() - ts, "probe_us": probe}
         if r.returncode:
             print(f"{script} failed (exit {r.returncode})", flush=True)
-    md = summary({k for k, v in ran.items() if v["rc"] == 0}, args.quick, time.perf_counter() - t0)
+    ran["end"] = {"rc": 0, "probe_us": speed_probe()}
+    md = summary(ran, args.quick, time.perf_counter() - t0)
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "summary.md").write_text(md + "\n")
     print("\n" + md)
