@@ -1,7 +1,12 @@
-"""Coverage of the statistical margins along filtered landing runs (issue 15).
+"""Coverage of the statistical margins (or of the sound bound) along filtered landing runs (issue 15).
 
     python scripts/landing_coverage.py --checkpoint PATH [--runs 20] [--level 0.95] [--scale 1]
         [--closed-loop 0] [--adaptive off|backup|simulator] [--gamma 0.005] [--margins FILE] [--json OUT]
+        [--certificate statistical|sound]
+
+--certificate sound runs the landings under filter.certificate=sound and checks the radii that filter used
+(the bound's xy part and its one-sided z parts) the same way, group by group with their sides; the
+checkpoint's margins then only name the groups and their sides (xy, z_below, z_above).
 
 For each of `runs` landings (scenario 3, filter.certificate=statistical, three quadrotors from hover starts
 moved by a 5 cm disc in x, y and U[-0.2, 0.2] m in altitude, seeds 0..runs-1), at every control step of
@@ -81,8 +86,11 @@ def main():
     ap.add_argument("--start-z", type=float, default=0.2)
     ap.add_argument("--duration", type=float, default=None, help="scenario.duration (s)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--certificate", default="statistical", choices=("statistical", "sound"),
+                    help="filter.certificate of the runs (sound: the bound's radii are checked)")
     args = ap.parse_args()
-    over = ["progress=false", "logger=none", "experiment=quadrotor_landing", "filter.certificate=statistical"]
+    over = ["progress=false", "logger=none", "experiment=quadrotor_landing",
+            f"filter.certificate={args.certificate}"]
     if args.level is not None:
         over.append(f"margin.level={args.level}")
     if args.preselect:
@@ -150,7 +158,8 @@ def main():
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "machine": f"{platform.machine()} {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}",
         "checkpoint": args.checkpoint,
-        "level": margin.level,
+        "certificate": args.certificate,
+        "level": margin.level if args.certificate == "statistical" else None,
         "n_cal_per_region": {r["name"]: int(n) for r, n in zip(margin.regions, margin.n_cal, strict=True)},
         "q_per_region": margin.q.tolist(),
         "calibration": cal_info,
@@ -163,7 +172,7 @@ def main():
         "coverage_x0.8_pooled": float(cov08.sum() / max(1, fin.sum())),
         "coverage_run_min": float(np.nanmin(per_run)),
         "coverage_run_median": float(np.nanmedian(per_run)),
-        "runs_below_level": int((per_run < margin.level).sum()),
+        "runs_below_level": int((per_run < (1.0 if args.certificate == "sound" else margin.level)).sum()),
         "by_region": by_region,
         "all_landed_runs": int(sum(row["landed"] == 3 for row in rows)),
         "collisions": int(sum(row["collisions"] for row in rows)),
@@ -172,7 +181,7 @@ def main():
     print("\n| level | adaptive | runs | states (finite margins) | coverage pooled | min / median per run | "
           "runs < level | margins x 0.8 | landed 3/3 | collisions |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    print(f"| {summary['level']:g} | {args.adaptive} | {args.runs} | {summary['states']} "
+    print(f"| {summary['level'] or 'sound'} | {args.adaptive} | {args.runs} | {summary['states']} "
           f"({summary['finite']}) | "
           f"{summary['coverage_pooled']:.4f} | {summary['coverage_run_min']:.4f} / "
           f"{summary['coverage_run_median']:.4f} | {summary['runs_below_level']} | "

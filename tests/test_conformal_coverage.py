@@ -111,6 +111,21 @@ def test_covered_is_joint_over_k_and_groups():
     assert m.covered(pred, true, wide).tolist() == [True, False, True]
 
 
+def test_coverage_along_forgives_rounding_only():
+    """A radius of 0 (the sound bound at k = 0) against an error of 1e-16 m is rounding, not a miss; 1e-9 m
+    beyond the radius is a miss."""
+    m = ConformalMargin(GROUPS, [{"name": "all", "box": {}}], np.ones((1, 3, 3)), [1.0], [10], 0.9)
+    pred, true = np.zeros((3, 3, 3)), np.zeros((3, 3, 3))
+    radii = np.full((3, 3, 3), 0.5)
+    radii[:, 0] = 0.0
+    true[0, 0, 2] = -1e-16  # below by rounding at k = 0
+    true[1, 0, 2] = -1e-9   # below by a nanometre at k = 0
+    true[2, 2, 0] = 0.5 + 1e-9  # xy beyond its radius at k = 2
+    c = coverage_along(m, pred, true, radii)
+    assert c["covered_mask"].tolist() == [True, False, False] and c["coverage"] == pytest.approx(1 / 3)
+    assert coverage_along(m, pred, true, radii, tol=0.0)["covered_mask"].tolist() == [False, False, False]
+
+
 # ---------------------------------------------------------------------------------------- level 0.999
 def _windows(rng, M):
     x0 = rng.uniform(0, 1, (M, 3))

@@ -76,11 +76,15 @@ class RecordingFilter:
         return np.concatenate(self.states), radii, np.concatenate(self.fallback)
 
 
+ROUNDING_M = 1e-12  # `coverage_along`: an error beyond the radius by less than this is rounding, not a miss
+
+
 def coverage_along(
     margin: ConformalMargin,
     pred: np.ndarray,
     true: np.ndarray,
     radii: dict | np.ndarray,
+    tol: float = ROUNDING_M,
 ) -> dict:
     """Joint coverage of the margins at recorded states.
 
@@ -89,6 +93,9 @@ def coverage_along(
         pred: (S, K+1, n) the model's predictions from the states.
         true: (S, K+1, n) the true backup flows from them (`backup_truth`).
         radii: {group: (S, K+1)} or (S, K+1, G) the margins used at each state.
+        tol: metres an error may exceed its radius by and count as covered: floating-point rounding (the
+            sound bound is exactly 0 at k = 0, where the prediction of the present state differs from the
+            state by ~1e-16 m, which counted as a miss before).
 
     Returns:
         {"states", "finite" (states whose margins were all finite: where the filter relied on them),
@@ -98,7 +105,7 @@ def coverage_along(
     if isinstance(radii, dict):
         radii = np.stack([np.asarray(radii[g]) for g in margin.group_names], axis=-1)
     finite = np.isfinite(radii).all(axis=(1, 2))
-    cov = margin.covered(pred, true, radii)
+    cov = margin.covered(pred, true, radii + tol)
     n_f = int(finite.sum())
     return {
         "states": int(pred.shape[0]),
