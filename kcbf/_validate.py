@@ -30,6 +30,8 @@ def as_state_batch(x, n: int, name: str = "x", allow_nonfinite: bool = False) ->
         raise ValueError(f"{name}: expected a (B, {n}) float64 torch.Tensor, got {type(x).__name__}")
     if x.dtype != torch.float64:
         raise ValueError(f"{name}: expected dtype torch.float64, got {x.dtype}")
+    if x.layout is not torch.strided:
+        raise ValueError(f"{name}: expected a dense tensor, got layout {x.layout} (call .to_dense() first)")
     _check_shape(tuple(x.shape), n, name)
     if not allow_nonfinite and not bool(torch.isfinite(x).all()):
         bad = (~torch.isfinite(x)).nonzero()[0].tolist()

@@ -69,6 +69,7 @@ PERIODIC_RANGE = 1e5  # periods: the certified range |x_j| <= PERIODIC_RANGE P o
 # faster per state than the torch path (B = 100 and 1,000 on the 2-core CPU of docs/benchmarks.md).
 FAST_PATH_MAX_BATCH = 1024
 _F64 = np.dtype(np.float64)
+_STRIDED = torch.strided  # a dense tensor's layout (`Controller._one_state_np`)
 _GATED = class_path(GatedDictionary)  # the one shipped dictionary that nests another (its "base")
 # format version 1: the registry names of systems, backups and dictionary types, and their classes
 _V1_CLASSES = {
@@ -283,7 +284,7 @@ class Controller:
         a third of `numpy()` and gives the floats the checks need). Anything else -> None, and
         `_numpy_states` or the torch path answers with their checks and messages."""
         if type(x) is torch.Tensor:
-            if (x.dtype is not torch.float64 or x.requires_grad or not x.is_cpu
+            if (x.dtype is not torch.float64 or x.requires_grad or not x.is_cpu or x.layout is not _STRIDED
                     or x.shape != self._one_shape or not self._numpy_model()):
                 return None
             rows = x.tolist()

@@ -395,6 +395,16 @@ def test_line_index_matches_a_kd_tree_or_declines():
     np.testing.assert_array_equal(small.query(0.4, 3), [[0, 1, 2]])  # k = all points: only the first matters
 
 
+def test_a_group_named_like_a_one_sided_part_is_refused():
+    bound, _ = _synthetic_bound(False, False)
+    assert bound.part_names() == ["x", "y", "x_below", "x_above", "y_below", "y_above"]
+    sym = TranslationSymmetry(4, (0, 1), {})
+    everywhere = lambda x: torch.ones(x.shape[0], dtype=bool)  # noqa: E731
+    args = ((0, 1), sym, bound.anchors, bound.rel_future, bound.gains, bound.jump, True, everywhere)
+    with pytest.raises(ValueError, match="bound.groups: 'x_below'"):
+        ErrorBound(*args, groups={"x": [0], "x_below": [1]})
+
+
 def _synthetic_bound(periodic: bool, first_order: bool, seed: int = 0) -> tuple[ErrorBound, np.ndarray]:
     """A bound on random data: Translation symmetry on (X, Y), distance coords (v, theta), theta periodic
     or not, groups, optionally first-order terms. Returns it and a sample of states."""

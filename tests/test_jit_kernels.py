@@ -133,6 +133,10 @@ def test_public_predict_one_state_takes_the_kernel_and_matches_torch(ctrl):
         assert ctrl._one_state_np(bad) is None
     with pytest.raises(ValueError, match="NaN or inf"):
         ctrl.predict(torch.tensor([[float("nan"), 0, 0, 0]], dtype=torch.float64))
+    sparse = x.to_sparse()
+    assert ctrl._one_state_np(sparse) is None
+    with pytest.raises(ValueError, match="x: expected a dense tensor"):
+        ctrl.predict(sparse)
 
 
 def _bound_both_paths(bound, x, xs):
