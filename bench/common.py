@@ -69,8 +69,8 @@ def write(name: str, result: dict, markdown: str) -> None:
 def speed_probe(reps: int = 3000) -> float:
     """This machine's speed now: the median microseconds of a fixed workload that touches no kcbf code (a
     short Python loop and three numpy calls on a 4 x 4 matrix, the kind of work a one-state call does). On
-    the 2-core VM of docs/benchmarks.md it read 9.6-12.3 us on 2026-12-21 at 08:40, while one Dubins
-    `predict_np` took 12-14 us (6.8 us at other times of the same day): every per-call figure of a benchmark
+    the 2-core VM of docs/benchmarks.md it read 5.5 us in its fast phase and 9.5-12.3 us in its slow one
+    (2026-12-21), while one Dubins `predict_np` took 6.8 and 12-14 us: every per-call figure of a benchmark
     moves with it, the ratios of calls measured in turns much less."""
     a, b = np.arange(16.0).reshape(4, 4), np.ones(4)
     pc, out = time.perf_counter, []
