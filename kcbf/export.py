@@ -368,6 +368,32 @@ class Controller:
         e, info = self.bound.evaluate_np(x, xs, self.certified_region_np(x))
         return xs, Q, e, info
 
+    def step_rows(self, x: np.ndarray, rows, right: np.ndarray):
+        """`step_quantities` for a filter that reads only some rows of the prediction: the model's
+        `predict_rows_np` (e.g. a `YawFrameModel`'s), the bound read on those rows.
+
+        Args:
+            x: (B, n) float64 states (already validated).
+            rows: (r,) state indices, which must include the bound's components.
+            right: (B, n, c) directions the sensitivity is multiplied by.
+
+        Returns:
+            (xs[:, :, rows] (B, K+1, r), Q[:, :, rows] @ right (B, K+1, r, c), e (B, K+1), info, finite (B,)
+            bool: whether `predict_np`'s xs and Q are finite), as `step_quantities` gives them to rounding; or
+            None when the model has no `predict_rows_np`, the bound's components are not all among the rows,
+            or a periodic coordinate needs a shift (`step_quantities` answers then).
+        """
+        rows = [int(r) for r in rows]
+        if not hasattr(self.model, "predict_rows_np") or not set(self.bound.components) <= set(rows):
+            return None
+        if self._periodic and self._shifts(x) is not None:
+            return None
+        P, S, finite = self.model.predict_rows_np(x, rows, right)
+        xs = np.zeros((*P.shape[:2], x.shape[1]))  # the bound reads its components only
+        xs[:, :, rows] = P
+        e, info = self.bound.evaluate_np(x, xs, self.certified_region_np(x))
+        return P, S, e, info, finite
+
     def step_one(self, x: np.ndarray, directions: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, bool, bool] | None:
         """`step_quantities` of one state through the compiled kernels (`kcbf._jit`), as plain numbers: the

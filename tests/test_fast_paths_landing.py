@@ -231,6 +231,51 @@ def ctrl(world, model47):
     return Controller(system, backup, model47, bound, TS, TS_INNER, margin=_margin())
 
 
+@pytest.fixture(scope="module")
+def ctrl_sound(world, model47):
+    """`ctrl` with the landing's bound groups (xy, z: z gets one-sided parts), for certificate="sound": its
+    anchors are the test's own landing states (so the radii are small and the QP runs), small gains."""
+    system, backup = world
+    starts = np.concatenate([_landing_states(seed) for seed in range(5)])
+    win = rollout_np(system, backup, starts, TS_INNER, TS, K + 1)
+    sym = system.symmetry("position_xy")  # the landing's: output p = (x, y, z)
+    bound = ErrorBound(sym.components, sym, win[:, 0], sym.relative(win),
+                       torch.full((K + 1, len(sym.distance_coords)), 1e-3, dtype=torch.float64),
+                       torch.zeros(K + 1, dtype=torch.float64), False, backup.certified_region,
+                       groups={"xy": [0, 1], "z": [2]})
+    return Controller(system, backup, model47, bound, TS, TS_INNER, margin=_margin())
+
+
+def test_step_rows_is_step_quantities_on_the_rows(ctrl_sound, gated51, world):
+    """Controller.step_rows: the rows of step_quantities' prediction, Q @ right and the same bound (its
+    one-sided parts too), to rounding; None where it cannot serve (rows without the bound's components, a
+    model without predict_rows_np)."""
+    X = _landing_states(2)
+    X[1, 2] = 0.02  # below the ground: outside the backup's region? either way both paths agree
+    right = np.random.default_rng(4).normal(size=(3, 16, 5))
+    P, S, e, info, finite = ctrl_sound.step_rows(X, POS, right)
+    xs, Q, e0, info0 = ctrl_sound.step_quantities(X)
+    np.testing.assert_allclose(P, xs[:, :, POS], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(S, np.matmul(Q[:, :, POS], right[:, None]), rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(np.isinf(e), np.isinf(e0))
+    np.testing.assert_allclose(e[np.isfinite(e)], e0[np.isfinite(e0)], rtol=0, atol=1e-12)
+    assert set(info["parts"]) == set(info0["parts"]) == {"xy", "z", "z_below", "z_above"}
+    for g in info0["parts"]:
+        a, b = info["parts"][g], info0["parts"][g]
+        np.testing.assert_array_equal(np.isinf(a), np.isinf(b))
+        np.testing.assert_allclose(a[np.isfinite(a)], b[np.isfinite(b)], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(info["in_region"], info0["in_region"])
+    assert finite.all() == (np.isfinite(xs).all() and np.isfinite(Q).all())
+    assert ctrl_sound.step_rows(X, [0, 1], right[:, :, :2]) is None  # z missing from the rows
+    system, backup = world
+    plain = Controller(system, backup, gated51.model, ctrl_sound.bound, TS, TS_INNER)
+    assert plain.step_rows(X, POS, right) is None  # no predict_rows_np
+    with pytest.raises(ValueError, match=r"bound.groups.z: \[3\]"):
+        ErrorBound(ctrl_sound.bound.components, ctrl_sound.bound.symmetry, ctrl_sound.bound.anchors,
+                   ctrl_sound.bound.rel_future, ctrl_sound.bound.gains, ctrl_sound.bound.jump, False,
+                   backup.certified_region, groups={"z": [3]})
+
+
 class _FullPrediction:
     """The same predictor without `rows`: the filter then takes the full xs and Q."""
 
@@ -258,6 +303,8 @@ OPTIONS = [
     dict(drop_redundant=False, drift="flow"),
     dict(ground=None, drift="shift", torque_weight=10.0),
     dict(drift="none", certificate="none"),
+    dict(certificate="sound"),
+    dict(certificate="sound", torque_weight=10.0, pair_alpha=2.0, ground_alpha=150.0),
 ]
 
 
@@ -266,7 +313,7 @@ def _option_id(o: dict) -> str:
 
 
 @pytest.mark.parametrize("opts", OPTIONS, ids=_option_id)
-def test_filter_on_the_position_rows_is_the_filter_on_the_full_prediction(world, ctrl, opts):
+def test_filter_on_the_position_rows_is_the_filter_on_the_full_prediction(world, ctrl, ctrl_sound, opts):
     """LandingCBFFilter on KoopmanPredictor.rows == on the full prediction: inputs (1e-10 V), fallbacks and
     their reasons, QP sizes and active rows, robust barriers, the rows kept in _G, last_prediction."""
     system, backup = world
@@ -274,7 +321,7 @@ def test_filter_on_the_position_rows_is_the_filter_on_the_full_prediction(world,
     cert = opts.pop("certificate", "statistical")
     kw = dict(ground_alpha=2.0, ground={"z0": 0.04, "curvature": 5.0})
     kw.update(opts)
-    pred = KoopmanPredictor(ctrl, cert)
+    pred = KoopmanPredictor(ctrl_sound if cert == "sound" else ctrl, cert)
     fast = LandingCBFFilter(pred, system, backup, 3, **kw)
     slow = LandingCBFFilter(_FullPrediction(pred), system, backup, 3, **kw)
     solved = 0
@@ -291,7 +338,7 @@ def test_filter_on_the_position_rows_is_the_filter_on_the_full_prediction(world,
             for key in ("min_robust_ground", "min_robust_pair"):
                 if key in a.extra:
                     assert a.extra[key] == pytest.approx(b.extra[key], abs=1e-12)
-            np.testing.assert_allclose(a.bound_K, b.bound_K, rtol=1e-12)
+            np.testing.assert_allclose(a.bound_K, b.bound_K, rtol=1e-12, atol=1e-13)  # sound: rounding
             solved += not a.fallback and a.status != "inactive"
         np.testing.assert_allclose(fast._G, slow._G, rtol=0, atol=1e-12)
         np.testing.assert_allclose(fast._b, slow._b, rtol=1e-12, atol=1e-10)

@@ -190,6 +190,10 @@ class ErrorBound:
         self._full_tree = None
         # output groups bounded separately (indices into `components`), e.g. {"xy": [0, 1], "z": [2]}
         self.groups = {str(g): [int(i) for i in v] for g, v in (groups or {}).items()}
+        for g, cols in self.groups.items():
+            if not cols or not all(0 <= i < len(self.components) for i in cols):
+                raise ValueError(f"bound.groups.{g}: {cols} must be indices into the bounded components "
+                                 f"{list(self.components)} (0..{len(self.components) - 1}), at least one")
         # the one-sided parts of the one-component groups: {group: (component column, below name, above name)}
         self._sided = {g: (cols[0], f"{g}_below", f"{g}_above") for g, cols in self.groups.items()
                        if len(cols) == 1}

@@ -147,12 +147,7 @@ class KoopmanPredictor:
             xs, Q = ctrl.model.predict_np(X)
             in_region = ctrl.certified_region_np(X)
         ok = in_region & np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
-        if self.certificate == "sound":
-            parts = info.get("parts", {})
-            ez, exy = parts.get("z", e), parts.get("xy", e)
-            radii = {"xy": exy, "z_below": parts.get("z_below", ez), "z_above": parts.get("z_above", ez)}
-        else:
-            radii = self._radii(X, xs.shape[:2])
+        radii = _sound_radii(e, info) if self.certificate == "sound" else self._radii(X, xs.shape[:2])
         return xs, Q, radii, ok
 
     def rows(
@@ -171,6 +166,11 @@ class KoopmanPredictor:
             `__call__`.
         """
         model = self.ctrl.model
+        if self.certificate == "sound":  # the bound read on the rows (`Controller.step_rows`) when it can be
+            out = self.ctrl.step_rows(X, rows, right)
+            if out is not None:
+                P, S, e, info, finite = out
+                return P, S, _sound_radii(e, info), info["in_region"] & finite
         if self.certificate == "sound" or not hasattr(model, "predict_rows_np"):
             xs, Q, radii, ok = self(X)
             return xs[:, :, rows], np.matmul(Q[:, :, rows], right[:, None]), radii, ok
@@ -190,6 +190,15 @@ class KoopmanPredictor:
             return {g: m[..., self.ctrl.margin.group(g)] for g in RADII}
         z = np.zeros(shape)
         return {g: z for g in RADII}
+
+
+def _sound_radii(e: np.ndarray, info: dict) -> dict[str, np.ndarray]:
+    """The filter's radii from the sound bound: its xy part and the one-sided parts of its z group
+    (`kcbf.bounds.error_bound`), the whole-position bound e (B, K+1) for what it does not have."""
+    parts = info.get("parts", {})
+    ez = parts.get("z", e)
+    return {"xy": parts.get("xy", e), "z_below": parts.get("z_below", ez),
+            "z_above": parts.get("z_above", ez)}
 
 
 class NominalFlowPredictor:
