@@ -380,11 +380,12 @@ class Controller:
         Returns:
             (xs[:, :, rows] (B, K+1, r), Q[:, :, rows] @ right (B, K+1, r, c), e (B, K+1), info, finite (B,)
             bool: whether `predict_np`'s xs and Q are finite), as `step_quantities` gives them to rounding; or
-            None when the model has no `predict_rows_np`, the bound's components are not all among the rows,
-            or a periodic coordinate needs a shift (`step_quantities` answers then).
+            None when there is no bound, the model has no `predict_rows_np`, the bound's components are not
+            all among the rows, or a periodic coordinate needs a shift (`step_quantities` answers then).
         """
         rows = [int(r) for r in rows]
-        if not hasattr(self.model, "predict_rows_np") or not set(self.bound.components) <= set(rows):
+        if (self.bound is None or not hasattr(self.model, "predict_rows_np")
+                or not set(self.bound.components) <= set(rows)):
             return None
         if self._periodic and self._shifts(x) is not None:
             return None

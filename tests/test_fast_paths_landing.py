@@ -270,6 +270,8 @@ def test_step_rows_is_step_quantities_on_the_rows(ctrl_sound, gated51, world):
     system, backup = world
     plain = Controller(system, backup, gated51.model, ctrl_sound.bound, TS, TS_INNER)
     assert plain.step_rows(X, POS, right) is None  # no predict_rows_np
+    unbound = Controller(system, backup, gated51, None, TS, TS_INNER)
+    assert unbound.step_rows(X, POS, right) is None  # no bound
     with pytest.raises(ValueError, match=r"bound.groups.z: \[3\]"):
         ErrorBound(ctrl_sound.bound.components, ctrl_sound.bound.symmetry, ctrl_sound.bound.anchors,
                    ctrl_sound.bound.rel_future, ctrl_sound.bound.gains, ctrl_sound.bound.jump, False,
