@@ -364,7 +364,7 @@ class Controller:
         else:
             xs, Q = self.model.predict_directions_np(xm, directions)
         if shift is not None:
-            xs = xs + shift[:, None, :]
+            xs += shift[:, None, :]  # new arrays (or views of one), as in `_predict_np`
         e, info = self.bound.evaluate_np(x, xs, self.certified_region_np(x))
         return xs, Q, e, info
 

@@ -399,8 +399,7 @@ def test_a_group_named_like_a_one_sided_part_is_refused():
     bound, _ = _synthetic_bound(False, False)
     assert bound.part_names() == ["x", "y", "x_below", "x_above", "y_below", "y_above"]
     sym = TranslationSymmetry(4, (0, 1), {})
-    everywhere = lambda x: torch.ones(x.shape[0], dtype=bool)  # noqa: E731
-    args = ((0, 1), sym, bound.anchors, bound.rel_future, bound.gains, bound.jump, True, everywhere)
+    args = ((0, 1), sym, bound.anchors, bound.rel_future, bound.gains, bound.jump, True, bound.region_fn)
     with pytest.raises(ValueError, match="bound.groups: 'x_below'"):
         ErrorBound(*args, groups={"x": [0], "x_below": [1]})
 

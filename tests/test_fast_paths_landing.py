@@ -220,30 +220,29 @@ def test_margins_are_the_first_matching_regions_ridge_margins():
 
 
 # ------------------------------------------------------------------------------------------- filter
+def _controller(world, model, starts, symmetry: str, gain: float, groups=None) -> Controller:
+    """A controller on `model` whose bound's anchors are the backups from `starts` (constant gains)."""
+    system, backup = world
+    win = rollout_np(system, backup, starts, TS_INNER, TS, K + 1)
+    sym = system.symmetry(symmetry)
+    bound = ErrorBound(sym.components, sym, win[:, 0], sym.relative(win),
+                       torch.full((K + 1, len(sym.distance_coords)), gain, dtype=torch.float64),
+                       torch.zeros(K + 1, dtype=torch.float64), False, backup.certified_region, groups=groups)
+    return Controller(system, backup, model, bound, TS, TS_INNER, margin=_margin())
+
+
 @pytest.fixture(scope="module")
 def ctrl(world, model47):
-    system, backup = world
-    win = rollout_np(system, backup, _states(np.random.default_rng(10), 6, psi=0.05), TS_INNER, TS, K + 1)
-    sym = system.symmetry("translation_xy")
-    bound = ErrorBound(sym.components, sym, win[:, 0], sym.relative(win),
-                       torch.ones(K + 1, len(sym.distance_coords), dtype=torch.float64),
-                       torch.zeros(K + 1, dtype=torch.float64), False, backup.certified_region)
-    return Controller(system, backup, model47, bound, TS, TS_INNER, margin=_margin())
+    return _controller(world, model47, _states(np.random.default_rng(10), 6, psi=0.05), "translation_xy", 1.0)
 
 
 @pytest.fixture(scope="module")
 def ctrl_sound(world, model47):
     """`ctrl` with the landing's bound groups (xy, z: z gets one-sided parts), for certificate="sound": its
-    anchors are the test's own landing states (so the radii are small and the QP runs), small gains."""
-    system, backup = world
+    anchors are the test's own landing states (so the radii are small and the QP runs), small gains; the
+    landing's symmetry (output p = (x, y, z))."""
     starts = np.concatenate([_landing_states(seed) for seed in range(5)])
-    win = rollout_np(system, backup, starts, TS_INNER, TS, K + 1)
-    sym = system.symmetry("position_xy")  # the landing's: output p = (x, y, z)
-    bound = ErrorBound(sym.components, sym, win[:, 0], sym.relative(win),
-                       torch.full((K + 1, len(sym.distance_coords)), 1e-3, dtype=torch.float64),
-                       torch.zeros(K + 1, dtype=torch.float64), False, backup.certified_region,
-                       groups={"xy": [0, 1], "z": [2]})
-    return Controller(system, backup, model47, bound, TS, TS_INNER, margin=_margin())
+    return _controller(world, model47, starts, "position_xy", 1e-3, groups={"xy": [0, 1], "z": [2]})
 
 
 def test_step_rows_is_step_quantities_on_the_rows(ctrl_sound, gated51, world):

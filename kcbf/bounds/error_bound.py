@@ -197,7 +197,7 @@ class ErrorBound:
         # the one-sided parts of the one-component groups: {group: (component column, below name, above name)}
         self._sided = {g: (cols[0], f"{g}_below", f"{g}_above") for g, cols in self.groups.items()
                        if len(cols) == 1}
-        taken = sorted(set(self.groups) & {n for _, lo, hi in self._sided.values() for n in (lo, hi)})
+        taken = sorted(set(self.groups) & set(self.part_names()[len(self.groups):]))
         if taken:
             raise ValueError(f"bound.groups: {taken[0]!r} is the name of a one-sided part of another group "
                              f"(a group of one component gets <name>_below and <name>_above); rename it")

@@ -147,7 +147,7 @@ class KoopmanPredictor:
             xs, Q = ctrl.model.predict_np(X)
             in_region = ctrl.certified_region_np(X)
         ok = in_region & np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2, 3))
-        radii = _sound_radii(e, info) if self.certificate == "sound" else self._radii(X, xs.shape[:2])
+        radii = sound_radii(e, info) if self.certificate == "sound" else self._radii(X, xs.shape[:2])
         return xs, Q, radii, ok
 
     def rows(
@@ -170,7 +170,7 @@ class KoopmanPredictor:
             out = self.ctrl.step_rows(X, rows, right)
             if out is not None:
                 P, S, e, info, finite = out
-                return P, S, _sound_radii(e, info), info["in_region"] & finite
+                return P, S, sound_radii(e, info), info["in_region"] & finite
         if self.certificate == "sound" or not hasattr(model, "predict_rows_np"):
             xs, Q, radii, ok = self(X)
             return xs[:, :, rows], np.matmul(Q[:, :, rows], right[:, None]), radii, ok
@@ -192,7 +192,7 @@ class KoopmanPredictor:
         return {g: z for g in RADII}
 
 
-def _sound_radii(e: np.ndarray, info: dict) -> dict[str, np.ndarray]:
+def sound_radii(e: np.ndarray, info: dict) -> dict[str, np.ndarray]:
     """The filter's radii from the sound bound: its xy part and the one-sided parts of its z group
     (`kcbf.bounds.error_bound`), the whole-position bound e (B, K+1) for what it does not have."""
     parts = info.get("parts", {})

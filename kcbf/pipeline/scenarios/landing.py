@@ -302,6 +302,7 @@ def descent_certification(
     bound and the conformal margins certify (robust ground barrier >= 0 at every k)?"""
     from kcbf.data.landing import rollout_np
     from kcbf.safety.barriers import GroundParaboloid
+    from kcbf.safety.landing import sound_radii
 
     ground = GroundParaboloid.from_config(ground)
     require(
@@ -314,10 +315,9 @@ def descent_certification(
     xs, _ = ctrl.model.predict_np(X)
     in_region = ctrl.backup.certified_region(torch.from_numpy(X)).numpy()
     e, binfo = ctrl.bound.evaluate_np(X, xs, in_region)
-    parts = binfo.get("parts", {})
-    ez, exy = parts.get("z", e), parts.get("xy", e)
-    # the one-sided parts of the z group (kcbf.bounds.error_bound): how far the truth lies below / above
-    ez_below, ez_above = parts.get("z_below", ez), parts.get("z_above", ez)
+    radii = sound_radii(e, binfo)  # what the landing filter uses: xy and the one-sided z parts
+    exy, ez_below, ez_above = radii["xy"], radii["z_below"], radii["z_above"]
+    ez = binfo.get("parts", {}).get("z", e)  # the two-sided z part, for comparison
     err = np.linalg.norm(xs[..., :3] - true[..., :3], axis=-1)
     dz_true = xs[..., 2] - true[..., 2]  # > 0: the truth lies below the prediction
     err_z = np.abs(dz_true)
