@@ -37,6 +37,7 @@ import os
 import pickle
 import re
 from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
@@ -368,7 +369,7 @@ class Controller:
         e, info = self.bound.evaluate_np(x, xs, self.certified_region_np(x))
         return xs, Q, e, info
 
-    def step_rows(self, x: np.ndarray, rows, right: np.ndarray):
+    def step_rows(self, x: np.ndarray, rows: Sequence[int], right: np.ndarray) -> tuple | None:
         """`step_quantities` for a filter that reads only some rows of the prediction: the model's
         `predict_rows_np` (e.g. a `YawFrameModel`'s), the bound read on those rows.
 
