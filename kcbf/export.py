@@ -906,26 +906,41 @@ def _check_kind(f: _Fields, b: dict, n: int, c: int) -> None:
     if not isinstance(a, dict):
         f.fail("bound.assumptions", f"must be a dict, got {type(a).__name__}")
     if gk == "pac":
-        eps = f.real(f.entry(a, "eps", "bound.assumptions.eps"), "bound.assumptions.eps")
-        beta = f.real(f.entry(a, "beta", "bound.assumptions.beta"), "bound.assumptions.beta")
-        for field, v in (("bound.assumptions.eps", eps), ("bound.assumptions.beta", beta)):
-            if not 0 < v < 1:
-                f.fail(field, f"must lie in (0, 1), got {v}")
-        N = f.integer(f.entry(a, "n_samples", "bound.assumptions.n_samples"), "bound.assumptions.n_samples")
-        least = scenario_sample_size(eps, beta)
-        if N < least:
-            f.fail("bound.assumptions.n_samples", f"{N} samples do not give eps = {eps:g} at beta = {beta:g} "
-                   f"(needs >= {least})")
+        _check_pac_record(f, a, "bound.assumptions")
     if b.get("region_box") is not None:
         box = f.array(b["region_box"], "bound.region_box", 2)
         f.shape(box, "bound.region_box", (2, n), "lo and hi of every state coordinate")
         f.values(box, "bound.region_box", allow_inf=True)
         if (box[0] > box[1]).any():
             f.fail("bound.region_box", "needs lo <= hi in every coordinate")
+    if b.get("pac_box") is not None:  # a PAC check of the whole bound (kcbf.bounds.pac_check)
+        box = f.array(b["pac_box"], "bound.pac_box", 2)
+        f.shape(box, "bound.pac_box", (2, n), "lo and hi of every state coordinate")
+        f.values(box, "bound.pac_box")
+        if (box[0] > box[1]).any():
+            f.fail("bound.pac_box", "needs lo <= hi in every coordinate")
+        rec = a.get("pac_check") if isinstance(a, dict) else None
+        if not isinstance(rec, dict):
+            f.fail("bound.assumptions.pac_check", "a bound with a pac_box needs the check's record")
+        _check_pac_record(f, rec, "bound.assumptions.pac_check")
     if b.get("search_weights") is not None:
         w = f.array(b["search_weights"], "bound.search_weights", 1)
         f.shape(w, "bound.search_weights", (c,), "distance coordinates of the symmetry")
         f.values(w, "bound.search_weights", lo=0, strict=True)
+
+
+def _check_pac_record(f: _Fields, a: dict, key: str) -> None:
+    """A pac record (gains or a whole-bound check): eps and beta in (0, 1), and enough samples for them."""
+    eps = f.real(f.entry(a, "eps", f"{key}.eps"), f"{key}.eps")
+    beta = f.real(f.entry(a, "beta", f"{key}.beta"), f"{key}.beta")
+    for field, v in ((f"{key}.eps", eps), (f"{key}.beta", beta)):
+        if not 0 < v < 1:
+            f.fail(field, f"must lie in (0, 1), got {v}")
+    N = f.integer(f.entry(a, "n_samples", f"{key}.n_samples"), f"{key}.n_samples")
+    least = scenario_sample_size(eps, beta)
+    if N < least:
+        f.fail(f"{key}.n_samples", f"{N} samples do not give eps = {eps:g} at beta = {beta:g} "
+               f"(needs >= {least})")
 
 
 def _check_dictionary(f: _Fields, entry: dict) -> None:
@@ -1292,7 +1307,8 @@ def load_controller(path: str | os.PathLike, *, allow_imports: bool = False,
                            prop2=b.get("prop2"), first_order=b.get("first_order"), groups=b.get("groups"),
                            kind=b.get("gains_kind", b.get("kind")), assumptions=b.get("assumptions"),
                            region_box=None if box is None else (box[0], box[1]),
-                           search_weights=b.get("search_weights"))
+                           search_weights=b.get("search_weights"),
+                           pac_box=None if b.get("pac_box") is None else (b["pac_box"][0], b["pac_box"][1]))
         margin = ConformalMargin.from_state(p["margin"]) if p.get("margin") is not None else None
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: incomplete or inconsistent content ({exc!r})") from exc

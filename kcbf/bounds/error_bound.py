@@ -71,7 +71,7 @@ from scipy.spatial import cKDTree
 from kcbf import _jit
 from kcbf._arrays import all_finite, as_index
 from kcbf.bounds import kernels
-from kcbf.bounds.kinds import BOUND_KINDS, legacy_kind, weakest
+from kcbf.bounds.kinds import BOUND_KINDS, legacy_kind, strongest, weakest
 
 if TYPE_CHECKING:
     from kcbf.systems.symmetry import Symmetry
@@ -105,6 +105,9 @@ class ErrorBound:
             states outside it (info["in_region"] False).
         search_weights: optional (c,) weights of the nearest-anchor search (default: the k = K gains); a pac
             bound keeps the weights its samples were scored with (`kcbf.bounds.pac`).
+        pac_box: optional (lo (n,), hi (n,)), finite: the box a PAC check of the whole bound sampled
+            (`kcbf.bounds.pac_check`, its record in assumptions["pac_check"]); `kinds_np` says "pac" in
+            it.
 
     Raises:
         ValueError: n_candidates < 1, inconsistent first-order constants.
@@ -129,6 +132,7 @@ class ErrorBound:
         assumptions: dict | None = None,
         region_box: tuple | None = None,
         search_weights: ArrayLike | None = None,
+        pac_box: tuple | None = None,
     ):
         self.components = tuple(int(c) for c in components)
         self.symmetry = symmetry
@@ -183,6 +187,18 @@ class ErrorBound:
             self.region_box = (lo, hi)
             cols = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
             self._box = (cols, lo[cols], hi[cols]) if cols.size else None
+        self.pac_box = None
+        if pac_box is not None:
+            lo, hi = (_np(a).reshape(-1) for a in pac_box)
+            n = self.anchors.shape[1]
+            if (lo.shape != (n,) or hi.shape != (n,) or not (np.isfinite(lo).all() and np.isfinite(hi).all())
+                    or not (lo <= hi).all()):
+                raise ValueError(f"bound.pac_box: expected finite lo <= hi, (n = {n},) each")
+            if not isinstance(self.assumptions.get("pac_check"), dict):
+                raise ValueError("bound.pac_box: needs the check's record in assumptions['pac_check']")
+            self.pac_box = (lo, hi)
+        # the strongest kind the bound gives at some state: "pac" inside a checked box when that is stronger
+        self.best_kind = self.kind if self.pac_box is None else strongest(self.kind, "pac")
         self._tree = cKDTree(self._embed(self.anchors)) if self.dcoords else None
         # one non-periodic distance coordinate (e.g. the Dubins speed under SE(2)): single queries on a line
         line = self._tree is not None and self._tree.m == 1 and bool(np.isfinite(self._tree.data).all())
@@ -439,6 +455,16 @@ class ErrorBound:
         self.__dict__["_plan"] = plan
         return plan
 
+    def kinds_np(self, x: np.ndarray) -> list[str]:
+        """(B, n) -> the kind of certificate the bound gives at each state: "pac" inside `pac_box` (where a
+        PAC check of the whole bound sampled, when that is stronger than the bound's own kind), else
+        `kind`."""
+        if self.best_kind == self.kind:
+            return [self.kind] * x.shape[0]
+        lo, hi = self.pac_box
+        inside = ((x >= lo) & (x <= hi)).all(axis=1)  # NaN is outside
+        return [self.best_kind if i else self.kind for i in inside.tolist()]
+
     def in_box(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> (B,) bool: inside `region_box` (all True without one; NaN is outside)."""
         if self._box is None:
@@ -566,6 +592,8 @@ class ErrorBound:
             out["region_box"] = t(np.stack(self.region_box))
         if self.search_weights is not None:
             out["search_weights"] = t(self.search_weights)
+        if self.pac_box is not None:
+            out["pac_box"] = t(np.stack(self.pac_box))
         if self.prop2_data is not None:
             out["prop2"] = {k: (t(v) if isinstance(v, np.ndarray) else v) for k, v in self.prop2_data.items()}
         if self.groups:

@@ -4,7 +4,8 @@
     certified    holds by proof, under the stated model (the system's `step` with the policy held every
                  inner step ts) and region (the states where the bound is finite);
     pac          holds with probability >= 1 - eps, at confidence 1 - beta over the samples it was computed
-                 from, for a state drawn from the stated distribution (`kcbf.bounds.pac`);
+                 from, for a state drawn from the stated distribution (`kcbf.bounds.pac`: the flow gains;
+                 `kcbf.bounds.pac_check`: a whole bound, pac inside its box, `ErrorBound.kinds_np`);
     statistical  split-conformal margins: marginal coverage >= their level on the calibration distribution
                  (`kcbf.bounds.conformal`; no confidence parameter, the whole error is estimated);
     estimated    a measured constant with a safety factor (`kcbf.bounds.flow_gain.estimate_flow_gain`): no
@@ -32,6 +33,11 @@ _RANK = {k: len(KINDS) - i for i, k in enumerate(KINDS)}
 def weakest(*kinds: str) -> str:
     """The weakest of `kinds` (the kind of a bound made of parts of these kinds)."""
     return min(kinds, key=_RANK.__getitem__)
+
+
+def strongest(*kinds: str) -> str:
+    """The strongest of `kinds`."""
+    return max(kinds, key=_RANK.__getitem__)
 
 
 def satisfies(kind: str, required: str | None) -> bool:

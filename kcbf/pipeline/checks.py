@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from kcbf.config_checks import flag, number, require
 from kcbf.data import TrajectoryDataset
@@ -54,7 +54,7 @@ def check_config(cfg: DictConfig) -> None:
 
 
 def _check_gains(cfg: DictConfig) -> None:
-    """bound.gains, bound.pac, bound.region (kcbf/bounds/build.py)."""
+    """bound.gains, bound.pac, bound.pac_check, bound.region (kcbf/bounds/build.py, pac_check.py)."""
     from kcbf.bounds.build import CERTIFIERS, GAINS, _interval_options
     from kcbf.bounds.pac import scenario_sample_size
 
@@ -78,6 +78,11 @@ def _check_gains(cfg: DictConfig) -> None:
                 f"must be null or >= {least} (ceil(ln beta / ln(1 - eps))), got {n}")
         require(number(cfg, "bound.pac.pilot", integer=True) >= 1, "bound.pac.pilot", "must be >= 1")
         require(number(cfg, "bound.pac.chunk", integer=True) >= 1, "bound.pac.chunk", "must be >= 1")
+    pac_check = cfg.bound.get("pac_check")
+    if pac_check is not None:
+        from kcbf.bounds.pac_check import check_options
+
+        check_options(OmegaConf.to_container(pac_check) if hasattr(pac_check, "items") else pac_check)
     region = cfg.bound.get("region")
     if region is not None:
         require(hasattr(region, "items"), "bound.region", f"must be null or {{coordinate: [lo, hi]}}, got "

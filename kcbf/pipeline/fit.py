@@ -14,6 +14,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from kcbf.bounds.build import absorbing_states, build_error_bound
+from kcbf.bounds.pac_check import checked_bound, pac_check_controller
 from kcbf.data import TrajectoryDataset
 from kcbf.dictionaries.base import Dictionary
 from kcbf.dictionaries.factories import LiftContext
@@ -372,9 +373,18 @@ def fit_controller(
         "trained_at": time.time(),
         "model": getattr(model, "info", {}),
     }
-    return Controller(
+    ctrl = Controller(
         system, backup, model, bound, Ts=data.Ts, ts=ts, cfg=cfg_plain, meta=meta, components=components
     )
+    pc = _container(b.get("pac_check"))
+    if pc is not None:  # the scenario approach on the whole bound, on a stated box (kcbf.bounds.pac_check)
+        res = pac_check_controller(ctrl, pc, seed=int(cfg.seed), progress=bool(cfg.get("progress", False)))
+        ctrl.bound = checked_bound(bound, res)
+        a = res["assumptions"]
+        log.info("bound.pac_check: %d samples, scale needed %.3g (kept: %.3g), %.0f s; the bound is pac "
+                 "(eps %g, beta %g) for states %s, its own kind elsewhere", a["n_samples"], a["needed"],
+                 a["scale"], a["time_s"], a["eps"], a["beta"], a["distribution"])
+    return ctrl
 
 
 def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset,

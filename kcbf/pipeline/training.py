@@ -166,6 +166,7 @@ def train(cfg: DictConfig, run_dir: str | Path = ".", writer: SummaryWriter | No
     metrics.update(learning_metrics(cfg, ctrl, train_data, t_fit))
     metrics["gains_certified"] = ctrl.bound.gains_certified
     metrics["certificate"] = ctrl.bound.kind  # certified | pac | estimated (kcbf.bounds.kinds)
+    metrics["certificate_strongest"] = ctrl.bound.best_kind  # pac inside a bound.pac_check box, else the same
     metrics["certificate_assumptions"] = dict(ctrl.bound.assumptions)
     ctrl.meta["train_metrics"] = dict(metrics)
     ctrl.save(run_dir / "controller.pt")

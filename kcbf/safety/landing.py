@@ -62,7 +62,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike
 
-from kcbf.bounds.kinds import bound_kind, require_option, unmet_reason
+from kcbf.bounds.kinds import bound_kind, require_option, unmet_reason, weakest
 from kcbf.safety.barriers import GroundParaboloid
 from kcbf.safety.certify import (
     barrier_violation,
@@ -128,6 +128,16 @@ class KoopmanPredictor:
         # the kind of certificate (kcbf.bounds.kinds): the bound's, the margins' (statistical), or none
         self.certificate_kind = {"sound": bound_kind(ctrl.bound), "statistical": "statistical"}.get(
             certificate, "none")
+        # the strongest kind at some state: a bound with a PAC check is "pac" inside its box (`kinds`)
+        self.best_kind = (getattr(ctrl.bound, "best_kind", self.certificate_kind) if certificate == "sound"
+                          else self.certificate_kind)
+
+    def kinds(self, X: np.ndarray) -> list[str]:
+        """(N, n) -> the kind of certificate each state's radii have (`ErrorBound.kinds_np` for the sound
+        bound: "pac" inside a checked box, its own kind elsewhere)."""
+        if self.best_kind == self.certificate_kind:
+            return [self.certificate_kind] * X.shape[0]
+        return self.ctrl.bound.kinds_np(X)
 
     def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
         """Predictions with their error radii.
@@ -305,6 +315,9 @@ class LandingCBFFilter:
             `RobustCBFFilter`). The kind is the predictor's `certificate_kind`: filter.certificate=sound
             gives the bound's (certified, pac or estimated), statistical the margins' ("statistical"), none
             and the nominal-model flow "none". Unmet, every active agent applies its backup at every step.
+            A sound bound with a PAC check (`bound.pac_check`) is "pac" inside its box only: the kind is
+            then decided per agent and step (`FilterInfo.certificate`, the weakest over the agents whose
+            radii its rows use), and an agent whose step does not meet the requirement falls back.
         adaptive: None, or ``filter.adaptive`` {enabled, gamma, alpha, source, every, batch}: online
             recalibration of the statistical margins by adaptive conformal inference from the filter's past
             predictions against the states that followed (`kcbf.safety.adaptive`; needs
@@ -359,8 +372,12 @@ class LandingCBFFilter:
                              f"{system.name!r} has {list(system.position_coords)}")
         self.pred, self.system, self.backup = predictor, system, backup
         self.require = require_option(require)
-        self.certificate = getattr(predictor, "certificate_kind", "none")
-        self._unmet = unmet_reason(self.certificate, self.require)
+        self.certificate = getattr(predictor, "certificate_kind", "none")  # at every state (the weakest)
+        # filter.require met nowhere: the backup at every step; met only at some states (a PAC-checked box):
+        # decided per agent and step (`_step_kinds`)
+        self._best_kind = getattr(predictor, "best_kind", self.certificate)
+        self._unmet = unmet_reason(self._best_kind, self.require)
+        self._per_state = self._best_kind != self.certificate
         self.K, self.Ts = int(predictor.K), float(predictor.Ts)
         self.pair_alpha = (self.ground_alpha if pair_alpha is None
                            else number("filter.pair_alpha", pair_alpha, low=0.0, low_open=True))
@@ -543,6 +560,7 @@ class LandingCBFFilter:
         U0a = bounded_nominal(U0[ids], self._u_min, self._u_max, self._reach)  # a huge U0: same answer
         U_b = self.backup.pi_np(Xa)
         P, Bm, D, radii, ok = self._predict(Xa, U_b)
+        kinds = self._step_kinds(Xa) if self._per_state else None
         t_pred = time.perf_counter()
         self.last_radii = radii
         rows = self._rows(P, Bm, D, radii, ok, U_b)
@@ -553,7 +571,11 @@ class LandingCBFFilter:
         for a_i, i in enumerate(ids):
             info = infos[i]
             info.status, info.bound_K = "", float(np.hypot(xy_K[a_i], max(zb_K[a_i], za_K[a_i])))
-            reason = self._certify(a_i, ids, rows, info)
+            reason = None
+            if kinds is not None:
+                info.certificate = kinds[a_i]
+                reason = unmet_reason(kinds[a_i], self.require) or None
+            reason = reason or self._certify(a_i, ids, rows, info)
             if reason is None:
                 ti = time.perf_counter()
                 u, reason = self._solve(a_i, rows, U0a[a_i], info)
@@ -572,6 +594,14 @@ class LandingCBFFilter:
         for i in ids:
             infos[i].step_time = (t_end - t0) / ids.size
         return U, infos
+
+    def _step_kinds(self, X: np.ndarray) -> list[str]:
+        """The kind of each active agent's certificate this step, X (N, n) its state: the weakest over the
+        states whose radii its rows use (its own; with other agents, theirs too: the pair rows)."""
+        kinds = self.pred.kinds(X)
+        if len(kinds) > 1:
+            return [weakest(*kinds)] * len(kinds)
+        return kinds
 
     def _certify(self, a_i: int, ids: np.ndarray, rows: dict, info: FilterInfo) -> str | None:
         """Whether active agent a_i's backup is certified (its prediction, its neighbours', its robust

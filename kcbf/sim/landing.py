@@ -46,6 +46,8 @@ class LandingRollout:
         impact_vz: (N,) vertical speed at touchdown (m/s).
         control_step_time: (T,) the filter's time per step, all agents together (s).
         reasons: the first fallback reason per agent.
+        certificate_steps: {kind: airborne agent-steps whose certificate was of that kind} (`FilterInfo.
+            certificate`, `kcbf.bounds.kinds`; {} without filter).
     """
 
     t: np.ndarray
@@ -61,6 +63,7 @@ class LandingRollout:
     impact_vz: np.ndarray
     control_step_time: np.ndarray
     reasons: list = field(default_factory=list)
+    certificate_steps: dict = field(default_factory=dict)
 
 
 def hover_starts(system: Quadrotor, positions: ArrayLike) -> np.ndarray:
@@ -134,6 +137,7 @@ def run_landing_episode(
     impact_vz = np.full(N, np.nan)
     xs, us, u0s, fbs, ivs, acts, cst = [X.copy()], [], [], [], [], [], []
     reasons = [""] * N
+    kinds: dict[str, int] = {}  # airborne agent-steps by certificate kind
     bar = tqdm(total=n_steps, desc="landing", disable=not progress, leave=False)
     for step in range(n_steps):
         active = ~landed
@@ -145,6 +149,8 @@ def run_landing_episode(
             cst.append(time.perf_counter() - t0)
             for i, info in enumerate(infos):
                 fb[i] = info.fallback
+                if active[i]:
+                    kinds[info.certificate] = kinds.get(info.certificate, 0) + 1
                 if info.fallback and not reasons[i]:
                     reasons[i] = f"t={step * dt:.3f}s: {info.reason}"
         else:
@@ -187,6 +193,7 @@ def run_landing_episode(
         impact_vz=impact_vz,
         control_step_time=np.asarray(cst),
         reasons=reasons,
+        certificate_steps=kinds,
     )
 
 

@@ -30,3 +30,8 @@ pac:                  # bound.gains=pac: P(flow term fails at a state uniform on
   chunk: 2048         # states per batch
 region: null          # {coordinate: [lo, hi]} of distance coordinates: the pac box / the certified box
                       # (null: the anchors' bounding box); the bound is +inf outside it
+pac_check: null       # the scenario approach on the whole bound as built (kcbf/bounds/pac_check.py): states
+                      # uniform on a box, the least scale of its worst-case terms (gains, jump, first-order
+                      # remainder) that covers every sample; kept x max(that, 1); the bound is pac inside the
+                      # box. Options: box {coordinate: [lo, hi]} (others: the anchors' bounding box), eps
+                      # (1e-3), beta (1e-6), samples (null: the least), seed, rel_tol (1e-3), chunk (512)

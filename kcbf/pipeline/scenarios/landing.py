@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from kcbf._io import save_figure, save_npz
+from kcbf.bounds.kinds import bound_kind
 from kcbf.config_checks import as_number, as_points, require
 from kcbf.pipeline.plugins import build
 from kcbf.pipeline.scenarios.base import Episode, Scenario, certificate_metrics
@@ -168,6 +169,7 @@ class Landing(Scenario):
                 "certificate": cert,
                 "certificate_meaning": _meaning(cert, ctrl),
                 **certificate_metrics(filt),
+                **{f"certificate_steps_{k}": int(v) for k, v in sorted(roll.certificate_steps.items())},
                 **_adaptive_metrics(filt),
                 "wall_time_s": wall,
                 "control_steps": int(roll.u.shape[0]),
@@ -246,11 +248,14 @@ def _perturb_positions(starts: np.ndarray, rng, noise: dict) -> np.ndarray:
 
 def _meaning(certificate: str, ctrl) -> str:
     if certificate == "sound":
+        check = getattr(ctrl.bound, "assumptions", {}).get("pac_check")
         return (
             "worst-case error bound (nearest anchor + flow gains; gains "
             + {"certified": "certified", "pac": "pac, the scenario approach"}.get(
                 getattr(ctrl.bound, "gains_kind", ""), "estimated from true sensitivities")
-            + ")"
+            + (")" if not check else
+               f"; the whole bound pac with eps {check['eps']:g}, beta {check['beta']:g} on states "
+               f"{check['distribution']}, its own kind elsewhere: bound.pac_check)")
         )
     if certificate == "statistical":
         return (
@@ -333,9 +338,12 @@ def descent_certification(
         return (hg(xs[..., 2] - zb, r_hat + rxy) >= 0).all(axis=1)
 
     ks = sorted({min(k, K) for k in (1, 10, 50, K)})
+    kinds = ctrl.bound.kinds_np(X) if hasattr(ctrl.bound, "kinds_np") else [bound_kind(ctrl.bound)] * n
     out = {
         "n_states": n,
         "truly_safe": int(safe.sum()),
+        # the kind of the sound bound at these states: "pac" inside a PAC-checked box (bound.pac_check)
+        "sound_kinds": {k: kinds.count(k) for k in sorted(set(kinds))},
         "sound_coverage_joint": float(
             ((err <= e + 1e-12) & (err_z <= ez + 1e-12) & (err_xy <= exy + 1e-12)
              & (dz_true <= ez_below + 1e-12) & (-dz_true <= ez_above + 1e-12)).all(axis=1).mean()
