@@ -11,6 +11,8 @@ gains: the check must need no more than scale 1). float64 throughout."""
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 import pytest
 import torch
@@ -27,7 +29,9 @@ from kcbf.export import CheckpointError, Controller, read_checkpoint, save_check
 from kcbf.koopman import KoopmanModel, fit_edmd
 from kcbf.koopman.frame import YawFrameModel
 from kcbf.pipeline.checks import check_config
+from kcbf.safety.filter import RobustCBFFilter
 from kcbf.safety.landing import KoopmanPredictor, LandingCBFFilter
+from kcbf.safety.multi_agent import DecentralisedCBFFilter
 from kcbf.systems import Quadrotor
 
 TS, TS_INNER, K = 0.01, 1e-3, 10
@@ -233,3 +237,61 @@ def _train(tmp_path):
 
     return train_small(tmp_path / "train", "data.n_trajectories=40", "bound.prop2=false",
                        "bound.pac_check={box: {2: [0.0, 0.15]}, eps: 0.05, beta: 0.01}")
+
+
+@pytest.fixture(scope="module")
+def dubins_estimated(tmp_path_factory):
+    """A small Dubins controller with estimated gains, its bound checked on speeds 0.05-0.1 m/s."""
+    from _helpers import train_small
+
+    path, _ = train_small(tmp_path_factory.mktemp("pac_dubins"), "data.n_trajectories=40",
+                          "bound.prop2=false", "bound.gains=estimated",
+                          "bound.pac_check={box: {2: [0.05, 0.1]}, eps: 0.05, beta: 0.01}")
+    return load_controller(path)
+
+
+def test_the_planar_filters_decide_the_kind_per_step(dubins_estimated):
+    """RobustCBFFilter and DecentralisedCBFFilter: pac at a speed inside the checked box, estimated outside;
+    filter.require=pac falls back outside only; a swarm agent takes the weakest of its kept neighbours'."""
+    ctrl = dubins_estimated
+    assert ctrl.bound.kind == "estimated" and ctrl.bound.best_kind == "pac"
+    inside, outside = np.array([-0.5, 0.0, 0.08, 0.0]), np.array([-0.5, 0.0, 0.12, 0.0])
+    u0 = np.array([0.05, 0.0])
+    for require in (None, "pac"):
+        f = RobustCBFFilter(ctrl, [[0.6, 0.0, 0.1]], require=require)
+        _, a = f(inside, u0)
+        _, b = f(outside, u0)
+        assert (a.certificate, b.certificate) == ("pac", "estimated")
+        assert not a.fallback
+        assert b.fallback == (require == "pac") and (require is None or "filter.require=pac" in b.reason)
+    far = np.array([[-0.5, 0.0, 0.08, 0.0], [0.5, 0.8, 0.08, 3.1]])  # apart: no pair rows
+    near = np.array([[-0.5, 0.0, 0.08, 0.0], [-0.3, 0.0, 0.12, 3.1]])  # facing each other, 0.2 m
+    U0 = np.tile(u0, (2, 1))
+    f = DecentralisedCBFFilter(ctrl, 2, require="pac")
+    _, infos = f(far, U0)
+    assert [i.certificate for i in infos] == ["pac", "pac"] and not any(i.fallback for i in infos)
+    _, infos = f(near, U0)
+    assert [i.certificate for i in infos] == ["estimated", "estimated"]
+    assert all(i.fallback and "filter.require=pac" in i.reason for i in infos)
+    _, infos = DecentralisedCBFFilter(ctrl, 2, require="certified")(far, U0)  # met nowhere: every agent
+    assert all(i.fallback and "filter.require=certified" in i.reason for i in infos)
+
+
+def test_episode_metrics_count_the_steps_of_each_kind(dubins_estimated):
+    """metrics.json of a planar episode: certificate_steps_<kind> per control step, summing to the steps; a
+    robot braking from 0.12 m/s through the checked speeds 0.05-0.1 m/s gets both kinds."""
+    from kcbf.eval.metrics import episode_metrics
+    from kcbf.safety.barriers import CircleObstacle
+    from kcbf.sim.closed_loop import run_episode
+
+    ctrl = dubins_estimated
+    filt = RobustCBFFilter(ctrl, [[2.0, 2.0, 0.1]])
+    roll = run_episode(ctrl.system, np.array([-0.5, 0.0, 0.12, 0.0]), lambda t, x: np.array([-0.02, 0.0]),
+                       filt, duration=3.0, dt=0.1, ts=0.02)
+    m = episode_metrics(roll, [CircleObstacle(2.0, 2.0, 0.1)])
+    want = Counter(i.certificate for i in roll.infos)
+    assert set(want) == {"pac", "estimated"}
+    assert {k: m[f"certificate_steps_{k}"] for k in want} == dict(want)
+    assert sum(want.values()) == m["n_steps"] == 30
+    inside = (roll.x[:-1, 0, 2] >= 0.05) & (roll.x[:-1, 0, 2] <= 0.1)
+    assert [i.certificate == "pac" for i in roll.infos] == inside.tolist()

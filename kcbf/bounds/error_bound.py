@@ -197,6 +197,9 @@ class ErrorBound:
             if not isinstance(self.assumptions.get("pac_check"), dict):
                 raise ValueError("bound.pac_box: needs the check's record in assumptions['pac_check']")
             self.pac_box = (lo, hi)
+        # periodic coordinates of the box (one period from lo at most): a state is inside modulo the period
+        rec = self.assumptions.get("pac_check") if self.pac_box is not None else None
+        self._pac_periods = {int(j): float(P) for j, P in (rec or {}).get("periods", {}).items()}
         # the strongest kind the bound gives at some state: "pac" inside a checked box when that is stronger
         self.best_kind = self.kind if self.pac_box is None else strongest(self.kind, "pac")
         self._tree = cKDTree(self._embed(self.anchors)) if self.dcoords else None
@@ -462,6 +465,10 @@ class ErrorBound:
         if self.best_kind == self.kind:
             return [self.kind] * x.shape[0]
         lo, hi = self.pac_box
+        if self._pac_periods:
+            x = np.array(x, dtype=np.float64)
+            for j, P in self._pac_periods.items():
+                x[:, j] = lo[j] + np.mod(x[:, j] - lo[j], P)
         inside = ((x >= lo) & (x <= hi)).all(axis=1)  # NaN is outside
         return [self.best_kind if i else self.kind for i in inside.tolist()]
 

@@ -35,6 +35,11 @@ def weakest(*kinds: str) -> str:
     return min(kinds, key=_RANK.__getitem__)
 
 
+def rank(kind: str) -> int:
+    """The kind's place in the order (higher: stronger; `none` is 1)."""
+    return _RANK[kind]
+
+
 def strongest(*kinds: str) -> str:
     """The strongest of `kinds`."""
     return max(kinds, key=_RANK.__getitem__)

@@ -152,7 +152,7 @@ def pac_check(bound: ErrorBound, predict: Callable[[np.ndarray], np.ndarray],
               in_region: Callable[[np.ndarray], np.ndarray], futures: Callable[[np.ndarray], np.ndarray],
               lo: np.ndarray, hi: np.ndarray, eps: float = 1e-3, beta: float = 1e-6,
               samples: int | None = None, seed: int = 0, rel_tol: float = 1e-3, chunk: int = 512,
-              progress: bool = False) -> dict:
+              progress: bool = False, periods: dict[int, float] | None = None) -> dict:
     """The PAC check of the module docstring, on states uniform on the box [lo, hi].
 
     Args:
@@ -169,6 +169,8 @@ def pac_check(bound: ErrorBound, predict: Callable[[np.ndarray], np.ndarray],
         rel_tol: as `pac_scale`.
         chunk: as `pac_scale`.
         progress: a progress bar over the samples' simulation.
+        periods: {coordinate: period} of the periodic coordinates (the box spans at most one period of
+            each): `ErrorBound.kinds_np` then takes a state inside modulo the period.
 
     Returns:
         {"scale": max(c*, 1), "needed": c*, "box": (lo, hi), "assumptions": plain values for the checkpoint}.
@@ -212,6 +214,7 @@ def pac_check(bound: ErrorBound, predict: Callable[[np.ndarray], np.ndarray],
         "n_samples": int(N),
         "distribution": "uniform on the box " + box_text(lo, hi),
         "box": {"lo": lo.tolist(), "hi": hi.tolist()},
+        "periods": {str(int(j)): float(P) for j, P in sorted((periods or {}).items()) if P > 0},
         "statistic": "the least scale of the worst-case terms (gains, jump, first-order remainder) at which "
                      "every part of the bound covers the true future at every k",
         "needed": float(needed),
@@ -241,6 +244,7 @@ def checked_bound(bound: ErrorBound, result: dict) -> ErrorBound:
     out.pac_box = (np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64))
     out.assumptions = {**bound.assumptions, "pac_check": dict(result["assumptions"])}
     out.best_kind = strongest(bound.kind, "pac")
+    out._pac_periods = {int(j): float(P) for j, P in result["assumptions"].get("periods", {}).items()}
     return out
 
 
@@ -275,7 +279,7 @@ def pac_check_controller(ctrl: Controller, options: dict, seed: int = 0, progres
     return pac_check(bound, predict, ctrl.certified_region_np, futures, lo, hi, eps=opts["eps"],
                      beta=opts["beta"], samples=opts["samples"],
                      seed=seed + 104729 if opts["seed"] is None else opts["seed"], rel_tol=opts["rel_tol"],
-                     chunk=opts["chunk"], progress=progress)
+                     chunk=opts["chunk"], progress=progress, periods=periods)
 
 
 def check_options(options, n: int | None = None) -> dict:

@@ -44,7 +44,7 @@ def episode_metrics(
 
     Returns:
         {name: scalar}: steps, duration, barrier and distance minima, violations, goal and return times,
-        fallbacks, filter timings.
+        fallbacks, the steps of each certificate kind (``certificate_steps_<kind>``), filter timings.
     """
     p = roll.x_fine[:, 0, list(position)]
     out: dict = {"n_steps": int(roll.u.shape[0]), "duration_s": float(roll.t[-1])}
@@ -71,6 +71,8 @@ def episode_metrics(
     out["fallback_steps"] = int(roll.fallback.sum())
     reasons = Counter(i.reason for i in roll.infos if i is not None and i.fallback)
     out["fallback_reasons"] = dict(reasons)
+    kinds = Counter(i.certificate for i in roll.infos if i is not None)  # the filter's kind per step
+    out.update({f"certificate_steps_{k}": int(v) for k, v in sorted(kinds.items())})
     st = roll.solve_time[np.isfinite(roll.solve_time)]
     tt = roll.step_time[np.isfinite(roll.step_time)]
     if st.size:
@@ -194,6 +196,8 @@ def swarm_metrics(
     out["mean_intervention"] = float(du.mean()) if du.size else 0.0
     out["max_intervention"] = float(du.max()) if du.size else 0.0
     out["fallback_steps"] = int(roll.fallback.sum())
+    kinds = Counter(i.certificate for step in roll.infos for i in step if i is not None)  # agent-steps
+    out.update({f"certificate_steps_{k}": int(v) for k, v in sorted(kinds.items())})
     # grouped by kind: "no certified input (slack 0.3 > 1e-06)" -> "no certified input"
     reasons = Counter(
         i.reason.split(" (")[0] for step in roll.infos for i in step if i is not None and i.fallback

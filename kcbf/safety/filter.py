@@ -234,11 +234,13 @@ class RobustCBFFilter:
         deadline: seconds; passed to the solver as its time limit, and a solve that still took longer
             (e.g. a stalled process) is not used: the backup is applied instead.
         require: None or the least certificate kind acceptable ("certified", "pac", "statistical",
-            "estimated"; `kcbf.bounds.kinds`): unmet, the backup is applied at every step.
+            "estimated"; `kcbf.bounds.kinds`): unmet at a step, the backup is applied at that step (at
+            every step when the bound never gives it).
 
     Attributes:
-        certificate: the kind every step's `FilterInfo.certificate` reports (the bound's; "none" with
-            robust=False).
+        certificate: the bound's kind (`bound.kind`, the weakest it gives; "none" with robust=False). A
+            bound with a PAC check (`bound.pac_box`) is pac inside its box: each step's
+            `FilterInfo.certificate` then says the kind at that state (`ErrorBound.kinds_np`).
     """
 
     kind = "robust"  # what a scenario asks for (filter=...)
@@ -259,7 +261,11 @@ class RobustCBFFilter:
         self.robust = flag("filter.robust", robust)
         self.require = require_option(require)
         self.certificate = bound_kind(controller.bound) if self.robust else "none"
-        self._unmet = unmet_reason(self.certificate, self.require)
+        # a bound with a PAC check (bound.pac_check) is pac inside its box only: the kind is then decided per
+        # step (`ErrorBound.kinds_np`); a requirement met nowhere falls back at every step
+        best = getattr(controller.bound, "best_kind", self.certificate) if self.robust else "none"
+        self._unmet = unmet_reason(best, self.require)
+        self._per_state = best != self.certificate
         self.terminal = flag("filter.terminal", terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)
         self._pos = as_index(self.pos)  # a slice for consecutive coordinates: views, not copies, per step
@@ -338,6 +344,11 @@ class RobustCBFFilter:
                           bound_K=float(e_np[-1]), certificate=self.certificate)
         if self._unmet:  # filter.require is not met: the backup at every step
             return self._fallback(u_b, info, self._unmet, t0)
+        if self._per_state:
+            info.certificate = self.ctrl.bound.kinds_np(xn)[0]
+            unmet = unmet_reason(info.certificate, self.require)
+            if unmet:
+                return self._fallback(u_b, info, unmet, t0)
         if far and not self._warned_ood:
             log.warning("state %s is far from the training data (mu = %.3g m of bound inflation)",
                         np.array2string(xn[0], precision=3), mu)

@@ -71,7 +71,7 @@ from scipy.spatial import cKDTree
 
 from kcbf._arrays import all_finite
 from kcbf._validate import as_state_array
-from kcbf.bounds.kinds import bound_kind, require_option, unmet_reason
+from kcbf.bounds.kinds import bound_kind, rank, require_option, unmet_reason
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.safety.certify import (
     OUTSIDE_REGION,
@@ -135,7 +135,9 @@ class DecentralisedCBFFilter:
         backend: as in `RobustCBFFilter`.
         terminal: as in `RobustCBFFilter`.
         deadline: as in `RobustCBFFilter`.
-        require: as in `RobustCBFFilter` (every agent's `FilterInfo.certificate` is the shared bound's kind).
+        require: as in `RobustCBFFilter`, per agent and step. An agent's `FilterInfo.certificate` is the
+            shared bound's kind, or with a PAC-checked bound the weakest kind at its own and its kept
+            neighbours' states (their predictions and radii enter its pair rows).
 
     Call: ``U, infos = filt(X, U0)`` with X (N, n) float64 states and U0 (N, m) legacy inputs; returns the
     applied inputs (N, m) and one `FilterInfo` per agent (``info.extra``: neighbours kept, pruned, rows = pair
@@ -199,7 +201,11 @@ class DecentralisedCBFFilter:
         self.robust = flag("filter.robust", robust)
         self.require = require_option(require)
         self.certificate = bound_kind(controller.bound) if self.robust else "none"
-        self._unmet = unmet_reason(self.certificate, self.require)
+        # a bound with a PAC check is pac inside its box only: the kind is then decided per agent and step,
+        # the weakest over the agent and its kept neighbours (`_step_kinds`)
+        best = getattr(controller.bound, "best_kind", self.certificate) if self.robust else "none"
+        self._unmet = unmet_reason(best, self.require)
+        self._per_state = best != self.certificate
         self.deadline = deadline
         self.terminal = flag("filter.terminal", terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)
@@ -334,7 +340,13 @@ class DecentralisedCBFFilter:
         t_asm = time.perf_counter()
         # 3. one QP per agent over its own input; the nominal input where it meets every row (vectorised)
         reasons = self._reasons(ok, in_region, far, bad_nb, n_pair, cap, h_now, h_k0, min_h)
+        kinds = self._step_kinds(Xn, edges) if self._per_state else None
+        if kinds is not None:  # filter.require per agent: before every other reason
+            reasons = [unmet_reason(k, self.require) or r for k, r in zip(kinds, reasons, strict=True)]
         U, infos = self._solve_all(G, b, n_c, U0, U_b, reasons, slot_of, n_keep, n_pair, binfo, e, min_h)
+        if kinds is not None:
+            for info, k in zip(infos, kinds, strict=True):
+                info.certificate = k
         t_end = time.perf_counter()
         shared = (t_asm - t0) / N  # each agent's share of the batched prediction and assembly
         for info in infos:
@@ -472,6 +484,16 @@ class DecentralisedCBFFilter:
             b[agent, nf + slot] = b_sel
         self._G, self._b = G, b
         return G, b
+
+    def _step_kinds(self, X: np.ndarray, edges) -> list[str]:
+        """(N,) each agent's certificate kind this step: the weakest of its own state's (`ErrorBound.
+        kinds_np`) and its kept neighbours' (their predictions and radii enter its pair rows)."""
+        kinds = self.ctrl.bound.kinds_np(X)
+        r = np.array([rank(k) for k in kinds])
+        out = r.copy()
+        np.minimum.at(out, edges.i, r[edges.j])
+        name = {rank(k): k for k in set(kinds)}
+        return [name[v] for v in out.tolist()]
 
     def _reasons(self, ok, in_region, far, bad_nb, n_pair, cap: int, h_now, h_k0, min_h) -> list[str]:
         """(N,) why each agent cannot be certified ("" where it can), in the order of the checks.
