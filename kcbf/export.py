@@ -914,8 +914,12 @@ def _check_kind(f: _Fields, b: dict, n: int, c: int) -> None:
         if (box[0] > box[1]).any():
             f.fail("bound.region_box", "needs lo <= hi in every coordinate")
     if b.get("pac_box") is not None:  # a PAC check of the whole bound (kcbf.bounds.pac_check)
-        box = f.array(b["pac_box"], "bound.pac_box", 2)
-        f.shape(box, "bound.pac_box", (2, n), "lo and hi of every state coordinate")
+        v = b["pac_box"]
+        several = getattr(v, "ndim", np.ndim(v)) == 3  # (2, m, n): m boxes
+        box = f.array(v, "bound.pac_box", 3 if several else 2)
+        m = box.shape[1] if several else 1
+        f.shape(box, "bound.pac_box", (2, m, n) if several else (2, n), "lo and hi of every state coordinate"
+                + (" of each box" if several else ""))
         f.values(box, "bound.pac_box")
         if (box[0] > box[1]).any():
             f.fail("bound.pac_box", "needs lo <= hi in every coordinate")
@@ -923,6 +927,15 @@ def _check_kind(f: _Fields, b: dict, n: int, c: int) -> None:
         if not isinstance(rec, dict):
             f.fail("bound.assumptions.pac_check", "a bound with a pac_box needs the check's record")
         _check_pac_record(f, rec, "bound.assumptions.pac_check")
+        if several:  # one record per box (kcbf.bounds.pac_check.combine_checks)
+            checks = rec.get("checks")
+            if not isinstance(checks, list) or len(checks) != m:
+                f.fail("bound.assumptions.pac_check.checks", f"needs one record per box ({m}), got "
+                       f"{len(checks) if isinstance(checks, list) else type(checks).__name__}")
+            for i, r in enumerate(checks):
+                if not isinstance(r, dict):
+                    f.fail(f"bound.assumptions.pac_check.checks.{i}", "must be a record")
+                _check_pac_record(f, r, f"bound.assumptions.pac_check.checks.{i}")
     if b.get("search_weights") is not None:
         w = f.array(b["search_weights"], "bound.search_weights", 1)
         f.shape(w, "bound.search_weights", (c,), "distance coordinates of the symmetry")

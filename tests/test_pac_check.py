@@ -295,3 +295,53 @@ def test_episode_metrics_count_the_steps_of_each_kind(dubins_estimated):
     assert sum(want.values()) == m["n_steps"] == 30
     inside = (roll.x[:-1, 0, 2] >= 0.05) & (roll.x[:-1, 0, 2] <= 0.1)
     assert [i.certificate == "pac" for i in roll.infos] == inside.tolist()
+
+
+def test_several_boxes_each_hold_at_the_kept_scale_and_survive_the_checkpoint(ctrl, checked, world, tmp_path):
+    """bound.pac_check.boxes: one check per box (box i draws with seed + i), the bound kept at the largest
+    scale any box needs; pac inside either box, the bound's kind between them; one record per box in the
+    checkpoint, each validated on load."""
+    one, _ = checked
+    box2 = {**BOX, 2: [0.15, 0.2]}
+    res = pac_check_controller(ctrl, {"boxes": [BOX, box2], "eps": EPS, "beta": BETA, "seed": 11})
+    a = res["assumptions"]
+    c0, c1 = a["checks"]
+    assert c0["needed"] == one["needed"] and c0["seed"] == 11 and c1["seed"] == 12  # box 0: the same draw
+    assert res["needed"] == a["needed"] == max(c0["needed"], c1["needed"]) and res["scale"] >= 1
+    assert a["confidence_all"] == pytest.approx(1 - 2 * BETA) and a["n_samples"] == 135
+    kept = checked_bound(ctrl.bound, res)
+    lo2, hi2 = np.array(LO), np.array(HI)
+    lo2[2], hi2[2] = 0.15, 0.2
+    X2 = sample_uniform(lo2, hi2, 135, 12)  # box 1's samples: covered at the kept scale, by DOP853 too
+    assert _covered(ctrl, kept, X2, _truth(world, X2)).all()
+    X = sample_uniform(LO, HI, 4, 8)
+    X[1, 2], X[2, 2], X[3, 2] = 0.17, 0.13, 0.5  # box 1, between the boxes, above both
+    assert kept.kinds_np(X) == ["pac", "pac", "estimated", "estimated"]
+    c2 = Controller(ctrl.system, ctrl.backup, ctrl.model, kept, TS, TS_INNER)
+    path = c2.save(tmp_path / "two_boxes.pt")
+    back = load_controller(path)
+    assert back.bound.kinds_np(X) == kept.kinds_np(X)
+    assert back.bound.assumptions["pac_check"] == kept.assumptions["pac_check"]
+    np.testing.assert_array_equal(back.step_quantities(X)[2], c2.step_quantities(X)[2])
+    for edit, field in [
+        (lambda b: b["assumptions"]["pac_check"]["checks"][1].update(n_samples=20),
+         r"pac_check\.checks\.1\.n_samples: 20 samples"),
+        (lambda b: b["assumptions"]["pac_check"]["checks"].pop(),
+         r"pac_check\.checks: needs one record per box"),
+        (lambda b: b.update(pac_box=b["pac_box"][:, :, :3]), r"bound\.pac_box: expected shape"),
+    ]:
+        p = read_checkpoint(path)
+        edit(p["bound"])
+        with pytest.raises(CheckpointError, match=field):
+            load_controller(save_checkpoint(p, tmp_path / "edited.pt"))
+
+
+@pytest.mark.parametrize("value, key", [
+    ("{box: {2: [0, 1]}, boxes: [{2: [0, 1]}]}", r"bound\.pac_check\.boxes: give box \(one\) or boxes"),
+    ("{boxes: []}", r"bound\.pac_check\.boxes: must be a non-empty list"),
+    ("{boxes: [{2: [0, 1]}, {2: [1, 0]}]}",
+     r"bound\.pac_check\.boxes\.1\.2: must be \[lo, hi\] with lo <= hi"),
+])
+def test_bad_boxes_are_refused_naming_the_entry(value, key):
+    with pytest.raises(ValueError, match=key):
+        check_config(small_cfg(f"bound.pac_check={value}"))

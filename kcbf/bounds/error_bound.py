@@ -105,9 +105,9 @@ class ErrorBound:
             states outside it (info["in_region"] False).
         search_weights: optional (c,) weights of the nearest-anchor search (default: the k = K gains); a pac
             bound keeps the weights its samples were scored with (`kcbf.bounds.pac`).
-        pac_box: optional (lo (n,), hi (n,)), finite: the box a PAC check of the whole bound sampled
-            (`kcbf.bounds.pac_check`, its record in assumptions["pac_check"]); `kinds_np` says "pac" in
-            it.
+        pac_box: optional (lo, hi), finite, each (n,) for one box or (m, n) for m boxes: the boxes a PAC
+            check of the whole bound sampled (`kcbf.bounds.pac_check`, its record in
+            assumptions["pac_check"]); `kinds_np` says "pac" inside any of them.
 
     Raises:
         ValueError: n_candidates < 1, inconsistent first-order constants.
@@ -189,11 +189,11 @@ class ErrorBound:
             self._box = (cols, lo[cols], hi[cols]) if cols.size else None
         self.pac_box = None
         if pac_box is not None:
-            lo, hi = (_np(a).reshape(-1) for a in pac_box)
+            lo, hi = (_np(a) for a in pac_box)
             n = self.anchors.shape[1]
-            if (lo.shape != (n,) or hi.shape != (n,) or not (np.isfinite(lo).all() and np.isfinite(hi).all())
-                    or not (lo <= hi).all()):
-                raise ValueError(f"bound.pac_box: expected finite lo <= hi, (n = {n},) each")
+            if (lo.shape != hi.shape or lo.ndim not in (1, 2) or lo.shape[-1] != n or not lo.size
+                    or not (np.isfinite(lo).all() and np.isfinite(hi).all()) or not (lo <= hi).all()):
+                raise ValueError(f"bound.pac_box: expected finite lo <= hi, (n = {n},) or (m, n) each")
             if not isinstance(self.assumptions.get("pac_check"), dict):
                 raise ValueError("bound.pac_box: needs the check's record in assumptions['pac_check']")
             self.pac_box = (lo, hi)
@@ -459,17 +459,18 @@ class ErrorBound:
         return plan
 
     def kinds_np(self, x: np.ndarray) -> list[str]:
-        """(B, n) -> the kind of certificate the bound gives at each state: "pac" inside `pac_box` (where a
-        PAC check of the whole bound sampled, when that is stronger than the bound's own kind), else
-        `kind`."""
+        """(B, n) -> the kind of certificate the bound gives at each state: "pac" inside a box of `pac_box`
+        (where a PAC check of the whole bound sampled, when that is stronger than the bound's own kind),
+        else `kind`."""
         if self.best_kind == self.kind:
             return [self.kind] * x.shape[0]
-        lo, hi = self.pac_box
-        if self._pac_periods:
-            x = np.array(x, dtype=np.float64)
+        lo, hi = (np.atleast_2d(a) for a in self.pac_box)  # (m, n): one row per checked box
+        x = np.asarray(x, dtype=np.float64)[:, None, :]  # (B, 1, n)
+        if self._pac_periods:  # inside modulo the period, measured from each box's own lower end
+            x = np.repeat(x, lo.shape[0], axis=1)
             for j, P in self._pac_periods.items():
-                x[:, j] = lo[j] + np.mod(x[:, j] - lo[j], P)
-        inside = ((x >= lo) & (x <= hi)).all(axis=1)  # NaN is outside
+                x[:, :, j] = lo[:, j] + np.mod(x[:, :, j] - lo[:, j], P)
+        inside = ((x >= lo) & (x <= hi)).all(axis=2).any(axis=1)  # NaN is outside
         return [self.best_kind if i else self.kind for i in inside.tolist()]
 
     def in_box(self, x: np.ndarray) -> np.ndarray:

@@ -50,7 +50,7 @@ if TYPE_CHECKING:
     from kcbf.export import Controller
 
 COVER_TOL = 1e-12  # m: rounding of the prediction of the present against the state (the bound is 0 there)
-PAC_CHECK_OPTIONS = ("box", "eps", "beta", "samples", "seed", "rel_tol", "chunk")
+PAC_CHECK_OPTIONS = ("box", "boxes", "eps", "beta", "samples", "seed", "rel_tol", "chunk")
 
 
 def scaled_bound(bound: ErrorBound, c: float) -> ErrorBound:
@@ -229,9 +229,10 @@ def pac_check(bound: ErrorBound, predict: Callable[[np.ndarray], np.ndarray],
 
 
 def checked_bound(bound: ErrorBound, result: dict) -> ErrorBound:
-    """The bound kcbf keeps after `pac_check`: worst-case terms times result["scale"] (>= 1), the box and the
-    record (assumptions["pac_check"]); `kinds_np` then says "pac" inside the box. The same object a
-    checkpoint gives back: the search keeps the weights the samples were scored with."""
+    """The bound kcbf keeps after `pac_check` (or `combine_checks`): worst-case terms times result["scale"]
+    (>= 1), the box or boxes (`ErrorBound.pac_box`) and the record (assumptions["pac_check"]); `kinds_np`
+    then says "pac" inside a box. The same object a checkpoint gives back: the search keeps the weights the
+    samples were scored with."""
     scale = float(result["scale"])
     out = scaled_bound(bound, scale)
     if scale != 1.0:  # as `ErrorBound.__init__` derives them from the scaled gains
@@ -240,8 +241,11 @@ def checked_bound(bound: ErrorBound, result: dict) -> ErrorBound:
         out.weights = w
         if out.search_weights is None:
             out.search_weights = bound._search_w.copy()
-    lo, hi = result["box"]
-    out.pac_box = (np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64))
+    if "boxes" in result:  # several boxes: lo, hi (m, n)
+        lo, hi = (np.array([b[i] for b in result["boxes"]], dtype=np.float64) for i in (0, 1))
+    else:
+        lo, hi = (np.array(a, dtype=np.float64) for a in result["box"])
+    out.pac_box = (lo, hi)
     out.assumptions = {**bound.assumptions, "pac_check": dict(result["assumptions"])}
     out.best_kind = strongest(bound.kind, "pac")
     out._pac_periods = {int(j): float(P) for j, P in result["assumptions"].get("periods", {}).items()}
@@ -250,12 +254,14 @@ def checked_bound(bound: ErrorBound, result: dict) -> ErrorBound:
 
 def pac_check_controller(ctrl: Controller, options: dict, seed: int = 0, progress: bool = False) -> dict:
     """`pac_check` of a controller's bound with the options of `bound.pac_check`: the box {coordinate: [lo,
-    hi]} (the other coordinates: the anchors' bounding box, `kcbf.bounds.pac.sampling_box`), eps, beta,
-    samples, seed (default: the run's seed + 104729, so the samples are not the data's), rel_tol, chunk. The
-    truth: the backup's sampled flow (`kcbf.bounds.pac.true_futures`, the system's step, pi held every ts).
+    hi]} or a list of them (`boxes`; the other coordinates: the anchors' bounding box,
+    `kcbf.bounds.pac.sampling_box`), eps, beta, samples, seed (default: the run's seed + 104729, so the
+    samples are not the data's; box i draws with seed + i), rel_tol, chunk. The truth: the backup's sampled
+    flow (`kcbf.bounds.pac.true_futures`, the system's step, pi held every ts).
 
     Returns:
-        The `pac_check` result; `checked_bound(ctrl.bound, result)` is the bound to keep.
+        The `pac_check` result, or for several boxes `combine_checks` of one per box;
+        `checked_bound(ctrl.bound, result)` is the bound to keep.
 
     Raises:
         ValueError: an unknown option (naming `bound.pac_check.<key>`), a coordinate out of range, or what
@@ -265,10 +271,9 @@ def pac_check_controller(ctrl: Controller, options: dict, seed: int = 0, progres
 
     bound, n = ctrl.bound, ctrl.n
     opts = check_options(options, n)
-    box = opts["box"]
     periods = {int(j): float(P) for j, P in dict(getattr(ctrl.system, "periodic_coords", {})).items()}
-    lo, hi = sampling_box(bound.anchors, periods, box)
     comps, K = tuple(bound.components), ctrl.K
+    seed0 = seed + 104729 if opts["seed"] is None else opts["seed"]
 
     def predict(x):
         return ctrl.step_quantities(x, np.zeros((x.shape[0], n, 1)))[0]
@@ -276,21 +281,64 @@ def pac_check_controller(ctrl: Controller, options: dict, seed: int = 0, progres
     def futures(x):
         return true_futures(ctrl.backup, x, ctrl.ts, ctrl.Ts, K, comps, chunk=x.shape[0])
 
-    return pac_check(bound, predict, ctrl.certified_region_np, futures, lo, hi, eps=opts["eps"],
-                     beta=opts["beta"], samples=opts["samples"],
-                     seed=seed + 104729 if opts["seed"] is None else opts["seed"], rel_tol=opts["rel_tol"],
-                     chunk=opts["chunk"], progress=progress, periods=periods)
+    results = []
+    for i, box in enumerate(opts["boxes"]):
+        lo, hi = sampling_box(bound.anchors, periods, box)
+        results.append(pac_check(bound, predict, ctrl.certified_region_np, futures, lo, hi, eps=opts["eps"],
+                                 beta=opts["beta"], samples=opts["samples"], seed=seed0 + i,
+                                 rel_tol=opts["rel_tol"], chunk=opts["chunk"], progress=progress,
+                                 periods=periods))
+    return results[0] if len(results) == 1 else combine_checks(results)
+
+
+def combine_checks(results: list[dict]) -> dict:
+    """Several boxes' `pac_check` results (the same bound, eps and beta) as one: the bound kept is scaled by
+    the largest scale any box needs (>= 1). Covering grows with the scale, so each box's statement (fails
+    with probability <= eps at a state uniform on that box) holds at the kept scale; all of them hold at
+    once with confidence >= 1 - m beta (union bound over the m boxes).
+
+    Returns:
+        {"scale", "needed" (the largest), "boxes": [(lo, hi), ...], "assumptions": {"source", "eps", "beta",
+        "confidence_all", "needed", "scale", "n_samples" (the least over the boxes, what each statement
+        rests on), "checks": [each box's own record]}}.
+    """
+    eps = {r["assumptions"]["eps"] for r in results}
+    beta = {r["assumptions"]["beta"] for r in results}
+    if len(eps) != 1 or len(beta) != 1:
+        raise ValueError("bound.pac_check: the boxes' checks must share eps and beta")
+    needed = max(float(r["needed"]) for r in results)
+    scale = max(needed, 1.0)
+    (e,), (b,) = eps, beta
+    checks = [dict(r["assumptions"]) for r in results]
+    assumptions = {
+        "source": checks[0]["source"] + f", on each of {len(results)} boxes",
+        "eps": e,
+        "beta": b,
+        "confidence_all": 1.0 - len(results) * b,
+        "n_samples": min(int(c["n_samples"]) for c in checks),
+        "distribution": "; ".join(c["distribution"] for c in checks),
+        "periods": checks[0]["periods"],
+        "statistic": checks[0]["statistic"],
+        "needed": needed,
+        "scale": scale,
+        "time_s": float(sum(c["time_s"] for c in checks)),
+        "checks": checks,
+    }
+    boxes = [r["box"] for r in results]
+    return {"scale": scale, "needed": needed, "boxes": boxes, "assumptions": assumptions}
 
 
 def check_options(options, n: int | None = None) -> dict:
-    """`bound.pac_check` checked, defaults filled: {"box": {coordinate: (lo, hi)}, "eps", "beta", "samples"
-    (None: the least), "seed" (None: the run's + 104729), "rel_tol", "chunk"}; `n` the state dimension when
-    known (the box's coordinates are then checked against it).
+    """`bound.pac_check` checked, defaults filled: {"boxes": [{coordinate: (lo, hi)}, ...] (`box`, one, or
+    `boxes`, a list), "eps", "beta", "samples" (None: the least; per box), "seed" (None: the run's + 104729),
+    "rel_tol", "chunk"}; `n` the state dimension when known (the boxes' coordinates are then checked
+    against it).
 
     Raises:
         ValueError: naming `bound.pac_check.<key>`: an unknown key, eps or beta outside (0, 1), fewer samples
-            than eps at beta need, a box entry that is not [lo, hi] with lo <= hi or not a coordinate,
-            rel_tol outside (0, 1), chunk < 1.
+            than eps at beta need, both box and boxes, a box entry that is not [lo, hi] with lo <= hi or not
+            a coordinate (`bound.pac_check.boxes.<i>.<coordinate>` in a list), rel_tol outside (0, 1),
+            chunk < 1.
     """
     if not hasattr(options, "items"):
         raise ValueError(f"bound.pac_check: must be null or a mapping, got {options!r}")
@@ -325,17 +373,32 @@ def check_options(options, n: int | None = None) -> dict:
                          f"ln(1 - eps))), got {out['samples']}")
     if out["chunk"] is None or out["chunk"] < 1:
         raise ValueError(f"bound.pac_check.chunk: must be >= 1, got {out['chunk']}")
-    box = opts.get("box") or {}
+    if opts.get("boxes") is not None:
+        if opts.get("box") is not None:
+            raise ValueError("bound.pac_check.boxes: give box (one) or boxes (a list), not both")
+        boxes = opts["boxes"]
+        if isinstance(boxes, (str, bytes)) or not hasattr(boxes, "__len__") or hasattr(boxes, "items") \
+                or not len(boxes):
+            raise ValueError(f"bound.pac_check.boxes: must be a non-empty list of {{coordinate: [lo, hi]}}, "
+                             f"got {boxes!r}")
+        out["boxes"] = [_box(b, f"bound.pac_check.boxes.{i}", n) for i, b in enumerate(boxes)]
+    else:
+        out["boxes"] = [_box(opts.get("box") or {}, "bound.pac_check.box", n)]
+    return out
+
+
+def _box(box, key: str, n: int | None) -> dict[int, tuple[float, float]]:
+    """One box of `bound.pac_check` checked: {coordinate: (lo, hi)} (refusals name `key`)."""
     if not hasattr(box, "items"):
-        raise ValueError(f"bound.pac_check.box: must be {{coordinate: [lo, hi]}}, got {box!r}")
-    out["box"] = {}
+        raise ValueError(f"{key}: must be {{coordinate: [lo, hi]}}, got {box!r}")
+    out = {}
     for j, ab in box.items():
-        key = f"bound.pac_check.box.{j}"
+        field = f"{key}.{j}"
         if not str(j).isdigit() or (n is not None and int(j) >= n):
-            raise ValueError(f"{key}: not a state coordinate" + (f" (0..{n - 1})" if n is not None else ""))
+            raise ValueError(f"{field}: not a state coordinate" + (f" (0..{n - 1})" if n is not None else ""))
         ok = (hasattr(ab, "__len__") and len(ab) == 2
               and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in ab))
         if not ok or not float(ab[0]) <= float(ab[1]):
-            raise ValueError(f"{key}: must be [lo, hi] with lo <= hi, got {ab!r}")
-        out["box"][int(j)] = (float(ab[0]), float(ab[1]))
+            raise ValueError(f"{field}: must be [lo, hi] with lo <= hi, got {ab!r}")
+        out[int(j)] = (float(ab[0]), float(ab[1]))
     return out

@@ -381,9 +381,12 @@ def fit_controller(
         res = pac_check_controller(ctrl, pc, seed=int(cfg.seed), progress=bool(cfg.get("progress", False)))
         ctrl.bound = checked_bound(bound, res)
         a = res["assumptions"]
-        log.info("bound.pac_check: %d samples, scale needed %.3g (kept: %.3g), %.0f s; the bound is pac "
-                 "(eps %g, beta %g) for states %s, its own kind elsewhere", a["n_samples"], a["needed"],
-                 a["scale"], a["time_s"], a["eps"], a["beta"], a["distribution"])
+        for i, c in enumerate(a.get("checks", [a])):
+            log.info("bound.pac_check%s: %d samples, scale needed %.3g, %.0f s; pac (eps %g, beta %g) for "
+                     "states %s", f" box {i}" if "checks" in a else "", c["n_samples"], c["needed"],
+                     c["time_s"], a["eps"], a["beta"], c["distribution"])
+        log.info("bound.pac_check: scale kept %.3g; the bound is pac inside the checked box%s, its own kind "
+                 "elsewhere", a["scale"], "es" if "checks" in a else "")
     return ctrl
 
 
