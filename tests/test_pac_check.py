@@ -263,7 +263,8 @@ def test_the_planar_filters_decide_the_kind_per_step(dubins_estimated):
         _, b = f(outside, u0)
         assert (a.certificate, b.certificate) == ("pac", "estimated")
         assert not a.fallback
-        assert b.fallback == (require == "pac") and (require is None or "filter.require=pac" in b.reason)
+        assert b.fallback == (require == "pac")
+        assert require is None or "require=pac: the certificate at this step is 'estimated'" in b.reason
     far = np.array([[-0.5, 0.0, 0.08, 0.0], [0.5, 0.8, 0.08, 3.1]])  # apart: no pair rows
     near = np.array([[-0.5, 0.0, 0.08, 0.0], [-0.3, 0.0, 0.12, 3.1]])  # facing each other, 0.2 m
     U0 = np.tile(u0, (2, 1))
@@ -345,3 +346,23 @@ def test_several_boxes_each_hold_at_the_kept_scale_and_survive_the_checkpoint(ct
 def test_bad_boxes_are_refused_naming_the_entry(value, key):
     with pytest.raises(ValueError, match=key):
         check_config(small_cfg(f"bound.pac_check={value}"))
+
+
+def test_the_landing_experiment_checks_the_final_descent_and_the_corridor():
+    """experiment=quadrotor_landing_pac: box 0 is the hidden final-descent states' own box (each coordinate's
+    range spanned), box 1 the descent corridor above it; the config passes the checks."""
+    from omegaconf import OmegaConf
+
+    from kcbf.config import load_config
+    from kcbf.pipeline.scenarios.landing import final_descent_states
+
+    cfg = load_config(["experiment=quadrotor_landing_pac"])
+    check_config(cfg)
+    opts = check_options(OmegaConf.to_container(cfg.bound.pac_check), n=16)
+    assert len(opts["boxes"]) == 2 and (opts["eps"], opts["beta"]) == (1e-3, 1e-6)
+    (lo0, hi0), (lo1, hi1) = [[np.array([b[j][i] for j in range(16)]) for i in (0, 1)] for b in opts["boxes"]]
+    X = final_descent_states(4000, seed=3, hover_speed=HOVER)  # as the train report draws them
+    assert ((X >= lo0) & (X <= hi0)).all()
+    span = (X.max(axis=0) - X.min(axis=0)) / (hi0 - lo0)
+    assert (span > 0.98).all()  # the box is the states' range, not wider
+    assert lo1[2] == lo0[2] and hi1[2] == 2.1  # the corridor: from the final descent's floor to 2.1 m

@@ -57,10 +57,16 @@ def require_option(value) -> str | None:
     raise ValueError(f"filter.require: must be null or one of {', '.join(REQUIREMENTS)}; got {value!r}")
 
 
-def unmet_reason(kind: str, required: str | None) -> str:
-    """"" when `kind` meets `required`, else the fallback reason a filter reports at every step."""
+def unmet_reason(kind: str, required: str | None, per_step: bool = False) -> str:
+    """"" when `kind` meets `required`, else the fallback reason a filter reports: at every step (the
+    filter's certificate never meets it), or with `per_step` at this step only (a bound whose kind depends
+    on the state: pac inside its checked boxes, `ErrorBound.kinds_np`)."""
     if satisfies(kind, required):
         return ""
+    if per_step:
+        return (f"filter.require={required}: the certificate at this step is {kind!r} (the bound is pac only "
+                f"inside its checked boxes), which does not meet it (order: {' > '.join(KINDS)}); the backup "
+                f"is applied at this step")
     return (
         f"filter.require={required}: this filter's certificate is {kind!r}, which does not meet it "
         f"(order: {' > '.join(KINDS)}); the backup is applied at every step"

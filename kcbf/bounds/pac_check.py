@@ -25,6 +25,10 @@ Never tighter: the bound kcbf keeps is scaled by max(c*, 1). Where c* < 1 the bo
 at that level on P and is left as it is (its constants are used outside the box too, where nothing was
 checked); where c* > 1 its worst-case terms are enlarged everywhere. The record states c* either way.
 
+Several boxes (`bound.pac_check.boxes`, `combine_checks`): each box is checked on its own N samples and the
+bound is kept at the largest scale any of them needs (at least 1); covering grows with the scale, so every
+box's statement holds at the kept scale, all of them at once with confidence 1 - m beta.
+
 What the kind means (`ErrorBound.kinds_np`): "pac" at a state inside the box (the support of P), the bound's
 own kind elsewhere; like every pac statement it is about a state drawn from P, not about a particular state
 or trajectory, and it holds for the simulated flow the truth was computed with (the system's step, the

@@ -346,7 +346,7 @@ class RobustCBFFilter:
             return self._fallback(u_b, info, self._unmet, t0)
         if self._per_state:
             info.certificate = self.ctrl.bound.kinds_np(xn)[0]
-            unmet = unmet_reason(info.certificate, self.require)
+            unmet = unmet_reason(info.certificate, self.require, per_step=True)
             if unmet:
                 return self._fallback(u_b, info, unmet, t0)
         if far and not self._warned_ood:

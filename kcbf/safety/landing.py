@@ -574,7 +574,7 @@ class LandingCBFFilter:
             reason = None
             if kinds is not None:
                 info.certificate = kinds[a_i]
-                reason = unmet_reason(kinds[a_i], self.require) or None
+                reason = unmet_reason(kinds[a_i], self.require, per_step=True) or None
             reason = reason or self._certify(a_i, ids, rows, info)
             if reason is None:
                 ti = time.perf_counter()

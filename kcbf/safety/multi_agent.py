@@ -342,7 +342,8 @@ class DecentralisedCBFFilter:
         reasons = self._reasons(ok, in_region, far, bad_nb, n_pair, cap, h_now, h_k0, min_h)
         kinds = self._step_kinds(Xn, edges) if self._per_state else None
         if kinds is not None:  # filter.require per agent: before every other reason
-            reasons = [unmet_reason(k, self.require) or r for k, r in zip(kinds, reasons, strict=True)]
+            reasons = [unmet_reason(k, self.require, per_step=True) or r
+                       for k, r in zip(kinds, reasons, strict=True)]
         U, infos = self._solve_all(G, b, n_c, U0, U_b, reasons, slot_of, n_keep, n_pair, binfo, e, min_h)
         if kinds is not None:
             for info, k in zip(infos, kinds, strict=True):

@@ -8,7 +8,8 @@
 #      filter.certificate=sound lie in it) from 2.1 m down to the pad.
 # The bound's worst-case terms are kept x max(the least scale that covers every sample of both, 1); the bound is
 # pac (eps 1e-3, beta 1e-6, each box) inside either box, `estimated` elsewhere. The filter runs on the sound
-# bound and reports the kind per agent and step (metrics.json: certificate_steps_<kind>).
+# bound and reports the kind per agent and step (metrics.json: certificate_steps_<kind>). The two checks add
+# ~10-25 min to the training on a 2-core CPU (docs/certificate.md; threads=1 on a shared machine).
 defaults:
   - quadrotor_landing
   - _self_
