@@ -208,6 +208,10 @@ def test_the_landing_filter_reports_the_kind_per_agent_and_requires_it(ctrl, che
     ("{box: {2: [0.1]}}", r"bound\.pac_check\.box\.2: must be \[lo, hi\]"),
     ("{box: {2: [0.2, 0.1]}}", r"bound\.pac_check\.box\.2: must be \[lo, hi\] with lo <= hi"),
     ("{chunk: 0}", r"bound\.pac_check\.chunk: must be >= 1"),
+    ("{box: {2: [0, 1]}, boxes: [{2: [0, 1]}]}", r"bound\.pac_check\.boxes: give box \(one\) or boxes"),
+    ("{boxes: []}", r"bound\.pac_check\.boxes: must be a non-empty list"),
+    ("{boxes: [{2: [0, 1]}, {2: [1, 0]}]}",
+     r"bound\.pac_check\.boxes\.1\.2: must be \[lo, hi\] with lo <= hi"),
 ])
 def test_pac_check_options_are_refused_naming_the_key(value, key):
     with pytest.raises(ValueError, match=key):
@@ -335,17 +339,6 @@ def test_several_boxes_each_hold_at_the_kept_scale_and_survive_the_checkpoint(ct
         edit(p["bound"])
         with pytest.raises(CheckpointError, match=field):
             load_controller(save_checkpoint(p, tmp_path / "edited.pt"))
-
-
-@pytest.mark.parametrize("value, key", [
-    ("{box: {2: [0, 1]}, boxes: [{2: [0, 1]}]}", r"bound\.pac_check\.boxes: give box \(one\) or boxes"),
-    ("{boxes: []}", r"bound\.pac_check\.boxes: must be a non-empty list"),
-    ("{boxes: [{2: [0, 1]}, {2: [1, 0]}]}",
-     r"bound\.pac_check\.boxes\.1\.2: must be \[lo, hi\] with lo <= hi"),
-])
-def test_bad_boxes_are_refused_naming_the_entry(value, key):
-    with pytest.raises(ValueError, match=key):
-        check_config(small_cfg(f"bound.pac_check={value}"))
 
 
 def test_the_landing_experiment_checks_the_final_descent_and_the_corridor():

@@ -133,6 +133,36 @@ def test_world_step_np_matches_step(world, dt):
     assert (np.abs(got - ref) / (np.abs(ref) + 1.0)).max() < 1e-12
 
 
+def test_numpy_rollout_equals_the_torch_rollout_and_serves_the_pac_truth(world, monkeypatch):
+    """`Quadrotor.step_np` (the capability) drives `rollout_np`, the sampled backup flow in numpy: equal to
+    `rollout_unchecked` (10 samples of 10 inner steps; with thrust noise, two twins seeded alike draw the
+    same), and `kcbf.bounds.pac.true_futures` takes it (the torch rollout is not called)."""
+    from kcbf.backup import BrakeAndTurn
+    from kcbf.backup.base import numpy_rollout_supported, rollout_np
+    from kcbf.bounds import pac
+
+    system, backup = world
+    x = _near_ground(6, 9)
+    ref = rollout_unchecked(system, backup, torch.from_numpy(x), TS_INNER, TS, 11).numpy()
+    got = rollout_np(system, backup, x, TS_INNER, TS, 11)
+    assert got.shape == (6, 11, 16) and (np.abs(got - ref) / (np.abs(ref) + 1.0)).max() < 1e-11
+    twins = [Quadrotor(ground_effect=system.ground_effect, thrust_noise=0.5, noise_seed=3) for _ in range(2)]
+    ref = rollout_unchecked(twins[0], HoverPD(twins[0]), torch.from_numpy(x), TS_INNER, TS, 6).numpy()
+    got = rollout_np(twins[1], HoverPD(twins[1]), x, TS_INNER, TS, 6)
+    assert (np.abs(got - ref) / (np.abs(ref) + 1.0)).max() < 1e-11
+    quiet = rollout_np(system, backup, x, TS_INNER, TS, 6)
+    assert np.abs(got - quiet).max() > 1e-6  # the noise was drawn, not dropped
+
+    monkeypatch.setattr(pac, "rollout_unchecked", lambda *a, **k: pytest.fail("the torch rollout was used"))
+    fut = pac.true_futures(backup, x, TS_INNER, TS, 10, (0, 1, 2), chunk=4)
+    np.testing.assert_array_equal(fut, rollout_np(system, backup, x, TS_INNER, TS, 11)[..., :3])
+
+    car = DubinsCar()
+    assert not numpy_rollout_supported(car, BrakeAndTurn(car))  # its own snap (the stop rule): torch
+    with pytest.raises(ValueError, match="rollout_np: needs DubinsCar.step_np and a policy without its own"):
+        rollout_np(car, BrakeAndTurn(car), np.zeros((1, 4)), 0.02, 0.1, 3)
+
+
 # ----------------------------------------------------------------------------------------------- the backup
 def test_hover_pd_np_matches_torch(world):
     system, policy = world

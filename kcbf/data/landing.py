@@ -27,22 +27,13 @@ from kcbf.data.dataset import TrajectoryDataset
 
 
 def rollout_np(system, policy, x0: np.ndarray, ts: float, Ts: float, n_samples: int) -> np.ndarray:
-    """`kcbf.backup.base.rollout` in numpy for the quadrotor (`world_step_drawn_np`, `policy.pi_np`), ~10x
-    faster: x0 (B, 16) -> (B, n_samples, 16). The input is recomputed and held every ts, states recorded every
-    Ts; the system's thrust noise, if any, is drawn as `Quadrotor.step` draws it."""
-    from kcbf.systems.quadrotor_np import world_step_drawn_np
+    """`kcbf.backup.base.rollout` in numpy for the quadrotor: `kcbf.backup.base.rollout_np` (the system's
+    `step_np`, `world_step_drawn_np`, and `policy.pi_np`), ~10x faster: x0 (B, 16) -> (B, n_samples, 16). The
+    input is recomputed and held every ts, states recorded every Ts; the system's thrust noise, if any, is
+    drawn as `Quadrotor.step` draws it."""
+    from kcbf.backup.base import rollout_np as closed_loop_np
 
-    n_inner = round(Ts / ts)
-    if n_inner < 1 or abs(n_inner * ts - Ts) > 1e-12:
-        raise ValueError(f"data.Ts ({Ts}) must be an integer multiple of data.ts ({ts})")
-    out = np.empty((x0.shape[0], n_samples, x0.shape[1]))
-    x = np.array(x0, dtype=np.float64)
-    out[:, 0] = x
-    for k in range(1, n_samples):
-        for _ in range(n_inner):
-            x = world_step_drawn_np(system, x, policy.pi_np(x), ts)
-        out[:, k] = x
-    return out
+    return closed_loop_np(system, policy, x0, ts, Ts, n_samples)
 
 
 def simulate_descents(

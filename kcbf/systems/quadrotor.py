@@ -344,6 +344,14 @@ class Quadrotor(ControlAffineSystem):
             x = fine + (fine - coarse) / 15.0
         return x
 
+    def step_np(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """`step` in numpy (the `ControlAffineSystem.step_np` capability): `kcbf.systems.quadrotor_np.
+        world_step_drawn_np`, the same map to rounding, noise drawn from the same process. (B, 16), (B, 4)
+        float64 -> (B, 16)."""
+        from kcbf.systems.quadrotor_np import world_step_drawn_np  # that module imports this one
+
+        return world_step_drawn_np(self, x, u, dt)
+
     symmetry_kinds = ("auto", "translation_xy", "position_xy", "translation", "altitude", "none")
 
     def handcrafted_dictionary(self, **kwargs):

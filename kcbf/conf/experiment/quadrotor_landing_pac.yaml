@@ -9,7 +9,8 @@
 # The bound's worst-case terms are kept x max(the least scale that covers every sample of both, 1); the bound is
 # pac (eps 1e-3, beta 1e-6, each box) inside either box, `estimated` elsewhere. The filter runs on the sound
 # bound and reports the kind per agent and step (metrics.json: certificate_steps_<kind>). The two checks add
-# ~10-25 min to the training on a 2-core CPU (docs/certificate.md; threads=1 on a shared machine).
+# 23 min to the training on a 2-core CPU with the true futures in torch; they are simulated in numpy since
+# (6-8x faster in turns on a loaded CPU: docs/certificate.md).
 defaults:
   - quadrotor_landing
   - _self_
