@@ -48,7 +48,8 @@ class ControlAffineSystem(abc.ABC):
             declaration is checked against `f`, `g` and `step` at the anchors.
         step_np(x (B, n), u (B, m), dt) -> (B, n) float64: `step` in numpy, the same map to rounding; the
             closed-loop simulation (`kcbf.sim.closed_loop`) advances the world with it between control steps
-            (torch's small-op dispatch costs more than the step, and leaves the filter's caches cold).
+            (torch's small-op dispatch costs more than the step, and leaves the filter's caches cold), and the
+            pac checks simulate their true futures with it (`kcbf.backup.base.rollout_np`).
 
     Checkpoints record the class ("package.module.QualName"), `name`, `version` and `config()`;
     `kcbf.load_controller` rebuilds a system as ``cls(**config)``. A class outside kcbf is imported only
