@@ -83,3 +83,10 @@ def bound_kind(bound) -> str:
     `gains_certified`)."""
     kind = getattr(bound, "kind", None)
     return kind if kind in KINDS else legacy_kind(bool(getattr(bound, "gains_certified", False)))
+
+
+def requirement(kind: str, best: str, required: str | None) -> tuple[str, bool]:
+    """What a filter does with `filter.require` when its certificate is `kind` at every state and `best` at
+    some (a PAC-checked bound: pac inside its boxes) -> (the reason it falls back at every step, "" when
+    some state meets `required`; whether the kind is decided per step, `best` stronger than `kind`)."""
+    return unmet_reason(best, required), best != kind

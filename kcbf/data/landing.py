@@ -22,18 +22,9 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from kcbf.backup.base import rollout_np
 from kcbf.backup.quadrotor import attitude_pd_voltages, yaw_frame
 from kcbf.data.dataset import TrajectoryDataset
-
-
-def rollout_np(system, policy, x0: np.ndarray, ts: float, Ts: float, n_samples: int) -> np.ndarray:
-    """`kcbf.backup.base.rollout` in numpy for the quadrotor: `kcbf.backup.base.rollout_np` (the system's
-    `step_np`, `world_step_drawn_np`, and `policy.pi_np`), ~10x faster: x0 (B, 16) -> (B, n_samples, 16). The
-    input is recomputed and held every ts, states recorded every Ts; the system's thrust noise, if any, is
-    drawn as `Quadrotor.step` draws it."""
-    from kcbf.backup.base import rollout_np as closed_loop_np
-
-    return closed_loop_np(system, policy, x0, ts, Ts, n_samples)
 
 
 def simulate_descents(

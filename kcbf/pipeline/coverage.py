@@ -24,14 +24,14 @@ from kcbf.bounds.conformal import ConformalMargin
 
 def backup_truth(world, backup, X: np.ndarray, ts: float, Ts: float, K: int, chunk: int = 2048) -> np.ndarray:
     """The true backup closed loop from every state: X (B, n) -> (B, K+1, n), input recomputed and held every
-    `ts`, sampled every `Ts`, stepped by the world simulator (`kcbf.data.landing.rollout_np` for the
+    `ts`, sampled every `Ts`, stepped by the world simulator (`kcbf.backup.base.rollout_np` for the
     quadrotor, `kcbf.backup.base.rollout` otherwise)."""
     X = np.asarray(X, dtype=np.float64)
     out = []
     for s in range(0, X.shape[0], chunk):
         x0 = X[s : s + chunk]
         if getattr(world, "name", "") == "quadrotor":
-            from kcbf.data.landing import rollout_np
+            from kcbf.backup.base import rollout_np
 
             out.append(rollout_np(world, backup, x0, ts, Ts, K + 1))
         else:

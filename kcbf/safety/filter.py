@@ -35,7 +35,7 @@ import torch
 from kcbf import _jit
 from kcbf._arrays import all_finite, as_index
 from kcbf._validate import as_state_array
-from kcbf.bounds.kinds import bound_kind, require_option, unmet_reason
+from kcbf.bounds.kinds import bound_kind, require_option, requirement, unmet_reason
 from kcbf.safety import kernels
 from kcbf.safety.barriers import CircleObstacle, obstacles_from_list
 from kcbf.safety.certify import (
@@ -264,8 +264,7 @@ class RobustCBFFilter:
         # a bound with a PAC check (bound.pac_check) is pac inside its box only: the kind is then decided per
         # step (`ErrorBound.kinds_np`); a requirement met nowhere falls back at every step
         best = getattr(controller.bound, "best_kind", self.certificate) if self.robust else "none"
-        self._unmet = unmet_reason(best, self.require)
-        self._per_state = best != self.certificate
+        self._unmet, self._per_state = requirement(self.certificate, best, self.require)
         self.terminal = flag("filter.terminal", terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)
         self._pos = as_index(self.pos)  # a slice for consecutive coordinates: views, not copies, per step

@@ -62,7 +62,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike
 
-from kcbf.bounds.kinds import bound_kind, require_option, unmet_reason, weakest
+from kcbf.bounds.kinds import bound_kind, require_option, requirement, unmet_reason, weakest
 from kcbf.safety.barriers import GroundParaboloid
 from kcbf.safety.certify import (
     barrier_violation,
@@ -375,9 +375,8 @@ class LandingCBFFilter:
         self.certificate = getattr(predictor, "certificate_kind", "none")  # at every state (the weakest)
         # filter.require met nowhere: the backup at every step; met only at some states (a PAC-checked box):
         # decided per agent and step (`_step_kinds`)
-        self._best_kind = getattr(predictor, "best_kind", self.certificate)
-        self._unmet = unmet_reason(self._best_kind, self.require)
-        self._per_state = self._best_kind != self.certificate
+        best = getattr(predictor, "best_kind", self.certificate)
+        self._unmet, self._per_state = requirement(self.certificate, best, self.require)
         self.K, self.Ts = int(predictor.K), float(predictor.Ts)
         self.pair_alpha = (self.ground_alpha if pair_alpha is None
                            else number("filter.pair_alpha", pair_alpha, low=0.0, low_open=True))

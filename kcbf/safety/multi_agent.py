@@ -71,7 +71,7 @@ from scipy.spatial import cKDTree
 
 from kcbf._arrays import all_finite
 from kcbf._validate import as_state_array
-from kcbf.bounds.kinds import bound_kind, rank, require_option, unmet_reason
+from kcbf.bounds.kinds import bound_kind, rank, require_option, requirement, unmet_reason
 from kcbf.safety.barriers import CircleObstacle
 from kcbf.safety.certify import (
     OUTSIDE_REGION,
@@ -204,8 +204,7 @@ class DecentralisedCBFFilter:
         # a bound with a PAC check is pac inside its box only: the kind is then decided per agent and step,
         # the weakest over the agent and its kept neighbours (`_step_kinds`)
         best = getattr(controller.bound, "best_kind", self.certificate) if self.robust else "none"
-        self._unmet = unmet_reason(best, self.require)
-        self._per_state = best != self.certificate
+        self._unmet, self._per_state = requirement(self.certificate, best, self.require)
         self.deadline = deadline
         self.terminal = flag("filter.terminal", terminal) and has_terminal_barrier(self.backup, self.system.n)
         self.pos = list(self.system.position_coords)

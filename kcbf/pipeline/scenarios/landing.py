@@ -305,7 +305,7 @@ def descent_certification(
     """On `final_descent_states`: does the sound bound cover the true backup (jointly over k), and which
     share of the truly safe states (true backup keeps z - z0 - c (x^2 + y^2) >= 0 for 1 s) do the sound
     bound and the conformal margins certify (robust ground barrier >= 0 at every k)?"""
-    from kcbf.data.landing import rollout_np
+    from kcbf.backup.base import rollout_np
     from kcbf.safety.barriers import GroundParaboloid
     from kcbf.safety.landing import sound_radii
 
