@@ -15,9 +15,10 @@ true backup closed loop from that state with the world simulator (`kcbf.pipeline
 and checks err[g, k] <= margin[g, k] for every group g and k = 0..K. Coverage = covered share of the
 states whose margins were finite (elsewhere the filter falls back and uses none).
 
-With --level / --scale / --closed-loop (--preselect, --states-per-episode) the checkpoint's margins are first
-recalibrated (level, calibration trajectories as a share of data.n_trajectories, closed-loop episodes:
-`margin.closed_loop`); --margins FILE saves them there, or loads them from there when the file exists.
+With --level / --scale / --closed-loop (--preselect, --states-per-episode, --replace) the checkpoint's
+margins are first recalibrated (level, calibration trajectories as a share of data.n_trajectories,
+closed-loop episodes: `margin.closed_loop`; --replace calibrates on the closed-loop windows only);
+--margins FILE saves them there, or loads them from there when the file exists.
 Prints a markdown table.
 """
 
@@ -78,6 +79,8 @@ def main():
     ap.add_argument("--preselect", action="store_true", help="margin.preselect=true (large calibrations)")
     ap.add_argument("--states-per-episode", type=int, default=None,
                     help="margin.closed_loop.states_per_episode")
+    ap.add_argument("--replace", action="store_true",
+                    help="margin.closed_loop.replace=true: calibrate on the closed-loop windows only")
     ap.add_argument("--margins", default=None, help="save the recalibrated margins here / load them")
     ap.add_argument("--adaptive", default="off", choices=("off", "backup", "simulator"))
     ap.add_argument("--gamma", type=float, default=0.005)
@@ -97,6 +100,8 @@ def main():
         over.append("margin.preselect=true")
     if args.states_per_episode is not None:
         over.append(f"margin.closed_loop.states_per_episode={args.states_per_episode}")
+    if args.replace:
+        over.append("margin.closed_loop.replace=true")
     if args.duration is not None:
         over.append(f"scenario.duration={args.duration}")
     if args.adaptive != "off":
