@@ -51,9 +51,7 @@ def closed_loop_step(system: Quadrotor, policy: HoverPD, ts: float, ground_effec
     if not clamps:
         cfg.update(voltage_min=-1e3, voltage_max=1e3)
     s = Quadrotor(**cfg)
-    p = HoverPD(s, hover_voltage=policy.hover_voltage, k_velocity_xy=policy.k_velocity_xy,
-                k_velocity_z=policy.k_velocity_z, k_attitude=policy.k_attitude, k_rate=policy.k_rate,
-                k_yaw_rate=policy.k_yaw_rate, s0_radius=policy.s0_radius, land_altitude=policy.land_altitude)
+    p = HoverPD(s, **policy.config())
     return lambda x: s.step(x, p(x), ts, noise=False)
 
 
