@@ -166,7 +166,7 @@ def main() -> None:
 def query_boxes(args, ctrl, step, X, idx, j, delta, K, n_inner, dc, comps, rng) -> None:
     """Boxes sized to the queries: around each query's nearest first-order anchor, half-widths |delta| per
     coordinate; the certified first-order bound for k <= K, and which safe queries it certifies."""
-    from kcbf.data.landing import rollout_np
+    from kcbf.backup.base import rollout_np
     from kcbf.safety.barriers import GroundParaboloid
 
     b, fo = ctrl.bound, ctrl.bound.first_order

@@ -153,12 +153,24 @@ def test_numpy_rollout_equals_the_torch_rollout_and_serves_the_pac_truth(world, 
     quiet = rollout_np(system, backup, x, TS_INNER, TS, 6)
     assert np.abs(got - quiet).max() > 1e-6  # the noise was drawn, not dropped
 
-    monkeypatch.setattr(pac, "rollout_unchecked", lambda *a, **k: pytest.fail("the torch rollout was used"))
-    fut = pac.true_futures(backup, x, TS_INNER, TS, 10, (0, 1, 2), chunk=4)
-    np.testing.assert_array_equal(fut, rollout_np(system, backup, x, TS_INNER, TS, 11)[..., :3])
+    from kcbf.backup import base
+    from kcbf.pipeline.coverage import backup_truth
+
+    with monkeypatch.context() as m:  # the pac truth and the coverage truth both take the numpy path
+        m.setattr(base, "rollout_unchecked", lambda *a, **k: pytest.fail("the torch rollout was used"))
+        fut = pac.true_futures(backup, x, TS_INNER, TS, 10, (0, 1, 2), chunk=4)
+        np.testing.assert_array_equal(fut, rollout_np(system, backup, x, TS_INNER, TS, 11)[..., :3])
+        np.testing.assert_array_equal(backup_truth(system, backup, x, TS_INNER, TS, 10, chunk=4),
+                                      rollout_np(system, backup, x, TS_INNER, TS, 11))
 
     car = DubinsCar()
     assert not numpy_rollout_supported(car, BrakeAndTurn(car))  # its own snap (the stop rule): torch
+    xc = np.array([[0.1, -0.2, 0.3, 0.12], [0.0, 0.0, -1.0, -0.08]])
+    np.testing.assert_array_equal(
+        base.sampled_flow_np(car, BrakeAndTurn(car), xc, 0.02, 0.1, 4, chunk=1),
+        rollout_unchecked(car, BrakeAndTurn(car), torch.from_numpy(xc), 0.02, 0.1, 4).numpy())
+    with pytest.raises(ValueError, match="x0"):
+        base.sampled_flow_np(car, BrakeAndTurn(car), np.full((1, 4), np.nan), 0.02, 0.1, 4)
     with pytest.raises(ValueError, match="rollout_np: needs DubinsCar.step_np and a policy without its own"):
         rollout_np(car, BrakeAndTurn(car), np.zeros((1, 4)), 0.02, 0.1, 3)
 

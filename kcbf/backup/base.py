@@ -251,6 +251,42 @@ def rollout_np(system: ControlAffineSystem, policy: BackupPolicy, x0: np.ndarray
     return out
 
 
+def sampled_flow_np(system: ControlAffineSystem, policy: BackupPolicy, x0: np.ndarray, ts: float, Ts: float,
+                    n_samples: int, chunk: int = 2048, bar=None) -> np.ndarray:
+    """The sampled backup closed loop from numpy states, on the fastest path the closed loop has: `rollout_np`
+    where `numpy_rollout_supported`, else `rollout_unchecked` in torch (no grad), `chunk` states at a time.
+
+    Args:
+        system: the (world) system stepped.
+        policy: the backup policy.
+        x0: (B, n) float64 finite initial states.
+        ts, Ts, n_samples: as in `rollout`.
+        chunk: states per call.
+        bar: None, or a progress bar updated by the states done.
+
+    Returns:
+        (B, n_samples, n) float64 trajectories.
+
+    Raises:
+        ValueError: bad x0 (as `rollout`), ts or Ts not positive, Ts not a multiple of ts.
+    """
+    from kcbf._validate import as_state_array
+
+    x0 = as_state_array(np.asarray(x0, dtype=np.float64), system.n, name="x0")
+    numpy_path = numpy_rollout_supported(system, policy)
+    out = np.empty((x0.shape[0], n_samples, x0.shape[1]))
+    with torch.no_grad():
+        for s0 in range(0, x0.shape[0], chunk):
+            x = x0[s0:s0 + chunk]
+            out[s0:s0 + x.shape[0]] = (
+                rollout_np(system, policy, x, ts, Ts, n_samples) if numpy_path
+                else rollout_unchecked(system, policy, torch.from_numpy(np.ascontiguousarray(x)), ts, Ts,
+                                       n_samples).numpy())
+            if bar is not None:
+                bar.update(x.shape[0])
+    return out
+
+
 def _inner_steps(ts: float, Ts: float, n_samples: int) -> int:
     """The inner steps per sample period, checked."""
     if not (ts > 0 and Ts > 0):

@@ -52,7 +52,7 @@ import time
 import numpy as np
 import torch
 
-from kcbf.backup.base import BackupPolicy, numpy_rollout_supported, rollout_np, rollout_unchecked
+from kcbf.backup.base import BackupPolicy, rollout_unchecked, sampled_flow_np
 
 ROUNDING = 1e-12  # m, the least jump profile: rounding of the carried futures
 
@@ -114,25 +114,10 @@ def sensitivity_norms(policy: BackupPolicy, states: np.ndarray, ts: float, Ts: f
 
 def true_futures(policy: BackupPolicy, states: np.ndarray, ts: float, Ts: float, K: int,
                  components: tuple[int, ...], chunk: int = 2048, bar=None) -> np.ndarray:
-    """Phi_k(x)[components] of the sampled flow at `states` (B, n) -> (B, K+1, p): `rollout_np` where the
-    closed loop has a numpy step (`numpy_rollout_supported`), else `rollout_unchecked`."""
-    comps = list(components)
-    out = np.empty((states.shape[0], K + 1, len(comps)))
-    if numpy_rollout_supported(policy.system, policy):
-        for s0 in range(0, states.shape[0], chunk):
-            x = states[s0:s0 + chunk]
-            out[s0:s0 + x.shape[0]] = rollout_np(policy.system, policy, x, ts, Ts, K + 1)[..., comps]
-            if bar is not None:
-                bar.update(x.shape[0])
-        return out
-    with torch.no_grad():
-        for s0 in range(0, states.shape[0], chunk):
-            x = torch.from_numpy(np.ascontiguousarray(states[s0:s0 + chunk]))
-            xs = rollout_unchecked(policy.system, policy, x, ts, Ts, K + 1).numpy()
-            out[s0:s0 + x.shape[0]] = xs[..., comps]
-            if bar is not None:
-                bar.update(x.shape[0])
-    return out
+    """Phi_k(x)[components] of the sampled flow at `states` (B, n) -> (B, K+1, p) (`sampled_flow_np`: numpy
+    where the closed loop has a numpy step, else torch)."""
+    xs = sampled_flow_np(policy.system, policy, states, ts, Ts, K + 1, chunk=chunk, bar=bar)
+    return xs[..., list(components)]
 
 
 def flow_term_ratios(bound, states: np.ndarray, futures: np.ndarray, profile: np.ndarray,

@@ -17,28 +17,16 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import torch
 
+from kcbf.backup.base import sampled_flow_np
 from kcbf.bounds.conformal import ConformalMargin
 
 
 def backup_truth(world, backup, X: np.ndarray, ts: float, Ts: float, K: int, chunk: int = 2048) -> np.ndarray:
     """The true backup closed loop from every state: X (B, n) -> (B, K+1, n), input recomputed and held every
-    `ts`, sampled every `Ts`, stepped by the world simulator (`kcbf.backup.base.rollout_np` for the
-    quadrotor, `kcbf.backup.base.rollout` otherwise)."""
-    X = np.asarray(X, dtype=np.float64)
-    out = []
-    for s in range(0, X.shape[0], chunk):
-        x0 = X[s : s + chunk]
-        if getattr(world, "name", "") == "quadrotor":
-            from kcbf.backup.base import rollout_np
-
-            out.append(rollout_np(world, backup, x0, ts, Ts, K + 1))
-        else:
-            from kcbf.backup.base import rollout
-
-            out.append(rollout(world, backup, torch.from_numpy(x0), ts, Ts, K + 1).numpy())
-    return np.concatenate(out) if out else np.zeros((0, K + 1, X.shape[1]))
+    `ts`, sampled every `Ts`, stepped by the world simulator (`kcbf.backup.base.sampled_flow_np`: numpy where
+    the world has `step_np`, e.g. the quadrotor, else torch)."""
+    return sampled_flow_np(world, backup, X, ts, Ts, K + 1, chunk=chunk)
 
 
 class RecordingFilter:
