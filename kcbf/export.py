@@ -70,7 +70,6 @@ PERIODIC_RANGE = 1e5  # periods: the certified range |x_j| <= PERIODIC_RANGE P o
 # faster per state than the torch path (B = 100 and 1,000 on the 2-core CPU of docs/benchmarks.md).
 FAST_PATH_MAX_BATCH = 1024
 _F64 = np.dtype(np.float64)
-_STRIDED = torch.strided  # a dense tensor's layout (`Controller._one_state_np`)
 _GATED = class_path(GatedDictionary)  # the one shipped dictionary that nests another (its "base")
 # format version 1: the registry names of systems, backups and dictionary types, and their classes
 _V1_CLASSES = {
@@ -149,7 +148,7 @@ class Controller:
         self.meta = meta or {}
         self.components = _components(system, backup, model.dictionary, components or {})
         self._periodic = self._periodic_plan()
-        self._left_alone = [(j, a, b) for j, _, a, b, _ in self._periodic]  # `_one_state_np`
+        self._left_alone = [(j, a, b) for j, _, a, b, _ in self._periodic]  # `_express`
         self._one_shape = (1, int(system.n))
 
     @property
@@ -209,7 +208,7 @@ class Controller:
         return shift
 
     def _predict_torch(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        shift = self._shifts(x.detach().cpu().numpy()) if self._periodic else None
+        shift = self._shifts(x.detach().cpu().resolve_neg().numpy()) if self._periodic else None
         if shift is None:
             return self.model.predict(x)
         s = torch.from_numpy(shift).to(x)
@@ -224,11 +223,11 @@ class Controller:
             if x.dtype is not torch.float64:
                 return None
             try:
-                x = x.numpy()  # a view; refused for a tensor on another device or one that requires grad
+                x = x.numpy()  # a view; refused on another device, with grad, sparse or with a negative bit
             except (RuntimeError, TypeError):
-                if not (x.requires_grad and x.is_cpu):
+                if not x.is_cpu or x.layout is not torch.strided:
                     return None
-                x = x.detach().numpy()
+                x = x.detach().resolve_neg().numpy()
         elif not isinstance(x, np.ndarray):
             return None
         if x.ndim != 2 or not 0 < x.shape[0] <= FAST_PATH_MAX_BATCH or not self._numpy_model():
@@ -264,13 +263,10 @@ class Controller:
         Raises:
             ValueError: a state of the wrong shape or dtype, or not finite.
         """
-        xn = self._one_state_np(x)
-        if xn is not None and _jit.enabled() and type(self.model) is KoopmanModel:  # the compiled kernel:
-            # contiguous arrays (no copy), and the express lane checked that no periodic shift is needed
-            xs, Q = self.model.predict_np(xn)
-            return torch.from_numpy(xs), torch.from_numpy(Q)
-        if xn is None:
-            xn = self._numpy_states(x)
+        out = self._express(x)
+        if out is not None:
+            return out
+        xn = self._numpy_states(x)
         if xn is not None:
             xs, Q = self._predict_np(xn)
             return torch.from_numpy(np.ascontiguousarray(xs)), torch.from_numpy(np.ascontiguousarray(Q))
@@ -278,30 +274,35 @@ class Controller:
         with torch.no_grad():
             return self._predict_torch(x)
 
-    def _one_state_np(self, x) -> np.ndarray | None:
-        """The common call of the online API, checked in Python floats: one finite (1, n) float64 state (a CPU
-        tensor without grad, or a numpy array) whose periodic coordinates need no shift -> the state as a
-        (1, n) numpy array (a view of a numpy array; for a tensor, a new array of its values: `tolist` costs
-        a third of `numpy()` and gives the floats the checks need). Anything else -> None, and
-        `_numpy_states` or the torch path answers with their checks and messages."""
+    def _express(self, x) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The common call of the online API in as few Python steps as it takes: one (1, n) float64 state (a
+        CPU tensor without grad, read through its numpy view without a copy, or a numpy array) whose periodic
+        coordinates need no shift, through the compiled kernels (`KoopmanModel.predict_one_np`) -> xs, Q
+        tensors. None for anything else and for a result that is not finite (a NaN or inf in the state, or an
+        extreme state): then `_numpy_states` or the torch path answers, with their checks and messages."""
         if type(x) is torch.Tensor:
-            if (x.dtype is not torch.float64 or x.requires_grad or not x.is_cpu or x.layout is not _STRIDED
-                    or x.shape != self._one_shape or not self._numpy_model()):
+            if x.dtype is not torch.float64 or x.shape != self._one_shape:
                 return None
-            rows = x.tolist()
-            v = rows[0]
-        elif type(x) is np.ndarray and x.dtype is _F64:
-            if x.shape != self._one_shape or not self._numpy_model():
+            try:
+                xn = x.numpy()  # refused for grad, another device, a sparse layout or a negative bit
+            except (RuntimeError, TypeError):
                 return None
-            rows, v = None, x[0].tolist()
+        elif type(x) is np.ndarray:
+            if x.dtype is not _F64 or x.shape != self._one_shape:
+                return None
+            xn = x
         else:
             return None
-        if not math.isfinite(sum(v)):  # a NaN or inf (or an overflowing sum: the general path decides)
+        m = self.model
+        if type(m) is not KoopmanModel or not _jit.ENABLED or not self._numpy_model():
             return None
         for j, a, b in self._left_alone:  # a periodic coordinate beyond the data: the general path shifts it
-            if not a <= v[j] <= b:
+            if not a <= xn.item(0, j) <= b:  # (False for a NaN)
                 return None
-        return x if rows is None else np.array(rows)
+        one = m.predict_one_np(xn)
+        if one is None or not one[2]:
+            return None
+        return torch.from_numpy(one[0]), torch.from_numpy(one[1])
 
     def error_bound(self, x) -> torch.Tensor:
         """The certified bound on the prediction error; the path as in `predict`.
@@ -331,7 +332,7 @@ class Controller:
         x = as_state_batch(x, self.n)
         with torch.no_grad():
             xs, Q = self._predict_torch(x)
-        x_np = x.detach().cpu().numpy()
+        x_np = x.detach().cpu().resolve_neg().numpy()
         e, info = self.bound.evaluate_np(x_np, xs.numpy(), self.certified_region_np(x_np))
         return xs, Q, torch.from_numpy(e), as_tensors(info)
 

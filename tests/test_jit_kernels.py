@@ -121,20 +121,31 @@ def test_public_predict_one_state_takes_the_kernel_and_matches_torch(ctrl):
     xt, Qt = ctrl._predict_torch(x)
     torch.testing.assert_close(xs, xt, rtol=0, atol=1e-12)
     torch.testing.assert_close(Q, Qt, rtol=0, atol=1e-12)
-    assert ctrl._one_state_np(x) is not None  # the express lane, not the general checks
+    lane = ctrl._express(x)  # the express lane, not the general checks
+    assert lane is not None
+    torch.testing.assert_close(lane[0], xs, rtol=0, atol=0)
     strided = torch.zeros(3, 8, dtype=torch.float64)[1:2, ::2]  # a (1, 4) view that is not contiguous
     strided.copy_(x)
-    assert not strided.is_contiguous() and ctrl._one_state_np(strided) is not None
-    xs2, Q2 = ctrl.predict(strided)
-    torch.testing.assert_close(xs2, xs, rtol=0, atol=0)
-    torch.testing.assert_close(Q2, Q, rtol=0, atol=0)
+    assert not strided.is_contiguous() and ctrl._express(strided) is not None
+    for same in (strided, x.numpy().copy(), np.asfortranarray(x.numpy())):
+        xs2, Q2 = ctrl.predict(same)
+        torch.testing.assert_close(xs2, xs, rtol=0, atol=0)
+        torch.testing.assert_close(Q2, Q, rtol=0, atol=0)
+    x_before = x.clone()
+    ctrl.predict(x)
+    assert torch.equal(x, x_before)  # read through a view, never written
     nan = torch.tensor([[float("nan"), 0, 0, 0]], dtype=torch.float64)
-    for bad in (x.float(), x.clone().requires_grad_(True), nan, np.zeros((2, 4)), [[0.0, 0.0, 0.0, 0.0]]):
-        assert ctrl._one_state_np(bad) is None
-    with pytest.raises(ValueError, match="NaN or inf"):
-        ctrl.predict(torch.tensor([[float("nan"), 0, 0, 0]], dtype=torch.float64))
+    nan_heading = torch.tensor([[0, 0, 0, float("nan")]], dtype=torch.float64)
+    for bad in (x.float(), x.clone().requires_grad_(True), nan, nan_heading, torch._neg_view(x),
+                np.zeros((2, 4)), [[0.0, 0.0, 0.0, 0.0]]):
+        assert ctrl._express(bad) is None
+    for bad in (nan, nan_heading):
+        with pytest.raises(ValueError, match="NaN or inf"):
+            ctrl.predict(bad)
+    torch.testing.assert_close(ctrl.predict(torch._neg_view(-x))[0], xs, rtol=0, atol=0)
+    torch.testing.assert_close(ctrl.error_bound(torch._neg_view(-x)), ctrl.error_bound(x), rtol=0, atol=0)
     sparse = x.to_sparse()
-    assert ctrl._one_state_np(sparse) is None
+    assert ctrl._express(sparse) is None
     with pytest.raises(ValueError, match="x: expected a dense tensor"):
         ctrl.predict(sparse)
 

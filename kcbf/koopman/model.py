@@ -87,12 +87,9 @@ class KoopmanModel:
         """
         d = self.dictionary
         if x.shape[0] == 1 and _jit.enabled():  # one state: the compiled product (kcbf.koopman.kernels)
-            S = self._stack_one(x)
-            if S is not None:
-                K1, n = self.K + 1, self._n
-                xs, Q = np.empty((1, K1, n)), np.empty((1, K1, n, n))
-                kernels.predict_one(S, self._CA_T, xs[0], Q[0])
-                return xs, Q
+            one = self.predict_one_np(x)
+            if one is not None:
+                return one[0], one[1]
         # extreme states may overflow to inf/NaN here; callers (the bound, the filter) treat non-finite
         # predictions as "cannot certify", so the floating-point warnings are silenced, not the results
         with np.errstate(over="ignore", invalid="ignore"):
@@ -115,6 +112,23 @@ class KoopmanModel:
             Q = Q.reshape(self.K + 1, self.n, B, m)
             Q = Q.transpose(2, 0, 1, 3)
         return xs, Q
+
+    def predict_one_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool] | None:
+        """`predict_np` of one state by the compiled kernels (the caller checked `kcbf._jit.enabled()`).
+
+        Args:
+            x: (1, n) float64 state (any strides).
+
+        Returns:
+            xs (1, K+1, n), Q (1, K+1, n, n) (C-contiguous, new arrays) and whether every entry of both is
+            finite, or None for a dictionary without a numpy path.
+        """
+        S = self._stack_one(x)
+        if S is None:
+            return None
+        K1, n = self.K + 1, self._n
+        xs, Q = np.empty((1, K1, n)), np.empty((1, K1, n, n))
+        return xs, Q, kernels.predict_one(S, self._CA_T, xs[0], Q[0])
 
     def predict_directions_np(self, x: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """What a filter needs of `predict_np`, for less.
