@@ -150,6 +150,7 @@ class Controller:
         self._periodic = self._periodic_plan()
         self._left_alone = [(j, a, b) for j, _, a, b, _ in self._periodic]  # `_express`
         self._one_shape = (1, int(system.n))
+        self._identity = np.eye(int(system.n))  # `error_bound`'s directions for `step_one`
 
     @property
     def n(self) -> int:
@@ -274,12 +275,12 @@ class Controller:
         with torch.no_grad():
             return self._predict_torch(x)
 
-    def _express(self, x) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """The common call of the online API in as few Python steps as it takes: one (1, n) float64 state (a
-        CPU tensor without grad, read through its numpy view without a copy, or a numpy array) whose periodic
-        coordinates need no shift, through the compiled kernels (`KoopmanModel.predict_one_np`) -> xs, Q
-        tensors. None for anything else and for a result that is not finite (a NaN or inf in the state, or an
-        extreme state): then `_numpy_states` or the torch path answers, with their checks and messages."""
+    def _express_state(self, x) -> np.ndarray | None:
+        """The common call of the online API in as few Python steps as it takes: one (1, n) float64 state, a
+        CPU tensor without grad (read through its numpy view, no copy) or a numpy array, for a
+        `KoopmanModel` the compiled kernels serve -> the state as a (1, n) numpy array (a view). None for
+        anything else: then `_numpy_states` or the torch path answers, with their checks and messages. The
+        values are not checked here (the callers do, or let the kernels' finite flag stand for it)."""
         if type(x) is torch.Tensor:
             if x.dtype is not torch.float64 or x.shape != self._one_shape:
                 return None
@@ -293,19 +294,28 @@ class Controller:
             xn = x
         else:
             return None
-        m = self.model
-        if type(m) is not KoopmanModel or not _jit.ENABLED or not self._numpy_model():
+        if type(self.model) is not KoopmanModel or not _jit.ENABLED or not self._numpy_model():
+            return None
+        return xn
+
+    def _express(self, x) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """`predict` of the state `_express_state` serves, whose periodic coordinates need no shift, by
+        `KoopmanModel.predict_one_np` -> xs, Q tensors; None otherwise and for a result that is not finite (a
+        NaN or inf in the state, or an extreme state): the general path answers those."""
+        xn = self._express_state(x)
+        if xn is None:
             return None
         for j, a, b in self._left_alone:  # a periodic coordinate beyond the data: the general path shifts it
             if not a <= xn.item(0, j) <= b:  # (False for a NaN)
                 return None
-        one = m.predict_one_np(xn)
+        one = self.model.predict_one_np(xn)
         if one is None or not one[2]:
             return None
         return torch.from_numpy(one[0]), torch.from_numpy(one[1])
 
     def error_bound(self, x) -> torch.Tensor:
-        """The certified bound on the prediction error; the path as in `predict`.
+        """The certified bound on the prediction error. One state: the single-robot filter's compiled step
+        (`step_one`, the bound alone wrapped as a tensor); else the path of `predict_with_bound`.
 
         Args:
             x (torch.Tensor | numpy.ndarray): (B, n) float64 states.
@@ -313,6 +323,11 @@ class Controller:
         Returns:
             (B, K+1) bound on ||x_k - xs[:, k]|| over `bound_components` (+inf where nothing is certified).
         """
+        xn = self._express_state(x)
+        if xn is not None and math.isfinite(sum(xn[0].tolist())):  # one state: the filter's compiled step
+            one = self.step_one(np.ascontiguousarray(xn[0]), self._identity)
+            if one is not None:
+                return torch.from_numpy(one[2][None])
         return self.predict_with_bound(x)[2]
 
     def predict_with_bound(self, x) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:

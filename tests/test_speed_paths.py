@@ -70,6 +70,36 @@ def test_public_api_equals_the_torch_path(ctrl, B):
         np.testing.assert_allclose(info["mu"].numpy(), info_t["mu"], rtol=1e-12, atol=1e-15)
 
 
+def test_one_state_error_bound_takes_the_filter_step_and_equals_the_torch_path(ctrl, monkeypatch):
+    """`error_bound` of one state is the single-robot filter's compiled step (`step_one`): the same bound as
+    the torch prediction through `evaluate_np`, inside the region, outside it (speed beyond v_max: +inf),
+    with headings the periodic shift moves, and the general path's error for a NaN."""
+    served = []
+    orig = ctrl.step_one
+
+    def spy(*args):
+        out = orig(*args)
+        served.append(out is not None)
+        return out
+
+    monkeypatch.setattr(ctrl, "step_one", spy)
+    x = _states(60, 11, heading=40.0)
+    x[:5, 2] = [0.3, -0.3, 0.16, 1e3, -0.151]  # beyond the backup's certified speed
+    for row in x:
+        xt = torch.from_numpy(row[None].copy())
+        with torch.no_grad():
+            xs_t, _ = ctrl._predict_torch(xt)
+        e_t, _ = ctrl.bound.evaluate_np(row[None], xs_t.numpy(), ctrl.certified_region_np(row[None]))
+        for arg in (xt, row[None].copy()):
+            e = ctrl.error_bound(arg)
+            assert e.shape == (1, ctrl.K + 1) and e.dtype == torch.float64
+            np.testing.assert_allclose(e.numpy(), e_t, rtol=1e-9, atol=1e-12)
+    assert len(served) == 120 and sum(served) >= 110  # (None only where the general path must answer)
+    assert np.isinf(ctrl.error_bound(x[:1]).numpy()).all()
+    with pytest.raises(ValueError, match="NaN or inf"):
+        ctrl.error_bound(torch.tensor([[0.0, float("nan"), 0.0, 0.0]], dtype=torch.float64))
+
+
 def test_small_batches_do_not_run_torch_and_large_ones_do(ctrl, monkeypatch):
     """Which path answers: a small CPU batch never reaches the torch model (so not torch's thread pool); a
     larger one does; the user's torch thread setting is left as it is."""
