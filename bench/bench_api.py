@@ -8,8 +8,9 @@ environment: torch's default intra-op threads and numpy's default BLAS threads (
 The three calls take turns in blocks of T calls (default 20) on the same states; each call is timed on its
 own (median and p99). Then the public call and the numpy path each on its own, N calls each in blocks of
 500 consecutive calls taking turns (what a control loop calling only it sees: the tail without the other
-paths' cache traffic in between; the blocks spread the machine's drift over both). Then
-batches: ctrl.predict against predict_np per state, B = 1 ... 1000.
+paths' cache traffic in between; the blocks spread the machine's drift over both). Then the bound of
+one state, `ctrl.error_bound` against the filter's compiled step `ctrl.step_one`, in turns. Then batches:
+ctrl.predict against predict_np per state, B = 1 ... 1000.
 """
 
 from __future__ import annotations
@@ -110,6 +111,14 @@ def main():
         res["runs"][load] = {k: summary(v) for k, v in t.items()}
         res["runs"][load]["load_average"] = os.getloadavg()[0]
         res["alone"] = {**res.get("alone", {}), load: {k: summary(v) for k, v in alone.items()}}
+    # the bound: ctrl.error_bound (torch in, torch out) against the filter's own compiled step (numpy)
+    g = [np.ascontiguousarray(ctrl.system.g_np(a)[0]) for a in arrays]
+    bound_fns = {"ctrl.error_bound": lambda i: ctrl.error_bound(tensors[i]),
+                 "ctrl.step_one": lambda i: ctrl.step_one(arrays[i][0], g[i])}
+    for fn in bound_fns.values():
+        for i in range(50):
+            fn(i)
+    res["bound"] = {k: summary(v) for k, v in turns(bound_fns, states, args.calls // 2, args.turn).items()}
     batched = {}
     for B in (1, 10, 32, 33, 100, 1000):
         x = np.resize(states, (B, 4))
@@ -145,6 +154,10 @@ def main():
         for k, s in r.items():
             md.append(f"| {load} | {k} | {s['median_us']:.1f} | {s['p90_us']:.1f} | {s['p99_us']:.1f} | "
                       f"{s['p99_us'] / s['median_us']:.1f} | {s['median_us'] / base:.2f} |")
+    eb, so = res["bound"]["ctrl.error_bound"], res["bound"]["ctrl.step_one"]
+    md += ["", "The bound of one state, in turns (other core idle): ctrl.error_bound "
+           f"{eb['median_us']:.1f} us median (p99 {eb['p99_us']:.1f}), the filter's step_one (numpy in, "
+           f"numpy out, Q g as well) {so['median_us']:.1f} us: {eb['median_us'] / so['median_us']:.2f}x"]
     md += ["", "| batch | ctrl.predict us/state | predict_np us/state |", "|---|---|---|"]
     md += [f"| {B} | {v['api']:.2f} | {v['numpy']:.2f} |" for B, v in batched.items()]
     write("public_api", res, "\n".join(md))
