@@ -115,7 +115,7 @@ def summary(ran: dict, quick: bool, seconds: float) -> str:
             eb, so = api["bound"]["ctrl.error_bound"]["median_us"], api["bound"]["ctrl.step_one"]["median_us"]
             rows.append(("ctrl.error_bound, one Dubins state, other core idle, in turns with the filter",
                          f"{eb:.1f} us median = {eb / so:.2f}x the filter's step_one ({so:.1f} us, which "
-                         "also gives Q g)", "the filter's path", _mark(eb / so <= 2)))
+                         "also gives Q g)", "the filter's path (no figure set)", ""))
     flt = _load("filter_step") if "filter" in ran else None
     if flt:
         whole = flt["parts"]["scenario"]["whole step"]["median_ms"] * 1e3
