@@ -91,8 +91,10 @@ def main():
     ap.add_argument("--json", default=None)
     ap.add_argument("--certificate", default="statistical", choices=("statistical", "sound"),
                     help="filter.certificate of the runs (sound: the bound's radii are checked)")
+    ap.add_argument("--progress", action="store_true",
+                    help="progress bars (the recalibration's episodes and true flows run for minutes)")
     args = ap.parse_args()
-    over = ["progress=false", "logger=none", "experiment=quadrotor_landing",
+    over = [f"progress={str(args.progress).lower()}", "logger=none", "experiment=quadrotor_landing",
             f"filter.certificate={args.certificate}"]
     if args.level is not None:
         over.append(f"margin.level={args.level}")

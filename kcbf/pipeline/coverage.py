@@ -22,11 +22,16 @@ from kcbf.backup.base import sampled_flow_np
 from kcbf.bounds.conformal import ConformalMargin
 
 
-def backup_truth(world, backup, X: np.ndarray, ts: float, Ts: float, K: int, chunk: int = 2048) -> np.ndarray:
+def backup_truth(world, backup, X: np.ndarray, ts: float, Ts: float, K: int, chunk: int = 2048,
+                 progress: bool = False) -> np.ndarray:
     """The true backup closed loop from every state: X (B, n) -> (B, K+1, n), input recomputed and held every
     `ts`, sampled every `Ts`, stepped by the world simulator (`kcbf.backup.base.sampled_flow_np`: numpy where
-    the world has `step_np`, e.g. the quadrotor, else torch)."""
-    return sampled_flow_np(world, backup, X, ts, Ts, K + 1, chunk=chunk)
+    the world has `step_np`, e.g. the quadrotor, else torch); `progress`: a bar over the states."""
+    from tqdm.auto import tqdm
+
+    with tqdm(total=X.shape[0], desc="true backup flows", unit="state", disable=not progress,
+              leave=False) as bar:
+        return sampled_flow_np(world, backup, X, ts, Ts, K + 1, chunk=chunk, bar=bar)
 
 
 class RecordingFilter:
@@ -126,7 +131,8 @@ def closed_loop_windows(cfg, ctrl, world, episodes: int, seed: int, states_per_e
     Runs `episodes` episodes of the configured scenario (variant `variant`) under the filter of `cfg.filter`
     with the controller's current margins, from hover starts randomised by `perturbed_landing_starts`; draws
     `states_per_episode` of each episode's airborne agent-steps at random (without replacement) and
-    simulates the true backup flow from each (`backup_truth`).
+    simulates the true backup flow from each (`backup_truth`). `progress`: a bar over the episodes, then one
+    over the true flows.
 
     Exchangeability: the windows of one episode are dependent (one closed loop); across episodes they are
     i.i.d. (independent starts). Split conformal is exact for one window per episode; with several per episode
@@ -145,9 +151,12 @@ def closed_loop_windows(cfg, ctrl, world, episodes: int, seed: int, states_per_e
     base = [list(p) for p in scenario.starts]
     filt = scenario.build_filter(ctrl, world, cfg.filter, variant)
     starts, ep_idx, visited, landed = [], [], 0, 0
-    for e in range(int(episodes)):
+    from tqdm.auto import tqdm
+
+    for e in tqdm(range(int(episodes)), desc="closed-loop calibration episodes", unit="episode",
+                  disable=not progress):
         scenario.starts = perturbed_landing_starts(base, rng, start_xy, start_z)
-        ep = scenario.run(ctrl, world, filt, variant, rng=rng, progress=progress)
+        ep = scenario.run(ctrl, world, filt, variant, rng=rng, progress=False)
         X = ep.arrays["x"][:-1][ep.arrays["active"]]
         visited += X.shape[0]
         landed += int(np.sum(ep.arrays["landed"]))
@@ -156,7 +165,7 @@ def closed_loop_windows(cfg, ctrl, world, episodes: int, seed: int, states_per_e
         ep_idx.append(np.full(pick.size, e))
     scenario.starts = base
     X0 = np.concatenate(starts)
-    wins = backup_truth(world, ctrl.backup, X0, ctrl.ts, ctrl.Ts, ctrl.K)
+    wins = backup_truth(world, ctrl.backup, X0, ctrl.ts, ctrl.Ts, ctrl.K, progress=progress)
     info = {"episodes": int(episodes), "states_visited": int(visited), "windows": int(X0.shape[0]),
             "landed": landed}
     return wins, np.concatenate(ep_idx), info
