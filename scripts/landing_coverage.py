@@ -63,6 +63,18 @@ def recalibrate(cfg, ctrl, world, backup, scale: float, closed_loop: int) -> dic
     return info
 
 
+def continue_passes(cfg, ctrl, world, backup, closed_loop: int, start: str) -> dict:
+    """Closed-loop passes (`margin.closed_loop.passes`, replace) from the margins already in `ctrl` (loaded
+    from `start`): each pass calibrates on its own episodes' windows only, so no first calibration is built
+    (the two trajectories passed as `cal` are not used by a replacing calibration)."""
+    from kcbf.pipeline.training import _closed_loop_recalibration
+
+    cal = pipeline.get_data(cfg, world, backup, seed=int(cfg.seed) + 7919, n_trajectories=2)
+    cfg.margin.closed_loop.episodes = closed_loop
+    cfg.margin.closed_loop.seed_offset = int(cfg.margin.closed_loop.get("seed_offset", 104729)) + 1000
+    return {"continued_from": start, "closed_loop": _closed_loop_recalibration(cfg, ctrl, world, cal)}
+
+
 def predict_positions(ctrl, X: np.ndarray, chunk: int = 256) -> np.ndarray:
     """The model's predictions (S, K+1, n), in chunks (the sensitivities are large)."""
     return np.concatenate([ctrl.model.predict_np(X[s : s + chunk])[0] for s in range(0, X.shape[0], chunk)])
@@ -91,6 +103,10 @@ def main():
     ap.add_argument("--json", default=None)
     ap.add_argument("--certificate", default="statistical", choices=("statistical", "sound"),
                     help="filter.certificate of the runs (sound: the bound's radii are checked)")
+    ap.add_argument("--passes", type=int, default=None, help="margin.closed_loop.passes")
+    ap.add_argument("--continue-from", default=None,
+                    help="margins to start the closed-loop passes from (a --margins file of an earlier call) "
+                         "instead of a first calibration; needs --replace and --closed-loop")
     ap.add_argument("--progress", action="store_true",
                     help="progress bars (the recalibration's episodes and true flows run for minutes)")
     args = ap.parse_args()
@@ -104,6 +120,11 @@ def main():
         over.append(f"margin.closed_loop.states_per_episode={args.states_per_episode}")
     if args.replace:
         over.append("margin.closed_loop.replace=true")
+    if args.passes is not None:
+        over.append(f"margin.closed_loop.passes={args.passes}")
+    if args.continue_from and not (args.replace and args.closed_loop):
+        ap.error("--continue-from: the passes calibrate on their own windows only, so it needs --replace and "
+                 "--closed-loop N (the first calibration it skips would otherwise be part of the margins)")
     if args.duration is not None:
         over.append(f"scenario.duration={args.duration}")
     if args.adaptive != "off":
@@ -117,6 +138,11 @@ def main():
     if args.margins and Path(args.margins).exists():
         ctrl.margin = ConformalMargin.from_state(torch.load(args.margins, weights_only=False))
         cal_info = {"loaded": args.margins}
+    elif args.continue_from:
+        ctrl.margin = ConformalMargin.from_state(torch.load(args.continue_from, weights_only=False))
+        cal_info = continue_passes(cfg, ctrl, world, backup, args.closed_loop, args.continue_from)
+        if args.margins:
+            torch.save(ctrl.margin.state(), args.margins)
     elif args.level is not None or args.scale is not None or args.closed_loop:
         cal_info = recalibrate(cfg, ctrl, world, backup, args.scale or 1.0, args.closed_loop)
         if args.margins:

@@ -406,3 +406,38 @@ def test_closed_loop_calibration_and_adaptive_filter_end_to_end_small(tmp_path):
     with pytest.raises(ValueError, match="filter.adaptive"):
         sc.build_filter(ctrl, world, load_config([*ov, "filter.adaptive.enabled=true",
                                                   "filter.certificate=none"]).filter, 3)
+
+
+def test_closed_loop_passes_run_each_under_the_last_passes_margins(monkeypatch):
+    """margin.closed_loop.passes: every pass runs new episodes (another seed) under the margins the pass
+    before gave, and calibrates on its own windows; passes < 1 is an error naming the key."""
+    import types
+
+    from kcbf.config import load_config
+    from kcbf.pipeline import coverage, training
+
+    seen = []
+
+    def fake_windows(cfg, ctrl, world, episodes, seed, states_per_episode, **kw):
+        seen.append((seed, ctrl.margin))
+        return np.zeros((3, 2, 1)), np.arange(3), {"episodes": episodes, "states_visited": 9, "windows": 3,
+                                                   "landed": 0}
+
+    made = []
+
+    def fake_calibrate(cfg, ctrl, cal, extra=None, replace=False):
+        made.append(types.SimpleNamespace(q=np.array([len(made) + 1.0, np.inf]), replace=replace))
+        return made[-1]
+
+    monkeypatch.setattr(coverage, "closed_loop_windows", fake_windows)
+    monkeypatch.setattr(training, "calibrate_margins", fake_calibrate)
+    cfg = load_config(["experiment=quadrotor_landing", "margin.closed_loop.episodes=4",
+                       "margin.closed_loop.passes=3", "margin.closed_loop.replace=true", "progress=false"])
+    ctrl = types.SimpleNamespace(margin="first calibration")
+    info = training._closed_loop_recalibration(cfg, ctrl, None, None)
+    assert [m for _, m in seen] == ["first calibration", made[0], made[1]]
+    assert len({s for s, _ in seen}) == 3 and ctrl.margin is made[2] and all(m.replace for m in made)
+    assert info["passes"] == 3 and info["q_per_pass"] == [[1.0, np.inf], [2.0, np.inf], [3.0, np.inf]]
+    cfg.margin.closed_loop.passes = 0
+    with pytest.raises(ValueError, match="margin.closed_loop.passes"):
+        training._closed_loop_recalibration(cfg, ctrl, None, None)

@@ -78,21 +78,36 @@ def _closed_loop_recalibration(cfg: DictConfig, ctrl, world, cal) -> dict:
     """`margin.closed_loop`: run filtered episodes of the configured scenario with the first calibration,
     simulate backup windows from the states they visited, and calibrate the margins again on the on-policy
     windows plus these (or these only: `replace`). The calibration distribution then contains the filtered
-    closed loop, where the margins are used (`kcbf.pipeline.coverage.closed_loop_windows`)."""
+    closed loop, where the margins are used (`kcbf.pipeline.coverage.closed_loop_windows`).
+
+    `passes` (default 1): repeat with new episodes under the margins the last pass gave (other starts each
+    pass), each pass calibrating on its own episodes' windows: the margins and the closed loop they were
+    calibrated on come closer (a fixed-point iteration; the returned info is the last pass's, with the
+    q of every pass in "q_per_pass")."""
     from kcbf.pipeline.coverage import closed_loop_windows
 
     cl = cfg.margin.closed_loop
+    passes = int(cl.get("passes", 1))
+    if passes < 1:
+        raise ValueError(f"margin.closed_loop.passes: expected an integer >= 1, got {cl.get('passes')}")
     t0 = time.perf_counter()
-    wins, ep, info = closed_loop_windows(
-        cfg, ctrl, world, int(cl.episodes), int(cfg.seed) + int(cl.get("seed_offset", 104729)),
-        int(cl.get("states_per_episode", 400)), variant=cl.get("variant", 3),
-        start_xy=float(cl.get("start_xy", 0.05)), start_z=float(cl.get("start_z", 0.2)),
-        progress=bool(cfg.get("progress", True)))
-    # one group per window (every visited state its own backup trajectory), or per episode (exact
-    # exchangeability, as many windows per region as episodes)
-    group = ep if bool(cl.get("one_per_episode", False)) else np.arange(ep.size)
-    replace = bool(cl.get("replace", False))
-    ctrl.margin = calibrate_margins(cfg, ctrl, cal, extra=(wins, group), replace=replace)
+    q_per_pass = []
+    for p in range(passes):
+        wins, ep, info = closed_loop_windows(
+            cfg, ctrl, world, int(cl.episodes), int(cfg.seed) + int(cl.get("seed_offset", 104729)) + 7 * p,
+            int(cl.get("states_per_episode", 400)), variant=cl.get("variant", 3),
+            start_xy=float(cl.get("start_xy", 0.05)), start_z=float(cl.get("start_z", 0.2)),
+            progress=bool(cfg.get("progress", True)))
+        # one group per window (every visited state its own backup trajectory), or per episode (exact
+        # exchangeability, as many windows per region as episodes)
+        group = ep if bool(cl.get("one_per_episode", False)) else np.arange(ep.size)
+        replace = bool(cl.get("replace", False))
+        ctrl.margin = calibrate_margins(cfg, ctrl, cal, extra=(wins, group), replace=replace)
+        q_per_pass.append([float(q) for q in ctrl.margin.q])
+        log.info("margin.closed_loop pass %d of %d: %d windows from %d episodes (%d landed)", p + 1, passes,
+                 info["windows"], info["episodes"], info["landed"])
+    info["passes"] = passes
+    info["q_per_pass"] = q_per_pass
     info["time_s"] = time.perf_counter() - t0
     log.info("margin.closed_loop: %d windows from %d episodes, recalibrated in %.0f s", info["windows"],
              info["episodes"], info["time_s"])
