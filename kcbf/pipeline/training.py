@@ -81,9 +81,9 @@ def _closed_loop_recalibration(cfg: DictConfig, ctrl, world, cal) -> dict:
     closed loop, where the margins are used (`kcbf.pipeline.coverage.closed_loop_windows`).
 
     `passes` (default 1): repeat with new episodes under the margins the last pass gave (other starts each
-    pass), each pass calibrating on its own episodes' windows: the margins and the closed loop they were
-    calibrated on come closer (a fixed-point iteration; the returned info is the last pass's, with the
-    q of every pass in "q_per_pass")."""
+    pass), each pass calibrating on its own episodes' windows (plus the on-policy ones unless `replace`):
+    the margins and the closed loop they were calibrated on come closer (a fixed-point iteration, not
+    shown to converge; the returned info is the last pass's, with the q of every pass in "q_per_pass")."""
     from kcbf.pipeline.coverage import closed_loop_windows
 
     cl = cfg.margin.closed_loop
