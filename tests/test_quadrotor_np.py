@@ -375,3 +375,46 @@ def test_bad_input_raises():
         rates_and_tangent_np(system, x, None, np.zeros((2, 15, 3)))
     with pytest.raises(ValueError, match="Quadrotor"):
         rates_np(DubinsCar(), x)
+
+
+@pytest.mark.parametrize("B", [2, 40])  # the dense product (B <= 16) and the gathered one
+def test_flows_read_no_uninitialised_memory(monkeypatch, B):
+    """Every numpy buffer the quadrotor flows allocate with np.empty is written before it is read: with
+    np.empty returning NaN-filled memory (what a long-running process may find there), the nominal
+    continuous flow, the ZOH backup flow and the world step give the same finite results as with fresh
+    memory. (The polynomial kernel's workspace once left the ground-effect rows unset without the ground
+    effect; 0 x NaN in its dense product made a prediction NaN in one full-suite run, 2026-12-21.)"""
+    from _helpers import quad_starts
+
+    rng = np.random.default_rng(4)
+    x = quad_starts(rng, B)
+    u = rng.uniform(0.5, 1.0, (B, 4))
+    nominal, world = Quadrotor(), Quadrotor(ground_effect=True)
+    backup = HoverPD(world)
+
+    def run():
+        return (*continuous_flow_sensitivity(nominal, backup, x, 0.01, 3),
+                *backup_flow_sensitivity(world, backup, x, 1e-3, 0.01, 3),
+                world_step_np(world, x, u, 1e-3), world_step_np(nominal, x, u, 1e-3))
+
+    clean = run()
+    empty = np.empty
+
+    def poisoned(*args, **kwargs):
+        a = empty(*args, **kwargs)
+        if a.dtype.kind == "f":
+            a.fill(np.nan)
+        return a
+
+    import kcbf.backup.quadrotor_flow as qf
+    import kcbf.systems.quadrotor_np as qn
+
+    qf._KERNELS.clear()  # new kernels and workspaces, built under the poisoned np.empty
+    monkeypatch.setattr(np, "empty", poisoned)
+    dirty = run()
+    monkeypatch.setattr(np, "empty", empty)
+    qf._KERNELS.clear()
+    assert qn.np is np
+    for a, b in zip(clean, dirty, strict=True):
+        assert np.isfinite(a).all()
+        np.testing.assert_array_equal(b, a)

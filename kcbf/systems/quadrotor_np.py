@@ -626,8 +626,8 @@ class _PolyKernel:
         array M (rows = monomials, base quantities first), its flat view, the per-level flat gather indices
         and output views, and the views of M that `eval` writes (made once: view creation is a noticeable
         part of a small-batch evaluation)."""
-        M = np.empty((self.nrow, B))
-        M[0] = 1.0
+        M = np.zeros((self.nrow, B))  # zeros: `eval` leaves G, G' unset without the ground effect, and the
+        M[0] = 1.0  # dense product multiplies every row (0 x NaN from stale memory would be NaN)
         Mf = M.ravel()
         levels = [(self.flat_index(pf, B), n * B, Mf[start * B:stop * B])
                   for start, stop, n, pf in self.levels]
