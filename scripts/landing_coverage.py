@@ -63,16 +63,15 @@ def recalibrate(cfg, ctrl, world, backup, scale: float, closed_loop: int) -> dic
     return info
 
 
-def continue_passes(cfg, ctrl, world, backup, closed_loop: int, start: str) -> dict:
+def continue_passes(cfg, ctrl, world, closed_loop: int, start: str) -> dict:
     """Closed-loop passes (`margin.closed_loop.passes`, replace) from the margins already in `ctrl` (loaded
-    from `start`): each pass calibrates on its own episodes' windows only, so no first calibration is built
-    (the two trajectories passed as `cal` are not used by a replacing calibration)."""
+    from `start`): each pass calibrates on its own episodes' windows only, so no calibration data is built
+    (a replacing calibration does not read it)."""
     from kcbf.pipeline.training import _closed_loop_recalibration
 
-    cal = pipeline.get_data(cfg, world, backup, seed=int(cfg.seed) + 7919, n_trajectories=2)
     cfg.margin.closed_loop.episodes = closed_loop
     cfg.margin.closed_loop.seed_offset = int(cfg.margin.closed_loop.get("seed_offset", 104729)) + 1000
-    return {"continued_from": start, "closed_loop": _closed_loop_recalibration(cfg, ctrl, world, cal)}
+    return {"continued_from": start, "closed_loop": _closed_loop_recalibration(cfg, ctrl, world, None)}
 
 
 def predict_positions(ctrl, X: np.ndarray, chunk: int = 256) -> np.ndarray:
@@ -140,7 +139,7 @@ def main():
         cal_info = {"loaded": args.margins}
     elif args.continue_from:
         ctrl.margin = ConformalMargin.from_state(torch.load(args.continue_from, weights_only=False))
-        cal_info = continue_passes(cfg, ctrl, world, backup, args.closed_loop, args.continue_from)
+        cal_info = continue_passes(cfg, ctrl, world, args.closed_loop, args.continue_from)
         if args.margins:
             torch.save(ctrl.margin.state(), args.margins)
     elif args.level is not None or args.scale is not None or args.closed_loop:

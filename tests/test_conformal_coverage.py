@@ -369,6 +369,10 @@ def test_closed_loop_windows_extend_or_replace_the_calibration():
     assert added.margins[0, 0, -1] > 3 * base.margins[0, 0, -1]  # the harder windows widen the margins
     per_episode = calibrate_margins(cfg, ctrl, cal, extra=(extra, np.arange(400) // 40), replace=True)
     assert per_episode.n_cal[0] == 5  # one window per episode and region: 10 episodes, half decide q
+    without_data = calibrate_margins(cfg, ctrl, None, extra=(extra, np.arange(400)), replace=True)
+    np.testing.assert_array_equal(without_data.margins, only.margins)  # replace reads no calibration data
+    with pytest.raises(ValueError, match="replace=True needs the extra windows"):
+        calibrate_margins(cfg, ctrl, cal, replace=True)
 
 
 # ---------------------------------------------------------------------------------------- end to end

@@ -169,6 +169,9 @@ def test_numpy_rollout_equals_the_torch_rollout_and_serves_the_pac_truth(world, 
     np.testing.assert_array_equal(
         base.sampled_flow_np(car, BrakeAndTurn(car), xc, 0.02, 0.1, 4, chunk=1),
         rollout_unchecked(car, BrakeAndTurn(car), torch.from_numpy(xc), 0.02, 0.1, 4).numpy())
+    np.testing.assert_array_equal(  # only the asked columns kept, in their order
+        base.sampled_flow_np(car, BrakeAndTurn(car), xc, 0.02, 0.1, 4, chunk=1, components=(3, 0)),
+        rollout_unchecked(car, BrakeAndTurn(car), torch.from_numpy(xc), 0.02, 0.1, 4).numpy()[..., [3, 0]])
     with pytest.raises(ValueError, match="x0"):
         base.sampled_flow_np(car, BrakeAndTurn(car), np.full((1, 4), np.nan), 0.02, 0.1, 4)
     with pytest.raises(ValueError, match="rollout_np: needs DubinsCar.step_np and a policy without its own"):

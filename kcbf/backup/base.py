@@ -252,7 +252,8 @@ def rollout_np(system: ControlAffineSystem, policy: BackupPolicy, x0: np.ndarray
 
 
 def sampled_flow_np(system: ControlAffineSystem, policy: BackupPolicy, x0: np.ndarray, ts: float, Ts: float,
-                    n_samples: int, chunk: int = 2048, bar=None) -> np.ndarray:
+                    n_samples: int, chunk: int = 2048, bar=None,
+                    components: tuple[int, ...] | None = None) -> np.ndarray:
     """The sampled backup closed loop from numpy states, on the fastest path the closed loop has: `rollout_np`
     where `numpy_rollout_supported`, else `rollout_unchecked` in torch (no grad), `chunk` states at a time.
 
@@ -263,9 +264,11 @@ def sampled_flow_np(system: ControlAffineSystem, policy: BackupPolicy, x0: np.nd
         ts, Ts, n_samples: as in `rollout`.
         chunk: states per call.
         bar: None, or a progress bar updated by the states done.
+        components: keep only these state coordinates (None: all), chunk by chunk (a PAC sample of 190k
+            quadrotor states keeps 3 of 16 columns: 0.5 instead of 2.5 GB).
 
     Returns:
-        (B, n_samples, n) float64 trajectories.
+        (B, n_samples, p) float64 trajectories (p = len(components), or n).
 
     Raises:
         ValueError: bad x0 (as `rollout`), ts or Ts not positive, Ts not a multiple of ts.
@@ -274,14 +277,15 @@ def sampled_flow_np(system: ControlAffineSystem, policy: BackupPolicy, x0: np.nd
 
     x0 = as_state_array(np.asarray(x0, dtype=np.float64), system.n, name="x0")
     numpy_path = numpy_rollout_supported(system, policy)
-    out = np.empty((x0.shape[0], n_samples, x0.shape[1]))
+    cols = slice(None) if components is None else list(components)
+    out = np.empty((x0.shape[0], n_samples, x0.shape[1] if components is None else len(cols)))
     with torch.no_grad():
         for s0 in range(0, x0.shape[0], chunk):
             x = x0[s0:s0 + chunk]
-            out[s0:s0 + x.shape[0]] = (
-                rollout_np(system, policy, x, ts, Ts, n_samples) if numpy_path
-                else rollout_unchecked(system, policy, torch.from_numpy(np.ascontiguousarray(x)), ts, Ts,
-                                       n_samples).numpy())
+            xs = (rollout_np(system, policy, x, ts, Ts, n_samples) if numpy_path
+                  else rollout_unchecked(system, policy, torch.from_numpy(np.ascontiguousarray(x)), ts, Ts,
+                                         n_samples).numpy())
+            out[s0:s0 + x.shape[0]] = xs[..., cols]
             if bar is not None:
                 bar.update(x.shape[0])
     return out

@@ -116,8 +116,8 @@ def true_futures(policy: BackupPolicy, states: np.ndarray, ts: float, Ts: float,
                  components: tuple[int, ...], chunk: int = 2048, bar=None) -> np.ndarray:
     """Phi_k(x)[components] of the sampled flow at `states` (B, n) -> (B, K+1, p) (`sampled_flow_np`: numpy
     where the closed loop has a numpy step, else torch)."""
-    xs = sampled_flow_np(policy.system, policy, states, ts, Ts, K + 1, chunk=chunk, bar=bar)
-    return xs[..., list(components)]
+    return sampled_flow_np(policy.system, policy, states, ts, Ts, K + 1, chunk=chunk, bar=bar,
+                           components=components)
 
 
 def flow_term_ratios(bound, states: np.ndarray, futures: np.ndarray, profile: np.ndarray,

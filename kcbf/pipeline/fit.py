@@ -397,21 +397,24 @@ def calibrate_margins(cfg: DictConfig, ctrl: Controller, cal: TrajectoryDataset,
 
     extra: None, or (windows (M, K+1, n), group index (M,)) more calibration windows (closed-loop ones,
     `kcbf.pipeline.coverage.closed_loop_windows`); each group counts as a trajectory of its own (one window
-    per group and region). replace: calibrate on `extra` only."""
+    per group and region). replace: calibrate on `extra` only (`cal` is not read and may be None)."""
     from kcbf.bounds.conformal import calibrate_conformal
 
     mc = cfg.margin
     model = ctrl.model
-    if bool(mc.get("preselect", False)):
-        windows, traj = _preselected_windows(cfg, ctrl, cal)
-    else:
-        windows, idx = cal.windows(ctrl.K, absorbing=absorbing_states(ctrl.backup, ctrl.ts))
-        traj = idx[:, 0]
+    if replace and extra is None:
+        raise ValueError("calibrate_margins: replace=True needs the extra windows it replaces the data with")
     if extra is not None:
         ew, ei = np.asarray(extra[0], dtype=np.float64), np.asarray(extra[1], dtype=np.int64)
-        if replace:
-            windows, traj = ew, ei
+    if replace:
+        windows, traj = ew, ei
+    else:
+        if bool(mc.get("preselect", False)):
+            windows, traj = _preselected_windows(cfg, ctrl, cal)
         else:
+            windows, idx = cal.windows(ctrl.K, absorbing=absorbing_states(ctrl.backup, ctrl.ts))
+            traj = idx[:, 0]
+        if extra is not None:
             windows = np.concatenate((windows, ew))
             traj = np.concatenate((traj, traj.max(initial=-1) + 1 + ei))
     return calibrate_conformal(

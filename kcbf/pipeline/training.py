@@ -90,6 +90,7 @@ def _closed_loop_recalibration(cfg: DictConfig, ctrl, world, cal) -> dict:
     passes = int(cl.get("passes", 1))
     if passes < 1:
         raise ValueError(f"margin.closed_loop.passes: expected an integer >= 1, got {cl.get('passes')}")
+    replace = bool(cl.get("replace", False))
     t0 = time.perf_counter()
     q_per_pass = []
     for p in range(passes):
@@ -101,7 +102,6 @@ def _closed_loop_recalibration(cfg: DictConfig, ctrl, world, cal) -> dict:
         # one group per window (every visited state its own backup trajectory), or per episode (exact
         # exchangeability, as many windows per region as episodes)
         group = ep if bool(cl.get("one_per_episode", False)) else np.arange(ep.size)
-        replace = bool(cl.get("replace", False))
         ctrl.margin = calibrate_margins(cfg, ctrl, cal, extra=(wins, group), replace=replace)
         q_per_pass.append([float(q) for q in ctrl.margin.q])
         log.info("margin.closed_loop pass %d of %d: %d windows from %d episodes (%d landed)", p + 1, passes,
