@@ -55,6 +55,7 @@ from kcbf.bounds.kinds import BOUND_KINDS, legacy_kind
 from kcbf.bounds.pac import scenario_sample_size
 from kcbf.dictionaries.base import Dictionary
 from kcbf.dictionaries.gated import GatedDictionary
+from kcbf.koopman import kernels
 from kcbf.koopman.frame import frame_model, model_from_frame_spec
 from kcbf.koopman.model import KoopmanModel
 from kcbf.systems.base import ControlAffineSystem
@@ -298,20 +299,55 @@ class Controller:
             return None
         return xn
 
+    def _lean(self) -> tuple | None:
+        """What `_express` calls, looked up once per model: (the one-state lift (1, n) -> (D, 1 + n) or None,
+        C_x A^k in the kernels' layout, K + 1, n, the periodic coordinates' ranges), or None where the
+        express lane does not serve (no `KoopmanModel`, kernels off, no numpy path, a model off the CPU).
+        Rebuilt when the model, its C_x A^k, its dictionary or the kernels' switch change."""
+        m = self.model
+        c = self.__dict__.get("_lean_for")
+        if c is None or c[0] is not m or c[1] is not getattr(m, "CA", None) or c[2] is not getattr(
+                m, "dictionary", None) or c[3] is not _jit.ENABLED:
+            lean = None
+            if type(m) is KoopmanModel and _jit.ENABLED and self._numpy_model():
+                d = m.dictionary
+                lift = getattr(d, "stack_one_np", None) or m._stack_one
+                lean = (lift, m._CA_T, m.K + 1, m._n, tuple(self._left_alone))
+            c = self.__dict__["_lean_for"] = (m, getattr(m, "CA", None), getattr(m, "dictionary", None),
+                                              _jit.ENABLED, lean)
+        return c[4]
+
     def _express(self, x) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """`predict` of the state `_express_state` serves, whose periodic coordinates need no shift, by
-        `KoopmanModel.predict_one_np` -> xs, Q tensors; None otherwise and for a result that is not finite (a
-        NaN or inf in the state, or an extreme state): the general path answers those."""
-        xn = self._express_state(x)
-        if xn is None:
+        """`predict` of one (1, n) float64 state (a CPU tensor without grad, read through its numpy view, or a
+        numpy array) whose periodic coordinates need no shift, in as few Python steps as it takes: the
+        dictionary's one-state lift and `kcbf.koopman.kernels.predict_one`, as `KoopmanModel.predict_one_np`
+        -> xs, Q tensors. None for anything else and for a result that is not finite (a NaN or inf in the
+        state, or an extreme state): the general path answers those, with its checks and messages."""
+        lean = self._lean()
+        if lean is None:
             return None
-        for j, a, b in self._left_alone:  # a periodic coordinate beyond the data: the general path shifts it
+        if type(x) is torch.Tensor:
+            try:
+                xn = x.numpy()  # a view; refused for grad, another device, a sparse layout or a negative bit
+            except (RuntimeError, TypeError):
+                return None
+        elif type(x) is np.ndarray:
+            xn = x
+        else:
+            return None
+        if xn.dtype is not _F64 or xn.shape != self._one_shape:
+            return None
+        lift, CAT, K1, n, periodic = lean
+        for j, a, b in periodic:  # a periodic coordinate beyond the data: the general path shifts it
             if not a <= xn.item(0, j) <= b:  # (False for a NaN)
                 return None
-        one = self.model.predict_one_np(xn)
-        if one is None or not one[2]:
+        S = lift(xn)
+        if S is None:
             return None
-        return torch.from_numpy(one[0]), torch.from_numpy(one[1])
+        xs, Q = np.empty((1, K1, n)), np.empty((1, K1, n, n))
+        if not kernels.predict_one(S, CAT, xs[0], Q[0]):
+            return None
+        return torch.from_numpy(xs), torch.from_numpy(Q)
 
     def error_bound(self, x) -> torch.Tensor:
         """The certified bound on the prediction error. One state: the single-robot filter's compiled step

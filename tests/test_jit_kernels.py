@@ -150,6 +150,48 @@ def test_public_predict_one_state_takes_the_kernel_and_matches_torch(ctrl):
         ctrl.predict(sparse)
 
 
+def test_one_state_lift_and_the_express_lane_follow_the_model(ctrl):
+    """`stack_one_np` is `stack_np`'s one state to the bit (any strides); the express lane's cached plan is
+    rebuilt when the model, its dictionary's buffers or the kernels' switch change, so it never answers for
+    a model the controller no longer has."""
+    import copy
+
+    rng = np.random.default_rng(3)
+    d = ctrl.model.dictionary
+    for x in _dubins_states(rng, 20):
+        wide = np.zeros((1, 8))
+        wide[0, ::2] = x
+        for one in (x[None], wide[:, ::2]):
+            np.testing.assert_array_equal(d.stack_one_np(one), d.stack_np(np.ascontiguousarray(one))[:, :, 0])
+    c = copy.deepcopy(ctrl)
+    x = torch.tensor([[0.2, 0.1, 0.3, -0.5]], dtype=torch.float64)
+    xs0 = c.predict(x)[0].clone()
+    assert c._express(x) is not None
+    # new weights for the same dictionary object: the lane must read the new plan
+    sd = c.model.dictionary.state_dict()
+    E = sd["E"].clone()
+    hi = int(torch.argmax(E.sum(1)))  # a feature of degree >= 2 (not a state coordinate itself)
+    assert E[hi].sum() >= 2
+    E[hi, int(torch.argmax(E[hi]))] += 1
+    sd["E"] = E
+    # and the exponents of its derivatives, which the torch path reads
+    sd["dE"] = torch.clamp(E[:, None, :] - torch.eye(E.shape[1], dtype=E.dtype)[None], min=0.0)
+    c.model.dictionary.load_state_dict(sd)
+    c.model = type(c.model)(c.model.dictionary, c.model.A, c.model.K)
+    xs1, Q1 = c.predict(x)
+    xt, Qt = c._predict_torch(x)
+    torch.testing.assert_close(xs1, xt, rtol=0, atol=1e-12)
+    torch.testing.assert_close(Q1, Qt, rtol=0, atol=1e-12)
+    assert c._express(x) is not None and not torch.equal(xs1, xs0)
+    # another model object altogether (here: the original one): the lane serves it, not the last
+    c.model = ctrl.model
+    torch.testing.assert_close(c.predict(x)[0], xs0, rtol=0, atol=0)
+    with numpy_paths():  # the kernels switched off: no express lane, the numpy path answers the same
+        assert c._express(x) is None
+        torch.testing.assert_close(c.predict(x)[0], xs0, rtol=0, atol=1e-12)
+    assert c._express(x) is not None
+
+
 def _bound_both_paths(bound, x, xs):
     """The bound at one state through the kernel, and through the batched numpy path (two copies)."""
     region = np.ones(1, dtype=bool)

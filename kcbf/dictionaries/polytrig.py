@@ -125,6 +125,12 @@ class PolyTrigDictionary(Dictionary):
         copying it first (the result is a view into a slightly larger array)."""
         return self._plan().stack(x)
 
+    def stack_one_np(self, x: np.ndarray) -> np.ndarray | None:
+        """One state (1, n) float64 -> [phi | d phi/dx] (D, 1 + n) by the compiled kernel in as few Python
+        steps as it takes (the one-state lift of `KoopmanModel.predict_one_np` and `Controller.predict`);
+        None when the kernels are off or cannot compile (then `stack_np` answers)."""
+        return self._plan().stack_one(x)
+
     def jacobian_sparsity(self) -> tuple[tuple[np.ndarray | None, ...], np.ndarray]:
         """Where d phi / dx may be nonzero, from the exponents and trig factors alone.
 
@@ -379,6 +385,22 @@ class _StackPlan:
     def values(self, x: np.ndarray) -> np.ndarray:
         """(B, n) -> phi (D, B)."""
         return _product(self.table(x).take(self.idx_value, 0))
+
+    def stack_one(self, x: np.ndarray) -> np.ndarray | None:
+        """`PolyTrigDictionary.stack_one_np`: (1, n) -> (D, 1 + n) (a view of a new array), or None."""
+        if not _jit.ENABLED:
+            return None
+        args = self.__dict__.get("_kernel_args")
+        if args is None:
+            return self._first_one(x)
+        out = np.empty((args[0].shape[0], self.n + 1, 1))
+        _stack_kernel(np.ascontiguousarray(x), *args, out)
+        return out[:, :, 0]
+
+    def _first_one(self, x: np.ndarray) -> np.ndarray | None:
+        """`stack_one`'s first call: through `stack_compiled`, which compiles and says why it cannot."""
+        out = self.stack_compiled(x)
+        return None if out is None else out[:, :, 0]
 
     def stack_compiled(self, x: np.ndarray) -> np.ndarray | None:
         """`stack` by the compiled kernel (D, 1 + n, B), or None when it cannot compile (then the kernels are

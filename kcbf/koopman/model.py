@@ -194,9 +194,14 @@ class KoopmanModel:
         return xs, Qr, finite
 
     def _stack_one(self, x: np.ndarray) -> np.ndarray | None:
-        """[phi | d phi/dx] (D, 1 + n) of one state (1, n) from the dictionary's numpy path (`stack_np`, or
-        `features_and_jacobian_np` side by side), or None for a dictionary with neither."""
+        """[phi | d phi/dx] (D, 1 + n) of one state (1, n) from the dictionary's numpy path (`stack_one_np`,
+        `stack_np`, or `features_and_jacobian_np` side by side), or None for a dictionary with none."""
         d = self.dictionary
+        one = getattr(d, "stack_one_np", None)
+        if one is not None:
+            S = one(x)
+            if S is not None:
+                return S
         if hasattr(d, "stack_np"):
             return d.stack_np(x)[:, :, 0]
         if not hasattr(d, "features_and_jacobian_np"):
