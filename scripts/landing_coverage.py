@@ -19,7 +19,8 @@ With --level / --scale / --closed-loop (--preselect, --states-per-episode, --rep
 margins are first recalibrated (level, calibration trajectories as a share of data.n_trajectories,
 closed-loop episodes: `margin.closed_loop`; --replace calibrates on the closed-loop windows only);
 --margins FILE saves them there, or loads them from there when the file exists.
-Prints a markdown table.
+Prints a markdown table. Coverage is also reported over the certified steps only (finite margins and no
+fallback: the agent-steps whose input the QP certified with these margins).
 """
 
 from __future__ import annotations
@@ -149,7 +150,7 @@ def main():
     margin = ctrl.margin
     scenario = pipeline.make_scenario(cfg)
     base = [list(p) for p in scenario.starts]
-    rows, pooled = [], {"cov": [], "fin": [], "cov08": [], "reg": []}
+    rows, pooled = [], {"cov": [], "fin": [], "cov08": [], "reg": [], "used": []}
     t_all = time.perf_counter()
     for r in range(args.runs):
         rng = np.random.default_rng(args.seed0 + r)
@@ -166,21 +167,25 @@ def main():
         c08 = coverage_along(margin, pred, true, 0.8 * R)
         m = ep.metrics
         landed = sum(bool(m[k]) for k in m if k.startswith("q") and k.endswith("_landed"))
+        used = c["finite_mask"] & ~fb  # the steps whose input the QP certified with these margins
+        cov_used = float((c["covered_mask"] & used).sum() / used.sum()) if used.any() else None
         row = {"run": r, "states": c["states"], "finite": c["finite"], "coverage": c["coverage"],
-               "coverage_x0.8": c08["coverage"], "fallback_steps": int(fb.sum()), "landed": landed,
+               "coverage_x0.8": c08["coverage"], "fallback_steps": int(fb.sum()),
+               "certified_steps": int(used.sum()), "coverage_certified_steps": cov_used, "landed": landed,
                "max_impact_m_s": m["max_impact_speed_m_s"], "min_ground_barrier": m["min_ground_barrier"],
                "collisions": m["collisions"], "run_s": t_run,
                **{k: v for k, v in m.items() if k.startswith("adaptive_")}}
         rows.append(row)
         pooled["cov"].append(c["covered_mask"] & c["finite_mask"])
         pooled["fin"].append(c["finite_mask"])
+        pooled["used"].append(used)
         pooled["cov08"].append(c08["covered_mask"] & c08["finite_mask"])
         at = getattr(ctrl.model, "canonical_np", None)
         pooled["reg"].append(margin.region_of(X if at is None else at(X)))
         brief = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}
         print(json.dumps(brief), flush=True)
     scenario.starts = base
-    cov, fin, cov08 = (np.concatenate(pooled[k]) for k in ("cov", "fin", "cov08"))
+    cov, fin, cov08, used = (np.concatenate(pooled[k]) for k in ("cov", "fin", "cov08", "used"))
     per_run = np.array([row["coverage"] for row in rows])
     reg = np.concatenate(pooled["reg"])
     by_region = {r["name"]: {"finite": int(fin[reg == i].sum()),
@@ -202,6 +207,9 @@ def main():
         "finite": int(fin.sum()),
         "coverage_pooled": float(cov.sum() / max(1, fin.sum())),
         "coverage_x0.8_pooled": float(cov08.sum() / max(1, fin.sum())),
+        # over the agent-steps the filter certified an input with the margins (not the fallback steps)
+        "certified_steps": int(used.sum()),
+        "coverage_certified_steps_pooled": float((cov & used).sum() / max(1, used.sum())),
         "coverage_run_min": float(np.nanmin(per_run)),
         "coverage_run_median": float(np.nanmedian(per_run)),
         "runs_below_level": int((per_run < (1.0 if args.certificate == "sound" else margin.level)).sum()),
@@ -211,13 +219,15 @@ def main():
         "wall_s": time.perf_counter() - t_all,
     }
     print("\n| level | adaptive | runs | states (finite margins) | coverage pooled | min / median per run | "
-          "runs < level | margins x 0.8 | landed 3/3 | collisions |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "runs < level | margins x 0.8 | certified steps: coverage | landed 3/3 | collisions |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     print(f"| {summary['level'] or 'sound'} | {args.adaptive} | {args.runs} | {summary['states']} "
           f"({summary['finite']}) | "
           f"{summary['coverage_pooled']:.4f} | {summary['coverage_run_min']:.4f} / "
           f"{summary['coverage_run_median']:.4f} | {summary['runs_below_level']} | "
-          f"{summary['coverage_x0.8_pooled']:.4f} | {summary['all_landed_runs']} | {summary['collisions']} |")
+          f"{summary['coverage_x0.8_pooled']:.4f} | {summary['certified_steps']}: "
+          f"{summary['coverage_certified_steps_pooled']:.4f} | {summary['all_landed_runs']} | "
+          f"{summary['collisions']} |")
     print(json.dumps({k: v for k, v in summary.items() if k != "calibration"}, indent=None))
     if args.json:
         Path(args.json).write_text(json.dumps({"summary": summary, "runs": rows}, indent=1))
