@@ -104,6 +104,8 @@ def main():
     ap.add_argument("--certificate", default="statistical", choices=("statistical", "sound"),
                     help="filter.certificate of the runs (sound: the bound's radii are checked)")
     ap.add_argument("--passes", type=int, default=None, help="margin.closed_loop.passes")
+    ap.add_argument("--certified-only", action="store_true",
+                    help="margin.closed_loop.certified_only=true (windows from certified steps only)")
     ap.add_argument("--continue-from", default=None,
                     help="margins to start the closed-loop passes from (a --margins file of an earlier call) "
                          "instead of a first calibration; needs --replace and --closed-loop")
@@ -120,6 +122,8 @@ def main():
         over.append(f"margin.closed_loop.states_per_episode={args.states_per_episode}")
     if args.replace:
         over.append("margin.closed_loop.replace=true")
+    if args.certified_only:
+        over.append("margin.closed_loop.certified_only=true")
     if args.passes is not None:
         over.append(f"margin.closed_loop.passes={args.passes}")
     if args.continue_from and not (args.replace and args.closed_loop):

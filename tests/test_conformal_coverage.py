@@ -412,6 +412,46 @@ def test_closed_loop_calibration_and_adaptive_filter_end_to_end_small(tmp_path):
                                                   "filter.certificate=none"]).filter, 3)
 
 
+def test_closed_loop_windows_can_draw_from_the_certified_steps_only(monkeypatch):
+    """margin.closed_loop.certified_only: the windows start only at airborne agent-steps where the filter
+    certified an input (no fallback); an episode set with none is an error naming the key."""
+    import types
+
+    from kcbf.config import load_config
+    from kcbf.pipeline import coverage, scenarios
+
+    T, N, n = 30, 3, 16
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((T + 1, N, n))
+    active = rng.random((T, N)) < 0.8
+    fallback = rng.random((T, N)) < 0.6
+
+    class FakeScenario:
+        starts = [[0.0, 0.0, 1.0]] * N
+
+        def build_filter(self, *a):
+            return None
+
+        def run(self, *a, **k):
+            return types.SimpleNamespace(arrays={"x": x, "active": active, "fallback": fallback,
+                                                 "landed": np.zeros(N, bool)})
+
+    monkeypatch.setattr(scenarios, "make_scenario", lambda cfg: FakeScenario())
+    monkeypatch.setattr(coverage, "backup_truth", lambda world, backup, X0, *a, **k: X0[:, None])
+    cfg = load_config(["experiment=quadrotor_landing", "progress=false"])
+    ctrl = types.SimpleNamespace(backup=None, ts=0.001, Ts=0.01, K=1)
+    certified = x[:-1][active & ~fallback]
+    for only, pool in ((False, x[:-1][active]), (True, certified)):
+        wins, ep, info = coverage.closed_loop_windows(cfg, ctrl, None, 2, 0, 1000, certified_only=only)
+        assert wins.shape[0] == 2 * pool.shape[0] and info["states_drawn_from"] == 2 * pool.shape[0]
+        assert info["states_visited"] == 2 * int(active.sum()) and info["certified_only"] is only
+        drawn = {r.tobytes() for r in wins[:, 0]}
+        assert drawn == {r.tobytes() for r in pool}  # every state of the pool, nothing else
+    fallback[:] = True
+    with pytest.raises(ValueError, match="margin.closed_loop.*certified no step"):
+        coverage.closed_loop_windows(cfg, ctrl, None, 2, 0, 10, certified_only=True)
+
+
 def test_closed_loop_passes_run_each_under_the_last_passes_margins(monkeypatch):
     """margin.closed_loop.passes: every pass runs new episodes (another seed) under the margins the pass
     before gave, and calibrates on its own windows; passes < 1 is an error naming the key."""

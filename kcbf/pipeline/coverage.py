@@ -125,14 +125,17 @@ def perturbed_landing_starts(starts, rng: np.random.Generator, xy: float, z: flo
 
 def closed_loop_windows(cfg, ctrl, world, episodes: int, seed: int, states_per_episode: int,
                         variant=3, start_xy: float = 0.05, start_z: float = 0.2,
-                        progress: bool = False) -> tuple[np.ndarray, np.ndarray, dict]:
+                        progress: bool = False, certified_only: bool = False
+                        ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Backup windows from states visited by filtered episodes (`margin.closed_loop`).
 
     Runs `episodes` episodes of the configured scenario (variant `variant`) under the filter of `cfg.filter`
     with the controller's current margins, from hover starts randomised by `perturbed_landing_starts`; draws
     `states_per_episode` of each episode's airborne agent-steps at random (without replacement) and
     simulates the true backup flow from each (`backup_truth`). `progress`: a bar over the episodes, then one
-    over the true flows.
+    over the true flows. `certified_only`: draw only from the agent-steps where the filter certified an input
+    (no fallback), the states where the margins decide what the robot does (an episode without one gives
+    no windows).
 
     Exchangeability: the windows of one episode are dependent (one closed loop); across episodes they are
     i.i.d. (independent starts). Split conformal is exact for one window per episode; with several per episode
@@ -142,7 +145,8 @@ def closed_loop_windows(cfg, ctrl, world, episodes: int, seed: int, states_per_e
     pass does not close; the coverage measurement along runs is what checks it).
 
     Returns:
-        windows (M, K+1, n), episode index (M,), and {"episodes", "states_visited", "windows", "landed"}.
+        windows (M, K+1, n), episode index (M,), and {"episodes", "states_visited", "states_drawn_from",
+        "windows", "landed", "certified_only"}.
     """
     from kcbf.pipeline.scenarios import make_scenario
 
@@ -150,22 +154,29 @@ def closed_loop_windows(cfg, ctrl, world, episodes: int, seed: int, states_per_e
     rng = np.random.default_rng(seed)
     base = [list(p) for p in scenario.starts]
     filt = scenario.build_filter(ctrl, world, cfg.filter, variant)
-    starts, ep_idx, visited, landed = [], [], 0, 0
+    starts, ep_idx, visited, pool, landed = [], [], 0, 0, 0
     from tqdm.auto import tqdm
 
     for e in tqdm(range(int(episodes)), desc="closed-loop calibration episodes", unit="episode",
                   disable=not progress):
         scenario.starts = perturbed_landing_starts(base, rng, start_xy, start_z)
         ep = scenario.run(ctrl, world, filt, variant, rng=rng, progress=False)
-        X = ep.arrays["x"][:-1][ep.arrays["active"]]
-        visited += X.shape[0]
+        use = np.asarray(ep.arrays["active"], bool)
+        visited += int(use.sum())
+        if certified_only:
+            use = use & ~np.asarray(ep.arrays["fallback"], bool)
+        X = ep.arrays["x"][:-1][use]
+        pool += X.shape[0]
         landed += int(np.sum(ep.arrays["landed"]))
         pick = rng.choice(X.shape[0], min(int(states_per_episode), X.shape[0]), replace=False)
         starts.append(X[pick])
         ep_idx.append(np.full(pick.size, e))
     scenario.starts = base
     X0 = np.concatenate(starts)
+    if X0.shape[0] == 0:
+        raise ValueError(f"margin.closed_loop: the {episodes} episodes gave no states to draw from"
+                         + (" (certified_only: the filter certified no step)" if certified_only else ""))
     wins = backup_truth(world, ctrl.backup, X0, ctrl.ts, ctrl.Ts, ctrl.K, progress=progress)
-    info = {"episodes": int(episodes), "states_visited": int(visited), "windows": int(X0.shape[0]),
-            "landed": landed}
+    info = {"episodes": int(episodes), "states_visited": int(visited), "states_drawn_from": int(pool),
+            "windows": int(X0.shape[0]), "landed": landed, "certified_only": bool(certified_only)}
     return wins, np.concatenate(ep_idx), info

@@ -98,7 +98,7 @@ def _closed_loop_recalibration(cfg: DictConfig, ctrl, world, cal) -> dict:
             cfg, ctrl, world, int(cl.episodes), int(cfg.seed) + int(cl.get("seed_offset", 104729)) + 7 * p,
             int(cl.get("states_per_episode", 400)), variant=cl.get("variant", 3),
             start_xy=float(cl.get("start_xy", 0.05)), start_z=float(cl.get("start_z", 0.2)),
-            progress=bool(cfg.get("progress", True)))
+            progress=bool(cfg.get("progress", True)), certified_only=bool(cl.get("certified_only", False)))
         # one group per window (every visited state its own backup trajectory), or per episode (exact
         # exchangeability, as many windows per region as episodes)
         group = ep if bool(cl.get("one_per_episode", False)) else np.arange(ep.size)
