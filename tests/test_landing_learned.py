@@ -28,7 +28,8 @@ from kcbf.systems import Quadrotor
 FILE = "uav_ge_train_data.mat"
 COMMAND = ["experiment=quadrotor_landing", "dictionary=neural", f"data.path={FILE}"]
 # the non-slow run: the same command, a few epochs and a small bound (the slow test runs it as it is)
-SMALL = ["trainer.epochs=2", "bound.first_order.anchors=50", "bound.max_anchors=100", "progress=false"]
+SMALL = ["trainer.epochs=2", "bound.first_order.anchors=50", "bound.max_anchors=100", "progress=false",
+         "scenario.descent_states=100"]
 
 
 def _env() -> dict:

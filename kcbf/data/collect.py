@@ -7,7 +7,7 @@ import torch
 from numpy.typing import ArrayLike
 from tqdm.auto import tqdm
 
-from kcbf.backup.base import BackupPolicy, rollout
+from kcbf.backup.base import BackupPolicy, rollout, sampled_flow_np
 from kcbf.data.dataset import TrajectoryDataset
 from kcbf.systems.base import ControlAffineSystem
 
@@ -132,10 +132,10 @@ def extend_with_backup(
     last recorded state, so that every start of a log cut early (e.g. the authors' quadrotor data, cut once
     ||(v, omega)|| < 0.05) has a K-step future for the bound, the margins and the held-out coverage.
 
-    The continuation is the model's (`kcbf.backup.base.rollout`), not a measurement: meta["recorded_lengths"]
-    keeps how much of each trajectory was recorded, so that accuracy on recorded samples only can still be
-    scored (`kcbf.eval.metrics.recorded_position_error`). A continuation ends where the policy's
-    `terminate` fires (that sample kept), as in `collect_backup_data`.
+    The continuation is the model's (`kcbf.backup.base.sampled_flow_np`: numpy where the closed loop offers
+    it), not a measurement: meta["recorded_lengths"] keeps how much of each trajectory was recorded, so that
+    accuracy on recorded samples only can still be scored (`kcbf.eval.metrics.recorded_position_error`). A
+    continuation ends where the policy's `terminate` fires (that sample kept), as in `collect_backup_data`.
 
     Args:
         data: the recorded trajectories, (M, L, n).
@@ -155,10 +155,11 @@ def extend_with_backup(
     x = np.full((M, Lout, n), np.nan)
     x[:, :L] = data.x
     lengths = data.lengths.copy()
-    last = torch.from_numpy(data.x[short, data.lengths[short] - 1].copy())
+    last = data.x[short, data.lengths[short] - 1]
     extra = int(n_samples) - int(data.lengths[short].min()) + 1
+    # (S, extra, n), cont[:, 0] = last: numpy where the closed loop offers it (the quadrotor), else torch
+    cont = sampled_flow_np(system, policy, last, ts, data.Ts, extra)
     with torch.no_grad():
-        cont = rollout(system, policy, last, ts, data.Ts, extra).numpy()  # (S, extra, n), cont[:, 0] = last
         stop = policy.terminate(torch.from_numpy(cont.reshape(-1, n)))
     stop = np.zeros(cont.shape[:2], bool) if stop is None else stop.numpy().reshape(cont.shape[:2])
     stop[:, 0] = False

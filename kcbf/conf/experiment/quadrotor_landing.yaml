@@ -68,7 +68,7 @@ margin:                  # split-conformal margins (kcbf/bounds/conformal.py): s
     one_per_episode: false  # true: one window per episode and region (exactly exchangeable, few windows)
     replace: false       # true: calibrate on the closed-loop windows only; false: add them to the on-policy ones
     certified_only: false  # true: draw the states only from steps where the filter certified an input (no
-                           # fallback): where the margins decide (at 99.9% every miss along runs was there)
+                           # fallback), where the margins decide (at 99.9% nearly every miss was at one)
     passes: 1            # repeat with new episodes under the last pass's margins (each pass its own starts)
     seed_offset: 104729  # the episodes' seed: seed + seed_offset (+ 7 per pass)
   groups:                # xy: horizontal error ball; z_below / z_above: how far the true z lies below / above
