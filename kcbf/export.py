@@ -277,27 +277,24 @@ class Controller:
             return self._predict_torch(x)
 
     def _express_state(self, x) -> np.ndarray | None:
-        """The common call of the online API in as few Python steps as it takes: one (1, n) float64 state, a
-        CPU tensor without grad (read through its numpy view, no copy) or a numpy array, for a
-        `KoopmanModel` the compiled kernels serve -> the state as a (1, n) numpy array (a view). None for
-        anything else: then `_numpy_states` or the torch path answers, with their checks and messages. The
-        values are not checked here (the callers do, or let the kernels' finite flag stand for it)."""
+        """The state of the online API's one-state lanes (`error_bound`; `_express` makes the same checks
+        inline): one (1, n) float64 state, a CPU tensor without grad (read through its numpy view, no copy)
+        or a numpy array, for a model the express lane serves (`_lean`) -> the state as a (1, n) numpy array
+        (a view). None for anything else: then `_numpy_states` or the torch path answers, with their checks
+        and messages. The values are not checked here (the callers do, or let the kernels' finite flag stand
+        for it)."""
+        if self._lean() is None:
+            return None
         if type(x) is torch.Tensor:
-            if x.dtype is not torch.float64 or x.shape != self._one_shape:
-                return None
             try:
-                xn = x.numpy()  # refused for grad, another device, a sparse layout or a negative bit
+                xn = x.numpy()  # a view; refused for grad, another device, a sparse layout or a negative bit
             except (RuntimeError, TypeError):
                 return None
         elif type(x) is np.ndarray:
-            if x.dtype is not _F64 or x.shape != self._one_shape:
-                return None
             xn = x
         else:
             return None
-        if type(self.model) is not KoopmanModel or not _jit.ENABLED or not self._numpy_model():
-            return None
-        return xn
+        return xn if xn.dtype is _F64 and xn.shape == self._one_shape else None
 
     def _lean(self) -> tuple | None:
         """What `_express` calls, looked up once per model: (the one-state lift (1, n) -> (D, 1 + n) or None,
@@ -326,9 +323,9 @@ class Controller:
         lean = self._lean()
         if lean is None:
             return None
-        if type(x) is torch.Tensor:
+        if type(x) is torch.Tensor:  # `_express_state`'s checks, inline (a call costs ~2% of this path)
             try:
-                xn = x.numpy()  # a view; refused for grad, another device, a sparse layout or a negative bit
+                xn = x.numpy()
             except (RuntimeError, TypeError):
                 return None
         elif type(x) is np.ndarray:
