@@ -276,14 +276,14 @@ class Controller:
         with torch.no_grad():
             return self._predict_torch(x)
 
-    def _express_state(self, x) -> np.ndarray | None:
-        """The state of the online API's one-state lanes (`error_bound`; `_express` makes the same checks
-        inline): one (1, n) float64 state, a CPU tensor without grad (read through its numpy view, no copy)
-        or a numpy array, for a model the express lane serves (`_lean`) -> the state as a (1, n) numpy array
-        (a view). None for anything else: then `_numpy_states` or the torch path answers, with their checks
-        and messages. The values are not checked here (the callers do, or let the kernels' finite flag stand
-        for it)."""
-        if self._lean() is None:
+    def _express_state(self, x) -> tuple[tuple, np.ndarray] | None:
+        """The state of the online API's one-state lanes (`_express`, `error_bound`): one (1, n) float64
+        state, a CPU tensor without grad (read through its numpy view, no copy) or a numpy array, for a model
+        the express lane serves -> (its plan, `_lean`; the state as a (1, n) numpy array, a view). None for
+        anything else: then `_numpy_states` or the torch path answers, with their checks and messages. The
+        values are not checked here (the callers do, or let the kernels' finite flag stand for it)."""
+        lean = self._lean()
+        if lean is None:
             return None
         if type(x) is torch.Tensor:
             try:
@@ -294,7 +294,7 @@ class Controller:
             xn = x
         else:
             return None
-        return xn if xn.dtype is _F64 and xn.shape == self._one_shape else None
+        return (lean, xn) if xn.dtype is _F64 and xn.shape == self._one_shape else None
 
     def _lean(self) -> tuple | None:
         """What `_express` calls, looked up once per model: (the one-state lift (1, n) -> (D, 1 + n) or None,
@@ -320,21 +320,10 @@ class Controller:
         dictionary's one-state lift and `kcbf.koopman.kernels.predict_one`, as `KoopmanModel.predict_one_np`
         -> xs, Q tensors. None for anything else and for a result that is not finite (a NaN or inf in the
         state, or an extreme state): the general path answers those, with its checks and messages."""
-        lean = self._lean()
-        if lean is None:
+        one = self._express_state(x)
+        if one is None:
             return None
-        if type(x) is torch.Tensor:  # `_express_state`'s checks, inline (a call costs ~2% of this path)
-            try:
-                xn = x.numpy()
-            except (RuntimeError, TypeError):
-                return None
-        elif type(x) is np.ndarray:
-            xn = x
-        else:
-            return None
-        if xn.dtype is not _F64 or xn.shape != self._one_shape:
-            return None
-        lift, CAT, K1, n, periodic = lean
+        (lift, CAT, K1, n, periodic), xn = one
         for j, a, b in periodic:  # a periodic coordinate beyond the data: the general path shifts it
             if not a <= xn.item(0, j) <= b:  # (False for a NaN)
                 return None
@@ -356,7 +345,8 @@ class Controller:
         Returns:
             (B, K+1) bound on ||x_k - xs[:, k]|| over `bound_components` (+inf where nothing is certified).
         """
-        xn = self._express_state(x)
+        one = self._express_state(x)
+        xn = None if one is None else one[1]
         if xn is not None and math.isfinite(sum(xn[0].tolist())):  # one state: the filter's compiled step
             one = self.step_one(np.ascontiguousarray(xn[0]), self._identity)
             if one is not None:
