@@ -2,7 +2,8 @@
 
 One state through numpy costs a few microseconds per call however little it computes (a ufunc call is
 ~1-4 us on a small array), so a step of a few dozen calls is dominated by call overhead. The kernels in
-kcbf (`kcbf.dictionaries.polytrig`, `kcbf.bounds.error_bound`, `kcbf.safety.filter`) do the same arithmetic
+kcbf (`kcbf.dictionaries.polytrig`, `kcbf.bounds.error_bound`, `kcbf.safety.filter`, the quadrotor's world
+step `kcbf.systems.quadrotor_kernels`) do the same arithmetic
 in one compiled call. They are used when numba is importable and ``KCBF_JIT`` is not "0"; otherwise, or
 when compiling fails, the numpy paths answer (the same values to rounding; tests compare the two).
 

@@ -15,11 +15,12 @@ import torch
 import yaml
 from scipy.integrate import solve_ivp
 
+from kcbf import _jit
 from kcbf.backup import HoverPD
 from kcbf.backup.base import rollout_unchecked
 from kcbf.backup.quadrotor_flow import backup_flow_sensitivity, continuous_flow_sensitivity
 from kcbf.bounds.flow_gain import estimate_flow_gain
-from kcbf.systems import DubinsCar, Quadrotor
+from kcbf.systems import DubinsCar, Quadrotor, quadrotor_kernels
 from kcbf.systems.quadrotor_np import ground_effect_gain_np, rates_and_tangent_np, rates_np, world_step_np
 
 TS, TS_INNER = 0.01, 1e-3
@@ -117,8 +118,17 @@ def test_rates_and_tangent_match_jacfwd(world):
         assert _rel(J0, Jn.numpy()) < 1e-14
 
 
+@pytest.fixture(params=[True, False], ids=["compiled", "numpy"])
+def step_path(request, monkeypatch):
+    """`world_step_np` by its compiled kernel (`kcbf.systems.quadrotor_kernels`) or its numpy substeps."""
+    if request.param and not _jit.ENABLED:
+        pytest.skip("the compiled kernels are off (KCBF_JIT=0 or no numba)")
+    monkeypatch.setattr(_jit, "ENABLED", request.param)
+    return request.param
+
+
 @pytest.mark.parametrize("dt", [1e-3, 2.5e-3, 1e-2])
-def test_world_step_np_matches_step(world, dt):
+def test_world_step_np_matches_step(world, dt, step_path):
     system, _ = world
     x = _states(5)
     u = np.random.default_rng(6).uniform(0.5, 14.8, (x.shape[0], 4))
@@ -131,6 +141,51 @@ def test_world_step_np_matches_step(world, dt):
     force = noisy.mass * 0.05 * np.clip(1 - x[:, 2], 0.0, None) * noisy._noise_xi.numpy()
     got = world_step_np(noisy, x, u, dt, noise=force)
     assert (np.abs(got - ref) / (np.abs(ref) + 1.0)).max() < 1e-12
+
+
+@pytest.mark.skipif(not _jit.ENABLED, reason="the compiled kernels are off (KCBF_JIT=0 or no numba)")
+def test_compiled_world_step_is_taken_and_equals_the_numpy_substeps(world, monkeypatch):
+    """The kernel serves `world_step_np` (a spy counts its calls) and gives the numpy substeps' states to
+    rounding: below the ground effect's floor z_min, on it and above, with and without a held noise force,
+    one and several substeps, one state and a batch."""
+    system, _ = world
+    rng = np.random.default_rng(11)
+    x = np.concatenate([_states(9), _near_ground(6, 12, z=(0.0, 0.06))])  # z from 0: the clamp at z_min
+    x[-1, 2] = system.ground_effect_min_z
+    u = rng.uniform(0.5, 14.8, (x.shape[0], 4))
+    noise = rng.normal(0.0, 0.5, x.shape[0])
+    calls = []
+    kernel = quadrotor_kernels.world_step
+    monkeypatch.setattr(quadrotor_kernels, "world_step", lambda *a: calls.append(1) or kernel(*a))
+    for dt in (1e-3, 1e-2):
+        for nz in (None, noise):
+            for rows in (slice(0, 1), slice(None)):
+                got = world_step_np(system, x[rows], u[rows], dt, None if nz is None else nz[rows])
+                monkeypatch.setattr(_jit, "ENABLED", False)
+                ref = world_step_np(system, x[rows], u[rows], dt, None if nz is None else nz[rows])
+                monkeypatch.setattr(_jit, "ENABLED", True)
+                assert got.shape == ref.shape and got.flags.c_contiguous
+                assert (np.abs(got - ref) / (np.abs(ref) + 1.0)).max() < 1e-14, (dt, nz is None, rows)
+    assert len(calls) == 8
+
+
+def test_world_step_falls_back_to_numpy_when_the_kernel_cannot_compile(monkeypatch):
+    """A compile error turns the kernels off for the process (saying why) and the numpy substeps answer."""
+    numba = pytest.importorskip("numba")
+    system = Quadrotor(ground_effect=True)
+    x = _states(13)
+    u = np.random.default_rng(14).uniform(0.5, 14.8, (x.shape[0], 4))
+    monkeypatch.setattr(_jit, "ENABLED", False)
+    ref = world_step_np(system, x, u, 1e-3)
+    monkeypatch.setattr(_jit, "ENABLED", True)
+
+    def broken(*args):
+        raise numba.core.errors.TypingError("no implementation")
+
+    monkeypatch.setattr(quadrotor_kernels, "world_step", broken)
+    got = world_step_np(system, x, u, 1e-3)
+    assert not _jit.ENABLED
+    np.testing.assert_array_equal(got, ref)
 
 
 def test_numpy_rollout_equals_the_torch_rollout_and_serves_the_pac_truth(world, monkeypatch):

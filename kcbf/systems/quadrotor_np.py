@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kcbf import _jit
 from kcbf.systems.quadrotor import Quadrotor
 
 __all__ = ["rates_np", "rates_and_tangent_np", "world_step_np", "world_step_drawn_np",
@@ -439,6 +440,10 @@ def world_step_np(system: Quadrotor, x: np.ndarray, u: np.ndarray, dt: float,
     ge = system.ground_effect
     n_sub = max(1, math.ceil(dt / c.integration_step - 1e-9))
     h = dt / n_sub
+    if _jit.ENABLED:  # the same substeps state by state, compiled (`kcbf.systems.quadrotor_kernels`)
+        out = _compiled_step(c, x, u, noise, ge, h, n_sub)
+        if out is not None:
+            return out
     if not ge and noise is None:
         def rates(y):
             return _rates(c, y, u, None)
@@ -452,6 +457,29 @@ def world_step_np(system: Quadrotor, x: np.ndarray, u: np.ndarray, dt: float,
         fine = _rk4(rates, half, 0.5 * h, rates(half))
         x = fine + (fine - coarse) / 15.0
     return x
+
+
+def _compiled_step(c: _Consts, x: np.ndarray, u: np.ndarray, noise: np.ndarray | None, ge: bool, h: float,
+                   n_sub: int) -> np.ndarray | None:
+    """`world_step_np`'s substeps by `quadrotor_kernels.world_step`, or None when it cannot compile (the
+    kernels are then off for the process, `kcbf._jit.disable`, and the numpy substeps answer)."""
+    from kcbf.systems import quadrotor_kernels as qk
+
+    out = np.empty((x.shape[0], 16))
+    has_noise = noise is not None
+    try:
+        qk.world_step(np.ascontiguousarray(x), np.ascontiguousarray(u),
+                      noise if has_noise else _NO_NOISE, has_noise, bool(ge), float(h), int(n_sub),
+                      qk.params(c), np.ascontiguousarray(c.TM), c.gyro, out)
+    except Exception as exc:  # noqa: BLE001 - a numba compile error: fall back, never fail the step
+        if _jit.numba is None or not isinstance(exc, _jit.numba.core.errors.NumbaError):
+            raise
+        _jit.disable(f"quadrotor world step kernel: {exc}")
+        return None
+    return out
+
+
+_NO_NOISE = np.zeros(1)
 
 
 # ------------------------------------------------------------------------------------------ polynomial kernel
