@@ -1,4 +1,4 @@
-"""A PAC check of a landing checkpoint's sound bound, at the eps and beta asked for (issue 15, docs/certificate.md).
+"""A PAC check of a landing checkpoint's sound bound at the eps and beta asked for (issue 15).
 
     python scripts/landing_pac_check.py --checkpoint runs/landing/train/controller.pt [--box 0] [--eps 1e-4]
         [--beta 1e-6] [--samples N] [--hidden 600] [--json OUT]
@@ -8,8 +8,9 @@ own distribution; 1: the descent corridor of scenario 3). `kcbf.bounds.pac_check
 the samples uniform on it (the seed the training would use: the run's seed + 104729 + box), simulates their
 true backups (numpy world step) and finds the least scale of the bound's worst-case terms that covers every
 one; `checked_bound` keeps the bound scaled by max(that, 1). Both bounds, as built and as checked, are then
-scored on the final-descent check of training (`descent_certification`: `--hidden` hidden states, seed + 12345):
-joint coverage, the share of the truly safe states they certify, unsafe states certified. Prints a table.
+scored on the final-descent check of training (`descent_certification`: `--hidden` hidden states, seed +
+12345): joint coverage, the share of the truly safe states they certify, unsafe states certified. Prints a
+table (docs/certificate.md has the runs).
 """
 
 from __future__ import annotations
@@ -61,10 +62,10 @@ def main() -> None:
     checked = descent_certification(ctrl, world, n=args.hidden, seed=seed + 12345, ground=ground)
     a = res["assumptions"]
     rows = [("as built", built), (f"checked (scale {a['scale']:.3g})", checked)]
-    print(f"{args.checkpoint}: box {args.box}, eps {a['eps']:g}, beta {a['beta']:g}, {a['n_samples']} samples, "
-          f"scale needed {a['needed']:.4g}, kept {a['scale']:.4g}; {t_check:.0f} s")
-    print("| bound | kinds on the hidden states | joint coverage | certified share of the truly safe | unsafe "
-          "certified |")
+    print(f"{args.checkpoint}: box {args.box}, eps {a['eps']:g}, beta {a['beta']:g}, {a['n_samples']} "
+          f"samples, scale needed {a['needed']:.4g}, kept {a['scale']:.4g}; {t_check:.0f} s")
+    print("| bound | kinds on the hidden states | joint coverage | certified share of the truly safe | "
+          "unsafe certified |")
     print("|---|---|---|---|---|")
     for name, r in rows:
         print(f"| {name} | {r['sound_kinds']} | {100 * r['sound_coverage_joint']:.2f}% | "

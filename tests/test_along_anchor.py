@@ -46,7 +46,7 @@ def _remainders(res, x0, radius, n_inner, K, seed=0):
     return np.concatenate(ratio)
 
 
-@pytest.mark.parametrize("method", ["blocks", "direct"])
+@pytest.mark.parametrize("method", ["blocks", "deferred", "direct"])
 def test_slopes_hold_and_are_nearly_attained_at_a_saturation(method):
     rng = np.random.default_rng(1)
     B, n_inner, K, radius = 100, 2, 3, 0.05
@@ -68,6 +68,26 @@ def test_a_given_linear_part_is_measured_against():
     off = certify_along_anchor(_step, x0, 0.01, 1, 2, coords=(0, 1), components=(0,), S=base["S"] + 0.1)
     b, o = base["slope"][:, 1:], off["slope"][:, 1:]
     assert (o <= b + 0.1 + 1e-12).all() and (o >= 0.1 - b - 1e-12).all() and (o > b).any()
+
+
+def test_deferred_products_are_the_sum_form_with_one_step_blocks_and_no_tighter_with_longer_ones():
+    """method="deferred" multiplies the generators once per block: with blocks of one inner step it is the
+    sum form ("blocks") to rounding; with longer blocks its enclosures can only be wider (each block's errors
+    wrapped once), here by a few percent to k = 6 and within the direct product's."""
+    x0 = np.array([[0.1, 0.05], [-0.3, 0.1], [0.24, -0.1]])
+    kw = dict(coords=(0, 1), components=(0, 1))
+    exact = certify_along_anchor(_step, x0, 0.02, 4, 6, **kw)
+    one = certify_along_anchor(_step, x0, 0.02, 4, 6, method="deferred", block=1, **kw)
+    np.testing.assert_allclose(one["slope"], exact["slope"], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(one["box_radius"], exact["box_radius"], rtol=1e-12, atol=1e-15)
+    direct = certify_along_anchor(_step, x0, 0.02, 4, 6, method="direct", **kw)
+    for block in (None, 2, 3):
+        d = certify_along_anchor(_step, x0, 0.02, 4, 6, method="deferred", block=block, **kw)
+        assert (d["slope"] >= exact["slope"] * (1 - 1e-12)).all()
+        assert (d["slope"] <= direct["slope"] * (1 + 1e-12)).all()
+        assert d["slope"][:, -1].max() / exact["slope"][:, -1].max() < 1.2
+    with pytest.raises(ValueError, match="block"):
+        certify_along_anchor(_step, x0, 0.02, 4, 6, method="deferred", block=0, **kw)
 
 
 def test_unwrapped_sum_is_no_looser_than_the_interval_product():

@@ -26,6 +26,13 @@ How D_k is obtained (a per-step mean-value form). B_i encloses Phi_i(B_0) and D_
     B_{i+1} = [step(B_i)] intersected with x_a,i+1 +- |D_{i+1}| r (the mean-value form around the anchor's
               own point trajectory x_a,i+1 = step(x_a,i): the box is re-centred on it every step).
 By the chain rule dPhi_{i+1}(x) = J(Phi_i(x)) dPhi_i(x) with Phi_i(x) in B_i, so the recursion encloses.
+Method "deferred" (`block` inner steps per block, default `n_inner`: one block per recorded step) keeps the
+same sum but multiplies the generators by Jc once per block instead of every step: inside a block E_i is
+enclosed by |M| [-E_s, E_s] + the block's own generators carried exactly, M the product of the block's Jc so
+far and E_s the exact radius at the block's start; at the block's end its generators are wrapped into one
+(their radius read there) and every older block's generator is multiplied by the block's product. Each block's
+errors are wrapped once, over its own steps, never compounded; the cost falls from O(steps^2) matrix products
+(every generator times every Jc) to O(steps block + (steps / block)^2).
 Saturations and other continuous kinks (clamp, max, abs) enter as Clarke hulls of the one-sided derivatives
 (the mean-value inequality holds with them). A comparison undetermined on some box (a branch, a jump) makes
 that anchor *broken* from then on: its slopes are +inf (derivatives say nothing across a jump).
@@ -74,9 +81,11 @@ def certify_along_anchor(
         components: the p bounded output components C.
         S: (B, K+1, p, c) the linear part to measure against, or None: the derivative at the anchor (the
             centre of the enclosure over the point x_a).
-        method: "blocks" (the sum form above, wrapped every `block` inner steps) or "direct" (the interval
-            product J D every step: wraps, blows up over long horizons).
-        block: inner steps per wrapping (None: never; memory grows with the steps, n^2 per box and step).
+        method: "blocks" (the sum form above, wrapped every `block` inner steps), "deferred" (the same sum,
+            the generators multiplied once per `block` inner steps) or "direct" (the interval product J D
+            every step: wraps, blows up over long horizons).
+        block: "blocks": inner steps per wrapping (None: never; memory grows with the steps, n^2 per box and
+            step); "deferred": inner steps per block (None: n_inner).
         max_branches: undetermined comparisons allowed per step (`kcbf.bounds.intervals.evaluate`).
 
     Returns:
@@ -104,9 +113,15 @@ def certify_along_anchor(
     start = seed_box(lo, hi, coords)  # D_0: the identity in `coords`
     Dlo, Dhi = start.dlo, start.dhi
     xc = x0.clone()  # the anchors' point trajectories
-    if method not in ("blocks", "direct"):
-        raise ValueError(f"along_anchor: method must be 'blocks' or 'direct', got {method!r}")
+    if method not in ("blocks", "direct", "deferred"):
+        raise ValueError(f"along_anchor: method must be 'blocks', 'deferred' or 'direct', got {method!r}")
     blk = 0 if block is None else int(block)  # 0: never wrap
+    dblk = int(n_inner) if block is None else int(block)  # "deferred": inner steps per block
+    if method == "deferred" and dblk < 1:
+        raise ValueError(f"along_anchor: block must be >= 1, got {block!r}")
+    eye = torch.eye(n, dtype=torch.float64).expand(2 * B, n, n)
+    Mblk, inb, old = eye, [], []  # "deferred": the block's product, its generators, the older blocks'
+    Dstart = torch.zeros(2 * B, n, len(coords), dtype=torch.float64)  # |E| at the block's start
     P = Dlo.clone()  # D = P + Mb [-Er, Er] + sum_l G_l [-N_l, N_l] (method "blocks")
     Mb = torch.eye(n, dtype=torch.float64).expand(2 * B, n, n)
     Er = torch.zeros(2 * B, n, c, dtype=torch.float64)
@@ -151,6 +166,20 @@ def certify_along_anchor(
                 broken |= hit[:B] | hit[B:]
                 if method == "direct":
                     Dlo, Dhi = interval_matmul(jlo, jhi, Dlo, Dhi)
+                elif method == "deferred":  # the sum form, products applied once per block (docstring)
+                    Jc, Jr = (jlo + jhi) / 2, (jhi - jlo) / 2
+                    Nr = Jr @ (P.abs() + Dr)
+                    P = Jc @ P
+                    Mblk = Jc @ Mblk
+                    inb = [(Jc if G is None else Jc @ G, r_) for G, r_ in inb] + [(None, Nr)]
+                    fresh = sum(r_ if G is None else G.abs() @ r_ for G, r_ in inb)  # this block's errors
+                    Dr = Mblk.abs() @ Dstart + fresh
+                    steps += 1
+                    if steps % dblk == 0:  # the block's generators as one; the older ones carried exactly
+                        old = [(Mblk if G is None else Mblk @ G, r_) for G, r_ in old] + [(None, fresh)]
+                        Dstart = sum(r_ if G is None else G.abs() @ r_ for G, r_ in old)
+                        Dr, Mblk, inb = Dstart, eye, []
+                    Dlo, Dhi = P - Dr, P + Dr
                 else:  # D = P + sum of point matrices times centred intervals (docstring)
                     Jc, Jr = (jlo + jhi) / 2, (jhi - jlo) / 2
                     Nr = Jr @ (P.abs() + Dr)  # (J - Jc) D, centred at 0
