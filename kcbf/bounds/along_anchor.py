@@ -31,8 +31,11 @@ same sum but multiplies the generators by Jc once per block instead of every ste
 enclosed by |M| [-E_s, E_s] + the block's own generators carried exactly, M the product of the block's Jc so
 far and E_s the exact radius at the block's start; at the block's end its generators are wrapped into one
 (their radius read there) and every older block's generator is multiplied by the block's product. Each block's
-errors are wrapped once, over its own steps, never compounded; the cost falls from O(steps^2) matrix products
-(every generator times every Jc) to O(steps block + (steps / block)^2).
+errors are wrapped once, over its own steps (the wrap is not carried forward, but the wider boxes it gives
+widen the later Jacobian enclosures: on four quadrotor final-descent anchors, blocks of 10 inner steps gave
+1.09x the exact slopes at k = 5 and 1.21x at k = 20); the cost falls from O(steps^2) matrix products (every
+generator times every Jc) to O(steps block + (steps / block)^2), and memory from one generator per inner step
+to one per block.
 Saturations and other continuous kinks (clamp, max, abs) enter as Clarke hulls of the one-sided derivatives
 (the mean-value inequality holds with them). A comparison undetermined on some box (a branch, a jump) makes
 that anchor *broken* from then on: its slopes are +inf (derivatives say nothing across a jump).
