@@ -203,6 +203,8 @@ class Controller:
         shift = None
         for j, P, a, b, mid in self._periodic:
             col = x[:, j]
+            if a <= col.min() and col.max() <= b:  # the common case in two reductions (False for a NaN)
+                continue
             out = (col < a) | (col > b)
             if out.any():
                 shift = np.zeros(x.shape) if shift is None else shift

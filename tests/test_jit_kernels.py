@@ -114,6 +114,51 @@ def test_prediction_kernels_match_numpy_and_torch(ctrl):
         np.testing.assert_allclose(Q, Qt.numpy(), rtol=0, atol=1e-12 * scale)
 
 
+@pytest.mark.parametrize("B", [2, 9, 63])
+def test_a_few_states_take_the_compiled_product_and_match_the_gemm(ctrl, B, monkeypatch):
+    """2 to 63 states: `predict_np` through `kernels.predict_many` (a spy counts its calls), C-contiguous,
+    equal to the GEMM of the numpy path and to torch to rounding; an extreme state is not finite on both
+    paths (which entries overflow depends on the lift's path); the public API returns the same arrays."""
+    from kcbf.koopman import kernels
+
+    rng = np.random.default_rng(B)
+    model = ctrl.model
+    x = _dubins_states(rng, B)
+    x[-1, 2] = 1e155  # an extreme speed: its powers overflow
+    calls = []
+    many = kernels.predict_many
+    monkeypatch.setattr(kernels, "predict_many", lambda *a: calls.append(1) or many(*a))
+    xs, Q = model.predict_np(x)
+    assert len(calls) == 1 and xs.flags.c_contiguous and Q.flags.c_contiguous
+    with numpy_paths():
+        xs0, Q0 = model.predict_np(x)
+    assert len(calls) == 1
+    def finite(a, b):  # per state: what the callers check (a non-finite prediction cannot certify)
+        return np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=(1, 2, 3))
+
+    np.testing.assert_array_equal(finite(xs, Q), finite(xs0, Q0))
+    assert not finite(xs, Q)[-1] and finite(xs, Q)[:-1].all()
+    scale = np.abs(model._CA_flat).sum(1).max()
+    np.testing.assert_allclose(xs[:-1], xs0[:-1], rtol=0, atol=1e-14 * scale)
+    np.testing.assert_allclose(Q[:-1], Q0[:-1], rtol=0, atol=1e-14 * scale)
+    xt, Qt = model.predict(torch.from_numpy(x[:-1]))
+    np.testing.assert_allclose(xs[:-1], xt.numpy(), rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(Q[:-1], Qt.numpy(), rtol=0, atol=1e-12 * scale)
+    xa, Qa = ctrl.predict(torch.from_numpy(x[:-1]))
+    assert xa.is_contiguous() and Qa.is_contiguous()
+    torch.testing.assert_close(xa, torch.from_numpy(xs[:-1]), rtol=0, atol=0)
+    # a heading two periods below the data in the batch: that state is shifted as the one-state path
+    # shifts it, the others are untouched (`Controller._shifts` of a batch)
+    far = x[:-1].copy()
+    far[0, 3] -= 4 * np.pi
+    xf, Qf = ctrl.predict(far)
+    assert ctrl._shifts(far) is not None and ctrl._shifts(x[:-1]) is None
+    x1, Q1 = ctrl.predict(far[:1])
+    np.testing.assert_allclose(xf[0].numpy(), x1[0].numpy(), rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(Qf[0].numpy(), Q1[0].numpy(), rtol=0, atol=1e-12 * scale)
+    torch.testing.assert_close(xf[1:], xa[1:], rtol=0, atol=0)
+
+
 def test_public_predict_one_state_takes_the_kernel_and_matches_torch(ctrl):
     x = torch.tensor([[0.1, -0.05, 0.09, 0.4]], dtype=torch.float64)
     xs, Q = ctrl.predict(x)

@@ -56,6 +56,17 @@ def predict_one(S, CAT, xs, Q):  # pragma: no cover - compiled (tests call it co
 
 
 @njit
+def predict_many(S, CAT, xs, Q):  # pragma: no cover - compiled (tests call it compiled)
+    """`predict_one` of each state b: xs (B, K+1, n), Q (B, K+1, n, c - 1) from S (D, c, B) (a dictionary's
+    `stack_np`: the states last); returns whether every entry is finite."""
+    finite = True
+    for b in range(S.shape[2]):
+        if not predict_one(S[:, :, b], CAT, xs[b], Q[b]):
+            finite = False
+    return finite
+
+
+@njit
 def predict_directions_one(S, CAT, right, xs, Qr):  # pragma: no cover - compiled
     """xs (K+1, n) = C_x A^k phi, Qr (K+1, n, c) = (C_x A^k dphi/dx) right for right (n, c), associated as
     the numpy path of one state does (C_x A^k dphi/dx first). Returns whether xs, C_x A^k dphi/dx and Qr are

@@ -83,13 +83,23 @@ class KoopmanModel:
             x: (B, n) float64 states.
 
         Returns:
-            xs (B, K+1, n) and Q (B, K+1, n, n) (Q a transposed view).
+            xs (B, K+1, n) and Q (B, K+1, n, n); C-contiguous up to 63 states with the kernels on, else Q
+            may be a transposed view.
         """
         d = self.dictionary
         if x.shape[0] == 1 and _jit.enabled():  # one state: the compiled product (kcbf.koopman.kernels)
             one = self.predict_one_np(x)
             if one is not None:
                 return one[0], one[1]
+        if 1 < x.shape[0] < SPARSE_MIN_BATCH and _jit.enabled() and hasattr(d, "stack_np"):
+            # a few states: the compiled product state by state, C-contiguous (half the time of the GEMM and
+            # its copies at 2-63 Dubins states, docs/benchmarks.md)
+            with np.errstate(over="ignore", invalid="ignore"):
+                S = d.stack_np(x)
+            B, K1, n = x.shape[0], self.K + 1, self._n
+            xs, Q = np.empty((B, K1, n)), np.empty((B, K1, n, S.shape[1] - 1))
+            kernels.predict_many(np.ascontiguousarray(S), self._CA_T, xs, Q)
+            return xs, Q
         # extreme states may overflow to inf/NaN here; callers (the bound, the filter) treat non-finite
         # predictions as "cannot certify", so the floating-point warnings are silenced, not the results
         with np.errstate(over="ignore", invalid="ignore"):
