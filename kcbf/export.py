@@ -200,6 +200,9 @@ class Controller:
             v = x[0].tolist()
             if all(a <= v[j] <= b for j, _, a, b, _ in self._periodic):
                 return None
+        elif x.shape[0] <= 16:  # a few: Python floats too (a NaN is never in range, and never shifted below)
+            if all(a <= v <= b for j, _, a, b, _ in self._periodic for v in x[:, j].tolist()):
+                return None
         shift = None
         for j, P, a, b, mid in self._periodic:
             col = x[:, j]
