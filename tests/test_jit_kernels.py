@@ -133,6 +133,7 @@ def test_a_few_states_take_the_compiled_product_and_match_the_gemm(ctrl, B, monk
     with numpy_paths():
         xs0, Q0 = model.predict_np(x)
     assert len(calls) == 1
+
     def finite(a, b):  # per state: what the callers check (a non-finite prediction cannot certify)
         return np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=(1, 2, 3))
 

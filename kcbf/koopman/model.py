@@ -92,8 +92,8 @@ class KoopmanModel:
             if one is not None:
                 return one[0], one[1]
         if 1 < x.shape[0] < SPARSE_MIN_BATCH and _jit.enabled() and hasattr(d, "stack_np"):
-            # a few states: the compiled product state by state, C-contiguous (half the time of the GEMM and
-            # its copies at 2-63 Dubins states, docs/benchmarks.md)
+            # a few states: the compiled product state by state, C-contiguous (25-35% faster than the GEMM
+            # at 2-63 Dubins states, and the public API need not copy its views: docs/benchmarks.md)
             with np.errstate(over="ignore", invalid="ignore"):
                 S = d.stack_np(x)
             B, K1, n = x.shape[0], self.K + 1, self._n

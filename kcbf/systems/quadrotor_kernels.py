@@ -7,9 +7,10 @@ evaluations per Richardson substep, each call writing a (B,) or (B, 16) temporar
 square roots, which numpy computes with SIMD). The kernel runs the same
 arithmetic per state in small buffers: the field of `Quadrotor._rates` with the ground effect's
 extra force of `Quadrotor._extra_thrust` and an optional held noise force, RK4 steps of h and two of h / 2
-per substep, y = y2 + (y2 - y1) / 15. Same formulas in the same order as the numpy step; the sums of four
-terms (sum Omega^2, Omega^2 @ TM) are taken left to right, which BLAS need not do, so the two agree to
-rounding, not to the bit (tests/test_quadrotor_kernels.py).
+per substep, y = y2 + (y2 - y1) / 15. The same formulas as the numpy step, in its order, except that the
+ground effect's A ** 1.5 is A sqrt(A) and the sums of four terms (sum Omega^2, Omega^2 @ TM) run left to
+right, which BLAS need not do: the two agree to rounding, not to the bit (tests/test_quadrotor_np.py: 1e-14
+relative per step, both against `Quadrotor.step`).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def _gamma(z, zmin, r, r2, dd2, D2):  # pragma: no cover - compiled
 @njit
 def _rates(y, u, noise, has_noise, ge, P, TM, gyro, dst):  # pragma: no cover - compiled
     """dst (16,) = the world field at y (16,) with the held input u (4,) (`quadrotor_np._rates` of
-    `_extra`'s force). P: the scalar constants (`_params`)."""
+    `_extra`'s force). P: the scalar constants (`params`)."""
     kf_m, k_f, mass, gravity, motor_lin, motor_quad, input_gain = P[0], P[1], P[2], P[3], P[4], P[5], P[6]
     cph, cth, cps = math.cos(y[3]), math.cos(y[4]), math.cos(y[5])
     sph, sth, sps = math.sin(y[3]), math.sin(y[4]), math.sin(y[5])
