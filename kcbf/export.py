@@ -196,11 +196,7 @@ class Controller:
     def _shifts(self, x: np.ndarray) -> np.ndarray | None:
         """x (B, n) -> the multiples of their periods (B, n) to take off the periodic coordinates that lie
         beyond half a period of the data, or None when every coordinate is left alone (the common case)."""
-        if x.shape[0] == 1:  # one state: Python floats
-            v = x[0].tolist()
-            if all(a <= v[j] <= b for j, _, a, b, _ in self._periodic):
-                return None
-        elif x.shape[0] <= 16:  # a few: Python floats too (a NaN is never in range, and never shifted below)
+        if x.shape[0] <= 16:  # a few states: Python floats (a NaN is never in range, and never shifted below)
             if all(a <= v <= b for j, _, a, b, _ in self._periodic for v in x[:, j].tolist()):
                 return None
         shift = None
@@ -350,12 +346,11 @@ class Controller:
         Returns:
             (B, K+1) bound on ||x_k - xs[:, k]|| over `bound_components` (+inf where nothing is certified).
         """
-        one = self._express_state(x)
-        xn = None if one is None else one[1]
-        if xn is not None and math.isfinite(sum(xn[0].tolist())):  # one state: the filter's compiled step
-            one = self.step_one(np.ascontiguousarray(xn[0]), self._identity)
-            if one is not None:
-                return torch.from_numpy(one[2][None])
+        lane = self._express_state(x)
+        if lane is not None and math.isfinite(sum(lane[1][0].tolist())):  # one state: the filter's step
+            step = self.step_one(np.ascontiguousarray(lane[1][0]), self._identity)
+            if step is not None:
+                return torch.from_numpy(step[2][None])
         return self.predict_with_bound(x)[2]
 
     def predict_with_bound(self, x) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:

@@ -38,7 +38,8 @@ def _gamma(z, zmin, r, r2, dd2, D2):  # pragma: no cover - compiled
 @njit
 def _rates(y, u, noise, has_noise, ge, P, TM, gyro, dst):  # pragma: no cover - compiled
     """dst (16,) = the world field at y (16,) with the held input u (4,) (`quadrotor_np._rates` of
-    `_extra`'s force). P: the scalar constants (`params`)."""
+    `_extra`'s force). P (12,): k_f / m, k_f, m, g, the motor's linear and quadratic terms, the input gain,
+    then the ground effect's z_min, r, r^2, side^2 and diagonal^2 (`quadrotor_np._Consts.kernel`)."""
     kf_m, k_f, mass, gravity, motor_lin, motor_quad, input_gain = P[0], P[1], P[2], P[3], P[4], P[5], P[6]
     cph, cth, cps = math.cos(y[3]), math.cos(y[4]), math.cos(y[5])
     sph, sth, sps = math.sin(y[3]), math.sin(y[4]), math.sin(y[5])
@@ -112,9 +113,3 @@ def world_step(x, u, noise, has_noise, ge, h, n_sub, P, TM, gyro, out):  # pragm
                 y[i] = fine[i] + (fine[i] - coarse[i]) / 15.0
         for i in range(16):
             out[b, i] = y[i]
-
-
-def params(c) -> np.ndarray:
-    """The scalar constants `_rates` reads, from `quadrotor_np._Consts` (12,)."""
-    return np.array([c.kf_m, c.k_f, c.mass, c.gravity, c.motor_lin, c.motor_quad, c.input_gain, c.zmin, c.r,
-                     c.r2, c.dd2, c.D2], dtype=np.float64)

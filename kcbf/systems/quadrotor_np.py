@@ -64,6 +64,7 @@ class _Consts:
     dd2: float
     D2: float
     integration_step: float
+    kernel: np.ndarray   # (12,): the scalars `quadrotor_kernels._rates` reads, in its order
 
 
 _CACHE: weakref.WeakKeyDictionary[Quadrotor, _Consts] = weakref.WeakKeyDictionary()
@@ -99,7 +100,11 @@ def _consts(system) -> _Consts:
                 E_gyro=E.reshape(3, 9), motor_lin=system._motor_lin, motor_quad=system._motor_quad,
                 input_gain=system.input_gain, zmin=system.ground_effect_min_z, r=system.rotor_radius,
                 r2=system.rotor_radius**2, dd2=system.ground_effect_side**2, D2=system.prop_diagonal**2,
-                integration_step=system.integration_step)
+                integration_step=system.integration_step,
+                kernel=np.array([system.k_f / system.mass, system.k_f, system.mass, system.gravity,
+                                 system._motor_lin, system._motor_quad, system.input_gain,
+                                 system.ground_effect_min_z, system.rotor_radius, system.rotor_radius**2,
+                                 system.ground_effect_side**2, system.prop_diagonal**2]))
     _CACHE[system] = c
     return c
 
@@ -470,7 +475,7 @@ def _compiled_step(c: _Consts, x: np.ndarray, u: np.ndarray, noise: np.ndarray |
     try:
         qk.world_step(np.ascontiguousarray(x), np.ascontiguousarray(u),
                       noise if has_noise else _NO_NOISE, has_noise, bool(ge), float(h), int(n_sub),
-                      qk.params(c), np.ascontiguousarray(c.TM), c.gyro, out)
+                      c.kernel, c.TM, c.gyro, out)
     except Exception as exc:  # noqa: BLE001 - a numba compile error: fall back, never fail the step
         if _jit.numba is None or not isinstance(exc, _jit.numba.core.errors.NumbaError):
             raise
